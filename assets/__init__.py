@@ -1,0 +1,1 @@
+"""Bundled meshes, material presets and the environment-map registry."""

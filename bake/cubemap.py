@@ -1,0 +1,153 @@
+"""Cube-map conventions shared by every module.
+
+Faces follow OpenGL order ``+X, -X, +Y, -Y, +Z, -Z`` with the OpenGL
+``(sc, tc, ma)`` face table.  A texel is addressed ``(face, row, col)`` with
+
+    s = (col + 0.5) / R,   t = (row + 0.5) / R,
+    u = 2 s - 1 = sc / |ma|, v = 2 t - 1 = tc / |ma|.
+
+Row 0 is ``t`` near 0, which is also row 0 of a texture read back from
+OpenGL (``glReadPixels`` starts at the bottom row), so a framebuffer rendered
+with ``x_ndc = u`` and ``y_ndc = v`` reads back in this layout directly.
+
+The flat texel index used by lighting and transport vectors is
+``face * R * R + row * R + col``.
+
+Solid angles are exact: the texel ``[u0, u1] x [v0, v1]`` on the unit-distance
+face plane subtends ``F(u1, v1) - F(u0, v1) - F(u1, v0) + F(u0, v0)`` with
+``F(x, y) = atan2(x y, sqrt(x^2 + y^2 + 1))``; all texels sum to ``4 pi``.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+
+FACE_NAMES: tuple[str, ...] = ("+X", "-X", "+Y", "-Y", "+Z", "-Z")
+
+#: For each face: (axis of ma, sign of ma, axis of sc, sign of sc, axis of tc, sign of tc),
+#: i.e. the OpenGL table  sc = sign_s * d[axis_s], tc = sign_t * d[axis_t], ma = d[axis_m].
+FACE_TABLE: tuple[tuple[int, int, int, int, int, int], ...] = (
+    (0, +1, 2, -1, 1, -1),  # +X: sc = -z, tc = -y
+    (0, -1, 2, +1, 1, -1),  # -X: sc = +z, tc = -y
+    (1, +1, 0, +1, 2, +1),  # +Y: sc = +x, tc = +z
+    (1, -1, 0, +1, 2, -1),  # -Y: sc = +x, tc = -z
+    (2, +1, 0, +1, 1, -1),  # +Z: sc = +x, tc = -y
+    (2, -1, 0, -1, 1, -1),  # -Z: sc = -x, tc = -y
+)
+
+
+def face_basis(face: int) -> np.ndarray:
+    """Return the (3, 3) matrix whose rows are the world axes of ``u``, ``v`` and ``ma``.
+
+    A direction on ``face`` is ``d = u * B[0] + v * B[1] + B[2]`` (unnormalised).
+    """
+    am, sm, asx, ss, at, st = FACE_TABLE[face]
+    basis = np.zeros((3, 3))
+    basis[0, asx] = ss
+    basis[1, at] = st
+    basis[2, am] = sm
+    return basis
+
+
+def uv_to_direction(face: int, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Unit directions for face-plane coordinates ``u, v`` in ``[-1, 1]``; shape ``u.shape + (3,)``."""
+    b = face_basis(face)
+    u = np.asarray(u, dtype=np.float64)
+    v = np.asarray(v, dtype=np.float64)
+    d = u[..., None] * b[0] + v[..., None] * b[1] + b[2]
+    return d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+
+@lru_cache(maxsize=16)
+def _texel_directions(resolution: int) -> np.ndarray:
+    c = (np.arange(resolution) + 0.5) / resolution * 2.0 - 1.0
+    v, u = np.meshgrid(c, c, indexing="ij")  # v varies along rows, u along columns
+    out = np.stack([uv_to_direction(f, u, v) for f in range(6)])
+    out.setflags(write=False)
+    return out
+
+
+def texel_directions(resolution: int) -> np.ndarray:
+    """Unit centre direction of every texel: ``(6, R, R, 3)`` float64 (read-only)."""
+    return _texel_directions(int(resolution))
+
+
+def _corner_integral(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    return np.arctan2(x * y, np.sqrt(x * x + y * y + 1.0))
+
+
+@lru_cache(maxsize=16)
+def _texel_solid_angles(resolution: int) -> np.ndarray:
+    e = np.linspace(-1.0, 1.0, resolution + 1)
+    v0, u0 = np.meshgrid(e[:-1], e[:-1], indexing="ij")
+    v1, u1 = np.meshgrid(e[1:], e[1:], indexing="ij")
+    face = (
+        _corner_integral(u1, v1)
+        - _corner_integral(u0, v1)
+        - _corner_integral(u1, v0)
+        + _corner_integral(u0, v0)
+    )
+    out = np.broadcast_to(face, (6, resolution, resolution)).copy()
+    out.setflags(write=False)
+    return out
+
+
+def texel_solid_angles(resolution: int) -> np.ndarray:
+    """Exact solid angle (sr) of every texel: ``(6, R, R)`` float64 (read-only)."""
+    return _texel_solid_angles(int(resolution))
+
+
+def direction_to_face_uv(d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Map directions ``(..., 3)`` to ``(face, u, v)`` with the OpenGL major-axis rule.
+
+    Ties between axes go to the lower axis (x before y before z), as in the
+    OpenGL specification's selection order.
+    """
+    d = np.asarray(d, dtype=np.float64)
+    a = np.abs(d)
+    axis = np.where((a[..., 0] >= a[..., 1]) & (a[..., 0] >= a[..., 2]), 0,
+                    np.where(a[..., 1] >= a[..., 2], 1, 2))
+    ma = np.take_along_axis(d, axis[..., None], axis=-1)[..., 0]
+    face = 2 * axis + (ma < 0)
+    u = np.empty(d.shape[:-1])
+    v = np.empty(d.shape[:-1])
+    for f in range(6):
+        m = face == f
+        if not np.any(m):
+            continue
+        am, sm, asx, ss, at, st = FACE_TABLE[f]
+        dm = d[m]
+        inv = 1.0 / np.abs(dm[:, am])
+        u[m] = ss * dm[:, asx] * inv
+        v[m] = st * dm[:, at] * inv
+    return face.astype(np.int64), u, v
+
+
+def direction_to_texel(d: np.ndarray, resolution: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Texel ``(face, row, col)`` containing each direction ``(..., 3)``."""
+    face, u, v = direction_to_face_uv(d)
+    col = np.clip(((u + 1.0) * 0.5 * resolution).astype(np.int64), 0, resolution - 1)
+    row = np.clip(((v + 1.0) * 0.5 * resolution).astype(np.int64), 0, resolution - 1)
+    return face, row, col
+
+
+def direction_to_index(d: np.ndarray, resolution: int) -> np.ndarray:
+    """Flat texel index ``face * R^2 + row * R + col`` for directions ``(..., 3)``."""
+    face, row, col = direction_to_texel(d, resolution)
+    return (face * resolution + row) * resolution + col
+
+
+def box_downsample(cube: np.ndarray, factor: int = 2) -> np.ndarray:
+    """Average ``factor x factor`` blocks of texels: ``(..., 6, R, R) -> (..., 6, R/f, R/f)``.
+
+    This is the texel average used for lighting (radiance per texel); a
+    transport vector, which already carries ``dw``, is *summed* instead
+    (multiply the result by ``factor ** 2``).
+    """
+    *lead, six, r, r2 = cube.shape
+    if six != 6 or r != r2 or r % factor:
+        raise ValueError(f"expected (..., 6, R, R) with R divisible by {factor}, got {cube.shape}")
+    n = r // factor
+    return cube.reshape(*lead, 6, n, factor, n, factor).mean(axis=(-3, -1))

@@ -1,0 +1,362 @@
+"""Jensen-Buhler two-pass hierarchy in the space of sparse Haar transport vectors.
+
+Pass 1 (elsewhere) gives per-sample irradiance transport vectors ``E_i``.  Here:
+
+* an octree over the samples (Morton order, single-child chains collapsed),
+  each node holding its area, area-weighted centroid, bounding box and the
+  clustered vector ``sum_i A_i E_i`` truncated to its ``node_terms`` largest
+  Haar coefficients (colourless: only ``R_d`` carries colour);
+* per vertex, a traversal that uses a node's cluster when the node is
+  farther than its own box and subtends a solid angle ``A_node / d^2 <
+  epsilon``, recurses otherwise, and sums single samples at the leaves:
+
+      T_d(x_o) = sum_nodes R_d(|c_node - x_o|) * V_node   (per RGB channel)
+
+``epsilon = 0`` opens every node: the exact sum over all samples.
+
+``R_d`` enters as a table over ``t = sqrt(r / r_max)`` (linear interpolation),
+so any profile can be used; ``profile_table`` builds it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba as nb
+import numpy as np
+
+MAX_LEVEL = 10  # Morton bits per axis
+TABLE_SIZE = 8192
+
+
+@dataclass(frozen=True)
+class Octree:
+    """Octree arrays (node order: breadth first, children contiguous, parents first).
+
+    order      : (S,) int64 sample permutation (Morton order)
+    lo, hi     : (N,) int64 range of sorted samples under each node
+    child0, nchild : (N,) int64 first child and child count (0 for leaves)
+    area       : (N,) float64 mm^2;  centroid, bmin, bmax : (N, 3) float64 mm
+    vcount     : (N,) int64 number of stored coefficients;  vidx (N, K) int32;  vval (N, K) float32
+    """
+
+    order: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    child0: np.ndarray
+    nchild: np.ndarray
+    area: np.ndarray
+    centroid: np.ndarray
+    bmin: np.ndarray
+    bmax: np.ndarray
+    vcount: np.ndarray
+    vidx: np.ndarray
+    vval: np.ndarray
+
+    @property
+    def nodes(self) -> int:
+        return len(self.lo)
+
+
+def profile_table(profile, r_max: float, size: int = TABLE_SIZE) -> np.ndarray:
+    """Tabulate ``profile(r) -> (..., 3)`` at ``r = r_max t^2`` for ``t`` uniform in [0, 1].
+
+    Returns (3, size) float64.
+    """
+    t = np.linspace(0.0, 1.0, size)
+    vals = np.asarray(profile(r_max * t * t), dtype=np.float64)
+    return np.ascontiguousarray(vals.T)
+
+
+@nb.njit(cache=True)
+def _morton(p: np.ndarray, lo: np.ndarray, inv: float) -> np.ndarray:
+    n = p.shape[0]
+    out = np.empty(n, dtype=np.int64)
+    cells = (1 << MAX_LEVEL) - 1
+    for i in range(n):
+        code = 0
+        q = np.empty(3, dtype=np.int64)
+        for a in range(3):
+            c = int((p[i, a] - lo[a]) * inv)
+            q[a] = min(max(c, 0), cells)
+        for b in range(MAX_LEVEL - 1, -1, -1):
+            code = (code << 3) | (((q[0] >> b) & 1) << 2) | (((q[1] >> b) & 1) << 1) | ((q[2] >> b) & 1)
+        out[i] = code
+    return out
+
+
+@nb.njit(cache=True)
+def _build_topology(codes: np.ndarray, leaf_size: int):
+    n = codes.shape[0]
+    cap = (MAX_LEVEL + 1) * n + 1
+    lo = np.empty(cap, dtype=np.int64)
+    hi = np.empty(cap, dtype=np.int64)
+    level = np.empty(cap, dtype=np.int64)
+    child0 = np.zeros(cap, dtype=np.int64)
+    nchild = np.zeros(cap, dtype=np.int64)
+    lo[0], hi[0], level[0] = 0, n, 0
+    count = 1
+    head = 0
+    while head < count:
+        a, b, lev = lo[head], hi[head], level[head]
+        if b - a > leaf_size:
+            # descend through levels where all samples share one octant
+            while lev < MAX_LEVEL:
+                shift = 3 * (MAX_LEVEL - lev - 1)
+                if (codes[a] >> shift) & 7 != (codes[b - 1] >> shift) & 7:
+                    break
+                lev += 1
+            if lev < MAX_LEVEL:
+                shift = 3 * (MAX_LEVEL - lev - 1)
+                child0[head] = count
+                s = a
+                while s < b:
+                    digit = (codes[s] >> shift) & 7
+                    e = s
+                    while e < b and (codes[e] >> shift) & 7 == digit:
+                        e += 1
+                    lo[count], hi[count], level[count] = s, e, lev + 1
+                    count += 1
+                    s = e
+                nchild[head] = count - child0[head]
+        head += 1
+    return lo[:count].copy(), hi[:count].copy(), child0[:count].copy(), nchild[:count].copy()
+
+
+@nb.njit(cache=True)
+def _select(acc, touched, nt, k, out_idx, out_val, mags):
+    """Write the k largest (sum of squares over channels) touched entries, sorted by index."""
+    nc = acc.shape[1]
+    for j in range(nt):
+        m = 0.0
+        for c in range(nc):
+            m += acc[touched[j], c] * acc[touched[j], c]
+        mags[j] = m
+    if nt <= k:
+        sel = np.sort(touched[:nt])
+    else:
+        thr = np.partition(mags[:nt], nt - k)[nt - k]
+        tmp = np.empty(k, dtype=np.int64)
+        m = 0
+        for j in range(nt):
+            if mags[j] > thr and m < k:
+                tmp[m] = touched[j]
+                m += 1
+        for j in range(nt):
+            if mags[j] == thr and m < k:
+                tmp[m] = touched[j]
+                m += 1
+        sel = np.sort(tmp[:m])
+    for j in range(sel.shape[0]):
+        out_idx[j] = sel[j]
+        for c in range(nc):
+            out_val[j, c] = acc[sel[j], c]
+    return sel.shape[0]
+
+
+@nb.njit(cache=True)
+def _node_geometry(points, areas, order, lo, hi, child0, nchild):
+    nn = lo.shape[0]
+    area = np.zeros(nn)
+    cen = np.zeros((nn, 3))
+    bmin = np.full((nn, 3), np.inf)
+    bmax = np.full((nn, 3), -np.inf)
+    for node in range(nn - 1, -1, -1):
+        if nchild[node] == 0:
+            for s in range(lo[node], hi[node]):
+                i = order[s]
+                area[node] += areas[i]
+                for a in range(3):
+                    cen[node, a] += areas[i] * points[i, a]
+                    bmin[node, a] = min(bmin[node, a], points[i, a])
+                    bmax[node, a] = max(bmax[node, a], points[i, a])
+        else:
+            for ch in range(child0[node], child0[node] + nchild[node]):
+                area[node] += area[ch]
+                for a in range(3):
+                    cen[node, a] += area[ch] * cen[ch, a]
+                    bmin[node, a] = min(bmin[node, a], bmin[ch, a])
+                    bmax[node, a] = max(bmax[node, a], bmax[ch, a])
+        for a in range(3):
+            cen[node, a] /= max(area[node], 1e-300)
+    return area, cen, bmin, bmax
+
+
+@nb.njit(cache=True)
+def _node_vectors(s_off, s_idx, s_val, areas, order, lo, hi, child0, nchild, size, k):
+    nn = lo.shape[0]
+    vcount = np.zeros(nn, dtype=np.int64)
+    vidx = np.zeros((nn, k), dtype=np.int32)
+    vval = np.zeros((nn, k), dtype=np.float32)
+    acc = np.zeros((size, 1))
+    stamp = np.full(size, -1, dtype=np.int64)
+    touched = np.empty(size, dtype=np.int64)
+    mags = np.empty(size)
+    oi = np.empty(k, dtype=np.int64)
+    ov = np.empty((k, 1))
+    for node in range(nn - 1, -1, -1):
+        nt = 0
+        if nchild[node] == 0:
+            for s in range(lo[node], hi[node]):
+                i = order[s]
+                for e in range(s_off[i], s_off[i + 1]):
+                    j = s_idx[e]
+                    if stamp[j] != node:
+                        stamp[j] = node
+                        acc[j, 0] = 0.0
+                        touched[nt] = j
+                        nt += 1
+                    acc[j, 0] += areas[i] * s_val[e]
+        else:
+            for ch in range(child0[node], child0[node] + nchild[node]):
+                for e in range(vcount[ch]):
+                    j = vidx[ch, e]
+                    if stamp[j] != node:
+                        stamp[j] = node
+                        acc[j, 0] = 0.0
+                        touched[nt] = j
+                        nt += 1
+                    acc[j, 0] += vval[ch, e]
+        m = _select(acc, touched, nt, k, oi, ov, mags)
+        vcount[node] = m
+        for e in range(m):
+            vidx[node, e] = oi[e]
+            vval[node, e] = ov[e, 0]
+    return vcount, vidx, vval
+
+
+def build_octree(points: np.ndarray, areas: np.ndarray, offsets: np.ndarray, index: np.ndarray,
+                 values: np.ndarray, size: int, node_terms: int = 128, leaf_size: int = 8) -> Octree:
+    """Build the octree and its clustered, truncated node vectors.
+
+    points (S, 3) mm, areas (S,) mm^2, sample vectors in CSR form
+    (offsets (S+1,), index (nnz,), values (nnz,) float) of dense length ``size``.
+    """
+    points = np.ascontiguousarray(points, dtype=np.float64)
+    lo_c = points.min(axis=0)
+    extent = float((points.max(axis=0) - lo_c).max()) or 1.0
+    codes = _morton(points, lo_c, (1 << MAX_LEVEL) / (extent * (1 + 1e-9)))
+    order = np.argsort(codes, kind="stable")
+    lo, hi, child0, nchild = _build_topology(codes[order], leaf_size)
+    area, cen, bmin, bmax = _node_geometry(points, np.asarray(areas, np.float64), order, lo, hi, child0, nchild)
+    vcount, vidx, vval = _node_vectors(np.asarray(offsets, np.int64), np.asarray(index, np.int64),
+                                       np.asarray(values, np.float64), np.asarray(areas, np.float64),
+                                       order, lo, hi, child0, nchild, int(size), int(node_terms))
+    return Octree(order, lo, hi, child0, nchild, area, cen, bmin, bmax, vcount, vidx, vval)
+
+
+@nb.njit(cache=True, inline="always")
+def _rd(table, c, r, inv_rmax):
+    t = np.sqrt(min(r * inv_rmax, 1.0)) * (table.shape[1] - 1)
+    i = min(int(t), table.shape[1] - 2)
+    f = t - i
+    return table[c, i] * (1.0 - f) + table[c, i + 1] * f
+
+
+@nb.njit(parallel=True, cache=True)
+def _evaluate(x, points, areas, s_off, s_idx, s_val, order, lo, hi, child0, nchild,
+              narea, cen, bmin, bmax, vcount, vidx, vval, table, r_max, epsilon, margin,
+              size, terms, chunk):
+    nv = x.shape[0]
+    nc = table.shape[0]
+    out_n = np.zeros(nv, dtype=np.int64)
+    out_idx = np.zeros((nv, terms), dtype=np.int64)
+    out_val = np.zeros((nv, terms, nc), dtype=np.float32)
+    visited = np.zeros(nv, dtype=np.int64)
+    inv_rmax = 1.0 / r_max
+    nchunks = (nv + chunk - 1) // chunk
+    for ck in nb.prange(nchunks):
+        acc = np.zeros((size, nc))
+        stamp = np.full(size, -1, dtype=np.int64)
+        touched = np.empty(size, dtype=np.int64)
+        mags = np.empty(size)
+        stack = np.empty(8 * (MAX_LEVEL + 2) + 64, dtype=np.int64)
+        oi = np.empty(terms, dtype=np.int64)
+        ov = np.empty((terms, nc))
+        w = np.empty(nc)
+        for v in range(ck * chunk, min(nv, (ck + 1) * chunk)):
+            nt = 0
+            sp = 0
+            stack[sp] = 0
+            sp += 1
+            nvis = 0
+            while sp > 0:
+                sp -= 1
+                node = stack[sp]
+                nvis += 1
+                d2 = 0.0
+                inside = True
+                for a in range(3):
+                    dd = cen[node, a] - x[v, a]
+                    d2 += dd * dd
+                    if x[v, a] < bmin[node, a] - margin or x[v, a] > bmax[node, a] + margin:
+                        inside = False
+                if (not inside) and narea[node] < epsilon * d2:
+                    r = np.sqrt(d2)
+                    for c in range(nc):
+                        w[c] = _rd(table, c, r, inv_rmax)
+                    for e in range(vcount[node]):
+                        j = vidx[node, e]
+                        if stamp[j] != v:
+                            stamp[j] = v
+                            for c in range(nc):
+                                acc[j, c] = 0.0
+                            touched[nt] = j
+                            nt += 1
+                        val = vval[node, e]
+                        for c in range(nc):
+                            acc[j, c] += w[c] * val
+                elif nchild[node] == 0:
+                    for s in range(lo[node], hi[node]):
+                        i = order[s]
+                        d2 = 0.0
+                        for a in range(3):
+                            dd = points[i, a] - x[v, a]
+                            d2 += dd * dd
+                        r = np.sqrt(d2)
+                        for c in range(nc):
+                            w[c] = _rd(table, c, r, inv_rmax) * areas[i]
+                        for e in range(s_off[i], s_off[i + 1]):
+                            j = s_idx[e]
+                            if stamp[j] != v:
+                                stamp[j] = v
+                                for c in range(nc):
+                                    acc[j, c] = 0.0
+                                touched[nt] = j
+                                nt += 1
+                            val = s_val[e]
+                            for c in range(nc):
+                                acc[j, c] += w[c] * val
+                else:
+                    for ch in range(child0[node], child0[node] + nchild[node]):
+                        stack[sp] = ch
+                        sp += 1
+            visited[v] = nvis
+            m = _select(acc, touched, nt, terms, oi, ov, mags)
+            out_n[v] = m
+            for e in range(m):
+                out_idx[v, e] = oi[e]
+                for c in range(nc):
+                    out_val[v, e, c] = ov[e, c]
+    return out_n, out_idx, out_val, visited
+
+
+def evaluate_hierarchy(tree: Octree, vertices_mm: np.ndarray, points: np.ndarray, areas: np.ndarray,
+                       offsets: np.ndarray, index: np.ndarray, values: np.ndarray, size: int,
+                       table: np.ndarray, r_max: float, epsilon: float, terms: int,
+                       margin: float = 0.0, chunk: int = 64):
+    """Per-vertex T_d by hierarchical evaluation.
+
+    vertices_mm (V, 3); samples and their CSR vectors as for :func:`build_octree`;
+    table (C, T) from :func:`profile_table` with the same ``r_max``.
+    Returns (count (V,), index (V, terms) int64, values (V, terms, C) float32,
+    visited nodes (V,)), entries beyond ``count`` being zero.  Pass
+    ``terms=size`` to keep every touched coefficient (no truncation).
+    """
+    return _evaluate(np.ascontiguousarray(vertices_mm, dtype=np.float64),
+                     np.ascontiguousarray(points, dtype=np.float64), np.asarray(areas, np.float64),
+                     np.asarray(offsets, np.int64), np.asarray(index, np.int64),
+                     np.asarray(values, np.float64), tree.order, tree.lo, tree.hi, tree.child0,
+                     tree.nchild, tree.area, tree.centroid, tree.bmin, tree.bmax, tree.vcount,
+                     tree.vidx, tree.vval, np.ascontiguousarray(table, dtype=np.float64),
+                     float(r_max), float(epsilon), float(margin), int(size), int(terms), int(chunk))

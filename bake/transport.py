@@ -1,0 +1,176 @@
+"""Irradiance transport vectors and their compression (Haar, top-k, dithered quantisation).
+
+A *sparse vector set* is stored CSR-style (see ``docs/cache-format.md``):
+
+    offsets : (n + 1,) int64     row i owns entries offsets[i]:offsets[i+1]
+    index   : (nnz,) uint16      flat Haar coefficient index (face * R^2 + row * R + col)
+    q       : (nnz,) or (nnz, C) int8   quantised values
+    scale   : (n,) or (n, C) float32    per-row (per-channel) step; value = q * scale
+
+Indices within a row are sorted ascending.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .cubemap import texel_directions, texel_solid_angles
+from .haar import haar2d
+
+
+def fresnel_transmittance(eta: float, cos_i: np.ndarray) -> np.ndarray:
+    """Unpolarised dielectric Fresnel transmittance from outside (index 1) into index ``eta``."""
+    from .profiles import fresnel_transmittance as ft
+
+    return ft(eta, cos_i)
+
+
+def irradiance_weights(normals: np.ndarray, resolution: int, eta: float) -> np.ndarray:
+    """Unshadowed irradiance transport per texel, F_t(eta, n.w) max(0, n.w) dw.
+
+    normals : (N, 3) unit; returns (N, 6, R, R) float64 (E with V = 1).
+    """
+    d = texel_directions(resolution)
+    dw = texel_solid_angles(resolution)
+    cos = np.einsum("nk,fijk->nfij", np.asarray(normals, dtype=np.float64), d)
+    cos = np.maximum(cos, 0.0)
+    return fresnel_transmittance(eta, cos) * cos * dw
+
+
+def irradiance_transport(visibility: np.ndarray, normals: np.ndarray, eta: float) -> np.ndarray:
+    """E(x_i, w_j) = F_t(eta, w_j) V(x_i, w_j) max(0, n_i . w_j) dw_j (paper eq. 8).
+
+    visibility : (N, 6, R, R) bool; normals : (N, 3) unit.  Returns (N, 6, R, R) float64.
+    """
+    r = visibility.shape[-1]
+    return irradiance_weights(normals, r, eta) * visibility
+
+
+@dataclass(frozen=True)
+class SparseVectors:
+    """Quantised sparse vectors in the CSR layout described in the module docstring."""
+
+    offsets: np.ndarray
+    index: np.ndarray
+    q: np.ndarray
+    scale: np.ndarray
+    bits: int
+    size: int  # length of the dense vectors (6 R^2)
+
+    @property
+    def rows(self) -> int:
+        return len(self.offsets) - 1
+
+    @property
+    def nnz(self) -> int:
+        return int(self.offsets[-1])
+
+    @property
+    def channels(self) -> int:
+        return 1 if self.q.ndim == 1 else self.q.shape[1]
+
+    def values(self) -> np.ndarray:
+        """Dequantised values, (nnz,) or (nnz, C) float32."""
+        row = np.repeat(np.arange(self.rows), np.diff(self.offsets))
+        return self.q.astype(np.float32) * self.scale[row]
+
+    def dense(self, rows: slice | None = None) -> np.ndarray:
+        """Dense float64 copy, (n, size) or (n, size, C)."""
+        rows = rows or slice(0, self.rows)
+        lo, hi, _ = rows.indices(self.rows)
+        a, b = self.offsets[lo], self.offsets[hi]
+        vals = self.values()[a:b].astype(np.float64)
+        row = np.repeat(np.arange(hi - lo), np.diff(self.offsets[lo:hi + 1]))
+        out = np.zeros((hi - lo, self.size) + self.q.shape[1:])
+        out[row, self.index[a:b].astype(np.int64)] = vals
+        return out
+
+    def arrays(self, prefix: str) -> dict[str, np.ndarray]:
+        return {f"{prefix}_offsets": self.offsets, f"{prefix}_index": self.index,
+                f"{prefix}_q": self.q, f"{prefix}_scale": self.scale}
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray], prefix: str, bits: int, size: int) -> "SparseVectors":
+        return cls(arrays[f"{prefix}_offsets"], arrays[f"{prefix}_index"], arrays[f"{prefix}_q"],
+                   arrays[f"{prefix}_scale"], bits, size)
+
+
+def qmax(bits: int) -> int:
+    """Largest quantised magnitude for signed ``bits``-bit values (6 -> 31, 7 -> 63, 8 -> 127)."""
+    if bits not in (6, 7, 8):
+        raise ValueError(f"--bits must be 6, 7 or 8, got {bits}")
+    return (1 << (bits - 1)) - 1
+
+
+def quantise(values: np.ndarray, bits: int, rng: np.random.Generator | None) -> tuple[np.ndarray, np.ndarray]:
+    """Dithered uniform quantisation with one step per row (per channel).
+
+    values : (n, k) or (n, k, C) float.  Returns q (int8, same shape) and
+    scale (n,) or (n, C) float32 with ``|q * scale - values| <= scale`` (with
+    dither; ``<= scale / 2`` without, i.e. ``rng=None``).  The dither is
+    uniform in [-1/2, 1/2) so the rounding is unbiased on average.
+    """
+    m = qmax(bits)
+    v = np.asarray(values, dtype=np.float64)
+    peak = np.abs(v).max(axis=1)
+    scale = (peak / m).astype(np.float32)
+    safe = np.where(scale > 0, scale, 1.0).astype(np.float64)
+    x = v / safe[:, None]
+    if rng is not None:
+        x = x + rng.uniform(-0.5, 0.5, size=x.shape)
+    q = np.clip(np.rint(x), -m, m).astype(np.int8)
+    return q, scale
+
+
+def top_k(coeffs: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Indices (sorted ascending) and values of the ``k`` largest-magnitude entries per row.
+
+    coeffs : (n, D) or (n, D, C); magnitude is the sum of squares over channels.
+    Returns idx (n, k) int64 and vals (n, k) or (n, k, C).
+    """
+    mag = coeffs * coeffs if coeffs.ndim == 2 else (coeffs * coeffs).sum(axis=2)
+    k = min(k, mag.shape[1])
+    if k < mag.shape[1]:
+        idx = np.argpartition(-mag, k - 1, axis=1)[:, :k]
+    else:
+        idx = np.broadcast_to(np.arange(mag.shape[1]), mag.shape).copy()
+    idx.sort(axis=1)
+    vals = np.take_along_axis(coeffs, idx if coeffs.ndim == 2 else idx[:, :, None], axis=1)
+    return idx, vals
+
+
+def pack_sparse(idx: np.ndarray, vals: np.ndarray, bits: int, size: int,
+                rng: np.random.Generator | None) -> SparseVectors:
+    """Quantise ``vals`` (n, k[, C]) and drop entries that quantise to zero in every channel."""
+    q, scale = quantise(vals, bits, rng)
+    keep = q != 0 if q.ndim == 2 else np.any(q != 0, axis=2)
+    counts = keep.sum(axis=1)
+    offsets = np.zeros(len(idx) + 1, dtype=np.int64)
+    np.cumsum(counts, out=offsets[1:])
+    return SparseVectors(offsets, idx[keep].astype(np.uint16), q[keep], scale, bits, size)
+
+
+def concat_sparse(parts: list[SparseVectors]) -> SparseVectors:
+    """Concatenate row blocks."""
+    if not parts:
+        raise ValueError("nothing to concatenate")
+    offs = [parts[0].offsets]
+    base = parts[0].offsets[-1]
+    for p in parts[1:]:
+        offs.append(p.offsets[1:] + base)
+        base += p.offsets[-1]
+    return SparseVectors(np.concatenate(offs), np.concatenate([p.index for p in parts]),
+                         np.concatenate([p.q for p in parts]),
+                         np.concatenate([p.scale for p in parts]), parts[0].bits, parts[0].size)
+
+
+def compress_transport(e: np.ndarray, terms: int, bits: int, rng: np.random.Generator | None) -> SparseVectors:
+    """Haar-transform per face, keep the ``terms`` largest coefficients, quantise, drop zeros.
+
+    e : (n, 6, R, R) transport in the texel basis.  Returns a colourless SparseVectors.
+    """
+    c = haar2d(e).reshape(len(e), -1)
+    idx, vals = top_k(c, terms)
+    return pack_sparse(idx, vals, bits, c.shape[1], rng)

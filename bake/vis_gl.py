@@ -1,0 +1,342 @@
+"""OpenGL visibility backend: per-sample cube maps by instanced atlas rasterisation.
+
+For every sample point ``i`` and cube texel ``(f, row, col)`` (layout of
+``bake.cubemap``) we answer: does the ray from ``origins[i] + offset * normals[i]``
+along the texel's centre direction hit the mesh?  Instead of casting rays we
+rasterise the whole mesh once per (sample, face) pair into an ``R x R`` tile of a
+large single-channel atlas framebuffer (one instance per tile, thousands of
+tiles per draw; see ``shaders/visibility.glsl``).  A pixel centre of a tile lies
+inside a projected triangle exactly when the texel's centre ray hits that
+triangle, so "anything drawn" is "occluded".
+
+Only texels in the open upper hemisphere (``dot(n, d) > 0``) can be visible;
+the others are always returned False, and faces holding none of them are not
+rendered.  Geometry below the sample's tangent plane is clipped away on the GPU.
+
+This module and ``bake.vis_embree`` are the only bake modules touching a device.
+No GL state outlives a call: pass ``ctx`` to reuse a context (the caller keeps
+ownership), otherwise one is created and released per call.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import subprocess
+import sys
+import time
+from typing import Callable
+
+import numpy as np
+
+from bake.cubemap import face_basis, texel_directions
+from bake.errors import BackendError
+from shaders import load_program_source
+
+#: Largest atlas side in pixels we ask for (llvmpipe allows 16384; 4096 keeps clears cheap).
+MAX_ATLAS_SIDE = 4096
+#: Triangle-instances per draw, so that ``progress`` fires every few seconds on llvmpipe.
+WORK_PER_DRAW = 1 << 26
+#: GL_CLIP_DISTANCE0 (GL enum); the shader writes clip distances 0..4.
+_GL_CLIP_DISTANCE0 = 0x3000
+_N_CLIP = 5
+#: Per-instance record: eye (3 f32), normal (3 f32), face (i32).
+_INSTANCE_DTYPE = np.dtype([("eye", "<f4", 3), ("normal", "<f4", 3), ("face", "<i4")])
+
+_PROBE = (
+    "import moderngl\n"
+    "ctx = moderngl.create_context(standalone=True, backend='egl')\n"
+    "print(ctx.info['GL_RENDERER'], '|', ctx.version_code)\n"
+    "ctx.release()\n"
+)
+
+
+def gl_available(timeout: float = 30.0) -> tuple[bool, str]:
+    """Check, in a subprocess, that an EGL OpenGL >= 3.3 context can be created.
+
+    A subprocess keeps a crashing or hanging driver away from the caller.
+
+    Returns:
+        ``(True, renderer description)`` or ``(False, one-line reason)``.
+    """
+    try:
+        proc = subprocess.run([sys.executable, "-c", _PROBE], capture_output=True,
+                              text=True, timeout=timeout)
+    except subprocess.TimeoutExpired:
+        return False, f"creating an EGL context timed out after {timeout:g} s"
+    except OSError as exc:
+        return False, f"could not start the EGL probe: {exc}"
+    if proc.returncode != 0:
+        lines = [ln.strip() for ln in (proc.stderr or proc.stdout).splitlines() if ln.strip()]
+        return False, "EGL context unavailable: " + (lines[-1] if lines else f"exit code {proc.returncode}")
+    out = proc.stdout.strip().splitlines()[-1] if proc.stdout.strip() else ""
+    renderer, _, version = out.rpartition("|")
+    try:
+        if int(version) < 330:
+            return False, f"OpenGL {version} < 3.3 on {renderer.strip()}"
+    except ValueError:
+        return False, f"unexpected EGL probe output: {out!r}"
+    return True, f"{renderer.strip()} (GL {version.strip()})"
+
+
+def create_gl_context():
+    """Create a standalone EGL moderngl context (caller releases it).
+
+    Raises:
+        BackendError: EGL/OpenGL 3.3 unavailable (one-line message).
+    """
+    try:
+        import moderngl
+    except ImportError as exc:  # pragma: no cover - moderngl is a hard dependency
+        raise BackendError(f"moderngl is not installed: {exc}") from None
+    try:
+        ctx = moderngl.create_context(standalone=True, backend="egl", require=330)
+    except Exception as exc:  # moderngl raises plain Exception for EGL failures
+        msg = " ".join(str(exc).split()) or type(exc).__name__
+        raise BackendError(f"OpenGL (EGL) context unavailable: {msg}") from None
+    return ctx
+
+
+def _check_inputs(vertices, triangles, origins, normals, resolution):
+    v = np.asarray(vertices, dtype=np.float64)
+    t = np.asarray(triangles)
+    o = np.asarray(origins, dtype=np.float64)
+    n = np.asarray(normals, dtype=np.float64)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise ValueError(f"vertices must be (V, 3), got {v.shape}")
+    if t.ndim != 2 or t.shape[1] != 3 or not np.issubdtype(t.dtype, np.integer):
+        raise ValueError(f"triangles must be integer (F, 3), got {t.dtype} {t.shape}")
+    if t.size and (t.min() < 0 or t.max() >= len(v)):
+        raise ValueError("triangle indices out of range")
+    if o.ndim != 2 or o.shape[1] != 3 or n.shape != o.shape:
+        raise ValueError(f"origins and normals must both be (N, 3), got {o.shape} and {n.shape}")
+    if int(resolution) != resolution or resolution < 1:
+        raise ValueError(f"resolution must be a positive integer, got {resolution}")
+    if not (np.isfinite(v).all() and np.isfinite(o).all() and np.isfinite(n).all()):
+        raise ValueError("vertices, origins and normals must be finite")
+    return v, t.astype(np.uint32), o, n, int(resolution)
+
+
+def _hemisphere_mask(normals: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+    """``dot(n, d) > 0`` for normals ``(N, 3)`` and texel directions ``(6, R, R, 3)`` -> ``(N, 6, R, R)``."""
+    return np.einsum("nk,frck->nfrc", normals, dirs) > 0.0
+
+
+def _atlas_layout(n_tiles: int, resolution: int, n_triangles: int, max_side: int) -> tuple[int, int]:
+    """Choose ``(tiles_per_row, tile_rows)`` for batches of at most ``n_tiles`` tiles."""
+    per_side = max(1, max_side // resolution)
+    by_work = max(64, WORK_PER_DRAW // max(n_triangles, 1))
+    cap = max(1, min(n_tiles, per_side * per_side, by_work))
+    cols = min(per_side, int(np.ceil(np.sqrt(cap))))
+    rows = min(per_side, -(-cap // cols))
+    return cols, rows
+
+
+def _render_visibility(vertices, triangles, origins, normals, resolution, offset,
+                       progress, ctx) -> tuple[np.ndarray, dict]:
+    """Implementation of ``gl_visibility``; also returns statistics for benchmarks."""
+    v, t, o, n, res = _check_inputs(vertices, triangles, origins, normals, resolution)
+    n_pts = len(o)
+    dirs = texel_directions(res)
+    out = np.zeros((n_pts, 6, res, res), dtype=bool)
+    stats = {"tiles": 0, "draws": 0, "triangles": len(t), "atlas": (0, 0)}
+
+    # Faces holding at least one upper-hemisphere texel centre; chunked to bound memory.
+    active = np.zeros((n_pts, 6), dtype=bool)
+    chunk = max(1, (1 << 22) // (6 * res * res))
+    for s in range(0, n_pts, chunk):
+        active[s:s + chunk] = _hemisphere_mask(n[s:s + chunk], dirs).any(axis=(2, 3))
+    pairs = np.argwhere(active)  # (K, 2) rows (point, face), point-major
+    if len(t) == 0 or len(pairs) == 0:
+        # Nothing can occlude: every upper-hemisphere texel is visible.
+        for s in range(0, n_pts, chunk):
+            out[s:s + chunk] = _hemisphere_mask(n[s:s + chunk], dirs)
+        if progress is not None and n_pts:
+            progress(n_pts)
+        return out, stats
+
+    # Recentre the mesh so float32 differences in the shader keep their precision.
+    lo, hi = v.min(axis=0), v.max(axis=0)
+    centre = 0.5 * (lo + hi)
+    diag = float(np.linalg.norm(hi - lo)) or 1.0
+    near = 1e-6 * diag
+    eyes = (o + float(offset) * n - centre).astype(np.float32)
+
+    own_ctx = ctx is None
+    with contextlib.ExitStack() as stack:
+        if own_ctx:
+            ctx = create_gl_context()
+            stack.callback(ctx.release)
+        max_side = min(MAX_ATLAS_SIDE, int(ctx.info.get("GL_MAX_TEXTURE_SIZE", MAX_ATLAS_SIDE)))
+        cols, rows = _atlas_layout(len(pairs), res, len(t), max_side)
+        cap = cols * rows
+        width, height = cols * res, rows * res
+        stats["atlas"] = (width, height)
+
+        def keep(obj):
+            stack.callback(obj.release)
+            return obj
+
+        prog = keep(ctx.program(vertex_shader=load_program_source("visibility", "vertex"),
+                                fragment_shader=load_program_source("visibility", "fragment")))
+        bases = np.stack([face_basis(f) for f in range(6)]).astype(np.float32)  # (6, 3, 3)
+        prog["u_face_u"].write(np.ascontiguousarray(bases[:, 0]).tobytes())
+        prog["u_face_v"].write(np.ascontiguousarray(bases[:, 1]).tobytes())
+        prog["u_face_m"].write(np.ascontiguousarray(bases[:, 2]).tobytes())
+        prog["u_tiles_per_row"].value = cols
+        prog["u_tile_scale"].value = (res / width, res / height)
+        prog["u_near"].value = near
+        prog["u_resolution"].value = res
+
+        vbo = keep(ctx.buffer((v - centre).astype(np.float32).tobytes()))
+        ibo = keep(ctx.buffer(t.tobytes()))
+        inst = keep(ctx.buffer(reserve=cap * _INSTANCE_DTYPE.itemsize, dynamic=True))
+        vao = keep(ctx.vertex_array(
+            prog,
+            [(vbo, "3f", "in_pos"), (inst, "3f 3f 1i/i", "in_eye", "in_normal", "in_face")],
+            index_buffer=ibo, index_element_size=4))
+        tex = keep(ctx.texture((width, height), 1, dtype="f1"))
+        fbo = keep(ctx.framebuffer(color_attachments=[tex]))
+
+        fbo.use()
+        ctx.viewport = (0, 0, width, height)
+        ctx.disable(ctx.DEPTH_TEST | ctx.CULL_FACE | ctx.BLEND)
+        for i in range(_N_CLIP):
+            ctx.enable_direct(_GL_CLIP_DISTANCE0 + i)
+        try:
+            records = np.zeros(cap, dtype=_INSTANCE_DTYPE)
+            reported = 0
+            for start in range(0, len(pairs), cap):
+                batch = pairs[start:start + cap]
+                k = len(batch)
+                rec = records[:k]
+                rec["eye"] = eyes[batch[:, 0]]
+                rec["normal"] = n[batch[:, 0]]
+                rec["face"] = batch[:, 1]
+                inst.write(rec.tobytes())
+                fbo.clear(0.0, 0.0, 0.0, 0.0)
+                vao.render(ctx.TRIANGLES, instances=k)
+                raw = np.frombuffer(fbo.read(components=1, dtype="f1", alignment=1), dtype=np.uint8)
+                # (rows*R, cols*R) bottom-up -> (tile, R, R): tile = tile_row * cols + tile_col.
+                tiles = raw.reshape(rows, res, cols, res).transpose(0, 2, 1, 3).reshape(cap, res, res)
+                out[batch[:, 0], batch[:, 1]] = tiles[:k] == 0
+                stats["tiles"] += k
+                stats["draws"] += 1
+                if progress is not None:
+                    end = start + k
+                    done = int(pairs[end, 0]) if end < len(pairs) else n_pts
+                    if done > reported:
+                        progress(done - reported)
+                        reported = done
+        finally:
+            for i in range(_N_CLIP):
+                ctx.disable_direct(_GL_CLIP_DISTANCE0 + i)
+        ctx.finish()
+
+    for s in range(0, n_pts, chunk):
+        out[s:s + chunk] &= _hemisphere_mask(n[s:s + chunk], dirs)
+    return out, stats
+
+
+def gl_visibility(vertices: np.ndarray, triangles: np.ndarray, origins: np.ndarray,
+                  normals: np.ndarray, resolution: int = 32, offset: float = 1e-3, *,
+                  progress: Callable[[int], None] | None = None, ctx=None) -> np.ndarray:
+    """Binary visibility cube maps of a triangle mesh, rendered with OpenGL (EGL).
+
+    Args:
+        vertices: ``(V, 3)`` float mesh positions (mesh units).
+        triangles: ``(F, 3)`` integer vertex indices. Both windings occlude.
+        origins: ``(N, 3)`` sample positions (mesh units).
+        normals: ``(N, 3)`` unit surface normals at the samples.
+        resolution: cube face size ``R`` in texels.
+        offset: rays start at ``origins + offset * normals`` (mesh units), to leave
+            the sample's own surface.  Occluders closer than ``1e-6`` of the mesh
+            bounding-box diagonal (along the face axis) to that start are missed.
+        progress: optional ``callable(n_done)``, called after each batch with the
+            number of sample points it completed (an increment, as in
+            ``bake.vis_embree``; the calls sum to ``N``).
+        ctx: optional moderngl context to reuse (not released); by default an EGL
+            context is created for this call and released before returning.
+
+    Returns:
+        ``(N, 6, R, R)`` bool, True where the ray along the centre direction of texel
+        ``(face, row, col)`` (``bake.cubemap.texel_directions(R)``) hits nothing.
+        Texels with ``dot(n, d) <= 0`` are always False.
+
+    Raises:
+        ValueError: malformed inputs.
+        BackendError: no EGL/OpenGL context could be created.
+    """
+    out, _ = _render_visibility(vertices, triangles, origins, normals, resolution, offset,
+                                progress, ctx)
+    return out
+
+
+def random_surface_samples(vertices: np.ndarray, triangles: np.ndarray, n_points: int,
+                           seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Seeded random triangle centroids with unit face normals: two ``(n_points, 3)`` arrays.
+
+    Degenerate (zero-area) triangles are never chosen.
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    t = np.asarray(triangles, dtype=np.int64)
+    p = v[t]  # (F, 3, 3)
+    cross = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    length = np.linalg.norm(cross, axis=1)
+    good = np.flatnonzero(length > 1e-12 * max(length.max(initial=0.0), 1e-300))
+    if len(good) == 0:
+        raise ValueError("mesh has no non-degenerate triangles")
+    pick = np.random.default_rng(seed).choice(good, size=n_points, replace=n_points > len(good))
+    return p[pick].mean(axis=1), cross[pick] / length[pick, None]
+
+
+def benchmark_gl(vertices: np.ndarray, triangles: np.ndarray, n_points: int,
+                 resolution: int) -> dict:
+    """Time ``gl_visibility`` on ``n_points`` random surface samples of a mesh.
+
+    Samples are seeded triangle centroids with face normals, offset ``1e-3`` of the
+    bounding-box diagonal.  Context creation and shader compilation are timed
+    separately (``setup_s``) after a small warm-up; ``seconds`` is the main call.
+
+    Returns:
+        dict with ``backend``, ``renderer``, ``n_points``, ``resolution``,
+        ``n_triangles``, ``setup_s``, ``seconds``, ``cube_maps_per_s``,
+        ``tiles`` (rendered (sample, face) pairs), ``triangle_instances_per_s``
+        (triangles x tiles / s), ``rays_per_s`` (upper-hemisphere texels / s) and
+        ``visible_fraction`` (of upper-hemisphere texels).
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    t = np.asarray(triangles)
+    origins, normals = random_surface_samples(v, t, n_points, seed=12345)
+    offset = 1e-3 * float(np.linalg.norm(v.max(axis=0) - v.min(axis=0)))
+    t0 = time.perf_counter()
+    ctx = create_gl_context()
+    try:
+        renderer = ctx.info.get("GL_RENDERER", "unknown")
+        _render_visibility(v, t, origins[:1], normals[:1], resolution, offset, None, ctx)
+        setup = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        vis, stats = _render_visibility(v, t, origins, normals, resolution, offset, None, ctx)
+        seconds = time.perf_counter() - t1
+    finally:
+        ctx.release()
+    mask = _hemisphere_mask(normals, texel_directions(resolution))
+    n_rays = int(mask.sum())
+    return {
+        "backend": "gl",
+        "renderer": renderer,
+        "n_points": int(n_points),
+        "resolution": int(resolution),
+        "n_triangles": int(len(t)),
+        "setup_s": setup,
+        "seconds": seconds,
+        "cube_maps_per_s": n_points / seconds,
+        "cubes_per_s": n_points / seconds,  # key used by bake.vis_embree.benchmark_embree
+        "tiles": int(stats["tiles"]),
+        "triangle_instances_per_s": stats["tiles"] * len(t) / seconds,
+        "rays_per_s": n_rays / seconds,
+        "visible_fraction": float(vis.sum() / max(n_rays, 1)),
+    }
+
+
+__all__ = ["gl_available", "create_gl_context", "gl_visibility", "benchmark_gl",
+           "random_surface_samples"]

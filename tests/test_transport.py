@@ -1,0 +1,84 @@
+"""Irradiance transport and its compression: Haar top-k, dithered quantisation, zero dropping."""
+
+import numpy as np
+import pytest
+
+from bake.haar import haar2d
+from bake.transport import (compress_transport, concat_sparse, irradiance_transport,
+                            irradiance_weights, pack_sparse, qmax, quantise, top_k)
+
+
+def test_unshadowed_irradiance_integrates_to_pi():
+    # sum_j max(0, n.w_j) dw_j over the cube approximates the cosine integral pi
+    rng = np.random.default_rng(0)
+    n = rng.normal(size=(50, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    e = irradiance_weights(n, 32, eta=1.0)
+    np.testing.assert_allclose(e.sum(axis=(1, 2, 3)), np.pi, rtol=2e-3)
+
+
+def test_fresnel_reduces_irradiance():
+    n = np.array([[0.0, 1.0, 0.0]])
+    e1 = irradiance_weights(n, 16, 1.0).sum()
+    e13 = irradiance_weights(n, 16, 1.3).sum()
+    # hemispherical average transmittance for eta=1.3 is 1 - F_dr-ish (about 0.9)
+    assert 0.85 < e13 / e1 < 0.95
+
+
+def test_visibility_masks_transport():
+    n = np.array([[0.0, 1.0, 0.0]])
+    vis = np.zeros((1, 6, 8, 8), dtype=bool)
+    vis[0, 2] = True  # only +Y face visible
+    e = irradiance_transport(vis, n, 1.0)
+    assert e[0, 2].sum() > 0 and e.sum() == e[0, 2].sum()
+
+
+@pytest.mark.parametrize("bits", [6, 7, 8])
+def test_quantisation_error_within_bound(bits):
+    rng = np.random.default_rng(bits)
+    v = rng.normal(size=(200, 64, 3)) * rng.uniform(0.01, 10, size=(200, 1, 1))
+    q, scale = quantise(v, bits, rng)
+    err = np.abs(q * scale[:, None, :] - v)
+    assert np.all(err <= scale[:, None, :] * (1 + 1e-6))  # dithered: at most one step
+    assert np.abs(q).max() <= qmax(bits)
+    q0, s0 = quantise(v, bits, None)
+    assert np.all(np.abs(q0 * s0[:, None, :] - v) <= 0.5 * s0[:, None, :] * (1 + 1e-6))
+    # dither is unbiased: the mean error over many entries is far below one step
+    rel = (q * scale[:, None, :] - v) / scale[:, None, :]
+    assert abs(rel.mean()) < 0.02
+
+
+def test_top_k_keeps_largest():
+    rng = np.random.default_rng(5)
+    c = rng.normal(size=(10, 100))
+    idx, vals = top_k(c, 7)
+    for i in range(10):
+        ref = set(np.argsort(-np.abs(c[i]))[:7])
+        assert set(idx[i]) == ref
+        assert np.all(np.diff(idx[i]) > 0)
+        assert np.allclose(vals[i], c[i, idx[i]])
+
+
+def test_compress_roundtrip_and_zero_dropping():
+    rng = np.random.default_rng(7)
+    e = rng.uniform(size=(5, 6, 8, 8)) * (rng.uniform(size=(5, 6, 8, 8)) > 0.5)
+    sv = compress_transport(e, terms=384, bits=8, rng=None)  # all terms kept
+    dense = sv.dense()
+    ref = haar2d(e).reshape(5, -1)
+    step = np.abs(ref).max(axis=1) / 127
+    assert np.all(np.abs(dense - ref) <= 0.5 * step[:, None] + 1e-12)
+    assert sv.nnz < ref.size  # zeros were dropped
+    assert np.all(sv.q != 0)
+
+
+def test_pack_and_concat():
+    rng = np.random.default_rng(9)
+    idx = np.sort(rng.choice(50, size=(4, 6), replace=False), axis=1)
+    vals = rng.normal(size=(4, 6, 3))
+    a = pack_sparse(idx[:2], vals[:2], 8, 50, None)
+    b = pack_sparse(idx[2:], vals[2:], 8, 50, None)
+    c = concat_sparse([a, b])
+    whole = pack_sparse(idx, vals, 8, 50, None)
+    assert np.array_equal(c.offsets, whole.offsets)
+    assert np.allclose(c.dense(), whole.dense())
+    assert c.dense().shape == (4, 50, 3)
