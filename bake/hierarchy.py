@@ -64,7 +64,10 @@ def profile_table(profile, r_max: float, size: int = TABLE_SIZE) -> np.ndarray:
     Returns (3, size) float64.
     """
     t = np.linspace(0.0, 1.0, size)
-    vals = np.asarray(profile(r_max * t * t), dtype=np.float64)
+    r = r_max * t * t
+    # Profiles with an integrable 1/r pole at 0 (Burley) get a finite first entry.
+    r[0] = 0.25 * r[1]
+    vals = np.asarray(profile(r), dtype=np.float64)
     return np.ascontiguousarray(vals.T)
 
 

@@ -394,7 +394,7 @@ def profile_scalar(packed: np.ndarray, channel: int, r: float, kind_code: int) -
         if ar == 0.0:
             return np.inf
         inv_d = packed[channel, _BINV]
-        return packed[channel, _BW] * (math.exp(-ar * inv_d) + math.exp(-ar * inv_d * 3.0)) / ar
+        return packed[channel, _BW] * (math.exp(-ar * inv_d) + math.exp(-ar * inv_d / 3.0)) / ar
     s = packed[channel, _SIG]
     z_r = packed[channel, _ZR]
     z_v = packed[channel, _ZV]

@@ -71,7 +71,7 @@ def sample_arrays(seed: int = 0) -> dict[str, np.ndarray]:
         "scalar_int": np.array(7, dtype=np.uint16),
         "zeros_zlib": np.zeros((64, 64), np.float32),
         "ramp_zlib": np.repeat(np.arange(50, dtype=np.int64), 40),
-        "noise_zlib": rng.random(512),  # incompressible: the writer keeps it raw
+        "noise_zlib": rng.integers(0, 256, 4096, dtype=np.uint8),  # incompressible: kept raw
         "empty_zlib": np.empty(0, np.float64),
     }
 

@@ -100,6 +100,28 @@ def test_classical_total_equals_design_closed_form(name: str, eta: float) -> Non
     np.testing.assert_allclose(got, expected, rtol=1e-12)
 
 
+@pytest.mark.parametrize("eta", ETAS)
+@pytest.mark.parametrize("name", sorted(JENSEN))
+def test_better_dipole_total_in_albedo_form(name: str, eta: float) -> None:
+    """d'Eon 2012's total written with alpha' only (sigma_tr z_r and sigma_tr D are
+    functions of alpha'), moments from the d'Eon & Irving 2011 fits."""
+    ss, sa = (np.array(x) for x in JENSEN[name])
+    al = ss / (ss + sa)
+    two_c1 = (-9.23372 + 22.2272 * eta - 20.9292 * eta**2 + 10.2291 * eta**3
+              - 2.54396 * eta**4 + 0.254913 * eta**5)
+    three_c2 = (-1641.1 + 135.926 / eta**3 - 656.175 / eta**2 + 1376.53 / eta
+                + 1213.67 * eta - 568.556 * eta**2 + 164.798 * eta**3 - 27.0181 * eta**4
+                + 1.91826 * eta**5)
+    a = (1 + three_c2) / (1 - two_c1)
+    c_phi, c_e = (1 - two_c1) / 4, (1 - three_c2) / 2
+    str_d = np.sqrt((1 - al) * (2 - al) / 3)
+    ex = np.exp(-4 * a * str_d)
+    expected = 0.5 * al**2 * np.exp(-np.sqrt(3 * (1 - al) / (2 - al))) * (
+        c_e * (1 + ex) + c_phi / str_d * (1 - ex))
+    got = total_reflectance(profile_params(material(name, eta), "better-dipole"))
+    np.testing.assert_allclose(got, expected, rtol=1e-10)
+
+
 @pytest.mark.parametrize("name", sorted(JENSEN))
 def test_classical_profile_pointwise_matches_design_formula(name: str) -> None:
     eta = 1.3
@@ -122,12 +144,10 @@ def test_classical_profile_pointwise_matches_design_formula(name: str) -> None:
 
 # 1/d_r - 1/d_v cancels at r >> z_v when sigma_a = 0, so quad reports round-off there
 @pytest.mark.filterwarnings("ignore::scipy.integrate.IntegrationWarning")
-@pytest.mark.parametrize("eta", (0.8, 1.0, 1.3, 1.5, 2.0))
-@pytest.mark.parametrize("kind", PROFILE_NAMES)
+@pytest.mark.parametrize("kind, eta", [(k, e) for k in PROFILE_NAMES for e in (1.0, 1.3, 1.5, 2.0)]
+                         + [("better-dipole", 0.8)])  # Jensen's F_dr fit is for eta > 1 only
 def test_no_absorption_reflects_everything(kind: str, eta: float) -> None:
     """sigma_a = 0: every diffusion model must reflect all the light (total = 1)."""
-    if kind != "better-dipole" and eta < 1.0:
-        pytest.skip("Jensen's F_dr fit is for eta > 1")
     params = profile_params(Material((0.5, 1.0, 3.0), (0.0, 0.0, 0.0), eta=eta), kind)
     np.testing.assert_allclose(total_reflectance(params), 1.0, rtol=1e-12)
     rho = 1e5  # mm; the tail beyond holds O(z / rho) of the energy

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from bake.cubemap import texel_directions
-from bake.vis_gl import create_gl_context, gl_available, gl_visibility
+from bake.vis_gl import create_gl_context, gl_available, gl_visibility, hemisphere_mask
 from shaders import list_programs, load_program_source, program_stages
 
 _GL_OK, _GL_WHY = gl_available()
@@ -41,8 +41,8 @@ def reference_visibility(vertices: np.ndarray, triangles: np.ndarray, origins: n
     v = np.einsum("mk,nfk->nmf", dirs, qvec) * inv
     t = np.einsum("fk,nfk->nf", e2, qvec)[:, None, :] * inv
     hit = ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 1e-9)
-    vis = ~hit.any(axis=2) & (np.asarray(normals) @ dirs.T > 0)
-    return vis.reshape(len(o), 6, resolution, resolution)
+    up = hemisphere_mask(normals, resolution)  # the same float64 horizon test as the backend
+    return ~hit.any(axis=2).reshape(up.shape) & up
 
 
 def quad(centre, a, b) -> tuple[np.ndarray, np.ndarray]:
@@ -66,7 +66,7 @@ def unit(x) -> np.ndarray:
 
 
 def assert_agrees(vis: np.ndarray, ref: np.ndarray, normals: np.ndarray, min_agree: float = 0.99):
-    mask = np.einsum("nk,frck->nfrc", normals, texel_directions(vis.shape[-1])) > 0
+    mask = hemisphere_mask(normals, vis.shape[-1])
     assert vis.shape == ref.shape and vis.dtype == bool
     assert not vis[~mask].any(), "texels with dot(n, d) <= 0 must be False"
     agree = float((vis == ref)[mask].mean())
@@ -140,7 +140,7 @@ def test_open_space_sees_full_hemisphere():
     origins = np.array([[0.0, 0.0, 5.0], [2.0, -1.0, 3.0]])
     normals = unit([[0.3, 0.2, 0.93], [0.0, 0.0, 1.0]])
     vis = gl_visibility(verts, tris, origins, normals, R, 1e-3)
-    mask = np.einsum("nk,frck->nfrc", normals, texel_directions(R)) > 0
+    mask = hemisphere_mask(normals, R)
     np.testing.assert_array_equal(vis, mask)
 
 
@@ -154,7 +154,7 @@ def test_off_axis_occluder_hits_one_known_texel():
     verts, tris = quad(origin + 3.0 * d0 + 0.01 * a + 0.013 * b, 0.05 * a, 0.05 * b)
     normals = d0[None]
     vis = gl_visibility(verts, tris, origin[None] - 1e-3 * normals, normals, R, 1e-3)
-    mask = np.einsum("nk,frck->nfrc", normals, texel_directions(R)) > 0
+    mask = hemisphere_mask(normals, R)
     blocked = np.argwhere(mask & ~vis)
     assert blocked.tolist() == [[0, face, row, col]]
     assert vis[0, face, R - 1 - row, col] and vis[0, face, row, R - 1 - col]
@@ -204,7 +204,7 @@ def test_empty_inputs_and_validation():
     assert out.shape == (0, 6, 8, 8) and out.dtype == bool
     n = np.array([[0.0, 1.0, 0.0]])
     free = gl_visibility(np.zeros((0, 3)), np.zeros((0, 3), dtype=int), np.zeros((1, 3)), n, 8)
-    np.testing.assert_array_equal(free, np.einsum("nk,frck->nfrc", n, texel_directions(8)) > 0)
+    np.testing.assert_array_equal(free, hemisphere_mask(n, 8))
     with pytest.raises(ValueError):
         gl_visibility(verts, tris[:, :2], np.zeros((1, 3)), n, 8)
     with pytest.raises(ValueError):

@@ -1,0 +1,64 @@
+"""End-to-end physics check: a large flat slab under a uniform white environment.
+
+With eta = 1 (no Fresnel) and V = 1, (1/pi) <T_d, L=1> at the centre of the top face
+must equal the profile's closed-form total diffuse reflectance (semi-infinite medium).
+"""
+
+import numpy as np
+import pytest
+
+from bake.haar import haar_cube
+from bake.material import Material
+from bake.pipeline import BakeParams, bake
+from bake.profiles import profile_params, total_reflectance
+from bake.transport import SparseVectors
+
+
+def write_box_obj(path, sx, sy, sz, n):
+    """Closed box [-sx/2, sx/2] x [-sy, 0] x [-sz/2, sz/2] with an n x n grid on the top face."""
+    verts, faces = [], []
+
+    def grid(origin, du, dv, nu, nv):
+        base = len(verts)
+        for j in range(nv + 1):
+            for i in range(nu + 1):
+                verts.append(origin + du * i / nu + dv * j / nv)
+        for j in range(nv):
+            for i in range(nu):
+                a = base + j * (nu + 1) + i
+                b, c, d = a + 1, a + nu + 1, a + nu + 2
+                faces.extend([(a, c, b), (b, c, d)])
+
+    X, Y, Z = np.eye(3)
+    h = np.array([sx / 2, 0, sz / 2])
+    grid(np.array([-sx / 2, 0, -sz / 2]), sx * X, sz * Z, n, n)            # top (+Y)
+    grid(np.array([-sx / 2, -sy, -sz / 2]), sz * Z, sx * X, 8, 8)          # bottom (-Y)
+    grid(np.array([-sx / 2, -sy, sz / 2]), sx * X, sy * Y, 8, 2)           # +Z side
+    grid(np.array([sx / 2, -sy, -sz / 2]), -sx * X, sy * Y, 8, 2)          # -Z side
+    grid(np.array([sx / 2, -sy, sz / 2]), -sz * Z, sy * Y, 8, 2)           # +X side
+    grid(np.array([-sx / 2, -sy, -sz / 2]), sz * Z, sy * Y, 8, 2)          # -X side
+    del h
+    with open(path, "w") as f:
+        for v in verts:
+            f.write(f"v {v[0]:.6f} {v[1]:.6f} {v[2]:.6f}\n")
+        for a, b, c in faces:
+            f.write(f"f {a + 1} {b + 1} {c + 1}\n")
+    return path
+
+
+@pytest.mark.parametrize("profile", ["dipole", "better-dipole"])
+def test_slab_centre_matches_total_reflectance(tmp_path, store, profile):
+    mesh = write_box_obj(tmp_path / "slab.obj", 24.0, 8.0, 24.0, 24)
+    mat = Material((2.0, 1.5, 1.0), (0.5, 0.2, 0.4), eta=1.0, g=0.0)
+    params = BakeParams(shadows=False, profile=profile, terms=128, max_samples=20000)
+    res = bake(str(mesh), mat, params, store=store)
+    a = res.entry.arrays
+    td = SparseVectors.from_arrays(a, "td", res.entry.meta["bits"], res.entry.meta["size"])
+    light = haar_cube(np.ones((6, 32, 32)))  # uniform white, radiance 1
+    verts = a["vertices"].astype(np.float64)
+    centre = (np.abs(verts[:, 0]) < 2.1) & (np.abs(verts[:, 2]) < 2.1) & (verts[:, 1] > -1e-6)
+    assert centre.sum() >= 9
+    rows = np.nonzero(centre)[0]
+    got = np.array([td.dense(slice(i, i + 1))[0].T @ light for i in rows]) / np.pi  # (n, 3)
+    want = total_reflectance(profile_params(mat, profile))
+    np.testing.assert_allclose(got.mean(axis=0), want, rtol=0.02)
