@@ -160,10 +160,9 @@ def cmd_cache(ns: argparse.Namespace) -> int:
             total += i.nbytes
             print(f"{i.stage:<12} {i.key[:16]}  {i.nbytes / 1e6:9.2f} MB  {i.path}")
             if ns.verbose:
-                entry = store.load(i.stage, i.key)
-                if entry is not None:
-                    for name, arr in entry.arrays.items():
-                        print(f"    {name:<16} {str(arr.dtype):<8} {arr.shape}")
+                for a in i.arrays:
+                    print(f"    {a.name:<16} {a.dtype:<8} {str(tuple(a.shape)):<16} {a.encoding:<5} "
+                          f"{a.stored_nbytes / 1e6:8.2f} MB")
         print(f"{len(infos)} entries, {total / 1e6:.2f} MB in {store.root}")
         return 0
     bad = 0

@@ -237,27 +237,28 @@ def bake(mesh_spec: str, material: Material, params: BakeParams = BakeParams(), 
                          f"to stay within {params.max_samples} samples (raise --max-samples)")
     group = _geometry_group(mesh_id, unit, material, params)
     ikey = make_key(IRRADIANCE_STAGE, group, spacing)
-    irr = None if force else store.load(IRRADIANCE_STAGE, ikey)
-    if irr is None and not force:
-        finer = [e for e in store.find(IRRADIANCE_STAGE,
-                                       lambda m: m.get("group") == group
-                                       and 0.5 * spacing <= m.get("spacing_mm", -1) <= spacing)]
-        finer.sort(key=lambda e: -e.meta["spacing_mm"])
-        for cand in finer:
-            irr = store.load(IRRADIANCE_STAGE, cand.key)
-            if irr is not None:
-                break
-    if irr is not None:
+    irr = None
+    if not force:
+        # A cached finer sampling of the same geometry (at most 2x finer) is also good enough.
+        cands = store.find(IRRADIANCE_STAGE, lambda m: m.get("group") == group
+                           and 0.5 * spacing <= m.get("spacing_mm", -1) <= spacing)
+        if not any(c.key == ikey for c in cands):
+            for cand in sorted(cands, key=lambda c: -c.meta["spacing_mm"]):
+                irr = store.load(IRRADIANCE_STAGE, cand.key)
+                if irr is not None:
+                    break
+
+    def build_irr():
+        arrays, meta = build_irradiance(mesh, material, params, spacing, clock)
+        meta["group"] = group
+        return arrays, meta
+
+    hit = irr is not None
+    if irr is None:
+        irr, hit = store.get_or_build(IRRADIANCE_STAGE, ikey, build_irr, compress={"e_index"}, force=force)
+    if hit:
         for name in ("sampling", "visibility", "irradiance"):
             clock.reused(name)
-    else:
-        def build_irr():
-            arrays, meta = build_irradiance(mesh, material, params, spacing, clock)
-            meta["group"] = group
-            return arrays, meta
-
-        irr, _ = store.get_or_build(IRRADIANCE_STAGE, ikey, build_irr,
-                                    compress={"e_index"}, force=force)
 
     arrays, meta = _integrate(mesh, material, params, irr, clock)
     meta.update({"stages": clock.stages, "vertices": int(len(mesh.vertices)),

@@ -34,8 +34,11 @@ import platformdirs
 
 from bake.errors import CacheError
 
-from .format import (FORMAT_VERSION, ArrayInfo, EntryDamaged, Header, encode_header,
+from .format import (FORMAT_VERSION, ArrayInfo, EntryDamaged, Header, encode_header, make_key,
                      prepare_arrays, read_arrays, read_header, write_entry)
+
+__all__ = ["ENV_VAR", "FORMAT_VERSION", "CacheStore", "Entry", "EntryInfo", "default_root",
+           "make_key"]
 
 #: Environment variable that overrides the default cache root.
 ENV_VAR = "TRANSLUME_CACHE_DIR"
@@ -385,8 +388,8 @@ class CacheStore:
     def find(self, stage: str, predicate: Callable[[dict[str, Any]], bool]) -> list[EntryInfo]:
         """Entries of ``stage`` whose meta satisfies ``predicate``, newest first.
 
-        Reads headers only; damaged headers are reported and skipped. Use ``load`` on a
-        result to get its arrays.
+        Reads headers only; damaged headers are reported and skipped; an exception
+        raised by ``predicate`` propagates. Use ``load`` on a result to get its arrays.
         """
         self._check_stage(stage)
         found = [info for info in self._infos(stage) if predicate(info.meta)]

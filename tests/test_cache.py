@@ -540,3 +540,8 @@ def test_no_pickle_anywhere() -> None:
     src = "\n".join(p.read_text() for p in Path(cache.__file__).parent.glob("*.py"))
     assert not re.search(r"import\s+pickle|pickle\.|allow_pickle\s*=\s*True|np\.load\(|"
                          r"numpy\.load\(|marshal|shelve", src)
+
+
+def test_public_api_is_importable_from_store_too() -> None:
+    assert store_mod.make_key is make_key and store_mod.FORMAT_VERSION == FORMAT_VERSION
+    assert set(cache.__all__) >= {"CacheStore", "Entry", "EntryInfo", "make_key", "FORMAT_VERSION"}
