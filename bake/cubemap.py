@@ -151,3 +151,18 @@ def box_downsample(cube: np.ndarray, factor: int = 2) -> np.ndarray:
         raise ValueError(f"expected (..., 6, R, R) with R divisible by {factor}, got {cube.shape}")
     n = r // factor
     return cube.reshape(*lead, 6, n, factor, n, factor).mean(axis=(-3, -1))
+
+
+def _hemisphere_mask(normals: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+    """``dot(n, d) > 0`` for normals ``(N, 3)`` and texel directions ``(6, R, R, 3)`` -> ``(N, 6, R, R)``."""
+    return np.einsum("nk,frck->nfrc", normals, dirs) > 0.0
+
+
+def hemisphere_mask(normals: np.ndarray, resolution: int) -> np.ndarray:
+    """Texels in the open upper hemisphere, ``dot(n, d) > 0`` in float64: ``(N, 6, R, R)`` bool.
+
+    The one horizon test shared by every visibility backend (texels within
+    round-off of the horizon could otherwise go either way between backends).
+    """
+    n = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
+    return _hemisphere_mask(n, texel_directions(int(resolution)))

@@ -256,32 +256,61 @@ def _rd(table, c, r, inv_rmax):
     return table[c, i] * (1.0 - f) + table[c, i + 1] * f
 
 
-@nb.njit(parallel=True, cache=True)
+@nb.njit(cache=True)
+def _select_dense(acc, nc, k, out_idx, out_val, mags, cand):
+    """Top-k (sum of squares over channels) nonzero entries of a dense (size * nc) accumulator."""
+    size = acc.shape[0] // nc
+    n = 0
+    for j in range(size):
+        m = 0.0
+        for c in range(nc):
+            a = acc[j * nc + c]
+            m += a * a
+        if m > 0.0:
+            mags[n] = m
+            cand[n] = j
+            n += 1
+    if n > k:
+        thr = np.partition(mags[:n], n - k)[n - k]
+        m = 0
+        for j in range(n):  # strictly larger first, then ties, in index order
+            if mags[j] > thr:
+                cand[m] = cand[j]
+                m += 1
+        for j in range(n):
+            if mags[j] == thr and m < k:
+                cand[m] = cand[j]
+                m += 1
+        n = m
+        cand[:n].sort()
+    for e in range(n):
+        out_idx[e] = cand[e]
+        for c in range(nc):
+            out_val[e, c] = acc[cand[e] * nc + c]
+    return n
+
+
+@nb.njit(parallel=True, cache=True, fastmath=True)
 def _evaluate(x, points, areas, s_off, s_idx, s_val, order, lo, hi, child0, nchild,
               narea, cen, bmin, bmax, vcount, vidx, vval, table, r_max, epsilon, margin,
               size, terms, chunk):
     nv = x.shape[0]
-    nc = table.shape[0]
+    nc = 3  # RGB; the kernel is specialised for three channels
     out_n = np.zeros(nv, dtype=np.int64)
-    out_idx = np.zeros((nv, terms), dtype=np.int64)
+    out_idx = np.zeros((nv, terms), dtype=np.int32)
     out_val = np.zeros((nv, terms, nc), dtype=np.float32)
     visited = np.zeros(nv, dtype=np.int64)
     inv_rmax = 1.0 / r_max
     nchunks = (nv + chunk - 1) // chunk
     for ck in nb.prange(nchunks):
-        acc = np.zeros((size, nc))
-        stamp = np.full(size, -1, dtype=np.int64)
-        touched = np.empty(size, dtype=np.int64)
+        acc = np.zeros(size * nc, dtype=np.float32)
         mags = np.empty(size)
+        cand = np.empty(size, dtype=np.int64)
         stack = np.empty(8 * (MAX_LEVEL + 2) + 64, dtype=np.int64)
-        oi = np.empty(terms, dtype=np.int64)
-        ov = np.empty((terms, nc))
-        w = np.empty(nc)
         for v in range(ck * chunk, min(nv, (ck + 1) * chunk)):
-            nt = 0
-            sp = 0
-            stack[sp] = 0
-            sp += 1
+            acc[:] = 0.0
+            sp = 1
+            stack[0] = 0
             nvis = 0
             while sp > 0:
                 sp -= 1
@@ -296,19 +325,15 @@ def _evaluate(x, points, areas, s_off, s_idx, s_val, order, lo, hi, child0, nchi
                         inside = False
                 if (not inside) and narea[node] < epsilon * d2:
                     r = np.sqrt(d2)
-                    for c in range(nc):
-                        w[c] = _rd(table, c, r, inv_rmax)
+                    w0 = np.float32(_rd(table, 0, r, inv_rmax))
+                    w1 = np.float32(_rd(table, 1, r, inv_rmax))
+                    w2 = np.float32(_rd(table, 2, r, inv_rmax))
                     for e in range(vcount[node]):
-                        j = vidx[node, e]
-                        if stamp[j] != v:
-                            stamp[j] = v
-                            for c in range(nc):
-                                acc[j, c] = 0.0
-                            touched[nt] = j
-                            nt += 1
+                        base = vidx[node, e] * 3
                         val = vval[node, e]
-                        for c in range(nc):
-                            acc[j, c] += w[c] * val
+                        acc[base] += w0 * val
+                        acc[base + 1] += w1 * val
+                        acc[base + 2] += w2 * val
                 elif nchild[node] == 0:
                     for s in range(lo[node], hi[node]):
                         i = order[s]
@@ -317,30 +342,21 @@ def _evaluate(x, points, areas, s_off, s_idx, s_val, order, lo, hi, child0, nchi
                             dd = points[i, a] - x[v, a]
                             d2 += dd * dd
                         r = np.sqrt(d2)
-                        for c in range(nc):
-                            w[c] = _rd(table, c, r, inv_rmax) * areas[i]
+                        w0 = np.float32(_rd(table, 0, r, inv_rmax) * areas[i])
+                        w1 = np.float32(_rd(table, 1, r, inv_rmax) * areas[i])
+                        w2 = np.float32(_rd(table, 2, r, inv_rmax) * areas[i])
                         for e in range(s_off[i], s_off[i + 1]):
-                            j = s_idx[e]
-                            if stamp[j] != v:
-                                stamp[j] = v
-                                for c in range(nc):
-                                    acc[j, c] = 0.0
-                                touched[nt] = j
-                                nt += 1
+                            base = s_idx[e] * 3
                             val = s_val[e]
-                            for c in range(nc):
-                                acc[j, c] += w[c] * val
+                            acc[base] += w0 * val
+                            acc[base + 1] += w1 * val
+                            acc[base + 2] += w2 * val
                 else:
                     for ch in range(child0[node], child0[node] + nchild[node]):
                         stack[sp] = ch
                         sp += 1
             visited[v] = nvis
-            m = _select(acc, touched, nt, terms, oi, ov, mags)
-            out_n[v] = m
-            for e in range(m):
-                out_idx[v, e] = oi[e]
-                for c in range(nc):
-                    out_val[v, e, c] = ov[e, c]
+            out_n[v] = _select_dense(acc, nc, terms, out_idx[v], out_val[v], mags, cand)
     return out_n, out_idx, out_val, visited
 
 
@@ -352,14 +368,14 @@ def evaluate_hierarchy(tree: Octree, vertices_mm: np.ndarray, points: np.ndarray
 
     vertices_mm (V, 3); samples and their CSR vectors as for :func:`build_octree`;
     table (C, T) from :func:`profile_table` with the same ``r_max``.
-    Returns (count (V,), index (V, terms) int64, values (V, terms, C) float32,
+    Returns (count (V,), index (V, terms) int32, values (V, terms, C) float32,
     visited nodes (V,)), entries beyond ``count`` being zero.  Pass
     ``terms=size`` to keep every touched coefficient (no truncation).
     """
     return _evaluate(np.ascontiguousarray(vertices_mm, dtype=np.float64),
                      np.ascontiguousarray(points, dtype=np.float64), np.asarray(areas, np.float64),
-                     np.asarray(offsets, np.int64), np.asarray(index, np.int64),
-                     np.asarray(values, np.float64), tree.order, tree.lo, tree.hi, tree.child0,
+                     np.asarray(offsets, np.int64), np.asarray(index, np.int32),
+                     np.asarray(values, np.float32), tree.order, tree.lo, tree.hi, tree.child0,
                      tree.nchild, tree.area, tree.centroid, tree.bmin, tree.bmax, tree.vcount,
                      tree.vidx, tree.vval, np.ascontiguousarray(table, dtype=np.float64),
                      float(r_max), float(epsilon), float(margin), int(size), int(terms), int(chunk))

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import io
 import os
 import re
 import sys
@@ -109,20 +110,14 @@ class Mesh:
         return self.bbox * self.unit_mm
 
     @property
-    def extent(self) -> np.ndarray:
-        """(3,) float64 bounding-box size, mesh units."""
-        b = self.bbox
-        return b[1] - b[0]
-
-    @property
     def extent_mm(self) -> np.ndarray:
         """(3,) float64 bounding-box size, mm."""
-        return self.extent * self.unit_mm
+        return np.ptp(self.vertices, axis=0) * self.unit_mm
 
     @property
     def diagonal(self) -> float:
         """Bounding-box diagonal, mesh units."""
-        return float(np.linalg.norm(self.extent))
+        return float(np.linalg.norm(np.ptp(self.vertices, axis=0)))
 
     @property
     def diagonal_mm(self) -> float:
@@ -156,10 +151,6 @@ class Mesh:
     def signed_volume_mm3(self) -> float:
         """Enclosed volume in mm^3 (> 0 for a closed, outward-facing mesh)."""
         return signed_volume(self.vertices, self.triangles) * self.unit_mm**3
-
-    @property
-    def source_hex(self) -> str:
-        return self.source_id.hex()
 
     def summary(self) -> str:
         """One line: name, counts, size in mm."""
@@ -202,39 +193,43 @@ def vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
         return np.stack([np.bincount(idx, weights=w[:, c], minlength=nv) for c in range(3)], axis=1)
 
     acc = accumulate(cross)
-    length = np.linalg.norm(acc, axis=1)
-    scale = float(np.max(np.linalg.norm(cross, axis=1), initial=0.0))
-    bad = length <= 1e-12 * scale if scale > 0 else np.ones(nv, bool)
+    fa = np.linalg.norm(cross, axis=1)
+    bad = np.linalg.norm(acc, axis=1) <= 1e-12 * fa.max(initial=0.0)
     if bad.any():
-        fa = np.linalg.norm(cross, axis=1, keepdims=True)
-        unit = np.divide(cross, fa, out=np.zeros_like(cross), where=fa > 0)
-        alt = accumulate(unit)
-        area = fa[:, 0]
-        centre = (vertices[triangles].mean(axis=1) * area[:, None]).sum(0) / max(area.sum(), 1e-300)
-        radial = vertices - centre
-        for cand in (alt, radial):
-            use = bad & (np.linalg.norm(cand, axis=1) > 1e-12 * (np.abs(cand).max(initial=0.0) + 1e-300))
-            acc[use] = cand[use]
-            bad &= ~use
+        unit = np.divide(cross, fa[:, None], out=np.zeros_like(cross), where=fa[:, None] > 0)
+        centre = (vertices[triangles].mean(axis=1) * fa[:, None]).sum(0) / max(fa.sum(), 1e-300)
+        for cand in (accumulate(unit), vertices - centre):
+            length = np.linalg.norm(cand, axis=1)
+            use = bad & (length > 1e-12 * max(length.max(initial=0.0), 1e-300))
+            acc[use], bad = cand[use], bad & ~use
         acc[bad] = (0.0, 1.0, 0.0)
-        length = np.linalg.norm(acc, axis=1)
-    return acc / length[:, None]
+    return acc / np.linalg.norm(acc, axis=1)[:, None]
 
 
 def _edge_keys(triangles: np.ndarray, nv: int) -> tuple[np.ndarray, np.ndarray]:
-    """Directed half-edges (3F, 2) in triangle order and their undirected int64 keys."""
+    """Directed half-edges (3F, 2) int64 in triangle order and their undirected keys."""
     t = triangles.astype(np.int64)
     he = np.stack([t, np.roll(t, -1, axis=1)], axis=2).reshape(-1, 2)
     lo, hi = np.minimum(he[:, 0], he[:, 1]), np.maximum(he[:, 0], he[:, 1])
     return he, lo * nv + hi
 
 
+def _run_counts(keys: np.ndarray) -> np.ndarray:
+    """For each element of keys (N,) int64, how many elements share its value."""
+    order = np.argsort(keys, kind="stable")
+    ks = keys[order]
+    starts = np.flatnonzero(np.concatenate([[True], ks[1:] != ks[:-1]]))
+    runs = np.diff(np.append(starts, len(ks)))
+    out = np.empty(len(keys), dtype=np.int64)
+    out[order] = np.repeat(runs, runs)
+    return out
+
+
 def boundary_edges(triangles: np.ndarray, n_vertices: int | None = None) -> np.ndarray:
     """(B, 2) int64 directed boundary half-edges: edges used by exactly one triangle."""
     nv = int(triangles.max()) + 1 if n_vertices is None else int(n_vertices)
     he, key = _edge_keys(triangles, nv)
-    _, inv, counts = np.unique(key, return_inverse=True, return_counts=True)
-    return he[counts[inv] == 1]
+    return he[_run_counts(key) == 1]
 
 
 def boundary_loops(triangles: np.ndarray, n_vertices: int | None = None) -> list[np.ndarray]:
@@ -343,7 +338,9 @@ def clean_arrays(vertices: np.ndarray, triangles: np.ndarray, where: str) -> tup
 def structure_notes(triangles: np.ndarray, n_vertices: int) -> list[str]:
     """Remarks that are not errors: open boundary, non-manifold edges, flipped neighbours."""
     he, key = _edge_keys(triangles, n_vertices)
-    _, inv, counts = np.unique(key, return_inverse=True, return_counts=True)
+    ks = np.sort(key)
+    starts = np.flatnonzero(np.concatenate([[True], ks[1:] != ks[:-1]]))
+    counts = np.diff(np.append(starts, len(ks)))
     notes = []
     n_boundary = int((counts == 1).sum())
     if n_boundary:
@@ -351,8 +348,8 @@ def structure_notes(triangles: np.ndarray, n_vertices: int) -> list[str]:
     n_nonmanifold = int((counts > 2).sum())
     if n_nonmanifold:
         notes.append(f"non-manifold: {n_nonmanifold} edges shared by more than two triangles")
-    directed = he[:, 0] * n_vertices + he[:, 1]
-    same_dir = len(directed) - len(np.unique(directed))
+    directed = np.sort(he[:, 0] * n_vertices + he[:, 1])
+    same_dir = int(np.count_nonzero(directed[1:] == directed[:-1]))
     if same_dir:
         notes.append(f"inconsistent winding: {same_dir} edges traversed twice in the same direction")
     return notes
@@ -451,7 +448,8 @@ def load_mesh(spec: str, unit_mm: float | None = None) -> Mesh:
     spec    : bundled name (see assets.meshes.BUNDLED_MESHES) or path (.obj .ply .off
               .stl .gltf .glb)
     unit_mm : mm per mesh unit; None = the asset's own unit (bundled meshes are in mm)
-              or 1 for files.  Must be finite and > 0.
+              or 1 for files (also for glTF, whose unit is the metre: that is noted).
+              Must be finite and > 0.
     Raises MeshError (one line) on any problem; repairs emit a MeshWarning.
     """
     kind, target = _resolve(spec)
@@ -464,7 +462,11 @@ def load_mesh(spec: str, unit_mm: float | None = None) -> Mesh:
     unit = _check_unit(1.0 if unit_mm is None else unit_mm)
     source_id = _file_identity(path, unit)
     v, t = read_mesh_file(path)
-    return mesh_from_arrays(v, t, name=path.stem, unit_mm=unit, source_id=source_id, where=str(path))
+    m = mesh_from_arrays(v, t, name=path.stem, unit_mm=unit, source_id=source_id, where=str(path))
+    if unit_mm is None and path.suffix.lower() in (".gltf", ".glb"):  # glTF specifies metres
+        object.__setattr__(m, "notes", m.notes + ("glTF positions are metres by specification: "
+                                                  "pass --unit-mm 1000 if this file follows it",))
+    return m
 
 
 def read_mesh_file(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
@@ -496,32 +498,38 @@ class _Log:
 
 @contextlib.contextmanager
 def _captured_native_output() -> Iterator[_Log]:
-    """Redirect the process's stdout/stderr file descriptors to a temp file (C++ logs)."""
-    log = _Log()
-    saved: list[tuple[int, int]] = []
-    try:
-        tmp = tempfile.TemporaryFile(mode="w+b")
-    except OSError:
-        yield log
-        return
-    with tmp:
+    """Capture what a native reader prints: Open3D routes its log through Python's
+    ``sys.stdout``, other libraries write to file descriptors 1/2 directly."""
+    log, py_out, saved = _Log(), io.StringIO(), []
+    with tempfile.TemporaryFile(mode="w+b") as tmp:
         for stream in (sys.stdout, sys.stderr):
             with contextlib.suppress(Exception):
                 stream.flush()
+        _flush_c_stdio()
         for fd in (1, 2):
-            try:
+            with contextlib.suppress(OSError):
                 saved.append((fd, os.dup(fd)))
                 os.dup2(tmp.fileno(), fd)
-            except OSError:
-                pass
         try:
-            yield log
+            with contextlib.redirect_stdout(py_out), contextlib.redirect_stderr(py_out):
+                yield log
         finally:
+            _flush_c_stdio()
             for fd, copy in saved:
                 os.dup2(copy, fd)
                 os.close(copy)
             tmp.seek(0)
-            log.text = tmp.read().decode("utf-8", "replace")
+            log.text = tmp.read().decode("utf-8", "replace") + py_out.getvalue()
+
+
+def _flush_c_stdio() -> None:
+    """fflush(NULL): native libraries buffer stdout when it is not a terminal."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None).fflush(None)
+    except (OSError, AttributeError, TypeError):
+        pass
 
 
 def _reason(text: str) -> str:

@@ -153,7 +153,8 @@ def build_irradiance(mesh, material: Material, params: BakeParams, spacing_mm: f
                      clock: _Clock) -> tuple[dict, dict]:
     """Samples + compressed irradiance transport (arrays, meta) for the cache."""
     from .sampling import poisson_samples
-    from .transport import compress_transport, concat_sparse, irradiance_transport
+    from .transport import concat_sparse
+    from .transport_kernels import compress_visibility
     from .visibility import choose_backend, compute_visibility
 
     v_mm = mesh.vertices_mm
@@ -181,8 +182,8 @@ def build_irradiance(mesh, material: Material, params: BakeParams, spacing_mm: f
         else:
             vis = np.ones((hi - lo, 6, r, r), dtype=bool)
         t1 = time.perf_counter()
-        e = irradiance_transport(vis, samples.normals[lo:hi], material.eta)
-        parts.append(compress_transport(e, params.terms, params.bits, rng))
+        parts.append(compress_visibility(vis, samples.normals[lo:hi], material.eta, params.terms,
+                                         params.bits, rng))
         t2 = time.perf_counter()
         vis_t += t1 - t0
         irr_t += t2 - t1

@@ -11,7 +11,7 @@ from typing import Callable
 
 import numpy as np
 
-from .cubemap import texel_directions
+from .cubemap import _hemisphere_mask, texel_directions
 from .errors import BackendError
 
 #: Rays per ``test_occlusions`` call; bounds the temporary (rays x 6 float32) buffer.
@@ -56,7 +56,7 @@ def embree_visibility(vertices: np.ndarray, triangles: np.ndarray, origins: np.n
     per = max(1, RAY_BATCH // (3 * r * r))
     for lo in range(0, n, per):
         hi = min(n, lo + per)
-        up = (normals[lo:hi] @ dirs.T) > 0.0  # (b, T)
+        up = _hemisphere_mask(normals[lo:hi], texel_directions(r)).reshape(hi - lo, -1)  # (b, T)
         pi, ti = np.nonzero(up)
         rays = np.empty((len(pi), 6), dtype=np.float32)
         rays[:, :3] = start[lo + pi]
@@ -91,7 +91,7 @@ def benchmark_embree(vertices: np.ndarray, triangles: np.ndarray, n_points: int 
     nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-30)
     diag = float(np.linalg.norm(v.max(0) - v.min(0)))
     t0 = time.perf_counter()
-    vis = embree_visibility(v, triangles, p, nrm, resolution, 1e-4 * diag)
+    vis = embree_visibility(v, triangles, p, nrm, resolution, 1e-3 * diag)
     dt = time.perf_counter() - t0
     rays = int((nrm @ texel_directions(resolution).reshape(-1, 3).T > 0).sum())
     return {"backend": "embree", "points": n_points, "seconds": dt, "rays": rays,

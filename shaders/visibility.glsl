@@ -1,7 +1,8 @@
 // Visibility cube maps by instanced rasterisation into a tile atlas.
 //
 // One instance = one (sample point, cube face) pair, drawn into one R x R tile
-// of a large single-channel framebuffer.  Every fragment that survives means
+// of a large single-channel framebuffer (the tile index is an instance attribute,
+// so a multi-draw of mesh clusters can give each cluster its own list of tiles).  Every fragment that survives means
 // "something lies in this texel's direction": the host clears to 0 and reads
 // 0 as visible.  There is no depth test (any hit occludes), and no culling:
 // back faces occlude too.
@@ -14,10 +15,11 @@
 // (scaled x plus offset * w), which keeps the perspective divide intact.
 //
 // Clip distances (host enables GL_CLIP_DISTANCE0..4):
-//   0: dot(r, n) >= -HORIZON_EPS |r|, the upper hemisphere of the sample (texels
+//   0: dot(r, n) >= -u_horizon_eps |r|, the upper hemisphere of the sample (texels
 //      below are discarded by the host anyway, so geometry there is dead work).
-//      The small angular tolerance keeps texels lying on the horizon up to
-//      round-off (the host classifies them in float64) covered by geometry there;
+//      The angular tolerance (a few hundredths of a texel, well above the
+//      rasteriser's sub-pixel snapping) keeps texels that lie on the horizon up
+//      to round-off, which the host may classify as up, covered by geometry there;
 //   1-4: the face frustum w +- x >= 0, w +- y >= 0, so a triangle only ever
 //      rasterises inside its own tile.
 // Near plane: z_clip = w - 2 near, i.e. an infinite-far projection clipping at w = near.
@@ -28,6 +30,7 @@ in vec3 in_pos;      // mesh vertex (mesh units, recentred by the host)
 in vec3 in_eye;      // per instance: origin + offset * normal
 in vec3 in_normal;   // per instance: unit surface normal
 in int in_face;      // per instance: cube face 0..5 (+X, -X, +Y, -Y, +Z, -Z)
+in int in_tile;      // per instance: atlas tile, row-major from the bottom-left
 
 uniform vec3 u_face_u[6];     // world axis of u (sc) per face
 uniform vec3 u_face_v[6];     // world axis of v (tc) per face
@@ -35,10 +38,7 @@ uniform vec3 u_face_m[6];     // world axis of ma per face
 uniform int u_tiles_per_row;  // tiles across the atlas
 uniform vec2 u_tile_scale;    // tile size / atlas size, per axis
 uniform float u_near;         // near clip distance along ma (mesh units)
-
-#ifndef HORIZON_EPS
-#define HORIZON_EPS 1e-5
-#endif
+uniform float u_horizon_eps;  // hemisphere clip tolerance (radians)
 
 out float gl_ClipDistance[5];
 flat out int v_tile;
@@ -49,13 +49,13 @@ void main() {
     float y = dot(r, u_face_v[in_face]);
     float w = dot(r, u_face_m[in_face]);
 
-    gl_ClipDistance[0] = dot(r, in_normal) + HORIZON_EPS * length(r);
+    gl_ClipDistance[0] = dot(r, in_normal) + u_horizon_eps * length(r);
     gl_ClipDistance[1] = w - x;
     gl_ClipDistance[2] = w + x;
     gl_ClipDistance[3] = w - y;
     gl_ClipDistance[4] = w + y;
 
-    int tile = gl_InstanceID;
+    int tile = in_tile;
     vec2 cell = vec2(float(tile % u_tiles_per_row), float(tile / u_tiles_per_row));
     // tile-local NDC t in [-1, 1] -> atlas NDC  t * scale + (2 cell + 1) * scale - 1
     vec2 centre = (2.0 * cell + 1.0) * u_tile_scale - 1.0;

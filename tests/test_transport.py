@@ -82,3 +82,19 @@ def test_pack_and_concat():
     assert np.array_equal(c.offsets, whole.offsets)
     assert np.allclose(c.dense(), whole.dense())
     assert c.dense().shape == (4, 50, 3)
+
+
+def test_numba_compression_matches_numpy_reference():
+    from bake.transport_kernels import compress_visibility
+
+    rng = np.random.default_rng(11)
+    n = rng.normal(size=(40, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    vis = rng.uniform(size=(40, 6, 16, 16)) > 0.3
+    for eta in (1.0, 1.3):
+        e = irradiance_transport(vis, n, eta)
+        ref = compress_transport(e, 64, 8, None).dense()
+        got = compress_visibility(vis, n, eta, 64, 8, None).dense()
+        step = np.abs(ref).max(axis=1, keepdims=True) / 127
+        # identical selection and quantisation up to float rounding at the threshold
+        assert np.mean(np.abs(got - ref) <= step * 1e-3 + 1e-12) > 0.999

@@ -174,15 +174,20 @@ def test_random_triangle_soup_matches_reference():
     assert agree > 0.995
 
 
+def _soup(seed: int, n_tri: int, n_pts: int):
+    rng = np.random.default_rng(seed)
+    centres = rng.uniform(-2, 2, size=(n_tri, 1, 3))
+    verts = (centres + rng.normal(scale=0.4, size=(n_tri, 3, 3))).reshape(-1, 3)
+    tris = np.arange(3 * n_tri).reshape(n_tri, 3)
+    origins = rng.uniform(-1.5, 1.5, size=(n_pts, 3))
+    return verts, tris, origins, unit(rng.normal(size=(n_pts, 3)))
+
+
 def test_batches_progress_and_shared_context(monkeypatch):
     """Several small atlases (non-square) give the same answer; progress increments sum to N."""
     import bake.vis_gl as vis_gl
 
-    rng = np.random.default_rng(3)
-    verts = rng.uniform(-2, 2, size=(60, 3, 3)).reshape(-1, 3)
-    tris = np.arange(180).reshape(60, 3)
-    origins = rng.uniform(-1.5, 1.5, size=(9, 3))
-    normals = unit(rng.normal(size=(9, 3)))
+    verts, tris, origins, normals = _soup(3, 60, 9)
     ctx = create_gl_context()
     try:
         whole = gl_visibility(verts, tris, origins, normals, R, 1e-3, ctx=ctx)
@@ -196,6 +201,26 @@ def test_batches_progress_and_shared_context(monkeypatch):
     np.testing.assert_array_equal(batched, whole)
     assert len(calls) > 2 and sum(calls) == len(origins) and min(calls) > 0
     assert_agrees(whole, reference_visibility(verts, tris, origins, normals, R, 1e-3), normals)
+
+
+def test_cluster_culling_is_exact(monkeypatch):
+    """Clustered multi-draw (tiny clusters, culling active) == one plain instanced draw."""
+    import bake.vis_gl as vis_gl
+
+    verts, tris, origins, normals = _soup(11, 80, 12)
+    monkeypatch.setattr(vis_gl, "INDIRECT_GL_VERSION", 10 ** 6)  # force the plain path
+    plain, st_plain = vis_gl._render_visibility(verts, tris, origins, normals, R, 1e-3, None, None)
+    assert not st_plain["indirect"] and st_plain["clusters"] == 1
+    monkeypatch.setattr(vis_gl, "INDIRECT_GL_VERSION", 430)
+    monkeypatch.setattr(vis_gl, "CLUSTER_TRIANGLES", 4)
+    with create_gl_context() as probe:
+        if probe.version_code < 430:
+            pytest.skip("multi-draw indirect needs OpenGL 4.3")
+    clustered, st = vis_gl._render_visibility(verts, tris, origins, normals, R, 1e-3, None, None)
+    assert st["indirect"] and st["clusters"] == 20
+    assert st["drawn_triangle_instances"] < 0.8 * st["tiles"] * len(tris), "culling should drop work"
+    np.testing.assert_array_equal(clustered, plain)
+    assert_agrees(clustered, reference_visibility(verts, tris, origins, normals, R, 1e-3), normals)
 
 
 def test_empty_inputs_and_validation():

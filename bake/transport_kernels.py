@@ -1,0 +1,114 @@
+"""Numba kernels for the per-sample irradiance compression (hot path of the bake).
+
+``compress_visibility`` computes, for every sample, E = F_t V max(0, n.w) dw in the
+texel basis, its per-face orthonormal Haar transform (the layout of
+:mod:`bake.haar`), keeps the ``terms`` largest coefficients and quantises them
+with dither, exactly like :func:`bake.transport.compress_transport` (which is the
+numpy reference used in the tests).
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+from .profiles import fresnel_transmittance_scalar
+
+
+@nb.njit(cache=True)
+def haar2d_inplace(face: np.ndarray, tmp: np.ndarray) -> None:
+    """Forward orthonormal non-standard Haar of one (R, R) float64 face, in place."""
+    s = face.shape[0]
+    while s > 1:
+        h = s // 2
+        for i in range(h):
+            for j in range(h):
+                a = face[2 * i, 2 * j]
+                b = face[2 * i, 2 * j + 1]
+                c = face[2 * i + 1, 2 * j]
+                d = face[2 * i + 1, 2 * j + 1]
+                tmp[i, j] = (a + b + c + d) * 0.5
+                tmp[i, h + j] = (a - b + c - d) * 0.5
+                tmp[h + i, j] = (a + b - c - d) * 0.5
+                tmp[h + i, h + j] = (a - b - c + d) * 0.5
+        for i in range(s):
+            for j in range(s):
+                face[i, j] = tmp[i, j]
+        s = h
+
+
+@nb.njit(parallel=True, cache=True)
+def _compress(vis, normals, dirs, dw, eta, use_fresnel, terms, qm, dither):
+    n = vis.shape[0]
+    r = vis.shape[2]
+    size = 6 * r * r
+    out_idx = np.zeros((n, terms), dtype=np.int32)
+    out_q = np.zeros((n, terms), dtype=np.int8)
+    out_scale = np.zeros(n, dtype=np.float32)
+    out_n = np.zeros(n, dtype=np.int64)
+    for s in nb.prange(n):
+        cube = np.zeros((6, r, r))
+        tmp = np.empty((r, r))
+        nx, ny, nz = normals[s, 0], normals[s, 1], normals[s, 2]
+        for f in range(6):
+            for i in range(r):
+                for j in range(r):
+                    if vis[s, f, i, j]:
+                        c = nx * dirs[f, i, j, 0] + ny * dirs[f, i, j, 1] + nz * dirs[f, i, j, 2]
+                        if c > 0.0:
+                            ft = fresnel_transmittance_scalar(eta, c) if use_fresnel else 1.0
+                            cube[f, i, j] = ft * c * dw[f, i, j]
+            haar2d_inplace(cube[f], tmp)
+        flat = cube.reshape(size)
+        mags = np.abs(flat)
+        k = min(terms, size)
+        if k < size:
+            thr = np.partition(mags, size - k)[size - k]
+        else:
+            thr = -1.0
+        sel = np.empty(k, dtype=np.int64)
+        m = 0
+        for j in range(size):
+            if mags[j] > thr and m < k:
+                sel[m] = j
+                m += 1
+        for j in range(size):
+            if mags[j] == thr and m < k:
+                sel[m] = j
+                m += 1
+        peak = 0.0
+        for e in range(m):
+            peak = max(peak, mags[sel[e]])
+        step = peak / qm
+        out_scale[s] = step
+        cnt = 0
+        if step > 0.0:
+            for e in range(m):  # sel is in ascending index order already
+                x = flat[sel[e]] / step + dither[s, e]
+                q = min(max(np.rint(x), -qm), qm)
+                if q != 0.0:
+                    out_idx[s, cnt] = sel[e]
+                    out_q[s, cnt] = np.int8(q)
+                    cnt += 1
+        out_n[s] = cnt
+    return out_n, out_idx, out_q, out_scale
+
+
+def compress_visibility(vis: np.ndarray, normals: np.ndarray, eta: float, terms: int, bits: int,
+                        rng: np.random.Generator | None):
+    """Visibility (n, 6, R, R) bool + unit normals (n, 3) -> colourless SparseVectors of E."""
+    from .cubemap import texel_directions, texel_solid_angles
+    from .transport import SparseVectors, qmax
+
+    r = vis.shape[-1]
+    n = len(vis)
+    size = 6 * r * r
+    k = min(terms, size)
+    dither = rng.uniform(-0.5, 0.5, size=(n, k)) if rng is not None else np.zeros((n, k))
+    cnt, idx, q, scale = _compress(np.ascontiguousarray(vis), np.ascontiguousarray(normals, dtype=np.float64),
+                                   texel_directions(r), texel_solid_angles(r), float(eta), eta != 1.0,
+                                   k, float(qmax(bits)), dither)
+    keep = np.arange(k)[None, :] < cnt[:, None]
+    offsets = np.zeros(n + 1, dtype=np.int64)
+    np.cumsum(cnt, out=offsets[1:])
+    return SparseVectors(offsets, idx[keep].astype(np.uint16), q[keep], scale, bits, size)

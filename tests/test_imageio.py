@@ -1,0 +1,142 @@
+"""Image files and tone mapping (no GL needed): EXR float round trip, PNG codec, tonemap."""
+
+import struct
+import zlib
+
+import numpy as np
+import pytest
+
+from app.imageio import (PNG_SIGNATURE, decode_png, encode_png, read_exr, read_png, save_image,
+                         srgb_oetf, tonemap, write_exr, write_png)
+from bake.errors import TranslumeError
+
+
+def _hard_floats(rng, shape):
+    """float32 values that stress a codec: signs, tiny, huge, denormals, +-inf."""
+    a = (rng.standard_normal(shape) * 10.0 ** rng.uniform(-30, 30, shape)).astype(np.float32)
+    flat = a.reshape(-1)
+    flat[:6] = [0.0, -0.0, np.inf, -np.inf, np.float32(1e-42), np.finfo(np.float32).max]
+    return a
+
+
+def test_exr_round_trip_is_bit_exact(tmp_path):
+    rng = np.random.default_rng(1)
+    img = _hard_floats(rng, (7, 11, 3))
+    img[3, 4, 1] = np.nan
+    path = tmp_path / "a.exr"
+    write_exr(path, img)
+    back = read_exr(path)
+    assert back.dtype == np.float32 and back.shape == img.shape
+    np.testing.assert_array_equal(back.view(np.uint32)[~np.isnan(img)], img.view(np.uint32)[~np.isnan(img)])
+    assert np.isnan(back[3, 4, 1])
+
+
+def test_exr_channels_are_float_rgb_with_row0_first(tmp_path):
+    import OpenEXR
+
+    img = np.zeros((4, 5, 3), np.float32)
+    img[0] = (1.0, 2.0, 3.0)  # top row
+    path = tmp_path / "top.exr"
+    write_exr(path, img)
+    with OpenEXR.File(str(path), separate_channels=True) as exr:
+        channels = exr.channels()
+        assert sorted(channels) == ["B", "G", "R"]
+        assert all(ch.type() == OpenEXR.FLOAT for ch in channels.values())
+        assert exr.header()["lineOrder"] == OpenEXR.INCREASING_Y
+        np.testing.assert_array_equal(channels["G"].pixels[0], 2.0)  # first scan line = row 0
+        np.testing.assert_array_equal(channels["G"].pixels[1:], 0.0)
+
+
+def test_read_exr_half_channels_as_float32(tmp_path):
+    import OpenEXR
+
+    planes = {c: np.full((3, 2), v, np.float16) for c, v in zip("RGB", (0.5, 1.5, 1024.0))}
+    path = tmp_path / "half.exr"
+    with OpenEXR.File({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}, planes) as f:
+        f.write(str(path))
+    back = read_exr(path)
+    assert back.dtype == np.float32
+    np.testing.assert_array_equal(back[1, 1], [0.5, 1.5, 1024.0])
+
+
+def test_read_exr_missing_file_is_one_line(tmp_path):
+    with pytest.raises(TranslumeError) as info:
+        read_exr(tmp_path / "nope.exr")
+    assert "\n" not in str(info.value) and "nope.exr" in str(info.value)
+
+
+def test_tonemap_reference_values():
+    x = np.array([0.0, 0.0031308, 0.5, 1.0, 2.0, -1.0, np.nan, np.inf], np.float32)
+    out = tonemap(x.reshape(1, -1, 1).repeat(3, axis=2))[0, :, 0]
+    expected = [0, round(255 * 0.0031308 * 12.92), round(255 * (1.055 * 0.5 ** (1 / 2.4) - 0.055)),
+                255, 255, 0, 0, 255]
+    assert out.dtype == np.uint8
+    assert out.tolist() == expected
+    assert tonemap(np.full((1, 1, 3), 0.25, np.float32), exposure_ev=1.0)[0, 0, 0] == out[2]
+
+
+def test_srgb_oetf_is_continuous_at_the_knee():
+    knee = 0.0031308
+    lo, hi = srgb_oetf(np.array([knee * (1 - 1e-9), knee * (1 + 1e-9)]))
+    assert abs(hi - lo) < 1e-6
+
+
+def test_tonemap_monotone_in_input_and_exposure():
+    ramp = np.concatenate([[-1.0, 0.0], np.geomspace(1e-6, 1e3, 4000)]).astype(np.float32)
+    img = ramp.reshape(1, -1, 1).repeat(3, axis=2)
+    out = tonemap(img)[0, :, 0].astype(int)
+    assert np.all(np.diff(out) >= 0) and out[0] == 0 and out[-1] == 255
+    assert len(np.unique(out)) == 256  # every code is reached
+    values = np.array([[[0.001, 0.05, 0.4]]], np.float32)
+    by_ev = np.stack([tonemap(values, ev)[0, 0].astype(int) for ev in np.linspace(-6, 6, 49)])
+    assert np.all(np.diff(by_ev, axis=0) >= 0)
+    assert np.all(by_ev[0] < by_ev[-1])
+
+
+def test_png_round_trip(tmp_path):
+    rng = np.random.default_rng(2)
+    img = rng.integers(0, 256, (13, 17, 3), dtype=np.uint8)
+    path = tmp_path / "a.png"
+    write_png(path, img)
+    back = read_png(path)
+    assert back.dtype == np.uint8
+    np.testing.assert_array_equal(back, img)
+
+
+def test_png_layout_is_plain_8bit_rgb():
+    img = np.zeros((2, 3, 3), np.uint8)
+    img[0, 0] = (255, 0, 0)  # top-left red
+    data = encode_png(img)
+    assert data.startswith(PNG_SIGNATURE)
+    length, kind = struct.unpack(">I4s", data[8:16])
+    assert (length, kind) == (13, b"IHDR")
+    assert struct.unpack(">IIBBBBB", data[16:29]) == (3, 2, 8, 2, 0, 0, 0)
+    assert data.endswith(b"IEND" + struct.pack(">I", zlib.crc32(b"IEND")))
+    idat = data.index(b"IDAT")
+    (n,) = struct.unpack(">I", data[idat - 4:idat])
+    raw = zlib.decompress(data[idat + 4:idat + 4 + n])
+    assert raw[:4] == b"\x00\xff\x00\x00"  # filter byte 0, then the top-left pixel first
+
+
+def test_png_damage_is_reported():
+    data = bytearray(encode_png(np.full((4, 4, 3), 7, np.uint8)))
+    data[40] ^= 0xFF
+    with pytest.raises(TranslumeError, match="CRC|corrupt|truncated"):
+        decode_png(bytes(data))
+    with pytest.raises(TranslumeError, match="not a PNG"):
+        decode_png(b"GIF89a....")
+    with pytest.raises(ValueError, match="uint8"):
+        encode_png(np.zeros((2, 2, 3), np.float32))
+
+
+def test_save_image_dispatch(tmp_path):
+    img = np.array([[[0.0, 0.5, 4.0]]], np.float32)
+    save_image(tmp_path / "a.exr", img, exposure_ev=3.0)
+    np.testing.assert_array_equal(read_exr(tmp_path / "a.exr"), img)  # EXR stays linear
+    save_image(tmp_path / "b.PNG", img, exposure_ev=-2.0)
+    np.testing.assert_array_equal(read_png(tmp_path / "b.PNG"), tonemap(img, -2.0))
+    with pytest.raises(TranslumeError) as info:
+        save_image(tmp_path / "c.jpg", img)
+    assert "\n" not in str(info.value) and ".jpg" in str(info.value)
+    with pytest.raises(TranslumeError):
+        save_image(tmp_path / "missing-dir" / "d.png", img)
