@@ -55,8 +55,9 @@ def _face_uv(x, y, z, table):
     ma = d[axis]
     face = 2 * axis + (1 if ma < 0 else 0)
     m = abs(ma)
-    u = table[face, 3] * d[table[face, 2]] / m
-    v = table[face, 5] * d[table[face, 4]] / m
+    inv = 1.0 / m  # same arithmetic as bake.cubemap.direction_to_face_uv, bit for bit
+    u = table[face, 3] * d[table[face, 2]] * inv
+    v = table[face, 5] * d[table[face, 4]] * inv
     return face, u, v, m
 
 

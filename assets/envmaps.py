@@ -80,7 +80,7 @@ MARKERS: tuple[tuple[str, tuple[float, float, float], tuple[float, float, float]
     ("yellow", (1.0, 1.0, 0.0), (-0.28125, 0.34375, 1.0)),       # near +Z
     ("blue", (0.0, 0.0, 1.0), (-0.09375, -0.34375, -1.0)),       # near -Z
 )
-MARKER_RADIUS_DEG = 1.0
+MARKER_RADIUS_DEG = 0.75
 
 
 class EnvMapWarning(UserWarning):

@@ -47,7 +47,7 @@ class BakeParams:
     resolution: int = 32
     terms: int = 128
     bits: int = 8
-    epsilon: float = 0.1
+    epsilon: float = 0.2
     node_terms: int = 128
     profile: str = "dipole"
     spacing_mm: float | None = None
