@@ -40,8 +40,15 @@ def _add_bake_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--force", action="store_true", help="rebuild every stage even if cached")
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line on stderr (exit 2), pointing at --help."""
+
+    def error(self, message: str):  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="translume", description="Interactive relighting of translucent objects (PRT + dipole BSSRDF)")
+    ap = _Parser(prog="translume", description="Interactive relighting of translucent objects (PRT + dipole BSSRDF)")
     ap.add_argument("--version", action="version", version=f"translume {__import__('app').__version__}")
     sub = ap.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True

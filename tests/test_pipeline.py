@@ -1,0 +1,107 @@
+"""End-to-end bake checks on teapot-small: the hierarchy against a brute-force sum, staged reuse.
+
+The brute-force reference is the paper's eq. 8 done literally: for every vertex, the sum over
+*all* samples of R_d(|x_i - x_o|) E(x_i) A_i, with the same decompressed sample vectors the
+hierarchy consumes, so the comparison isolates the octree approximation (clustering, node
+truncation to ``node_terms``, the solid-angle criterion, the tabulated profile).
+"""
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from assets.materials import get_material
+from bake.haar import haar_cube
+from bake.hierarchy import build_octree, evaluate_hierarchy, profile_table
+from bake.mesh import load_mesh
+from bake.pipeline import IRRADIANCE_STAGE, BakeParams, bake
+from bake.profiles import evaluate_profile, profile_params
+from bake.transport import SparseVectors
+
+SMALL = dict(max_samples=3000)
+
+
+@pytest.fixture(scope="module")
+def teapot_bake(tmp_path_factory):
+    from cache.store import CacheStore
+
+    store = CacheStore(tmp_path_factory.mktemp("cache"))
+    mat = get_material("marble")
+    params = BakeParams(**SMALL)
+    res = bake("teapot-small", mat, params, store=store)
+    irr = store.load(IRRADIANCE_STAGE, res.entry.meta["irradiance_key"])
+    return store, mat, params, res, irr
+
+
+def _sample_matrix(irr):
+    m = irr.meta
+    sv = SparseVectors.from_arrays(irr.arrays, "e", m["bits"], m["size"])
+    counts = np.diff(sv.offsets)
+    rows = np.repeat(np.arange(len(counts)), counts)
+    E = sp.csr_matrix((sv.values().astype(np.float64), (rows, sv.index.astype(np.int64))),
+                      shape=(len(counts), sv.size))
+    return sv, E
+
+
+def _brute_force(v_mm, points, areas, E, pp):
+    """T_d[v, j, c] = sum_i R_d,c(|x_i - x_v|) A_i E[i, j], dense (V, size, 3)."""
+    d = np.linalg.norm(v_mm[:, None, :] - points[None, :, :], axis=2)
+    w = evaluate_profile(pp, d) * areas[None, :, None]  # (V, N, 3)
+    return np.stack([np.asarray((E.T @ w[:, :, c].T).T) for c in range(3)], axis=2)
+
+
+def test_hierarchy_within_one_percent_of_brute_force(teapot_bake):
+    store, mat, params, res, irr = teapot_bake
+    mesh = load_mesh("teapot-small")
+    sv, E = _sample_matrix(irr)
+    a = irr.arrays
+    pts, areas = a["points"].astype(np.float64), a["areas"].astype(np.float64)
+    values = sv.values().astype(np.float64)
+    tree = build_octree(pts, areas, sv.offsets, sv.index, values, sv.size, params.node_terms)
+    v_mm = mesh.vertices_mm.astype(np.float64)
+    rng = np.random.default_rng(3)
+    sub = np.sort(rng.choice(len(v_mm), 160, replace=False))
+    r_max = 1.01 * float(np.linalg.norm(np.ptp(np.vstack([v_mm, pts]), axis=0))) + 1e-9
+    pp = profile_params(mat, params.profile)
+    table = profile_table(lambda r: evaluate_profile(pp, r), r_max)
+    count, idx, val, visited = evaluate_hierarchy(tree, v_mm[sub], pts, areas, sv.offsets, sv.index,
+                                                  values, sv.size, table, r_max, params.epsilon, sv.size,
+                                                  margin=float(irr.meta["spacing_mm"]))
+    hier = np.zeros((len(sub), sv.size, 3))
+    for row in range(len(sub)):
+        hier[row, idx[row, :count[row]]] = val[row, :count[row]]
+    ref = _brute_force(v_mm[sub], pts, areas, E, pp)
+    err = np.linalg.norm(hier - ref) / np.linalg.norm(ref)
+    # the hierarchy must actually be a hierarchy: far fewer nodes than samples per vertex
+    assert visited.mean() < 0.5 * len(pts)
+    assert err < 0.01, f"hierarchical T_d off by {err:.4f} (relative L2)"
+
+
+def test_baked_radiance_matches_brute_force_under_lighting(teapot_bake):
+    """The stored (128-term, 8-bit) T_d gives radiance within a few percent of brute force."""
+    store, mat, params, res, irr = teapot_bake
+    sv, E = _sample_matrix(irr)
+    a = irr.arrays
+    pts, areas = a["points"].astype(np.float64), a["areas"].astype(np.float64)
+    td = SparseVectors.from_arrays(res.entry.arrays, "td", res.entry.meta["bits"], res.entry.meta["size"])
+    verts = res.entry.arrays["vertices"].astype(np.float64)
+    rng = np.random.default_rng(5)
+    sub = np.sort(rng.choice(len(verts), 200, replace=False))
+    cube = np.zeros((6, 32, 32))
+    cube[:] = 0.2
+    cube[2, 10:14, 12:16] = 40.0  # a bright patch overhead (+Y face)
+    cube[0, 15:17, 15:17] = 80.0  # a sun toward +X
+    L = haar_cube(cube).ravel()
+    pp = profile_params(mat, params.profile)
+    e_l = E @ L  # per-sample irradiance under L
+    d = np.linalg.norm(verts[sub][:, None, :] - pts[None, :, :], axis=2)
+    ref = np.einsum("snc,n->sc", evaluate_profile(pp, d), areas * e_l)
+    vals = td.values()
+    row_of = np.repeat(np.arange(td.rows), np.diff(td.offsets))
+    per_entry = vals * L[td.index.astype(np.int64)][:, None]
+    full = np.zeros((td.rows, 3))
+    np.add.at(full, row_of, per_entry)
+    got = full[sub]
+    err = np.linalg.norm(got - ref) / np.linalg.norm(ref)
+    # 128-term truncation dominates under this sharp light (measured ~4.7%; untruncated ~0.3%)
+    assert err < 0.06, f"baked radiance off by {err:.4f}"
