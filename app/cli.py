@@ -70,6 +70,10 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--verbose", action="store_true", help="list the arrays of every entry")
     c.add_argument("--json", action="store_true")
 
+    from app import demo
+
+    demo.add_parser(sub)
+
     be = sub.add_parser("bench", help="benchmarks (figures for docs/BENCHMARKS.md)")
     bsub = be.add_subparsers(dest="bench", metavar="WHAT")
     bsub.required = True
@@ -189,7 +193,13 @@ def cmd_bench(ns: argparse.Namespace) -> int:
     return 2
 
 
-COMMANDS = {"bake": cmd_bake, "materials": cmd_materials, "envs": cmd_envs, "meshes": cmd_meshes,
+def cmd_demo(ns: argparse.Namespace) -> int:
+    from app.demo import run
+
+    return run(ns)
+
+
+COMMANDS = {"demo": cmd_demo, "bake": cmd_bake, "materials": cmd_materials, "envs": cmd_envs, "meshes": cmd_meshes,
             "cache": cmd_cache, "bench": cmd_bench}
 
 

@@ -112,3 +112,61 @@ def compress_visibility(vis: np.ndarray, normals: np.ndarray, eta: float, terms:
     offsets = np.zeros(n + 1, dtype=np.int64)
     np.cumsum(cnt, out=offsets[1:])
     return SparseVectors(offsets, idx[keep].astype(np.uint16), q[keep], scale, bits, size)
+
+
+@nb.njit(cache=True, inline="always")
+def _hash_uniform(seed: np.uint64, counter: np.uint64) -> float:
+    """Counter-based uniform in [-1/2, 1/2) (splitmix64 finaliser): order-free, so parallel-safe."""
+    z = seed + (counter + np.uint64(1)) * np.uint64(0x9E3779B97F4A7C15)
+    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    z = z ^ (z >> np.uint64(31))
+    return (z >> np.uint64(11)) * (1.0 / 9007199254740992.0) - 0.5
+
+
+@nb.njit(parallel=True, cache=True)
+def _pack_rows(vals, qm, seed, dither):
+    n, k, c = vals.shape
+    q = np.zeros((n, k, c), dtype=np.int8)
+    scale = np.zeros((n, c), dtype=np.float32)
+    keep = np.zeros((n, k), dtype=np.bool_)
+    for r in nb.prange(n):
+        for ch in range(c):
+            peak = 0.0
+            for e in range(k):
+                peak = max(peak, abs(np.float64(vals[r, e, ch])))
+            step = np.float32(peak / qm)
+            scale[r, ch] = step
+            if step > 0:
+                inv = 1.0 / np.float64(step)
+                for e in range(k):
+                    x = vals[r, e, ch] * inv
+                    if dither:
+                        x += _hash_uniform(seed, np.uint64((r * k + e) * c + ch))
+                    v = min(max(np.rint(x), -qm), qm)
+                    q[r, e, ch] = np.int8(v)
+                    if v != 0.0:
+                        keep[r, e] = True
+    return q, scale, keep
+
+
+def pack_sparse_parallel(idx: np.ndarray, vals: np.ndarray, bits: int, size: int, seed: int | None):
+    """Parallel :func:`bake.transport.pack_sparse`: same semantics and error bound.
+
+    idx (n, k), vals (n, k) or (n, k, C). The dither comes from a counter-based hash of
+    ``seed`` and the entry position (``seed=None``: no dither, then the result equals
+    ``pack_sparse(..., rng=None)`` exactly).
+    """
+    from .transport import SparseVectors, qmax
+
+    v = np.asarray(vals)
+    flat = v.ndim == 2
+    v3 = v[:, :, None] if flat else v
+    q, scale, keep = _pack_rows(np.ascontiguousarray(v3), float(qmax(bits)),
+                                np.uint64(0 if seed is None else seed), seed is not None)
+    counts = keep.sum(axis=1)
+    offsets = np.zeros(len(idx) + 1, dtype=np.int64)
+    np.cumsum(counts, out=offsets[1:])
+    qk = q[keep]
+    return SparseVectors(offsets, np.asarray(idx)[keep].astype(np.uint16), qk[:, 0] if flat else qk,
+                         scale[:, 0] if flat else scale, bits, size)

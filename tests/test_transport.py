@@ -98,3 +98,33 @@ def test_numba_compression_matches_numpy_reference():
         step = np.abs(ref).max(axis=1, keepdims=True) / 127
         # identical selection and quantisation up to float rounding at the threshold
         assert np.mean(np.abs(got - ref) <= step * 1e-3 + 1e-12) > 0.999
+
+
+def test_parallel_pack_matches_reference_and_bound():
+    from bake.transport import pack_sparse
+    from bake.transport_kernels import pack_sparse_parallel
+
+    rng = np.random.default_rng(11)
+    n, k = 400, 64
+    idx = np.sort(np.argsort(rng.random((n, 6144)), axis=1)[:, :k], axis=1)  # distinct per row
+    vals = rng.standard_normal((n, k, 3)) * np.exp(-np.arange(k) / 10.0)[None, :, None]
+    vals[5] = 0.0  # an all-zero row stays empty
+    a = pack_sparse(idx, vals, 8, 6144, None)
+    b = pack_sparse_parallel(idx, vals, 8, 6144, None)
+    for f in ("offsets", "index", "q", "scale"):
+        assert np.array_equal(getattr(a, f), getattr(b, f)), f
+    d = pack_sparse_parallel(idx, vals, 7, 6144, seed=3)
+    assert d.offsets[6] == d.offsets[5]
+    dense = np.zeros((n, 6144, 3))
+    for r in range(n):
+        dense[r, idx[r]] = vals[r]
+    err = np.abs(d.dense() - dense)
+    assert np.all(err <= d.scale[:, None, :] * (1 + 1e-6) + 1e-12)
+    # dithered rounding is unbiased: the mean signed error is tiny compared with one step
+    nz = np.abs(vals) > 0
+    signed = (d.dense()[np.arange(n)[:, None], idx] - vals)[nz] / np.broadcast_to(d.scale[:, None, :], vals.shape)[nz]
+    assert abs(signed.mean()) < 0.02
+    # colourless (n, k) input keeps its shape conventions
+    c = pack_sparse_parallel(idx, vals[:, :, 0], 8, 6144, None)
+    ref = pack_sparse(idx, vals[:, :, 0], 8, 6144, None)
+    assert np.array_equal(c.q, ref.q) and c.scale.shape == (n,)
