@@ -44,6 +44,8 @@ def bench_bake(ns, material, params) -> int:
            "stages": st, "transport_bytes": res.bytes, "cache_bytes": total_bytes,
            "visibility_backend": vis.get("backend"),
            "rays_per_s": round(vis["rays"] / vis["seconds"]) if vis.get("seconds") else None,
+           "single_bytes": res.single.nbytes if res.single is not None else 0,
+           "vertex_rays_per_s": st.get("vertex-visibility", {}).get("rays_per_s"),
            "machine": machine_info()}
     if ns.json:
         print(json.dumps(out))
@@ -52,8 +54,11 @@ def bench_bake(ns, material, params) -> int:
     print(f"  vertices {res.vertices}, triangles {res.triangles}, samples {res.samples}")
     for name, s in st.items():
         extra = ", ".join(f"{k}={v}" for k, v in s.items() if k not in ("seconds", "reused"))
-        print(f"  {name:<12} {s['seconds']:9.3f} s  {extra}")
+        print(f"  {name:<17} {s['seconds']:9.3f} s  {extra}")
     if out["rays_per_s"]:
         print(f"  visibility: {out['rays_per_s'] / 1e6:.2f} M rays/s ({out['visibility_backend']})")
-    print(f"  total {wall:.2f} s; transport {res.bytes / 1e6:.1f} MB, cache {total_bytes / 1e6:.1f} MB")
+    if out["vertex_rays_per_s"]:
+        print(f"  vertex visibility: {out['vertex_rays_per_s'] / 1e6:.2f} M rays/s")
+    print(f"  total {wall:.2f} s; transport {res.bytes / 1e6:.1f} MB (single {out['single_bytes'] / 1e6:.1f} MB), "
+          f"cache {total_bytes / 1e6:.1f} MB")
     return 0

@@ -35,6 +35,10 @@ def _add_bake_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--max-samples", type=int, default=None, help="cap on the number of surface samples")
     g.add_argument("--visibility", default="auto", choices=("auto", "gl", "embree"), help="visibility backend")
     g.add_argument("--no-shadows", action="store_true", help="bake unshadowed transport (V = 1)")
+    g.add_argument("--no-single", action="store_true", help="skip single scattering and the no-scattering baseline")
+    g.add_argument("--phase-terms", type=int, default=6, help="K, separable phase-function terms (default 6)")
+    g.add_argument("--single-samples", type=int, default=8, help="N, depth samples per vertex for single scattering (default 8)")
+    g.add_argument("--single-terms", type=int, default=32, help="Haar coefficients kept per vertex for single scattering (default 32)")
     g.add_argument("--seed", type=int, default=0, help="dither seed")
     g.add_argument("--cache-dir", default=None, help="cache location (default: the user cache directory)")
     g.add_argument("--force", action="store_true", help="rebuild every stage even if cached")
@@ -74,6 +78,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     demo.add_parser(sub)
 
+    from app import gui as _gui
+
+    _gui.add_parser(sub, _add_material_args, _add_bake_args)
+
     be = sub.add_parser("bench", help="benchmarks (figures for docs/BENCHMARKS.md)")
     bsub = be.add_subparsers(dest="bench", metavar="WHAT")
     bsub.required = True
@@ -82,6 +90,10 @@ def build_parser() -> argparse.ArgumentParser:
     _add_material_args(bb)
     _add_bake_args(bb)
     bb.add_argument("--json", action="store_true")
+    from app import bench_relight, render_cmd
+
+    render_cmd.add_parser(sub)
+    bench_relight.add_parser(bsub)
     return ap
 
 
@@ -98,7 +110,9 @@ def params_from(ns: argparse.Namespace):
     from bake.pipeline import BakeParams
 
     kw = dict(resolution=ns.resolution, terms=ns.terms, bits=ns.bits, profile=ns.profile,
-              spacing_mm=ns.spacing, shadows=not ns.no_shadows, seed=ns.seed, visibility=ns.visibility)
+              spacing_mm=ns.spacing, shadows=not ns.no_shadows, seed=ns.seed, visibility=ns.visibility,
+              single=not ns.no_single, phase_terms=ns.phase_terms, single_samples=ns.single_samples,
+              single_terms=ns.single_terms)
     if ns.epsilon is not None:
         kw["epsilon"] = ns.epsilon
     if ns.max_samples is not None:
@@ -190,6 +204,10 @@ def cmd_bench(ns: argparse.Namespace) -> int:
 
     if ns.bench == "bake":
         return bench_bake(ns, material_from(ns), params_from(ns))
+    if ns.bench == "relight":
+        from app.bench_relight import cmd_bench_relight
+
+        return cmd_bench_relight(ns)
     return 2
 
 
@@ -201,6 +219,8 @@ def cmd_demo(ns: argparse.Namespace) -> int:
 
 COMMANDS = {"demo": cmd_demo, "bake": cmd_bake, "materials": cmd_materials, "envs": cmd_envs, "meshes": cmd_meshes,
             "cache": cmd_cache, "bench": cmd_bench}
+COMMANDS["render"] = lambda ns: __import__("app.render_cmd", fromlist=["cmd_render"]).cmd_render(ns)
+COMMANDS["view"] = lambda ns: __import__("app.gui", fromlist=["run"]).run(ns)
 
 
 def _one_line(exc: BaseException) -> str:

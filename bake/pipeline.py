@@ -8,6 +8,16 @@ Two cache stages (DESIGN.md section 6):
   reuses it.  A cached entry of the same geometry with a finer spacing (at
   most 2x finer) is also accepted.
 * ``transport``: the per-vertex multiple-scattering vectors for one material.
+* ``vertex-visibility``: per-vertex 6x16x16 visibility (``vis16``, packed bits) and
+  thickness along -n (``thickness``, mm); geometry only (mesh, unit, shadows), so
+  material changes reuse it.
+* ``single``: single-scattering vectors (K phase terms x RGB, one index set per
+  vertex), the phase factor maps and the no-scattering baseline
+  (``bake.single``; array and meta names in :func:`build_single`).
+
+``bake()`` is a cache hit only when every requested entry exists (transport, and
+single unless ``BakeParams.single`` is False); a missing single entry is built
+without rebuilding the transport, and vice versa.
 """
 
 from __future__ import annotations
@@ -25,6 +35,10 @@ from .progress import NullProgress, Progress
 BAKE_VERSION = 1
 IRRADIANCE_STAGE = "irradiance"
 TRANSPORT_STAGE = "transport"
+VERTEX_VIS_STAGE = "vertex-visibility"
+SINGLE_STAGE = "single"
+#: BakeParams fields that only affect the single-scattering stage (not the transport key).
+SINGLE_FIELDS = ("single", "phase_terms", "single_samples", "single_terms")
 
 
 @dataclass(frozen=True)
@@ -42,6 +56,11 @@ class BakeParams:
     shadows    : False bakes unshadowed transport (V = 1)
     seed       : dither seed
     visibility : backend name (auto|gl|embree); not part of the cache key
+    single     : also bake single scattering and the no-scattering baseline
+    phase_terms: K, HG factorisation terms (collapses to 1 for g = 0)
+    single_samples: N, deterministic depth samples per vertex
+    single_terms: Haar coefficients kept per vertex for single scattering (the
+                 baseline keeps ``terms``, at most 1536 = 6x16x16)
     """
 
     resolution: int = 32
@@ -55,6 +74,10 @@ class BakeParams:
     shadows: bool = True
     seed: int = 0
     visibility: str = "auto"
+    single: bool = True
+    phase_terms: int = 6
+    single_samples: int = 8
+    single_terms: int = 32
 
     def __post_init__(self) -> None:
         r = self.resolution
@@ -76,11 +99,30 @@ class BakeParams:
 
         if self.profile not in PROFILE_NAMES:
             raise ValueError(f"unknown --profile {self.profile!r}; choose one of {', '.join(PROFILE_NAMES)}")
+        if not 1 <= self.phase_terms <= 64:
+            raise ValueError(f"--phase-terms must be in [1, 64], got {self.phase_terms}")
+        if not 1 <= self.single_samples <= 1024:
+            raise ValueError(f"--single-samples must be in [1, 1024], got {self.single_samples}")
+        if not 1 <= self.single_terms <= 1536:
+            raise ValueError(f"--single-terms must be in [1, 1536] (6x16x16), got {self.single_terms}")
+        if self.single and self.resolution < 16:
+            raise ValueError(f"single scattering is tabulated at 16x16 and needs --resolution >= 16 "
+                             f"(got {self.resolution}); use --no-single")
 
     def key_dict(self) -> dict:
+        """Fields that determine the multiple-scattering transport (its cache key)."""
         d = asdict(self)
         d.pop("visibility")
+        for name in SINGLE_FIELDS:
+            d.pop(name)
         return d
+
+    def single_key_dict(self) -> dict:
+        """Fields that determine the single-scattering stage."""
+        return {"bits": self.bits, "seed": self.seed, "shadows": self.shadows, "terms": self.terms,
+                "resolution": self.resolution,
+                "profile": self.profile, "phase_terms": self.phase_terms,
+                "single_samples": self.single_samples, "single_terms": self.single_terms}
 
 
 @dataclass
@@ -94,9 +136,10 @@ class BakeResult:
     vertices: int = 0
     triangles: int = 0
     samples: int = 0
-    bytes: int = 0
+    bytes: int = 0  # both entries (transport + single)
     entry: object = None  # cache.store.Entry of the transport stage
     extra: dict = field(default_factory=dict)
+    single: object = None  # cache.store.Entry of the single stage (None with single=False)
 
     def report(self) -> dict:
         """The JSON-able summary printed by ``translume bake --json``."""
@@ -104,6 +147,12 @@ class BakeResult:
                "seconds": round(self.seconds, 4), "stages": self.stages,
                "vertices": self.vertices, "triangles": self.triangles,
                "samples": self.samples, "bytes": self.bytes}
+        if self.single is not None:
+            m = self.single.meta
+            out.update({"single_path": str(self.single.path), "single_bytes": int(self.single.nbytes),
+                        "phase_terms": m["phase_terms"], "phase_error": m["phase_error"]})
+        else:
+            out.update({"single_path": None, "single_bytes": 0, "phase_terms": 0, "phase_error": None})
         out.update(self.extra)
         return out
 
@@ -200,15 +249,98 @@ def build_irradiance(mesh, material: Material, params: BakeParams, spacing_mm: f
     return arrays, meta
 
 
+def vertex_visibility_key(mesh_id: bytes, unit_mm: float, params: BakeParams) -> str:
+    """Content address of the per-vertex visibility/thickness stage (geometry only)."""
+    from cache.store import make_key
+
+    from .single import SINGLE_RESOLUTION
+
+    return make_key(VERTEX_VIS_STAGE, BAKE_VERSION, mesh_id, unit_mm, params.shadows, SINGLE_RESOLUTION)
+
+
+def single_key(mesh_id: bytes, unit_mm: float, material: Material, params: BakeParams) -> str:
+    """Content address of the single-scattering stage (computable without loading the mesh)."""
+    from cache.store import make_key
+
+    return make_key(SINGLE_STAGE, BAKE_VERSION, vertex_visibility_key(mesh_id, unit_mm, params),
+                    material.to_dict() | {"name": ""}, params.single_key_dict())
+
+
+def build_vertex_visibility(mesh, params: BakeParams, clock: _Clock) -> tuple[dict, dict]:
+    """``vis16`` (V, 192) uint8 packed 6x16x16 visibility and ``thickness`` (V,) float32 mm."""
+    from .single import vertex_thickness, vertex_visibility
+    from .visibility import choose_backend
+
+    v_mm = mesh.vertices_mm
+    normals = mesh.vertex_normals
+    diag = float(np.linalg.norm(v_mm.max(0) - v_mm.min(0)))
+    offset = 2e-4 * diag
+    thick = clock.run("thickness", len(v_mm), vertex_thickness, v_mm, mesh.triangles, v_mm, normals,
+                      offset, diag)
+    backend = choose_backend(params.visibility)
+    vis16, rays = clock.run("vertex-visibility", len(v_mm), vertex_visibility, v_mm, mesh.triangles,
+                            v_mm, normals, offset, backend, params.shadows)
+    st = clock.stages["vertex-visibility"]
+    st.update({"backend": backend if params.shadows else "none", "rays": int(rays),
+               "rays_per_s": round(rays / st["seconds"]) if rays and st["seconds"] > 0 else None})
+    arrays = {"vis16": vis16, "thickness": thick}
+    meta = {"vertices": int(len(v_mm)), "resolution": 16, "shadows": params.shadows,
+            "offset_mm": offset, "backend": backend if params.shadows else "none", "rays": int(rays),
+            "thickness_cap_mm": diag}
+    return arrays, meta
+
+
+def build_single(mesh, material: Material, params: BakeParams, vis, clock: _Clock) -> tuple[dict, dict]:
+    """Arrays and meta of the ``single`` stage from the ``vertex-visibility`` entry ``vis``.
+
+    Arrays: ``ss_offsets`` (V+1,) int64, ``ss_index`` (nnz,) uint16 (32x32-basis Haar
+    index), ``ss_q`` (nnz, 3K) int8 (column k*3 + c), ``ss_scale`` (V, 3K) float32;
+    ``phase_light``/``phase_view`` (K, 6, 16, 16) float32; baseline ``bl_offsets``,
+    ``bl_index``, ``bl_q`` (nnz,) int8, ``bl_scale`` (V,) float32.
+    """
+    from .phase import factor_phase
+    from .profiles import profile_params, total_reflectance
+    from .single import SINGLE_RESOLUTION, single_transport
+
+    factors = clock.run("phase", None, factor_phase, material.g, params.phase_terms, SINGLE_RESOLUTION)
+    clock.stages["phase"].update({"terms": factors.terms, "error": round(factors.relative_error, 6)})
+    a = vis.arrays
+    bl_terms = min(params.terms, 6 * SINGLE_RESOLUTION ** 2)
+    ss, bl = clock.run("single", len(mesh.vertices), single_transport, a["vis16"], mesh.vertex_normals,
+                       a["thickness"], material, factors, params.single_samples, params.single_terms,
+                       bl_terms, params.bits, params.seed + 2, basis_resolution=params.resolution)
+    clock.stages["single"].update({"terms": params.single_terms, "samples": params.single_samples,
+                                   "nnz": int(ss.nnz)})
+    # the baseline comes out of the same per-vertex kernel pass (its time is in "single")
+    clock.stages["baseline"] = {"seconds": 0.0, "reused": False, "computed_in": "single",
+                                "terms": bl_terms, "nnz": int(bl.nnz)}
+    albedo = [float(x) for x in total_reflectance(profile_params(material, params.profile))]
+    arrays = {"phase_light": factors.light.astype(np.float32), "phase_view": factors.view.astype(np.float32)}
+    arrays.update(ss.arrays("ss"))
+    arrays.update(bl.arrays("bl"))
+    meta = {"phase_terms": int(factors.terms), "phase_error": float(factors.relative_error),
+            "phase_singular_values": [float(x) for x in factors.singular_values],
+            "phase_splits_group": bool(factors.splits_degenerate_group),
+            "g": material.g, "eta": material.eta, "single_samples": params.single_samples,
+            "single_terms": params.single_terms, "baseline_terms": bl_terms, "bits": params.bits,
+            "size": 6 * params.resolution ** 2, "albedo": albedo,
+            "sigma_s": [float(x) for x in material.sigma_s], "sigma_t": [float(x) for x in material.sigma_t],
+            "vertices": int(len(mesh.vertices)), "vertex_visibility_key": vis.key,
+            "material": material.to_dict(), "params": params.single_key_dict()}
+    return arrays, meta
+
+
 def bake(mesh_spec: str, material: Material, params: BakeParams = BakeParams(), *,
          unit_mm: float | None = None, store=None, force: bool = False,
          progress: Progress | None = None) -> BakeResult:
-    """Bake (or fetch from the cache) the multiple-scattering transport of ``mesh_spec``.
+    """Bake (or fetch from the cache) the transport of ``mesh_spec``.
 
+    Multiple scattering always; single scattering and the baseline unless
+    ``params.single`` is False.
     mesh_spec : bundled mesh name or file path; unit_mm : mm per mesh unit
     store     : cache.store.CacheStore (default location when None)
     """
-    from cache.store import CacheStore, make_key
+    from cache.store import CacheStore
 
     from .mesh import load_mesh, mesh_identity
 
@@ -218,18 +350,72 @@ def bake(mesh_spec: str, material: Material, params: BakeParams = BakeParams(), 
     unit = 1.0 if unit_mm is None else float(unit_mm)
     mesh_id = mesh_identity(mesh_spec, unit_mm)
     tkey = transport_key(mesh_id, unit, material, params)
+    skey = single_key(mesh_id, unit, material, params) if params.single else None
+    entry = sentry = None
     if not force:
         entry = store.load(TRANSPORT_STAGE, tkey)
-        if entry is not None:
-            m = entry.meta
-            return BakeResult(str(entry.path), True, time.perf_counter() - t_start,
-                              {k: dict(v, reused=True) for k, v in m["stages"].items()},
-                              m["vertices"], m["triangles"], m["samples"], entry.nbytes, entry)
+        if skey is not None:
+            sentry = store.load(SINGLE_STAGE, skey)
+    if entry is not None and (skey is None or sentry is not None):
+        m = entry.meta
+        stages = {k: dict(v, reused=True) for k, v in m["stages"].items()}
+        if sentry is not None:
+            stages.update({k: dict(v, reused=True) for k, v in sentry.meta["stages"].items()})
+        return BakeResult(str(entry.path), True, time.perf_counter() - t_start, stages,
+                          m["vertices"], m["triangles"], m["samples"],
+                          entry.nbytes + (sentry.nbytes if sentry is not None else 0), entry,
+                          single=sentry)
 
     clock = _Clock(progress)
     mesh = clock.run("mesh", None, load_mesh, mesh_spec, unit_mm)
+    if entry is None:
+        entry = _bake_multiple(mesh, mesh_id, unit, material, params, store, force, clock, tkey)
+    else:
+        for name, st in entry.meta["stages"].items():
+            if name != "mesh":
+                clock.stages[name] = dict(st, reused=True)
+    if skey is not None and sentry is None:
+        sentry = _bake_single(mesh, mesh_id, unit, material, params, store, force, clock, skey)
+    elif sentry is not None:
+        for name, st in sentry.meta["stages"].items():
+            clock.stages[name] = dict(st, reused=True)
+    m = entry.meta
+    return BakeResult(str(entry.path), False, time.perf_counter() - t_start, clock.stages,
+                      m["vertices"], m["triangles"], m["samples"],
+                      entry.nbytes + (sentry.nbytes if sentry is not None else 0), entry, single=sentry)
+
+
+def _bake_single(mesh, mesh_id: bytes, unit: float, material: Material, params: BakeParams, store,
+                 force: bool, clock: _Clock, skey: str):
+    """Build (reusing the vertex-visibility entry when cached) and save the single stage."""
+    vkey = vertex_visibility_key(mesh_id, unit, params)
+    mark = set(clock.stages)
+
+    def build_vis():
+        return build_vertex_visibility(mesh, params, clock)
+
+    vis, hit = store.get_or_build(VERTEX_VIS_STAGE, vkey, build_vis, force=force)
+    if hit:
+        for name in ("thickness", "vertex-visibility"):
+            clock.reused(name)
+    if len(vis.arrays["thickness"]) != len(mesh.vertices):
+        from .errors import CacheError
+
+        raise CacheError(f"cache entry {VERTEX_VIS_STAGE}/{vkey} has {len(vis.arrays['thickness'])} "
+                         f"vertices, the mesh {len(mesh.vertices)}; run with --force")
+    arrays, meta = build_single(mesh, material, params, vis, clock)
+    meta["stages"] = {k: v for k, v in clock.stages.items() if k not in mark}
+    return store.save(SINGLE_STAGE, skey, arrays, meta, compress={"ss_index", "bl_index"})
+
+
+def _bake_multiple(mesh, mesh_id: bytes, unit: float, material: Material, params: BakeParams, store,
+                   force: bool, clock: _Clock, tkey: str):
+    """The multiple-scattering stages (irradiance, transport); returns the transport entry."""
+    from cache.store import make_key
+
     from .sampling import effective_spacing, surface_area
 
+    progress = clock.progress
     requested = params.spacing_mm or default_spacing(material)
     area = surface_area(mesh.vertices_mm, mesh.triangles)
     spacing, coarsened = effective_spacing(area, requested, params.max_samples)
@@ -262,14 +448,12 @@ def bake(mesh_spec: str, material: Material, params: BakeParams = BakeParams(), 
             clock.reused(name)
 
     arrays, meta = _integrate(mesh, material, params, irr, clock)
-    meta.update({"stages": clock.stages, "vertices": int(len(mesh.vertices)),
+    meta.update({"stages": dict(clock.stages), "vertices": int(len(mesh.vertices)),
                  "triangles": int(len(mesh.triangles)), "samples": int(irr.meta["samples"]),
                  "irradiance_key": irr.key, "spacing_mm": irr.meta["spacing_mm"],
                  "material": material.to_dict(), "params": params.key_dict(),
                  "mesh": mesh.name, "unit_mm": unit})
-    entry = store.save(TRANSPORT_STAGE, tkey, arrays, meta, compress={"td_index"})
-    return BakeResult(str(entry.path), False, time.perf_counter() - t_start, clock.stages,
-                      meta["vertices"], meta["triangles"], meta["samples"], entry.nbytes, entry)
+    return store.save(TRANSPORT_STAGE, tkey, arrays, meta, compress={"td_index"})
 
 
 def _integrate(mesh, material: Material, params: BakeParams, irr, clock: _Clock) -> tuple[dict, dict]:
@@ -296,13 +480,13 @@ def _integrate(mesh, material: Material, params: BakeParams, irr, clock: _Clock)
 
     count, idx, val, visited = clock.run("integration", len(v_mm), integrate)
     clock.stages["integration"]["nodes_per_vertex"] = round(float(visited.mean()), 2)
-    rng = np.random.default_rng(params.seed + 1)
-
     def compress():
         keep = np.arange(idx.shape[1])[None, :] < count[:, None]
-        vals = np.where(keep[:, :, None], val, 0.0)
-        # entries beyond count are zero and quantise to zero, so pack_sparse drops them
-        return pack_sparse(idx, vals, params.bits, sv.size, rng)
+        vals = np.where(keep[:, :, None], val, np.float32(0.0))
+        # entries beyond count are zero and quantise to zero, so the packer drops them
+        from .transport_kernels import pack_sparse_parallel
+
+        return pack_sparse_parallel(idx, vals, params.bits, sv.size, params.seed + 1)
 
     td = clock.run("compress", None, compress)
     arrays = {"vertices": mesh.vertices.astype(np.float32), "normals": mesh.vertex_normals.astype(np.float32),

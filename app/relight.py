@@ -1,0 +1,780 @@
+"""Run-time relighting: lighting vector x cached transport -> per-vertex radiance.
+
+Radiance model (DESIGN.md section 3; directions: ``w_o`` unit, from the vertex
+toward the eye, ``n`` the unit vertex normal, ``c = max(n . w_o, 0)``):
+
+* multiple  ``L_d = (1/pi) F_t(eta, c) <T_d[v, :, ch], L_ch>``
+* single    ``L_1 = F_t(eta, c) sum_k h_k(w_o') <T_k[v, :, ch], L_ch>`` with
+  ``w_o'`` the refracted view direction (:func:`refract_view`)
+* baseline  ``L_0 = albedo_ch / pi <B[v, :], L_ch>`` (shadowed diffuse PRT, no
+  scattering; the paper's Table 1 baseline)
+* specular  ``F_r(eta, c) S(r)``, ``r = 2 c n - w_o`` the mirror direction and
+  ``S`` the Phong-prefiltered environment (:data:`SPECULAR_EXPONENT`).
+
+``L`` is the Haar transform (bake.haar layout, 6x32x32 = 6144 coefficients) of
+the cube of texel-average *radiance*; transport vectors carry the solid angles,
+so ``<T, L>`` in the Haar basis equals the texel-basis sum.
+
+Run-time layout (built once by :func:`load_transport`, DESIGN.md section 7).
+Every transport *group* (multiple: 3 columns, single: 3K columns ``k*3 + ch``,
+baseline: 1 column) keeps one index set per vertex shared by all its columns.
+Vertices are cut into blocks of :data:`BLOCK` consecutive vertices; inside a
+block the entries are sorted by Haar coefficient (a CSC per block), so a
+lighting change touches, per block, only the entries of the ``L`` kept
+lighting coefficients, reading a 2-byte local vertex index and the int8 values;
+the per-vertex scales are applied once at the end.  Blocks are processed in
+parallel (numba ``prange``), each writing only its own vertices, so nothing
+races.  The view-dependent part (:meth:`RelightEngine.shade`) reads only the
+``K + 2`` per-vertex products.
+
+:func:`exact_radiance` is the reference: float64, all 6144 lighting
+coefficients, the stored (or dense, :meth:`TransportData.from_dense`)
+transport without the run-time layout, numpy only.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from numba import njit, prange
+
+from app.lighting import _FACE_TABLE, _face_uv, lighting_cube, lighting_vector, prefiltered_cube, top_terms
+from bake.errors import TranslumeError
+from bake.haar import coarse_to_fine_index
+from bake.profiles import fresnel_reflectance, fresnel_reflectance_scalar
+
+#: Vertices per block of the run-time layout (local index fits uint16).
+BLOCK = 2048
+#: Lighting basis size (6 x 32 x 32).
+SIZE = 6144
+#: Phong exponent of the glossy specular prefilter (about a 10 degree lobe).
+SPECULAR_EXPONENT = 32.0
+#: Face resolution of the prefiltered specular cube.
+SPECULAR_RESOLUTION = 16
+COMPONENTS: tuple[str, ...] = ("multiple", "single", "specular", "baseline")
+
+
+class TransportError(TranslumeError):
+    """The cached transport is missing something a request needs."""
+
+
+# ----------------------------------------------------------------------------- layout
+
+@njit(cache=True, parallel=True)
+def _build_blocks(offsets, index, block, size, col_ptr, order):
+    """Per block, a stable counting sort of the block's CSR entries by coefficient.
+
+    col_ptr (nb, size + 1) int64 receives global entry offsets; order (nnz,) the
+    CSR entry that lands at each position (a permutation inside every block).
+    """
+    nv = offsets.shape[0] - 1
+    nb = col_ptr.shape[0]
+    for b in prange(nb):
+        v0 = b * block
+        v1 = min(nv, v0 + block)
+        e0 = offsets[v0]
+        e1 = offsets[v1]
+        counts = np.zeros(size + 1, np.int64)
+        for e in range(e0, e1):
+            counts[index[e] + 1] += 1
+        col_ptr[b, 0] = e0
+        for h in range(size):
+            col_ptr[b, h + 1] = col_ptr[b, h] + counts[h + 1]
+        fill = col_ptr[b, :size].copy()
+        for e in range(e0, e1):
+            h = index[e]
+            order[fill[h]] = e
+            fill[h] += 1
+
+
+@njit(cache=True)
+def _local_rows(offsets, block, order):
+    """Local (in-block) vertex index of every permuted entry."""
+    nv = offsets.shape[0] - 1
+    row = np.empty(offsets[nv], np.int64)
+    for v in range(nv):
+        for e in range(offsets[v], offsets[v + 1]):
+            row[e] = v
+    out = np.empty(order.shape[0], np.uint16)
+    for i in range(order.shape[0]):
+        v = row[order[i]]
+        out[i] = v - (v // block) * block
+    return out
+
+
+@njit(cache=True, inline="always", fastmath=True)
+def _accum_fixed(acc, local, q, e0, e1, w, co):
+    # co is 3 or 18 at the call sites below: literal trip counts let LLVM vectorise
+    for e in range(e0, e1):
+        r = local[e]
+        for j in range(co):
+            acc[r, j] += np.float32(q[e, j]) * w[j]
+
+
+@njit(cache=True, parallel=True, fastmath=True)
+def _relight_kernel(col_ptr, local, q, scale, keep, lvals, chan, block, out):
+    """out[v, j] = scale[v, j or 0] * sum over kept h of q[e, j or 0] * lvals[t, chan[j]].
+
+    q (nnz, Cq) int8/float32; out (V, Co) float32 with Co == Cq, or Cq == 1
+    (colourless group: one column times each lighting channel).
+    """
+    nv = out.shape[0]
+    co = out.shape[1]
+    mono = q.shape[1] == 1
+    nb = col_ptr.shape[0]
+    nk = keep.shape[0]
+    for b in prange(nb):
+        v0 = b * block
+        v1 = min(nv, v0 + block)
+        acc = np.zeros((v1 - v0, co), np.float32)
+        w = np.empty(co, np.float32)
+        for t in range(nk):
+            h = keep[t]
+            for j in range(co):
+                w[j] = lvals[t, chan[j]]
+            e0 = col_ptr[b, h]
+            e1 = col_ptr[b, h + 1]
+            if mono:
+                w0, w1, w2 = w[0], w[1], w[2]
+                for e in range(e0, e1):
+                    x = np.float32(q[e, 0])
+                    r = local[e]
+                    acc[r, 0] += x * w0
+                    acc[r, 1] += x * w1
+                    acc[r, 2] += x * w2
+            elif co == 3:
+                w0, w1, w2 = w[0], w[1], w[2]
+                for e in range(e0, e1):
+                    r = local[e]
+                    acc[r, 0] += np.float32(q[e, 0]) * w0
+                    acc[r, 1] += np.float32(q[e, 1]) * w1
+                    acc[r, 2] += np.float32(q[e, 2]) * w2
+            elif co == 18:
+                _accum_fixed(acc, local, q, e0, e1, w, 18)
+            else:
+                for e in range(e0, e1):
+                    r = local[e]
+                    for j in range(co):
+                        acc[r, j] += np.float32(q[e, j]) * w[j]
+        for i in range(v1 - v0):
+            for j in range(co):
+                out[v0 + i, j] = acc[i, j] * scale[v0 + i, 0 if mono else j]
+
+
+@dataclass
+class Group:
+    """One transport group in both layouts.
+
+    name : "multiple" | "single" | "baseline"
+    offsets (V+1) int64, index (nnz,) int64 (6144 basis), q (nnz, Cq) int8 or
+    float32, scale (V, Cq) float32: the CSR as stored (value = q * scale).
+    out_cols : 3 (multiple, baseline) or 3K (single).
+    col_ptr (nb, 6145) int64, local (nnz,) uint16, bq (nnz, Cq): the blocked CSC.
+    col_count (6144,) int64 entries per coefficient; energy (6144,) float64
+    sum over vertices and columns of value^2 (transport-weighted light selection).
+    """
+
+    name: str
+    offsets: np.ndarray
+    index: np.ndarray
+    q: np.ndarray
+    scale: np.ndarray
+    out_cols: int
+    col_ptr: np.ndarray = field(repr=False, default=None)
+    local: np.ndarray = field(repr=False, default=None)
+    bq: np.ndarray = field(repr=False, default=None)
+    col_count: np.ndarray = field(repr=False, default=None)
+    energy: np.ndarray = field(repr=False, default=None)
+
+    @property
+    def nnz(self) -> int:
+        return int(self.offsets[-1])
+
+    @property
+    def chan(self) -> np.ndarray:
+        return (np.arange(self.out_cols) % 3).astype(np.int64)
+
+    def build(self) -> "Group":
+        nv = len(self.offsets) - 1
+        nb = max(1, -(-nv // BLOCK))
+        col_ptr = np.zeros((nb, SIZE + 1), np.int64)
+        order = np.empty(self.nnz, np.int64)
+        idx = np.ascontiguousarray(self.index, dtype=np.int64)
+        _build_blocks(self.offsets, idx, BLOCK, SIZE, col_ptr, order)
+        self.col_ptr = col_ptr
+        self.local = _local_rows(self.offsets, BLOCK, order)
+        self.bq = np.ascontiguousarray(self.q[order])
+        self.col_count = np.bincount(idx, minlength=SIZE).astype(np.int64)
+        vals = self.values()
+        self.energy = np.bincount(idx, weights=np.sum(vals * vals, axis=1), minlength=SIZE)
+        return self
+
+    def rows(self) -> np.ndarray:
+        return np.repeat(np.arange(len(self.offsets) - 1), np.diff(self.offsets))
+
+    def values(self) -> np.ndarray:
+        """Dequantised values (nnz, Cq) float64."""
+        return self.q.astype(np.float64) * self.scale[self.rows()].astype(np.float64)
+
+    def bytes_per_entry(self) -> int:
+        return 2 + self.bq.shape[1] * self.bq.dtype.itemsize
+
+
+def _group(name: str, offsets, index, q, scale, size: int, out_cols: int) -> Group:
+    offsets = np.ascontiguousarray(offsets, dtype=np.int64)
+    index = np.asarray(index).astype(np.int64)
+    q = np.asarray(q)
+    if q.ndim == 1:
+        q = q[:, None]
+    scale = np.asarray(scale, dtype=np.float32)
+    if scale.ndim == 1:
+        scale = scale[:, None]
+    if size == SIZE // 4:  # a 6x16x16 basis: coarse levels of the 32 basis, values x 1/2
+        index = coarse_to_fine_index(16, 32)[index]
+        scale = scale * np.float32(0.5)
+    elif size != SIZE:
+        raise TransportError(f"{name} transport has basis size {size}; expected {SIZE} (6x32x32)")
+    if len(offsets) - 1 != len(scale) or offsets[-1] != len(index) or len(q) != len(index):
+        raise TransportError(f"{name} transport arrays are inconsistent")
+    return Group(name, offsets, index, np.ascontiguousarray(q), np.ascontiguousarray(scale), out_cols).build()
+
+
+def _dense_group(name: str, dense: np.ndarray, out_cols: int) -> Group:
+    """A group holding every non-zero of dense (V, 6144, C) as float32 with scale 1."""
+    d = np.asarray(dense, dtype=np.float64)
+    if d.ndim == 2:
+        d = d[:, :, None]
+    nz = np.any(d != 0, axis=2)
+    counts = nz.sum(axis=1)
+    offsets = np.zeros(len(d) + 1, np.int64)
+    np.cumsum(counts, out=offsets[1:])
+    v, h = np.nonzero(nz)
+    q = d[v, h].astype(np.float32)
+    scale = np.ones((len(d), d.shape[2]), np.float32)
+    return Group(name, offsets, h.astype(np.int64), q, scale, out_cols).build()
+
+
+# ----------------------------------------------------------------------------- data
+
+@dataclass
+class TransportData:
+    """Everything the engine needs from a bake, with the run-time layout built.
+
+    vertices (V, 3) float32 mesh units, normals (V, 3) float32 unit,
+    triangles (F, 3) int32; eta relative index; material dict (or None);
+    K single-scattering terms (0 without single); albedo (3,) (baseline);
+    phase_view (K, 6, R, R) float32 h_k table; groups by name.
+    dense: for :meth:`from_dense` data the float64 dense arrays (exact path).
+    """
+
+    vertices: np.ndarray
+    normals: np.ndarray
+    triangles: np.ndarray
+    eta: float
+    material: dict | None
+    groups: dict[str, Group]
+    K: int = 0
+    phase_view: np.ndarray | None = None
+    albedo: np.ndarray | None = None
+    dense: dict[str, np.ndarray] | None = None
+    name: str = ""
+
+    @property
+    def has_single(self) -> bool:
+        return "single" in self.groups
+
+    @property
+    def has_baseline(self) -> bool:
+        return "baseline" in self.groups
+
+    @property
+    def has_multiple(self) -> bool:
+        return "multiple" in self.groups
+
+    def available(self) -> tuple[str, ...]:
+        """Components this data can shade."""
+        return tuple(c for c in COMPONENTS if c == "specular" or c in self.groups)
+
+    def weights(self) -> np.ndarray:
+        """Per-coefficient transport energy summed over groups (6144,) float64."""
+        return np.sum([g.energy for g in self.groups.values()], axis=0)
+
+    @classmethod
+    def from_dense(cls, vertices, normals, triangles, eta: float, *, multiple=None, single=None,
+                   baseline=None, phase_view=None, albedo=None, material: dict | None = None) -> "TransportData":
+        """Unquantised, untruncated data: multiple (V, 6144, 3), single (V, 6144, 3K)
+        (column k*3 + ch), baseline (V, 6144), all in the Haar basis, float64."""
+        groups, dense = {}, {}
+        if multiple is not None:
+            dense["multiple"] = np.asarray(multiple, np.float64)
+            groups["multiple"] = _dense_group("multiple", dense["multiple"], 3)
+        K = 0
+        if single is not None:
+            dense["single"] = np.asarray(single, np.float64)
+            K = dense["single"].shape[2] // 3
+            if phase_view is None or len(phase_view) != K:
+                raise TransportError("single scattering needs phase_view with K tables")
+            groups["single"] = _dense_group("single", dense["single"], 3 * K)
+        if baseline is not None:
+            dense["baseline"] = np.asarray(baseline, np.float64)
+            groups["baseline"] = _dense_group("baseline", dense["baseline"], 3)
+        return cls(np.asarray(vertices, np.float32), _unit(normals), np.asarray(triangles, np.int32),
+                   float(eta), material, groups, K,
+                   None if phase_view is None else np.asarray(phase_view, np.float32),
+                   None if albedo is None else np.asarray(albedo, np.float64).reshape(3), dense)
+
+
+def _unit(n) -> np.ndarray:
+    n = np.asarray(n, np.float64)
+    norm = np.linalg.norm(n, axis=1, keepdims=True)
+    return (n / np.where(norm > 0, norm, 1.0)).astype(np.float32)
+
+
+def load_transport(result) -> TransportData:
+    """Run-time data from a bake: a ``bake.pipeline.BakeResult`` (``entry`` + optional
+    ``single``) or a transport cache ``Entry``.  Builds the blocked layout (numba)."""
+    entry = getattr(result, "entry", result)
+    single = getattr(result, "single", None)
+    if entry is None or not hasattr(entry, "arrays"):
+        raise TransportError("no transport entry to load")
+    a, m = entry.arrays, entry.meta
+    mat = m.get("material") or {}
+    eta = float(mat.get("eta", m.get("eta", 1.3)))
+    groups = {"multiple": _group("multiple", a["td_offsets"], a["td_index"], a["td_q"], a["td_scale"],
+                                 int(m.get("size", SIZE)), 3)}
+    K, view, albedo = 0, None, None
+    if single is not None:
+        s, sm = single.arrays, single.meta
+        size = int(sm.get("size", m.get("size", SIZE)))
+        if "ss_offsets" in s:
+            K = int(sm.get("phase_terms", s["ss_q"].shape[1] // 3))
+            view = np.asarray(s["phase_view"], np.float32)
+            groups["single"] = _group("single", s["ss_offsets"], s["ss_index"], s["ss_q"], s["ss_scale"],
+                                      size, 3 * K)
+        if "bl_offsets" in s:
+            albedo = np.asarray(sm.get("albedo", (1.0, 1.0, 1.0)), np.float64).reshape(3)
+            groups["baseline"] = _group("baseline", s["bl_offsets"], s["bl_index"], s["bl_q"], s["bl_scale"],
+                                        size, 3)
+        eta = float(sm.get("eta", eta))
+    return TransportData(np.asarray(a["vertices"], np.float32), _unit(a["normals"]),
+                         np.asarray(a["triangles"], np.int32), eta, mat, groups, K, view, albedo,
+                         name=str(m.get("mesh", "")))
+
+
+# ----------------------------------------------------------------------------- view kernels
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _bilinear(table, face, u, v, k):
+    """Bilinear within-face lookup of table (K, 6, R, R) entry k, clamped to edge centres."""
+    r = table.shape[2]
+    x = min(max((u + 1.0) * 0.5 * r - 0.5, 0.0), r - 1.0)
+    y = min(max((v + 1.0) * 0.5 * r - 0.5, 0.0), r - 1.0)
+    c0 = min(int(math.floor(x)), r - 1)
+    r0 = min(int(math.floor(y)), r - 1)
+    c1 = min(c0 + 1, r - 1)
+    r1 = min(r0 + 1, r - 1)
+    fx = x - c0
+    fy = y - r0
+    return ((1.0 - fy) * ((1.0 - fx) * table[k, face, r0, c0] + fx * table[k, face, r0, c1])
+            + fy * ((1.0 - fx) * table[k, face, r1, c0] + fx * table[k, face, r1, c1]))
+
+
+@njit(cache=True, parallel=True, error_model="numpy")
+def _shade_kernel(pos, nrm, eye, eta, ms, ss, view, bl, albedo, spec, spec_rot, flags, table, out):
+    """Per-vertex view-dependent combination (see the module docstring).
+
+    flags: [multiple, single, specular, baseline] as 0/1; spec (3, 6, R, R);
+    spec_rot (3, 3) maps a world direction into the frame spec was filtered in.
+    """
+    nv = pos.shape[0]
+    K = view.shape[0]
+    inv_pi = 1.0 / math.pi
+    for i in prange(nv):
+        wx = eye[0] - pos[i, 0]
+        wy = eye[1] - pos[i, 1]
+        wz = eye[2] - pos[i, 2]
+        ln = math.sqrt(wx * wx + wy * wy + wz * wz)
+        if ln > 0.0:
+            wx /= ln
+            wy /= ln
+            wz /= ln
+        nx, ny, nz = nrm[i, 0], nrm[i, 1], nrm[i, 2]
+        c = max(nx * wx + ny * wy + nz * wz, 0.0)
+        fr = fresnel_reflectance_scalar(eta, c)
+        ft = 1.0 - fr
+        r0 = 0.0
+        r1 = 0.0
+        r2 = 0.0
+        if flags[0]:
+            s = ft * inv_pi
+            r0 += s * ms[i, 0]
+            r1 += s * ms[i, 1]
+            r2 += s * ms[i, 2]
+        if flags[1] and ft > 0.0:
+            # refracted view direction (toward the viewer, inside): t / eta + n sqrt(1 - |t|^2 / eta^2)
+            tx, ty, tz = wx - c * nx, wy - c * ny, wz - c * nz
+            st2 = (tx * tx + ty * ty + tz * tz) / (eta * eta)
+            cn = math.sqrt(max(1.0 - st2, 0.0))
+            dx, dy, dz = tx / eta + cn * nx, ty / eta + cn * ny, tz / eta + cn * nz
+            face, u, v, _ = _face_uv(dx, dy, dz, table)
+            for k in range(K):
+                h = ft * _bilinear(view, face, u, v, k)
+                r0 += h * ss[i, 3 * k]
+                r1 += h * ss[i, 3 * k + 1]
+                r2 += h * ss[i, 3 * k + 2]
+        if flags[3]:
+            r0 += albedo[0] * inv_pi * bl[i, 0]
+            r1 += albedo[1] * inv_pi * bl[i, 1]
+            r2 += albedo[2] * inv_pi * bl[i, 2]
+        if flags[2]:
+            mx = 2.0 * c * nx - wx
+            my = 2.0 * c * ny - wy
+            mz = 2.0 * c * nz - wz
+            qx = spec_rot[0, 0] * mx + spec_rot[0, 1] * my + spec_rot[0, 2] * mz
+            qy = spec_rot[1, 0] * mx + spec_rot[1, 1] * my + spec_rot[1, 2] * mz
+            qz = spec_rot[2, 0] * mx + spec_rot[2, 1] * my + spec_rot[2, 2] * mz
+            face, u, v, _ = _face_uv(qx, qy, qz, table)
+            r0 += fr * _bilinear(spec, face, u, v, 0)
+            r1 += fr * _bilinear(spec, face, u, v, 1)
+            r2 += fr * _bilinear(spec, face, u, v, 2)
+        out[i, 0] = r0
+        out[i, 1] = r1
+        out[i, 2] = r2
+
+
+def refract_view(normals: np.ndarray, w_o: np.ndarray, eta: float) -> np.ndarray:
+    """Refracted view direction inside the medium, pointing toward the viewer (phase.py convention).
+
+    normals, w_o : (..., 3) unit (w_o from the surface toward the eye).  With
+    ``c = max(n . w_o, 0)`` and tangential part ``t = w_o - c n``:
+    ``w_o' = t / eta + n sqrt(1 - |t|^2 / eta^2)`` (Snell; unit length).
+    """
+    n = np.asarray(normals, np.float64)
+    w = np.asarray(w_o, np.float64)
+    c = np.maximum(np.sum(n * w, axis=-1, keepdims=True), 0.0)
+    t = w - c * n
+    st2 = np.sum(t * t, axis=-1, keepdims=True) / (eta * eta)
+    return t / eta + n * np.sqrt(np.maximum(1.0 - st2, 0.0))
+
+
+def _check_components(components, data: TransportData) -> tuple[str, ...]:
+    comps = tuple(components)
+    for c in comps:
+        if c not in COMPONENTS:
+            raise TranslumeError(f"unknown component {c!r}; choose from {', '.join(COMPONENTS)}")
+        if c != "specular" and c not in data.groups:
+            raise TransportError(f"this bake has no {c!r} transport (available: {', '.join(data.available())})")
+    return comps
+
+
+# ----------------------------------------------------------------------------- engine
+
+class RelightEngine:
+    """Interactive relighting of one :class:`TransportData`.
+
+    light_terms : lighting coefficients kept per lighting change (largest by
+        sum over RGB of coeff^2, times the transport energy when ``weighted``,
+        Ng et al. 2003); >= 6144 keeps them all.
+    """
+
+    def __init__(self, data: TransportData, light_terms: int = 256, weighted: bool = False,
+                 groups: tuple[str, ...] | None = None):
+        self.data = data
+        #: groups whose products a lighting change computes (default all); a shade that
+        #: needs another one computes it then and adds it here.
+        self.active = set(data.groups if groups is None else groups) & set(data.groups)
+        self._light_terms = int(light_terms)
+        if self._light_terms < 1:
+            raise TranslumeError(f"--light-terms must be >= 1, got {light_terms}")
+        self.weighted = bool(weighted)
+        self._weights = data.weights() if self.weighted else None
+        nv = len(data.vertices)
+        self.products = {name: np.zeros((nv, g.out_cols), np.float32) for name, g in data.groups.items()}
+        self.cube: np.ndarray | None = None
+        self._spec: np.ndarray | None = None        # (3, 6, R, R) float64 prefiltered
+        self._spec_rot = np.eye(3)
+        self._spec_source = None                     # (source id, ...) the prefilter belongs to
+        self._env = None
+        self._rotation = np.eye(3)
+        self.stats: dict = {"relight_ms": 0.0, "view_ms": 0.0, "coefficients": 0, "bytes": 0}
+        self._out = np.zeros((nv, 3), np.float32)
+
+    # -- lighting
+    @property
+    def light_terms(self) -> int:
+        return self._light_terms
+
+    @light_terms.setter
+    def light_terms(self, value: int) -> None:
+        value = int(value)
+        if value < 1:
+            raise TranslumeError(f"--light-terms must be >= 1, got {value}")
+        self._light_terms = value
+        if self.cube is not None:
+            self._relight(self.cube)
+
+    def set_lighting(self, cube: np.ndarray) -> float:
+        """New lighting: (6, 32, 32, 3) radiance cube (already rotated).  Returns ms.
+
+        The specular prefilter of this cube is computed on the next specular shade.
+        """
+        cube = np.asarray(cube, np.float32)
+        if cube.shape != (6, 32, 32, 3):
+            raise TranslumeError(f"lighting cube must be (6, 32, 32, 3), got {cube.shape}")
+        self._spec_source = ("cube", id(cube))
+        self._spec = None
+        self._spec_rot = np.eye(3)
+        return self._relight(cube)
+
+    def set_environment(self, source, rotation_deg: float = 0.0) -> float:
+        """Bin ``source`` (app.lighting.LightingSource) rotated by ``rotation_deg`` about +Y and relight.
+
+        The specular prefilter is computed once per source in the source frame and
+        looked up along the back-rotated mirror direction.  Returns ms (binning included).
+        """
+        from app.lighting import rotation_y
+
+        t0 = time.perf_counter()
+        rot = rotation_y(rotation_deg)
+        cube = lighting_cube(source, 32, rot).astype(np.float32)
+        if self._spec_source != ("env", id(source)):
+            self._spec = None
+            self._spec_source = ("env", id(source))
+            self._env = source
+        self._rotation = rot
+        self._spec_rot = rot.T
+        self._relight(cube)
+        ms = (time.perf_counter() - t0) * 1e3
+        self.stats["relight_ms"] = ms
+        return ms
+
+    def _select(self, cube: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        coeffs = lighting_vector(cube)
+        idx, vals = top_terms(coeffs, min(self._light_terms, SIZE), self._weights)
+        order = np.argsort(idx)
+        return idx[order], vals[order].astype(np.float32)
+
+    def _relight(self, cube: np.ndarray) -> float:
+        t0 = time.perf_counter()
+        self.cube = cube
+        keep, lvals = self._select(cube)
+        touched = 0
+        nbytes = 0
+        for name, g in self.data.groups.items():
+            if name not in self.active:
+                continue
+            out = self.products[name]
+            _relight_kernel(g.col_ptr, g.local, g.bq, g.scale, keep, lvals, g.chan, BLOCK, out)
+            n = int(g.col_count[keep].sum())
+            touched += n
+            nbytes += n * g.bytes_per_entry() + g.col_ptr.shape[0] * len(keep) * 16 + g.scale.nbytes + out.nbytes
+        ms = (time.perf_counter() - t0) * 1e3
+        self.stats.update(relight_ms=ms, coefficients=touched, bytes=nbytes, light_terms=int(len(keep)))
+        self.kept = keep
+        return ms
+
+    def _specular_table(self) -> np.ndarray:
+        if self._spec is None:
+            if self._spec_source is not None and self._spec_source[0] == "env":
+                base = lighting_cube(self._env, 32, None)
+            elif self.cube is not None:
+                base = self.cube
+            else:
+                raise TranslumeError("set the lighting before shading")
+            pre = prefiltered_cube(base, SPECULAR_EXPONENT, resolution=SPECULAR_RESOLUTION)
+            self._spec = np.ascontiguousarray(np.moveaxis(pre, -1, 0))
+        return self._spec
+
+    # -- view
+    def shade(self, eye, components=("multiple", "single", "specular")) -> np.ndarray:
+        """Per-vertex linear radiance (V, 3) float32 for an eye point (3,) in mesh units."""
+        if self.cube is None:
+            raise TranslumeError("set the lighting before shading")
+        comps = _check_components(components, self.data)
+        missing = [c for c in comps if c in self.data.groups and c not in self.active]
+        if missing:
+            self.active.update(missing)
+            self._relight(self.cube)
+        t0 = time.perf_counter()
+        d = self.data
+        flags = np.array([c in comps for c in ("multiple", "single", "specular", "baseline")], np.int64)
+        empty = np.zeros((1, 3), np.float32)
+        ms = self.products.get("multiple", empty)
+        ss = self.products.get("single", empty)
+        bl = self.products.get("baseline", empty)
+        view = d.phase_view if d.phase_view is not None else np.zeros((0, 6, 1, 1), np.float32)
+        if not flags[1]:
+            view = view[:0]
+        albedo = d.albedo if d.albedo is not None else np.ones(3)
+        spec = self._specular_table() if flags[2] else np.zeros((3, 6, 1, 1))
+        _shade_kernel(d.vertices, d.normals, np.asarray(eye, np.float64).reshape(3), d.eta, ms, ss, view, bl,
+                      np.asarray(albedo, np.float64), spec, np.ascontiguousarray(self._spec_rot), flags,
+                      _FACE_TABLE, self._out)
+        self.stats["view_ms"] = (time.perf_counter() - t0) * 1e3
+        return self._out.copy()
+
+
+# ----------------------------------------------------------------------------- exact path
+
+def _exact_products(data: TransportData, name: str, L: np.ndarray) -> np.ndarray:
+    """<T[v, :, j], L[:, j % 3]> in float64 for every vertex and column (all coefficients)."""
+    if data.dense is not None and name in data.dense:
+        t = data.dense[name]
+        if t.ndim == 2:
+            return t @ L
+        chan = np.arange(t.shape[2]) % 3
+        return np.einsum("vhj,hj->vj", t, L[:, chan])
+    g = data.groups[name]
+    vals = g.values()
+    rows = g.rows()
+    nv = len(g.offsets) - 1
+    if vals.shape[1] == 1:
+        return np.stack([np.bincount(rows, vals[:, 0] * L[g.index, c], minlength=nv) for c in range(3)], 1)
+    return np.stack([np.bincount(rows, vals[:, j] * L[g.index, j % 3], minlength=nv)
+                     for j in range(vals.shape[1])], 1)
+
+
+def _lookup(table: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+    from bake.phase import _lookup as phase_lookup
+
+    return phase_lookup(np.asarray(table, np.float64), dirs)
+
+
+def exact_radiance(data: TransportData, cube: np.ndarray, eye, components=("multiple", "single", "specular")
+                   ) -> np.ndarray:
+    """Reference per-vertex radiance (V, 3) float64: all 6144 lighting coefficients,
+    no run-time layout, float64 numpy; the specular uses prefiltered_cube(cube)."""
+    comps = _check_components(components, data)
+    L = lighting_vector(np.asarray(cube, np.float64))
+    p = data.vertices.astype(np.float64)
+    n = data.normals.astype(np.float64)
+    w = np.asarray(eye, np.float64).reshape(1, 3) - p
+    w /= np.linalg.norm(w, axis=1, keepdims=True)
+    c = np.maximum(np.sum(n * w, axis=1), 0.0)
+    fr = fresnel_reflectance(data.eta, c)
+    ft = 1.0 - fr
+    out = np.zeros((len(p), 3))
+    if "multiple" in comps:
+        out += ft[:, None] / np.pi * _exact_products(data, "multiple", L)
+    if "single" in comps:
+        prod = _exact_products(data, "single", L).reshape(len(p), data.K, 3)
+        h = _lookup(data.phase_view, refract_view(n, w, data.eta))  # (V, K)
+        out += ft[:, None] * np.einsum("vk,vkc->vc", h, prod)
+    if "baseline" in comps:
+        out += data.albedo[None, :] / np.pi * _exact_products(data, "baseline", L)
+    if "specular" in comps:
+        pre = prefiltered_cube(np.asarray(cube, np.float64), SPECULAR_EXPONENT, resolution=SPECULAR_RESOLUTION)
+        r = 2.0 * c[:, None] * n - w
+        out += fr[:, None] * _lookup(np.moveaxis(pre, -1, 0), r)
+    return out
+
+
+__all__ = ["BLOCK", "COMPONENTS", "RelightEngine", "TransportData", "TransportError", "exact_radiance",
+           "load_transport", "refract_view"]
+
+
+# ----------------------------------------------------------------------------- brute-force reference
+
+def reference_multiple(result, cube: np.ndarray, store=None, chunk: int = 512) -> np.ndarray:
+    """Brute-force <T_d[v, :, ch], L_ch> (V, 3) float64 for a bake, without any compression.
+
+    Recomputes the visibility of the bake's own surface samples (stored in its
+    irradiance stage) at full resolution, the exact irradiance
+    ``sum_j F_t V max(0, n . w_j) dw_j L(w_j)`` of every sample, and the plain
+    dipole sum ``sum_i R_d(|x_i - x_o|) A_i E_i`` over *all* samples (no octree,
+    no Haar truncation, no quantisation, all lighting texels).  Cost: one
+    visibility pass over the samples (seconds for a few thousand samples).
+    """
+    from bake.material import Material
+    from bake.mesh import load_mesh
+    from bake.pipeline import IRRADIANCE_STAGE
+    from bake.profiles import evaluate_profile, profile_params
+    from bake.transport import irradiance_transport
+    from bake.visibility import choose_backend, compute_visibility
+    from cache.store import CacheStore
+
+    entry = getattr(result, "entry", result)
+    m = entry.meta
+    store = store or CacheStore()
+    irr = store.load(IRRADIANCE_STAGE, m["irradiance_key"])
+    if irr is None:
+        raise TransportError("the bake's irradiance stage is not in the cache")
+    mat = dict(m["material"])
+    material = Material(mat["sigma_s_prime"], mat["sigma_a"], mat["eta"], mat.get("g", 0.0))
+    params = m["params"]
+    mesh = load_mesh(m["mesh"], m.get("unit_mm"))
+    pts, nrm, area = irr.arrays["points"], irr.arrays["normals"], irr.arrays["areas"]
+    cube = np.asarray(cube, np.float64)
+    r = cube.shape[1]
+    backend = choose_backend("auto")
+    irrad = np.zeros((len(pts), 3))
+    for lo in range(0, len(pts), 2048):
+        hi = min(len(pts), lo + 2048)
+        if params.get("shadows", True):
+            vis = compute_visibility(mesh.vertices_mm, mesh.triangles, pts[lo:hi], nrm[lo:hi], r,
+                                     float(irr.meta["offset_mm"]), backend)
+        else:
+            vis = np.ones((hi - lo, 6, r, r), bool)
+        e = irradiance_transport(vis, nrm[lo:hi], material.eta)
+        irrad[lo:hi] = np.einsum("nfij,fijc->nc", e, cube)
+    pp = profile_params(material, params.get("profile", "dipole"))
+    src = irrad * area[:, None]
+    v_mm = mesh.vertices_mm
+    out = np.zeros((len(v_mm), 3))
+    for lo in range(0, len(v_mm), chunk):
+        d = np.linalg.norm(v_mm[lo:lo + chunk, None, :] - pts[None, :, :], axis=2)
+        out[lo:lo + chunk] = np.einsum("vnc,nc->vc", evaluate_profile(pp, d), src)
+    return out
+
+
+def reference_untruncated(result, cube: np.ndarray, store=None, chunk: int = 256,
+                          subset: np.ndarray | None = None) -> np.ndarray:
+    """<T_d[v, :, ch], L_ch> (V, 3) float64 with the bake's own hierarchy but no per-vertex compression.
+
+    Re-runs the bake's octree evaluation (same cached irradiance stage, profile,
+    epsilon and octree) keeping *every* coefficient (``terms = 6144``) in float
+    (no top-k, no quantisation) and dots it with all 6144 lighting coefficients.
+    The difference to the engine is then exactly the run-time compression: the
+    per-vertex Haar truncation, the quantisation and the lighting truncation.
+    ``subset`` (indices) evaluates only those vertices: (len(subset), 3).
+    """
+    from bake.hierarchy import build_octree, evaluate_hierarchy, profile_table
+    from bake.material import Material
+    from bake.mesh import load_mesh
+    from bake.pipeline import IRRADIANCE_STAGE
+    from bake.profiles import evaluate_profile, profile_params
+    from bake.transport import SparseVectors
+    from cache.store import CacheStore
+
+    entry = getattr(result, "entry", result)
+    m = entry.meta
+    store = store or CacheStore()
+    irr = store.load(IRRADIANCE_STAGE, m["irradiance_key"])
+    if irr is None:
+        raise TransportError("the bake's irradiance stage is not in the cache")
+    mat = dict(m["material"])
+    material = Material(mat["sigma_s_prime"], mat["sigma_a"], mat["eta"], mat.get("g", 0.0))
+    params = m["params"]
+    a = irr.arrays
+    sv = SparseVectors.from_arrays(a, "e", irr.meta["bits"], irr.meta["size"])
+    values = sv.values().astype(np.float64)
+    tree = build_octree(a["points"], a["areas"], sv.offsets, sv.index, values, sv.size, params["node_terms"])
+    v_all = load_mesh(m["mesh"], m.get("unit_mm")).vertices_mm
+    lo = np.minimum(v_all.min(0), a["points"].min(0))
+    hi = np.maximum(v_all.max(0), a["points"].max(0))
+    r_max = 1.01 * float(np.linalg.norm(hi - lo)) + 1e-9
+    pp = profile_params(material, params.get("profile", "dipole"))
+    table = profile_table(lambda r: evaluate_profile(pp, r), r_max)
+    v_mm = v_all if subset is None else v_all[np.asarray(subset)]
+    L = lighting_vector(np.asarray(cube, np.float64))
+    out = np.zeros((len(v_mm), 3))
+    for s in range(0, len(v_mm), chunk):
+        count, idx, val, _ = evaluate_hierarchy(tree, v_mm[s:s + chunk], a["points"], a["areas"], sv.offsets,
+                                                sv.index, values, sv.size, table, r_max, params["epsilon"],
+                                                sv.size, margin=float(irr.meta["spacing_mm"]))
+        keep = np.arange(idx.shape[1])[None, :] < count[:, None]
+        out[s:s + chunk] = np.einsum("vkc,vkc->vc", np.where(keep[..., None], val, 0.0), L[idx])
+    return out

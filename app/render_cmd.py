@@ -1,0 +1,140 @@
+"""``translume render``: bake on demand (through the cache), relight, draw headless, write EXR/PNG.
+
+Camera and environment conventions: DESIGN.md section 4 (look-at camera in mesh
+units, vertical fov in degrees, image row 0 at the top; ``--env-rotate`` turns
+the environment about +Y, right-handed).  Without camera options the object is
+framed (app.camera.frame_object).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from bake.errors import TranslumeError
+
+RENDER_COMPONENTS = ("multiple", "single", "specular", "plane", "baseline")
+DEFAULT_COMPONENTS = ("multiple", "single", "specular", "plane")
+
+
+def add_parser(sub) -> argparse.ArgumentParser:
+    """Register ``render`` on the CLI's subparsers."""
+    from app.cli import _add_bake_args, _add_material_args
+
+    p = sub.add_parser("render", help="relight a mesh under an environment and write an EXR or PNG image")
+    p.add_argument("mesh", help="bundled name (teapot, teapot-small, bunny) or a mesh file")
+    _add_material_args(p)
+    _add_bake_args(p)
+    g = p.add_argument_group("render")
+    g.add_argument("--env", required=True, help="environment: bundled name (see `translume envs`) or .ktx/.exr/.hdr")
+    g.add_argument("--env-rotate", type=float, default=0.0, metavar="DEG", help="rotate the environment about +Y")
+    g.add_argument("--eye", nargs=3, type=float, metavar=("X", "Y", "Z"), help="camera position (mesh units)")
+    g.add_argument("--target", nargs=3, type=float, metavar=("X", "Y", "Z"), help="point looked at")
+    g.add_argument("--up", nargs=3, type=float, metavar=("X", "Y", "Z"), help="up direction (default +Y)")
+    g.add_argument("--fov", type=float, default=None, metavar="DEG", help="vertical field of view (default 35)")
+    g.add_argument("--size", nargs=2, type=int, default=(640, 480), metavar=("W", "H"), help="image size")
+    g.add_argument("--components", default=",".join(DEFAULT_COMPONENTS),
+                   help=f"comma list of {','.join(RENDER_COMPONENTS)} (default: {','.join(DEFAULT_COMPONENTS)}; "
+                        "single is skipped when the bake has none unless named)")
+    g.add_argument("--light-terms", type=int, default=256, metavar="L", help="lighting coefficients kept (default 256)")
+    g.add_argument("--weighted", action="store_true", help="pick lighting terms weighted by transport energy")
+    g.add_argument("--exposure", type=float, default=0.0, metavar="EV", help="PNG exposure in stops")
+    g.add_argument("--texture", choices=("marble",), default=None, help="procedural texture on the object")
+    g.add_argument("--samples", type=int, default=4, help="MSAA samples per pixel")
+    g.add_argument("--out", required=True, help="output FILE.exr (linear float) or FILE.png (tone-mapped)")
+    return p
+
+
+def parse_components(text: str) -> tuple[str, ...]:
+    """Comma list -> tuple of RENDER_COMPONENTS names (TranslumeError on anything else)."""
+    comps = tuple(c.strip() for c in text.split(",") if c.strip())
+    if not comps:
+        raise TranslumeError("--components is empty")
+    bad = [c for c in comps if c not in RENDER_COMPONENTS]
+    if bad:
+        raise TranslumeError(f"unknown component {bad[0]!r} in --components; choose from {','.join(RENDER_COMPONENTS)}")
+    return comps
+
+
+def check_view_args(ns) -> None:
+    """--size and --fov sanity (before any baking)."""
+    w, h = ns.size
+    if w < 1 or h < 1 or w > 8192 or h > 8192:
+        raise TranslumeError(f"--size must be two integers in [1, 8192], got {w} {h}")
+    fov = 35.0 if ns.fov is None else ns.fov
+    if not 0.0 < fov < 180.0:
+        raise TranslumeError(f"--fov must lie in (0, 180) degrees, got {fov}")
+
+
+def make_camera(ns, vertices):
+    """Camera from --eye/--target/--up/--fov/--size; frames the object when none is given."""
+    from app.camera import Camera, frame_object
+
+    check_view_args(ns)
+    w, h = ns.size
+    fov = 35.0 if ns.fov is None else ns.fov
+    framed = frame_object(vertices, w, h, fov)
+    if ns.eye is None and ns.target is None and ns.up is None:
+        return framed
+    eye = ns.eye if ns.eye is not None else framed.eye
+    target = ns.target if ns.target is not None else framed.target
+    up = ns.up if ns.up is not None else (0.0, 1.0, 0.0)
+    import numpy as np
+
+    dist = float(np.linalg.norm(np.subtract(eye, target)))
+    try:
+        return Camera(eye, target, up, fov, w, h, near=max(1e-3 * dist, 1e-6), far=max(10.0 * dist, 1.0) + 10 * framed.far)
+    except ValueError as exc:
+        raise TranslumeError(f"bad camera: {exc}") from None
+
+
+def cmd_render(ns: argparse.Namespace) -> int:
+    """Bake (cached), relight and write ``ns.out``."""
+    import numpy as np
+
+    from app.cli import material_from, params_from
+    from app.imageio import save_image
+    from app.lighting import LightingSource, lighting_cube, rotation_y
+    from app.progress import TerminalProgress
+    from app.relight import RelightEngine, load_transport
+    from app.render_gl import HeadlessRenderer
+    from app.scene import GroundPlane, render_frame
+    from assets.envmaps import load_environment
+    from bake.pipeline import bake
+    from cache.store import CacheStore
+
+    out = Path(ns.out)
+    if out.suffix.lower() not in (".exr", ".png"):
+        raise TranslumeError(f"--out must end in .exr or .png, got {ns.out!r}")
+    if not out.parent.exists():
+        raise TranslumeError(f"output folder {str(out.parent)!r} does not exist")
+    explicit = ns.components != ",".join(DEFAULT_COMPONENTS)
+    comps = parse_components(ns.components)
+    if ns.light_terms < 1:
+        raise TranslumeError(f"--light-terms must be >= 1, got {ns.light_terms}")
+    if not np.isfinite(ns.env_rotate) or not np.isfinite(ns.exposure):
+        raise TranslumeError("--env-rotate and --exposure must be finite numbers")
+    check_view_args(ns)
+    env = load_environment(ns.env)  # fail early on a bad --env, before baking
+    material = material_from(ns)
+    params = params_from(ns)
+    result = bake(ns.mesh, material, params, unit_mm=ns.unit_mm, store=CacheStore(ns.cache_dir),
+                  force=ns.force, progress=TerminalProgress())
+    data = load_transport(result)
+    if not explicit:
+        comps = tuple(c for c in comps if c in ("plane", "specular") or c in data.groups)
+    engine = RelightEngine(data, ns.light_terms, ns.weighted)
+    src = LightingSource.from_environment(env, 32)
+    engine.set_environment(src, ns.env_rotate)
+    camera = make_camera(ns, data.vertices)
+    background = lighting_cube(env, 128, rotation_y(ns.env_rotate)).astype(np.float32)
+    plane = GroundPlane.for_mesh(data.vertices, data.triangles, not ns.no_shadows) if "plane" in comps else None
+    with HeadlessRenderer() as renderer:
+        img = render_frame(renderer, engine, camera, comps, env_cube=background, plane=plane,
+                           texture=ns.texture, samples=ns.samples)
+    save_image(out, img, ns.exposure)
+    print(f"rendered {ns.mesh} ({material.name}) under {ns.env} [{','.join(comps)}] -> {out}")
+    return 0
+
+
+__all__ = ["add_parser", "cmd_render", "make_camera", "parse_components"]

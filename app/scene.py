@@ -1,0 +1,151 @@
+"""Compose a frame: relit mesh + environment background + optional glazed ground plane.
+
+The ground plane (the paper's "glazed plane") is a horizontal square just under
+the object (``y = min y`` of the mesh), :data:`PLANE_SIZE` bounding-sphere radii
+wide, centred under the bounding-sphere centre.  Its radiance image is computed on
+the CPU and drawn by :class:`app.render_gl.HeadlessRenderer` (``PlaneSpec``):
+
+* **diffuse base with the object's soft shadow**: on a ``PLANE_SHADOW_GRID``-square
+  grid of points, the visibility of every upper-hemisphere texel direction of a
+  6x16x16 cube is ray cast against the object with Embree (once per mesh), and
+  ``E(p) = sum_j V(p, w_j) max(0, w_j . y) dw_j L16(w_j)`` with ``L16`` the 16x16
+  area average of the (rotated) lighting cube, so the shadow follows the
+  environment, sun included (its direction quantised to a 16x16 texel, ~5 degrees).
+  Radiance ``PLANE_ALBEDO / pi * E``, bilinearly upsampled to the plane image.
+* **faint reflection** (a clear glaze over the base): per plane texel the
+  mirrored view ray is cast against the object; a hit takes the object's
+  radiance interpolated at the hit (barycentric, from the per-vertex radiance), a
+  miss the environment along the ray; weighted by Schlick's Fresnel with
+  ``F0 = PLANE_F0`` (glaze of index 1.5), the base by ``1 - F``.
+
+Not modelled (documented limits): the plane does not light or shadow the object
+(the bake knows only the object), and the shadow/reflection rays see the object
+only.  ``shadows=False`` drops the plane's visibility (V = 1).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from app.camera import Camera, bounding_sphere
+from app.lighting import sample_cube
+from app.render_gl import PlaneSpec
+from bake.cubemap import texel_directions, texel_solid_angles
+
+PLANE_SIZE = 6.0           # side of the plane in bounding-sphere radii
+PLANE_SHADOW_GRID = 64     # shadow (visibility) grid per side
+PLANE_IMAGE = 128          # plane radiance image per side
+PLANE_ALBEDO = 0.6         # diffuse reflectance of the base
+PLANE_F0 = 0.04            # glaze Fresnel reflectance at normal incidence (eta 1.5)
+PLANE_VIS_RES = 16         # cube resolution of the plane visibility
+
+
+def _ray_scene(vertices: np.ndarray, triangles: np.ndarray):
+    from bake.vis_embree import _scene
+
+    return _scene(vertices, triangles)
+
+
+@dataclass
+class GroundPlane:
+    """Geometry and per-mesh visibility of the glazed plane (see module docstring)."""
+
+    height: float
+    size: float
+    center: tuple[float, float]
+    visibility: np.ndarray | None   # (G*G, 6*16*16) bool, or None (unshadowed)
+    scene: object = None
+    o3d: object = None
+
+    @classmethod
+    def for_mesh(cls, vertices: np.ndarray, triangles: np.ndarray, shadows: bool = True) -> "GroundPlane":
+        v = np.asarray(vertices, np.float64)
+        centre, radius = bounding_sphere(v)
+        height = float(v[:, 1].min()) - 1e-4 * radius
+        size = PLANE_SIZE * radius
+        plane = cls(height, size, (float(centre[0]), float(centre[2])), None)
+        plane.scene, plane.o3d = _ray_scene(v, triangles)
+        if shadows:
+            pts = plane.grid(PLANE_SHADOW_GRID).reshape(-1, 3)
+            dirs = texel_directions(PLANE_VIS_RES).reshape(-1, 3)
+            up = np.flatnonzero(dirs[:, 1] > 0)
+            rays = np.empty((len(pts) * len(up), 6), np.float32)
+            rays[:, :3] = np.repeat(pts + [0.0, 1e-3 * radius, 0.0], len(up), axis=0)
+            rays[:, 3:] = np.tile(dirs[up], (len(pts), 1))
+            occ = plane.scene.test_occlusions(plane.o3d.core.Tensor(rays)).numpy().reshape(len(pts), len(up))
+            vis = np.zeros((len(pts), len(dirs)), bool)
+            vis[:, up] = ~occ
+            plane.visibility = vis
+        return plane
+
+    def grid(self, n: int) -> np.ndarray:
+        """(n, n, 3) texel centres: columns along +x, rows along +z (PlaneSpec layout)."""
+        c = (np.arange(n) + 0.5) / n * self.size - 0.5 * self.size
+        z, x = np.meshgrid(self.center[1] + c, self.center[0] + c, indexing="ij")
+        return np.stack([x, np.full_like(x, self.height), z], axis=-1)
+
+    def irradiance(self, cube: np.ndarray) -> np.ndarray:
+        """(G, G, 3) irradiance of the base under the lighting cube (6, 32, 32, 3)."""
+        r = PLANE_VIS_RES
+        c = np.asarray(cube, np.float64)
+        f = c.shape[1] // r
+        dw_in = texel_solid_angles(c.shape[1])
+        power = (c * dw_in[..., None]).reshape(6, r, f, r, f, 3).sum(axis=(2, 4))
+        d = texel_directions(r).reshape(-1, 3)
+        w = (power.reshape(-1, 3) * np.maximum(d[:, 1], 0.0)[:, None])  # L dw cos
+        g = PLANE_SHADOW_GRID
+        if self.visibility is None:
+            return np.broadcast_to(w.sum(0), (g, g, 3)).copy()
+        return (self.visibility.astype(np.float32) @ w.astype(np.float32)).reshape(g, g, 3).astype(np.float64)
+
+    def radiance(self, cube: np.ndarray, camera: Camera, vertices: np.ndarray, triangles: np.ndarray,
+                 vertex_radiance: np.ndarray, env_cube: np.ndarray) -> PlaneSpec:
+        """The plane's radiance image for this lighting, view and object radiance."""
+        from scipy.ndimage import zoom
+
+        base = PLANE_ALBEDO / np.pi * self.irradiance(cube)
+        n = PLANE_IMAGE
+        base = zoom(base, (n / base.shape[0], n / base.shape[1], 1), order=1, mode="nearest")
+        pts = self.grid(n).reshape(-1, 3)
+        v = pts - np.asarray(camera.eye)
+        v /= np.linalg.norm(v, axis=1, keepdims=True)
+        r = v * [1.0, -1.0, 1.0]
+        cos = np.clip(r[:, 1], 0.0, 1.0)
+        fres = PLANE_F0 + (1.0 - PLANE_F0) * (1.0 - cos) ** 5
+        rays = np.concatenate([pts + r * 1e-4 * self.size, r], axis=1).astype(np.float32)
+        hit = self.scene.cast_rays(self.o3d.core.Tensor(rays))
+        prim = hit["primitive_ids"].numpy().astype(np.int64)
+        uv = hit["primitive_uvs"].numpy().astype(np.float64)
+        refl = sample_cube(env_cube, r).astype(np.float64)
+        ok = prim != np.iinfo(np.uint32).max
+        ok &= prim < len(triangles)
+        if np.any(ok):
+            tri = np.asarray(triangles)[prim[ok]]
+            rad = np.asarray(vertex_radiance, np.float64)
+            u, w = uv[ok, 0:1], uv[ok, 1:2]
+            refl[ok] = (1.0 - u - w) * rad[tri[:, 0]] + u * rad[tri[:, 1]] + w * rad[tri[:, 2]]
+        img = (1.0 - fres[:, None]) * base.reshape(-1, 3) + fres[:, None] * refl
+        return PlaneSpec(img.reshape(n, n, 3).astype(np.float32), self.height, self.size, self.center)
+
+
+def render_frame(renderer, engine, camera: Camera, components, *, env_cube: np.ndarray | None = None,
+                 plane: GroundPlane | None = None, texture: str | None = None, samples: int = 4) -> np.ndarray:
+    """Shade the engine's mesh for ``camera`` and draw it (H, W, 3) float32 linear.
+
+    components : subset of relight.COMPONENTS (``"plane"`` is handled by ``plane``);
+    env_cube : rotated environment (6, N, N, 3) for the background (None: black).
+    """
+    d = engine.data
+    comps = [c for c in components if c != "plane"]
+    rad = engine.shade(camera.eye, comps) if comps else np.zeros_like(d.vertices)
+    spec = None
+    if plane is not None:
+        bg = env_cube if env_cube is not None else engine.cube
+        spec = plane.radiance(engine.cube, camera, d.vertices, d.triangles, rad, bg)
+    return renderer.render(d.vertices, d.triangles, rad, camera, environment_cube=env_cube, plane=spec,
+                           texture=texture, samples=samples)
+
+
+__all__ = ["GroundPlane", "render_frame"]

@@ -1,0 +1,290 @@
+"""Single scattering with a K-term separable phase function, and the no-scattering baseline.
+
+Physics (paper section 3.2 after Wang, Tran and Luebke 2005; DESIGN.md section 3).
+Units: lengths in mm, coefficients in mm^-1, solid angles in sr, radiance in the
+lighting's units.  Directions are unit vectors; ``n`` is the outward vertex normal.
+
+Per vertex ``x_o`` the single-scattering integral runs along the path
+``x_p = x_o - s n``, ``s in [0, d_m]`` (not along the refracted view ray), ``d_m``
+the thickness of the object along ``-n`` (ray cast, :func:`vertex_thickness`).  Light
+from the cube texel direction ``w_j`` (toward the light, outside, ``cos_i = n . w_j >
+0``) enters with Fresnel transmittance ``F_t(eta, cos_i)``, refracts to
+
+    w_j' = cos_t n + (w_j - cos_i n) / eta,   cos_t = sqrt(1 - (1 - cos_i^2) / eta^2)
+
+(inside the medium, pointing back toward the light: the ``w_i`` of
+:mod:`bake.phase`) and reaches depth ``s`` after ``s / cos_t`` mm (paper eq. 5 under
+the locally flat approximation).  With ``sigma_s = sigma_s' / (1 - g)`` and
+``sigma_t = sigma_a + sigma_s`` per channel ``c``:
+
+    T_k[x_o, w_j, c] = V(x_o, w_j) F_t(eta, cos_i) g_k(w_j') dw_j sigma_s,c
+                       * int_0^{d_m} exp(-sigma_t,c s (1 + 1 / cos_t)) ds
+
+(paper eq. 9-10; like the paper and Jensen et al. 2001 there is no ``cos_i/cos_t``
+solid-angle compression factor; it is 1 at eta = 1).  ``V`` is the vertex's own
+visibility at 6 x 16 x 16.  The depth integral uses the paper's deterministic
+importance samples ``s_i = -ln(1 - lambda xi_i) / |sigma_t|``, ``xi_i = (i - 0.5) / N``,
+``lambda = 1 - exp(-|sigma_t| d_m)``, ``|sigma_t|`` the Rec. 709 luminance of
+``sigma_t``, i.e. ``int f ds ~ sum_i w_i f(s_i)`` with
+``w_i = lambda / (N |sigma_t| (1 - lambda xi_i)) = 1 / (N pdf(s_i))`` (:func:`depth_samples`).
+``T_k`` is tabulated at 6 x 16 x 16, Haar transformed per face and placed on the
+coarse levels of the 32 x 32 basis (``bake.haar``: index ``f*1024 + row*32 + col``,
+value x 0.5), so ``<T_k, L>`` is a dot product with the one 6144-entry Haar lighting
+vector ``L`` (radiance per texel, no solid-angle weight) used by multiple scattering.
+
+Run-time formula (what a renderer evaluates), for a vertex ``v`` with normal ``n``
+and unit view direction ``w_o`` pointing from the surface **toward the viewer**:
+
+    L_1(v, w_o, c) = F_t(eta, n . w_o) * sum_k h_k(w_o') * <T_k[v, :, c], L_c>     (n . w_o > 0)
+    w_o' = refract(w_o) = cos_to n + (w_o - (n . w_o) n) / eta,
+           cos_to = sqrt(1 - (1 - (n . w_o)^2) / eta^2)
+
+and ``L_1 = 0`` for ``n . w_o <= 0``.  ``w_o'`` is the refracted view direction inside
+the medium, pointing toward the viewer (the direction the scattered light travels):
+exactly the ``w_o`` of :mod:`bake.phase`, so ``h_k(w_o')`` is
+``PhaseFactors.view_weights(w_o')`` (bilinear, from the stored ``phase_view`` maps).
+:func:`refract` computes both ``w_j'`` and ``w_o'``; :func:`evaluate_single` is the
+reference implementation.  For ``g = 0`` there is one term, ``g_0 = h_0 = 1/sqrt(4 pi)``,
+and single scattering is view independent apart from ``F_t``.
+
+Baseline (the paper's Table 1 "without scattering"): shadowed diffuse PRT with the
+same visibility, ``B[x_o, w_j] = V(x_o, w_j) max(0, n . w_j) dw_j`` (no Fresnel),
+radiance ``albedo_c / pi * <B, L_c>`` with ``albedo`` the material's total diffuse
+reflectance.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .cubemap import hemisphere_mask, texel_directions, texel_solid_angles
+from .errors import BackendError
+from .material import LUMINANCE, Material
+
+#: Face resolution of the single-scattering and visibility tables.
+SINGLE_RESOLUTION = 16
+#: Face resolution of the lighting basis the stored indices refer to.
+BASIS_RESOLUTION = 32
+#: Rays per Embree call (bounds the (rays x 6) float32 buffer at 48 MB).
+RAY_BATCH = 1 << 21
+
+
+# ----------------------------------------------------------------------------- geometry
+def refract(w: np.ndarray, n: np.ndarray, eta: float) -> np.ndarray:
+    """Refracted direction of outside directions ``w`` (..., 3) at normals ``n`` (..., 3).
+
+    Both point away from the surface (``n . w > 0``); the result is the unit direction
+    inside a medium of relative index ``eta`` that continues (after refraction) toward
+    where ``w`` points: ``cos_t n + (w - (n . w) n) / eta`` with
+    ``cos_t = sqrt(1 - (1 - (n . w)^2) / eta^2)``.  Used for the light side (``w`` toward
+    the light) and the view side (``w`` toward the viewer).  ``n . w <= 0`` is clamped to
+    the horizon.
+    """
+    w = np.asarray(w, dtype=np.float64)
+    n = np.asarray(n, dtype=np.float64)
+    c = np.clip(np.sum(w * n, axis=-1, keepdims=True), 0.0, 1.0)
+    cos_t = np.sqrt(np.maximum(0.0, 1.0 - (1.0 - c * c) / (eta * eta)))
+    out = cos_t * n + (w - c * n) / eta
+    return out / np.linalg.norm(out, axis=-1, keepdims=True)
+
+
+def depth_samples(thickness_mm: np.ndarray, sigma_lum: float, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The paper's deterministic importance samples of the depth integral.
+
+    thickness_mm : (V,) d_m (mm); sigma_lum : |sigma_t| (mm^-1); n : samples N.
+    Returns s (V, N) depths in mm and w (V, N) weights in mm with
+    ``int_0^{d_m} f(s) ds ~ sum_i w_i f(s_i)``; exact for ``f = exp(-|sigma_t| s)``.
+    """
+    d = np.asarray(thickness_mm, dtype=np.float64)[..., None]
+    xi = (np.arange(1, n + 1) - 0.5) / n
+    lam = -np.expm1(-sigma_lum * d)
+    s = -np.log1p(-lam * xi) / sigma_lum
+    w = lam / (n * sigma_lum * (1.0 - lam * xi))
+    return s, w
+
+
+def _scene(vertices_mm: np.ndarray, triangles: np.ndarray):
+    try:
+        import open3d as o3d
+    except Exception as exc:  # pragma: no cover - depends on system libraries
+        raise BackendError(f"single scattering needs open3d ({exc}); install libusb-1.0-0") from exc
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(vertices_mm, dtype=np.float32)),
+                        o3d.core.Tensor(np.ascontiguousarray(triangles, dtype=np.uint32)))
+    return scene, o3d
+
+
+def vertex_thickness(vertices_mm: np.ndarray, triangles: np.ndarray, points: np.ndarray,
+                     normals: np.ndarray, offset: float, cap: float) -> np.ndarray:
+    """Thickness d_m (mm) along ``-n``: distance from each point to the first surface hit.
+
+    Rays start at ``points - offset * normals`` (inside) and run along ``-normals``;
+    the result is ``offset + t_hit``, capped at ``cap`` (also used where nothing is hit,
+    e.g. open meshes).  Returns (N,) float32.
+    """
+    p = np.asarray(points, dtype=np.float64)
+    nrm = np.asarray(normals, dtype=np.float64)
+    if len(p) == 0:
+        return np.zeros(0, dtype=np.float32)
+    scene, o3d = _scene(vertices_mm, triangles)
+    rays = np.empty((len(p), 6), dtype=np.float32)
+    rays[:, :3] = p - offset * nrm
+    rays[:, 3:] = -nrm
+    t = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().astype(np.float64)
+    d = np.where(np.isfinite(t), t + offset, cap)
+    return np.minimum(d, cap).astype(np.float32)
+
+
+def vertex_visibility(vertices_mm: np.ndarray, triangles: np.ndarray, points: np.ndarray,
+                      normals: np.ndarray, offset: float, backend: str = "embree",
+                      shadows: bool = True) -> tuple[np.ndarray, int]:
+    """Packed 6 x 16 x 16 visibility of texel centres from each point (``vis16`` of the cache).
+
+    Returns (packed (N, 192) uint8 = ``np.packbits`` of the row-major (N, 6, 16, 16) bool
+    cube, number of rays traced).  Texels with ``n . w <= 0`` are False; with
+    ``shadows=False`` every upper-hemisphere texel is True (V = 1).  The Embree path
+    builds and scatters rays with numba (same rays, origins ``points + offset * normals``
+    and horizon test as :func:`bake.vis_embree.embree_visibility`); other backends go
+    through :func:`bake.visibility.compute_visibility`.
+    """
+    from .single_kernels import build_hemisphere_rays, scatter_occlusions
+
+    r = SINGLE_RESOLUTION
+    t = 6 * r * r
+    p = np.asarray(points, dtype=np.float64)
+    nrm = np.asarray(normals, dtype=np.float64)
+    n = len(p)
+    packed = np.zeros((n, t // 8), dtype=np.uint8)
+    if n == 0:
+        return packed, 0
+    per = max(1, RAY_BATCH // (t // 2))
+    if not shadows:
+        for lo in range(0, n, per):
+            hi = min(n, lo + per)
+            packed[lo:hi] = np.packbits(hemisphere_mask(nrm[lo:hi], r).reshape(hi - lo, t), axis=1)
+        return packed, 0
+    if backend != "embree":
+        from .visibility import compute_visibility
+
+        for lo in range(0, n, per):
+            hi = min(n, lo + per)
+            vis = compute_visibility(vertices_mm, triangles, p[lo:hi], nrm[lo:hi], r, offset, backend)
+            packed[lo:hi] = np.packbits(vis.reshape(hi - lo, t), axis=1)
+        return packed, int(hemisphere_mask(nrm, r).sum())
+    scene, o3d = _scene(vertices_mm, triangles)
+    dirs = np.ascontiguousarray(texel_directions(r).reshape(t, 3))
+    start = p + offset * nrm
+    rays_total = 0
+    for lo in range(0, n, per):
+        hi = min(n, lo + per)
+        mask = np.ascontiguousarray(hemisphere_mask(nrm[lo:hi], r).reshape(hi - lo, t))
+        offsets = np.zeros(hi - lo + 1, dtype=np.int64)
+        np.cumsum(mask.sum(axis=1), out=offsets[1:])
+        rays = build_hemisphere_rays(np.ascontiguousarray(start[lo:hi]), dirs, mask, offsets)
+        occluded = scene.test_occlusions(o3d.core.Tensor(rays)).numpy()
+        block = np.empty((hi - lo, t // 8), dtype=np.uint8)
+        scatter_occlusions(mask, offsets, occluded, block)
+        packed[lo:hi] = block
+        rays_total += len(rays)
+    return packed, rays_total
+
+
+def unpack_visibility(packed: np.ndarray) -> np.ndarray:
+    """Inverse of the ``vis16`` packing: (N, 192) uint8 -> (N, 6, 16, 16) bool."""
+    r = SINGLE_RESOLUTION
+    return np.unpackbits(packed, axis=1, count=6 * r * r).astype(bool).reshape(len(packed), 6, r, r)
+
+
+# --------------------------------------------------------------------------- transport
+def single_coefficients(material: Material) -> tuple[np.ndarray, np.ndarray, float]:
+    """(sigma_s (3,), sigma_t (3,), |sigma_t|) in mm^-1 for single scattering."""
+    sigma_s = material.sigma_s
+    sigma_t = material.sigma_t
+    return sigma_s, sigma_t, float(LUMINANCE @ sigma_t)
+
+
+def single_transport(vis16: np.ndarray, normals: np.ndarray, thickness: np.ndarray, material: Material,
+                     factors, samples: int, terms: int, bl_terms: int, bits: int,
+                     seed: int | None = 0, chunk: int = 8192,
+                     table_nodes: int | None = None, basis_resolution: int = 32):
+    """Compressed single-scattering and baseline transport of every vertex.
+
+    vis16 : (V, 192) packed visibility; normals : (V, 3) unit; thickness : (V,) mm;
+    factors : bake.phase.PhaseFactors at resolution 16 (K = factors.terms).
+    Returns (ss, bl): SparseVectors in the ``basis_resolution`` Haar basis (default 32 x 32,
+    size 6144; any power of two >= 16); ``ss`` has
+    3K columns (column k*3 + c) sharing one index set per vertex, chosen by the energy
+    summed over all columns; ``bl`` is colourless.  Values are quantised per row and
+    column with dither (``bake.transport_kernels.pack_sparse_parallel``, the semantics of
+    ``bake.transport.pack_sparse``; ``seed=None``: no dither).  table_nodes : nodes of the
+    per-vertex depth-integral table over cos_t (default
+    ``bake.single_kernels.DEPTH_TABLE_NODES``; 0 evaluates the N-sample sum at every texel).
+    """
+    from .single_kernels import DEPTH_TABLE_NODES, FACE_TABLE_ARRAY, single_kernel
+    from .transport import concat_sparse
+    from .transport_kernels import pack_sparse_parallel
+
+    r = SINGLE_RESOLUTION
+    if factors.resolution != r:
+        raise ValueError(f"phase factors must be tabulated at {r}x{r}, got {factors.resolution}")
+    sigma_s, sigma_t, sigma_lum = single_coefficients(material)
+    xi = (np.arange(1, samples + 1) - 0.5) / samples
+    fine = int(basis_resolution)
+    if fine < r or fine & (fine - 1):
+        raise ValueError(f"basis resolution must be a power of two >= {r}, got {fine}")
+    size = 6 * fine ** 2
+    light = np.ascontiguousarray(np.moveaxis(np.asarray(factors.light, dtype=np.float64), 0, -1))
+    nrm = np.ascontiguousarray(normals, dtype=np.float64)
+    dmm = np.ascontiguousarray(thickness, dtype=np.float64)
+    ss_parts, bl_parts = [], []
+    n = len(nrm)
+    for part, lo in enumerate(range(0, max(n, 1), chunk)):
+        hi = min(n, lo + chunk)
+        cnt, idx, val, bcnt, bidx, bval = single_kernel(
+            np.ascontiguousarray(vis16[lo:hi]), nrm[lo:hi], dmm[lo:hi], texel_directions(r),
+            texel_solid_angles(r), FACE_TABLE_ARRAY, light, float(material.eta), sigma_s, sigma_t,
+            sigma_lum, xi, int(terms), int(bl_terms), fine,
+            DEPTH_TABLE_NODES if table_nodes is None else int(table_nodes))
+        sd = None if seed is None else int(seed) * 7919 + 2 * part
+        ss_parts.append(pack_sparse_parallel(idx, val, bits, size, sd))
+        bl_parts.append(pack_sparse_parallel(bidx, bval, bits, size, None if sd is None else sd + 1))
+    return concat_sparse(ss_parts), concat_sparse(bl_parts)
+
+
+def evaluate_single(ss, view: np.ndarray, normals: np.ndarray, w_o: np.ndarray, eta: float,
+                    lighting: np.ndarray) -> np.ndarray:
+    """Reference run-time evaluation of L_1 (module docstring) for every vertex.
+
+    ss : SparseVectors with 3K columns (or dense (V, 6144, 3K) float array);
+    view : (K, 6, 16, 16) h_k maps (``phase_view``); normals : (V, 3) unit;
+    w_o : (V, 3) or (3,) unit directions toward the viewer; lighting : (6144,) or
+    (6144, 3) Haar lighting vector(s) (radiance).  Returns (V, 3) radiance.
+    Dense reference (V x 6144 x 3K floats): meant for tests and a few vertices.
+    """
+    from .phase import _lookup
+    from .profiles import fresnel_transmittance
+
+    dense = ss if isinstance(ss, np.ndarray) else ss.dense()
+    nv, size, kc = dense.shape
+    k = kc // 3
+    light = np.asarray(lighting, dtype=np.float64)
+    if light.ndim == 1:
+        light = np.repeat(light[:, None], 3, axis=1)
+    prod = np.einsum("vjkc,jc->vkc", dense.reshape(nv, size, k, 3), light)  # <T_k, L_c>
+    nrm = np.asarray(normals, dtype=np.float64)
+    wo = np.broadcast_to(np.asarray(w_o, dtype=np.float64), nrm.shape)
+    cos_o = np.sum(wo * nrm, axis=-1)
+    h = _lookup(np.asarray(view, dtype=np.float64), refract(wo, nrm, eta))  # (V, K)
+    ft = np.where(cos_o > 0.0, fresnel_transmittance(eta, cos_o), 0.0)
+    return ft[:, None] * np.einsum("vk,vkc->vc", h, prod)
+
+
+def evaluate_baseline(bl, albedo: np.ndarray, lighting: np.ndarray) -> np.ndarray:
+    """Baseline radiance ``albedo / pi * <B, L>`` (V, 3); bl SparseVectors or dense (V, 6144)."""
+    dense = bl if isinstance(bl, np.ndarray) else bl.dense()
+    light = np.asarray(lighting, dtype=np.float64)
+    if light.ndim == 1:
+        light = np.repeat(light[:, None], 3, axis=1)
+    return (dense @ light) * np.asarray(albedo, dtype=np.float64) / math.pi

@@ -1,0 +1,438 @@
+"""The desktop viewer (`translume view`): settings, workers, environment drawing, and the real
+Open3D window under Xvfb driven by a test script.
+
+The window tests start Xvfb on a free display (fixture), run
+``python -m app.cli view teapot-small ... --test-script`` once with a script that
+takes screenshots and logs what happened, and check the images:
+
+* object visible: with every shading component off the object is pure black, which
+  gives its silhouette; lit, the same pixels are bright;
+* a 90 degree environment rotation (by a right-button mouse drag) moves the lit side
+  of the object from left to right (synthetic ``sun`` map: at 257 degrees the sun is
+  45 degrees left of the camera's azimuth, at 347 degrees 45 degrees right of it);
+* toggling single scattering and switching the material change the image;
+* a material switch bakes in the background: progress events arrive while new frames
+  keep being shown;
+* the screenshot button writes a PNG (and an EXR) into --screenshot-dir.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app.gui_settings import Settings, SettingsError, plan
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+# ----------------------------------------------------------------------------- settings
+
+def test_plan_names_the_cheapest_work():
+    s = Settings(mesh="teapot-small")
+    assert plan(None, s) >= {"bake", "environment", "relight", "display"}
+    assert plan(s, s.edited(env_rotation_deg=90)) == {"relight", "display"}
+    assert plan(s, s.edited(exposure_ev=-2)) == {"display"}
+    assert plan(s, s.edited(ground=False)) == {"scene"}
+    assert "bake" in plan(s, s.with_preset("ketchup"))
+    assert "bake" in plan(s, s.edited(shadows=False))
+    assert "bake" in plan(s, s.edited(unit_mm=2.0))
+    assert plan(s, s.edited(env="sun")) == {"environment", "relight", "display"}
+    assert plan(s, s) == set()
+
+
+def test_settings_presets_and_validation():
+    from assets.materials import PRESETS
+
+    s = Settings().with_preset("skin1")
+    m = PRESETS["skin1"]
+    assert (s.sigma_s, s.sigma_a, s.eta, s.g, s.preset) == (m.sigma_s_prime, m.sigma_a, m.eta, m.g, "skin1")
+    assert s.edited(eta=1.5).preset == "custom"
+    assert s.material().sigma_s_prime == m.sigma_s_prime
+    assert Settings(env_rotation_deg=450).env_rotation_deg == 90.0
+    assert s.components() == {"multiple", "single", "specular"}
+    with pytest.raises(SettingsError):
+        Settings(light_terms=0)
+    with pytest.raises(SettingsError):
+        Settings(sigma_s=(1.0, -1.0, 1.0))
+    with pytest.raises(SettingsError):
+        Settings(unit_mm=0.0)
+
+
+def test_view_arguments_build_settings():
+    from app.cli import build_parser
+    from app.gui_settings import from_args
+
+    ns = build_parser().parse_args(["view", "teapot-small", "--material", "ketchup", "--env", "sun",
+                                    "--env-rotate", "30", "--max-samples", "500", "--no-shadows"])
+    s = from_args(ns)
+    assert (s.mesh, s.preset, s.env, s.env_rotation_deg, s.max_samples, s.shadows) == \
+        ("teapot-small", "ketchup", "sun", 30.0, 500, False)
+    s0 = from_args(build_parser().parse_args(["view"]))
+    assert (s0.mesh, s0.preset, s0.env) == ("teapot", "marble", "park")
+
+
+def test_no_display_is_one_line_and_exit_2():
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    p = subprocess.run([sys.executable, "-m", "app.cli", "view"], cwd=ROOT, env=env, capture_output=True,
+                       text=True, timeout=60)
+    assert p.returncode == 2
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and "no display" in lines[0] and "translume render" in lines[0]
+
+
+# ----------------------------------------------------------------------------- mouse and workers
+
+def test_env_drag_routing():
+    from app.gui import EnvDrag
+
+    d = EnvDrag(0.5)
+    assert d.event("down", 10, False, True, False) == (False, 0.0)      # plain left: camera orbit
+    assert d.event("drag", 50, False, True, False) == (False, 0.0)
+    assert d.event("up", 50, False, False, False) == (False, 0.0)
+    assert d.event("down", 10, True, False, False) == (True, 0.0)       # right button
+    assert d.event("drag", 30, True, False, False) == (True, 10.0)
+    assert d.event("drag", 20, True, False, False) == (True, -5.0)
+    assert d.event("up", 20, False, False, False) == (True, 0.0)
+    assert d.event("drag", 90, False, False, False) == (False, 0.0)     # no drag after release
+    assert d.event("down", 0, False, True, True) == (True, 0.0)         # shift + left
+    assert d.event("drag", 4, False, True, True) == (True, 2.0)
+
+
+def test_latest_worker_drops_stale_requests():
+    from app.gui_workers import LatestWorker
+
+    gate = threading.Event()
+    seen, results = [], []
+
+    def fn(req):
+        seen.append(req)
+        if req == 0:
+            gate.wait(5)
+        return req * 10
+
+    w = LatestWorker(fn, lambda req, res: results.append(res))
+    w.submit(0)
+    t0 = time.monotonic()
+    while not seen and time.monotonic() - t0 < 5:
+        time.sleep(0.001)
+    for k in range(1, 11):
+        w.submit(k)
+    gate.set()
+    assert w.wait_idle(5)
+    assert seen == [0, 10] and results == [0, 100]
+    assert (w.submitted, w.dropped, w.done) == (11, 9, 2)
+    w.stop()
+
+
+def test_latest_worker_reports_errors_and_keeps_running():
+    from app.gui_workers import LatestWorker
+
+    errors, results = [], []
+
+    def fn(req):
+        if req == "bad":
+            raise ValueError("boom")
+        return req
+
+    w = LatestWorker(fn, lambda q, r: results.append(r), lambda q, e: errors.append(str(e)))
+    w.submit("bad")
+    assert w.wait_idle(5)
+    w.submit("good")
+    assert w.wait_idle(5)
+    assert errors == ["boom"] and results == ["good"] and w.failed == 1
+    w.stop()
+
+
+def test_posting_progress():
+    from app.gui_workers import PostingProgress
+
+    msgs = []
+    p = PostingProgress(msgs.append, interval=1e9)  # advance never posts on its own
+    p.start("visibility", 10)
+    p.advance(4)
+    p.advance(4)
+    p.finish("visibility", 1.5, False)
+    p.start("mesh", None)
+    p.finish("mesh", 0.0, True)
+    assert [m["fraction"] for m in msgs] == [0.0, 1.0, None, None]
+    assert msgs[1]["final"] and msgs[1]["done"] == 10 and msgs[3]["text"] == "reused from cache"
+    p2 = PostingProgress(msgs.append, interval=0.0)
+    p2.start("x", 4)
+    p2.advance(1)
+    assert msgs[-1]["fraction"] == 0.25
+
+
+# ----------------------------------------------------------------------------- environment drawing
+
+def test_latlong_mapping_round_trip():
+    from app.gui_env import direction_to_latlong, latlong_directions
+
+    d = latlong_directions(8, 16)
+    assert np.allclose(np.linalg.norm(d, axis=-1), 1.0)
+    theta, phi = direction_to_latlong(d[1:-1, :-1])
+    assert np.allclose(theta, np.pi * np.arange(1, 8)[:, None] / 8 + 0 * phi)
+    assert np.allclose(phi, 2 * np.pi * np.arange(16)[None, :] / 16 + 0 * theta)
+    # DESIGN.md section 4: u = 0.25 (phi = pi/2) on the horizon is +X, v = 0 is +Y.
+    assert np.allclose(d[4, 4], [1.0, 0.0, 0.0]) and np.allclose(d[0, 3], [0.0, 1.0, 0.0])
+
+
+def test_bin_latlong_conserves_power_and_keeps_a_sun():
+    from app.gui_env import bin_latlong, latlong_directions
+
+    rng = np.random.default_rng(1)
+    d = rng.normal(size=(20000, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    dw = np.full(len(d), 4 * np.pi / len(d))
+    rad = np.ones((len(d), 3))
+    rad[7] = 5000.0  # one very bright sample
+    avg, w = bin_latlong(d, dw, rad, 12, 24)
+    core = np.s_[:, :-1]  # column 24 repeats column 0; pole rows are one cell each
+    power = (avg[core] * w[core][..., None])
+    total = power[1:-1].sum(axis=(0, 1)) + power[0, 0] + power[-1, 0]
+    assert np.allclose(total, (rad * dw[:, None]).sum(axis=0))
+    dirs = latlong_directions(12, 24)
+    i, j = np.unravel_index(np.argmax(avg[..., 0]), avg.shape[:2])
+    assert np.degrees(np.arccos(np.clip(dirs[i, j] @ d[7], -1, 1))) < 15.0 + 1e-9
+    assert avg[i, j, 0] > 50  # the sun's power is averaged over its cell only
+    others = (w > 0) & ~np.isclose(avg[..., 0], avg[i, j, 0])
+    assert others.sum() > 0.9 * w.size and np.allclose(avg[others], 1.0)
+
+
+def test_sky_sphere_faces_inward_and_rotates_like_the_lighting():
+    from app.gui_env import sky_sphere, transform
+    from app.lighting import lighting_cube, rotation_y
+    from assets.envmaps import load_environment
+    from bake import cubemap
+
+    env = load_environment("sun")
+    sky = sky_sphere(env, 48, 96)
+    p = sky.directions[sky.triangles]
+    n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    area = np.linalg.norm(n, axis=1)
+    ok = area > 1e-9  # the pole rows have degenerate triangles
+    assert np.all(np.sum(n[ok] * p[ok].mean(axis=1), axis=1) < 0)
+    bright = sky.directions[np.argmax(sky.radiance[:, 0])].astype(np.float64)
+    R = rotation_y(90.0)
+    moved = (transform(R) @ np.append(bright, 1.0))[:3]
+    cube = lighting_cube(env, 32, R)
+    k = np.unravel_index(np.argmax(cube[..., 0]), cube.shape[:3])
+    lit = cubemap.texel_directions(32)[k]
+    assert np.degrees(np.arccos(np.clip(moved @ lit, -1, 1))) < 5.0
+
+
+def test_display_colours_are_the_png_tonemap():
+    from app.gui_env import display_colours
+    from app.imageio import tonemap
+
+    r = np.random.default_rng(0).uniform(0, 3, size=(100, 3)).astype(np.float32)
+    for ev in (-1.0, 0.0, 2.0):
+        assert np.array_equal(np.rint(display_colours(r, ev) * 255).astype(np.uint8), tonemap(r[None], ev)[0])
+
+
+def test_ground_shading_uniform_sky_and_shadow():
+    from app.gui_env import GroundShading, ground_grid
+
+    # An unoccluded plane under a uniform sky of radiance 1 has radiance albedo (cos integral = pi).
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 0, 1]], np.float32)
+    gpos, gtri, h, side = ground_grid(v, n=5)
+    assert np.allclose(gpos[:, 1], h) and side > 0 and gtri.max() == len(gpos) - 1
+    n = np.cross(gpos[gtri[:, 1]] - gpos[gtri[:, 0]], gpos[gtri[:, 2]] - gpos[gtri[:, 0]])
+    assert np.all(n[:, 1] > 0)
+    # A tiny occluder far outside the plane (the solver needs one triangle).
+    speck = np.array([[50, 50, 50], [50.001, 50, 50], [50, 50, 50.001]], np.float32)
+    gs = GroundShading(gpos, speck, np.array([[0, 1, 2]], np.int32), albedo=0.5)
+    white = np.ones((6, 32, 32, 3))
+    rad = gs.radiance(white)
+    assert np.allclose(rad, 0.5, rtol=0.02)
+    # A big occluder right above the centre darkens the centre vertices.
+    big = np.array([[-5, 0.5, -5], [5, 0.5, -5], [0, 0.5, 5]], np.float32)
+    gs2 = GroundShading(gpos, big, np.array([[0, 1, 2]], np.int32), albedo=0.5)
+    centre = np.linalg.norm(gpos[:, [0, 2]] - gpos[:, [0, 2]].mean(axis=0), axis=1) < 0.2 * side
+    assert centre.any() and np.all(gs2.radiance(white)[centre] < 0.5 * 0.7)
+
+
+@pytest.mark.gl
+def test_marble_factor_matches_the_display_shader():
+    """Per-vertex marble (numpy) against the GLSL shader of the headless renderer."""
+    from conftest import require_gl
+
+    require_gl()
+    from app.camera import Camera, bounding_sphere
+    from app.gui_env import marble_factor
+    from app.render_gl import MARBLE_CELLS_PER_RADIUS, HeadlessRenderer
+
+    verts = np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], np.float32)
+    tris = np.array([[0, 1, 2], [0, 2, 3]], np.int32)
+    cam = Camera(eye=(0, 0, 3), target=(0, 0, 0), fov_deg=30.0, width=64, height=64, near=0.1, far=10)
+    with HeadlessRenderer() as r:
+        img = r.render(verts, tris, np.ones_like(verts), cam, texture="marble", samples=1)
+    d = cam.ray_directions().reshape(-1, 3)
+    pts = np.asarray(cam.eye) + d * (-cam.eye[2] / d[:, 2])[:, None]
+    inside = np.all(np.abs(pts[:, :2]) < 0.98, axis=1)
+    centre, radius = bounding_sphere(verts)
+    ref = marble_factor(pts[inside], centre, MARBLE_CELLS_PER_RADIUS / radius)
+    got = img.reshape(-1, 3)[inside]
+    assert ref.min() < 0.6 and ref.max() > 0.99  # the patch has veins and light stone
+    assert np.mean(np.abs(got - ref)) < 0.01
+
+
+# ----------------------------------------------------------------------------- the window under Xvfb
+
+def _free_display() -> int:
+    for n in range(90, 200):
+        if not Path(f"/tmp/.X{n}-lock").exists() and not Path(f"/tmp/.X11-unix/X{n}").exists():
+            return n
+    raise RuntimeError("no free X display number")
+
+
+@pytest.fixture(scope="module")
+def xvfb():
+    exe = shutil.which("Xvfb")
+    if exe is None:
+        if os.environ.get("CI"):
+            pytest.fail("Xvfb is required in CI (bootstrap installs it)")
+        pytest.skip("Xvfb not installed")
+    for _ in range(5):
+        n = _free_display()
+        proc = subprocess.Popen([exe, f":{n}", "-screen", "0", "1280x1024x24", "-nolisten", "tcp"],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 10 and proc.poll() is None:
+            if Path(f"/tmp/.X11-unix/X{n}").exists():
+                break
+            time.sleep(0.05)
+        if proc.poll() is None:
+            break
+    else:
+        pytest.fail("could not start Xvfb")
+    try:
+        yield f":{n}"
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+
+OFF = [{"ui": "multiple", "value": False}, {"ui": "single", "value": False}, {"ui": "specular", "value": False}]
+ON = [{"ui": "multiple", "value": True}, {"ui": "single", "value": True}, {"ui": "specular", "value": True}]
+
+
+@pytest.fixture(scope="module")
+def session(xvfb, tmp_path_factory):
+    """One run of the real window; returns (log dict, folder with the screenshots)."""
+    out = tmp_path_factory.mktemp("gui")
+    shots = out / "button"
+
+    def shot(name):
+        return [{"wait": "idle"}, {"screenshot": str(out / f"{name}.png")}]
+
+    drag = [["down", 100, True, False, False]] + [["drag", 100 + 20 * k, True, False, False] for k in range(1, 10)] \
+        + [["up", 280, False, False, False]]
+    steps = ([{"ui": "ground", "value": False}, {"ui": "exposure_ev", "value": -2.0}]
+             + OFF + shot("off") + ON + shot("lit257")
+             + [{"mouse": drag}, {"log_settings": True}] + shot("lit347")
+             + [{"ui": "single", "value": False}] + shot("nosingle") + [{"ui": "single", "value": True}]
+             + [{"wait": "idle"}, {"ui": "preset", "value": "ketchup"}, {"animate_until_loaded": 3.0},
+                {"ui": "env_rotation_deg", "value": 347.0}] + shot("ketchup")
+             + [{"ui": "screenshot"}, {"log_settings": True}, {"quit": True}])
+    script = out / "script.json"
+    script.write_text(json.dumps(steps))
+    log = out / "log.json"
+    env = dict(os.environ, DISPLAY=xvfb)
+    env.pop("WAYLAND_DISPLAY", None)
+    env.setdefault("NUMBA_CACHE_DIR", str(ROOT / ".venv" / "numba-cache"))
+    cmd = [sys.executable, "-m", "app.cli", "view", "teapot-small", "--max-samples", "2000", "--env", "sun",
+           "--env-rotate", "257", "--width", "960", "--height", "600", "--cache-dir", str(out / "cache"),
+           "--screenshot-dir", str(shots), "--test-script", str(script), "--test-log", str(log)]
+    p = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=240)
+    assert p.returncode == 0, p.stderr[-2000:]
+    data = json.loads(log.read_text())
+    assert data["exit_code"] == 0 and not data["error"], data
+    return data, out, shots
+
+
+def _img(path):
+    from app.imageio import read_png
+
+    return read_png(path).astype(np.float64)
+
+
+def _silhouette(out):
+    off = _img(out / "off.png")
+    mask = off.sum(axis=2) == 0
+    return mask
+
+
+def test_window_object_visible(session):
+    _, out, _ = session
+    mask = _silhouette(out)
+    h, w = mask.shape
+    rows, cols = np.nonzero(mask)
+    assert mask.sum() > 0.05 * h * w  # the black (unlit) object covers a good part of the view
+    assert abs(rows.mean() / h - 0.5) < 0.2 and abs(cols.mean() / w - 0.5) < 0.2
+    lit = _img(out / "lit257.png")
+    assert np.mean(lit[mask].sum(axis=1) > 30) > 0.9   # lit, the same pixels are bright
+    assert np.mean(lit[~mask]) > 5                      # and the environment is drawn around it
+
+
+def _lit_side(img, mask):
+    """Brightness-weighted column of the object minus its silhouette's mean column (pixels)."""
+    lum = img.sum(axis=2) * mask
+    cols = np.arange(mask.shape[1])[None, :]
+    return float((lum * cols).sum() / lum.sum() - (mask * cols).sum() / mask.sum())
+
+
+def test_window_rotating_environment_moves_the_lit_side(session):
+    data, out, _ = session
+    mask = _silhouette(out)
+    before = _lit_side(_img(out / "lit257.png"), mask)
+    after = _lit_side(_img(out / "lit347.png"), mask)
+    assert before < -3 and after > 3, (before, after)
+    rot = [e for e in data["events"] if e["kind"] == "settings"][0]["env_rotation_deg"]
+    assert rot == pytest.approx(347.0)
+
+
+def test_window_single_scattering_and_material_change_the_image(session):
+    _, out, _ = session
+    mask = _silhouette(out)
+    lit = _img(out / "lit347.png")
+    for name in ("nosingle", "ketchup"):
+        other = _img(out / f"{name}.png")
+        assert np.mean(np.abs(other - lit)[mask]) > 2.0, name
+
+
+def test_window_bake_shows_progress_while_frames_arrive(session):
+    data, _, _ = session
+    ev = data["events"]
+    start = next(i for i, e in enumerate(ev) if e["kind"] == "step" and e["step"].get("ui") == "preset")
+    end = next(i for i, e in enumerate(ev) if e["kind"] == "loaded" and i > start)
+    during = ev[start:end]
+    progress = [e for e in during if e["kind"] == "progress"]
+    fracs = [e["fraction"] for e in progress if e["fraction"] is not None]
+    assert progress and all(e["visible"] for e in progress)
+    assert len(fracs) >= 2 and max(fracs) == 1.0 and min(fracs) < 1.0
+    results = [e for e in during if e["kind"] == "result" and e["baking"]]
+    assert len(results) >= 3  # the old result kept being relit and drawn during the bake
+    assert ev[end]["preset"] == "ketchup" and not ev[end]["cache_hit"]
+
+
+def test_window_screenshot_button_writes_files(session):
+    data, _, shots = session
+    pngs = sorted(shots.glob("*.png"))
+    assert len(pngs) == 1
+    img = _img(pngs[0])
+    assert img.ndim == 3 and img.std() > 1
+    assert pngs[0].with_suffix(".exr").exists() or any(
+        e["kind"] == "screenshot" and e["errors"] for e in data["events"])

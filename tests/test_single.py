@@ -1,0 +1,492 @@
+"""Single scattering (K-term separable HG), per-vertex visibility/thickness and the baseline.
+
+The HG multiplet spectrum (2l+1 equal singular values ~ g^l) and the monotone K-term
+error are tested in tests/test_phase.py; here the bake reports that error.
+
+References used here are independent of bake/single.py and bake/single_kernels.py:
+closed forms (Hanrahan-Krueger semi-infinite slab, exact depth integrals), numpy
+brute force of the paper's eq. 9-10 built from bake.phase's own lookup and
+bake.haar, and a fine-quadrature evaluation of the full (unfactorised) HG integral.
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+from bake.cubemap import box_downsample, texel_directions, texel_solid_angles
+from bake.haar import coarse_to_fine_index, haar_cube
+from bake.material import LUMINANCE, Material
+from bake.phase import factor_phase, henyey_greenstein, reconstruction_errors
+from bake.profiles import fresnel_transmittance
+from bake.single import (depth_samples, evaluate_baseline, evaluate_single, refract,
+                         single_transport, unpack_visibility, vertex_thickness, vertex_visibility)
+from bake.single_kernels import FACE_TABLE_ARRAY, cube_lookup, single_kernel, top_k_select
+from bake.transport import SparseVectors
+
+R = 16
+WHITE = haar_cube(np.ones((6, 32, 32)))  # uniform environment of radiance 1, 32x32 Haar basis
+
+
+# ------------------------------------------------------------------------------- helpers
+def slab_mesh(sx=40.0, depth=10.0, n=8):
+    """Closed box [-sx/2, sx/2] x [-depth, 0] x [-sx/2, sx/2]; top face (+Y) an n x n grid."""
+    verts, faces = [], []
+
+    def grid(origin, du, dv, nu, nv):
+        base = len(verts)
+        for j in range(nv + 1):
+            for i in range(nu + 1):
+                verts.append(origin + du * i / nu + dv * j / nv)
+        for j in range(nv):
+            for i in range(nu):
+                a = base + j * (nu + 1) + i
+                b, c, d = a + 1, a + nu + 1, a + nu + 2
+                faces.extend([(a, c, b), (b, c, d)])
+
+    X, Y, Z = np.eye(3)
+    h = sx / 2
+    grid(np.array([-h, 0, -h]), sx * X, sx * Z, n, n)                    # top, normal +Y
+    grid(np.array([-h, -depth, -h]), sx * Z, sx * X, 2, 2)               # bottom
+    grid(np.array([-h, -depth, h]), sx * X, depth * Y, 2, 1)             # +Z
+    grid(np.array([h, -depth, -h]), -sx * X, depth * Y, 2, 1)            # -Z
+    grid(np.array([h, -depth, h]), -sx * Z, depth * Y, 2, 1)             # +X
+    grid(np.array([-h, -depth, -h]), sx * Z, depth * Y, 2, 1)            # -X
+    return np.array(verts), np.array(faces, dtype=np.int64)
+
+
+def snell(w, n, eta):
+    """Independent refraction: rotate w about n x w so that sin(theta_t) = sin(theta_i) / eta."""
+    w = np.asarray(w, float)
+    n = np.broadcast_to(np.asarray(n, float), w.shape)
+    cos_i = np.clip(np.sum(w * n, axis=-1), -1, 1)
+    theta_t = np.arcsin(np.sqrt(1 - cos_i ** 2) / eta)
+    tang = w - cos_i[..., None] * n
+    norm = np.linalg.norm(tang, axis=-1, keepdims=True)
+    tang = np.where(norm > 1e-12, tang / np.maximum(norm, 1e-300), 0.0)
+    return np.cos(theta_t)[..., None] * n + np.sin(theta_t)[..., None] * tang
+
+
+def reference_transport(vis, n, d_m, mat, factors, N):
+    """Dense T (6144, 3K) of one vertex: the paper's eq. 9-10 in numpy (texel basis -> Haar 16 -> 32)."""
+    d = texel_directions(R).reshape(-1, 3)
+    dw = texel_solid_angles(R).reshape(-1)
+    cos_i = d @ n
+    up = (cos_i > 0) & vis.reshape(-1)
+    wt = snell(d, n, mat.eta)
+    cos_t = wt @ n
+    g = factors.light_weights(wt)  # (T, K), bake.phase's numpy lookup
+    sig_s = mat.sigma_sp / (1 - mat.g)
+    sig_t = mat.sigma_a_arr + sig_s
+    lum = float(LUMINANCE @ sig_t)
+    xi = (np.arange(N) + 0.5) / N
+    lam = 1 - math.exp(-lum * d_m)
+    s = -np.log(1 - lam * xi) / lum
+    pdf = lum * np.exp(-lum * s) / lam
+    # D[j, c] = (1/N) sum_i exp(-sig_t,c s_i (1 + 1/cos_t_j)) / pdf_i
+    att = np.exp(-sig_t[None, :, None] * s[None, None, :] * (1 + 1 / np.maximum(cos_t, 1e-300))[:, None, None])
+    D = (att / pdf).mean(axis=2)
+    base = np.where(up, fresnel_transmittance(mat.eta, np.maximum(cos_i, 0)) * dw, 0.0)
+    T = base[:, None, None] * g[:, :, None] * (sig_s * D)[:, None, :]  # (T, K, 3)
+    k = g.shape[1]
+    cube = np.moveaxis(T.reshape(6, R, R, k * 3), -1, 0)
+    coarse = haar_cube(cube)  # (3K, 1536)
+    out = np.zeros((6144, 3 * k))
+    out[coarse_to_fine_index(R, 32)] = coarse.T * 0.5
+    return out
+
+
+def run_kernel(vis, normals, thick, mat, factors, N, terms=1536, bl_terms=1536, table_nodes=128):
+    sig_s = mat.sigma_sp / (1 - mat.g)
+    sig_t = mat.sigma_a_arr + sig_s
+    xi = (np.arange(1, N + 1) - 0.5) / N
+    packed = np.packbits(vis.reshape(len(vis), -1), axis=1)
+    light = np.ascontiguousarray(np.moveaxis(factors.light, 0, -1))
+    cnt, idx, val, bcnt, bidx, bval = single_kernel(
+        packed, np.ascontiguousarray(normals, float), np.asarray(thick, float), texel_directions(R),
+        texel_solid_angles(R), FACE_TABLE_ARRAY, light, mat.eta, sig_s, sig_t, float(LUMINANCE @ sig_t),
+        xi, terms, bl_terms, 32, table_nodes)
+    dense = np.zeros((len(normals), 6144, val.shape[2]))
+    bdense = np.zeros((len(normals), 6144))
+    for v in range(len(normals)):
+        dense[v, idx[v, :cnt[v]]] = val[v, :cnt[v]]
+        bdense[v, bidx[v, :bcnt[v]]] = bval[v, :bcnt[v]]
+    return dense, bdense, cnt, idx
+
+
+def random_unit(rng, n):
+    x = rng.normal(size=(n, 3))
+    return x / np.linalg.norm(x, axis=1, keepdims=True)
+
+
+MAT = Material((1.2, 1.0, 0.8), (0.05, 0.02, 0.1), eta=1.0, g=0.0)  # sigma_t within 0.85-1.2 of |sigma_t|
+
+
+# ------------------------------------------------------------------------------ geometry
+def test_refract_obeys_snell():
+    rng = np.random.default_rng(1)
+    n = random_unit(rng, 200)
+    w = random_unit(rng, 200)
+    w = np.where((np.sum(w * n, 1) < 0)[:, None], -w, w)
+    for eta in (1.0, 1.3, 1.5):
+        t = refract(w, n, eta)
+        np.testing.assert_allclose(np.linalg.norm(t, axis=1), 1, atol=1e-12)
+        np.testing.assert_allclose(t, snell(w, n, eta), atol=1e-9)
+    np.testing.assert_allclose(refract(w, n, 1.0), w, atol=1e-12)
+
+
+def test_depth_samples_exact_for_the_sampling_density():
+    d = np.array([0.5, 3.0, 50.0])
+    for lum in (0.3, 2.0):
+        s, w = depth_samples(d, lum, 5)
+        assert np.all((s > 0) & (s < d[:, None]))
+        # pdf proportional to exp(-lum s): the estimator of int exp(-lum s) is exact
+        np.testing.assert_allclose(np.sum(w * np.exp(-lum * s), 1), -np.expm1(-lum * d) / lum, rtol=1e-12)
+
+
+@pytest.mark.parametrize("mu", [1.0, 0.6, 0.25])
+def test_deterministic_samples_converge_to_exact_depth_integral(mu):
+    # int_0^d exp(-sigma_c s (1 + 1/mu)) ds in closed form, sampling with |sigma_t| != sigma_c
+    d_m, lum, sigma_c = 4.0, 1.0, 1.3
+    a = sigma_c * (1 + 1 / mu)
+    exact = -math.expm1(-a * d_m) / a
+    errs = []
+    for n in (1, 2, 4, 8, 16, 32, 64, 256):
+        s, w = depth_samples(np.array([d_m]), lum, n)
+        errs.append(abs(np.sum(w * np.exp(-a * s)) / exact - 1))
+    assert all(e2 <= e1 for e1, e2 in zip(errs, errs[1:]))
+    assert errs[-1] < 2e-4 and errs[-1] < errs[0] / 100
+
+
+def test_thickness_of_slab():
+    v, f = slab_mesh(depth=10.0)
+    top = v[:, 1] > -1e-9
+    inner = top & (np.abs(v[:, 0]) < 15) & (np.abs(v[:, 2]) < 15)
+    n = np.tile([0.0, 1.0, 0.0], (inner.sum(), 1))
+    d = vertex_thickness(v, f, v[inner], n, 1e-3, 1e3)
+    np.testing.assert_allclose(d, 10.0, rtol=1e-5)
+    # nothing hit (pointing out of the box): the cap
+    assert vertex_thickness(v, f, v[inner][:2], -n[:2], 1e-3, 77.0).tolist() == [77.0, 77.0]
+
+
+def test_fast_visibility_equals_compute_visibility_and_box_filtered_32():
+    from bake.mesh import load_mesh
+    from bake.visibility import compute_visibility
+
+    mesh = load_mesh("teapot-small")
+    v, nrm = mesh.vertices_mm, mesh.vertex_normals
+    sel = np.arange(0, len(v), 4)
+    diag = float(np.linalg.norm(v.max(0) - v.min(0)))
+    off = 2e-4 * diag
+    packed, rays = vertex_visibility(v, mesh.triangles, v[sel], nrm[sel], off)
+    vis16 = unpack_visibility(packed)
+    assert packed.shape == (len(sel), 192) and packed.dtype == np.uint8
+    assert rays == int((nrm[sel] @ texel_directions(R).reshape(-1, 3).T > 0).sum())
+    ref16 = compute_visibility(v, mesh.triangles, v[sel], nrm[sel], 16, off, "embree")
+    np.testing.assert_array_equal(vis16, ref16)
+    # 16x16 point samples against the 2x2 mean of the 32x32 visibility (majority vote)
+    vis32 = compute_visibility(v, mesh.triangles, v[sel], nrm[sel], 32, off, "embree")
+    frac = box_downsample(vis32.astype(np.float64))
+    decided = frac != 0.5
+    agree = (vis16 == (frac > 0.5))[decided].mean()
+    assert decided.mean() > 0.95
+    assert agree >= 0.97
+    # no shadows: exactly the upper hemisphere
+    flat, zero = vertex_visibility(v, mesh.triangles, v[sel], nrm[sel], off, shadows=False)
+    assert zero == 0
+    np.testing.assert_array_equal(unpack_visibility(flat),
+                                  np.einsum("nk,frck->nfrc", nrm[sel], texel_directions(R)) > 0)
+
+
+# --------------------------------------------------------------------------- kernels
+def test_cube_lookup_matches_phase_lookup():
+    f = factor_phase(0.5, 6, R)
+    table = np.ascontiguousarray(np.moveaxis(f.light, 0, -1))
+    rng = np.random.default_rng(4)
+    d = np.concatenate([random_unit(rng, 300), texel_directions(R).reshape(-1, 3)[::7],
+                        np.eye(3), -np.eye(3), [[1, 1, 0], [0, 1, 1], [1, 1, 1]]])
+    out = np.empty(6)
+    got = np.array([(cube_lookup(table, FACE_TABLE_ARRAY, *x, out), out.copy())[1] for x in d])
+    np.testing.assert_allclose(got, f.light_weights(d), rtol=1e-12, atol=1e-15)
+
+
+def test_top_k_select_matches_sort():
+    rng = np.random.default_rng(2)
+    for k in (1, 5, 32, 200):
+        mag = np.round(rng.random(300) * 20) / 20  # many ties
+        mag[rng.random(300) < 0.2] = 0.0
+        sel = np.empty(k, np.int64)
+        m = top_k_select(mag, k, sel)
+        order = sorted(np.nonzero(mag > 0)[0], key=lambda j: (-mag[j], j))[:k]
+        assert m == len(order)
+        assert sel[:m].tolist() == sorted(order)
+
+
+@pytest.mark.parametrize("eta, g, K", [(1.3, 0.5, 6), (1.0, 0.0, 6), (1.5, -0.3, 4)])
+def test_kernel_matches_numpy_reference(eta, g, K):
+    mat = Material((1.2, 1.0, 0.8), (0.05, 0.4, 0.1), eta=eta, g=g)
+    factors = factor_phase(g, K, R)
+    rng = np.random.default_rng(5)
+    normals = random_unit(rng, 4)
+    vis = rng.random((4, 6, R, R)) < 0.8
+    thick = np.array([0.3, 2.0, 8.0, 100.0])
+    exact, bexact, cnt, _ = run_kernel(vis, normals, thick, mat, factors, 8, table_nodes=0)
+    tabled, _, _, _ = run_kernel(vis, normals, thick, mat, factors, 8, table_nodes=128)
+    for v in range(4):
+        ref = reference_transport(vis[v], normals[v], thick[v], mat, factors, 8)
+        np.testing.assert_allclose(exact[v], ref, rtol=1e-9, atol=1e-14 * np.abs(ref).max())
+        np.testing.assert_allclose(tabled[v], ref, atol=2e-4 * np.abs(ref).max())
+        # baseline: V max(0, n.w) dw, no Fresnel
+        d = texel_directions(R)
+        b = vis[v] * np.maximum(d @ normals[v], 0) * texel_solid_angles(R)
+        bref = np.zeros(6144)
+        bref[coarse_to_fine_index(R, 32)] = haar_cube(b) * 0.5
+        np.testing.assert_allclose(bexact[v], bref, rtol=1e-9, atol=1e-15)
+    assert factors.terms * 3 == exact.shape[2]
+
+
+def test_isotropic_k_terms_equal_isotropic_evaluation():
+    mat = Material((1.2, 1.0, 0.8), (0.05, 0.4, 0.1), eta=1.3, g=0.0)
+    f6 = factor_phase(0.0, 6, R)
+    assert f6.terms == 1 and f6.relative_error < 1e-12
+    rng = np.random.default_rng(8)
+    normals = random_unit(rng, 3)
+    vis = rng.random((3, 6, R, R)) < 0.7
+    thick = np.array([0.5, 3.0, 40.0])
+    got, _, _, _ = run_kernel(vis, normals, thick, mat, f6, 8)
+
+    class Iso:  # p = 1/(4 pi) = g_0 h_0 with g_0 = h_0 = 1/sqrt(4 pi)
+        light = np.full((1, 6, R, R), 1 / math.sqrt(4 * math.pi))
+
+    iso, _, _, _ = run_kernel(vis, normals, thick, mat, Iso, 8)
+    np.testing.assert_allclose(got, iso, rtol=1e-12, atol=1e-18)
+    # evaluated radiance: F_t(cos_o) / (4 pi) * <T/g_0, L>, whatever the view direction
+    wo = random_unit(rng, 3)
+    wo = np.where((np.sum(wo * normals, 1) < 0)[:, None], -wo, wo)
+    light = WHITE
+    L = evaluate_single(got, f6.view, normals, wo, mat.eta, light)
+    base = np.einsum("vjc,j->vc", iso, light) / math.sqrt(4 * math.pi)
+    ft = fresnel_transmittance(mat.eta, np.sum(wo * normals, 1))
+    np.testing.assert_allclose(L, ft[:, None] * base, rtol=1e-10)
+
+
+# ------------------------------------------------------------------------------- physics
+@pytest.fixture(scope="module")
+def slab():
+    v, f = slab_mesh(sx=40.0, depth=10.0, n=8)
+    top = np.nonzero((v[:, 1] > -1e-9) & (np.abs(v[:, 0]) < 1e-9) & (np.abs(v[:, 2]) < 1e-9))[0]
+    assert len(top) == 1
+    return v, f, v[top], np.array([[0.0, 1.0, 0.0]])
+
+
+def test_hanrahan_krueger_slab_normal_view(slab):
+    v, f, p, n = slab
+    mat = MAT
+    thick = vertex_thickness(v, f, p, n, 1e-3, 1e3)
+    vis, _ = vertex_visibility(v, f, p, n, 1e-3)
+    assert unpack_visibility(vis).sum() == 768  # the top centre sees its whole hemisphere
+    factors = factor_phase(mat.g, 6, R)
+    want = (1 - math.log(2)) / 2 * mat.sigma_s / mat.sigma_t  # HK: (sigma_s/sigma_t)(1 - ln 2)/2
+    for samples, tol in ((8, 0.03), (64, 0.01)):
+        ss, bl = single_transport(vis, n, thick, mat, factors, samples, 32, 128, 8, seed=0)
+        assert ss.q.shape[1] == 3 and ss.scale.shape == (1, 3) and ss.index.dtype == np.uint16
+        got = evaluate_single(ss, factors.view, n, n[0], mat.eta, WHITE)[0]
+        np.testing.assert_allclose(got, want, rtol=tol)
+    # baseline under white light: albedo / pi * int cos = albedo
+    got_bl = evaluate_baseline(bl, np.array([0.3, 0.5, 0.7]), WHITE)[0]
+    np.testing.assert_allclose(got_bl, [0.3, 0.5, 0.7], rtol=0.01)
+
+
+def _brute_force_hg(w_o, n, mat, env, res=64):
+    """Full HG integral of the same model (path along -n, semi-infinite, exact depth integral).
+
+    L_1 = F_t(cos_o) int_{n.w>0} sigma_s p(-w' . w_o') F_t(cos_i) L(w) / (sigma_t (1 + 1/cos_t)) dw
+    on a fine cube quadrature; w' and w_o' refracted (snell() of this file).
+    """
+    d = texel_directions(res).reshape(-1, 3)
+    dw = texel_solid_angles(res).reshape(-1)
+    cos_i = d @ n
+    up = cos_i > 0
+    d, dw, cos_i = d[up], dw[up], cos_i[up]
+    wt = snell(d, n, mat.eta)
+    wo_t = snell(w_o[None], n, mat.eta)[0]
+    p = henyey_greenstein(-(wt @ wo_t), mat.g)
+    cos_t = wt @ n
+    sig_s, sig_t = mat.sigma_sp / (1 - mat.g), mat.sigma_a_arr + mat.sigma_sp / (1 - mat.g)
+    depth = 1 / (sig_t[None, :] * (1 + 1 / cos_t)[:, None])
+    integrand = (p * fresnel_transmittance(mat.eta, cos_i) * dw)[:, None] * sig_s * depth * env(d)
+    return fresnel_transmittance(mat.eta, w_o @ n) * integrand.sum(0)
+
+
+def test_tilted_view_g05_matches_brute_force_hg_integral(slab):
+    v, f, p, n = slab
+    mat = Material((1.2, 1.0, 0.8), (0.05, 0.02, 0.1), eta=1.3, g=0.5)
+    thick = vertex_thickness(v, f, p, n, 1e-3, 1e3)
+    vis, _ = vertex_visibility(v, f, p, n, 1e-3)
+    # a smooth, strongly directional environment (a broad lobe from the -x side, low in the sky)
+    lobe = np.array([-0.8, 0.45, 0.2])
+    lobe /= np.linalg.norm(lobe)
+
+    def env(d):
+        return (np.exp(4.0 * (d @ lobe - 1)) + 0.05)[:, None] * np.array([1.0, 0.8, 0.6])
+
+    from bake.cubemap import texel_directions as td
+    light = haar_cube(np.moveaxis(env(td(32).reshape(-1, 3)).reshape(6, 32, 32, 3), -1, 0)).T  # (6144, 3)
+    theta = math.radians(50)
+    # Back-scattering geometry (light and viewer above) is where HG g = 0.5 is small, so the
+    # truncated series converges slowly (K = 6 is off by a factor ~2 here, K = 25 by ~15%);
+    # K = 64 (degrees <= 7) converges to the full integral up to the 16x16 tabulation.
+    factors = factor_phase(mat.g, 64, R)
+    ss, _ = single_transport(vis, n, thick, mat, factors, 64, 1536, 1, 8, seed=0)
+    res = {}
+    for side in (1.0, -1.0):  # viewer on the far side of the lobe (forward scattering), then near
+        w_o = np.array([side * math.sin(theta), math.cos(theta), 0.0])
+        want = _brute_force_hg(w_o, n[0], mat, env)
+        got = evaluate_single(ss, factors.view, n, w_o, mat.eta, light)[0]
+        np.testing.assert_allclose(got, want, rtol=0.05)
+        res[side] = want
+    # the two views differ far more than the tolerance: a mirrored w_o' would fail above
+    assert np.all(res[1.0] > 1.3 * res[-1.0])
+
+
+# ------------------------------------------------------------------------------ pipeline
+SMALL = dict(max_samples=600, terms=32, node_terms=32)
+
+
+@pytest.fixture(scope="module")
+def baked(tmp_path_factory):
+    from assets.materials import get_material
+    from bake.pipeline import BakeParams, bake
+    from cache.store import CacheStore
+
+    store = CacheStore(tmp_path_factory.mktemp("single-cache"))
+    mat = get_material("paper-teapot")
+    res = bake("teapot-small", mat, BakeParams(**SMALL), store=store)
+    return store, mat, res
+
+
+def test_pipeline_single_entry_layout(baked):
+    from bake.profiles import profile_params, total_reflectance
+
+    store, mat, res = baked
+    assert not res.cache_hit and res.single is not None
+    a, m = res.single.arrays, res.single.meta
+    V, K = res.vertices, 6
+    assert m["phase_terms"] == K and m["size"] == 6144 and m["bits"] == 8
+    assert a["ss_offsets"].shape == (V + 1,) and a["ss_offsets"].dtype == np.int64
+    nnz = int(a["ss_offsets"][-1])
+    assert a["ss_index"].shape == (nnz,) and a["ss_index"].dtype == np.uint16
+    assert int(a["ss_index"].max()) < 6144
+    assert a["ss_q"].shape == (nnz, 3 * K) and a["ss_q"].dtype == np.int8
+    assert a["ss_scale"].shape == (V, 3 * K) and a["ss_scale"].dtype == np.float32
+    assert np.all(np.diff(a["ss_offsets"]) <= 32)
+    assert a["bl_q"].ndim == 1 and a["bl_scale"].shape == (V,) and a["bl_offsets"].shape == (V + 1,)
+    assert a["phase_light"].shape == a["phase_view"].shape == (K, 6, 16, 16)
+    f = factor_phase(mat.g, K, R)
+    np.testing.assert_allclose(a["phase_view"], f.view, rtol=1e-6, atol=1e-7)
+    assert m["phase_error"] == pytest.approx(f.relative_error)
+    assert m["g"] == 0.5 and m["eta"] == 1.3 and m["single_samples"] == 8 and m["single_terms"] == 32
+    np.testing.assert_allclose(m["albedo"], total_reflectance(profile_params(mat)), rtol=1e-12)
+    # rows are sorted; the thickness/visibility entry lies beside it
+    for v in range(0, V, 97):
+        row = a["ss_index"][a["ss_offsets"][v]:a["ss_offsets"][v + 1]]
+        assert np.all(np.diff(row.astype(int)) > 0)
+    rep = res.report()
+    assert rep["single_bytes"] == res.single.nbytes and rep["bytes"] == res.entry.nbytes + res.single.nbytes
+    assert rep["phase_terms"] == K and rep["phase_error"] == pytest.approx(f.relative_error)
+    for name in ("thickness", "vertex-visibility", "phase", "single", "baseline", "integration"):
+        assert rep["stages"][name]["reused"] is False, name
+    assert rep["stages"]["vertex-visibility"]["rays"] > 0
+    # decoded values agree with a fresh, undithered bake of the same vertices
+    vis = store.load("vertex-visibility", m["vertex_visibility_key"])
+    assert vis.arrays["vis16"].shape == (V, 192) and vis.arrays["thickness"].dtype == np.float32
+    ss = SparseVectors.from_arrays(a, "ss", 8, 6144)
+    sel = np.arange(0, V, 50)
+    ref, _ = single_transport(vis.arrays["vis16"][sel], res.entry.arrays["normals"][sel].astype(float),
+                              vis.arrays["thickness"][sel], mat, f, 8, 32, 128, 8, seed=None)
+    light = WHITE + 0.3 * np.random.default_rng(0).normal(size=6144)
+    got = np.stack([ss.dense(slice(v, v + 1))[0].T @ light for v in sel])
+    want = ref.dense().transpose(0, 2, 1) @ light
+    np.testing.assert_allclose(got, want, atol=0.02 * np.abs(want).max())
+
+
+def test_cache_hit_loads_single(baked):
+    from bake.pipeline import BakeParams, bake
+
+    store, mat, res = baked
+    again = bake("teapot-small", mat, BakeParams(**SMALL), store=store)
+    assert again.cache_hit and again.single is not None
+    assert again.single.path == res.single.path and again.bytes == res.bytes
+    assert all(st["reused"] for st in again.stages.values())
+    assert {"vertex-visibility", "single", "thickness"} <= set(again.stages)
+
+
+def test_material_change_reuses_vertex_visibility(baked):
+    from assets.materials import get_material
+    from bake.pipeline import BakeParams, bake
+
+    store, mat, res = baked
+    skin = bake("teapot-small", get_material("skin1"), BakeParams(**SMALL), store=store)
+    assert not skin.cache_hit and skin.single.path != res.single.path
+    assert skin.stages["vertex-visibility"]["reused"] is True
+    assert skin.stages["thickness"]["reused"] is True
+    assert skin.stages["single"]["reused"] is False
+    assert skin.single.meta["vertex_visibility_key"] == res.single.meta["vertex_visibility_key"]
+    assert skin.single.meta["phase_terms"] == 1  # skin1 has g = 0
+    assert skin.single.arrays["ss_q"].shape[1] == 3
+
+
+def test_no_shadows_is_a_separate_entry(baked):
+    from bake.pipeline import BakeParams, bake
+
+    store, mat, res = baked
+    flat = bake("teapot-small", mat, BakeParams(**SMALL, shadows=False), store=store)
+    assert flat.stages["vertex-visibility"]["reused"] is False
+    vkey = flat.single.meta["vertex_visibility_key"]
+    assert vkey != res.single.meta["vertex_visibility_key"]
+    vis = store.load("vertex-visibility", vkey)
+    normals = flat.entry.arrays["normals"].astype(np.float64)
+    np.testing.assert_array_equal(unpack_visibility(vis.arrays["vis16"]),
+                                  np.einsum("nk,frck->nfrc", normals, texel_directions(R)) > 0)
+    assert len(store.find("vertex-visibility", lambda m: True)) == 2
+
+
+def test_no_single_skips_it_and_keeps_the_transport_key(baked):
+    from bake.pipeline import BakeParams, bake
+
+    store, mat, res = baked
+    only = bake("teapot-small", mat, BakeParams(**SMALL, single=False), store=store)
+    assert only.single is None and only.cache_hit  # the transport entry is shared
+    assert only.cache_path == res.cache_path and only.bytes == res.entry.nbytes
+    assert "single" not in only.stages
+    assert only.report()["single_bytes"] == 0
+
+
+def test_phase_error_in_bake_meta_falls_with_k(baked):
+    from bake.pipeline import BakeParams, bake
+
+    store, mat, res = baked
+    errs = []
+    for k in (1, 4, 9):
+        r = bake("teapot-small", mat, BakeParams(**SMALL, phase_terms=k), store=store)
+        assert r.stages["integration"]["reused"] is True and r.stages["vertex-visibility"]["reused"] is True
+        assert r.single.meta["phase_terms"] == k
+        errs.append(r.single.meta["phase_error"])
+    np.testing.assert_allclose(errs, reconstruction_errors(0.5, 9, R)[[0, 3, 8]], rtol=1e-9)
+    assert errs[0] > errs[1] > res.single.meta["phase_error"] > errs[2]
+
+
+def test_cli_flags_and_bad_input(capsys):
+    from app.cli import build_parser, main, params_from
+
+    ns = build_parser().parse_args(["bake", "teapot-small", "--no-single", "--phase-terms", "4",
+                                    "--single-samples", "16", "--single-terms", "48"])
+    p = params_from(ns)
+    assert (p.single, p.phase_terms, p.single_samples, p.single_terms) == (False, 4, 16, 48)
+    d = params_from(build_parser().parse_args(["bake", "teapot-small"]))
+    assert (d.single, d.phase_terms, d.single_samples, d.single_terms) == (True, 6, 8, 32)
+    for bad, needle in ((["--phase-terms", "0"], "--phase-terms"), (["--single-terms", "5000"], "--single-terms"),
+                        (["--single-samples", "0"], "--single-samples")):
+        assert main(["bake", "teapot-small", *bad]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and needle in err[0]
