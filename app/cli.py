@@ -35,6 +35,8 @@ def _add_bake_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--max-samples", type=int, default=None, help="cap on the number of surface samples")
     g.add_argument("--visibility", default="auto", choices=("auto", "gl", "embree"), help="visibility backend")
     g.add_argument("--no-shadows", action="store_true", help="bake unshadowed transport (V = 1)")
+    g.add_argument("--allocation", default="adaptive", choices=("adaptive", "fixed"),
+                   help="per-vertex truncation: adaptive (--terms on average, default) or fixed (--terms each)")
     g.add_argument("--no-single", action="store_true", help="skip single scattering and the no-scattering baseline")
     g.add_argument("--phase-terms", type=int, default=6, help="K, separable phase-function terms (default 6)")
     g.add_argument("--single-samples", type=int, default=8, help="N, depth samples per vertex for single scattering (default 8)")
@@ -112,7 +114,7 @@ def params_from(ns: argparse.Namespace):
     kw = dict(resolution=ns.resolution, terms=ns.terms, bits=ns.bits, profile=ns.profile,
               spacing_mm=ns.spacing, shadows=not ns.no_shadows, seed=ns.seed, visibility=ns.visibility,
               single=not ns.no_single, phase_terms=ns.phase_terms, single_samples=ns.single_samples,
-              single_terms=ns.single_terms)
+              single_terms=ns.single_terms, allocation=getattr(ns, "allocation", "adaptive"))
     if ns.epsilon is not None:
         kw["epsilon"] = ns.epsilon
     if ns.max_samples is not None:

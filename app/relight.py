@@ -46,8 +46,11 @@ from bake.errors import TranslumeError
 from bake.haar import coarse_to_fine_index
 from bake.profiles import fresnel_reflectance, fresnel_reflectance_scalar
 
-#: Vertices per block of the run-time layout (local index fits uint16).
+#: Vertices per block of the run-time layout (local index fits uint16; a multiple of 16).
 BLOCK = 2048
+#: A (block, coefficient) cell with entries for at least this fraction of the block's
+#: vertices is stored dense (all BLOCK vertices, zeros included).
+DENSE_FRACTION = 0.4
 #: Lighting basis size (6 x 32 x 32).
 SIZE = 6144
 #: Phong exponent of the glossy specular prefilter (about a 10 degree lobe).
@@ -64,104 +67,143 @@ class TransportError(TranslumeError):
 # ----------------------------------------------------------------------------- layout
 
 @njit(cache=True, parallel=True)
-def _build_blocks(offsets, index, block, size, col_ptr, order):
-    """Per block, a stable counting sort of the block's CSR entries by coefficient.
+def _block_counts(offsets, index, block, size, counts):
+    """counts[b, h] = entries of coefficient h among the vertices of block b."""
+    nv = offsets.shape[0] - 1
+    for b in prange(counts.shape[0]):
+        for e in range(offsets[b * block], offsets[min(nv, (b + 1) * block)]):
+            counts[b, index[e]] += 1
 
-    col_ptr (nb, size + 1) int64 receives global entry offsets; order (nnz,) the
-    CSR entry that lands at each position (a permutation inside every block).
+
+@njit(cache=True, parallel=True)
+def _fill_blocks(offsets, index, q, block, cell, col_ptr, local, sq, dq):
+    """Scatter the CSR entries into the dense cells and the per-block sparse columns.
+
+    cell (nb, size) int32 dense cell id or -1; col_ptr (nb, size + 1) global sparse
+    offsets; local (ns,) uint16; sq (ns, C); dq (nd, block * C) zero-initialised.
+    Sparse entries of a column keep increasing vertex order.
     """
     nv = offsets.shape[0] - 1
-    nb = col_ptr.shape[0]
+    nb, size = cell.shape
+    C = q.shape[1]
     for b in prange(nb):
         v0 = b * block
         v1 = min(nv, v0 + block)
-        e0 = offsets[v0]
-        e1 = offsets[v1]
-        counts = np.zeros(size + 1, np.int64)
-        for e in range(e0, e1):
-            counts[index[e] + 1] += 1
-        col_ptr[b, 0] = e0
-        for h in range(size):
-            col_ptr[b, h + 1] = col_ptr[b, h] + counts[h + 1]
         fill = col_ptr[b, :size].copy()
-        for e in range(e0, e1):
-            h = index[e]
-            order[fill[h]] = e
-            fill[h] += 1
-
-
-@njit(cache=True)
-def _local_rows(offsets, block, order):
-    """Local (in-block) vertex index of every permuted entry."""
-    nv = offsets.shape[0] - 1
-    row = np.empty(offsets[nv], np.int64)
-    for v in range(nv):
-        for e in range(offsets[v], offsets[v + 1]):
-            row[e] = v
-    out = np.empty(order.shape[0], np.uint16)
-    for i in range(order.shape[0]):
-        v = row[order[i]]
-        out[i] = v - (v // block) * block
-    return out
-
-
-@njit(cache=True, inline="always", fastmath=True)
-def _accum_fixed(acc, local, q, e0, e1, w, co):
-    # co is 3 or 18 at the call sites below: literal trip counts let LLVM vectorise
-    for e in range(e0, e1):
-        r = local[e]
-        for j in range(co):
-            acc[r, j] += np.float32(q[e, j]) * w[j]
+        for v in range(v0, v1):
+            r = v - v0
+            for e in range(offsets[v], offsets[v + 1]):
+                h = index[e]
+                d = cell[b, h]
+                if d >= 0:
+                    for j in range(C):
+                        dq[d, r * C + j] = q[e, j]
+                else:
+                    p = fill[h]
+                    fill[h] = p + 1
+                    local[p] = r
+                    for j in range(C):
+                        sq[p, j] = q[e, j]
 
 
 @njit(cache=True, parallel=True, fastmath=True)
-def _relight_kernel(col_ptr, local, q, scale, keep, lvals, chan, block, out):
-    """out[v, j] = scale[v, j or 0] * sum over kept h of q[e, j or 0] * lvals[t, chan[j]].
+def _energy_kernel(offsets, index, q, scale, size, nparts):
+    """Per-coefficient sum over vertices and columns of (q * scale)^2 (size,) float64."""
+    nv = offsets.shape[0] - 1
+    parts = np.zeros((nparts, size), np.float64)
+    for p in prange(nparts):
+        for v in range(p * nv // nparts, (p + 1) * nv // nparts):
+            for e in range(offsets[v], offsets[v + 1]):
+                s = 0.0
+                for j in range(q.shape[1]):
+                    x = np.float64(q[e, j]) * np.float64(scale[v, j])
+                    s += x * x
+                parts[p, index[e]] += s
+    return parts.sum(axis=0)
 
-    q (nnz, Cq) int8/float32; out (V, Co) float32 with Co == Cq, or Cq == 1
-    (colourless group: one column times each lighting channel).
+
+@njit(cache=True, inline="always", fastmath=True, boundscheck=False)
+def _dense_update(acc, dq, d, wp, n, P):
+    # acc[i] += dq[d, i] * w[i % C] over the whole block; wp repeats w to a period P (multiple of 16 and C)
+    for c0 in range(0, n, P):
+        for m in range(P):
+            acc[c0 + m] += np.float32(dq[d, c0 + m]) * wp[m]
+
+
+@njit(cache=True, inline="always", fastmath=True, boundscheck=False)
+def _sparse_update(acc, local, sq, e0, e1, w, C):
+    for e in range(e0, e1):
+        base = np.int64(local[e]) * C
+        for j in range(C):
+            acc[base + j] += np.float32(sq[e, j]) * w[j]
+
+
+@njit(cache=True, inline="always", fastmath=True, boundscheck=False)
+def _mono_update(acc, local, sq, dq, d, e0, e1, w, block):
+    if d >= 0:
+        for i in range(block):
+            x = np.float32(dq[d, i])
+            acc[3 * i] += x * w[0]
+            acc[3 * i + 1] += x * w[1]
+            acc[3 * i + 2] += x * w[2]
+    for e in range(e0, e1):
+        base = np.int64(local[e]) * 3
+        x = np.float32(sq[e, 0])
+        acc[base] += x * w[0]
+        acc[base + 1] += x * w[1]
+        acc[base + 2] += x * w[2]
+
+
+@njit(cache=True, parallel=True, fastmath=True, boundscheck=False)
+def _relight_kernel(cell, col_ptr, local, sq, dq, scale, keep, lvals, chan, block, out):
+    """out[v, j] = scale[v, j or 0] * sum over kept h of q[v, h, j or 0] * lvals[t, chan[j]].
+
+    Per block (in parallel): dense cells are a contiguous vectorised multiply-add
+    over the whole block, sparse columns a scatter into the block's accumulator
+    (acc[local * C + j], float32).  sq / dq int8 or float32; out (V, Co) float32
+    with Co == C, or C == 1 (colourless group: one column times each channel).
     """
     nv = out.shape[0]
     co = out.shape[1]
-    mono = q.shape[1] == 1
-    nb = col_ptr.shape[0]
+    C = sq.shape[1]
+    mono = C == 1
+    nb = cell.shape[0]
     nk = keep.shape[0]
+    P = co * 16 if co != 18 else 144
     for b in prange(nb):
         v0 = b * block
         v1 = min(nv, v0 + block)
-        acc = np.zeros((v1 - v0, co), np.float32)
+        acc = np.zeros(block * co, np.float32)
         w = np.empty(co, np.float32)
+        wp = np.empty(P, np.float32)
         for t in range(nk):
             h = keep[t]
             for j in range(co):
                 w[j] = lvals[t, chan[j]]
+            d = cell[b, h]
             e0 = col_ptr[b, h]
             e1 = col_ptr[b, h + 1]
             if mono:
-                w0, w1, w2 = w[0], w[1], w[2]
-                for e in range(e0, e1):
-                    x = np.float32(q[e, 0])
-                    r = local[e]
-                    acc[r, 0] += x * w0
-                    acc[r, 1] += x * w1
-                    acc[r, 2] += x * w2
+                _mono_update(acc, local, sq, dq, d, e0, e1, w, block)
+                continue
+            if d >= 0:
+                for m in range(P):
+                    wp[m] = w[m % co]
+                if co == 18:
+                    _dense_update(acc, dq, d, wp, block * 18, 144)
+                elif co == 3:
+                    _dense_update(acc, dq, d, wp, block * 3, 48)
+                else:
+                    _dense_update(acc, dq, d, wp, block * co, P)
+            if co == 18:
+                _sparse_update(acc, local, sq, e0, e1, w, 18)
             elif co == 3:
-                w0, w1, w2 = w[0], w[1], w[2]
-                for e in range(e0, e1):
-                    r = local[e]
-                    acc[r, 0] += np.float32(q[e, 0]) * w0
-                    acc[r, 1] += np.float32(q[e, 1]) * w1
-                    acc[r, 2] += np.float32(q[e, 2]) * w2
-            elif co == 18:
-                _accum_fixed(acc, local, q, e0, e1, w, 18)
+                _sparse_update(acc, local, sq, e0, e1, w, 3)
             else:
-                for e in range(e0, e1):
-                    r = local[e]
-                    for j in range(co):
-                        acc[r, j] += np.float32(q[e, j]) * w[j]
+                _sparse_update(acc, local, sq, e0, e1, w, co)
         for i in range(v1 - v0):
             for j in range(co):
-                out[v0 + i, j] = acc[i, j] * scale[v0 + i, 0 if mono else j]
+                out[v0 + i, j] = acc[i * co + j] * scale[v0 + i, 0 if mono else j]
 
 
 @dataclass
@@ -169,11 +211,14 @@ class Group:
     """One transport group in both layouts.
 
     name : "multiple" | "single" | "baseline"
-    offsets (V+1) int64, index (nnz,) int64 (6144 basis), q (nnz, Cq) int8 or
+    offsets (V+1) int64, index (nnz,) uint16/int64 (6144 basis), q (nnz, Cq) int8 or
     float32, scale (V, Cq) float32: the CSR as stored (value = q * scale).
     out_cols : 3 (multiple, baseline) or 3K (single).
-    col_ptr (nb, 6145) int64, local (nnz,) uint16, bq (nnz, Cq): the blocked CSC.
-    col_count (6144,) int64 entries per coefficient; energy (6144,) float64
+    Run-time layout (per block of :data:`BLOCK` vertices and coefficient h, a *cell*):
+    cell (nb, 6144) int32 dense cell id or -1; dq (nd, BLOCK * Cq) the dense cells
+    (vertex-major, zeros where a vertex has no entry); col_ptr (nb, 6145) int64,
+    local (ns,) uint16, bq (ns, Cq): the sparse cells as a blocked CSC.
+    col_count (6144,) int64 stored entries per coefficient; energy (6144,) float64
     sum over vertices and columns of value^2 (transport-weighted light selection).
     """
 
@@ -186,8 +231,10 @@ class Group:
     col_ptr: np.ndarray = field(repr=False, default=None)
     local: np.ndarray = field(repr=False, default=None)
     bq: np.ndarray = field(repr=False, default=None)
+    cell: np.ndarray = field(repr=False, default=None)
+    dq: np.ndarray = field(repr=False, default=None)
     col_count: np.ndarray = field(repr=False, default=None)
-    energy: np.ndarray = field(repr=False, default=None)
+    _energy: np.ndarray = field(repr=False, default=None)
 
     @property
     def nnz(self) -> int:
@@ -197,19 +244,36 @@ class Group:
     def chan(self) -> np.ndarray:
         return (np.arange(self.out_cols) % 3).astype(np.int64)
 
+    @property
+    def energy(self) -> np.ndarray:
+        if self._energy is None:
+            self._energy = _energy_kernel(self.offsets, self.index, self.q, self.scale, SIZE, 8)
+        return self._energy
+
     def build(self) -> "Group":
         nv = len(self.offsets) - 1
         nb = max(1, -(-nv // BLOCK))
+        C = self.q.shape[1]
+        counts = np.zeros((nb, SIZE), np.int64)
+        _block_counts(self.offsets, self.index, BLOCK, SIZE, counts)
+        blen = np.minimum(BLOCK, nv - np.arange(nb) * BLOCK)
+        dense = (counts > 0) & (counts >= DENSE_FRACTION * blen[:, None])
+        cell = np.full((nb, SIZE), -1, np.int32)
+        nd = int(dense.sum())
+        cell[dense] = np.arange(nd, dtype=np.int32)
+        sparse = np.where(dense, 0, counts)
         col_ptr = np.zeros((nb, SIZE + 1), np.int64)
-        order = np.empty(self.nnz, np.int64)
-        idx = np.ascontiguousarray(self.index, dtype=np.int64)
-        _build_blocks(self.offsets, idx, BLOCK, SIZE, col_ptr, order)
-        self.col_ptr = col_ptr
-        self.local = _local_rows(self.offsets, BLOCK, order)
-        self.bq = np.ascontiguousarray(self.q[order])
-        self.col_count = np.bincount(idx, minlength=SIZE).astype(np.int64)
-        vals = self.values()
-        self.energy = np.bincount(idx, weights=np.sum(vals * vals, axis=1), minlength=SIZE)
+        np.cumsum(sparse, axis=1, out=col_ptr[:, 1:])
+        starts = np.zeros(nb, np.int64)
+        np.cumsum(col_ptr[:-1, -1], out=starts[1:])
+        col_ptr += starts[:, None]
+        ns = int(col_ptr[-1, -1])
+        self.local = np.empty(ns, np.uint16)
+        self.bq = np.empty((ns, C), self.q.dtype)
+        self.dq = np.zeros((nd, BLOCK * C), self.q.dtype)
+        _fill_blocks(self.offsets, self.index, self.q, BLOCK, cell, col_ptr, self.local, self.bq, self.dq)
+        self.cell, self.col_ptr = cell, col_ptr
+        self.col_count = counts.sum(axis=0)
         return self
 
     def rows(self) -> np.ndarray:
@@ -219,13 +283,22 @@ class Group:
         """Dequantised values (nnz, Cq) float64."""
         return self.q.astype(np.float64) * self.scale[self.rows()].astype(np.float64)
 
-    def bytes_per_entry(self) -> int:
-        return 2 + self.bq.shape[1] * self.bq.dtype.itemsize
+    def touched(self, keep: np.ndarray) -> tuple[int, int]:
+        """(stored entries, bytes read) of a lighting change keeping coefficients ``keep``."""
+        n = int(self.col_count[keep].sum())
+        cells = self.cell[:, keep]
+        nd = int(np.count_nonzero(cells >= 0))
+        ns = int((self.col_ptr[:, keep + 1] - self.col_ptr[:, keep]).sum())
+        item = self.bq.dtype.itemsize * self.bq.shape[1]
+        nbytes = ns * (2 + item) + nd * BLOCK * item + cells.size * 20 + self.scale.nbytes
+        return n, nbytes
 
 
 def _group(name: str, offsets, index, q, scale, size: int, out_cols: int) -> Group:
     offsets = np.ascontiguousarray(offsets, dtype=np.int64)
-    index = np.asarray(index).astype(np.int64)
+    index = np.asarray(index)
+    if index.dtype not in (np.uint16, np.int32, np.int64):
+        index = index.astype(np.int64)
     q = np.asarray(q)
     if q.ndim == 1:
         q = q[:, None]
@@ -567,10 +640,10 @@ class RelightEngine:
             if name not in self.active:
                 continue
             out = self.products[name]
-            _relight_kernel(g.col_ptr, g.local, g.bq, g.scale, keep, lvals, g.chan, BLOCK, out)
-            n = int(g.col_count[keep].sum())
+            _relight_kernel(g.cell, g.col_ptr, g.local, g.bq, g.dq, g.scale, keep, lvals, g.chan, BLOCK, out)
+            n, b = g.touched(keep)
             touched += n
-            nbytes += n * g.bytes_per_entry() + g.col_ptr.shape[0] * len(keep) * 16 + g.scale.nbytes + out.nbytes
+            nbytes += b + out.nbytes
         ms = (time.perf_counter() - t0) * 1e3
         self.stats.update(relight_ms=ms, coefficients=touched, bytes=nbytes, light_terms=int(len(keep)))
         self.kept = keep

@@ -61,6 +61,11 @@ class BakeParams:
     single_samples: N, deterministic depth samples per vertex
     single_terms: Haar coefficients kept per vertex for single scattering (the
                  baseline keeps ``terms``, at most 1536 = 6x16x16)
+    allocation : per-vertex T_d truncation: "fixed" keeps the ``terms`` largest
+                 coefficients of every vertex (the paper); "adaptive" (default) keeps
+                 ``terms`` per vertex on average, the largest over the whole mesh, at
+                 least ``terms // 4`` and at most ``2 * terms`` per vertex (same cache
+                 size and relight cost, lower error; see bake.transport.allocate_terms)
     """
 
     resolution: int = 32
@@ -78,6 +83,7 @@ class BakeParams:
     phase_terms: int = 6
     single_samples: int = 8
     single_terms: int = 32
+    allocation: str = "adaptive"
 
     def __post_init__(self) -> None:
         r = self.resolution
@@ -89,6 +95,8 @@ class BakeParams:
             raise ValueError(f"--bits must be 6, 7 or 8, got {self.bits}")
         if not (self.epsilon >= 0 and np.isfinite(self.epsilon)):
             raise ValueError(f"--epsilon must be >= 0, got {self.epsilon}")
+        if self.allocation not in ("adaptive", "fixed"):
+            raise ValueError(f"--allocation must be adaptive or fixed, got {self.allocation!r}")
         if self.node_terms < 1:
             raise ValueError("node terms must be >= 1")
         if self.spacing_mm is not None and not (self.spacing_mm > 0 and np.isfinite(self.spacing_mm)):
@@ -473,15 +481,24 @@ def _integrate(mesh, material: Material, params: BakeParams, irr, clock: _Clock)
     pp = profile_params(material, params.profile)
     table = profile_table(lambda r: evaluate_profile(pp, r), r_max)
 
+    adaptive = params.allocation == "adaptive"
+    candidates = min(sv.size, 2 * params.terms) if adaptive else params.terms
+
     def integrate():
         return evaluate_hierarchy(tree, v_mm, a["points"], a["areas"], sv.offsets, sv.index, values,
-                                  sv.size, table, r_max, params.epsilon, params.terms,
+                                  sv.size, table, r_max, params.epsilon, candidates,
                                   margin=float(irr.meta["spacing_mm"]))
 
     count, idx, val, visited = clock.run("integration", len(v_mm), integrate)
     clock.stages["integration"]["nodes_per_vertex"] = round(float(visited.mean()), 2)
+
     def compress():
-        keep = np.arange(idx.shape[1])[None, :] < count[:, None]
+        from .transport import allocate_terms
+
+        if adaptive:
+            keep = allocate_terms(count, val, params.terms, params.terms // 4)
+        else:
+            keep = np.arange(idx.shape[1])[None, :] < count[:, None]
         vals = np.where(keep[:, :, None], val, np.float32(0.0))
         # entries beyond count are zero and quantise to zero, so the packer drops them
         from .transport_kernels import pack_sparse_parallel

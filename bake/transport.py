@@ -174,3 +174,45 @@ def compress_transport(e: np.ndarray, terms: int, bits: int, rng: np.random.Gene
     c = haar2d(e).reshape(len(e), -1)
     idx, vals = top_k(c, terms)
     return pack_sparse(idx, vals, bits, c.shape[1], rng)
+
+
+def allocate_terms(count: np.ndarray, vals: np.ndarray, terms: int, min_terms: int) -> np.ndarray:
+    """Adaptive per-vertex truncation with a global budget of ``terms`` coefficients per row on average.
+
+    count (n,) valid candidates per row; vals (n, k) or (n, k, C) candidate values,
+    each row sorted by nothing in particular, entries past ``count`` ignored.
+    Keeps the ``n * terms`` candidates of largest energy (sum of squares over
+    channels) over *all* rows together, but never fewer than ``min_terms`` (or
+    ``count``) per row: rows with detailed transport (visibility edges, close
+    occluders) get more coefficients, smooth rows fewer.  For the relative L2
+    error over rows of any lighting this is the best split of a fixed budget
+    under the per-coefficient energy model that per-row top-k also relies on.
+    Returns a boolean keep mask (n, k).
+    """
+    v = np.asarray(vals)
+    e = (v * v if v.ndim == 2 else np.einsum("nkc,nkc->nk", v, v)).astype(np.float32)
+    n, k = e.shape
+    valid = np.arange(k)[None, :] < np.asarray(count)[:, None]
+    e = np.where(valid, e, np.float32(-1.0))
+    if min_terms <= 0:
+        forced = np.zeros_like(valid)
+    elif min_terms >= k:
+        forced = valid
+    else:  # each row's min_terms largest (ties may add a few)
+        row_thr = -np.partition(-e, min_terms - 1, axis=1)[:, min_terms - 1]
+        forced = valid & (e >= np.maximum(row_thr, 0.0)[:, None])
+    budget = max(0, int(n) * int(terms) - int(forced.sum()))
+    rest = np.where(valid & ~forced, e, np.float32(-1.0)).ravel()
+    avail = int((rest >= 0).sum())
+    if budget >= avail:
+        return valid
+    if budget == 0:
+        return forced
+    thr = np.partition(rest, rest.size - budget)[rest.size - budget]
+    keep = forced | (valid & (e > thr))
+    # ties at the threshold: take them in order until the budget is met
+    short = budget - int((valid & ~forced & (e > thr)).sum())
+    if short > 0:
+        ties = np.flatnonzero((valid & ~forced & (e == thr)).ravel())[:short]
+        keep.ravel()[ties] = True
+    return keep

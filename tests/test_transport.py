@@ -128,3 +128,37 @@ def test_parallel_pack_matches_reference_and_bound():
     c = pack_sparse_parallel(idx, vals[:, :, 0], 8, 6144, None)
     ref = pack_sparse(idx, vals[:, :, 0], 8, 6144, None)
     assert np.array_equal(c.q, ref.q) and c.scale.shape == (n,)
+
+
+def test_adaptive_allocation_budget_floor_and_optimality():
+    from bake.transport import allocate_terms
+
+    rng = np.random.default_rng(4)
+    n, k, terms, floor = 300, 64, 32, 8
+    # rows of very different complexity: decay rates from fast (smooth) to slow (detailed)
+    decay = rng.uniform(2.0, 40.0, size=n)
+    vals = rng.standard_normal((n, k, 3)) * np.exp(-np.arange(k)[None, :] / decay[:, None])[:, :, None]
+    count = np.full(n, k)
+    count[:10] = 5  # a few rows with fewer candidates than the floor
+    keep = allocate_terms(count, vals, terms, floor)
+    per_row = keep.sum(axis=1)
+    assert per_row.sum() <= n * terms and per_row.sum() >= n * terms - 3
+    assert np.all(per_row[:10] == 5) and not keep[:10, 5:].any()
+    assert np.all(per_row >= np.minimum(floor, count))
+    assert per_row.max() > terms and per_row[10:].min() < terms  # it really redistributes
+    energy = (vals ** 2).sum(axis=2)
+    valid = np.arange(k)[None, :] < count[:, None]
+    # every dropped non-forced candidate is no larger than every kept non-forced one
+    forced = np.zeros_like(keep)
+    for r in range(n):
+        top = np.argsort(-np.where(valid[r], energy[r], -1))[:floor]
+        forced[r, top[valid[r, top]]] = True
+    free_kept = energy[keep & ~forced]
+    free_dropped = energy[valid & ~keep]
+    assert free_dropped.max() <= free_kept.min() + 1e-12
+    # and it keeps at least as much energy as the per-row top-k with the same budget
+    fixed = np.zeros_like(keep)
+    for r in range(n):
+        top = np.argsort(-np.where(valid[r], energy[r], -1))[:terms]
+        fixed[r, top[valid[r, top]]] = True
+    assert energy[keep].sum() >= energy[fixed].sum() - 1e-9
