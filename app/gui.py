@@ -109,7 +109,8 @@ def add_parser(sub, add_material_args, add_bake_args) -> None:
     g = v.add_argument_group("view")
     g.add_argument("--env", default="park", help="environment name (see `translume envs`) or .ktx/.exr/.hdr file")
     g.add_argument("--env-rotate", type=float, default=0.0, help="environment rotation about +Y (degrees)")
-    g.add_argument("--exposure", type=float, default=0.0, help="display exposure (stops)")
+    g.add_argument("--exposure", type=float, default=None,
+                   help="display exposure in stops (default: automatic from the first frame)")
     g.add_argument("--light-terms", type=int, default=256, help="lighting coefficients kept per frame")
     g.add_argument("--texture", action="store_true", help="start with the marble texture on")
     g.add_argument("--width", type=int, default=1280, help="window width (pixels)")
@@ -145,6 +146,7 @@ def run(ns) -> int:
     viewer = Viewer(settings, CacheStore(ns.cache_dir), ns.width, ns.height, screenshot_dir=ns.screenshot_dir,
                     script=script, log_path=ns.test_log, visibility=ns.visibility, seed=ns.seed,
                     force=ns.force)
+    viewer.auto_exposure_pending = ns.exposure is None
     return viewer.run()
 
 
@@ -762,6 +764,11 @@ class Viewer:
         if res.ground_radiance is None and self._last_result is not None and self._last_result.loaded is res.loaded:
             res.ground_radiance = self._last_result.ground_radiance
         self._last_result = res
+        if getattr(self, "auto_exposure_pending", False) and np.any(res.radiance > 0):
+            from app.imageio import auto_exposure
+
+            self.auto_exposure_pending = False  # once, on the first lit frame; then the user's
+            self.edit(exposure_ev=round(auto_exposure(res.radiance) * 2.0) / 2.0)
         self.stats["results"] += 1
         self.stats["relight_ms"] = res.relight_ms if res.relight_ms else self.stats["relight_ms"]
         self.stats["shade_ms"] = res.shade_ms

@@ -193,7 +193,8 @@ def from_args(ns) -> Settings:
         name = "marble"
     m = material_from_args(name, ns.sigma_s, ns.sigma_a, ns.eta, ns.g)
     kw = dict(mesh=ns.mesh, unit_mm=ns.unit_mm, preset=m.name, sigma_s=m.sigma_s_prime, sigma_a=m.sigma_a,
-              eta=m.eta, g=m.g, env=ns.env, env_rotation_deg=ns.env_rotate, exposure_ev=ns.exposure,
+              eta=m.eta, g=m.g, env=ns.env, env_rotation_deg=ns.env_rotate,
+              exposure_ev=0.0 if ns.exposure is None else ns.exposure,
               light_terms=ns.light_terms, shadows=not ns.no_shadows, terms=ns.terms,
               resolution=ns.resolution, profile=ns.profile, spacing_mm=ns.spacing, bits=ns.bits,
               max_samples=ns.max_samples, epsilon=ns.epsilon, texture=ns.texture)

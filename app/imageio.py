@@ -219,6 +219,24 @@ def read_png(path: PathLike) -> np.ndarray:
 # ----------------------------------------------------------------------------- dispatch
 
 
+def auto_exposure(linear_rgb: np.ndarray, percentile: float = 98.0, target: float = 0.85) -> float:
+    """Exposure (stops) that maps the ``percentile``-th luminance of ``linear_rgb`` to ``target``.
+
+    ``linear_rgb`` is any (..., 3) array of linear radiance (an image or per-vertex
+    values).  Non-finite and non-positive luminances are ignored; with nothing left the
+    exposure is 0.  The result is clamped to [-24, 24] stops.
+    """
+    a = np.asarray(linear_rgb, dtype=np.float64).reshape(-1, 3)
+    lum = a @ np.array([0.2126, 0.7152, 0.0722])
+    lum = lum[np.isfinite(lum) & (lum > 0)]
+    if lum.size == 0:
+        return 0.0
+    ref = float(np.percentile(lum, percentile))
+    if not ref > 0:
+        return 0.0
+    return float(np.clip(np.log2(target / ref), -24.0, 24.0))
+
+
 def save_image(path: PathLike, linear_rgb: np.ndarray, exposure_ev: float = 0.0) -> None:
     """Save a linear render: ``.exr`` as linear float32, ``.png`` tone-mapped with ``exposure_ev``.
 

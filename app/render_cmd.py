@@ -38,7 +38,8 @@ def add_parser(sub) -> argparse.ArgumentParser:
                         "single is skipped when the bake has none unless named)")
     g.add_argument("--light-terms", type=int, default=256, metavar="L", help="lighting coefficients kept (default 256)")
     g.add_argument("--weighted", action="store_true", help="pick lighting terms weighted by transport energy")
-    g.add_argument("--exposure", type=float, default=0.0, metavar="EV", help="PNG exposure in stops")
+    g.add_argument("--exposure", type=float, default=None, metavar="EV",
+                   help="PNG exposure in stops (default: automatic, the object's bright parts just below white)")
     g.add_argument("--texture", choices=("marble",), default=None, help="procedural texture on the object")
     g.add_argument("--samples", type=int, default=4, help="MSAA samples per pixel")
     g.add_argument("--out", required=True, help="output FILE.exr (linear float) or FILE.png (tone-mapped)")
@@ -93,7 +94,7 @@ def cmd_render(ns: argparse.Namespace) -> int:
     import numpy as np
 
     from app.cli import material_from, params_from
-    from app.imageio import save_image
+    from app.imageio import auto_exposure, save_image
     from app.lighting import LightingSource, lighting_cube, rotation_y
     from app.progress import TerminalProgress
     from app.relight import RelightEngine, load_transport
@@ -112,7 +113,7 @@ def cmd_render(ns: argparse.Namespace) -> int:
     comps = parse_components(ns.components)
     if ns.light_terms < 1:
         raise TranslumeError(f"--light-terms must be >= 1, got {ns.light_terms}")
-    if not np.isfinite(ns.env_rotate) or not np.isfinite(ns.exposure):
+    if not np.isfinite(ns.env_rotate) or (ns.exposure is not None and not np.isfinite(ns.exposure)):
         raise TranslumeError("--env-rotate and --exposure must be finite numbers")
     check_view_args(ns)
     env = load_environment(ns.env)  # fail early on a bad --env, before baking
@@ -127,13 +128,18 @@ def cmd_render(ns: argparse.Namespace) -> int:
     src = LightingSource.from_environment(env, 32)
     engine.set_environment(src, ns.env_rotate)
     camera = make_camera(ns, data.vertices)
-    background = lighting_cube(env, 128, rotation_y(ns.env_rotate)).astype(np.float32)
+    background = lighting_cube(env, 256, rotation_y(ns.env_rotate)).astype(np.float32)
     plane = GroundPlane.for_mesh(data.vertices, data.triangles, not ns.no_shadows) if "plane" in comps else None
     with HeadlessRenderer() as renderer:
         img = render_frame(renderer, engine, camera, comps, env_cube=background, plane=plane,
                            texture=ns.texture, samples=ns.samples)
-    save_image(out, img, ns.exposure)
-    print(f"rendered {ns.mesh} ({material.name}) under {ns.env} [{','.join(comps)}] -> {out}")
+    ev = ns.exposure
+    if ev is None:
+        shown = [c for c in comps if c != "plane"]
+        ev = auto_exposure(engine.shade(camera.eye, shown)) if shown else auto_exposure(img)
+    save_image(out, img, ev)
+    note = f", exposure {ev:+.2f} EV" if out.suffix.lower() == ".png" else ""
+    print(f"rendered {ns.mesh} ({material.name}) under {ns.env} [{','.join(comps)}]{note} -> {out}")
     return 0
 
 

@@ -275,18 +275,20 @@ def _select_dense(acc, nc, k, out_idx, out_val, mags, cand):
         m = 0
         for j in range(n):  # strictly larger first, then ties, in index order
             if mags[j] > thr:
-                cand[m] = cand[j]
+                out_idx[m] = cand[j]
                 m += 1
         for j in range(n):
             if mags[j] == thr and m < k:
-                cand[m] = cand[j]
+                out_idx[m] = cand[j]
                 m += 1
         n = m
-        cand[:n].sort()
+        out_idx[:n].sort()
+    else:
+        for e in range(n):
+            out_idx[e] = cand[e]
     for e in range(n):
-        out_idx[e] = cand[e]
         for c in range(nc):
-            out_val[e, c] = acc[cand[e] * nc + c]
+            out_val[e, c] = acc[out_idx[e] * nc + c]
     return n
 
 

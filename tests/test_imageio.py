@@ -140,3 +140,16 @@ def test_save_image_dispatch(tmp_path):
     assert "\n" not in str(info.value) and ".jpg" in str(info.value)
     with pytest.raises(TranslumeError):
         save_image(tmp_path / "missing-dir" / "d.png", img)
+
+
+def test_auto_exposure_maps_the_percentile_to_the_target():
+    from app.imageio import auto_exposure
+
+    rng = np.random.default_rng(0)
+    img = rng.uniform(0.0, 1.0, size=(64, 64, 3)) * 37.0
+    ev = auto_exposure(img, percentile=98.0, target=0.85)
+    lum = img.reshape(-1, 3) @ np.array([0.2126, 0.7152, 0.0722])
+    assert np.isclose(np.percentile(lum, 98.0) * 2.0 ** ev, 0.85)
+    assert auto_exposure(img * 4.0) == pytest.approx(ev - 2.0)  # 4x brighter -> 2 stops less
+    assert auto_exposure(np.zeros((4, 4, 3))) == 0.0
+    assert auto_exposure(np.full((4, 3), np.nan)) == 0.0

@@ -105,3 +105,33 @@ def test_baked_radiance_matches_brute_force_under_lighting(teapot_bake):
     err = np.linalg.norm(got - ref) / np.linalg.norm(ref)
     # 128-term truncation dominates under this sharp light (measured ~4.7%; untruncated ~0.3%)
     assert err < 0.06, f"baked radiance off by {err:.4f}"
+
+
+def test_stored_rows_are_sorted_and_unique(teapot_bake):
+    """Every vertex's T_d indices strictly increase (no duplicates: a duplicate would be summed
+    twice by the relight engine but overwritten by a dense scatter)."""
+    _, _, _, res, _ = teapot_bake
+    a = res.entry.arrays
+    off, idx = a["td_offsets"], a["td_index"].astype(np.int64)
+    rows = np.repeat(np.arange(len(off) - 1), np.diff(off))
+    same_row = np.diff(rows) == 0
+    assert np.all(np.diff(idx)[same_row] > 0)
+    assert np.all(np.diff(off) >= 1)
+
+
+def test_hierarchy_selection_keeps_the_largest_unique_coefficients():
+    from bake.hierarchy import _select_dense
+
+    rng = np.random.default_rng(2)
+    size, nc, k = 300, 3, 40
+    acc = rng.standard_normal(size * nc)
+    acc[: 30 * nc] = 0.0  # some empty coefficients
+    acc[100 * nc:100 * nc + nc] = acc[101 * nc:101 * nc + nc] = 5.0  # an exact tie
+    out_idx = np.zeros(k, np.int32)
+    out_val = np.zeros((k, nc), np.float32)
+    n = _select_dense(acc, nc, k, out_idx, out_val, np.zeros(size), np.zeros(size, np.int64))
+    mags = (acc.reshape(size, nc) ** 2).sum(1)
+    want = np.sort(np.argsort(-mags, kind="stable")[:k])
+    assert n == k
+    assert np.array_equal(np.sort(out_idx[:n]), want) and np.all(np.diff(out_idx[:n]) > 0)
+    np.testing.assert_allclose(out_val[:n], acc.reshape(size, nc)[out_idx[:n]], rtol=1e-6)

@@ -25,7 +25,13 @@ def _render(tmp_path, cache_dir, name, *extra):
 def test_render_png_and_exr(tmp_path, cache_dir, capsys):
     require_gl()
     rc, png = _render(tmp_path, cache_dir, "bunny.png")
-    assert rc == 0, capsys.readouterr().err
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err
+    import re
+
+    found = re.search(r"exposure ([+-][0-9.]+) EV", captured.out)
+    assert found, captured.out  # automatic exposure is reported
+    ev = float(found.group(1))
     img = read_png(png)
     assert img.shape == (72, 96, 3) and img.std() > 5
     rc, exr = _render(tmp_path, cache_dir, "bunny.exr")
@@ -35,7 +41,7 @@ def test_render_png_and_exr(tmp_path, cache_dir, capsys):
     # linear: the PNG is the tone map of the EXR (same render), so they agree after tonemapping
     from app.imageio import tonemap
 
-    assert np.abs(tonemap(lin).astype(int) - img.astype(int)).max() <= 1
+    assert np.abs(tonemap(lin, ev).astype(int) - img.astype(int)).max() <= 1
     # the object (centre) is lit: something other than the background there
     assert lin[30:42, 40:56].max() > 0
 
@@ -46,8 +52,6 @@ def test_baseline_component_differs_from_scattering(tmp_path, cache_dir, capsys)
     assert rc == 0, capsys.readouterr().err
     rc, b = _render(tmp_path, cache_dir, "bl.exr", "--components", "baseline")
     err = capsys.readouterr().err
-    if rc == 2 and "no 'baseline'" in err:
-        pytest.xfail("the bake has no baseline stage yet (single-scattering helper)")
     assert rc == 0, err
     x, y = read_exr(a), read_exr(b)
     assert np.abs(x - y).mean() > 1e-3 * np.abs(x).mean()
