@@ -50,7 +50,7 @@ from bake.profiles import fresnel_reflectance, fresnel_reflectance_scalar
 BLOCK = 2048
 #: A (block, coefficient) cell with entries for at least this fraction of the block's
 #: vertices is stored dense (all BLOCK vertices, zeros included).
-DENSE_FRACTION = 0.4
+DENSE_FRACTION = 0.25
 #: Lighting basis size (6 x 32 x 32).
 SIZE = 6144
 #: Phong exponent of the glossy specular prefilter (about a 10 degree lobe).
@@ -67,12 +67,20 @@ class TransportError(TranslumeError):
 # ----------------------------------------------------------------------------- layout
 
 @njit(cache=True, parallel=True)
-def _block_counts(offsets, index, block, size, counts):
-    """counts[b, h] = entries of coefficient h among the vertices of block b."""
+def _block_counts(offsets, index, block, size, counts, dups):
+    """counts[b, h] = vertices of block b with an entry on coefficient h; dups[b, h] the
+    further entries of a vertex repeating a coefficient (the stored CSR may hold some)."""
     nv = offsets.shape[0] - 1
     for b in prange(counts.shape[0]):
-        for e in range(offsets[b * block], offsets[min(nv, (b + 1) * block)]):
-            counts[b, index[e]] += 1
+        last = np.full(size, -1, np.int64)
+        for v in range(b * block, min(nv, (b + 1) * block)):
+            for e in range(offsets[v], offsets[v + 1]):
+                h = index[e]
+                if last[h] == v:
+                    dups[b, h] += 1
+                else:
+                    last[h] = v
+                    counts[b, h] += 1
 
 
 @njit(cache=True, parallel=True)
@@ -80,8 +88,10 @@ def _fill_blocks(offsets, index, q, block, cell, col_ptr, local, sq, dq):
     """Scatter the CSR entries into the dense cells and the per-block sparse columns.
 
     cell (nb, size) int32 dense cell id or -1; col_ptr (nb, size + 1) global sparse
-    offsets; local (ns,) uint16; sq (ns, C); dq (nd, block * C) zero-initialised.
-    Sparse entries of a column keep increasing vertex order.
+    offsets; local (ns,) uint16; sq (ns, C); dq (nd, block * C) zero-initialised,
+    column-major in a cell (dq[d, j * block + r]).
+    Sparse entries of a column keep increasing vertex order; a repeated coefficient
+    of a vertex goes to the sparse part (so the products add every stored entry).
     """
     nv = offsets.shape[0] - 1
     nb, size = cell.shape
@@ -90,14 +100,17 @@ def _fill_blocks(offsets, index, q, block, cell, col_ptr, local, sq, dq):
         v0 = b * block
         v1 = min(nv, v0 + block)
         fill = col_ptr[b, :size].copy()
+        last = np.full(size, -1, np.int64)
         for v in range(v0, v1):
             r = v - v0
             for e in range(offsets[v], offsets[v + 1]):
                 h = index[e]
                 d = cell[b, h]
-                if d >= 0:
+                first = last[h] != v
+                last[h] = v
+                if d >= 0 and first:
                     for j in range(C):
-                        dq[d, r * C + j] = q[e, j]
+                        dq[d, j * block + r] = q[e, j]
                 else:
                     p = fill[h]
                     fill[h] = p + 1
@@ -123,87 +136,77 @@ def _energy_kernel(offsets, index, q, scale, size, nparts):
 
 
 @njit(cache=True, inline="always", fastmath=True, boundscheck=False)
-def _dense_update(acc, dq, d, wp, n, P):
-    # acc[i] += dq[d, i] * w[i % C] over the whole block; wp repeats w to a period P (multiple of 16 and C)
-    for c0 in range(0, n, P):
-        for m in range(P):
-            acc[c0 + m] += np.float32(dq[d, c0 + m]) * wp[m]
+def _dense_update(accd, x, w, block, co, mono):
+    # column-major cell x (block * Cq,): accd[j * block + i] += x[(0 or j) * block + i] * w[j]
+    for j in range(co):
+        o = j * block
+        s = 0 if mono else o
+        wj = w[j]
+        for i in range(block):
+            accd[o + i] += np.float32(x[s + i]) * wj
 
 
 @njit(cache=True, inline="always", fastmath=True, boundscheck=False)
-def _sparse_update(acc, local, sq, e0, e1, w, C):
+def _sparse_update(accs, local, sq, e0, e1, w, C):
     for e in range(e0, e1):
         base = np.int64(local[e]) * C
         for j in range(C):
-            acc[base + j] += np.float32(sq[e, j]) * w[j]
+            accs[base + j] += np.float32(sq[e, j]) * w[j]
 
 
 @njit(cache=True, inline="always", fastmath=True, boundscheck=False)
-def _mono_update(acc, local, sq, dq, d, e0, e1, w, block):
-    if d >= 0:
-        for i in range(block):
-            x = np.float32(dq[d, i])
-            acc[3 * i] += x * w[0]
-            acc[3 * i + 1] += x * w[1]
-            acc[3 * i + 2] += x * w[2]
+def _sparse_mono(accs, local, sq, e0, e1, w):
+    w0, w1, w2 = w[0], w[1], w[2]
     for e in range(e0, e1):
         base = np.int64(local[e]) * 3
         x = np.float32(sq[e, 0])
-        acc[base] += x * w[0]
-        acc[base + 1] += x * w[1]
-        acc[base + 2] += x * w[2]
+        accs[base] += x * w0
+        accs[base + 1] += x * w1
+        accs[base + 2] += x * w2
 
 
 @njit(cache=True, parallel=True, fastmath=True, boundscheck=False)
 def _relight_kernel(cell, col_ptr, local, sq, dq, scale, keep, lvals, chan, block, out):
     """out[v, j] = scale[v, j or 0] * sum over kept h of q[v, h, j or 0] * lvals[t, chan[j]].
 
-    Per block (in parallel): dense cells are a contiguous vectorised multiply-add
-    over the whole block, sparse columns a scatter into the block's accumulator
-    (acc[local * C + j], float32).  sq / dq int8 or float32; out (V, Co) float32
-    with Co == C, or C == 1 (colourless group: one column times each channel).
+    Per block (in parallel): a dense cell is a contiguous, vectorised multiply-add
+    per column into a column-major accumulator; a sparse column a scatter into a
+    vertex-major one (accs[local * C + j]); both float32.  sq / dq int8 or float32;
+    out (V, Co) float32 with Co == Cq, or Cq == 1 (colourless group: one column
+    times each lighting channel).
     """
     nv = out.shape[0]
     co = out.shape[1]
-    C = sq.shape[1]
-    mono = C == 1
+    mono = sq.shape[1] == 1
     nb = cell.shape[0]
     nk = keep.shape[0]
-    P = co * 16 if co != 18 else 144
     for b in prange(nb):
         v0 = b * block
         v1 = min(nv, v0 + block)
-        acc = np.zeros(block * co, np.float32)
+        accd = np.zeros(block * co, np.float32)
+        accs = np.zeros(block * co, np.float32)
         w = np.empty(co, np.float32)
-        wp = np.empty(P, np.float32)
         for t in range(nk):
             h = keep[t]
             for j in range(co):
                 w[j] = lvals[t, chan[j]]
             d = cell[b, h]
+            if d >= 0:
+                _dense_update(accd, dq[d], w, block, co, mono)
             e0 = col_ptr[b, h]
             e1 = col_ptr[b, h + 1]
-            if mono:
-                _mono_update(acc, local, sq, dq, d, e0, e1, w, block)
-                continue
-            if d >= 0:
-                for m in range(P):
-                    wp[m] = w[m % co]
-                if co == 18:
-                    _dense_update(acc, dq, d, wp, block * 18, 144)
+            if e1 > e0:
+                if mono:
+                    _sparse_mono(accs, local, sq, e0, e1, w)
+                elif co == 18:
+                    _sparse_update(accs, local, sq, e0, e1, w, 18)
                 elif co == 3:
-                    _dense_update(acc, dq, d, wp, block * 3, 48)
+                    _sparse_update(accs, local, sq, e0, e1, w, 3)
                 else:
-                    _dense_update(acc, dq, d, wp, block * co, P)
-            if co == 18:
-                _sparse_update(acc, local, sq, e0, e1, w, 18)
-            elif co == 3:
-                _sparse_update(acc, local, sq, e0, e1, w, 3)
-            else:
-                _sparse_update(acc, local, sq, e0, e1, w, co)
+                    _sparse_update(accs, local, sq, e0, e1, w, co)
         for i in range(v1 - v0):
             for j in range(co):
-                out[v0 + i, j] = acc[i * co + j] * scale[v0 + i, 0 if mono else j]
+                out[v0 + i, j] = (accd[j * block + i] + accs[i * co + j]) * scale[v0 + i, 0 if mono else j]
 
 
 @dataclass
@@ -216,7 +219,7 @@ class Group:
     out_cols : 3 (multiple, baseline) or 3K (single).
     Run-time layout (per block of :data:`BLOCK` vertices and coefficient h, a *cell*):
     cell (nb, 6144) int32 dense cell id or -1; dq (nd, BLOCK * Cq) the dense cells
-    (vertex-major, zeros where a vertex has no entry); col_ptr (nb, 6145) int64,
+    (column-major: dq[d, j * BLOCK + r], zeros where a vertex has no entry); col_ptr (nb, 6145) int64,
     local (ns,) uint16, bq (ns, Cq): the sparse cells as a blocked CSC.
     col_count (6144,) int64 stored entries per coefficient; energy (6144,) float64
     sum over vertices and columns of value^2 (transport-weighted light selection).
@@ -255,13 +258,14 @@ class Group:
         nb = max(1, -(-nv // BLOCK))
         C = self.q.shape[1]
         counts = np.zeros((nb, SIZE), np.int64)
-        _block_counts(self.offsets, self.index, BLOCK, SIZE, counts)
+        dups = np.zeros((nb, SIZE), np.int64)
+        _block_counts(self.offsets, self.index, BLOCK, SIZE, counts, dups)
         blen = np.minimum(BLOCK, nv - np.arange(nb) * BLOCK)
         dense = (counts > 0) & (counts >= DENSE_FRACTION * blen[:, None])
         cell = np.full((nb, SIZE), -1, np.int32)
         nd = int(dense.sum())
         cell[dense] = np.arange(nd, dtype=np.int32)
-        sparse = np.where(dense, 0, counts)
+        sparse = np.where(dense, 0, counts) + dups
         col_ptr = np.zeros((nb, SIZE + 1), np.int64)
         np.cumsum(sparse, axis=1, out=col_ptr[:, 1:])
         starts = np.zeros(nb, np.int64)
@@ -273,7 +277,7 @@ class Group:
         self.dq = np.zeros((nd, BLOCK * C), self.q.dtype)
         _fill_blocks(self.offsets, self.index, self.q, BLOCK, cell, col_ptr, self.local, self.bq, self.dq)
         self.cell, self.col_ptr = cell, col_ptr
-        self.col_count = counts.sum(axis=0)
+        self.col_count = (counts + dups).sum(axis=0)
         return self
 
     def rows(self) -> np.ndarray:
@@ -440,22 +444,23 @@ def load_transport(result) -> TransportData:
 # ----------------------------------------------------------------------------- view kernels
 
 @njit(cache=True, inline="always", error_model="numpy")
-def _bilinear(table, face, u, v, k):
-    """Bilinear within-face lookup of table (K, 6, R, R) entry k, clamped to edge centres."""
-    r = table.shape[2]
+def _bilinear_at(r, u, v):
+    """Bilinear taps of a within-face lookup at (u, v) on an R x R face, clamped to edge
+    centres: (r0, c0, r1, c1, fx, fy), shared by every table entry looked up there."""
     x = min(max((u + 1.0) * 0.5 * r - 0.5, 0.0), r - 1.0)
     y = min(max((v + 1.0) * 0.5 * r - 0.5, 0.0), r - 1.0)
-    c0 = min(int(math.floor(x)), r - 1)
-    r0 = min(int(math.floor(y)), r - 1)
-    c1 = min(c0 + 1, r - 1)
-    r1 = min(r0 + 1, r - 1)
-    fx = x - c0
-    fy = y - r0
+    c0 = min(int(x), r - 1)  # x, y >= 0: truncation is floor
+    r0 = min(int(y), r - 1)
+    return r0, c0, min(r0 + 1, r - 1), min(c0 + 1, r - 1), x - c0, y - r0
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _tap(table, k, face, r0, c0, r1, c1, fx, fy):
     return ((1.0 - fy) * ((1.0 - fx) * table[k, face, r0, c0] + fx * table[k, face, r0, c1])
             + fy * ((1.0 - fx) * table[k, face, r1, c0] + fx * table[k, face, r1, c1]))
 
 
-@njit(cache=True, parallel=True, error_model="numpy")
+@njit(cache=True, parallel=True, error_model="numpy", boundscheck=False, fastmath=True)
 def _shade_kernel(pos, nrm, eye, eta, ms, ss, view, bl, albedo, spec, spec_rot, flags, table, out):
     """Per-vertex view-dependent combination (see the module docstring).
 
@@ -493,8 +498,9 @@ def _shade_kernel(pos, nrm, eye, eta, ms, ss, view, bl, albedo, spec, spec_rot, 
             cn = math.sqrt(max(1.0 - st2, 0.0))
             dx, dy, dz = tx / eta + cn * nx, ty / eta + cn * ny, tz / eta + cn * nz
             face, u, v, _ = _face_uv(dx, dy, dz, table)
+            r0_, c0_, r1_, c1_, fx, fy = _bilinear_at(view.shape[2], u, v)
             for k in range(K):
-                h = ft * _bilinear(view, face, u, v, k)
+                h = ft * _tap(view, k, face, r0_, c0_, r1_, c1_, fx, fy)
                 r0 += h * ss[i, 3 * k]
                 r1 += h * ss[i, 3 * k + 1]
                 r2 += h * ss[i, 3 * k + 2]
@@ -510,9 +516,10 @@ def _shade_kernel(pos, nrm, eye, eta, ms, ss, view, bl, albedo, spec, spec_rot, 
             qy = spec_rot[1, 0] * mx + spec_rot[1, 1] * my + spec_rot[1, 2] * mz
             qz = spec_rot[2, 0] * mx + spec_rot[2, 1] * my + spec_rot[2, 2] * mz
             face, u, v, _ = _face_uv(qx, qy, qz, table)
-            r0 += fr * _bilinear(spec, face, u, v, 0)
-            r1 += fr * _bilinear(spec, face, u, v, 1)
-            r2 += fr * _bilinear(spec, face, u, v, 2)
+            r0_, c0_, r1_, c1_, fx, fy = _bilinear_at(spec.shape[2], u, v)
+            r0 += fr * _tap(spec, 0, face, r0_, c0_, r1_, c1_, fx, fy)
+            r1 += fr * _tap(spec, 1, face, r0_, c0_, r1_, c1_, fx, fy)
+            r2 += fr * _tap(spec, 2, face, r0_, c0_, r1_, c1_, fx, fy)
         out[i, 0] = r0
         out[i, 1] = r1
         out[i, 2] = r2
