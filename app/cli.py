@@ -183,9 +183,10 @@ def cmd_cache(ns: argparse.Namespace) -> int:
                               for i in infos]))
             return 0
         total = 0
+        width = max([12] + [len(i.stage) for i in infos])
         for i in infos:
             total += i.nbytes
-            print(f"{i.stage:<12} {i.key[:16]}  {i.nbytes / 1e6:9.2f} MB  {i.path}")
+            print(f"{i.stage:<{width}} {i.key[:16]}  {i.nbytes / 1e6:9.2f} MB  {i.path}")
             if ns.verbose:
                 for a in i.arrays:
                     print(f"    {a.name:<16} {a.dtype:<8} {str(tuple(a.shape)):<16} {a.encoding:<5} "
