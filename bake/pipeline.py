@@ -287,7 +287,7 @@ def build_vertex_visibility(mesh, params: BakeParams, clock: _Clock) -> tuple[di
                       offset, diag)
     backend = choose_backend(params.visibility)
     vis16, rays = clock.run("vertex-visibility", len(v_mm), vertex_visibility, v_mm, mesh.triangles,
-                            v_mm, normals, offset, backend, params.shadows)
+                            v_mm, normals, offset, backend, params.shadows, advance=clock.progress.advance)
     st = clock.stages["vertex-visibility"]
     st.update({"backend": backend if params.shadows else "none", "rays": int(rays),
                "rays_per_s": round(rays / st["seconds"]) if rays and st["seconds"] > 0 else None})
@@ -316,7 +316,8 @@ def build_single(mesh, material: Material, params: BakeParams, vis, clock: _Cloc
     bl_terms = min(params.terms, 6 * SINGLE_RESOLUTION ** 2)
     ss, bl = clock.run("single", len(mesh.vertices), single_transport, a["vis16"], mesh.vertex_normals,
                        a["thickness"], material, factors, params.single_samples, params.single_terms,
-                       bl_terms, params.bits, params.seed + 2, basis_resolution=params.resolution)
+                       bl_terms, params.bits, params.seed + 2, basis_resolution=params.resolution,
+                       advance=clock.progress.advance)
     clock.stages["single"].update({"terms": params.single_terms, "samples": params.single_samples,
                                    "nnz": int(ss.nnz)})
     # the baseline comes out of the same per-vertex kernel pass (its time is in "single")
@@ -406,11 +407,12 @@ def _bake_single(mesh, mesh_id: bytes, unit: float, material: Material, params: 
     if hit:
         for name in ("thickness", "vertex-visibility"):
             clock.reused(name)
-    if len(vis.arrays["thickness"]) != len(mesh.vertices):
-        from .errors import CacheError
-
-        raise CacheError(f"cache entry {VERTEX_VIS_STAGE}/{vkey} has {len(vis.arrays['thickness'])} "
-                         f"vertices, the mesh {len(mesh.vertices)}; run with --force")
+    if len(vis.arrays["thickness"]) != len(mesh.vertices) or vis.arrays["vis16"].shape != (len(mesh.vertices), 192):
+        # a foreign or inconsistent entry under this key: report it and rebuild, never use it
+        clock.progress.message(f"cache entry {VERTEX_VIS_STAGE}/{vkey[:16]} does not match the mesh "
+                               f"({len(vis.arrays['thickness'])} vertices, the mesh {len(mesh.vertices)}); "
+                               "rebuilding it")
+        vis, _ = store.get_or_build(VERTEX_VIS_STAGE, vkey, build_vis, force=True)
     arrays, meta = build_single(mesh, material, params, vis, clock)
     meta["stages"] = {k: v for k, v in clock.stages.items() if k not in mark}
     return store.save(SINGLE_STAGE, skey, arrays, meta, compress={"ss_index", "bl_index"})
@@ -484,10 +486,15 @@ def _integrate(mesh, material: Material, params: BakeParams, irr, clock: _Clock)
     adaptive = params.allocation == "adaptive"
     candidates = min(sv.size, 2 * params.terms) if adaptive else params.terms
 
-    def integrate():
-        return evaluate_hierarchy(tree, v_mm, a["points"], a["areas"], sv.offsets, sv.index, values,
-                                  sv.size, table, r_max, params.epsilon, candidates,
-                                  margin=float(irr.meta["spacing_mm"]))
+    def integrate(chunk: int = 16384):
+        parts = []
+        for lo in range(0, len(v_mm), chunk):  # chunks only for progress; the kernel is parallel inside
+            hi = min(len(v_mm), lo + chunk)
+            parts.append(evaluate_hierarchy(tree, v_mm[lo:hi], a["points"], a["areas"], sv.offsets, sv.index,
+                                            values, sv.size, table, r_max, params.epsilon, candidates,
+                                            margin=float(irr.meta["spacing_mm"])))
+            clock.progress.advance(hi - lo)
+        return tuple(np.concatenate([p[i] for p in parts]) for i in range(4))
 
     count, idx, val, visited = clock.run("integration", len(v_mm), integrate)
     clock.stages["integration"]["nodes_per_vertex"] = round(float(visited.mean()), 2)

@@ -139,7 +139,7 @@ def vertex_thickness(vertices_mm: np.ndarray, triangles: np.ndarray, points: np.
 
 def vertex_visibility(vertices_mm: np.ndarray, triangles: np.ndarray, points: np.ndarray,
                       normals: np.ndarray, offset: float, backend: str = "embree",
-                      shadows: bool = True) -> tuple[np.ndarray, int]:
+                      shadows: bool = True, advance=None) -> tuple[np.ndarray, int]:
     """Packed 6 x 16 x 16 visibility of texel centres from each point (``vis16`` of the cache).
 
     Returns (packed (N, 192) uint8 = ``np.packbits`` of the row-major (N, 6, 16, 16) bool
@@ -147,7 +147,8 @@ def vertex_visibility(vertices_mm: np.ndarray, triangles: np.ndarray, points: np
     ``shadows=False`` every upper-hemisphere texel is True (V = 1).  The Embree path
     builds and scatters rays with numba (same rays, origins ``points + offset * normals``
     and horizon test as :func:`bake.vis_embree.embree_visibility`); other backends go
-    through :func:`bake.visibility.compute_visibility`.
+    through :func:`bake.visibility.compute_visibility`.  ``advance(k)`` (optional) is
+    called after every batch of k points (progress reporting).
     """
     from .single_kernels import build_hemisphere_rays, scatter_occlusions
 
@@ -164,6 +165,8 @@ def vertex_visibility(vertices_mm: np.ndarray, triangles: np.ndarray, points: np
         for lo in range(0, n, per):
             hi = min(n, lo + per)
             packed[lo:hi] = np.packbits(hemisphere_mask(nrm[lo:hi], r).reshape(hi - lo, t), axis=1)
+            if advance is not None:
+                advance(hi - lo)
         return packed, 0
     if backend != "embree":
         from .visibility import compute_visibility
@@ -172,6 +175,8 @@ def vertex_visibility(vertices_mm: np.ndarray, triangles: np.ndarray, points: np
             hi = min(n, lo + per)
             vis = compute_visibility(vertices_mm, triangles, p[lo:hi], nrm[lo:hi], r, offset, backend)
             packed[lo:hi] = np.packbits(vis.reshape(hi - lo, t), axis=1)
+            if advance is not None:
+                advance(hi - lo)
         return packed, int(hemisphere_mask(nrm, r).sum())
     scene, o3d = _scene(vertices_mm, triangles)
     dirs = np.ascontiguousarray(texel_directions(r).reshape(t, 3))
@@ -188,6 +193,8 @@ def vertex_visibility(vertices_mm: np.ndarray, triangles: np.ndarray, points: np
         scatter_occlusions(mask, offsets, occluded, block)
         packed[lo:hi] = block
         rays_total += len(rays)
+        if advance is not None:
+            advance(hi - lo)
     return packed, rays_total
 
 
@@ -208,7 +215,7 @@ def single_coefficients(material: Material) -> tuple[np.ndarray, np.ndarray, flo
 def single_transport(vis16: np.ndarray, normals: np.ndarray, thickness: np.ndarray, material: Material,
                      factors, samples: int, terms: int, bl_terms: int, bits: int,
                      seed: int | None = 0, chunk: int = 8192,
-                     table_nodes: int | None = None, basis_resolution: int = 32):
+                     table_nodes: int | None = None, basis_resolution: int = 32, advance=None):
     """Compressed single-scattering and baseline transport of every vertex.
 
     vis16 : (V, 192) packed visibility; normals : (V, 3) unit; thickness : (V,) mm;
@@ -221,6 +228,7 @@ def single_transport(vis16: np.ndarray, normals: np.ndarray, thickness: np.ndarr
     ``bake.transport.pack_sparse``; ``seed=None``: no dither).  table_nodes : nodes of the
     per-vertex depth-integral table over cos_t (default
     ``bake.single_kernels.DEPTH_TABLE_NODES``; 0 evaluates the N-sample sum at every texel).
+    ``advance(k)`` (optional) is called after every chunk of k vertices.
     """
     from .single_kernels import DEPTH_TABLE_NODES, FACE_TABLE_ARRAY, single_kernel
     from .transport import concat_sparse
@@ -250,6 +258,8 @@ def single_transport(vis16: np.ndarray, normals: np.ndarray, thickness: np.ndarr
         sd = None if seed is None else int(seed) * 7919 + 2 * part
         ss_parts.append(pack_sparse_parallel(idx, val, bits, size, sd))
         bl_parts.append(pack_sparse_parallel(bidx, bval, bits, size, None if sd is None else sd + 1))
+        if advance is not None:
+            advance(hi - lo)
     return concat_sparse(ss_parts), concat_sparse(bl_parts)
 
 

@@ -135,3 +135,28 @@ def test_hierarchy_selection_keeps_the_largest_unique_coefficients():
     assert n == k
     assert np.array_equal(np.sort(out_idx[:n]), want) and np.all(np.diff(out_idx[:n]) > 0)
     np.testing.assert_allclose(out_val[:n], acc.reshape(size, nc)[out_idx[:n]], rtol=1e-6)
+
+
+def test_foreign_vertex_visibility_entry_is_rebuilt_not_used(tmp_path):
+    from bake.mesh import mesh_identity
+    from bake.pipeline import VERTEX_VIS_STAGE, vertex_visibility_key
+    from cache.store import CacheStore
+
+    store = CacheStore(tmp_path / "c")
+    params = BakeParams(max_samples=800)
+    vkey = vertex_visibility_key(mesh_identity("teapot-small", None), 1.0, params)
+    store.save(VERTEX_VIS_STAGE, vkey, {"vis16": np.zeros((7, 192), np.uint8),
+                                        "thickness": np.ones(7, np.float32)}, {"vertices": 7})
+    messages = []
+
+    class Record:
+        def start(self, *a): pass
+        def advance(self, n): pass
+        def finish(self, *a): pass
+        def message(self, text): messages.append(text)
+
+    res = bake("teapot-small", get_material("skin1"), params, store=store, progress=Record())
+    assert res.single is not None and len(res.single.arrays["ss_scale"]) == res.vertices
+    assert any("does not match" in m for m in messages)
+    fixed = store.load(VERTEX_VIS_STAGE, vkey)
+    assert fixed.arrays["vis16"].shape == (res.vertices, 192)

@@ -490,3 +490,28 @@ def test_cli_flags_and_bad_input(capsys):
         assert main(["bake", "teapot-small", *bad]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and needle in err[0]
+
+
+def test_kernel_depth_sum_converges_to_the_exact_depth_integral():
+    """The bake kernel itself (not only depth_samples): a finite slab of thickness d under white
+    light, eta = 1, g = 0, normal view.  Per texel of direction mu = n.w the exact depth integral
+    is int_0^d exp(-sigma_t s (1 + 1/mu)) ds = (1 - exp(-a d)) / a, a = sigma_t (1 + 1/mu), so the
+    reference on the same 16x16 texels is sigma_s/(4 pi) sum_t dw_t (1 - exp(-a_t d)) / a_t."""
+    mat = MAT
+    n = np.array([[0.0, 1.0, 0.0]])
+    d_m = 1.5  # mm: sigma_t d ~ 1.2 - 1.8, far from semi-infinite
+    vis = (texel_directions(R) @ n[0] > 0)[None]
+    factors = factor_phase(0.0, 1, R)
+    mu = texel_directions(R)[vis[0]] @ n[0]
+    dw = texel_solid_angles(R)[vis[0]]
+    sig_s = mat.sigma_sp / (1 - mat.g)
+    sig_t = mat.sigma_a_arr + sig_s
+    a = sig_t[None, :] * (1 + 1 / mu[:, None])
+    want = sig_s / (4 * math.pi) * np.sum(dw[:, None] * -np.expm1(-a * d_m) / a, axis=0)
+    errs = []
+    for N in (1, 2, 4, 8, 16, 64, 256):
+        dense, _, _, _ = run_kernel(vis, n, np.array([d_m]), mat, factors, N, table_nodes=0)
+        got = evaluate_single(dense, factors.view, n, n[0], mat.eta, WHITE)[0]
+        errs.append(np.abs(got / want - 1).max())
+    assert all(e2 <= e1 * 1.0001 for e1, e2 in zip(errs, errs[1:])), errs
+    assert errs[-1] < 1e-3 and errs[-1] < errs[0] / 20, errs
