@@ -12,14 +12,20 @@ Reported (all wall clock on this machine, medians over ``--repeats``):
 * memory bandwidth measured in the same run: numpy ``sum`` over a 256 MB float32
   array (one thread) and a numba ``prange`` read of it (all threads); ``ratio`` =
   achieved / the threaded figure.
-* ``scipy_ms``: the same products as plain ``scipy.sparse`` CSR mat-vecs (one per
-  output column, float32 values, the truncated lighting vector dense) on the same
-  data; ``speedup`` = scipy_ms / products_ms.
-* ``error_vs_exact``: relative L2 over vertices of the engine radiance (defaults)
-  against :func:`app.relight.exact_radiance` (stored transport, all 6144 lighting
-  terms, float64): the run-time's own error.  ``--reference N`` adds the multiple-
-  scattering error against :func:`app.relight.reference_untruncated` on N random
-  vertices (bake's hierarchy, no per-vertex truncation or quantisation).
+* ``kernel_ms``: the products without the lighting Haar transform and term selection
+  (``products_ms`` minus the median selection time); ``achieved_gb_s`` uses it.
+* ``scipy_ms``: the same products as one plain ``scipy.sparse`` CSR mat-vec per
+  transport group on the same data (float32; the group's C columns are the rows
+  ``v * C + j`` of one matrix whose columns are (coefficient, channel) pairs, so one
+  mat-vec with the truncated RGB lighting vector gives every product of the group);
+  ``speedup`` = scipy_ms / products_ms.
+* ``error_vs_exact``: relative L2 over vertices of the engine's scattering radiance
+  (multiple + single, no specular) against :func:`app.relight.exact_radiance` on the
+  stored transport with all 6144 lighting terms in float64: the run-time's own error.
+* ``compression_error``: the multiple-scattering products against
+  :func:`app.relight.reference_untruncated` on ``--reference N`` random vertices
+  (default 1000; the bake's own hierarchy with no per-vertex truncation or
+  quantisation, all lighting terms): the whole compression at these settings.
 """
 
 from __future__ import annotations
@@ -45,8 +51,9 @@ def add_parser(bsub) -> None:
     p.add_argument("--light-terms", type=int, default=256)
     p.add_argument("--weighted", action="store_true")
     p.add_argument("--repeats", type=int, default=20)
-    p.add_argument("--reference", type=int, default=0, metavar="N",
-                   help="also measure the error against the untruncated transport on N vertices")
+    p.add_argument("--reference", type=int, default=1000, metavar="N",
+                   help="vertices for the compression error against the untruncated transport "
+                        "(default 1000; 0 skips it)")
     p.add_argument("--json", action="store_true")
 
 
@@ -87,29 +94,40 @@ def _median_ms(fn, repeats: int) -> float:
     return float(np.median(ts) * 1e3)
 
 
-def scipy_baseline(data, keep: np.ndarray, lvals: np.ndarray, repeats: int, groups=None) -> float:
-    """Median ms of the products as scipy.sparse CSR mat-vecs, one per output column."""
+def scipy_matrices(data, groups=None) -> dict:
+    """Per transport group one float32 CSR matrix (V*C, 6144*3): row v*C + j, column h*3 + channel."""
     import scipy.sparse as sp
 
-    L = np.zeros((6144, 3), np.float32)
-    L[keep] = lvals
-    mats = []
     nv = len(data.vertices)
+    out = {}
     for name, g in data.groups.items():
         if groups is not None and name not in groups:
             continue
-        vals = g.values().astype(np.float32)
-        for j in range(vals.shape[1]):
-            m = sp.csr_matrix((vals[:, j], g.index.astype(np.int32), g.offsets), shape=(nv, 6144))
-            chans = range(3) if vals.shape[1] == 1 else (j % 3,)
-            mats += [(m, c) for c in chans]
+        vals = g.values().astype(np.float32)  # (nnz, Cq)
+        co = g.out_cols
+        rows = g.rows()
+        idx = g.index.astype(np.int64)
+        r = (rows[:, None] * co + np.arange(co)[None, :]).ravel()
+        c = (idx[:, None] * 3 + (np.arange(co) % 3)[None, :]).ravel()
+        # a colourless group (Cq = 1) feeds one value to the three channel products
+        v = np.repeat(vals[:, 0], co) if vals.shape[1] == 1 else vals.ravel()
+        out[name] = (sp.csr_matrix((v, (r, c)), shape=(nv * co, 6144 * 3), dtype=np.float32), co)
+    return out
 
-    def run(_):
-        for m, c in mats:
-            m @ L[:, c]
 
-    run(0)
-    return _median_ms(run, max(3, repeats // 4))
+def scipy_products(mats: dict, keep: np.ndarray, lvals: np.ndarray) -> dict:
+    """The products <T, L> of every group, (V, C) float32, with scipy.sparse mat-vecs."""
+    L = np.zeros((6144, 3), np.float32)
+    L[keep] = lvals
+    flat = L.reshape(-1)
+    return {name: (m @ flat).reshape(-1, co) for name, (m, co) in mats.items()}
+
+
+def scipy_baseline(data, keep: np.ndarray, lvals: np.ndarray, repeats: int, groups=None) -> float:
+    """Median ms of the products as one scipy.sparse CSR mat-vec per transport group."""
+    mats = scipy_matrices(data, groups)
+    scipy_products(mats, keep, lvals)
+    return _median_ms(lambda _: scipy_products(mats, keep, lvals), max(3, repeats // 4))
 
 
 def cmd_bench_relight(ns) -> int:
@@ -124,6 +142,8 @@ def cmd_bench_relight(ns) -> int:
 
     if ns.repeats < 1 or ns.light_terms < 1:
         raise TranslumeError("--repeats and --light-terms must be >= 1")
+    if ns.reference < 0:
+        raise TranslumeError(f"--reference must be >= 0, got {ns.reference}")
     env = load_environment(ns.env)
     material = material_from(ns)
     store = CacheStore(ns.cache_dir)
@@ -154,16 +174,20 @@ def cmd_bench_relight(ns) -> int:
     view_ms = _median_ms(view, ns.repeats)
     bw = memory_bandwidth()
     keep, lvals = engine._select(cube)
+    select_ms = _median_ms(lambda k: engine._select(cube), ns.repeats)
+    kernel_ms = max(products_ms - select_ms, 1e-3)
     scipy_ms = scipy_baseline(data, keep, lvals, ns.repeats, engine.active)
 
     eye = centre + [0.0, radius, 3 * radius]
-    got = engine.shade(eye, view_comps).astype(np.float64)
-    ref = exact_radiance(data, cube, eye, view_comps)
+    scatter = tuple(c for c in view_comps if c != "specular")
+    got = engine.shade(eye, scatter).astype(np.float64)
+    ref = exact_radiance(data, cube, eye, scatter)
     err = float(np.linalg.norm(got - ref) / np.linalg.norm(ref))
-    achieved = stats["bytes"] / (products_ms * 1e-3) / 1e9
+    achieved = stats["bytes"] / (kernel_ms * 1e-3) / 1e9
     out = {"mesh": ns.mesh, "material": material.name, "env": ns.env, "vertices": len(data.vertices),
            "components": list(comps), "K": data.K, "light_terms": ns.light_terms, "weighted": ns.weighted,
            "load_s": round(load_s, 3), "relight_ms": round(relight_ms, 3), "products_ms": round(products_ms, 3),
+           "kernel_ms": round(kernel_ms, 3),
            "view_ms": round(view_ms, 3), "fps": round(1000.0 / (relight_ms + view_ms), 1),
            "coefficients": stats["coefficients"], "bytes": stats["bytes"],
            "stored_entries": int(sum(data.groups[n].nnz for n in engine.active)),
@@ -171,12 +195,13 @@ def cmd_bench_relight(ns) -> int:
            "ratio": round(achieved / bw["numba_threads_gb_s"], 3), "scipy_ms": round(scipy_ms, 3),
            "speedup_vs_scipy": round(scipy_ms / products_ms, 2), "error_vs_exact": err,
            "machine": machine_info()}
-    if ns.reference:
+    if ns.reference and "multiple" in data.groups:
+        engine.set_lighting(cube)
         rng = np.random.default_rng(0)
         sub = np.sort(rng.choice(len(data.vertices), min(ns.reference, len(data.vertices)), replace=False))
         ref_ms = reference_untruncated(res, cube, store, subset=sub)
         p = engine.products["multiple"][sub].astype(np.float64)
-        out["error_vs_untruncated_multiple"] = float(np.linalg.norm(p - ref_ms) / np.linalg.norm(ref_ms))
+        out["compression_error"] = float(np.linalg.norm(p - ref_ms) / np.linalg.norm(ref_ms))
         out["reference_vertices"] = int(len(sub))
     if ns.json:
         print(json.dumps(out))
@@ -184,14 +209,15 @@ def cmd_bench_relight(ns) -> int:
     print(f"bench relight {ns.mesh} ({material.name}, {ns.env}) on {out['machine']['cpu']}, "
           f"{out['machine']['cores']} cores")
     print(f"  vertices {out['vertices']}, components {','.join(comps)}, K {data.K}, L {ns.light_terms}")
-    print(f"  lighting change {relight_ms:.2f} ms (products {products_ms:.2f} ms), view change {view_ms:.2f} ms,"
+    print(f"  lighting change {relight_ms:.2f} ms (products {products_ms:.2f} ms, kernels {kernel_ms:.2f} ms),"
+          f" view change {view_ms:.2f} ms,"
           f" {out['fps']:.1f} fps")
     print(f"  touched {stats['coefficients']} of {out['stored_entries']} entries, {stats['bytes'] / 1e6:.1f} MB"
           f" -> {achieved:.2f} GB/s; bandwidth numpy {bw['numpy_sum_gb_s']:.2f}, threads "
           f"{bw['numba_threads_gb_s']:.2f} GB/s (ratio {out['ratio']:.2f})")
     print(f"  scipy.sparse CSR {scipy_ms:.2f} ms ({out['speedup_vs_scipy']:.1f}x slower)")
-    print(f"  error vs exact path {100 * err:.3f}%")
-    if ns.reference:
-        print(f"  multiple scattering vs untruncated transport ({out['reference_vertices']} vertices): "
-              f"{100 * out['error_vs_untruncated_multiple']:.2f}%")
+    print(f"  run-time error vs exact path {100 * err:.3f}% (multiple + single, all lighting terms)")
+    if "compression_error" in out:
+        print(f"  compression error, multiple scattering vs untruncated transport "
+              f"({out['reference_vertices']} vertices): {100 * out['compression_error']:.2f}%")
     return 0

@@ -165,8 +165,11 @@ def test_lit_side_of_a_sphere_faces_the_marker(name):
         lum = rad @ rgb
         best = data.normals[np.argmax(lum)]
         assert best @ dd > np.cos(np.radians(8.0)), (name, deg)
-        # the dark side really is dark
-        assert np.all(lum[data.normals @ dd < -0.1] == 0.0)
+        # the dark side really is dark, in the view-independent products too (the eye sits on
+        # the lit side, so the shaded radiance there would be zero through F_t alone)
+        prod = eng.products["multiple"] @ rgb
+        assert prod.max() > 0
+        assert np.all(np.abs(prod[data.normals @ dd < -0.1]) < 1e-3 * prod.max())
 
 
 def test_weighted_selection_keeps_the_transport_relevant_terms():
@@ -278,3 +281,64 @@ def test_compression_error_on_teapot_small_under_park(small_bake):
     total_fixed = np.linalg.norm(eng_f.products["multiple"] - ref) / np.linalg.norm(ref)
     print(f"fixed per-vertex top-128: {100 * total_fixed:.2f}%")
     assert total < total_fixed
+
+
+def test_fresnel_table_interpolates_exact_fresnel():
+    from app.relight import FRESNEL_TABLE_SIZE, fresnel_table
+    from bake.profiles import fresnel_reflectance
+
+    c = np.random.default_rng(3).random(20000)
+    grid = np.arange(FRESNEL_TABLE_SIZE + 1) / FRESNEL_TABLE_SIZE
+    for eta in (1.0, 1.3, 1.5, 2.4):
+        got = np.interp(c, grid, fresnel_table(eta))
+        assert np.abs(got - fresnel_reflectance(eta, c)).max() < 1e-6
+    assert len(fresnel_table(0.8)) == 0  # TIR kink: the kernel uses the exact formula
+
+
+def test_shade_with_eta_below_one_uses_exact_fresnel():
+    rng = np.random.default_rng(4)
+    v = rng.normal(size=(50, 3))
+    n = v / np.linalg.norm(v, axis=1, keepdims=True)
+    data = TransportData.from_dense(v, n, np.zeros((0, 3), np.int32), 0.8, multiple=np.ones((50, S, 3)) * 1e-3)
+    eng = RelightEngine(data, light_terms=S)
+    eng.set_lighting(np.ones((6, R, R, 3), np.float32))
+    eye = np.array([0.0, 0.0, 40.0])
+    want = exact_radiance(data, np.ones((6, R, R, 3)), eye, ("multiple",))
+    np.testing.assert_allclose(eng.shade(eye, ("multiple",)), want, rtol=1e-4)
+
+
+def test_engine_products_equal_an_independent_scipy_sparse_product(small_bake):
+    """The blocked run-time layout against plain scipy.sparse mat-vecs on the same stored data
+    (the benchmark's baseline), for every group of a real bake, multiple + single + baseline."""
+    from app.bench_relight import scipy_matrices, scipy_products
+
+    res, _ = small_bake
+    data = load_transport(res)
+    assert {"multiple", "single", "baseline"} <= set(data.groups)
+    eng = RelightEngine(data)
+    eng.set_environment(LightingSource.from_environment(load_environment("park"), 32), 40.0)
+    eng.shade(np.array([0.0, 80.0, 150.0]), ("multiple", "single", "baseline"))
+    keep, lvals = eng._select(eng.cube)
+    ref = scipy_products(scipy_matrices(data), keep, lvals)
+    for name, want in ref.items():
+        got = eng.products[name]
+        assert got.shape == want.shape, name
+        np.testing.assert_allclose(got, want, rtol=2e-4, atol=2e-5 * np.abs(want).max(), err_msg=name)
+
+
+def test_bench_relight_json_smoke(tmp_path, capsys):
+    import json
+
+    from app.cli import main
+
+    rc = main(["bench", "relight", "teapot-small", "--max-samples", "800", "--repeats", "3",
+               "--reference", "50", "--json", "--cache-dir", str(tmp_path / "c")])
+    out = capsys.readouterr().out.strip().splitlines()[-1]
+    assert rc == 0
+    rep = json.loads(out)
+    for key in ("relight_ms", "products_ms", "kernel_ms", "view_ms", "fps", "coefficients", "bytes",
+                "achieved_gb_s", "numba_threads_gb_s", "ratio", "scipy_ms", "speedup_vs_scipy",
+                "error_vs_exact", "compression_error"):
+        assert key in rep, key
+    assert rep["error_vs_exact"] < 0.01 and 0 < rep["compression_error"] < 0.2
+    assert main(["bench", "relight", "teapot-small", "--reference", "-1"]) == 2
