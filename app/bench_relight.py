@@ -145,6 +145,9 @@ def cmd_bench_relight(ns) -> int:
     if ns.reference < 0:
         raise TranslumeError(f"--reference must be >= 0, got {ns.reference}")
     env = load_environment(ns.env)
+    if ns.resolution != 32:
+        raise TranslumeError(f"the relight engine works in the 6x32x32 lighting basis: --resolution must be 32 "
+                             f"here, got {ns.resolution} (other resolutions are for `translume bake` only)")
     material = material_from(ns)
     store = CacheStore(ns.cache_dir)
     res = bake(ns.mesh, material, params_from(ns), unit_mm=ns.unit_mm, store=store, force=ns.force,

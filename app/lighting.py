@@ -32,7 +32,8 @@ from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
-from numba import njit
+import numba
+from numba import njit, prange
 
 from assets.envmaps import Environment, load_environment
 from bake import cubemap
@@ -144,6 +145,18 @@ def _bin(dirs, tan_a, tan_b, dw, power, rot, res, footprint, table, bases, acc):
                     for c in range(3):
                         acc[k, 4 + c] += w * power[i, c]
                     acc[k, 7] += w * dw[i]
+
+
+@njit(cache=True, parallel=True, error_model="numpy")
+def _bin_parallel(dirs, tan_a, tan_b, dw, power, rot, res, footprint, table, bases, acc):
+    """:func:`_bin` over ``acc.shape[0]`` slices of the samples at once, one accumulator each."""
+    n = dirs.shape[0]
+    parts = acc.shape[0]
+    for p in prange(parts):
+        lo = (n * p) // parts
+        hi = (n * (p + 1)) // parts
+        _bin(dirs[lo:hi], tan_a[lo:hi], tan_b[lo:hi], dw[lo:hi], power[lo:hi], rot, res, footprint, table,
+             bases, acc[p])
 
 
 def direction_index(directions: np.ndarray, resolution: int) -> np.ndarray:
@@ -323,9 +336,11 @@ class LightingSource:
         """Texel-averaged radiance (6, R, R, 3) float64 of the rotated environment."""
         res = int(resolution or self.resolution)
         rot = np.eye(3) if rotation is None else np.ascontiguousarray(rotation, dtype=np.float64)
-        acc = np.zeros((6 * res * res, 8))
-        _bin(self.directions, self.tangent_a, self.tangent_b, self.solid_angles, self.power, rot, res,
-             bool(footprint), _FACE_TABLE, _FACE_BASES, acc)
+        parts = max(1, min(numba.get_num_threads() * 2, len(self.directions) // 4096))
+        accs = np.zeros((parts, 6 * res * res, 8))
+        _bin_parallel(self.directions, self.tangent_a, self.tangent_b, self.solid_angles, self.power, rot,
+                      res, bool(footprint), _FACE_TABLE, _FACE_BASES, accs)
+        acc = accs.sum(axis=0)
         area = cubemap.texel_solid_angles(res).reshape(-1)
         s, w, sb, wb = acc[:, :3], acc[:, 3], acc[:, 4:7], acc[:, 7]
         with np.errstate(invalid="ignore", divide="ignore"):

@@ -238,6 +238,9 @@ class Group:
     dq: np.ndarray = field(repr=False, default=None)
     col_count: np.ndarray = field(repr=False, default=None)
     _energy: np.ndarray = field(repr=False, default=None)
+    _dense_per: np.ndarray = field(repr=False, default=None)   # (6144,) dense cells per coefficient
+    _sparse_per: np.ndarray = field(repr=False, default=None)  # (6144,) sparse entries per coefficient
+    _chan: np.ndarray = field(repr=False, default=None)
 
     @property
     def nnz(self) -> int:
@@ -245,7 +248,9 @@ class Group:
 
     @property
     def chan(self) -> np.ndarray:
-        return (np.arange(self.out_cols) % 3).astype(np.int64)
+        if self._chan is None:
+            self._chan = (np.arange(self.out_cols) % 3).astype(np.int64)
+        return self._chan
 
     @property
     def energy(self) -> np.ndarray:
@@ -278,6 +283,8 @@ class Group:
         _fill_blocks(self.offsets, self.index, self.q, BLOCK, cell, col_ptr, self.local, self.bq, self.dq)
         self.cell, self.col_ptr = cell, col_ptr
         self.col_count = (counts + dups).sum(axis=0)
+        self._dense_per = dense.sum(axis=0).astype(np.int64)
+        self._sparse_per = (col_ptr[:, 1:] - col_ptr[:, :-1]).sum(axis=0)
         return self
 
     def rows(self) -> np.ndarray:
@@ -290,11 +297,10 @@ class Group:
     def touched(self, keep: np.ndarray) -> tuple[int, int]:
         """(stored entries, bytes read) of a lighting change keeping coefficients ``keep``."""
         n = int(self.col_count[keep].sum())
-        cells = self.cell[:, keep]
-        nd = int(np.count_nonzero(cells >= 0))
-        ns = int((self.col_ptr[:, keep + 1] - self.col_ptr[:, keep]).sum())
+        nd = int(self._dense_per[keep].sum())
+        ns = int(self._sparse_per[keep].sum())
         item = self.bq.dtype.itemsize * self.bq.shape[1]
-        nbytes = ns * (2 + item) + nd * BLOCK * item + cells.size * 20 + self.scale.nbytes
+        nbytes = ns * (2 + item) + nd * BLOCK * item + self.cell.shape[0] * len(keep) * 20 + self.scale.nbytes
         return n, nbytes
 
 
@@ -460,28 +466,47 @@ def _tap(table, k, face, r0, c0, r1, c1, fx, fy):
             + fy * ((1.0 - fx) * table[k, face, r1, c0] + fx * table[k, face, r1, c1]))
 
 
+@njit(cache=True, inline="always", error_model="numpy")
+def _tap_last(table, face, r0, c0, r1, c1, fx, fy, k):
+    """:func:`_tap` on a channel-last table (6, R, R, C): the C values of a texel are contiguous."""
+    return ((1.0 - fy) * ((1.0 - fx) * table[face, r0, c0, k] + fx * table[face, r0, c1, k])
+            + fy * ((1.0 - fx) * table[face, r1, c0, k] + fx * table[face, r1, c1, k]))
+
+
 @njit(cache=True, parallel=True, error_model="numpy", boundscheck=False, fastmath=True)
-def _shade_kernel(pos, nrm, eye, eta, ms, ss, view, bl, albedo, spec, spec_rot, flags, table, out):
+def _shade_kernel(pos, nrm, eye, eta, ms, ss, view, bl, albedo, spec, spec_rot, flags, table, fresnel, out):
     """Per-vertex view-dependent combination (see the module docstring).
 
-    flags: [multiple, single, specular, baseline] as 0/1; spec (3, 6, R, R);
-    spec_rot (3, 3) maps a world direction into the frame spec was filtered in.
+    flags: [multiple, single, specular, baseline] as 0/1; view (6, R, R, K) and
+    spec (6, R, R, 3) channel-last (one texel's values share a cache line);
+    spec_rot (3, 3) maps a world direction into the frame spec was filtered in;
+    fresnel (N + 1,) float64 F_r(eta, c) at c = m / N (linear interpolation, see
+    :func:`fresnel_table`); empty: the exact formula per vertex.
     """
     nv = pos.shape[0]
-    K = view.shape[0]
+    K = view.shape[3]
     inv_pi = 1.0 / math.pi
+    inv_eta = 1.0 / eta
+    nf = fresnel.shape[0] - 1
     for i in prange(nv):
         wx = eye[0] - pos[i, 0]
         wy = eye[1] - pos[i, 1]
         wz = eye[2] - pos[i, 2]
         ln = math.sqrt(wx * wx + wy * wy + wz * wz)
         if ln > 0.0:
-            wx /= ln
-            wy /= ln
-            wz /= ln
+            il = 1.0 / ln
+            wx *= il
+            wy *= il
+            wz *= il
         nx, ny, nz = nrm[i, 0], nrm[i, 1], nrm[i, 2]
-        c = max(nx * wx + ny * wy + nz * wz, 0.0)
-        fr = fresnel_reflectance_scalar(eta, c)
+        c = min(max(nx * wx + ny * wy + nz * wz, 0.0), 1.0)
+        if nf > 0:
+            xf = c * nf
+            m = min(int(xf), nf - 1)
+            tf = xf - m
+            fr = fresnel[m] + tf * (fresnel[m + 1] - fresnel[m])
+        else:
+            fr = fresnel_reflectance_scalar(eta, c)
         ft = 1.0 - fr
         r0 = 0.0
         r1 = 0.0
@@ -494,13 +519,13 @@ def _shade_kernel(pos, nrm, eye, eta, ms, ss, view, bl, albedo, spec, spec_rot, 
         if flags[1] and ft > 0.0:
             # refracted view direction (toward the viewer, inside): t / eta + n sqrt(1 - |t|^2 / eta^2)
             tx, ty, tz = wx - c * nx, wy - c * ny, wz - c * nz
-            st2 = (tx * tx + ty * ty + tz * tz) / (eta * eta)
+            st2 = (tx * tx + ty * ty + tz * tz) * (inv_eta * inv_eta)
             cn = math.sqrt(max(1.0 - st2, 0.0))
-            dx, dy, dz = tx / eta + cn * nx, ty / eta + cn * ny, tz / eta + cn * nz
+            dx, dy, dz = tx * inv_eta + cn * nx, ty * inv_eta + cn * ny, tz * inv_eta + cn * nz
             face, u, v, _ = _face_uv(dx, dy, dz, table)
-            r0_, c0_, r1_, c1_, fx, fy = _bilinear_at(view.shape[2], u, v)
+            r0_, c0_, r1_, c1_, fx, fy = _bilinear_at(view.shape[1], u, v)
             for k in range(K):
-                h = ft * _tap(view, k, face, r0_, c0_, r1_, c1_, fx, fy)
+                h = ft * _tap_last(view, face, r0_, c0_, r1_, c1_, fx, fy, k)
                 r0 += h * ss[i, 3 * k]
                 r1 += h * ss[i, 3 * k + 1]
                 r2 += h * ss[i, 3 * k + 2]
@@ -516,13 +541,28 @@ def _shade_kernel(pos, nrm, eye, eta, ms, ss, view, bl, albedo, spec, spec_rot, 
             qy = spec_rot[1, 0] * mx + spec_rot[1, 1] * my + spec_rot[1, 2] * mz
             qz = spec_rot[2, 0] * mx + spec_rot[2, 1] * my + spec_rot[2, 2] * mz
             face, u, v, _ = _face_uv(qx, qy, qz, table)
-            r0_, c0_, r1_, c1_, fx, fy = _bilinear_at(spec.shape[2], u, v)
-            r0 += fr * _tap(spec, 0, face, r0_, c0_, r1_, c1_, fx, fy)
-            r1 += fr * _tap(spec, 1, face, r0_, c0_, r1_, c1_, fx, fy)
-            r2 += fr * _tap(spec, 2, face, r0_, c0_, r1_, c1_, fx, fy)
+            r0_, c0_, r1_, c1_, fx, fy = _bilinear_at(spec.shape[1], u, v)
+            r0 += fr * _tap_last(spec, face, r0_, c0_, r1_, c1_, fx, fy, 0)
+            r1 += fr * _tap_last(spec, face, r0_, c0_, r1_, c1_, fx, fy, 1)
+            r2 += fr * _tap_last(spec, face, r0_, c0_, r1_, c1_, fx, fy, 2)
         out[i, 0] = r0
         out[i, 1] = r1
         out[i, 2] = r2
+
+
+#: Intervals of the per-engine Fresnel table on cos in [0, 1] (linear interpolation error < 1e-6).
+FRESNEL_TABLE_SIZE = 4096
+
+
+def fresnel_table(eta: float, size: int = FRESNEL_TABLE_SIZE) -> np.ndarray:
+    """F_r(eta, c) (size + 1,) float64 at c = m / size, m = 0..size (bake.profiles.fresnel_reflectance).
+
+    Smooth for eta >= 1 (interpolation error < 1e-6); for eta < 1 (total internal
+    reflection, a kink) it is empty and the shade kernel evaluates F_r exactly.
+    """
+    if eta < 1.0:
+        return np.zeros(0, np.float64)
+    return np.ascontiguousarray(fresnel_reflectance(float(eta), np.arange(size + 1) / size), np.float64)
 
 
 def refract_view(normals: np.ndarray, w_o: np.ndarray, eta: float) -> np.ndarray:
@@ -581,6 +621,9 @@ class RelightEngine:
         self._rotation = np.eye(3)
         self.stats: dict = {"relight_ms": 0.0, "view_ms": 0.0, "coefficients": 0, "bytes": 0}
         self._out = np.zeros((nv, 3), np.float32)
+        self._fresnel = fresnel_table(data.eta)
+        self._view_last = None                       # (6, R, R, K) channel-last phase_view
+        self._spec_last = None                       # (spec table, its (6, R, R, 3) copy)
 
     # -- lighting
     @property
@@ -685,14 +728,21 @@ class RelightEngine:
         ms = self.products.get("multiple", empty)
         ss = self.products.get("single", empty)
         bl = self.products.get("baseline", empty)
-        view = d.phase_view if d.phase_view is not None else np.zeros((0, 6, 1, 1), np.float32)
-        if not flags[1]:
-            view = view[:0]
+        if self._view_last is None:
+            pv = d.phase_view if d.phase_view is not None else np.zeros((0, 6, 1, 1), np.float32)
+            self._view_last = np.ascontiguousarray(np.moveaxis(pv, 0, -1), np.float32)
+        view = self._view_last if flags[1] else self._view_last[..., :0]
         albedo = d.albedo if d.albedo is not None else np.ones(3)
-        spec = self._specular_table() if flags[2] else np.zeros((3, 6, 1, 1))
+        if flags[2]:
+            table = self._specular_table()
+            if self._spec_last is None or self._spec_last[0] is not table:
+                self._spec_last = (table, np.ascontiguousarray(np.moveaxis(table, 0, -1)))
+            spec = self._spec_last[1]
+        else:
+            spec = np.zeros((6, 1, 1, 3))
         _shade_kernel(d.vertices, d.normals, np.asarray(eye, np.float64).reshape(3), d.eta, ms, ss, view, bl,
                       np.asarray(albedo, np.float64), spec, np.ascontiguousarray(self._spec_rot), flags,
-                      _FACE_TABLE, self._out)
+                      _FACE_TABLE, self._fresnel, self._out)
         self.stats["view_ms"] = (time.perf_counter() - t0) * 1e3
         return self._out.copy()
 

@@ -119,6 +119,9 @@ def cmd_render(ns: argparse.Namespace) -> int:
     env = load_environment(ns.env)  # fail early on a bad --env, before baking
     material = material_from(ns)
     params = params_from(ns)
+    if ns.resolution != 32:
+        raise TranslumeError(f"the relight engine works in the 6x32x32 lighting basis: --resolution must be 32 "
+                             f"here, got {ns.resolution} (other resolutions are for `translume bake` only)")
     result = bake(ns.mesh, material, params, unit_mm=ns.unit_mm, store=CacheStore(ns.cache_dir),
                   force=ns.force, progress=TerminalProgress())
     data = load_transport(result)
