@@ -442,6 +442,15 @@ def load_transport(result) -> TransportData:
             groups["baseline"] = _group("baseline", s["bl_offsets"], s["bl_index"], s["bl_q"], s["bl_scale"],
                                         size, 3)
         eta = float(sm.get("eta", eta))
+    nv = len(a["vertices"])
+    if len(a["normals"]) != nv or np.asarray(a["triangles"]).max(initial=-1) >= nv:
+        raise TransportError("the transport entry's vertices, normals and triangles do not match")
+    for name, g in groups.items():  # the kernels run without bounds checks: check once here
+        if len(g.offsets) != nv + 1:
+            raise TransportError(f"the {name} transport has {len(g.offsets) - 1} vertices, the mesh {nv} "
+                                 "(entries from different bakes); rebake with --force")
+    if view is not None and view.shape[0] != K:
+        raise TransportError(f"phase_view has {view.shape[0]} terms, the single transport {K}")
     return TransportData(np.asarray(a["vertices"], np.float32), _unit(a["normals"]),
                          np.asarray(a["triangles"], np.int32), eta, mat, groups, K, view, albedo,
                          name=str(m.get("mesh", "")))
@@ -794,7 +803,8 @@ def exact_radiance(data: TransportData, cube: np.ndarray, eye, components=("mult
         h = _lookup(data.phase_view, refract_view(n, w, data.eta))  # (V, K)
         out += ft[:, None] * np.einsum("vk,vkc->vc", h, prod)
     if "baseline" in comps:
-        out += data.albedo[None, :] / np.pi * _exact_products(data, "baseline", L)
+        albedo = data.albedo if data.albedo is not None else np.ones(3)
+        out += albedo[None, :] / np.pi * _exact_products(data, "baseline", L)
     if "specular" in comps:
         pre = prefiltered_cube(np.asarray(cube, np.float64), SPECULAR_EXPONENT, resolution=SPECULAR_RESOLUTION)
         r = 2.0 * c[:, None] * n - w

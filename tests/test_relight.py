@@ -342,3 +342,17 @@ def test_bench_relight_json_smoke(tmp_path, capsys):
         assert key in rep, key
     assert rep["error_vs_exact"] < 0.01 and 0 < rep["compression_error"] < 0.2
     assert main(["bench", "relight", "teapot-small", "--reference", "-1"]) == 2
+
+
+def test_mismatched_entries_are_refused_with_one_error(small_bake):
+    """Transport and single entries of different meshes never reach the unchecked kernels."""
+    from app.relight import TransportError
+
+    res, _ = small_bake
+    short = SimpleNamespace(arrays={k: v for k, v in res.single.arrays.items()}, meta=res.single.meta)
+    for key in ("ss_offsets", "bl_offsets"):
+        short.arrays[key] = short.arrays[key][:-5]
+    short.arrays["ss_scale"] = short.arrays["ss_scale"][:-5]
+    short.arrays["bl_scale"] = short.arrays["bl_scale"][:-5]
+    with pytest.raises(TransportError):
+        load_transport(SimpleNamespace(entry=res.entry, single=short))
