@@ -26,7 +26,9 @@ Keys: see :data:`SHORTCUTS` (also in the help panel).
 Timing overlay: ``relight`` = lighting binning + wavelet selection + transport
 products (RelightEngine.set_environment), ``shade`` = the view-dependent pass,
 ``render`` = the window's frame time (interval between drawn frames) minus the
-time spent in the tick handler, ``fps`` = drawn frames per second.
+time spent in the tick handler, ``fps`` = frames actually drawn during the last
+:data:`FPS_WINDOW_S` seconds of wall-clock time divided by that window (it falls to 0
+when nothing changes and nothing is redrawn).
 
 Test mode: ``--test-script FILE`` runs a JSON list of steps (see
 :class:`ScriptRunner`) inside the real window and writes a JSON log
@@ -67,6 +69,21 @@ SHORTCUTS: tuple[tuple[str, str], ...] = (
 )
 #: Degrees of environment rotation per pixel of horizontal drag.
 DRAG_DEG_PER_PIXEL = 0.5
+#: Wall-clock window (s) over which the overlay counts drawn frames for its fps.
+FPS_WINDOW_S = 2.0
+
+
+def drawn_fps(draw_times, now: float, window: float = FPS_WINDOW_S, start: float | None = None) -> float:
+    """Frames drawn per second: draw times (s, monotonic) within ``(now - window, now]`` over the window.
+
+    Before ``window`` seconds have passed since ``start`` (the first frame) the window is
+    the time elapsed since then (none yet elapsed: 0).
+    """
+    w = window if start is None else min(window, now - start)
+    if w <= 0:
+        return 0.0
+    n = sum(1 for t in draw_times if now - window < t <= now)
+    return n / w
 
 
 class NoDisplayError(TranslumeError):
@@ -132,6 +149,7 @@ def run(ns) -> int:
     from app.gui_settings import from_args
 
     settings = from_args(ns)
+    _check_env(settings.env)
     script = None
     if ns.test_script:
         try:
@@ -212,11 +230,20 @@ class Loaded:
 
 
 @dataclass
+class BakeRequest:
+    """One submitted bake: ``seq`` increases with every submission (the newest decides ``baking``)."""
+
+    seq: int
+    settings: Any
+
+
+@dataclass
 class RelightRequest:
     seq: int
     settings: Any
     eye: np.ndarray
     loaded: Loaded
+    env_choice: int = 0   # counts the user's environment choices: a new choice of a failed file retries it
 
 
 @dataclass
@@ -234,10 +261,20 @@ class RelightResult:
     total_ms: float
     settings: Any = None
     eye: np.ndarray | None = None
+    env: str | None = None         # the environment actually used (the old one if the new one failed)
+    env_error: str | None = None   # why settings.env could not be loaded (one line), else None
 
 
 class RelightJob:
-    """The relight worker's function and its caches (touched only on the worker thread)."""
+    """The relight worker's function and its caches (touched only on the worker thread).
+
+    An environment that fails to load does not replace the current one: the frame is
+    relit with the previous environment and the result carries ``env_error`` (the
+    window shows it and puts its settings back); a failed (spec, env_choice) is
+    remembered, so requests already queued with it fail at once instead of re-reading
+    the file, while choosing the file again (a new env_choice) retries it.
+    Without any previous environment the error is raised.
+    """
 
     def __init__(self):
         self.env_spec = None
@@ -248,6 +285,7 @@ class RelightJob:
         self.light_key = None
         self.cube_id = None
         self.ground_key = None
+        self.failed_env: tuple[str, int, str] | None = None  # (spec, env_choice, error line) of the last failure
 
     def __call__(self, req: RelightRequest) -> RelightResult:
         from app.gui_env import display_colours, sky_sphere
@@ -257,12 +295,27 @@ class RelightJob:
         t0 = time.perf_counter()
         s, ld = req.settings, req.loaded
         sky = sky_colours = None
+        env_error = None
         if s.env != self.env_spec:
-            env = load_environment(s.env)
-            self.source = LightingSource.from_environment(env, 32)
-            self.sky = sky = sky_sphere(env)
-            self.env_spec, self.sky_ev = s.env, None
-            self.light_key = None
+            try:
+                if self.failed_env is not None and self.failed_env[:2] == (s.env, req.env_choice):
+                    raise TranslumeError(self.failed_env[2])
+                env = load_environment(s.env)
+                source = LightingSource.from_environment(env, 32)
+                new_sky = sky_sphere(env)
+            except Exception as exc:
+                env_error = _error_line(exc)
+                if not env_error.startswith("environment") and s.env not in env_error:
+                    env_error = f"environment {s.env}: {env_error}"
+                self.failed_env = (s.env, req.env_choice, env_error)
+                if self.source is None:
+                    raise TranslumeError(env_error) from None
+            else:
+                self.source, self.sky = source, new_sky
+                sky = new_sky
+                self.env_spec, self.sky_ev = s.env, None
+                self.light_key = None
+                self.failed_env = None
         if self.sky_ev != s.exposure_ev or sky is not None:
             sky_colours = display_colours(self.sky.radiance, s.exposure_ev)
             self.sky_ev = s.exposure_ev
@@ -298,7 +351,8 @@ class RelightJob:
             ground_colours = display_colours(ground_radiance, s.exposure_ev)
             self.ground_key = gkey
         return RelightResult(req.seq, ld, colours, radiance, sky, sky_colours, ground_colours, ground_radiance,
-                             relight_ms, shade_ms, (time.perf_counter() - t0) * 1e3, s, req.eye)
+                             relight_ms, shade_ms, (time.perf_counter() - t0) * 1e3, s, req.eye,
+                             self.env_spec, env_error)
 
 
 def load_for_view(settings, store, progress=None, visibility: str = "auto", seed: int = 0,
@@ -321,7 +375,7 @@ def load_for_view(settings, store, progress=None, visibility: str = "auto", seed
     centre, radius = bounding_sphere(data.vertices)
     marble = marble_factor(data.vertices, centre, MARBLE_CELLS_PER_RADIUS / max(radius, 1e-9))
     gpos, gtri, gh, gside = ground_grid(data.vertices)
-    ground = GroundShading(gpos, data.vertices, data.triangles)
+    ground = GroundShading(gpos, data.vertices, data.triangles, shadows=settings.shadows)
     return Loaded(settings, data, engine, marble, ground, (gpos, gtri, gh, gside), bool(res.cache_hit),
                   time.perf_counter() - t0, res.report())
 
@@ -353,6 +407,8 @@ class Viewer:
         self.shown: Loaded | None = None        # whose geometry is in the scene
         self._seq = 0
         self._shown_seq = -1
+        self._bake_seq = 0                      # newest submitted bake (BakeRequest.seq)
+        self._env_choice = 0                    # RelightRequest.env_choice
         self._keep: list = []                   # arrays Open3D may still read this frame
         self._last_result: RelightResult | None = None
         self._eye = None
@@ -366,7 +422,9 @@ class Viewer:
         self.stats = {"frames": 0, "results": 0, "stale": 0, "relight_ms": 0.0, "shade_ms": 0.0,
                       "render_ms": 0.0, "fps": 0.0, "worker_ms": 0.0}
         self._tick_prev = None
-        self._frame_times: list[float] = []
+        self._frame_times: list[float] = []   # intervals between drawn frames (render ms)
+        self._draw_times: list[float] = []    # wall-clock times of drawn frames (fps)
+        self._first_draw: float | None = None
         self._handler_ms = 0.0
         self._redraw_pending = False
         self.baking = False
@@ -376,7 +434,7 @@ class Viewer:
         self._post_lock = threading.Lock()
         self._build_ui()
         self.relight_worker = LatestWorker(RelightJob(), self._post_relight, self._post_error, "relight")
-        self.bake_worker = LatestWorker(self._bake_job, self._post_bake, self._post_error, "bake")
+        self.bake_worker = LatestWorker(self._bake_job, self._post_bake, self._post_bake_error, "bake")
         self.script = ScriptRunner(self, script, log_path) if script is not None else None
         self.apply(settings)
 
@@ -545,12 +603,10 @@ class Viewer:
 
     def apply(self, new) -> None:
         """The one place where settings take effect."""
-        from app.gui_settings import SettingsError, plan
+        from app.gui_settings import PARAM_FIELDS, SettingsError, plan
 
         try:
-            if new.key(("mesh", "max_samples", "terms", "resolution", "profile", "spacing_mm", "bits")) != \
-                    (self.applied.key(("mesh", "max_samples", "terms", "resolution", "profile", "spacing_mm", "bits"))
-                     if self.applied else None):
+            if new.key(PARAM_FIELDS) != (self.applied.key(PARAM_FIELDS) if self.applied else None):
                 new.bake_params()
             if new.env != (self.applied.env if self.applied else None):
                 _check_env(new.env)
@@ -559,9 +615,12 @@ class Viewer:
             self._sync_widgets(self.settings)
             return
         work = plan(self.applied, new)
+        if "environment" in work:
+            self._env_choice += 1
         self.settings = new
         self.applied = new
         self.error_text = ""
+        self._update_status()
         self._sync_widgets(new)
         if "bake" in work:
             self._start_bake(new)
@@ -657,13 +716,16 @@ class Viewer:
         self.progress.visible = True
         self.progress.value = 0.0
         self.bake_label.text = f"baking {s.mesh} in {s.preset}..."
-        self.bake_worker.submit(s)
+        self._bake_seq += 1
+        self.bake_worker.submit(BakeRequest(self._bake_seq, s))
 
-    def _bake_job(self, s) -> Loaded:
+    def _bake_job(self, req: BakeRequest) -> Loaded:
+        """Runs on the bake worker; ``--force`` applies to the first bake only (later ones use the cache)."""
         from app.gui_workers import PostingProgress
 
         prog = PostingProgress(lambda msg: self._post(lambda: self._on_progress(msg)))
-        return load_for_view(s, self.store, prog, self.visibility, self.seed, self.force)
+        force, self.force = self.force, False
+        return load_for_view(req.settings, self.store, prog, self.visibility, self.seed, force)
 
     def _post(self, fn) -> None:
         """Run ``fn`` on the UI thread (called from worker threads); nothing once closing starts."""
@@ -671,28 +733,43 @@ class Viewer:
             if not self._closing:
                 self.app.post_to_main_thread(self.window, fn)
 
-    def _post_bake(self, s, loaded: Loaded) -> None:
-        self._post(lambda: self._on_loaded(loaded))
+    def _post_bake(self, req: BakeRequest, loaded: Loaded) -> None:
+        self._post(lambda: self._on_loaded(req.seq, loaded))
 
     def _post_relight(self, req, res: RelightResult) -> None:
         self._post(lambda: self._on_relit(res))
 
     def _post_error(self, req, exc: BaseException) -> None:
-        text = f"{exc.__class__.__name__}: {exc}" if not isinstance(exc, TranslumeError) else str(exc)
-        if os.environ.get("TRANSLUME_DEBUG"):
-            import traceback
-
-            traceback.print_exception(exc)
+        text = _error_line(exc)
         self._post(lambda: self._on_error(req, text))
 
+    def _post_bake_error(self, req: BakeRequest, exc: BaseException) -> None:
+        text = _error_line(exc)
+        self._post(lambda: self._on_bake_error(req, text))
+
     def _on_error(self, req, text: str) -> None:
-        if not self.bake_worker.busy:
-            self.baking = False
-            self.progress.visible = False
-            self.bake_label.text = ""
         self._set_error(text)
         if self.script is not None:
             self.script.log("error", text=text)
+
+    def _on_bake_error(self, req: BakeRequest, text: str) -> None:
+        """A bake failed: if it was the newest, the bake is over and the settings go back to the
+        material on screen (so the widgets show it and entering the failed values again retries)."""
+        if req.seq == self._bake_seq:
+            self.baking = False
+            self.progress.visible = False
+            self.bake_label.text = ""
+            if self.loaded is not None:
+                from dataclasses import replace
+
+                from app.gui_settings import BAKE_FIELDS
+
+                good = self.loaded.settings
+                back = {n: getattr(good, n) for n in BAKE_FIELDS + ("preset",)}
+                self.settings = replace(self.settings, **back)
+                self.applied = replace(self.applied, **back) if self.applied is not None else self.settings
+                self._sync_widgets(self.settings)
+        self._on_error(req, text)
 
     def _on_progress(self, msg: dict) -> None:
         self.progress_state = msg
@@ -703,10 +780,8 @@ class Viewer:
         if self.script is not None:
             self.script.log("progress", stage=msg["stage"], fraction=frac, visible=bool(self.progress.visible))
 
-    def _on_loaded(self, loaded: Loaded) -> None:
-        if self.bake_worker.busy:  # a newer bake is on its way; still show this one meanwhile
-            pass
-        else:
+    def _on_loaded(self, seq: int, loaded: Loaded) -> None:
+        if seq == self._bake_seq:  # else a newer bake is on its way; still show this one meanwhile
             self.baking = False
             self.progress.visible = False
         state = "cache hit" if loaded.cache_hit else "baked"
@@ -716,7 +791,7 @@ class Viewer:
         self._sync_widgets(self.settings)
         if self.script is not None:
             self.script.log("loaded", cache_hit=loaded.cache_hit, vertices=len(loaded.data.vertices),
-                            preset=loaded.settings.preset)
+                            preset=loaded.settings.preset, unit_mm=loaded.settings.unit_mm, baking=self.baking)
         self._request_relight()
 
     # ------------------------------------------------------------------ relight worker
@@ -726,7 +801,8 @@ class Viewer:
             return
         self._seq += 1
         eye = self._eye if self._eye is not None else self._default_eye(self.loaded)
-        self.relight_worker.submit(RelightRequest(self._seq, self.settings, np.array(eye, np.float64), self.loaded))
+        self.relight_worker.submit(RelightRequest(self._seq, self.settings, np.array(eye, np.float64), self.loaded,
+                                                  self._env_choice))
 
     def _default_eye(self, loaded: Loaded) -> np.ndarray:
         from app.camera import frame_object
@@ -739,6 +815,8 @@ class Viewer:
             self.stats["stale"] += 1
             return
         self._shown_seq = res.seq
+        if res.env_error is not None:
+            self._env_failed(res.settings.env, res.env, res.env_error)
         sc = self.scene.scene
         rendering = self.rendering
         keep = []
@@ -779,6 +857,17 @@ class Viewer:
             self.script.log("result", seq=res.seq, baking=self.baking, relight_ms=round(res.relight_ms, 3),
                             shade_ms=round(res.shade_ms, 3), worker_ms=round(res.total_ms, 3),
                             render_ms=round(self.stats["render_ms"], 3), fps=round(self.stats["fps"], 3))
+
+    def _env_failed(self, bad: str, good: str, text: str) -> None:
+        """An environment could not be loaded: one status line, and settings and widgets go back
+        to the environment still shown (choosing the bad one again tries again)."""
+        if self.settings.env == bad and good is not None:
+            from dataclasses import replace
+
+            self.settings = replace(self.settings, env=good)
+            self.applied = replace(self.applied, env=good) if self.applied is not None else self.settings
+            self._sync_widgets(self.settings)
+        self._on_error(None, text)
 
     def _install_object(self, res: RelightResult, keep: list) -> None:
         """New geometry (first result of a bake): add object and ground, frame the camera if needed."""
@@ -873,13 +962,18 @@ class Viewer:
                 self._exit_process()
             return False
         t0 = time.perf_counter()
+        now = time.monotonic()
         if self._tick_prev is not None and self._redraw_was_pending:
             self._frame_times.append(t0 - self._tick_prev)
             self._frame_times = self._frame_times[-30:]
             self.stats["frames"] += 1
             ft = float(np.mean(self._frame_times)) * 1e3
-            self.stats["fps"] = 1e3 / ft if ft > 0 else 0.0
             self.stats["render_ms"] = max(ft - self._handler_ms, 0.0)
+            self._draw_times.append(now)
+            if self._first_draw is None:
+                self._first_draw = now
+        self._draw_times = [t for t in self._draw_times if t > now - FPS_WINDOW_S]
+        self.stats["fps"] = drawn_fps(self._draw_times, now, FPS_WINDOW_S, self._first_draw)
         self._tick_prev = t0
         self._ensure_far()
         self._check_eye()
@@ -914,6 +1008,8 @@ class Viewer:
         left = event.is_button_down(gui.MouseButton.LEFT)
         shift = event.is_modifier_down(gui.KeyModifier.SHIFT)
         consumed, deg = self.mouse(kind, event.x, right, left, shift)
+        if self.script is not None and kind != "other":
+            self.script.log("mouse_event", type=kind, right=right, left=left, consumed=consumed)
         R = gui.Widget.EventCallbackResult
         return R.CONSUMED if consumed else R.IGNORED
 
@@ -1027,20 +1123,22 @@ class Viewer:
             def write():
                 from app.imageio import write_png
 
-                errors = []
+                errors = []  # one line per failed file; any exception ends up here, never in a traceback
+                written = png
                 try:
                     write_png(png, rgb)
-                except TranslumeError as exc:
-                    errors.append(str(exc))
+                except Exception as exc:
+                    errors.append(_error_line(exc))
+                    written = None
                 exr = None
                 if res is not None and cam is not None:
                     try:
                         exr = png.with_suffix(".exr")
                         write_linear_exr(exr, res, cam, settings)
-                    except TranslumeError as exc:
-                        errors.append(str(exc))
+                    except Exception as exc:
+                        errors.append(_error_line(exc))
                         exr = None
-                self._post(lambda: self._on_screenshot(png, exr, errors, on_done))
+                self._post(lambda: self._on_screenshot(written, exr, errors, on_done))
 
             threading.Thread(target=write, name="screenshot", daemon=True).start()
 
@@ -1049,11 +1147,14 @@ class Viewer:
         self.window.post_redraw()
         return png
 
-    def _on_screenshot(self, png: Path, exr: Path | None, errors: list, on_done) -> None:
-        self.status_text = f"saved {png.name}" + (f" and {exr.name}" if exr else "")
-        self._set_error("; ".join(errors)) if errors else self._update_status()
+    def _on_screenshot(self, png: Path | None, exr: Path | None, errors: list, on_done) -> None:
+        """Screenshot written (png / exr None where writing failed; errors: one line each)."""
+        saved = [p.name for p in (png, exr) if p is not None]
+        self.status_text = ("saved " + " and ".join(saved)) if saved else ""
+        self._set_error("screenshot: " + "; ".join(errors)) if errors else self._update_status()
         if self.script is not None:
-            self.script.log("screenshot", png=str(png), exr=str(exr) if exr else None, errors=errors)
+            self.script.log("screenshot", png=str(png) if png else None, exr=str(exr) if exr else None,
+                            errors=errors)
         if on_done is not None:
             on_done(png)
 
@@ -1105,6 +1206,16 @@ def write_linear_exr(path: Path, res: RelightResult, camera, settings) -> None:
         img = r.render(ld.data.vertices, ld.data.triangles, res.radiance, camera, environment_cube=env_cube,
                        plane=plane)
     write_exr(path, img)
+
+
+def _error_line(exc: BaseException) -> str:
+    """One status line for a worker exception (traceback on stderr with TRANSLUME_DEBUG set)."""
+    if os.environ.get("TRANSLUME_DEBUG"):
+        import traceback
+
+        traceback.print_exception(exc)
+    text = str(exc) if isinstance(exc, TranslumeError) else f"{exc.__class__.__name__}: {exc}"
+    return text.strip().splitlines()[0] if text.strip() else exc.__class__.__name__
 
 
 def _check_env(spec: str) -> None:
@@ -1162,11 +1273,16 @@ class ScriptRunner:
       {"wait": "frames", "n": N}    until N more frames were drawn
       {"ui": NAME, "value": V}      call the handler of control NAME (as the widget would)
       {"key": "M"}                  a keyboard shortcut (gui.KeyName name)
+      {"edit": {FIELD: VALUE}}      Viewer.edit(**changes) (settings without a widget, e.g. mesh)
       {"mouse": [[kind, x, right, left, shift], ...]}  mouse events through Viewer.mouse
+      {"xmouse": [ACTION, X, Y]}    a real X11 pointer event (XTest) at pixel (X, Y) of the 3D view,
+                                    ACTION "move", "press1"/"release1" (left), "press3"/"release3"
+                                    (right); it reaches the window's own _on_mouse callback
+      {"orbit": DEG}                move the camera DEG about the vertical axis through the object
       {"screenshot": PATH}          PNG (+ EXR) of the view; waits until written
       {"animate_until_loaded": DEG} rotate the environment DEG per tick until a bake lands
       {"animate_frames": [DEG, N]}  rotate the environment DEG per tick for N drawn frames
-      {"log_settings": true}        record the current settings
+      {"log_settings": true|LABEL}  record the current settings (and camera eye, baking, status line)
       {"quit": true}
     The log (JSON) has "events" (each with "t", seconds since start) and "stats".
     """
@@ -1225,9 +1341,15 @@ class ScriptRunner:
                 self._wait = {"wait": "screenshot", "n": self._count("screenshot") + 1}
         elif "key" in st:
             v.key(int(getattr(v.gui.KeyName, st["key"])))
+        elif "edit" in st:
+            v.edit(**st["edit"])
         elif "mouse" in st:
             for ev in st["mouse"]:
                 v.mouse(ev[0], ev[1], bool(ev[2]), bool(ev[3]), bool(ev[4]))
+        elif "xmouse" in st:
+            self._xmouse(*st["xmouse"])
+        elif "orbit" in st:
+            self._orbit(float(st["orbit"]))
         elif "screenshot" in st:
             n = self._count("screenshot") + 1
             v.screenshot(st["screenshot"])
@@ -1241,9 +1363,52 @@ class ScriptRunner:
         elif "log_settings" in st:
             from dataclasses import asdict
 
-            self.log("settings", **asdict(v.settings))
+            eye = [float(c) for c in v._camera_eye()] if v.shown is not None else None
+            label = st["log_settings"] if isinstance(st["log_settings"], str) else None
+            self.log("settings", label=label, eye=eye, baking=v.baking, status=v.status.text, **asdict(v.settings))
         elif "quit" in st:
             self._finish()
+
+    def _xmouse(self, action: str, x: float, y: float) -> None:
+        import ctypes
+        import ctypes.util
+
+        if not hasattr(self, "_xtest"):
+            x11 = ctypes.CDLL(ctypes.util.find_library("X11") or "libX11.so.6")
+            xt = ctypes.CDLL(ctypes.util.find_library("Xtst") or "libXtst.so.6")
+            x11.XOpenDisplay.restype = ctypes.c_void_p
+            x11.XOpenDisplay.argtypes = [ctypes.c_char_p]
+            x11.XFlush.argtypes = [ctypes.c_void_p]
+            xt.XTestFakeMotionEvent.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.c_int, ctypes.c_int,
+                                                ctypes.c_ulong]
+            xt.XTestFakeButtonEvent.argtypes = [ctypes.c_void_p, ctypes.c_uint, ctypes.c_int, ctypes.c_ulong]
+            dpy = x11.XOpenDisplay(os.environ.get("DISPLAY", "").encode())
+            if not dpy:
+                raise TranslumeError("xmouse: cannot open the X display")
+            self._xtest = (x11, xt, dpy)
+        x11, xt, dpy = self._xtest
+        osf, fr = self.v.window.os_frame, self.v.scene.frame
+        sx, sy = int(osf.x + fr.x + x), int(osf.y + fr.y + y)
+        if action == "move":
+            xt.XTestFakeMotionEvent(dpy, -1, sx, sy, 0)
+        else:
+            xt.XTestFakeMotionEvent(dpy, -1, sx, sy, 0)
+            xt.XTestFakeButtonEvent(dpy, int(action[-1]), int(action.startswith("press")), 0)
+        x11.XFlush(dpy)
+
+    def _orbit(self, deg: float) -> None:
+        from app.camera import bounding_sphere
+        from app.lighting import rotation_y
+
+        v = self.v
+        if v.shown is None:
+            return
+        centre, _ = bounding_sphere(v.shown.data.vertices)
+        centre = np.asarray(centre, np.float64)
+        eye = centre + rotation_y(deg) @ (v._camera_eye() - centre)
+        up = np.asarray(v.scene.scene.camera.get_model_matrix(), np.float64)[:3, 1]
+        v.scene.look_at(np.float32(centre), np.float32(eye), np.float32(up))
+        self.log("orbit", eye=[float(x) for x in eye])
 
     def _count(self, kind: str) -> int:
         return sum(1 for e in self.events if e["kind"] == kind)

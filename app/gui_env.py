@@ -258,18 +258,22 @@ class GroundShading:
     ``visibility`` (P, D) bool: ground vertex p sees cube texel direction d (upper
     hemisphere texels of a GROUND_RES cube) past the object.  radiance_p =
     albedo / pi * sum_d V_pd cos_d P_d, P_d the power (radiance x solid angle) of
-    the lighting cube gathered into the coarse texel d.
+    the lighting cube gathered into the coarse texel d.  ``shadows=False`` sets V = 1
+    (no shadow of the object), like the headless plane of ``translume render --no-shadows``.
     """
 
     def __init__(self, positions: np.ndarray, vertices: np.ndarray, triangles: np.ndarray,
-                 albedo: float = GROUND_ALBEDO, res: int = GROUND_RES, visibility: np.ndarray | None = None):
+                 albedo: float = GROUND_ALBEDO, res: int = GROUND_RES, visibility: np.ndarray | None = None,
+                 shadows: bool = True):
         dirs = cubemap.texel_directions(res).reshape(-1, 3)
         self.res = res
         self.upper = np.flatnonzero(dirs[:, 1] > 0)
         self.dirs = dirs[self.upper]
         self.cos = self.dirs[:, 1]
         self.albedo = float(albedo)
-        if visibility is None:
+        if visibility is None and not shadows:
+            visibility = np.ones((len(positions), len(self.dirs)), dtype=bool)
+        elif visibility is None:
             visibility = ray_visibility(positions, self.dirs, vertices, triangles)
         self.visibility = np.asarray(visibility, dtype=np.float32)
 

@@ -27,7 +27,11 @@ Vec3 = tuple[float, float, float]
 
 #: Fields whose change needs a bake (the cache makes a repeated bake a lookup).
 BAKE_FIELDS = ("mesh", "unit_mm", "sigma_s", "sigma_a", "eta", "g", "shadows", "max_samples",
-               "terms", "resolution", "profile", "spacing_mm", "bits", "epsilon")
+               "terms", "resolution", "profile", "spacing_mm", "bits", "epsilon", "bake_single",
+               "phase_terms", "single_samples", "single_terms", "allocation")
+#: The bake fields that only bake.pipeline.BakeParams validates (not the mesh, material or shadows).
+PARAM_FIELDS = ("mesh", "max_samples", "terms", "resolution", "profile", "spacing_mm", "bits", "epsilon",
+                "bake_single", "phase_terms", "single_samples", "single_terms", "allocation")
 ENV_FIELDS = ("env",)
 RELIGHT_FIELDS = ("env_rotation_deg", "light_terms", "multiple", "single", "specular", "baseline")
 DISPLAY_FIELDS = ("exposure_ev", "texture")
@@ -65,6 +69,9 @@ class Settings:
     shadows       : shadowed (True) or unshadowed (V = 1) transport
     max_samples, terms, resolution, profile, spacing_mm, bits, epsilon : bake parameters
                     (see bake.pipeline.BakeParams; None = its default)
+    bake_single   : bake single scattering and the baseline (BakeParams.single; ``--no-single``
+                    clears it; the ``single`` toggle below only shows/hides what was baked)
+    phase_terms, single_samples, single_terms, allocation : BakeParams fields of the same names
     env           : environment name (assets.envmaps registry) or .ktx/.exr/.hdr path
     env_rotation_deg : environment rotation about +Y in degrees
     exposure_ev   : display exposure in stops (PNG/screen only; EXR stays linear)
@@ -91,6 +98,11 @@ class Settings:
     spacing_mm: float | None = None
     bits: int = 8
     epsilon: float | None = None
+    bake_single: bool = True
+    phase_terms: int = 6
+    single_samples: int = 8
+    single_terms: int = 32
+    allocation: str = "adaptive"
     env: str = "park"
     env_rotation_deg: float = 0.0
     exposure_ev: float = 0.0
@@ -135,7 +147,9 @@ class Settings:
         from bake.pipeline import BakeParams
 
         kw = dict(resolution=self.resolution, terms=self.terms, bits=self.bits, profile=self.profile,
-                  spacing_mm=self.spacing_mm, shadows=self.shadows)
+                  spacing_mm=self.spacing_mm, shadows=self.shadows, single=self.bake_single,
+                  phase_terms=self.phase_terms, single_samples=self.single_samples,
+                  single_terms=self.single_terms, allocation=self.allocation)
         if self.max_samples is not None:
             kw["max_samples"] = int(self.max_samples)
         if self.epsilon is not None:
@@ -197,11 +211,13 @@ def from_args(ns) -> Settings:
               exposure_ev=0.0 if ns.exposure is None else ns.exposure,
               light_terms=ns.light_terms, shadows=not ns.no_shadows, terms=ns.terms,
               resolution=ns.resolution, profile=ns.profile, spacing_mm=ns.spacing, bits=ns.bits,
-              max_samples=ns.max_samples, epsilon=ns.epsilon, texture=ns.texture)
+              max_samples=ns.max_samples, epsilon=ns.epsilon, texture=ns.texture, bake_single=not ns.no_single,
+              phase_terms=ns.phase_terms, single_samples=ns.single_samples, single_terms=ns.single_terms,
+              allocation=ns.allocation)
     s = Settings(**kw)
     s.bake_params()
     return s
 
 
-__all__ = ["BAKE_FIELDS", "DISPLAY_FIELDS", "ENV_FIELDS", "RELIGHT_FIELDS", "SCENE_FIELDS", "Settings",
+__all__ = ["BAKE_FIELDS", "DISPLAY_FIELDS", "ENV_FIELDS", "PARAM_FIELDS", "RELIGHT_FIELDS", "SCENE_FIELDS", "Settings",
            "SettingsError", "from_args", "plan"]

@@ -13,7 +13,11 @@ takes screenshots and logs what happened, and check the images:
 * toggling single scattering and switching the material change the image;
 * a material switch bakes in the background: progress events arrive while new frames
   keep being shown;
-* the screenshot button writes a PNG (and an EXR) into --screenshot-dir.
+* the screenshot button writes a PNG (and an EXR) into --screenshot-dir;
+* real X pointer events (XTest) reach Viewer._on_mouse: right drag CONSUMED (environment),
+  plain left drag IGNORED (camera orbit);
+* a broken environment file and a failed bake give one status line each, the settings go
+  back to what is shown, and frames keep coming.
 """
 
 from __future__ import annotations
@@ -81,6 +85,27 @@ def test_view_arguments_build_settings():
     assert (s0.mesh, s0.preset, s0.env) == ("teapot", "marble", "park")
 
 
+def test_view_passes_single_scattering_and_allocation_options_to_the_bake():
+    from app.cli import build_parser, params_from
+    from app.gui_settings import from_args
+
+    argv = ["view", "teapot-small", "--no-single", "--phase-terms", "3", "--single-samples", "4",
+            "--single-terms", "16", "--allocation", "fixed"]
+    ns = build_parser().parse_args(argv)
+    s = from_args(ns)
+    p, ref = s.bake_params(), params_from(ns)  # what `translume bake` would use
+    got = (p.single, p.phase_terms, p.single_samples, p.single_terms, p.allocation)
+    assert got == (False, 3, 4, 16, "fixed")
+    assert got == (ref.single, ref.phase_terms, ref.single_samples, ref.single_terms, ref.allocation)
+    d = Settings(mesh="teapot-small").bake_params()
+    assert (d.single, d.phase_terms, d.single_samples, d.single_terms, d.allocation) == (True, 6, 8, 32, "adaptive")
+    for change in ({"bake_single": True}, {"phase_terms": 6}, {"single_samples": 8}, {"single_terms": 32},
+                   {"allocation": "adaptive"}):
+        assert "bake" in plan(s, s.edited(**change)), change
+    with pytest.raises(SettingsError):
+        Settings(single_terms=0).bake_params()
+
+
 def test_no_display_is_one_line_and_exit_2():
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
     p = subprocess.run([sys.executable, "-m", "app.cli", "view"], cwd=ROOT, env=env, capture_output=True,
@@ -106,6 +131,17 @@ def test_env_drag_routing():
     assert d.event("drag", 90, False, False, False) == (False, 0.0)     # no drag after release
     assert d.event("down", 0, False, True, True) == (True, 0.0)         # shift + left
     assert d.event("drag", 4, False, True, True) == (True, 2.0)
+
+
+def test_drawn_fps_counts_frames_in_the_wall_clock_window():
+    from app.gui import drawn_fps
+
+    draws = [10.0 + 0.1 * k for k in range(21)]            # 10 fps from t = 10 to t = 12
+    assert drawn_fps(draws, 12.0, 2.0, start=10.0) == pytest.approx(10.0)  # (10, 12]: 20 frames
+    assert drawn_fps(draws, 13.0, 2.0, start=10.0) == pytest.approx(5.0)   # (11, 13]: 11.1 .. 12 = 10 frames
+    assert drawn_fps(draws, 20.0, 2.0, start=10.0) == 0.0                   # nothing drawn lately
+    assert drawn_fps(draws[:6], 10.5, 2.0, start=10.0) == pytest.approx(12.0)  # 6 frames in the first 0.5 s
+    assert drawn_fps([], 1.0, 2.0, start=None) == 0.0
 
 
 def test_latest_worker_drops_stale_requests():
@@ -259,6 +295,9 @@ def test_ground_shading_uniform_sky_and_shadow():
     gs2 = GroundShading(gpos, big, np.array([[0, 1, 2]], np.int32), albedo=0.5)
     centre = np.linalg.norm(gpos[:, [0, 2]] - gpos[:, [0, 2]].mean(axis=0), axis=1) < 0.2 * side
     assert centre.any() and np.all(gs2.radiance(white)[centre] < 0.5 * 0.7)
+    # Unshadowed (view --no-shadows / shadows off): the same occluder casts no shadow.
+    gs3 = GroundShading(gpos, big, np.array([[0, 1, 2]], np.int32), albedo=0.5, shadows=False)
+    assert np.allclose(gs3.radiance(white), 0.5, rtol=0.02)
 
 
 @pytest.mark.gl
@@ -329,6 +368,29 @@ OFF = [{"ui": "multiple", "value": False}, {"ui": "single", "value": False}, {"u
 ON = [{"ui": "multiple", "value": True}, {"ui": "single", "value": True}, {"ui": "specular", "value": True}]
 
 
+def xmouse():
+    """Real X pointer drags (XTest) in the 3D view: right button, then plain left button."""
+    def drag(button):
+        return ([{"xmouse": ["move", 200, 300]}, {"xmouse": [f"press{button}", 200, 300]}]
+                + [{"xmouse": ["move", 200 + 20 * k, 300]} for k in range(1, 6)]
+                + [{"xmouse": [f"release{button}", 300, 300]}, {"wait": "idle"},
+                   {"log_settings": f"after-button{button}"}])
+
+    return [{"log_settings": "before-xmouse"}] + drag(3) + drag(1)
+
+
+def failures(out):
+    """Steps after the screenshots: a broken environment file, then a camera move and another
+    environment; a bake that fails (missing mesh); then an edit that works."""
+    bad = out / "broken.exr"
+    bad.write_bytes(b"this is not an OpenEXR file\n" * 8)
+    return [{"ui": "env", "value": str(bad)}, {"wait": "idle"}, {"log_settings": "bad-env"},
+            {"orbit": 40.0}, {"wait": "idle"}, {"log_settings": "orbit"},
+            {"ui": "env", "value": "white"}, {"wait": "idle"}, {"log_settings": "white"},
+            {"edit": {"mesh": str(out / "missing.obj")}}, {"wait": "idle"}, {"log_settings": "bad-mesh"},
+            {"ui": "exposure_ev", "value": -1.5}, {"wait": "idle"}, {"quit": True}]
+
+
 @pytest.fixture(scope="module")
 def session(xvfb, tmp_path_factory):
     """One run of the real window; returns (log dict, folder with the screenshots)."""
@@ -344,9 +406,11 @@ def session(xvfb, tmp_path_factory):
              + OFF + shot("off") + ON + shot("lit257")
              + [{"mouse": drag}, {"log_settings": True}] + shot("lit347")
              + [{"ui": "single", "value": False}] + shot("nosingle") + [{"ui": "single", "value": True}]
-             + [{"wait": "idle"}, {"ui": "preset", "value": "ketchup"}, {"animate_until_loaded": 3.0},
-                {"ui": "env_rotation_deg", "value": 347.0}] + shot("ketchup")
-             + [{"ui": "screenshot"}, {"log_settings": True}, {"quit": True}])
+             + [{"wait": "idle"}, {"ui": "preset", "value": "ketchup"},
+                {"edit": {"unit_mm": 1.1}},  # supersedes the ketchup bake and re-runs vertex visibility
+                {"animate_until_loaded": 3.0}, {"ui": "env_rotation_deg", "value": 347.0}] + shot("ketchup")
+             + [{"ui": "screenshot"}, {"log_settings": True}]
+             + xmouse() + failures(out))
     script = out / "script.json"
     script.write_text(json.dumps(steps))
     log = out / "log.json"
@@ -414,18 +478,25 @@ def test_window_single_scattering_and_material_change_the_image(session):
 
 
 def test_window_bake_shows_progress_while_frames_arrive(session):
+    """Preset switch, then (next tick) a size change that supersedes it: the first bake lands
+    while the second is pending (still "baking"), the second ends the bake."""
     data, _, _ = session
     ev = data["events"]
     start = next(i for i, e in enumerate(ev) if e["kind"] == "step" and e["step"].get("ui") == "preset")
-    end = next(i for i, e in enumerate(ev) if e["kind"] == "loaded" and i > start)
+    stop = next(i for i, e in enumerate(ev) if e["kind"] == "step" and e["step"].get("ui") == "env_rotation_deg")
+    loaded = [i for i in range(start, stop) if ev[i]["kind"] == "loaded"]
+    end = loaded[-1]
     during = ev[start:end]
     progress = [e for e in during if e["kind"] == "progress"]
     fracs = [e["fraction"] for e in progress if e["fraction"] is not None]
     assert progress and all(e["visible"] for e in progress)
-    assert len(fracs) >= 2 and max(fracs) == 1.0 and min(fracs) < 1.0
+    assert max(fracs) == 1.0 and any(0.0 < f < 1.0 for f in fracs), fracs  # progress within a stage
     results = [e for e in during if e["kind"] == "result" and e["baking"]]
     assert len(results) >= 3  # the old result kept being relit and drawn during the bake
-    assert ev[end]["preset"] == "ketchup" and not ev[end]["cache_hit"]
+    assert ev[end]["preset"] == "ketchup" and ev[end]["unit_mm"] == 1.1 and not ev[end]["cache_hit"]
+    assert not ev[end]["baking"]
+    if len(loaded) > 1:  # the superseded bake was shown, but did not end the bake
+        assert all(ev[i]["baking"] for i in loaded[:-1])
 
 
 def test_window_screenshot_button_writes_files(session):
@@ -434,5 +505,56 @@ def test_window_screenshot_button_writes_files(session):
     assert len(pngs) == 1
     img = _img(pngs[0])
     assert img.ndim == 3 and img.std() > 1
-    assert pngs[0].with_suffix(".exr").exists() or any(
-        e["kind"] == "screenshot" and e["errors"] for e in data["events"])
+    assert pngs[0].with_suffix(".exr").exists()
+    shots_ev = [e for e in data["events"] if e["kind"] == "screenshot"]
+    assert shots_ev and all(not e["errors"] and e["exr"] for e in shots_ev)
+
+
+def _settings(data, label):
+    return next(e for e in data["events"] if e["kind"] == "settings" and e["label"] == label)
+
+
+def test_window_real_mouse_events_route_right_drag_to_the_environment(session):
+    """XTest pointer events through Open3D into Viewer._on_mouse: a right drag is CONSUMED and
+    rotates the environment (0.5 degree per pixel, 100 px) without moving the camera; a plain
+    left drag is IGNORED (Open3D orbits the camera) and leaves the environment alone."""
+    data, _, _ = session
+    ev = data["events"]
+    before, right, left = (_settings(data, k) for k in ("before-xmouse", "after-button3", "after-button1"))
+    i0, i1, i2 = (ev.index(e) for e in (before, right, left))
+    r_events = [e for e in ev[i0:i1] if e["kind"] == "mouse_event"]
+    l_events = [e for e in ev[i1:i2] if e["kind"] == "mouse_event"]
+    assert [e["type"] for e in r_events][:2] == ["down", "drag"] and r_events[-1]["type"] == "up"
+    assert all(e["consumed"] for e in r_events)
+    assert {e["type"] for e in l_events} >= {"down", "drag", "up"}
+    assert not any(e["consumed"] for e in l_events)
+    assert (right["env_rotation_deg"] - before["env_rotation_deg"]) % 360 == pytest.approx(50.0)
+    assert np.allclose(right["eye"], before["eye"], atol=1e-4)
+    assert left["env_rotation_deg"] == right["env_rotation_deg"]
+    assert np.linalg.norm(np.subtract(left["eye"], right["eye"])) > 1.0
+
+
+def test_window_bad_environment_and_failed_bake_recover(session):
+    """A broken EXR: one error line, the settings go back to the environment on screen, and a
+    camera move and another environment still produce frames.  A failed bake (missing mesh)
+    ends the bake and puts the shown mesh back into the settings."""
+    data, _, _ = session
+    ev = data["events"]
+    pick = next(i for i, e in enumerate(ev) if e["kind"] == "step" and str(e["step"].get("value", "")).endswith(
+        "broken.exr"))
+    bad = _settings(data, "bad-env")
+    errors = [e for e in ev[pick:ev.index(bad)] if e["kind"] == "error"]
+    assert len(errors) == 1 and "broken.exr" in errors[0]["text"]
+    assert bad["env"] == "sun" and bad["status"].startswith("error:") and "broken.exr" in bad["status"]
+    orbit, white = _settings(data, "orbit"), _settings(data, "white")
+    seq = [e["seq"] for e in ev[pick:] if e["kind"] == "result"]
+    after_orbit = [e for e in ev[ev.index(bad):ev.index(orbit)] if e["kind"] == "result"]
+    after_white = [e for e in ev[ev.index(orbit):ev.index(white)] if e["kind"] == "result"]
+    assert after_orbit and after_white and seq == sorted(seq)
+    assert not np.allclose(orbit["eye"], bad["eye"]) and white["env"] == "white"
+    assert not [e for e in ev[ev.index(bad):ev.index(white)] if e["kind"] == "error"]
+    mesh = _settings(data, "bad-mesh")
+    errs = [e for e in ev[ev.index(white):ev.index(mesh)] if e["kind"] == "error"]
+    assert len(errs) == 1 and "missing.obj" in errs[0]["text"]
+    assert mesh["mesh"] == "teapot-small" and not mesh["baking"] and "missing.obj" in mesh["status"]
+    assert not data["error"]  # the next edit cleared the error line
