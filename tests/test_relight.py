@@ -356,3 +356,44 @@ def test_mismatched_entries_are_refused_with_one_error(small_bake):
     short.arrays["bl_scale"] = short.arrays["bl_scale"][:-5]
     with pytest.raises(TransportError):
         load_transport(SimpleNamespace(entry=res.entry, single=short))
+
+
+def test_engine_on_a_real_bake_matches_the_bake_side_reference_evaluations(small_bake):
+    """Single scattering and the baseline of a real bake through load_transport + the engine
+    (all lighting terms) against bake.single.evaluate_single / evaluate_baseline, which read
+    the stored arrays directly: column order, the 16->32 basis mapping, scales, albedo, the
+    refracted view direction and F_t must all agree."""
+    from bake.single import evaluate_baseline, evaluate_single
+    from bake.transport import SparseVectors
+
+    res, _ = small_bake
+    s, sm = res.single.arrays, res.single.meta
+    size = int(sm["size"])
+    ss = SparseVectors.from_arrays(s, "ss", sm["bits"], size)
+    bl = SparseVectors.from_arrays(s, "bl", sm["bits"], size)
+    data = load_transport(res)
+    eng = RelightEngine(data, light_terms=6144)
+    cube = lighting_cube(load_environment("park"))
+    eng.set_lighting(cube)
+    L = np.stack([haar_cube(np.asarray(cube, np.float64)[..., c]).ravel() for c in range(3)], axis=1)
+    rng = np.random.default_rng(12)
+    sub = np.sort(rng.choice(len(data.vertices), 300, replace=False))
+    eye = np.array([40.0, 90.0, 160.0])
+    w_o = eye[None, :] - data.vertices[sub].astype(np.float64)
+    w_o /= np.linalg.norm(w_o, axis=1, keepdims=True)
+    def rows(sv):  # dense (len(sub), size[, C]) of the chosen vertices only
+        vals = sv.values()
+        out = np.zeros((len(sub), size) + vals.shape[1:])
+        for i, v in enumerate(sub):
+            lo, hi = sv.offsets[v], sv.offsets[v + 1]
+            out[i, sv.index[lo:hi].astype(np.int64)] = vals[lo:hi]
+        return out
+
+    dense = rows(ss)
+    want_single = evaluate_single(dense, s["phase_view"], data.normals[sub].astype(np.float64), w_o,
+                                  float(sm["eta"]), L)
+    got_single = eng.shade(eye, ("single",))[sub]
+    np.testing.assert_allclose(got_single, want_single, rtol=2e-3, atol=2e-3 * np.abs(want_single).max())
+    want_bl = evaluate_baseline(rows(bl), np.asarray(sm["albedo"]), L)
+    got_bl = eng.shade(eye, ("baseline",))[sub]
+    np.testing.assert_allclose(got_bl, want_bl, rtol=1e-3, atol=1e-4 * np.abs(want_bl).max())
