@@ -6,7 +6,8 @@ Reported (all wall clock on this machine, medians over ``--repeats``):
   (rotate + bin the environment, Haar, pick the L terms, all transport products);
   ``products_ms`` the transport products alone (``set_lighting`` of a ready cube);
   ``fps`` = 1000 / (relight_ms + view_ms).
-* ``view_ms``: one camera change (``shade``: F_t, h_k(w_o'), specular per vertex).
+* ``view_ms``: one camera change (``shade``: F_t, h_k(w_o'), specular per vertex), median
+  over a steady camera orbit (after five warm-up moves).
 * ``coefficients`` / ``bytes``: stored entries and bytes read per lighting change;
   ``achieved_gb_s`` = bytes / products time.
 * memory bandwidth measured in the same run: numpy ``sum`` over a 256 MB float32
@@ -174,6 +175,8 @@ def cmd_bench_relight(ns) -> int:
         a = 0.3 * k
         engine.shade(centre + 3 * radius * np.array([np.sin(a), 0.4, np.cos(a)]), view_comps)
 
+    for k in range(5):  # a camera orbit in steady state: the first calls after relights pay cache refills
+        view(k)
     view_ms = _median_ms(view, ns.repeats)
     bw = memory_bandwidth()
     keep, lvals = engine._select(cube)

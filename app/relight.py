@@ -41,7 +41,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit, prange
 
-from app.lighting import _FACE_TABLE, _face_uv, lighting_cube, lighting_vector, prefiltered_cube, top_terms
+from app.lighting import lighting_cube, lighting_vector, prefiltered_cube, top_terms
 from bake.errors import TranslumeError
 from bake.haar import coarse_to_fine_index
 from bake.profiles import fresnel_reflectance, fresnel_reflectance_scalar
@@ -147,6 +147,34 @@ def _dense_update(accd, x, w, block, co, mono):
 
 
 @njit(cache=True, inline="always", fastmath=True, boundscheck=False)
+def _dense_update4(accd, x0, x1, x2, x3, w, t, block, co, mono):
+    # four cells at once (one accumulator pass for four cells):
+    # accd[j * block + i] += sum_m x_m[(0 or j) * block + i] * w[t + m, j]
+    for j in range(co):
+        o = j * block
+        s = 0 if mono else o
+        w0, w1, w2, w3 = w[t, j], w[t + 1, j], w[t + 2, j], w[t + 3, j]
+        for i in range(block):
+            accd[o + i] += ((np.float32(x0[s + i]) * w0 + np.float32(x1[s + i]) * w1)
+                            + (np.float32(x2[s + i]) * w2 + np.float32(x3[s + i]) * w3))
+
+
+@njit(cache=True, inline="always", fastmath=True, boundscheck=False)
+def _dense_update8(accd, x0, x1, x2, x3, x4, x5, x6, x7, w, t, block, co, mono):
+    # eight cells at once: accd[j * block + i] += sum_m x_m[(0 or j) * block + i] * w[t + m, j]
+    for j in range(co):
+        o = j * block
+        s = 0 if mono else o
+        w0, w1, w2, w3 = w[t, j], w[t + 1, j], w[t + 2, j], w[t + 3, j]
+        w4, w5, w6, w7 = w[t + 4, j], w[t + 5, j], w[t + 6, j], w[t + 7, j]
+        for i in range(block):
+            accd[o + i] += (((np.float32(x0[s + i]) * w0 + np.float32(x1[s + i]) * w1)
+                             + (np.float32(x2[s + i]) * w2 + np.float32(x3[s + i]) * w3))
+                            + ((np.float32(x4[s + i]) * w4 + np.float32(x5[s + i]) * w5)
+                               + (np.float32(x6[s + i]) * w6 + np.float32(x7[s + i]) * w7)))
+
+
+@njit(cache=True, inline="always", fastmath=True, boundscheck=False)
 def _sparse_update(accs, local, sq, e0, e1, w, C):
     for e in range(e0, e1):
         base = np.int64(local[e]) * C
@@ -169,8 +197,11 @@ def _sparse_mono(accs, local, sq, e0, e1, w):
 def _relight_kernel(cell, col_ptr, local, sq, dq, scale, keep, lvals, chan, block, out):
     """out[v, j] = scale[v, j or 0] * sum over kept h of q[v, h, j or 0] * lvals[t, chan[j]].
 
-    Per block (in parallel): a dense cell is a contiguous, vectorised multiply-add
-    per column into a column-major accumulator; a sparse column a scatter into a
+    Per block (in parallel): the dense cells of the kept coefficients are gathered
+    first and applied eight (then four, then one) at a time, each a contiguous,
+    vectorised multiply-add per column into a column-major accumulator (one
+    accumulator pass per eight cells: the block's accumulator, up to 147 KB for
+    18 columns, lives in L2); a sparse column a scatter into a
     vertex-major one (accs[local * C + j]); both float32.  sq / dq int8 or float32;
     out (V, Co) float32 with Co == Cq, or Cq == 1 (colourless group: one column
     times each lighting channel).
@@ -185,6 +216,9 @@ def _relight_kernel(cell, col_ptr, local, sq, dq, scale, keep, lvals, chan, bloc
         v1 = min(nv, v0 + block)
         accd = np.zeros(block * co, np.float32)
         accs = np.zeros(block * co, np.float32)
+        ids = np.empty(nk, np.int64)      # this block's dense cells among the kept coefficients
+        wd = np.empty((nk, co), np.float32)
+        nd = 0
         w = np.empty(co, np.float32)
         for t in range(nk):
             h = keep[t]
@@ -192,7 +226,9 @@ def _relight_kernel(cell, col_ptr, local, sq, dq, scale, keep, lvals, chan, bloc
                 w[j] = lvals[t, chan[j]]
             d = cell[b, h]
             if d >= 0:
-                _dense_update(accd, dq[d], w, block, co, mono)
+                ids[nd] = d
+                wd[nd, :] = w
+                nd += 1
             e0 = col_ptr[b, h]
             e1 = col_ptr[b, h + 1]
             if e1 > e0:
@@ -204,6 +240,18 @@ def _relight_kernel(cell, col_ptr, local, sq, dq, scale, keep, lvals, chan, bloc
                     _sparse_update(accs, local, sq, e0, e1, w, 3)
                 else:
                     _sparse_update(accs, local, sq, e0, e1, w, co)
+        t = 0
+        while t + 8 <= nd:
+            _dense_update8(accd, dq[ids[t]], dq[ids[t + 1]], dq[ids[t + 2]], dq[ids[t + 3]], dq[ids[t + 4]],
+                           dq[ids[t + 5]], dq[ids[t + 6]], dq[ids[t + 7]], wd, t, block, co, mono)
+            t += 8
+        while t + 4 <= nd:
+            _dense_update4(accd, dq[ids[t]], dq[ids[t + 1]], dq[ids[t + 2]], dq[ids[t + 3]], wd, t, block, co,
+                           mono)
+            t += 4
+        while t < nd:
+            _dense_update(accd, dq[ids[t]], wd[t], block, co, mono)
+            t += 1
         for i in range(v1 - v0):
             for j in range(co):
                 out[v0 + i, j] = (accd[j * block + i] + accs[i * co + j]) * scale[v0 + i, 0 if mono else j]
@@ -458,102 +506,142 @@ def load_transport(result) -> TransportData:
 
 # ----------------------------------------------------------------------------- view kernels
 
-@njit(cache=True, inline="always", error_model="numpy")
-def _bilinear_at(r, u, v):
-    """Bilinear taps of a within-face lookup at (u, v) on an R x R face, clamped to edge
-    centres: (r0, c0, r1, c1, fx, fy), shared by every table entry looked up there."""
-    x = min(max((u + 1.0) * 0.5 * r - 0.5, 0.0), r - 1.0)
-    y = min(max((v + 1.0) * 0.5 * r - 0.5, 0.0), r - 1.0)
+_F1 = np.float32(1.0)
+_F0 = np.float32(0.0)
+_FH = np.float32(0.5)
+_F2 = np.float32(2.0)
+
+
+@njit(cache=True, inline="always", error_model="numpy", fastmath=True)
+def _face_uv32(x, y, z):
+    """float32 major-axis face and (u, v) of a direction (bake.cubemap face table and
+    tie rule, lower axis wins); the face table is written out as branches."""
+    ax, ay, az = abs(x), abs(y), abs(z)
+    if ax >= ay and ax >= az:
+        if x >= _F0:
+            inv = _F1 / ax
+            return 0, -z * inv, -y * inv
+        inv = _F1 / ax
+        return 1, z * inv, -y * inv
+    if ay >= az:
+        inv = _F1 / ay
+        if y >= _F0:
+            return 2, x * inv, z * inv
+        return 3, x * inv, -z * inv
+    inv = _F1 / az
+    if z >= _F0:
+        return 4, x * inv, -y * inv
+    return 5, -x * inv, -y * inv
+
+
+@njit(cache=True, inline="always", error_model="numpy", fastmath=True)
+def _bilinear32(r, u, v):
+    """float32 bilinear taps of a within-face lookup at (u, v) on an R x R face, clamped
+    to edge centres: (r0, c0, r1, c1, fx, fy), shared by every table entry looked up there."""
+    rf = np.float32(r)
+    top = rf - _F1
+    x = min(max((u + _F1) * _FH * rf - _FH, _F0), top)
+    y = min(max((v + _F1) * _FH * rf - _FH, _F0), top)
     c0 = min(int(x), r - 1)  # x, y >= 0: truncation is floor
     r0 = min(int(y), r - 1)
-    return r0, c0, min(r0 + 1, r - 1), min(c0 + 1, r - 1), x - c0, y - r0
+    return r0, c0, min(r0 + 1, r - 1), min(c0 + 1, r - 1), x - np.float32(c0), y - np.float32(r0)
 
 
-@njit(cache=True, inline="always", error_model="numpy")
-def _tap(table, k, face, r0, c0, r1, c1, fx, fy):
-    return ((1.0 - fy) * ((1.0 - fx) * table[k, face, r0, c0] + fx * table[k, face, r0, c1])
-            + fy * ((1.0 - fx) * table[k, face, r1, c0] + fx * table[k, face, r1, c1]))
-
-
-@njit(cache=True, inline="always", error_model="numpy")
+@njit(cache=True, inline="always", error_model="numpy", fastmath=True)
 def _tap_last(table, face, r0, c0, r1, c1, fx, fy, k):
-    """:func:`_tap` on a channel-last table (6, R, R, C): the C values of a texel are contiguous."""
-    return ((1.0 - fy) * ((1.0 - fx) * table[face, r0, c0, k] + fx * table[face, r0, c1, k])
-            + fy * ((1.0 - fx) * table[face, r1, c0, k] + fx * table[face, r1, c1, k]))
+    """Bilinear tap of a channel-last table (6, R, R, C) (the C values of a texel are
+    contiguous); float32 in, float32 out for float32 tables and weights."""
+    gx = _F1 - fx
+    return ((_F1 - fy) * (gx * table[face, r0, c0, k] + fx * table[face, r0, c1, k])
+            + fy * (gx * table[face, r1, c0, k] + fx * table[face, r1, c1, k]))
 
 
 @njit(cache=True, parallel=True, error_model="numpy", boundscheck=False, fastmath=True)
-def _shade_kernel(pos, nrm, eye, eta, ms, ss, view, bl, albedo, spec, spec_rot, flags, table, fresnel, out):
-    """Per-vertex view-dependent combination (see the module docstring).
+def _shade_kernel(pos, nrm, eye, eta, ms, ss, view, bl, albedo, spec, spec_rot, flags, fresnel, out):
+    """Per-vertex view-dependent combination (see the module docstring), all float32.
 
-    flags: [multiple, single, specular, baseline] as 0/1; view (6, R, R, K) and
-    spec (6, R, R, 3) channel-last (one texel's values share a cache line);
-    spec_rot (3, 3) maps a world direction into the frame spec was filtered in;
-    fresnel (N + 1,) float64 F_r(eta, c) at c = m / N (linear interpolation, see
-    :func:`fresnel_table`); empty: the exact formula per vertex.
+    pos, nrm (V, 3), eye (3,), albedo (3,), spec_rot (3, 3), fresnel: float32 arrays;
+    eta float32.  flags: [multiple, single, specular, baseline] as 0/1; view
+    (6, R, R, K) and spec (6, R, R, 3) float32 channel-last (one texel's values share
+    a cache line); spec_rot maps a world direction into the frame spec was filtered
+    in; fresnel (N + 1,) F_r(eta, c) at c = m / N (linear interpolation, see
+    :func:`fresnel_table`); empty: the exact formula per vertex (float64, cast).
     """
     nv = pos.shape[0]
     K = view.shape[3]
-    inv_pi = 1.0 / math.pi
-    inv_eta = 1.0 / eta
+    rv = view.shape[1]
+    rs = spec.shape[1]
+    inv_pi = np.float32(1.0 / math.pi)
+    inv_eta = _F1 / eta
+    inv_eta2 = inv_eta * inv_eta
     nf = fresnel.shape[0] - 1
+    nff = np.float32(nf)
+    f_mul, f_sin, f_spec, f_base = flags[0] != 0, flags[1] != 0, flags[2] != 0, flags[3] != 0
+    a0, a1, a2 = albedo[0] * inv_pi, albedo[1] * inv_pi, albedo[2] * inv_pi
+    ex, ey, ez = eye[0], eye[1], eye[2]
     for i in prange(nv):
-        wx = eye[0] - pos[i, 0]
-        wy = eye[1] - pos[i, 1]
-        wz = eye[2] - pos[i, 2]
-        ln = math.sqrt(wx * wx + wy * wy + wz * wz)
-        if ln > 0.0:
-            il = 1.0 / ln
+        wx = ex - pos[i, 0]
+        wy = ey - pos[i, 1]
+        wz = ez - pos[i, 2]
+        l2 = wx * wx + wy * wy + wz * wz
+        if l2 > _F0:
+            il = _F1 / np.sqrt(l2)
             wx *= il
             wy *= il
             wz *= il
         nx, ny, nz = nrm[i, 0], nrm[i, 1], nrm[i, 2]
-        c = min(max(nx * wx + ny * wy + nz * wz, 0.0), 1.0)
+        c = min(max(nx * wx + ny * wy + nz * wz, _F0), _F1)
         if nf > 0:
-            xf = c * nf
+            xf = c * nff
             m = min(int(xf), nf - 1)
-            tf = xf - m
+            tf = xf - np.float32(m)
             fr = fresnel[m] + tf * (fresnel[m + 1] - fresnel[m])
         else:
-            fr = fresnel_reflectance_scalar(eta, c)
-        ft = 1.0 - fr
-        r0 = 0.0
-        r1 = 0.0
-        r2 = 0.0
-        if flags[0]:
+            fr = np.float32(fresnel_reflectance_scalar(np.float64(eta), np.float64(c)))
+        ft = _F1 - fr
+        r0 = _F0
+        r1 = _F0
+        r2 = _F0
+        if f_mul:
             s = ft * inv_pi
             r0 += s * ms[i, 0]
             r1 += s * ms[i, 1]
             r2 += s * ms[i, 2]
-        if flags[1] and ft > 0.0:
+        if f_sin and ft > _F0:
             # refracted view direction (toward the viewer, inside): t / eta + n sqrt(1 - |t|^2 / eta^2)
             tx, ty, tz = wx - c * nx, wy - c * ny, wz - c * nz
-            st2 = (tx * tx + ty * ty + tz * tz) * (inv_eta * inv_eta)
-            cn = math.sqrt(max(1.0 - st2, 0.0))
-            dx, dy, dz = tx * inv_eta + cn * nx, ty * inv_eta + cn * ny, tz * inv_eta + cn * nz
-            face, u, v, _ = _face_uv(dx, dy, dz, table)
-            r0_, c0_, r1_, c1_, fx, fy = _bilinear_at(view.shape[1], u, v)
+            st2 = (tx * tx + ty * ty + tz * tz) * inv_eta2
+            cn = np.sqrt(max(_F1 - st2, _F0))
+            face, u, v = _face_uv32(tx * inv_eta + cn * nx, ty * inv_eta + cn * ny, tz * inv_eta + cn * nz)
+            p0, q0, p1, q1, fx, fy = _bilinear32(rv, u, v)
+            s0 = _F0
+            s1 = _F0
+            s2 = _F0
             for k in range(K):
-                h = ft * _tap_last(view, face, r0_, c0_, r1_, c1_, fx, fy, k)
-                r0 += h * ss[i, 3 * k]
-                r1 += h * ss[i, 3 * k + 1]
-                r2 += h * ss[i, 3 * k + 2]
-        if flags[3]:
-            r0 += albedo[0] * inv_pi * bl[i, 0]
-            r1 += albedo[1] * inv_pi * bl[i, 1]
-            r2 += albedo[2] * inv_pi * bl[i, 2]
-        if flags[2]:
-            mx = 2.0 * c * nx - wx
-            my = 2.0 * c * ny - wy
-            mz = 2.0 * c * nz - wz
+                h = _tap_last(view, face, p0, q0, p1, q1, fx, fy, k)
+                s0 += h * ss[i, 3 * k]
+                s1 += h * ss[i, 3 * k + 1]
+                s2 += h * ss[i, 3 * k + 2]
+            r0 += ft * s0
+            r1 += ft * s1
+            r2 += ft * s2
+        if f_base:
+            r0 += a0 * bl[i, 0]
+            r1 += a1 * bl[i, 1]
+            r2 += a2 * bl[i, 2]
+        if f_spec:
+            c2 = _F2 * c
+            mx = c2 * nx - wx
+            my = c2 * ny - wy
+            mz = c2 * nz - wz
             qx = spec_rot[0, 0] * mx + spec_rot[0, 1] * my + spec_rot[0, 2] * mz
             qy = spec_rot[1, 0] * mx + spec_rot[1, 1] * my + spec_rot[1, 2] * mz
             qz = spec_rot[2, 0] * mx + spec_rot[2, 1] * my + spec_rot[2, 2] * mz
-            face, u, v, _ = _face_uv(qx, qy, qz, table)
-            r0_, c0_, r1_, c1_, fx, fy = _bilinear_at(spec.shape[1], u, v)
-            r0 += fr * _tap_last(spec, face, r0_, c0_, r1_, c1_, fx, fy, 0)
-            r1 += fr * _tap_last(spec, face, r0_, c0_, r1_, c1_, fx, fy, 1)
-            r2 += fr * _tap_last(spec, face, r0_, c0_, r1_, c1_, fx, fy, 2)
+            face, u, v = _face_uv32(qx, qy, qz)
+            p0, q0, p1, q1, fx, fy = _bilinear32(rs, u, v)
+            r0 += fr * _tap_last(spec, face, p0, q0, p1, q1, fx, fy, 0)
+            r1 += fr * _tap_last(spec, face, p0, q0, p1, q1, fx, fy, 1)
+            r2 += fr * _tap_last(spec, face, p0, q0, p1, q1, fx, fy, 2)
         out[i, 0] = r0
         out[i, 1] = r1
         out[i, 2] = r2
@@ -629,8 +717,9 @@ class RelightEngine:
         self._env = None
         self._rotation = np.eye(3)
         self.stats: dict = {"relight_ms": 0.0, "view_ms": 0.0, "coefficients": 0, "bytes": 0}
-        self._out = np.zeros((nv, 3), np.float32)
-        self._fresnel = fresnel_table(data.eta)
+        self._fresnel = fresnel_table(data.eta).astype(np.float32)
+        self._empty = np.zeros((1, 3), np.float32)
+        self._no_spec = np.zeros((6, 1, 1, 3), np.float32)
         self._view_last = None                       # (6, R, R, K) channel-last phase_view
         self._spec_last = None                       # (spec table, its (6, R, R, 3) copy)
 
@@ -695,14 +784,13 @@ class RelightEngine:
         keep, lvals = self._select(cube)
         touched = 0
         nbytes = 0
-        for name, g in self.data.groups.items():
-            if name not in self.active:
-                continue
-            out = self.products[name]
-            _relight_kernel(g.cell, g.col_ptr, g.local, g.bq, g.dq, g.scale, keep, lvals, g.chan, BLOCK, out)
+        todo = [(g, self.products[name]) for name, g in self.data.groups.items() if name in self.active]
+        for g, out in todo:
             n, b = g.touched(keep)
             touched += n
             nbytes += b + out.nbytes
+        for g, out in todo:
+            _relight_kernel(g.cell, g.col_ptr, g.local, g.bq, g.dq, g.scale, keep, lvals, g.chan, BLOCK, out)
         ms = (time.perf_counter() - t0) * 1e3
         self.stats.update(relight_ms=ms, coefficients=touched, bytes=nbytes, light_terms=int(len(keep)))
         self.kept = keep
@@ -733,10 +821,9 @@ class RelightEngine:
         t0 = time.perf_counter()
         d = self.data
         flags = np.array([c in comps for c in ("multiple", "single", "specular", "baseline")], np.int64)
-        empty = np.zeros((1, 3), np.float32)
-        ms = self.products.get("multiple", empty)
-        ss = self.products.get("single", empty)
-        bl = self.products.get("baseline", empty)
+        ms = self.products.get("multiple", self._empty)
+        ss = self.products.get("single", self._empty)
+        bl = self.products.get("baseline", self._empty)
         if self._view_last is None:
             pv = d.phase_view if d.phase_view is not None else np.zeros((0, 6, 1, 1), np.float32)
             self._view_last = np.ascontiguousarray(np.moveaxis(pv, 0, -1), np.float32)
@@ -745,15 +832,15 @@ class RelightEngine:
         if flags[2]:
             table = self._specular_table()
             if self._spec_last is None or self._spec_last[0] is not table:
-                self._spec_last = (table, np.ascontiguousarray(np.moveaxis(table, 0, -1)))
+                self._spec_last = (table, np.ascontiguousarray(np.moveaxis(table, 0, -1), np.float32))
             spec = self._spec_last[1]
         else:
-            spec = np.zeros((6, 1, 1, 3))
-        _shade_kernel(d.vertices, d.normals, np.asarray(eye, np.float64).reshape(3), d.eta, ms, ss, view, bl,
-                      np.asarray(albedo, np.float64), spec, np.ascontiguousarray(self._spec_rot), flags,
-                      _FACE_TABLE, self._fresnel, self._out)
+            spec = self._no_spec
+        out = np.empty((len(d.vertices), 3), np.float32)
+        _shade_kernel(d.vertices, d.normals, np.asarray(eye, np.float32).reshape(3), np.float32(d.eta), ms, ss,
+                      view, bl, np.asarray(albedo, np.float32), spec, np.ascontiguousarray(self._spec_rot, np.float32), flags, self._fresnel, out)
         self.stats["view_ms"] = (time.perf_counter() - t0) * 1e3
-        return self._out.copy()
+        return out
 
 
 # ----------------------------------------------------------------------------- exact path

@@ -397,3 +397,58 @@ def test_engine_on_a_real_bake_matches_the_bake_side_reference_evaluations(small
     want_bl = evaluate_baseline(rows(bl), np.asarray(sm["albedo"]), L)
     got_bl = eng.shade(eye, ("baseline",))[sub]
     np.testing.assert_allclose(got_bl, want_bl, rtol=1e-3, atol=1e-4 * np.abs(want_bl).max())
+
+
+def test_float32_face_lookup_matches_the_cubemap_face_table():
+    """The shade kernel's branch-coded float32 face lookup == bake.cubemap (ties: lower axis wins)."""
+    from app.relight import _face_uv32
+    from bake.cubemap import direction_to_face_uv
+
+    rng = np.random.default_rng(11)
+    d = rng.normal(size=(3000, 3))
+    ties = np.array([[1, 1, 0], [1, -1, 1], [-1, 1, 1], [0, -1, -1], [-1, -1, -1], [0, 0, -1], [1, 0, 0],
+                     [0, -1, 0], [-2, 2, 1], [0.5, 0.2, -0.5]], np.float64)
+    d = np.concatenate([d, ties, -ties]).astype(np.float32)
+    face, u, v = direction_to_face_uv(d.astype(np.float64))
+    got = np.array([_face_uv32(*row) for row in d], np.float64)
+    np.testing.assert_array_equal(got[:, 0], face)
+    np.testing.assert_allclose(got[:, 1], u, atol=1e-6)
+    np.testing.assert_allclose(got[:, 2], v, atol=1e-6)
+
+
+@pytest.mark.parametrize("cols", [3, 1, 6])
+def test_relight_kernel_grouped_dense_cells_equal_a_float64_sum(cols):
+    """Blocks with 0..19 dense cells (the 8-, 4- and 1-cell paths), a short last block and sparse
+    entries: the products equal a float64 numpy sum over the kept coefficients."""
+    from app.relight import BLOCK, SIZE, _group, _relight_kernel
+
+    rng = np.random.default_rng(cols)
+    nv = 2 * BLOCK + 37
+    popular = rng.choice(SIZE, 40, replace=False)
+    rows = []
+    for vtx in range(nv):
+        b = vtx // BLOCK
+        ndense = [19, 13, 5][b]  # dense cells of this block (every vertex has these coefficients)
+        own = rng.choice(SIZE, 12, replace=False)
+        rows.append(np.unique(np.concatenate([popular[:ndense], own])))
+    counts = np.array([len(r) for r in rows])
+    offsets = np.concatenate([[0], np.cumsum(counts)])
+    index = np.concatenate(rows).astype(np.int64)
+    q = rng.uniform(-1, 1, size=(len(index), cols)).astype(np.float32)
+    scale = rng.uniform(0.5, 2, size=(nv, cols)).astype(np.float32)
+    out_cols = 3 if cols == 1 else cols
+    g = _group("g", offsets, index, q, scale, SIZE, out_cols)
+    assert (g.cell >= 0).sum(axis=1).tolist() == [19, 13, 5]
+    keep = np.sort(np.concatenate([popular[:30], rng.choice(SIZE, 200, replace=False)]))
+    keep = np.unique(keep)
+    lvals = rng.uniform(-1, 1, size=(len(keep), 3)).astype(np.float32)
+    out = np.zeros((nv, out_cols), np.float32)
+    _relight_kernel(g.cell, g.col_ptr, g.local, g.bq, g.dq, g.scale, keep, lvals, g.chan, BLOCK, out)
+    L = np.zeros((SIZE, 3))
+    L[keep] = lvals
+    vals = q.astype(np.float64) * scale[np.repeat(np.arange(nv), counts)]
+    vrow = np.repeat(np.arange(nv), counts)
+    want = np.zeros((nv, out_cols))
+    for j in range(out_cols):
+        want[:, j] = np.bincount(vrow, vals[:, 0 if cols == 1 else j] * L[index, j % 3], minlength=nv)
+    np.testing.assert_allclose(out, want, rtol=1e-5, atol=1e-5 * np.abs(want).max())
