@@ -905,6 +905,20 @@ __all__ = ["BLOCK", "COMPONENTS", "RelightEngine", "TransportData", "TransportEr
 
 # ----------------------------------------------------------------------------- brute-force reference
 
+def _bake_inputs(result, store=None):
+    """(transport meta, cached irradiance entry, Material, bake params dict) of a bake result."""
+    from bake.material import Material
+    from bake.pipeline import IRRADIANCE_STAGE
+    from cache.store import CacheStore
+
+    m = getattr(result, "entry", result).meta
+    irr = (store or CacheStore()).load(IRRADIANCE_STAGE, m["irradiance_key"])
+    if irr is None:
+        raise TransportError("the bake's irradiance stage is not in the cache")
+    mat = dict(m["material"])
+    return m, irr, Material(mat["sigma_s_prime"], mat["sigma_a"], mat["eta"], mat.get("g", 0.0)), m["params"]
+
+
 def reference_multiple(result, cube: np.ndarray, store=None, chunk: int = 512) -> np.ndarray:
     """Brute-force <T_d[v, :, ch], L_ch> (V, 3) float64 for a bake, without any compression.
 
@@ -915,23 +929,12 @@ def reference_multiple(result, cube: np.ndarray, store=None, chunk: int = 512) -
     no Haar truncation, no quantisation, all lighting texels).  Cost: one
     visibility pass over the samples (seconds for a few thousand samples).
     """
-    from bake.material import Material
     from bake.mesh import load_mesh
-    from bake.pipeline import IRRADIANCE_STAGE
     from bake.profiles import evaluate_profile, profile_params
     from bake.transport import irradiance_transport
     from bake.visibility import choose_backend, compute_visibility
-    from cache.store import CacheStore
 
-    entry = getattr(result, "entry", result)
-    m = entry.meta
-    store = store or CacheStore()
-    irr = store.load(IRRADIANCE_STAGE, m["irradiance_key"])
-    if irr is None:
-        raise TransportError("the bake's irradiance stage is not in the cache")
-    mat = dict(m["material"])
-    material = Material(mat["sigma_s_prime"], mat["sigma_a"], mat["eta"], mat.get("g", 0.0))
-    params = m["params"]
+    m, irr, material, params = _bake_inputs(result, store)
     mesh = load_mesh(m["mesh"], m.get("unit_mm"))
     pts, nrm, area = irr.arrays["points"], irr.arrays["normals"], irr.arrays["areas"]
     cube = np.asarray(cube, np.float64)
@@ -968,33 +971,18 @@ def reference_untruncated(result, cube: np.ndarray, store=None, chunk: int = 256
     per-vertex Haar truncation, the quantisation and the lighting truncation.
     ``subset`` (indices) evaluates only those vertices: (len(subset), 3).
     """
-    from bake.hierarchy import build_octree, evaluate_hierarchy, profile_table
-    from bake.material import Material
+    from bake.hierarchy import build_octree, evaluate_hierarchy
     from bake.mesh import load_mesh
-    from bake.pipeline import IRRADIANCE_STAGE
-    from bake.profiles import evaluate_profile, profile_params
+    from bake.pipeline import profile_lookup
     from bake.transport import SparseVectors
-    from cache.store import CacheStore
 
-    entry = getattr(result, "entry", result)
-    m = entry.meta
-    store = store or CacheStore()
-    irr = store.load(IRRADIANCE_STAGE, m["irradiance_key"])
-    if irr is None:
-        raise TransportError("the bake's irradiance stage is not in the cache")
-    mat = dict(m["material"])
-    material = Material(mat["sigma_s_prime"], mat["sigma_a"], mat["eta"], mat.get("g", 0.0))
-    params = m["params"]
+    m, irr, material, params = _bake_inputs(result, store)
     a = irr.arrays
     sv = SparseVectors.from_arrays(a, "e", irr.meta["bits"], irr.meta["size"])
     values = sv.values().astype(np.float64)
     tree = build_octree(a["points"], a["areas"], sv.offsets, sv.index, values, sv.size, params["node_terms"])
     v_all = load_mesh(m["mesh"], m.get("unit_mm")).vertices_mm
-    lo = np.minimum(v_all.min(0), a["points"].min(0))
-    hi = np.maximum(v_all.max(0), a["points"].max(0))
-    r_max = 1.01 * float(np.linalg.norm(hi - lo)) + 1e-9
-    pp = profile_params(material, params.get("profile", "dipole"))
-    table = profile_table(lambda r: evaluate_profile(pp, r), r_max)
+    table, r_max = profile_lookup(v_all, a["points"], material, params.get("profile", "dipole"))
     v_mm = v_all if subset is None else v_all[np.asarray(subset)]
     L = lighting_vector(np.asarray(cube, np.float64))
     out = np.zeros((len(v_mm), 3))

@@ -466,10 +466,22 @@ def _bake_multiple(mesh, mesh_id: bytes, unit: float, material: Material, params
     return store.save(TRANSPORT_STAGE, tkey, arrays, meta, compress={"td_index"})
 
 
+def profile_lookup(vertices_mm: np.ndarray, points: np.ndarray, material: Material, profile: str):
+    """(table, r_max) of the tabulated R_d the hierarchy evaluates for these vertices and samples."""
+    from .hierarchy import profile_table
+    from .profiles import evaluate_profile, profile_params
+
+    lo = np.minimum(vertices_mm.min(0), points.min(0))
+    hi = np.maximum(vertices_mm.max(0), points.max(0))
+    r_max = 1.01 * float(np.linalg.norm(hi - lo)) + 1e-9
+    pp = profile_params(material, profile)
+    return profile_table(lambda r: evaluate_profile(pp, r), r_max), r_max
+
+
 def _integrate(mesh, material: Material, params: BakeParams, irr, clock: _Clock) -> tuple[dict, dict]:
-    from .hierarchy import build_octree, evaluate_hierarchy, profile_table
-    from .profiles import evaluate_profile, profile_params, total_reflectance
-    from .transport import SparseVectors, pack_sparse
+    from .hierarchy import build_octree, evaluate_hierarchy
+    from .profiles import profile_params, total_reflectance
+    from .transport import SparseVectors
 
     a = irr.arrays
     sv = SparseVectors.from_arrays(a, "e", irr.meta["bits"], irr.meta["size"])
@@ -477,11 +489,8 @@ def _integrate(mesh, material: Material, params: BakeParams, irr, clock: _Clock)
     tree = clock.run("octree", None, build_octree, a["points"], a["areas"], sv.offsets, sv.index,
                      values, sv.size, params.node_terms)
     v_mm = mesh.vertices_mm
-    lo = np.minimum(v_mm.min(0), a["points"].min(0))
-    hi = np.maximum(v_mm.max(0), a["points"].max(0))
-    r_max = 1.01 * float(np.linalg.norm(hi - lo)) + 1e-9
+    table, r_max = profile_lookup(v_mm, a["points"], material, params.profile)
     pp = profile_params(material, params.profile)
-    table = profile_table(lambda r: evaluate_profile(pp, r), r_max)
 
     adaptive = params.allocation == "adaptive"
     candidates = min(sv.size, 2 * params.terms) if adaptive else params.terms

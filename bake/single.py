@@ -60,7 +60,7 @@ import math
 import numpy as np
 
 from .cubemap import hemisphere_mask, texel_directions, texel_solid_angles
-from .errors import BackendError
+from .vis_embree import _scene
 from .material import LUMINANCE, Material
 
 #: Face resolution of the single-scattering and visibility tables.
@@ -105,17 +105,6 @@ def depth_samples(thickness_mm: np.ndarray, sigma_lum: float, n: int) -> tuple[n
     return s, w
 
 
-def _scene(vertices_mm: np.ndarray, triangles: np.ndarray):
-    try:
-        import open3d as o3d
-    except Exception as exc:  # pragma: no cover - depends on system libraries
-        raise BackendError(f"single scattering needs open3d ({exc}); install libusb-1.0-0") from exc
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(vertices_mm, dtype=np.float32)),
-                        o3d.core.Tensor(np.ascontiguousarray(triangles, dtype=np.uint32)))
-    return scene, o3d
-
-
 def vertex_thickness(vertices_mm: np.ndarray, triangles: np.ndarray, points: np.ndarray,
                      normals: np.ndarray, offset: float, cap: float) -> np.ndarray:
     """Thickness d_m (mm) along ``-n``: distance from each point to the first surface hit.
@@ -128,7 +117,7 @@ def vertex_thickness(vertices_mm: np.ndarray, triangles: np.ndarray, points: np.
     nrm = np.asarray(normals, dtype=np.float64)
     if len(p) == 0:
         return np.zeros(0, dtype=np.float32)
-    scene, o3d = _scene(vertices_mm, triangles)
+    scene, o3d = _scene(vertices_mm, triangles, "single scattering")
     rays = np.empty((len(p), 6), dtype=np.float32)
     rays[:, :3] = p - offset * nrm
     rays[:, 3:] = -nrm
@@ -178,7 +167,7 @@ def vertex_visibility(vertices_mm: np.ndarray, triangles: np.ndarray, points: np
             if advance is not None:
                 advance(hi - lo)
         return packed, int(hemisphere_mask(nrm, r).sum())
-    scene, o3d = _scene(vertices_mm, triangles)
+    scene, o3d = _scene(vertices_mm, triangles, "single scattering")
     dirs = np.ascontiguousarray(texel_directions(r).reshape(t, 3))
     start = p + offset * nrm
     rays_total = 0

@@ -18,11 +18,13 @@ from .errors import BackendError
 RAY_BATCH = 1 << 21
 
 
-def _scene(vertices: np.ndarray, triangles: np.ndarray):
+def _scene(vertices: np.ndarray, triangles: np.ndarray, purpose: str = "Embree backend"):
+    """An Open3D RaycastingScene of the mesh and the open3d module; ``purpose`` names the
+    feature in the one-line error when open3d cannot be imported."""
     try:
         import open3d as o3d
     except Exception as exc:  # pragma: no cover - depends on system libraries
-        raise BackendError(f"Embree backend needs open3d ({exc}); install libusb-1.0-0") from exc
+        raise BackendError(f"{purpose} needs open3d ({exc}); install libusb-1.0-0") from exc
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(vertices, dtype=np.float32)),
                         o3d.core.Tensor(np.ascontiguousarray(triangles, dtype=np.uint32)))

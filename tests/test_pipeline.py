@@ -12,9 +12,9 @@ import scipy.sparse as sp
 
 from assets.materials import get_material
 from bake.haar import haar_cube
-from bake.hierarchy import build_octree, evaluate_hierarchy, profile_table
+from bake.hierarchy import build_octree, evaluate_hierarchy
 from bake.mesh import load_mesh
-from bake.pipeline import IRRADIANCE_STAGE, BakeParams, bake
+from bake.pipeline import IRRADIANCE_STAGE, BakeParams, bake, profile_lookup
 from bake.profiles import evaluate_profile, profile_params
 from bake.transport import SparseVectors
 
@@ -61,9 +61,8 @@ def test_hierarchy_within_one_percent_of_brute_force(teapot_bake):
     v_mm = mesh.vertices_mm.astype(np.float64)
     rng = np.random.default_rng(3)
     sub = np.sort(rng.choice(len(v_mm), 160, replace=False))
-    r_max = 1.01 * float(np.linalg.norm(np.ptp(np.vstack([v_mm, pts]), axis=0))) + 1e-9
+    table, r_max = profile_lookup(v_mm, pts, mat, params.profile)
     pp = profile_params(mat, params.profile)
-    table = profile_table(lambda r: evaluate_profile(pp, r), r_max)
     count, idx, val, visited = evaluate_hierarchy(tree, v_mm[sub], pts, areas, sv.offsets, sv.index,
                                                   values, sv.size, table, r_max, params.epsilon, sv.size,
                                                   margin=float(irr.meta["spacing_mm"]))

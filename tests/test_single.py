@@ -23,6 +23,7 @@ from bake.single import (depth_samples, evaluate_baseline, evaluate_single, refr
                          single_transport, unpack_visibility, vertex_thickness, vertex_visibility)
 from bake.single_kernels import FACE_TABLE_ARRAY, cube_lookup, single_kernel, top_k_select
 from bake.transport import SparseVectors
+from tests.meshgen import box_mesh
 
 R = 16
 WHITE = haar_cube(np.ones((6, 32, 32)))  # uniform environment of radiance 1, 32x32 Haar basis
@@ -31,28 +32,7 @@ WHITE = haar_cube(np.ones((6, 32, 32)))  # uniform environment of radiance 1, 32
 # ------------------------------------------------------------------------------- helpers
 def slab_mesh(sx=40.0, depth=10.0, n=8):
     """Closed box [-sx/2, sx/2] x [-depth, 0] x [-sx/2, sx/2]; top face (+Y) an n x n grid."""
-    verts, faces = [], []
-
-    def grid(origin, du, dv, nu, nv):
-        base = len(verts)
-        for j in range(nv + 1):
-            for i in range(nu + 1):
-                verts.append(origin + du * i / nu + dv * j / nv)
-        for j in range(nv):
-            for i in range(nu):
-                a = base + j * (nu + 1) + i
-                b, c, d = a + 1, a + nu + 1, a + nu + 2
-                faces.extend([(a, c, b), (b, c, d)])
-
-    X, Y, Z = np.eye(3)
-    h = sx / 2
-    grid(np.array([-h, 0, -h]), sx * X, sx * Z, n, n)                    # top, normal +Y
-    grid(np.array([-h, -depth, -h]), sx * Z, sx * X, 2, 2)               # bottom
-    grid(np.array([-h, -depth, h]), sx * X, depth * Y, 2, 1)             # +Z
-    grid(np.array([h, -depth, -h]), -sx * X, depth * Y, 2, 1)            # -Z
-    grid(np.array([h, -depth, h]), -sx * Z, depth * Y, 2, 1)             # +X
-    grid(np.array([-h, -depth, -h]), sx * Z, depth * Y, 2, 1)            # -X
-    return np.array(verts), np.array(faces, dtype=np.int64)
+    return box_mesh(sx, depth, sx, n, 2, (2, 1))
 
 
 def snell(w, n, eta):

@@ -12,32 +12,12 @@ from bake.material import Material
 from bake.pipeline import BakeParams, bake
 from bake.profiles import profile_params, total_reflectance
 from bake.transport import SparseVectors
+from tests.meshgen import box_mesh
 
 
 def write_box_obj(path, sx, sy, sz, n):
     """Closed box [-sx/2, sx/2] x [-sy, 0] x [-sz/2, sz/2] with an n x n grid on the top face."""
-    verts, faces = [], []
-
-    def grid(origin, du, dv, nu, nv):
-        base = len(verts)
-        for j in range(nv + 1):
-            for i in range(nu + 1):
-                verts.append(origin + du * i / nu + dv * j / nv)
-        for j in range(nv):
-            for i in range(nu):
-                a = base + j * (nu + 1) + i
-                b, c, d = a + 1, a + nu + 1, a + nu + 2
-                faces.extend([(a, c, b), (b, c, d)])
-
-    X, Y, Z = np.eye(3)
-    h = np.array([sx / 2, 0, sz / 2])
-    grid(np.array([-sx / 2, 0, -sz / 2]), sx * X, sz * Z, n, n)            # top (+Y)
-    grid(np.array([-sx / 2, -sy, -sz / 2]), sz * Z, sx * X, 8, 8)          # bottom (-Y)
-    grid(np.array([-sx / 2, -sy, sz / 2]), sx * X, sy * Y, 8, 2)           # +Z side
-    grid(np.array([sx / 2, -sy, -sz / 2]), -sx * X, sy * Y, 8, 2)          # -Z side
-    grid(np.array([sx / 2, -sy, sz / 2]), -sz * Z, sy * Y, 8, 2)           # +X side
-    grid(np.array([-sx / 2, -sy, -sz / 2]), sz * Z, sy * Y, 8, 2)          # -X side
-    del h
+    verts, faces = box_mesh(sx, sy, sz, n, 8, (8, 2))
     with open(path, "w") as f:
         for v in verts:
             f.write(f"v {v[0]:.6f} {v[1]:.6f} {v[2]:.6f}\n")
