@@ -41,7 +41,9 @@ def _add_bake_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--phase-terms", type=int, default=6, help="K, separable phase-function terms (default 6)")
     g.add_argument("--single-samples", type=int, default=8, help="N, depth samples per vertex for single scattering (default 8)")
     g.add_argument("--single-terms", type=int, default=32, help="Haar coefficients kept per vertex for single scattering (default 32)")
-    g.add_argument("--seed", type=int, default=0, help="dither seed")
+    g.add_argument("--dither", action="store_true",
+                   help="dither the quantiser's rounding (the paper's choice; off by default, adds noise)")
+    g.add_argument("--seed", type=int, default=0, help="dither seed (with --dither)")
     g.add_argument("--cache-dir", default=None, help="cache location (default: the user cache directory)")
     g.add_argument("--force", action="store_true", help="rebuild every stage even if cached")
 
@@ -112,7 +114,8 @@ def params_from(ns: argparse.Namespace):
     from bake.pipeline import BakeParams
 
     kw = dict(resolution=ns.resolution, terms=ns.terms, bits=ns.bits, profile=ns.profile,
-              spacing_mm=ns.spacing, shadows=not ns.no_shadows, seed=ns.seed, visibility=ns.visibility,
+              spacing_mm=ns.spacing, shadows=not ns.no_shadows, dither=ns.dither, seed=ns.seed,
+              visibility=ns.visibility,
               single=not ns.no_single, phase_terms=ns.phase_terms, single_samples=ns.single_samples,
               single_terms=ns.single_terms, allocation=getattr(ns, "allocation", "adaptive"))
     if ns.epsilon is not None:

@@ -21,8 +21,9 @@ baseline: 1 column) keeps one index set per vertex shared by all its columns.
 Vertices are cut into blocks of :data:`BLOCK` consecutive vertices; inside a
 block the entries are sorted by Haar coefficient (a CSC per block), so a
 lighting change touches, per block, only the entries of the ``L`` kept
-lighting coefficients, reading a 2-byte local vertex index and the int8 values;
-the per-vertex scales are applied once at the end.  Blocks are processed in
+lighting coefficients, reading a 2-byte local vertex index and the int8 values
+(square-root code, decoded ``q |q|`` in the kernel); the per-vertex scales are
+applied once at the end.  Blocks are processed in
 parallel (numba ``prange``), each writing only its own vertices, so nothing
 races.  The view-dependent part (:meth:`RelightEngine.shade`) reads only the
 ``K + 2`` per-vertex products.
@@ -119,9 +120,16 @@ def _fill_blocks(offsets, index, q, block, cell, col_ptr, local, sq, dq):
                         sq[p, j] = q[e, j]
 
 
+@njit(cache=True, inline="always", fastmath=True)
+def _dec(x):
+    """Stored code -> value in units of the row scale: q |q| (bake.transport's square-root code)."""
+    f = np.float32(x)
+    return f * abs(f)
+
+
 @njit(cache=True, parallel=True, fastmath=True)
 def _energy_kernel(offsets, index, q, scale, size, nparts):
-    """Per-coefficient sum over vertices and columns of (q * scale)^2 (size,) float64."""
+    """Per-coefficient sum over vertices and columns of (q |q| scale)^2 (size,) float64."""
     nv = offsets.shape[0] - 1
     parts = np.zeros((nparts, size), np.float64)
     for p in prange(nparts):
@@ -129,7 +137,7 @@ def _energy_kernel(offsets, index, q, scale, size, nparts):
             for e in range(offsets[v], offsets[v + 1]):
                 s = 0.0
                 for j in range(q.shape[1]):
-                    x = np.float64(q[e, j]) * np.float64(scale[v, j])
+                    x = np.float64(_dec(q[e, j])) * np.float64(scale[v, j])
                     s += x * x
                 parts[p, index[e]] += s
     return parts.sum(axis=0)
@@ -143,7 +151,7 @@ def _dense_update(accd, x, w, block, co, mono):
         s = 0 if mono else o
         wj = w[j]
         for i in range(block):
-            accd[o + i] += np.float32(x[s + i]) * wj
+            accd[o + i] += _dec(x[s + i]) * wj
 
 
 @njit(cache=True, inline="always", fastmath=True, boundscheck=False)
@@ -155,8 +163,8 @@ def _dense_update4(accd, x0, x1, x2, x3, w, t, block, co, mono):
         s = 0 if mono else o
         w0, w1, w2, w3 = w[t, j], w[t + 1, j], w[t + 2, j], w[t + 3, j]
         for i in range(block):
-            accd[o + i] += ((np.float32(x0[s + i]) * w0 + np.float32(x1[s + i]) * w1)
-                            + (np.float32(x2[s + i]) * w2 + np.float32(x3[s + i]) * w3))
+            accd[o + i] += ((_dec(x0[s + i]) * w0 + _dec(x1[s + i]) * w1)
+                            + (_dec(x2[s + i]) * w2 + _dec(x3[s + i]) * w3))
 
 
 @njit(cache=True, inline="always", fastmath=True, boundscheck=False)
@@ -168,10 +176,10 @@ def _dense_update8(accd, x0, x1, x2, x3, x4, x5, x6, x7, w, t, block, co, mono):
         w0, w1, w2, w3 = w[t, j], w[t + 1, j], w[t + 2, j], w[t + 3, j]
         w4, w5, w6, w7 = w[t + 4, j], w[t + 5, j], w[t + 6, j], w[t + 7, j]
         for i in range(block):
-            accd[o + i] += (((np.float32(x0[s + i]) * w0 + np.float32(x1[s + i]) * w1)
-                             + (np.float32(x2[s + i]) * w2 + np.float32(x3[s + i]) * w3))
-                            + ((np.float32(x4[s + i]) * w4 + np.float32(x5[s + i]) * w5)
-                               + (np.float32(x6[s + i]) * w6 + np.float32(x7[s + i]) * w7)))
+            accd[o + i] += (((_dec(x0[s + i]) * w0 + _dec(x1[s + i]) * w1)
+                             + (_dec(x2[s + i]) * w2 + _dec(x3[s + i]) * w3))
+                            + ((_dec(x4[s + i]) * w4 + _dec(x5[s + i]) * w5)
+                               + (_dec(x6[s + i]) * w6 + _dec(x7[s + i]) * w7)))
 
 
 @njit(cache=True, inline="always", fastmath=True, boundscheck=False)
@@ -179,7 +187,7 @@ def _sparse_update(accs, local, sq, e0, e1, w, C):
     for e in range(e0, e1):
         base = np.int64(local[e]) * C
         for j in range(C):
-            accs[base + j] += np.float32(sq[e, j]) * w[j]
+            accs[base + j] += _dec(sq[e, j]) * w[j]
 
 
 @njit(cache=True, inline="always", fastmath=True, boundscheck=False)
@@ -187,7 +195,7 @@ def _sparse_mono(accs, local, sq, e0, e1, w):
     w0, w1, w2 = w[0], w[1], w[2]
     for e in range(e0, e1):
         base = np.int64(local[e]) * 3
-        x = np.float32(sq[e, 0])
+        x = _dec(sq[e, 0])
         accs[base] += x * w0
         accs[base + 1] += x * w1
         accs[base + 2] += x * w2
@@ -195,7 +203,7 @@ def _sparse_mono(accs, local, sq, e0, e1, w):
 
 @njit(cache=True, parallel=True, fastmath=True, boundscheck=False)
 def _relight_kernel(cell, col_ptr, local, sq, dq, scale, keep, lvals, chan, block, out):
-    """out[v, j] = scale[v, j or 0] * sum over kept h of q[v, h, j or 0] * lvals[t, chan[j]].
+    """out[v, j] = scale[v, j or 0] * sum over kept h of dec(q[v, h, j or 0]) * lvals[t, chan[j]], dec(q) = q |q|.
 
     Per block (in parallel): the dense cells of the kept coefficients are gathered
     first and applied eight (then four, then one) at a time, each a contiguous,
@@ -263,7 +271,7 @@ class Group:
 
     name : "multiple" | "single" | "baseline"
     offsets (V+1) int64, index (nnz,) uint16/int64 (6144 basis), q (nnz, Cq) int8 or
-    float32, scale (V, Cq) float32: the CSR as stored (value = q * scale).
+    float32, scale (V, Cq) float32: the CSR as stored (value = q |q| scale, the square-root code).
     out_cols : 3 (multiple, baseline) or 3K (single).
     Run-time layout (per block of :data:`BLOCK` vertices and coefficient h, a *cell*):
     cell (nb, 6144) int32 dense cell id or -1; dq (nd, BLOCK * Cq) the dense cells
@@ -340,7 +348,8 @@ class Group:
 
     def values(self) -> np.ndarray:
         """Dequantised values (nnz, Cq) float64."""
-        return self.q.astype(np.float64) * self.scale[self.rows()].astype(np.float64)
+        q = self.q.astype(np.float64)
+        return q * np.abs(q) * self.scale[self.rows()].astype(np.float64)
 
     def touched(self, keep: np.ndarray) -> tuple[int, int]:
         """(stored entries, bytes read) of a lighting change keeping coefficients ``keep``."""
@@ -374,7 +383,7 @@ def _group(name: str, offsets, index, q, scale, size: int, out_cols: int) -> Gro
 
 
 def _dense_group(name: str, dense: np.ndarray, out_cols: int) -> Group:
-    """A group holding every non-zero of dense (V, 6144, C) as float32 with scale 1."""
+    """A group holding every non-zero of dense (V, 6144, C) as float32 with scale 1 (code sign(x) sqrt|x|)."""
     d = np.asarray(dense, dtype=np.float64)
     if d.ndim == 2:
         d = d[:, :, None]
@@ -383,7 +392,8 @@ def _dense_group(name: str, dense: np.ndarray, out_cols: int) -> Group:
     offsets = np.zeros(len(d) + 1, np.int64)
     np.cumsum(counts, out=offsets[1:])
     v, h = np.nonzero(nz)
-    q = d[v, h].astype(np.float32)
+    x = d[v, h]
+    q = (np.sign(x) * np.sqrt(np.abs(x))).astype(np.float32)
     scale = np.ones((len(d), d.shape[2]), np.float32)
     return Group(name, offsets, h.astype(np.int64), q, scale, out_cols).build()
 

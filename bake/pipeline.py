@@ -4,7 +4,7 @@ Two cache stages (DESIGN.md section 6):
 
 * ``irradiance``: Poisson samples and their compressed irradiance transport
   vectors; depends on geometry, spacing, cube resolution, eta, terms, bits,
-  shadows and seed - not on the scattering coefficients, so a material change
+  shadows and dither (with its seed) - not on the scattering coefficients, so a material change
   reuses it.  A cached entry of the same geometry with a finer spacing (at
   most 2x finer) is also accepted.
 * ``transport``: the per-vertex multiple-scattering vectors for one material.
@@ -32,7 +32,7 @@ from .material import Material
 from .progress import NullProgress, Progress
 
 #: Bumped whenever the numbers a bake produces change meaning.
-BAKE_VERSION = 2
+BAKE_VERSION = 3
 IRRADIANCE_STAGE = "irradiance"
 TRANSPORT_STAGE = "transport"
 VERTEX_VIS_STAGE = "vertex-visibility"
@@ -47,14 +47,16 @@ class BakeParams:
 
     resolution : cube face size R of the lighting basis (6 R^2 texels)
     terms      : Haar coefficients kept per sample and per vertex
-    bits       : quantisation bits (6, 7 or 8)
+    bits       : quantisation bits (6, 7 or 8) of the square-root code (bake.transport.quantise)
     epsilon    : hierarchy solid-angle criterion (sr); 0 = exact sum over samples
     node_terms : Haar coefficients kept per octree node
     profile    : diffusion profile name (bake.profiles.PROFILE_NAMES)
     spacing_mm : Poisson-disk spacing (mm); None = smallest reduced mean free path
     max_samples: cap on the sample count (coarsens the spacing, with a warning)
     shadows    : False bakes unshadowed transport (V = 1)
-    seed       : dither seed
+    dither     : dither the rounding (the paper's choice; off by default: with the
+                 square-root code it only adds noise, docs/BENCHMARKS.md)
+    seed       : dither seed (used only with ``dither``)
     visibility : backend name (auto|gl|embree); not part of the cache key
     single     : also bake single scattering and the no-scattering baseline
     phase_terms: K, HG factorisation terms (collapses to 1 for g = 0)
@@ -77,6 +79,7 @@ class BakeParams:
     spacing_mm: float | None = None
     max_samples: int = 40000
     shadows: bool = True
+    dither: bool = False
     seed: int = 0
     visibility: str = "auto"
     single: bool = True
@@ -117,17 +120,24 @@ class BakeParams:
             raise ValueError(f"single scattering is tabulated at 16x16 and needs --resolution >= 16 "
                              f"(got {self.resolution}); use --no-single")
 
+    @property
+    def dither_seed(self) -> int | None:
+        """The dither seed, or None when the bake rounds without dither."""
+        return self.seed if self.dither else None
+
     def key_dict(self) -> dict:
         """Fields that determine the multiple-scattering transport (its cache key)."""
         d = asdict(self)
         d.pop("visibility")
+        if not self.dither:
+            d.pop("seed")  # unused without dither: every seed gives the same bake
         for name in SINGLE_FIELDS:
             d.pop(name)
         return d
 
     def single_key_dict(self) -> dict:
         """Fields that determine the single-scattering stage."""
-        return {"bits": self.bits, "seed": self.seed, "shadows": self.shadows, "terms": self.terms,
+        return {"bits": self.bits, "seed": self.dither_seed, "shadows": self.shadows, "terms": self.terms,
                 "resolution": self.resolution,
                 "profile": self.profile, "phase_terms": self.phase_terms,
                 "single_samples": self.single_samples, "single_terms": self.single_terms}
@@ -186,6 +196,11 @@ class _Clock:
         self.progress.finish(name, 0.0, True)
 
 
+def _offset_seed(params: BakeParams, offset: int) -> int | None:
+    """The dither seed of one quantisation pass (None without dither)."""
+    return None if params.dither_seed is None else params.dither_seed + offset
+
+
 def default_spacing(material: Material) -> float:
     """Smallest reduced mean free path over the channels (mm)."""
     return float(np.min(material.mean_free_path))
@@ -195,7 +210,7 @@ def _geometry_group(mesh_id: bytes, unit_mm: float, material: Material, params: 
     from cache.store import make_key
 
     return make_key("irradiance-group", BAKE_VERSION, mesh_id, unit_mm, params.resolution,
-                    material.eta, params.terms, params.bits, params.shadows, params.seed)
+                    material.eta, params.terms, params.bits, params.shadows, params.dither_seed)
 
 
 def transport_key(mesh_id: bytes, unit_mm: float, material: Material, params: BakeParams) -> str:
@@ -224,7 +239,7 @@ def build_irradiance(mesh, material: Material, params: BakeParams, spacing_mm: f
     backend = choose_backend(params.visibility)
     diag = float(np.linalg.norm(v_mm.max(0) - v_mm.min(0)))
     offset = 2e-4 * diag
-    rng = np.random.default_rng(params.seed)
+    rng = np.random.default_rng(params.seed) if params.dither else None
     parts = []
     chunk = 2048
     vis_t = 0.0
@@ -316,7 +331,8 @@ def build_single(mesh, material: Material, params: BakeParams, vis, clock: _Cloc
     bl_terms = min(params.terms, 6 * SINGLE_RESOLUTION ** 2)
     ss, bl = clock.run("single", len(mesh.vertices), single_transport, a["vis16"], mesh.vertex_normals,
                        a["thickness"], material, factors, params.single_samples, params.single_terms,
-                       bl_terms, params.bits, params.seed + 2, basis_resolution=params.resolution,
+                       bl_terms, params.bits, _offset_seed(params, 2),
+                       basis_resolution=params.resolution,
                        advance=clock.progress.advance)
     clock.stages["single"].update({"terms": params.single_terms, "samples": params.single_samples,
                                    "nnz": int(ss.nnz)})
@@ -519,7 +535,7 @@ def _integrate(mesh, material: Material, params: BakeParams, irr, clock: _Clock)
         # entries beyond count are zero and quantise to zero, so the packer drops them
         from .transport_kernels import pack_sparse_parallel
 
-        return pack_sparse_parallel(idx, vals, params.bits, sv.size, params.seed + 1)
+        return pack_sparse_parallel(idx, vals, params.bits, sv.size, _offset_seed(params, 1))
 
     td = clock.run("compress", None, compress)
     arrays = {"vertices": mesh.vertices.astype(np.float32), "normals": mesh.vertex_normals.astype(np.float32),

@@ -1,13 +1,22 @@
-"""Irradiance transport vectors and their compression (Haar, top-k, dithered quantisation).
+"""Irradiance transport vectors and their compression (Haar, top-k, square-root quantisation).
 
 A *sparse vector set* is stored CSR-style (see ``docs/cache-format.md``):
 
     offsets : (n + 1,) int64     row i owns entries offsets[i]:offsets[i+1]
     index   : (nnz,) uint16      flat Haar coefficient index (face * R^2 + row * R + col)
-    q       : (nnz,) or (nnz, C) int8   quantised values
-    scale   : (n,) or (n, C) float32    per-row (per-channel) step; value = q * scale
+    q       : (nnz,) or (nnz, C) int8   quantised values (square-root code)
+    scale   : (n,) or (n, C) float32    per-row (per-channel) scale; value = q * |q| * scale
 
 Indices within a row are sorted ascending.
+
+The quantiser (:func:`quantise`) is a square-root compander: ``q = round(sqrt(|v| /
+scale))`` with the sign of ``v`` and ``scale = peak / m^2`` (``m`` = 127 at 8 bits),
+decoded as ``q |q| scale``.  Haar coefficients are heavy-tailed (a few large scaling
+and coarse terms, many small details), and a uniform step of ``peak / m`` spends its
+levels on the large ones: on ``teapot-small`` under ``park`` the uniform dithered
+8-bit code of the paper adds ~2% to the relighting error, the square-root code ~0.8%
+(``docs/BENCHMARKS.md``).  The decode stays one multiply per entry in the relight
+kernels, and per-row linear, so the scales are applied once per vertex.
 """
 
 from __future__ import annotations
@@ -74,7 +83,7 @@ class SparseVectors:
     def values(self) -> np.ndarray:
         """Dequantised values, (nnz,) or (nnz, C) float32."""
         row = np.repeat(np.arange(self.rows), np.diff(self.offsets))
-        return self.q.astype(np.float32) * self.scale[row]
+        return decode(self.q) * self.scale[row]
 
     def dense(self, rows: slice | None = None) -> np.ndarray:
         """Dense float64 copy, (n, size) or (n, size, C)."""
@@ -104,24 +113,33 @@ def qmax(bits: int) -> int:
     return (1 << (bits - 1)) - 1
 
 
-def quantise(values: np.ndarray, bits: int, rng: np.random.Generator | None) -> tuple[np.ndarray, np.ndarray]:
-    """Dithered uniform quantisation with one step per row (per channel).
+def decode(q: np.ndarray) -> np.ndarray:
+    """Square-root code -> value in units of the row scale: ``q |q|`` as float32."""
+    x = np.asarray(q, dtype=np.float32)
+    return x * np.abs(x)
 
-    values : (n, k) or (n, k, C) float.  Returns q (int8, same shape) and
-    scale (n,) or (n, C) float32 with ``|q * scale - values| <= scale`` (with
-    dither; ``<= scale / 2`` without, i.e. ``rng=None``).  The dither is
-    uniform in [-1/2, 1/2) so the rounding is unbiased on average.
+
+def quantise(values: np.ndarray, bits: int, rng: np.random.Generator | None) -> tuple[np.ndarray, np.ndarray]:
+    """Square-root quantisation with one scale per row (per channel).
+
+    values : (n, k) or (n, k, C) float.  Returns q (int8, same shape) and scale
+    (n,) or (n, C) float32 with ``scale = peak / m^2``, value ``q |q| scale``.
+    Without dither (``rng=None``, the default of the bake) ``|sqrt(|v| / scale) - |q||
+    <= 1/2``, so ``|q |q| scale - v| <= sqrt(|v| scale) + scale / 4``: the error grows
+    with the coefficient, fine steps near zero.  With ``rng`` a dither uniform in
+    [-1/2, 1/2) is added to ``sqrt(|v| / scale)`` before rounding (the paper's dithered
+    rounding, in the square-root domain; then ``|q|`` is within one of it).
     """
     m = qmax(bits)
     v = np.asarray(values, dtype=np.float64)
     peak = np.abs(v).max(axis=1)
-    scale = (peak / m).astype(np.float32)
+    scale = (peak / (m * m)).astype(np.float32)
     safe = np.where(scale > 0, scale, 1.0).astype(np.float64)
-    x = v / safe[:, None]
+    t = np.sqrt(np.abs(v) * (1.0 / safe)[:, None])  # as bake.transport_kernels.encode_sqrt
     if rng is not None:
-        x = x + rng.uniform(-0.5, 0.5, size=x.shape)
-    q = np.clip(np.rint(x), -m, m).astype(np.int8)
-    return q, scale
+        t = t + rng.uniform(-0.5, 0.5, size=t.shape)
+    q = np.sign(v) * np.clip(np.rint(t), 0, m)
+    return q.astype(np.int8), scale
 
 
 def top_k(coeffs: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:

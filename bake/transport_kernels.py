@@ -3,8 +3,9 @@
 ``compress_visibility`` computes, for every sample, E = F_t V max(0, n.w) dw in the
 texel basis, its per-face orthonormal Haar transform (the layout of
 :mod:`bake.haar`), keeps the ``terms`` largest coefficients and quantises them
-with dither, exactly like :func:`bake.transport.compress_transport` (which is the
-numpy reference used in the tests).
+with the square-root code (optionally dithered), exactly like
+:func:`bake.transport.compress_transport` (which is the numpy reference used in the
+tests).  :func:`encode_sqrt` is the one scalar encoder of the code.
 """
 
 from __future__ import annotations
@@ -13,6 +14,14 @@ import numba as nb
 import numpy as np
 
 from .profiles import fresnel_transmittance_scalar
+
+
+@nb.njit(cache=True, inline="always")
+def encode_sqrt(x: float, inv_scale: float, qm: float, d: float) -> float:
+    """Square-root code of ``x`` (see :func:`bake.transport.quantise`): round(sqrt(|x| / scale) + d),
+    clipped to [0, qm], with the sign of ``x``; ``d`` the dither (0 for none)."""
+    q = min(max(np.rint(np.sqrt(abs(x) * inv_scale) + d), 0.0), qm)
+    return -q if x < 0.0 else q
 
 
 @nb.njit(cache=True)
@@ -79,13 +88,13 @@ def _compress(vis, normals, dirs, dw, eta, use_fresnel, terms, qm, dither):
         peak = 0.0
         for e in range(m):
             peak = max(peak, mags[sel[e]])
-        step = peak / qm
+        step = np.float32(peak / (qm * qm))
         out_scale[s] = step
         cnt = 0
         if step > 0.0:
+            inv = 1.0 / np.float64(step)
             for e in range(m):  # sel is in ascending index order already
-                x = flat[sel[e]] / step + dither[s, e]
-                q = min(max(np.rint(x), -qm), qm)
+                q = encode_sqrt(flat[sel[e]], inv, qm, dither[s, e])
                 if q != 0.0:
                     out_idx[s, cnt] = sel[e]
                     out_q[s, cnt] = np.int8(q)
@@ -135,15 +144,13 @@ def _pack_rows(vals, qm, seed, dither):
             peak = 0.0
             for e in range(k):
                 peak = max(peak, abs(np.float64(vals[r, e, ch])))
-            step = np.float32(peak / qm)
+            step = np.float32(peak / (qm * qm))
             scale[r, ch] = step
             if step > 0:
                 inv = 1.0 / np.float64(step)
                 for e in range(k):
-                    x = vals[r, e, ch] * inv
-                    if dither:
-                        x += _hash_uniform(seed, np.uint64((r * k + e) * c + ch))
-                    v = min(max(np.rint(x), -qm), qm)
+                    d = _hash_uniform(seed, np.uint64((r * k + e) * c + ch)) if dither else 0.0
+                    v = encode_sqrt(np.float64(vals[r, e, ch]), inv, qm, d)
                     q[r, e, ch] = np.int8(v)
                     if v != 0.0:
                         keep[r, e] = True

@@ -12,7 +12,7 @@ from bake.cubemap import texel_directions, texel_solid_angles
 from bake.haar import haar_cube
 from bake.phase import factor_phase
 from bake.profiles import fresnel_transmittance
-from bake.transport import pack_sparse, top_k
+from bake.transport import decode, pack_sparse, top_k
 
 R = 32
 S = 6 * R * R
@@ -105,7 +105,7 @@ def test_quantised_store_layout_equals_exact_path():
     eng.set_lighting(cube)
     rows = np.repeat(np.arange(len(v)), np.diff(sv.offsets))
     dense = np.zeros((len(v), S, 3))
-    dense[rows, sv.index.astype(int)] = sv.q.astype(np.float64) * sv.scale[rows].astype(np.float64)
+    dense[rows, sv.index.astype(int)] = decode(sv.q).astype(np.float64) * sv.scale[rows].astype(np.float64)
     ref = TransportData.from_dense(data.vertices, data.normals, tri, 1.4, multiple=dense)
     want = exact_radiance(ref, cube, eye, ("multiple",))
     np.testing.assert_allclose(exact_radiance(data, cube, eye, ("multiple",)), want, rtol=1e-9, atol=1e-12)
@@ -265,11 +265,10 @@ def test_compression_error_on_teapot_small_under_park(small_bake):
     print(f"\nteapot-small/park: run-time error {100 * runtime:.3f}%, "
           f"compression error vs untruncated transport {100 * total:.2f}%")
     assert runtime < 0.005
-    # The 3% target of issue 4 is not met at 128 terms: the sun in park needs the fine
-    # coefficients the per-vertex cut drops (measured 3.2% adaptive, 3.6% fixed here, 4.2%
-    # at the default sampling; docs/BENCHMARKS.md).  Guard the measured level, and that the
-    # adaptive allocation (same budget) is no worse than the paper's fixed per-vertex cut.
-    assert total < 0.04
+    # Issue 4's 3% target at 128 terms, 8 bits (square-root code), 256 lighting terms:
+    # measured 2.56% here (3,000 samples); the paper's uniform dithered code gave 3.2%.
+    # At the default sampling (40k samples) it is 3.7% (docs/BENCHMARKS.md).
+    assert total < 0.03
     from assets.materials import get_material
     from bake.pipeline import BakeParams, bake
 
@@ -446,7 +445,7 @@ def test_relight_kernel_grouped_dense_cells_equal_a_float64_sum(cols):
     _relight_kernel(g.cell, g.col_ptr, g.local, g.bq, g.dq, g.scale, keep, lvals, g.chan, BLOCK, out)
     L = np.zeros((SIZE, 3))
     L[keep] = lvals
-    vals = q.astype(np.float64) * scale[np.repeat(np.arange(nv), counts)]
+    vals = q.astype(np.float64) * np.abs(q) * scale[np.repeat(np.arange(nv), counts)]  # the code's q |q|
     vrow = np.repeat(np.arange(nv), counts)
     want = np.zeros((nv, out_cols))
     for j in range(out_cols):

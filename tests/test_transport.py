@@ -1,10 +1,10 @@
-"""Irradiance transport and its compression: Haar top-k, dithered quantisation, zero dropping."""
+"""Irradiance transport and its compression: Haar top-k, square-root quantisation, zero dropping."""
 
 import numpy as np
 import pytest
 
 from bake.haar import haar2d
-from bake.transport import (compress_transport, concat_sparse, irradiance_transport,
+from bake.transport import (compress_transport, concat_sparse, decode, irradiance_transport,
                             irradiance_weights, pack_sparse, qmax, quantise, top_k)
 
 
@@ -37,15 +37,40 @@ def test_visibility_masks_transport():
 def test_quantisation_error_within_bound(bits):
     rng = np.random.default_rng(bits)
     v = rng.normal(size=(200, 64, 3)) * rng.uniform(0.01, 10, size=(200, 1, 1))
-    q, scale = quantise(v, bits, rng)
-    err = np.abs(q * scale[:, None, :] - v)
-    assert np.all(err <= scale[:, None, :] * (1 + 1e-6))  # dithered: at most one step
-    assert np.abs(q).max() <= qmax(bits)
+    m = qmax(bits)
     q0, s0 = quantise(v, bits, None)
-    assert np.all(np.abs(q0 * s0[:, None, :] - v) <= 0.5 * s0[:, None, :] * (1 + 1e-6))
-    # dither is unbiased: the mean error over many entries is far below one step
-    rel = (q * scale[:, None, :] - v) / scale[:, None, :]
-    assert abs(rel.mean()) < 0.02
+    s = s0[:, None, :].astype(np.float64)
+    got = decode(q0) * s
+    # rounding in the square-root domain: |sqrt(|v|/s) - |q|| <= 1/2
+    assert np.all(np.abs(got - v) <= np.sqrt(np.abs(v) * s) + 0.25 * s + 1e-6 * np.abs(v))
+    assert np.abs(q0).max() == m and np.all(np.sign(q0) * np.sign(v) >= 0)
+    np.testing.assert_allclose(s0, np.abs(v).max(axis=1) / m**2, rtol=1e-6)
+    # dithered: |q| within one of sqrt(|v|/s), the rounding unbiased in that domain
+    q, scale = quantise(v, bits, rng)
+    t = np.sqrt(np.abs(v) / scale[:, None, :])
+    assert np.all(np.abs(np.abs(q) - t) <= 1 + 1e-6) and np.abs(q).max() <= m
+    inside = (t > 1) & (t < m - 1)
+    assert abs((np.abs(q) - t)[inside].mean()) < 0.02
+
+
+def test_square_root_code_round_trips_its_levels_and_beats_a_uniform_step():
+    rng = np.random.default_rng(4)
+    # values exactly on the code's levels decode exactly
+    levels = rng.integers(-127, 128, size=(50, 40)).astype(np.float64)
+    levels[:, 0] = 127
+    scale = rng.uniform(0.1, 3, size=(50, 1))
+    v = levels * np.abs(levels) * scale
+    q, s = quantise(v, 8, None)
+    np.testing.assert_array_equal(q, levels)
+    np.testing.assert_allclose(decode(q) * s[:, None], v, rtol=1e-6)
+    # heavy-tailed coefficients (Laplacian, like Haar details): lower squared error than
+    # the uniform dithered code with step peak / 127 (an independent 3-line version)
+    x = rng.laplace(size=(400, 128)) * np.exp(-np.arange(128) / 20.0)
+    qs, ss = quantise(x, 8, None)
+    err_sqrt = np.sum((decode(qs) * ss[:, None] - x) ** 2)
+    step = np.abs(x).max(axis=1, keepdims=True) / 127
+    uni = np.clip(np.rint(x / step + rng.uniform(-0.5, 0.5, x.shape)), -127, 127) * step
+    assert err_sqrt < 0.5 * np.sum((uni - x) ** 2)
 
 
 def test_top_k_keeps_largest():
@@ -65,8 +90,8 @@ def test_compress_roundtrip_and_zero_dropping():
     sv = compress_transport(e, terms=384, bits=8, rng=None)  # all terms kept
     dense = sv.dense()
     ref = haar2d(e).reshape(5, -1)
-    step = np.abs(ref).max(axis=1) / 127
-    assert np.all(np.abs(dense - ref) <= 0.5 * step[:, None] + 1e-12)
+    step = (np.abs(ref).max(axis=1) / 127**2)[:, None]
+    assert np.all(np.abs(dense - ref) <= np.sqrt(np.abs(ref) * step) + 0.25 * step + 1e-6 * np.abs(ref))
     assert sv.nnz < ref.size  # zeros were dropped
     assert np.all(sv.q != 0)
 
@@ -95,7 +120,7 @@ def test_numba_compression_matches_numpy_reference():
         e = irradiance_transport(vis, n, eta)
         ref = compress_transport(e, 64, 8, None).dense()
         got = compress_visibility(vis, n, eta, 64, 8, None).dense()
-        step = np.abs(ref).max(axis=1, keepdims=True) / 127
+        step = np.abs(ref).max(axis=1, keepdims=True) / 127**2
         # identical selection and quantisation up to float rounding at the threshold
         assert np.mean(np.abs(got - ref) <= step * 1e-3 + 1e-12) > 0.999
 
@@ -118,12 +143,14 @@ def test_parallel_pack_matches_reference_and_bound():
     dense = np.zeros((n, 6144, 3))
     for r in range(n):
         dense[r, idx[r]] = vals[r]
-    err = np.abs(d.dense() - dense)
-    assert np.all(err <= d.scale[:, None, :] * (1 + 1e-6) + 1e-12)
-    # dithered rounding is unbiased: the mean signed error is tiny compared with one step
-    nz = np.abs(vals) > 0
-    signed = (d.dense()[np.arange(n)[:, None], idx] - vals)[nz] / np.broadcast_to(d.scale[:, None, :], vals.shape)[nz]
-    assert abs(signed.mean()) < 0.02
+    # dithered: |q| within one of sqrt(|v| / scale), unbiased in that domain
+    sc = np.broadcast_to(d.scale[:, None, :], vals.shape).astype(np.float64)
+    got = d.dense()[np.arange(n)[:, None], idx]
+    t = np.sqrt(np.abs(vals) / np.where(sc > 0, sc, 1.0))
+    tq = np.sqrt(np.abs(got) / np.where(sc > 0, sc, 1.0))
+    assert np.all(np.abs(tq - t) <= 1 + 1e-4)
+    inside = (t > 1) & (t < 126)
+    assert abs((tq - t)[inside].mean()) < 0.02
     # colourless (n, k) input keeps its shape conventions
     c = pack_sparse_parallel(idx, vals[:, :, 0], 8, 6144, None)
     ref = pack_sparse(idx, vals[:, :, 0], 8, 6144, None)
