@@ -1,9 +1,21 @@
-"""Poisson-disk surface samples (pymeshlab) with per-sample area and unit normal."""
+"""Poisson-disk surface samples (pymeshlab) with per-sample area and unit normal.
+
+MeshLab's sampler takes no seed: it draws from one random generator per process, so
+a second call in the same process returns different samples.  :func:`poisson_samples`
+therefore samples in a fresh child process (``spawn``, ~0.2 s), which starts from the
+generator's initial state: the same mesh and radius give the same samples in any
+process, after any number of earlier bakes.
+"""
 
 from __future__ import annotations
 
 import math
+import multiprocessing
+import os
+import sys
 import warnings
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 
 import numpy as np
@@ -66,10 +78,10 @@ def poisson_samples(vertices_mm: np.ndarray, triangles: np.ndarray, spacing_mm: 
 
     vertices_mm : (V, 3) float, mm; triangles : (F, 3) int.
     Warns (``UserWarning``) when the cap coarsens the requested spacing.
-    MeshLab's sampler is deterministic for a given mesh and radius.
+    Reproducible: the sampler runs in a fresh process (module docstring); where no
+    child process can be started it runs here, with a warning that the samples then
+    depend on earlier sampling in this process.
     """
-    import pymeshlab
-
     v = np.ascontiguousarray(vertices_mm, dtype=np.float64)
     t = np.ascontiguousarray(triangles, dtype=np.int32)
     area = surface_area(v, t)
@@ -80,12 +92,18 @@ def poisson_samples(vertices_mm: np.ndarray, triangles: np.ndarray, spacing_mm: 
         warnings.warn(f"sample spacing coarsened from {spacing_mm:.4g} mm to {r:.4g} mm "
                       f"to stay within {max_samples} samples (raise --max-samples for accuracy)",
                       stacklevel=2)
-    ms = pymeshlab.MeshSet()
-    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=v, face_matrix=t))
-    ms.generate_sampling_poisson_disk(radius=pymeshlab.PureValue(r), samplenum=0)
-    cm = ms.current_mesh()
-    pts = np.array(cm.vertex_matrix(), dtype=np.float64)
-    nrm = np.array(cm.vertex_normal_matrix(), dtype=np.float64)
+    main = getattr(sys.modules.get("__main__"), "__file__", None)
+    why = f"the main program {main!r} cannot be re-imported" if main and not os.path.exists(main) else None
+    if why is None:
+        try:
+            with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+                pts, nrm = pool.submit(_meshlab_poisson, v, t, r).result()
+        except (BrokenProcessPool, OSError, RuntimeError) as e:  # no child process here
+            why = f"{type(e).__name__}: {e}"
+    if why is not None:
+        warnings.warn(f"Poisson-disk sampling in this process ({why}); the samples depend on earlier "
+                      "sampling calls in the same process", stacklevel=2)
+        pts, nrm = _meshlab_poisson(v, t, r)
     if len(pts) == 0:
         raise MeshError("Poisson-disk sampling produced no samples")
     # pymeshlab's sample normals are not unit length (DESIGN.md section 5).
@@ -94,3 +112,14 @@ def poisson_samples(vertices_mm: np.ndarray, triangles: np.ndarray, spacing_mm: 
     nrm = np.where(bad[:, None], np.array([0.0, 1.0, 0.0]), nrm / np.maximum(ln, 1e-30))
     areas = np.full(len(pts), area / len(pts))
     return SampleSet(pts, nrm, areas, r)
+
+
+def _meshlab_poisson(v: np.ndarray, t: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray]:
+    """MeshLab's Poisson-disk sampler at radius ``r``: (points, raw normals), float64."""
+    import pymeshlab
+
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=v, face_matrix=t))
+    ms.generate_sampling_poisson_disk(radius=pymeshlab.PureValue(r), samplenum=0)
+    cm = ms.current_mesh()
+    return (np.array(cm.vertex_matrix(), dtype=np.float64), np.array(cm.vertex_normal_matrix(), dtype=np.float64))

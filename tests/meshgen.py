@@ -28,8 +28,9 @@ def box_mesh(sx: float, sy: float, sz: float, top: int, bottom: int, side: tuple
     su, sv = side
     grid(np.array([-hx, 0, -hz]), sx * X, sz * Z, top, top)               # top (+Y)
     grid(np.array([-hx, -sy, -hz]), sz * Z, sx * X, bottom, bottom)       # bottom (-Y)
-    grid(np.array([-hx, -sy, hz]), sx * X, sy * Y, su, sv)                # +Z side
-    grid(np.array([hx, -sy, -hz]), -sx * X, sy * Y, su, sv)               # -Z side
-    grid(np.array([hx, -sy, hz]), -sz * Z, sy * Y, su, sv)                # +X side
-    grid(np.array([-hx, -sy, -hz]), sz * Z, sy * Y, su, sv)               # -X side
+    # a cell's triangles face dv x du, so the sides take (down, along)
+    grid(np.array([-hx, -sy, hz]), sy * Y, sx * X, sv, su)                # +Z side
+    grid(np.array([hx, -sy, -hz]), sy * Y, -sx * X, sv, su)               # -Z side
+    grid(np.array([hx, -sy, hz]), sy * Y, -sz * Z, sv, su)                # +X side
+    grid(np.array([-hx, -sy, -hz]), sy * Y, sz * Z, sv, su)               # -X side
     return np.array(verts), np.array(faces, dtype=np.int64)

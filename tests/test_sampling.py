@@ -1,0 +1,72 @@
+"""Poisson-disk surface samples: spacing, areas, normals, the cap, and reproducibility."""
+
+import warnings
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from bake.errors import MeshError
+from bake.sampling import AREA_PER_SAMPLE, poisson_samples, surface_area
+from tests.meshgen import box_mesh
+
+
+def _box():
+    v, t = box_mesh(20.0, 10.0, 14.0, 24, 12, (20, 10))
+    return v, t
+
+
+def test_samples_lie_on_the_surface_with_outward_unit_normals_and_spacing():
+    v, t = _box()  # x in [-10, 10], y in [-10, 0], z in [-7, 7]
+    s = poisson_samples(v, t, 0.8)
+    p, n = s.points, s.normals
+    lo, hi = np.array([-10.0, -10.0, -7.0]), np.array([10.0, 0.0, 7.0])
+    # on the boundary of the box: inside it, and on at least one of its planes
+    assert np.all(p >= lo - 1e-6) and np.all(p <= hi + 1e-6)
+    on = np.minimum(np.abs(p - lo), np.abs(p - hi)).min(axis=1)
+    assert on.max() < 1e-6
+    np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-9)
+    # the normal is the outward axis of the face the sample is on (away from the corners)
+    centre = (lo + hi) / 2
+    away = np.sum(np.abs(p - lo) < 1e-6, axis=1) + np.sum(np.abs(p - hi) < 1e-6, axis=1) == 1
+    axis = np.argmin(np.minimum(np.abs(p - lo), np.abs(p - hi)), axis=1)
+    sign = np.sign(p[np.arange(len(p)), axis] - centre[axis])
+    want = np.zeros_like(n)
+    want[np.arange(len(p)), axis] = sign
+    assert np.mean(np.sum(n[away] * want[away], axis=1) > 0.99) > 0.99
+    # Poisson disk: no two samples closer than the radius (a little slack for the surface metric)
+    d, _ = cKDTree(p).query(p, k=2)
+    assert d[:, 1].min() > 0.8 * 0.95
+    area = surface_area(v, t)
+    np.testing.assert_allclose(s.areas.sum(), area, rtol=1e-12)
+    assert abs(len(s) - area / (AREA_PER_SAMPLE * 0.8 ** 2)) < 0.1 * len(s)
+    assert s.spacing_mm == 0.8
+
+
+def test_two_calls_in_one_process_give_the_same_samples():
+    """MeshLab's sampler has one random generator per process; the bake samples in a fresh one."""
+    v, t = _box()
+    a = poisson_samples(v, t, 1.0)
+    b = poisson_samples(v, t, 1.0)
+    c = poisson_samples(v, t, 1.3)
+    d = poisson_samples(v, t, 1.0)
+    for other in (b, d):
+        np.testing.assert_array_equal(a.points, other.points)
+        np.testing.assert_array_equal(a.normals, other.normals)
+    assert len(c) < len(a)
+
+
+def test_cap_coarsens_the_spacing_with_a_warning():
+    v, t = _box()
+    with pytest.warns(UserWarning, match="coarsened"):
+        s = poisson_samples(v, t, 0.2, max_samples=500)
+    assert s.spacing_mm > 0.2 and len(s) <= 1.15 * 500
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        poisson_samples(v, t, 2.0, max_samples=500)  # within the cap: no warning
+
+
+def test_zero_area_mesh_is_a_mesh_error():
+    v = np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0]])
+    with pytest.raises(MeshError, match="zero surface area"):
+        poisson_samples(v, np.array([[0, 1, 2]]), 0.5)
