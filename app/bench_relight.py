@@ -104,14 +104,13 @@ def scipy_matrices(data, groups=None) -> dict:
     for name, g in data.groups.items():
         if groups is not None and name not in groups:
             continue
-        vals = g.values().astype(np.float32)  # (nnz, Cq)
+        vals = g.values().astype(np.float32)  # (nnz, C): decoded (colour-factored groups expanded)
         co = g.out_cols
         rows = g.rows()
         idx = g.index.astype(np.int64)
         r = (rows[:, None] * co + np.arange(co)[None, :]).ravel()
         c = (idx[:, None] * 3 + (np.arange(co) % 3)[None, :]).ravel()
-        # a colourless group (Cq = 1) feeds one value to the three channel products
-        v = np.repeat(vals[:, 0], co) if vals.shape[1] == 1 else vals.ravel()
+        v = vals.ravel()
         out[name] = (sp.csr_matrix((v, (r, c)), shape=(nv * co, 6144 * 3), dtype=np.float32), co)
     return out
 

@@ -129,38 +129,40 @@ def _dec(x):
 
 @njit(cache=True, parallel=True, fastmath=True)
 def _energy_kernel(offsets, index, q, scale, size, nparts):
-    """Per-coefficient sum over vertices and columns of (q |q| scale)^2 (size,) float64."""
+    """Per-coefficient sum over vertices and value columns of (q |q| scale)^2 (size,) float64."""
     nv = offsets.shape[0] - 1
+    fac = scale.shape[1] == 3 * q.shape[1]  # colour-factored: code column j // 3 (see Group)
     parts = np.zeros((nparts, size), np.float64)
     for p in prange(nparts):
         for v in range(p * nv // nparts, (p + 1) * nv // nparts):
             for e in range(offsets[v], offsets[v + 1]):
                 s = 0.0
-                for j in range(q.shape[1]):
-                    x = np.float64(_dec(q[e, j])) * np.float64(scale[v, j])
+                for j in range(scale.shape[1]):
+                    x = np.float64(_dec(q[e, j // 3 if fac else j])) * np.float64(scale[v, j])
                     s += x * x
                 parts[p, index[e]] += s
     return parts.sum(axis=0)
 
 
 @njit(cache=True, inline="always", fastmath=True, boundscheck=False)
-def _dense_update(accd, x, w, block, co, mono):
-    # column-major cell x (block * Cq,): accd[j * block + i] += x[(0 or j) * block + i] * w[j]
+def _dense_update(accd, x, w, block, co, fac):
+    # column-major cell x (block * Cq,): accd[j * block + i] += x[src(j) * block + i] * w[j],
+    # src(j) = j // 3 for a colour-factored group (Cq = co / 3), else j
     for j in range(co):
         o = j * block
-        s = 0 if mono else o
+        s = (j // 3) * block if fac else o
         wj = w[j]
         for i in range(block):
             accd[o + i] += _dec(x[s + i]) * wj
 
 
 @njit(cache=True, inline="always", fastmath=True, boundscheck=False)
-def _dense_update4(accd, x0, x1, x2, x3, w, t, block, co, mono):
+def _dense_update4(accd, x0, x1, x2, x3, w, t, block, co, fac):
     # four cells at once (one accumulator pass for four cells):
-    # accd[j * block + i] += sum_m x_m[(0 or j) * block + i] * w[t + m, j]
+    # accd[j * block + i] += sum_m x_m[src(j) * block + i] * w[t + m, j]
     for j in range(co):
         o = j * block
-        s = 0 if mono else o
+        s = (j // 3) * block if fac else o
         w0, w1, w2, w3 = w[t, j], w[t + 1, j], w[t + 2, j], w[t + 3, j]
         for i in range(block):
             accd[o + i] += ((_dec(x0[s + i]) * w0 + _dec(x1[s + i]) * w1)
@@ -168,11 +170,11 @@ def _dense_update4(accd, x0, x1, x2, x3, w, t, block, co, mono):
 
 
 @njit(cache=True, inline="always", fastmath=True, boundscheck=False)
-def _dense_update8(accd, x0, x1, x2, x3, x4, x5, x6, x7, w, t, block, co, mono):
-    # eight cells at once: accd[j * block + i] += sum_m x_m[(0 or j) * block + i] * w[t + m, j]
+def _dense_update8(accd, x0, x1, x2, x3, x4, x5, x6, x7, w, t, block, co, fac):
+    # eight cells at once: accd[j * block + i] += sum_m x_m[src(j) * block + i] * w[t + m, j]
     for j in range(co):
         o = j * block
-        s = 0 if mono else o
+        s = (j // 3) * block if fac else o
         w0, w1, w2, w3 = w[t, j], w[t + 1, j], w[t + 2, j], w[t + 3, j]
         w4, w5, w6, w7 = w[t + 4, j], w[t + 5, j], w[t + 6, j], w[t + 7, j]
         for i in range(block):
@@ -191,19 +193,22 @@ def _sparse_update(accs, local, sq, e0, e1, w, C):
 
 
 @njit(cache=True, inline="always", fastmath=True, boundscheck=False)
-def _sparse_mono(accs, local, sq, e0, e1, w):
-    w0, w1, w2 = w[0], w[1], w[2]
+def _sparse_factored(accs, local, sq, e0, e1, w, nsrc):
+    # colour-factored group: code column k feeds output columns 3k, 3k + 1, 3k + 2
+    co = 3 * nsrc
     for e in range(e0, e1):
-        base = np.int64(local[e]) * 3
-        x = _dec(sq[e, 0])
-        accs[base] += x * w0
-        accs[base + 1] += x * w1
-        accs[base + 2] += x * w2
+        base = np.int64(local[e]) * co
+        for k in range(nsrc):
+            x = _dec(sq[e, k])
+            b = base + 3 * k
+            accs[b] += x * w[3 * k]
+            accs[b + 1] += x * w[3 * k + 1]
+            accs[b + 2] += x * w[3 * k + 2]
 
 
 @njit(cache=True, parallel=True, fastmath=True, boundscheck=False)
 def _relight_kernel(cell, col_ptr, local, sq, dq, scale, keep, lvals, chan, block, out):
-    """out[v, j] = scale[v, j or 0] * sum over kept h of dec(q[v, h, j or 0]) * lvals[t, chan[j]], dec(q) = q |q|.
+    """out[v, j] = scale[v, j] * sum over kept h of dec(q[v, h, src(j)]) * lvals[t, chan[j]], dec(q) = q |q|.
 
     Per block (in parallel): the dense cells of the kept coefficients are gathered
     first and applied eight (then four, then one) at a time, each a contiguous,
@@ -211,12 +216,14 @@ def _relight_kernel(cell, col_ptr, local, sq, dq, scale, keep, lvals, chan, bloc
     accumulator pass per eight cells: the block's accumulator, up to 147 KB for
     18 columns, lives in L2); a sparse column a scatter into a
     vertex-major one (accs[local * C + j]); both float32.  sq / dq int8 or float32;
-    out (V, Co) float32 with Co == Cq, or Cq == 1 (colourless group: one column
-    times each lighting channel).
+    out (V, Co) float32 and scale (V, Co) with Co == Cq (src(j) = j), or Co == 3 Cq
+    (colour-factored group: code column k times each lighting channel, src(j) = j // 3,
+    the colour in the scales; a colourless group is the case Cq = 1).
     """
     nv = out.shape[0]
     co = out.shape[1]
-    mono = sq.shape[1] == 1
+    nsrc = sq.shape[1]
+    fac = 3 * nsrc == co
     nb = cell.shape[0]
     nk = keep.shape[0]
     for b in prange(nb):
@@ -240,8 +247,8 @@ def _relight_kernel(cell, col_ptr, local, sq, dq, scale, keep, lvals, chan, bloc
             e0 = col_ptr[b, h]
             e1 = col_ptr[b, h + 1]
             if e1 > e0:
-                if mono:
-                    _sparse_mono(accs, local, sq, e0, e1, w)
+                if fac:
+                    _sparse_factored(accs, local, sq, e0, e1, w, nsrc)
                 elif co == 18:
                     _sparse_update(accs, local, sq, e0, e1, w, 18)
                 elif co == 3:
@@ -251,18 +258,18 @@ def _relight_kernel(cell, col_ptr, local, sq, dq, scale, keep, lvals, chan, bloc
         t = 0
         while t + 8 <= nd:
             _dense_update8(accd, dq[ids[t]], dq[ids[t + 1]], dq[ids[t + 2]], dq[ids[t + 3]], dq[ids[t + 4]],
-                           dq[ids[t + 5]], dq[ids[t + 6]], dq[ids[t + 7]], wd, t, block, co, mono)
+                           dq[ids[t + 5]], dq[ids[t + 6]], dq[ids[t + 7]], wd, t, block, co, fac)
             t += 8
         while t + 4 <= nd:
             _dense_update4(accd, dq[ids[t]], dq[ids[t + 1]], dq[ids[t + 2]], dq[ids[t + 3]], wd, t, block, co,
-                           mono)
+                           fac)
             t += 4
         while t < nd:
-            _dense_update(accd, dq[ids[t]], wd[t], block, co, mono)
+            _dense_update(accd, dq[ids[t]], wd[t], block, co, fac)
             t += 1
         for i in range(v1 - v0):
             for j in range(co):
-                out[v0 + i, j] = (accd[j * block + i] + accs[i * co + j]) * scale[v0 + i, 0 if mono else j]
+                out[v0 + i, j] = (accd[j * block + i] + accs[i * co + j]) * scale[v0 + i, j]
 
 
 @dataclass
@@ -271,7 +278,10 @@ class Group:
 
     name : "multiple" | "single" | "baseline"
     offsets (V+1) int64, index (nnz,) uint16/int64 (6144 basis), q (nnz, Cq) int8 or
-    float32, scale (V, Cq) float32: the CSR as stored (value = q |q| scale, the square-root code).
+    float32, scale (V, out_cols) float32: the CSR as stored, value of column j =
+    dec(q[:, src(j)]) * scale[v, j] with dec(q) = q |q| (the square-root code) and
+    src(j) = j when Cq == out_cols (multiple), j // 3 when out_cols == 3 Cq
+    (colour-factored: single, and the colourless baseline with Cq = 1).
     out_cols : 3 (multiple, baseline) or 3K (single).
     Run-time layout (per block of :data:`BLOCK` vertices and coefficient h, a *cell*):
     cell (nb, 6144) int32 dense cell id or -1; dq (nd, BLOCK * Cq) the dense cells
@@ -347,9 +357,16 @@ class Group:
         return np.repeat(np.arange(len(self.offsets) - 1), np.diff(self.offsets))
 
     def values(self) -> np.ndarray:
-        """Dequantised values (nnz, Cq) float64."""
+        """Dequantised values (nnz, out_cols) float64."""
         q = self.q.astype(np.float64)
-        return q * np.abs(q) * self.scale[self.rows()].astype(np.float64)
+        code = q * np.abs(q)
+        if self.factored:
+            code = np.repeat(code, 3, axis=1)
+        return code * self.scale[self.rows()].astype(np.float64)
+
+    @property
+    def factored(self) -> bool:
+        return self.scale.shape[1] == 3 * self.q.shape[1]
 
     def touched(self, keep: np.ndarray) -> tuple[int, int]:
         """(stored entries, bytes read) of a lighting change keeping coefficients ``keep``."""
@@ -372,6 +389,11 @@ def _group(name: str, offsets, index, q, scale, size: int, out_cols: int) -> Gro
     scale = np.asarray(scale, dtype=np.float32)
     if scale.ndim == 1:
         scale = scale[:, None]
+    if q.shape[1] == 1 and scale.shape[1] == 1 and out_cols == 3:  # colourless: the factored case Cq = 1
+        scale = np.repeat(scale, 3, axis=1)
+    if scale.shape[1] != out_cols or q.shape[1] not in (out_cols, out_cols // 3):
+        raise TransportError(f"{name} transport has {q.shape[1]} code and {scale.shape[1]} scale columns; "
+                             f"expected {out_cols} values per entry")
     if size == SIZE // 4:  # a 6x16x16 basis: coarse levels of the 32 basis, values x 1/2
         index = coarse_to_fine_index(16, 32)[index]
         scale = scale * np.float32(0.5)
@@ -394,7 +416,7 @@ def _dense_group(name: str, dense: np.ndarray, out_cols: int) -> Group:
     v, h = np.nonzero(nz)
     x = d[v, h]
     q = (np.sign(x) * np.sqrt(np.abs(x))).astype(np.float32)
-    scale = np.ones((len(d), d.shape[2]), np.float32)
+    scale = np.ones((len(d), out_cols), np.float32)  # colourless (C = 1): the factored case
     return Group(name, offsets, h.astype(np.int64), q, scale, out_cols).build()
 
 
@@ -491,7 +513,7 @@ def load_transport(result) -> TransportData:
         s, sm = single.arrays, single.meta
         size = int(sm.get("size", m.get("size", SIZE)))
         if "ss_offsets" in s:
-            K = int(sm.get("phase_terms", s["ss_q"].shape[1] // 3))
+            K = int(sm.get("phase_terms", s["ss_scale"].shape[1] // 3))
             view = np.asarray(s["phase_view"], np.float32)
             groups["single"] = _group("single", s["ss_offsets"], s["ss_index"], s["ss_q"], s["ss_scale"],
                                       size, 3 * K)

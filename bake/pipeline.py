@@ -32,7 +32,7 @@ from .material import Material
 from .progress import NullProgress, Progress
 
 #: Bumped whenever the numbers a bake produces change meaning.
-BAKE_VERSION = 3
+BAKE_VERSION = 4
 IRRADIANCE_STAGE = "irradiance"
 TRANSPORT_STAGE = "transport"
 VERTEX_VIS_STAGE = "vertex-visibility"
@@ -317,7 +317,8 @@ def build_single(mesh, material: Material, params: BakeParams, vis, clock: _Cloc
     """Arrays and meta of the ``single`` stage from the ``vertex-visibility`` entry ``vis``.
 
     Arrays: ``ss_offsets`` (V+1,) int64, ``ss_index`` (nnz,) uint16 (32x32-basis Haar
-    index), ``ss_q`` (nnz, 3K) int8 (column k*3 + c), ``ss_scale`` (V, 3K) float32;
+    index), ``ss_q`` (nnz, K) int8 (one colourless code per k), ``ss_scale`` (V, 3K) float32
+    (column k*3 + c: value = q|q| scale, colour-factored, bake.transport);
     ``phase_light``/``phase_view`` (K, 6, 16, 16) float32; baseline ``bl_offsets``,
     ``bl_index``, ``bl_q`` (nnz,) int8, ``bl_scale`` (V,) float32.
     """

@@ -211,16 +211,18 @@ def single_transport(vis16: np.ndarray, normals: np.ndarray, thickness: np.ndarr
     factors : bake.phase.PhaseFactors at resolution 16 (K = factors.terms).
     Returns (ss, bl): SparseVectors in the ``basis_resolution`` Haar basis (default 32 x 32,
     size 6144; any power of two >= 16); ``ss`` has
-    3K columns (column k*3 + c) sharing one index set per vertex, chosen by the energy
-    summed over all columns; ``bl`` is colourless.  Values are quantised per row and
-    column with dither (``bake.transport_kernels.pack_sparse_parallel``, the semantics of
+    3K value columns (column k*3 + c) sharing one index set per vertex, chosen by the energy
+    summed over all columns, stored colour-factored (one code per entry and k, the
+    colour of each vertex and k in its scales: ``bake.transport.pack_colour_factored``);
+    ``bl`` is colourless.  Values use the square-root code per row and column
+    (``bake.transport_kernels.pack_sparse_parallel``, the semantics of
     ``bake.transport.pack_sparse``; ``seed=None``: no dither).  table_nodes : nodes of the
     per-vertex depth-integral table over cos_t (default
     ``bake.single_kernels.DEPTH_TABLE_NODES``; 0 evaluates the N-sample sum at every texel).
     ``advance(k)`` (optional) is called after every chunk of k vertices.
     """
     from .single_kernels import DEPTH_TABLE_NODES, FACE_TABLE_ARRAY, single_kernel
-    from .transport import concat_sparse
+    from .transport import concat_sparse, pack_colour_factored
     from .transport_kernels import pack_sparse_parallel
 
     r = SINGLE_RESOLUTION
@@ -245,7 +247,7 @@ def single_transport(vis16: np.ndarray, normals: np.ndarray, thickness: np.ndarr
             sigma_lum, xi, int(terms), int(bl_terms), fine,
             DEPTH_TABLE_NODES if table_nodes is None else int(table_nodes))
         sd = None if seed is None else int(seed) * 7919 + 2 * part
-        ss_parts.append(pack_sparse_parallel(idx, val, bits, size, sd))
+        ss_parts.append(pack_colour_factored(idx, val, bits, size, sd))
         bl_parts.append(pack_sparse_parallel(bidx, bval, bits, size, None if sd is None else sd + 1))
         if advance is not None:
             advance(hi - lo)

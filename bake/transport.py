@@ -6,6 +6,9 @@ A *sparse vector set* is stored CSR-style (see ``docs/cache-format.md``):
     index   : (nnz,) uint16      flat Haar coefficient index (face * R^2 + row * R + col)
     q       : (nnz,) or (nnz, C) int8   quantised values (square-root code)
     scale   : (n,) or (n, C) float32    per-row (per-channel) scale; value = q * |q| * scale
+              or (n, 3C) for *colour-factored* vectors: column 3c + ch of an entry is
+              q[:, c] * |q[:, c]| * scale[row, 3c + ch] (one colourless code per column
+              c, the colour in the per-row scales; :func:`pack_colour_factored`)
 
 Indices within a row are sorted ascending.
 
@@ -77,13 +80,17 @@ class SparseVectors:
         return int(self.offsets[-1])
 
     @property
-    def channels(self) -> int:
-        return 1 if self.q.ndim == 1 else self.q.shape[1]
+    def factored(self) -> bool:
+        """Colour-factored: three scale columns per code column (module docstring)."""
+        return self.q.ndim == 2 and self.scale.ndim == 2 and self.scale.shape[1] == 3 * self.q.shape[1]
 
     def values(self) -> np.ndarray:
-        """Dequantised values, (nnz,) or (nnz, C) float32."""
+        """Dequantised values, (nnz,) or (nnz, C) float32 (C = scale columns)."""
         row = np.repeat(np.arange(self.rows), np.diff(self.offsets))
-        return decode(self.q) * self.scale[row]
+        code = decode(self.q)
+        if self.factored:
+            code = np.repeat(code, 3, axis=1)
+        return code * self.scale[row]
 
     def dense(self, rows: slice | None = None) -> np.ndarray:
         """Dense float64 copy, (n, size) or (n, size, C)."""
@@ -92,7 +99,7 @@ class SparseVectors:
         a, b = self.offsets[lo], self.offsets[hi]
         vals = self.values()[a:b].astype(np.float64)
         row = np.repeat(np.arange(hi - lo), np.diff(self.offsets[lo:hi + 1]))
-        out = np.zeros((hi - lo, self.size) + self.q.shape[1:])
+        out = np.zeros((hi - lo, self.size) + self.scale.shape[1:])
         out[row, self.index[a:b].astype(np.int64)] = vals
         return out
 
@@ -168,6 +175,47 @@ def pack_sparse(idx: np.ndarray, vals: np.ndarray, bits: int, size: int,
     offsets = np.zeros(len(idx) + 1, dtype=np.int64)
     np.cumsum(counts, out=offsets[1:])
     return SparseVectors(offsets, idx[keep].astype(np.uint16), q[keep], scale, bits, size)
+
+
+def factor_colour(vals: np.ndarray, groups: int) -> tuple[np.ndarray, np.ndarray]:
+    """Rank-1 colour factorisation per row and group: vals[r, e, 3g + ch] ~ a[r, e, g] * c[r, g, ch].
+
+    vals (n, k, 3 groups) float.  ``c[r, g]`` is the dominant right singular vector of
+    the (k, 3) block of row r and group g (unit length, sign chosen so that its sum is
+    >= 0) and ``a = vals . c`` the projection, which is the best rank-1 fit in L2.
+    Returns a (n, k, groups) float64 and c (n, groups, 3) float64.
+    """
+    v = np.asarray(vals, dtype=np.float64)
+    n, k, cols = v.shape
+    if cols != 3 * groups:
+        raise ValueError(f"expected {3 * groups} columns (groups x RGB), got {cols}")
+    b = v.reshape(n, k, groups, 3)
+    gram = np.einsum("nkgc,nkgd->ngcd", b, b)
+    _, vec = np.linalg.eigh(gram)             # ascending eigenvalues
+    c = vec[..., :, -1]                        # (n, groups, 3)
+    c = np.where(c.sum(axis=-1, keepdims=True) < 0, -c, c)
+    zero = ~np.any(gram.reshape(n, groups, 9) != 0, axis=-1)
+    c[zero] = 1.0 / np.sqrt(3.0)
+    return np.einsum("nkgc,ngc->nkg", b, c), c
+
+
+def pack_colour_factored(idx: np.ndarray, vals: np.ndarray, bits: int, size: int,
+                         seed: int | None) -> SparseVectors:
+    """Pack (n, k, 3G) RGB vectors whose colour is (nearly) constant per row and group.
+
+    One colourless code per entry and group (:func:`factor_colour`), quantised like
+    :func:`pack_sparse`; the colour goes into the scales, (n, 3G).  Storage and the
+    run-time reads fall by 3x; the rank-1 colour fit is the only extra approximation
+    (0.17% relative L2 on the paper teapot's single scattering, docs/BENCHMARKS.md).
+    """
+    from .transport_kernels import pack_sparse_parallel
+
+    v = np.asarray(vals)
+    groups = v.shape[2] // 3
+    a, colour = factor_colour(v, groups)
+    sv = pack_sparse_parallel(idx, a, bits, size, seed)
+    scale = (sv.scale[:, :, None] * colour).reshape(len(colour), 3 * groups).astype(np.float32)
+    return SparseVectors(sv.offsets, sv.index, sv.q, scale, bits, size)
 
 
 def concat_sparse(parts: list[SparseVectors]) -> SparseVectors:

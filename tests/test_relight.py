@@ -415,10 +415,11 @@ def test_float32_face_lookup_matches_the_cubemap_face_table():
     np.testing.assert_allclose(got[:, 2], v, atol=1e-6)
 
 
-@pytest.mark.parametrize("cols", [3, 1, 6])
-def test_relight_kernel_grouped_dense_cells_equal_a_float64_sum(cols):
+@pytest.mark.parametrize("cols,out_cols", [(3, 3), (1, 3), (6, 6), (6, 18), (2, 6)])
+def test_relight_kernel_grouped_dense_cells_equal_a_float64_sum(cols, out_cols):
     """Blocks with 0..19 dense cells (the 8-, 4- and 1-cell paths), a short last block and sparse
-    entries: the products equal a float64 numpy sum over the kept coefficients."""
+    entries: the products equal a float64 numpy sum over the kept coefficients.  out_cols ==
+    3 cols is a colour-factored group (code column j // 3, the colour in the scales)."""
     from app.relight import BLOCK, SIZE, _group, _relight_kernel
 
     rng = np.random.default_rng(cols)
@@ -434,8 +435,7 @@ def test_relight_kernel_grouped_dense_cells_equal_a_float64_sum(cols):
     offsets = np.concatenate([[0], np.cumsum(counts)])
     index = np.concatenate(rows).astype(np.int64)
     q = rng.uniform(-1, 1, size=(len(index), cols)).astype(np.float32)
-    scale = rng.uniform(0.5, 2, size=(nv, cols)).astype(np.float32)
-    out_cols = 3 if cols == 1 else cols
+    scale = rng.uniform(0.5, 2, size=(nv, out_cols)).astype(np.float32)
     g = _group("g", offsets, index, q, scale, SIZE, out_cols)
     assert (g.cell >= 0).sum(axis=1).tolist() == [19, 13, 5]
     keep = np.sort(np.concatenate([popular[:30], rng.choice(SIZE, 200, replace=False)]))
@@ -445,9 +445,16 @@ def test_relight_kernel_grouped_dense_cells_equal_a_float64_sum(cols):
     _relight_kernel(g.cell, g.col_ptr, g.local, g.bq, g.dq, g.scale, keep, lvals, g.chan, BLOCK, out)
     L = np.zeros((SIZE, 3))
     L[keep] = lvals
-    vals = q.astype(np.float64) * np.abs(q) * scale[np.repeat(np.arange(nv), counts)]  # the code's q |q|
     vrow = np.repeat(np.arange(nv), counts)
+    code = q.astype(np.float64) * np.abs(q)  # the square-root code's q |q|
     want = np.zeros((nv, out_cols))
     for j in range(out_cols):
-        want[:, j] = np.bincount(vrow, vals[:, 0 if cols == 1 else j] * L[index, j % 3], minlength=nv)
+        src = j if cols == out_cols else j // 3
+        want[:, j] = np.bincount(vrow, code[:, src] * scale[vrow, j] * L[index, j % 3], minlength=nv)
     np.testing.assert_allclose(out, want, rtol=1e-5, atol=1e-5 * np.abs(want).max())
+    # the per-coefficient energy (transport-weighted lighting selection) over the value columns
+    e = np.zeros(SIZE)
+    for j in range(out_cols):
+        src = j if cols == out_cols else j // 3
+        e += np.bincount(index, (code[:, src] * scale[vrow, j]) ** 2, minlength=SIZE)
+    np.testing.assert_allclose(g.energy, e, rtol=1e-5)

@@ -269,7 +269,7 @@ def test_hanrahan_krueger_slab_normal_view(slab):
     want = (1 - math.log(2)) / 2 * mat.sigma_s / mat.sigma_t  # HK: (sigma_s/sigma_t)(1 - ln 2)/2
     for samples, tol in ((8, 0.03), (64, 0.01)):
         ss, bl = single_transport(vis, n, thick, mat, factors, samples, 32, 128, 8, seed=0)
-        assert ss.q.shape[1] == 3 and ss.scale.shape == (1, 3) and ss.index.dtype == np.uint16
+        assert ss.q.shape[1] == 1 and ss.scale.shape == (1, 3) and ss.index.dtype == np.uint16  # colour-factored
         got = evaluate_single(ss, factors.view, n, n[0], mat.eta, WHITE)[0]
         np.testing.assert_allclose(got, want, rtol=tol)
     # baseline under white light: albedo / pi * int cos = albedo
@@ -357,7 +357,7 @@ def test_pipeline_single_entry_layout(baked):
     nnz = int(a["ss_offsets"][-1])
     assert a["ss_index"].shape == (nnz,) and a["ss_index"].dtype == np.uint16
     assert int(a["ss_index"].max()) < 6144
-    assert a["ss_q"].shape == (nnz, 3 * K) and a["ss_q"].dtype == np.int8
+    assert a["ss_q"].shape == (nnz, K) and a["ss_q"].dtype == np.int8
     assert a["ss_scale"].shape == (V, 3 * K) and a["ss_scale"].dtype == np.float32
     assert np.all(np.diff(a["ss_offsets"]) <= 32)
     assert a["bl_q"].ndim == 1 and a["bl_scale"].shape == (V,) and a["bl_offsets"].shape == (V + 1,)
@@ -413,7 +413,7 @@ def test_material_change_reuses_vertex_visibility(baked):
     assert skin.stages["single"]["reused"] is False
     assert skin.single.meta["vertex_visibility_key"] == res.single.meta["vertex_visibility_key"]
     assert skin.single.meta["phase_terms"] == 1  # skin1 has g = 0
-    assert skin.single.arrays["ss_q"].shape[1] == 3
+    assert skin.single.arrays["ss_q"].shape[1] == 1 and skin.single.arrays["ss_scale"].shape[1] == 3
 
 
 def test_no_shadows_is_a_separate_entry(baked):

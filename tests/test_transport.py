@@ -189,3 +189,33 @@ def test_adaptive_allocation_budget_floor_and_optimality():
         top = np.argsort(-np.where(valid[r], energy[r], -1))[:terms]
         fixed[r, top[valid[r, top]]] = True
     assert energy[keep].sum() >= energy[fixed].sum() - 1e-9
+
+
+def test_colour_factored_pack_is_the_best_rank_one_colour_fit():
+    from bake.transport import factor_colour, pack_colour_factored
+
+    rng = np.random.default_rng(21)
+    n, k, G = 60, 24, 4
+    idx = np.sort(np.argsort(rng.random((n, 6144)), axis=1)[:, :k], axis=1)
+    a = rng.laplace(size=(n, k, G))
+    colour = rng.uniform(0.1, 1.0, size=(n, G, 3))
+    exact = np.einsum("nkg,ngc->nkgc", a, colour).reshape(n, k, 3 * G)
+    # exactly rank-1 colour: the factorisation reproduces it to float precision
+    fa, fc = factor_colour(exact, G)
+    np.testing.assert_allclose(np.einsum("nkg,ngc->nkgc", fa, fc).reshape(n, k, -1), exact, atol=1e-12)
+    assert np.all(fc.sum(axis=-1) > 0)
+    sv = pack_colour_factored(idx, exact, 8, 6144, None)
+    assert sv.factored and sv.q.shape == (sv.nnz, G) and sv.scale.shape == (n, 3 * G)
+    got = sv.dense()[np.arange(n)[:, None], idx]  # (n, k, 3G)
+    peak = np.abs(fa).max(axis=1)[:, None, :, None] * fc[:, None]  # per-row bound of the code's error
+    bound = np.sqrt(np.abs(exact).reshape(n, k, G, 3) * peak / 127**2) + peak / (4 * 127**2)
+    assert np.all(np.abs(got - exact).reshape(n, k, G, 3) <= bound * (1 + 1e-5) + 1e-12)
+    # colour varying along the vector: the stored values are the best rank-1 fit (SVD per row and group)
+    noisy = exact * rng.uniform(0.7, 1.3, size=exact.shape)
+    fa, fc = factor_colour(noisy, G)
+    fit = np.einsum("nkg,ngc->nkgc", fa, fc)
+    for r in range(0, n, 7):
+        for g in range(G):
+            m = noisy[r].reshape(k, G, 3)[:, g]
+            u, s_, vt = np.linalg.svd(m)
+            np.testing.assert_allclose(fit[r, :, g], s_[0] * np.outer(u[:, 0], vt[0]), atol=1e-9)
