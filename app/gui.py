@@ -163,7 +163,7 @@ def run(ns) -> int:
 
     viewer = Viewer(settings, CacheStore(ns.cache_dir), ns.width, ns.height, screenshot_dir=ns.screenshot_dir,
                     script=script, log_path=ns.test_log, visibility=ns.visibility, seed=ns.seed,
-                    force=ns.force)
+                    force=ns.force, dither=ns.dither)
     viewer.auto_exposure_pending = ns.exposure is None
     return viewer.run()
 
@@ -356,7 +356,7 @@ class RelightJob:
 
 
 def load_for_view(settings, store, progress=None, visibility: str = "auto", seed: int = 0,
-                  force: bool = False) -> Loaded:
+                  force: bool = False, dither: bool = False) -> Loaded:
     """Bake (through the cache) and build everything the window needs for ``settings``."""
     from dataclasses import replace
 
@@ -366,7 +366,7 @@ def load_for_view(settings, store, progress=None, visibility: str = "auto", seed
     from app.render_gl import MARBLE_CELLS_PER_RADIUS
     from bake.pipeline import bake
 
-    params = replace(settings.bake_params(), visibility=visibility, seed=seed)
+    params = replace(settings.bake_params(), visibility=visibility, seed=seed, dither=dither)
     t0 = time.perf_counter()
     res = bake(settings.mesh, settings.material(), params, unit_mm=settings.unit_mm, store=store,
                force=force, progress=progress)
@@ -389,7 +389,7 @@ class Viewer:
 
     def __init__(self, settings, store, width: int = 1280, height: int = 800, *, screenshot_dir: str = ".",
                  script: list | None = None, log_path: str | None = None, visibility: str = "auto",
-                 seed: int = 0, force: bool = False):
+                 seed: int = 0, force: bool = False, dither: bool = False):
         import open3d.visualization.gui as gui
         import open3d.visualization.rendering as rendering
 
@@ -397,6 +397,7 @@ class Viewer:
 
         self.gui, self.rendering = gui, rendering
         self.store, self.visibility, self.seed, self.force = store, visibility, seed, force
+        self.dither = dither
         self.screenshot_dir = Path(screenshot_dir)
         self.app = gui.Application.instance
         self.app.initialize()
@@ -725,7 +726,7 @@ class Viewer:
 
         prog = PostingProgress(lambda msg: self._post(lambda: self._on_progress(msg)))
         force, self.force = self.force, False
-        return load_for_view(req.settings, self.store, prog, self.visibility, self.seed, force)
+        return load_for_view(req.settings, self.store, prog, self.visibility, self.seed, force, self.dither)
 
     def _post(self, fn) -> None:
         """Run ``fn`` on the UI thread (called from worker threads); nothing once closing starts."""

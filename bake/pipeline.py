@@ -231,7 +231,7 @@ def build_irradiance(mesh, material: Material, params: BakeParams, spacing_mm: f
 
     v_mm = mesh.vertices_mm
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # the cap warning was already issued by the caller
+        warnings.filterwarnings("ignore", message="sample spacing coarsened")  # issued by the caller already
         samples = clock.run("sampling", None, poisson_samples, v_mm, mesh.triangles, spacing_mm,
                             params.max_samples)
     n = len(samples)

@@ -2,20 +2,20 @@
 
 MeshLab's sampler takes no seed: it draws from one random generator per process, so
 a second call in the same process returns different samples.  :func:`poisson_samples`
-therefore samples in a fresh child process (``spawn``, ~0.2 s), which starts from the
-generator's initial state: the same mesh and radius give the same samples in any
-process, after any number of earlier bakes.
+therefore samples in a fresh child interpreter (``python -c``, ~0.3 s; it imports only
+this module, never the caller's main program), which starts from the generator's
+initial state: the same mesh and radius give the same samples in any process, after
+any number of earlier bakes.
 """
 
 from __future__ import annotations
 
 import math
-import multiprocessing
 import os
+import subprocess
 import sys
+import tempfile
 import warnings
-from concurrent.futures import ProcessPoolExecutor
-from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 
 import numpy as np
@@ -78,9 +78,9 @@ def poisson_samples(vertices_mm: np.ndarray, triangles: np.ndarray, spacing_mm: 
 
     vertices_mm : (V, 3) float, mm; triangles : (F, 3) int.
     Warns (``UserWarning``) when the cap coarsens the requested spacing.
-    Reproducible: the sampler runs in a fresh process (module docstring); where no
-    child process can be started it runs here, with a warning that the samples then
-    depend on earlier sampling in this process.
+    Reproducible: the sampler runs in a fresh interpreter (module docstring); where none
+    can be started it runs here, with a warning that the samples then depend on earlier
+    sampling in this process.  A failure or crash of the sampler is a MeshError.
     """
     v = np.ascontiguousarray(vertices_mm, dtype=np.float64)
     t = np.ascontiguousarray(triangles, dtype=np.int32)
@@ -92,16 +92,10 @@ def poisson_samples(vertices_mm: np.ndarray, triangles: np.ndarray, spacing_mm: 
         warnings.warn(f"sample spacing coarsened from {spacing_mm:.4g} mm to {r:.4g} mm "
                       f"to stay within {max_samples} samples (raise --max-samples for accuracy)",
                       stacklevel=2)
-    main = getattr(sys.modules.get("__main__"), "__file__", None)
-    why = f"the main program {main!r} cannot be re-imported" if main and not os.path.exists(main) else None
-    if why is None:
-        try:
-            with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
-                pts, nrm = pool.submit(_meshlab_poisson, v, t, r).result()
-        except (BrokenProcessPool, OSError, RuntimeError) as e:  # no child process here
-            why = f"{type(e).__name__}: {e}"
-    if why is not None:
-        warnings.warn(f"Poisson-disk sampling in this process ({why}); the samples depend on earlier "
+    try:
+        pts, nrm = _sample_in_child(v, t, r)
+    except OSError as e:  # no child interpreter can be started here
+        warnings.warn(f"Poisson-disk sampling in this process ({e}); the samples depend on earlier "
                       "sampling calls in the same process", stacklevel=2)
         pts, nrm = _meshlab_poisson(v, t, r)
     if len(pts) == 0:
@@ -112,6 +106,42 @@ def poisson_samples(vertices_mm: np.ndarray, triangles: np.ndarray, spacing_mm: 
     nrm = np.where(bad[:, None], np.array([0.0, 1.0, 0.0]), nrm / np.maximum(ln, 1e-30))
     areas = np.full(len(pts), area / len(pts))
     return SampleSet(pts, nrm, areas, r)
+
+
+_CHILD = "import sys; from bake.sampling import _child_main; _child_main(sys.argv[1], sys.argv[2])"
+
+
+def _sample_in_child(v: np.ndarray, t: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_meshlab_poisson` in a fresh interpreter; OSError if none can be started."""
+    if not sys.executable:
+        raise OSError("no Python executable to start")
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([root] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
+    with tempfile.TemporaryDirectory(prefix="translume-sampling-") as d:
+        src, dst = os.path.join(d, "mesh.npz"), os.path.join(d, "samples.npz")
+        np.savez(src, v=v, t=t, r=np.float64(r))
+        proc = subprocess.run([sys.executable, "-c", _CHILD, src, dst], env=env, cwd=d,
+                              stdin=subprocess.DEVNULL, capture_output=True, text=True)
+        if not os.path.exists(dst):
+            last = (proc.stderr.strip().splitlines() or ["no message"])[-1]
+            raise MeshError(f"Poisson-disk sampling failed (child exit code {proc.returncode}): {last}")
+        with np.load(dst) as z:
+            if "error" in z:
+                raise MeshError(f"Poisson-disk sampling failed: {z['error']}")
+            return z["points"], z["normals"]
+
+
+def _child_main(src: str, dst: str) -> None:
+    """Entry point of the sampling child: mesh from ``src`` (.npz), samples or the error to ``dst``."""
+    with np.load(src) as z:
+        v, t, r = z["v"], z["t"], float(z["r"])
+    try:
+        pts, nrm = _meshlab_poisson(v, t, r)
+    except Exception as e:  # reported by the parent as one MeshError line
+        np.savez(dst, error=np.array(f"{type(e).__name__}: {e}"))
+        return
+    np.savez(dst, points=pts, normals=nrm)
 
 
 def _meshlab_poisson(v: np.ndarray, t: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray]:

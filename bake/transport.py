@@ -133,19 +133,25 @@ def quantise(values: np.ndarray, bits: int, rng: np.random.Generator | None) -> 
     (n,) or (n, C) float32 with ``scale = peak / m^2``, value ``q |q| scale``.
     Without dither (``rng=None``, the default of the bake) ``|sqrt(|v| / scale) - |q||
     <= 1/2``, so ``|q |q| scale - v| <= sqrt(|v| scale) + scale / 4``: the error grows
-    with the coefficient, fine steps near zero.  With ``rng`` a dither uniform in
-    [-1/2, 1/2) is added to ``sqrt(|v| / scale)`` before rounding (the paper's dithered
-    rounding, in the square-root domain; then ``|q|`` is within one of it).
+    with the coefficient, fine steps near zero.  With ``rng`` the rounding is
+    stochastic between the two neighbouring levels ``a^2 <= |v| / scale < (a + 1)^2``
+    (up with probability ``(|v| / scale - a^2) / (2a + 1)``), so the decoded value is
+    unbiased (the paper's dithered rounding, for this code); then ``|q|`` is within one
+    of ``sqrt(|v| / scale)``.
     """
     m = qmax(bits)
     v = np.asarray(values, dtype=np.float64)
     peak = np.abs(v).max(axis=1)
     scale = (peak / (m * m)).astype(np.float32)
     safe = np.where(scale > 0, scale, 1.0).astype(np.float64)
-    t = np.sqrt(np.abs(v) * (1.0 / safe)[:, None])  # as bake.transport_kernels.encode_sqrt
-    if rng is not None:
-        t = t + rng.uniform(-0.5, 0.5, size=t.shape)
-    q = np.sign(v) * np.clip(np.rint(t), 0, m)
+    t2 = np.abs(v) * (1.0 / safe)[:, None]  # as bake.transport_kernels.encode_sqrt
+    if rng is None:
+        q = np.rint(np.sqrt(t2))
+    else:
+        a = np.floor(np.sqrt(t2))
+        up = rng.uniform(-0.5, 0.5, size=t2.shape) + 0.5 < (t2 - a * a) / (2.0 * a + 1.0)
+        q = a + up
+    q = np.sign(v) * np.clip(q, 0, m)
     return q.astype(np.int8), scale
 
 

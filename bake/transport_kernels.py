@@ -17,10 +17,22 @@ from .profiles import fresnel_transmittance_scalar
 
 
 @nb.njit(cache=True, inline="always")
-def encode_sqrt(x: float, inv_scale: float, qm: float, d: float) -> float:
-    """Square-root code of ``x`` (see :func:`bake.transport.quantise`): round(sqrt(|x| / scale) + d),
-    clipped to [0, qm], with the sign of ``x``; ``d`` the dither (0 for none)."""
-    q = min(max(np.rint(np.sqrt(abs(x) * inv_scale) + d), 0.0), qm)
+def encode_sqrt(x: float, inv_scale: float, qm: float, u: float, dither: bool) -> float:
+    """Square-root code of ``x`` (see :func:`bake.transport.quantise`), with the sign of ``x``.
+
+    Without dither: round(sqrt(|x| / scale)) clipped to [0, qm].  With dither, ``u``
+    uniform in [-1/2, 1/2): stochastic rounding between the two neighbouring levels
+    a^2 <= |x| / scale < (a + 1)^2, up with probability proportional to the distance
+    from a^2, so the decoded value is unbiased.
+    """
+    t2 = abs(x) * inv_scale
+    if dither:
+        a = np.floor(np.sqrt(t2))
+        p = (t2 - a * a) / (2.0 * a + 1.0)
+        q = a + 1.0 if u + 0.5 < p else a
+    else:
+        q = np.rint(np.sqrt(t2))
+    q = min(max(q, 0.0), qm)
     return -q if x < 0.0 else q
 
 
@@ -47,7 +59,7 @@ def haar2d_inplace(face: np.ndarray, tmp: np.ndarray) -> None:
 
 
 @nb.njit(parallel=True, cache=True)
-def _compress(vis, normals, dirs, dw, eta, use_fresnel, terms, qm, dither):
+def _compress(vis, normals, dirs, dw, eta, use_fresnel, terms, qm, dither, dithered):
     n = vis.shape[0]
     r = vis.shape[2]
     size = 6 * r * r
@@ -94,7 +106,7 @@ def _compress(vis, normals, dirs, dw, eta, use_fresnel, terms, qm, dither):
         if step > 0.0:
             inv = 1.0 / np.float64(step)
             for e in range(m):  # sel is in ascending index order already
-                q = encode_sqrt(flat[sel[e]], inv, qm, dither[s, e])
+                q = encode_sqrt(flat[sel[e]], inv, qm, dither[s, e], dithered)
                 if q != 0.0:
                     out_idx[s, cnt] = sel[e]
                     out_q[s, cnt] = np.int8(q)
@@ -116,7 +128,7 @@ def compress_visibility(vis: np.ndarray, normals: np.ndarray, eta: float, terms:
     dither = rng.uniform(-0.5, 0.5, size=(n, k)) if rng is not None else np.zeros((n, k))
     cnt, idx, q, scale = _compress(np.ascontiguousarray(vis), np.ascontiguousarray(normals, dtype=np.float64),
                                    texel_directions(r), texel_solid_angles(r), float(eta), eta != 1.0,
-                                   k, float(qmax(bits)), dither)
+                                   k, float(qmax(bits)), dither, rng is not None)
     keep = np.arange(k)[None, :] < cnt[:, None]
     offsets = np.zeros(n + 1, dtype=np.int64)
     np.cumsum(cnt, out=offsets[1:])
@@ -150,7 +162,7 @@ def _pack_rows(vals, qm, seed, dither):
                 inv = 1.0 / np.float64(step)
                 for e in range(k):
                     d = _hash_uniform(seed, np.uint64((r * k + e) * c + ch)) if dither else 0.0
-                    v = encode_sqrt(np.float64(vals[r, e, ch]), inv, qm, d)
+                    v = encode_sqrt(np.float64(vals[r, e, ch]), inv, qm, d, dither)
                     q[r, e, ch] = np.int8(v)
                     if v != 0.0:
                         keep[r, e] = True

@@ -85,6 +85,20 @@ def test_view_arguments_build_settings():
     assert (s0.mesh, s0.preset, s0.env) == ("teapot", "marble", "park")
 
 
+def test_view_passes_dither_and_seed_to_the_bake(tmp_path):
+    from app.cli import build_parser
+    from app.gui import load_for_view
+    from app.gui_settings import from_args
+    from cache.store import CacheStore
+
+    ns = build_parser().parse_args(["view", "teapot-small", "--max-samples", "300", "--no-single",
+                                    "--dither", "--seed", "4"])
+    store = CacheStore(tmp_path)
+    load_for_view(from_args(ns), store, seed=ns.seed, dither=ns.dither)
+    params = [e.meta["params"] for e in store.list() if e.stage == "transport"]
+    assert len(params) == 1 and params[0]["dither"] is True and params[0]["seed"] == 4
+
+
 def test_view_passes_single_scattering_and_allocation_options_to_the_bake():
     from app.cli import build_parser, params_from
     from app.gui_settings import from_args

@@ -70,3 +70,50 @@ def test_zero_area_mesh_is_a_mesh_error():
     v = np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0]])
     with pytest.raises(MeshError, match="zero surface area"):
         poisson_samples(v, np.array([[0, 1, 2]]), 0.5)
+
+
+def test_sampler_failures_are_one_mesh_error(monkeypatch, tmp_path):
+    import bake.sampling as sampling
+
+    v, t = _box()
+    # the child dies before writing its result (a crash, an out-of-memory kill)
+    monkeypatch.setattr(sampling, "_CHILD", "import sys; sys.stderr.write('boom\\n'); sys.exit(3)")
+    with pytest.raises(MeshError, match=r"exit code 3\): boom"):
+        poisson_samples(v, t, 1.0)
+    monkeypatch.undo()
+    # an exception inside the sampler comes back as its message
+    src, dst = tmp_path / "in.npz", tmp_path / "out.npz"
+    np.savez(src, v=v, t=np.array([[0, 1, 10 ** 7]]), r=np.float64(1.0))
+    monkeypatch.setattr(sampling, "_meshlab_poisson", lambda *a: (_ for _ in ()).throw(RuntimeError("bad mesh")))
+    sampling._child_main(str(src), str(dst))
+    with np.load(dst) as z:
+        assert str(z["error"]) == "RuntimeError: bad mesh"
+
+
+def _count_in_pool_worker(args):
+    v, t = args
+    return len(poisson_samples(v, t, 1.0))
+
+
+def test_sampling_from_a_daemonic_worker_and_an_unguarded_script(tmp_path):
+    """No multiprocessing children (daemonic pool workers may not have any) and no re-import
+    of the caller's main program (a script without a __main__ guard)."""
+    import multiprocessing
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    v, t = _box()
+    want = len(poisson_samples(v, t, 1.0))
+    with multiprocessing.get_context("spawn").Pool(1) as pool:
+        assert pool.map(_count_in_pool_worker, [(v, t)]) == [want]
+    root = Path(__file__).resolve().parents[1]
+    script = tmp_path / "unguarded.py"
+    script.write_text(f"import sys\nsys.path.insert(0, {str(root)!r})\n"
+                      "from tests.meshgen import box_mesh\nfrom bake.sampling import poisson_samples\n"
+                      "v, t = box_mesh(20.0, 10.0, 14.0, 24, 12, (20, 10))\n"
+                      "poisson_samples(v, t, 0.7)\nprint(len(poisson_samples(v, t, 1.0)))\n")
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert int(out.stdout.strip().splitlines()[-1]) == want
+    assert "Poisson-disk sampling in this process" not in out.stderr

@@ -45,12 +45,14 @@ def test_quantisation_error_within_bound(bits):
     assert np.all(np.abs(got - v) <= np.sqrt(np.abs(v) * s) + 0.25 * s + 1e-6 * np.abs(v))
     assert np.abs(q0).max() == m and np.all(np.sign(q0) * np.sign(v) >= 0)
     np.testing.assert_allclose(s0, np.abs(v).max(axis=1) / m**2, rtol=1e-6)
-    # dithered: |q| within one of sqrt(|v|/s), the rounding unbiased in that domain
+    # dithered: |q| is one of the two levels around sqrt(|v|/s), the decoded value unbiased
     q, scale = quantise(v, bits, rng)
-    t = np.sqrt(np.abs(v) / scale[:, None, :])
-    assert np.all(np.abs(np.abs(q) - t) <= 1 + 1e-6) and np.abs(q).max() <= m
-    inside = (t > 1) & (t < m - 1)
-    assert abs((np.abs(q) - t)[inside].mean()) < 0.02
+    s = scale[:, None, :].astype(np.float64)
+    t = np.sqrt(np.abs(v) / s)
+    assert np.all((np.abs(q) == np.floor(t)) | (np.abs(q) == np.floor(t) + 1) | (np.abs(q) == m))
+    err = (decode(q) * s - v) / (s * (2 * np.floor(t) + 1))  # in units of the local level gap
+    assert np.abs(err).max() <= 1 + 1e-5
+    assert abs(err.mean()) < 0.01 and np.abs(err).mean() > 0.1  # unbiased, yet really dithered
 
 
 def test_square_root_code_round_trips_its_levels_and_beats_a_uniform_step():
@@ -143,14 +145,14 @@ def test_parallel_pack_matches_reference_and_bound():
     dense = np.zeros((n, 6144, 3))
     for r in range(n):
         dense[r, idx[r]] = vals[r]
-    # dithered: |q| within one of sqrt(|v| / scale), unbiased in that domain
+    # dithered: the decoded value lies on one of the two levels around it, unbiased
     sc = np.broadcast_to(d.scale[:, None, :], vals.shape).astype(np.float64)
     got = d.dense()[np.arange(n)[:, None], idx]
-    t = np.sqrt(np.abs(vals) / np.where(sc > 0, sc, 1.0))
-    tq = np.sqrt(np.abs(got) / np.where(sc > 0, sc, 1.0))
-    assert np.all(np.abs(tq - t) <= 1 + 1e-4)
-    inside = (t > 1) & (t < 126)
-    assert abs((tq - t)[inside].mean()) < 0.02
+    safe = np.where(sc > 0, sc, 1.0)
+    gap = safe * (2 * np.floor(np.sqrt(np.abs(vals) / safe)) + 1)
+    err = (got - vals)[sc > 0] / gap[sc > 0]
+    assert np.abs(err).max() <= 1 + 1e-4
+    assert abs(err.mean()) < 0.01 and np.abs(err).mean() > 0.1
     # colourless (n, k) input keeps its shape conventions
     c = pack_sparse_parallel(idx, vals[:, :, 0], 8, 6144, None)
     ref = pack_sparse(idx, vals[:, :, 0], 8, 6144, None)
