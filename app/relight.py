@@ -926,9 +926,9 @@ def _exact_products(data: TransportData, name: str, L: np.ndarray) -> np.ndarray
 
 
 def _lookup(table: np.ndarray, dirs: np.ndarray) -> np.ndarray:
-    from bake.phase import _lookup as phase_lookup
+    from bake.phase import cube_table_lookup
 
-    return phase_lookup(np.asarray(table, np.float64), dirs)
+    return cube_table_lookup(np.asarray(table, np.float64), dirs)
 
 
 def exact_radiance(data: TransportData, cube: np.ndarray, eye, components=("multiple", "single", "specular")

@@ -160,7 +160,7 @@ def _readonly(a: np.ndarray) -> np.ndarray:
     return a
 
 
-def _lookup(table: np.ndarray, directions: np.ndarray) -> np.ndarray:
+def cube_table_lookup(table: np.ndarray, directions: np.ndarray) -> np.ndarray:
     """Bilinear within-face lookup of ``table (K, 6, R, R)`` at ``directions (..., 3)`` -> (..., K)."""
     d = np.asarray(directions, dtype=np.float64)
     if d.shape[-1] != 3:
@@ -230,11 +230,11 @@ class PhaseFactors:
         Bilinear between texel centres within a face, clamped at face borders;
         exact at texel centres.  Directions need not be normalised (non-zero).
         """
-        return _lookup(self.view, directions)
+        return cube_table_lookup(self.view, directions)
 
     def light_weights(self, directions: np.ndarray) -> np.ndarray:
         """``g_k`` at light directions ``(..., 3)`` (toward the light) -> (..., K); same filter."""
-        return _lookup(self.light, directions)
+        return cube_table_lookup(self.light, directions)
 
     def evaluate(self, w_i: np.ndarray, w_o: np.ndarray) -> np.ndarray:
         """Separable approximation of ``p`` (sr^-1) for directions ``(..., 3)`` (broadcast)."""

@@ -264,7 +264,7 @@ def evaluate_single(ss, view: np.ndarray, normals: np.ndarray, w_o: np.ndarray, 
     (6144, 3) Haar lighting vector(s) (radiance).  Returns (V, 3) radiance.
     Dense reference (V x 6144 x 3K floats): meant for tests and a few vertices.
     """
-    from .phase import _lookup
+    from .phase import cube_table_lookup
     from .profiles import fresnel_transmittance
 
     dense = ss if isinstance(ss, np.ndarray) else ss.dense()
@@ -277,7 +277,7 @@ def evaluate_single(ss, view: np.ndarray, normals: np.ndarray, w_o: np.ndarray, 
     nrm = np.asarray(normals, dtype=np.float64)
     wo = np.broadcast_to(np.asarray(w_o, dtype=np.float64), nrm.shape)
     cos_o = np.sum(wo * nrm, axis=-1)
-    h = _lookup(np.asarray(view, dtype=np.float64), refract(wo, nrm, eta))  # (V, K)
+    h = cube_table_lookup(np.asarray(view, dtype=np.float64), refract(wo, nrm, eta))  # (V, K)
     ft = np.where(cos_o > 0.0, fresnel_transmittance(eta, cos_o), 0.0)
     return ft[:, None] * np.einsum("vk,vkc->vc", h, prod)
 

@@ -74,7 +74,7 @@ def cube_lookup(table, face_table, x, y, z, out):
     (The K axis is last so that the four corner reads are contiguous.)
 
     Same face rule (ties to the lower axis), texel-centre convention and border
-    clamping as :func:`bake.phase._lookup`.
+    clamping as :func:`bake.phase.cube_table_lookup`.
     """
     ax, ay, az = abs(x), abs(y), abs(z)
     if ax >= ay and ax >= az:
