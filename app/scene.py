@@ -6,8 +6,9 @@ wide, centred under the bounding-sphere centre.  Its radiance image is computed 
 the CPU and drawn by :class:`app.render_gl.HeadlessRenderer` (``PlaneSpec``):
 
 * **diffuse base with the object's soft shadow**: on a ``PLANE_SHADOW_GRID``-square
-  grid of points, the visibility of every upper-hemisphere texel direction of a
-  6x16x16 cube is ray cast against the object with Embree (once per mesh), and
+  grid of cells, the visible fraction of every upper-hemisphere texel of a 6x16x16
+  cube is ray cast against the object with Embree (once per mesh; four rays per cell
+  and texel, a box filter over both, so the shadow edge is a smooth ramp), and
   ``E(p) = sum_j V(p, w_j) max(0, w_j . y) dw_j L16(w_j)`` with ``L16`` the 16x16
   area average of the (rotated) lighting cube, so the shadow follows the
   environment, sun included (its direction quantised to a 16x16 texel, ~5 degrees).
@@ -55,7 +56,7 @@ class GroundPlane:
     height: float
     size: float
     center: tuple[float, float]
-    visibility: np.ndarray | None   # (G*G, 6*16*16) bool, or None (unshadowed)
+    visibility: np.ndarray | None   # (G*G, 6*16*16) float32 visible fraction, or None (unshadowed)
     scene: object = None
     o3d: object = None
 
@@ -68,17 +69,37 @@ class GroundPlane:
         plane = cls(height, size, (float(centre[0]), float(centre[2])), None)
         plane.scene, plane.o3d = _ray_scene(v, triangles)
         if shadows:
-            pts = plane.grid(PLANE_SHADOW_GRID).reshape(-1, 3)
-            dirs = texel_directions(PLANE_VIS_RES).reshape(-1, 3)
-            up = np.flatnonzero(dirs[:, 1] > 0)
-            rays = np.empty((len(pts) * len(up), 6), np.float32)
-            rays[:, :3] = np.repeat(pts + [0.0, 1e-3 * radius, 0.0], len(up), axis=0)
-            rays[:, 3:] = np.tile(dirs[up], (len(pts), 1))
-            occ = plane.scene.test_occlusions(plane.o3d.core.Tensor(rays)).numpy().reshape(len(pts), len(up))
-            vis = np.zeros((len(pts), len(dirs)), bool)
-            vis[:, up] = ~occ
-            plane.visibility = vis
+            plane.visibility = plane._soft_visibility(radius)
         return plane
+
+    def _soft_visibility(self, radius: float) -> np.ndarray:
+        """(G*G, 6*16*16) float32 fraction of each upper-hemisphere texel seen past the object.
+
+        Four rays per grid cell and texel: the texel's 2x2 sub-texel directions (the
+        32-resolution texel centres inside it), each from another quarter of the cell,
+        so the value is a box filter of the visibility over the cell and the texel's solid
+        angle: the shadow edge is a smooth ramp rather than a staircase of cells.
+        """
+        g = PLANE_SHADOW_GRID
+        r = PLANE_VIS_RES
+        centre_dirs = texel_directions(r).reshape(-1, 3)
+        up = np.flatnonzero(centre_dirs[:, 1] > 0)
+        sub = texel_directions(2 * r).reshape(6, r, 2, r, 2, 3).transpose(0, 1, 3, 2, 4, 5).reshape(-1, 4, 3)[up]
+        cell = self.size / g
+        quarter = np.array([[-0.25, -0.25], [0.25, -0.25], [-0.25, 0.25], [0.25, 0.25]]) * cell
+        offsets = np.zeros((4, 3))
+        offsets[:, 0], offsets[:, 2] = quarter[[3, 2, 0, 1], 0], quarter[[3, 2, 0, 1], 1]  # decorrelated strata
+        pts = self.grid(g).reshape(-1, 3) + [0.0, 1e-3 * radius, 0.0]
+        vis = np.zeros((len(pts), len(centre_dirs)), np.float32)
+        seen = np.zeros((len(pts), len(up)), np.float32)
+        for m in range(4):
+            rays = np.empty((len(pts) * len(up), 6), np.float32)
+            rays[:, :3] = np.repeat(pts + offsets[m], len(up), axis=0)
+            rays[:, 3:] = np.tile(sub[:, m], (len(pts), 1))
+            occ = self.scene.test_occlusions(self.o3d.core.Tensor(rays)).numpy().reshape(len(pts), len(up))
+            seen += ~occ
+        vis[:, up] = seen / 4.0
+        return vis
 
     def grid(self, n: int) -> np.ndarray:
         """(n, n, 3) texel centres: columns along +x, rows along +z (PlaneSpec layout)."""
@@ -98,7 +119,7 @@ class GroundPlane:
         g = PLANE_SHADOW_GRID
         if self.visibility is None:
             return np.broadcast_to(w.sum(0), (g, g, 3)).copy()
-        return (self.visibility.astype(np.float32) @ w.astype(np.float32)).reshape(g, g, 3).astype(np.float64)
+        return (self.visibility @ w.astype(np.float32)).reshape(g, g, 3).astype(np.float64)
 
     def radiance(self, cube: np.ndarray, camera: Camera, vertices: np.ndarray, triangles: np.ndarray,
                  vertex_radiance: np.ndarray, env_cube: np.ndarray) -> PlaneSpec:

@@ -128,3 +128,32 @@ def test_plane_shows_the_shadow_of_the_object():
     np.testing.assert_allclose(free[0, 0], free[-1, -1])
     assert np.all(free.sum(axis=2) >= lum - 1e-6)
     del sun
+
+
+def test_plane_visibility_is_a_box_filter_over_cell_and_texel():
+    """Fractional visibility (4 rays per cell and texel) agrees with a 16x denser boolean sampling."""
+    from app.scene import PLANE_SHADOW_GRID, PLANE_SIZE, PLANE_VIS_RES, GroundPlane
+    from assets.envmaps import SUN_DIRECTION
+    from bake.cubemap import direction_to_index, texel_directions
+    from bake.mesh import load_mesh
+
+    m = load_mesh("teapot-small")
+    plane = GroundPlane.for_mesh(m.vertices, m.triangles, shadows=True)
+    t = int(direction_to_index(np.asarray(SUN_DIRECTION, float)[None], PLANE_VIS_RES)[0])
+    v = plane.visibility[:, t]
+    assert v.dtype == np.float32 and v.min() >= 0.0 and v.max() <= 1.0
+    edge = (v > 0) & (v < 1)
+    assert 10 < edge.sum() < 0.2 * len(v)  # a penumbra ramp, not a staircase of 0/1 cells
+    # dense reference: 4x4 points per cell, each with the texel's four sub-directions
+    g = PLANE_SHADOW_GRID
+    fine = plane.grid(4 * g).reshape(-1, 3)
+    radius = plane.size / PLANE_SIZE  # the bounding-sphere radius the plane was built with
+    sub = texel_directions(2 * PLANE_VIS_RES).reshape(6, 16, 2, 16, 2, 3).transpose(0, 1, 3, 2, 4, 5).reshape(-1, 4, 3)[t]
+    occ = []
+    for d in sub:
+        rays = np.concatenate([fine + [0.0, 1e-3 * radius, 0.0], np.broadcast_to(d, fine.shape)], 1).astype(np.float32)
+        occ.append(plane.scene.test_occlusions(plane.o3d.core.Tensor(rays)).numpy())
+    ref = 1.0 - np.mean(occ, axis=0).reshape(4 * g, 4 * g)
+    ref_cells = ref.reshape(g, 4, g, 4).mean(axis=(1, 3)).reshape(-1)
+    assert abs(v.mean() - ref_cells.mean()) < 0.01
+    assert np.abs(v - ref_cells).mean() < 0.05
