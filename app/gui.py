@@ -361,7 +361,7 @@ def load_for_view(settings, store, progress=None, visibility: str = "auto", seed
     from dataclasses import replace
 
     from app.camera import bounding_sphere
-    from app.gui_env import GroundShading, ground_grid, marble_factor
+    from app.gui_env import GROUND_N, GroundShading, ground_grid, marble_factor
     from app.relight import RelightEngine, load_transport
     from app.render_gl import MARBLE_CELLS_PER_RADIUS
     from bake.pipeline import bake
@@ -375,7 +375,8 @@ def load_for_view(settings, store, progress=None, visibility: str = "auto", seed
     centre, radius = bounding_sphere(data.vertices)
     marble = marble_factor(data.vertices, centre, MARBLE_CELLS_PER_RADIUS / max(radius, 1e-9))
     gpos, gtri, gh, gside = ground_grid(data.vertices)
-    ground = GroundShading(gpos, data.vertices, data.triangles, shadows=settings.shadows)
+    ground = GroundShading(gpos, data.vertices, data.triangles, shadows=settings.shadows,
+                           spacing=gside / (GROUND_N - 1))
     return Loaded(settings, data, engine, marble, ground, (gpos, gtri, gh, gside), bool(res.cache_hit),
                   time.perf_counter() - t0, res.report())
 

@@ -255,8 +255,11 @@ def ground_grid(vertices: np.ndarray, n: int = GROUND_N, size_factor: float = GR
 class GroundShading:
     """Diffuse ground radiance under a lighting cube, with the object's shadow.
 
-    ``visibility`` (P, D) bool: ground vertex p sees cube texel direction d (upper
-    hemisphere texels of a GROUND_RES cube) past the object.  radiance_p =
+    ``visibility`` (P, D) float: the fraction of upper-hemisphere texel d (of a
+    GROUND_RES cube) that ground vertex p sees past the object, ray cast with four
+    rays per vertex and texel (the texel's 2x2 sub-directions, each from another
+    quarter of the vertex's grid cell when ``spacing`` is given): a box filter, so the
+    shadow edge is a ramp rather than a staircase of grid cells.  radiance_p =
     albedo / pi * sum_d V_pd cos_d P_d, P_d the power (radiance x solid angle) of
     the lighting cube gathered into the coarse texel d.  ``shadows=False`` sets V = 1
     (no shadow of the object), like the headless plane of ``translume render --no-shadows``.
@@ -264,7 +267,7 @@ class GroundShading:
 
     def __init__(self, positions: np.ndarray, vertices: np.ndarray, triangles: np.ndarray,
                  albedo: float = GROUND_ALBEDO, res: int = GROUND_RES, visibility: np.ndarray | None = None,
-                 shadows: bool = True):
+                 shadows: bool = True, spacing: float = 0.0):
         dirs = cubemap.texel_directions(res).reshape(-1, 3)
         self.res = res
         self.upper = np.flatnonzero(dirs[:, 1] > 0)
@@ -274,7 +277,15 @@ class GroundShading:
         if visibility is None and not shadows:
             visibility = np.ones((len(positions), len(self.dirs)), dtype=bool)
         elif visibility is None:
-            visibility = ray_visibility(positions, self.dirs, vertices, triangles)
+            sub = cubemap.texel_directions(2 * res).reshape(6, res, 2, res, 2, 3)
+            sub = sub.transpose(0, 1, 3, 2, 4, 5).reshape(-1, 4, 3)[self.upper]
+            shift = 0.25 * float(spacing) * np.array([[1, 1], [-1, 1], [1, -1], [-1, -1]])
+            pos = np.asarray(positions, np.float64)
+            visibility = np.zeros((len(pos), len(self.dirs)), np.float32)
+            for m in range(4):  # sub-direction m from cell quarter 3 - m (decorrelated strata)
+                o = pos + np.array([shift[3 - m, 0], 0.0, shift[3 - m, 1]])
+                visibility += ray_visibility(o, sub[:, m], vertices, triangles)
+            visibility /= 4.0
         self.visibility = np.asarray(visibility, dtype=np.float32)
 
     def coarse_power(self, cube: np.ndarray) -> np.ndarray:

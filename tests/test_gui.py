@@ -572,3 +572,30 @@ def test_window_bad_environment_and_failed_bake_recover(session):
     assert len(errs) == 1 and "missing.obj" in errs[0]["text"]
     assert mesh["mesh"] == "teapot-small" and not mesh["baking"] and "missing.obj" in mesh["status"]
     assert not data["error"]  # the next edit cleared the error line
+
+
+def test_ground_shadow_visibility_is_fractional_at_the_edge():
+    """Four rays per vertex and texel: a straight occluder edge gives a ramp of partial
+    visibility, and the mean over the ground matches a dense boolean sampling."""
+    from app.gui_env import GROUND_RES, GroundShading, ground_grid, ray_visibility
+    from bake import cubemap
+
+    v = np.array([[-1, 0, -1], [1, 0, -1], [1, 0, 1]], np.float32)
+    gpos, _, h, side = ground_grid(v, n=24)
+    # a large horizontal square at height 0.4 over x < 0.1: its edge casts a straight shadow line
+    sq = np.array([[-9, 0.4, -9], [0.1, 0.4, -9], [0.1, 0.4, 9], [-9, 0.4, 9]], np.float32)
+    tri = np.array([[0, 1, 2], [0, 2, 3]], np.int32)
+    spacing = side / 23
+    gs = GroundShading(gpos, sq, tri, spacing=spacing)
+    up = gs.visibility[:, np.argmax(gs.cos)]  # the zenith texel
+    assert ((up > 0) & (up < 1)).sum() >= 24  # a partial column along the edge
+    # dense reference for the zenith texel: 8x8 offsets per cell, the texel's 4 sub-directions
+    sub = cubemap.texel_directions(2 * GROUND_RES).reshape(6, GROUND_RES, 2, GROUND_RES, 2, 3)
+    sub = sub.transpose(0, 1, 3, 2, 4, 5).reshape(-1, 4, 3)[gs.upper[np.argmax(gs.cos)]]
+    offs = (np.arange(8) + 0.5) / 8 - 0.5
+    acc = np.zeros(len(gpos))
+    for dx in offs:
+        for dz in offs:
+            acc += ray_visibility(gpos + np.array([dx, 0, dz], np.float32) * spacing, sub, sq, tri).mean(axis=1)
+    ref = acc / 64
+    assert np.abs(up - ref).max() < 0.3 and abs(up.mean() - ref.mean()) < 0.02
