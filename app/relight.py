@@ -183,7 +183,9 @@ def _dense_update8(accd, x0, x1, x2, x3, x4, x5, x6, x7, w, t, block, co):
 @njit(cache=True, inline="always", fastmath=True, boundscheck=False)
 def _dense_fac(accd, x, w, block, co):
     # colour-factored cell (block * co / 3,): accd[j * block + i] += x[(j // 3) * block + i] * w[j]
-    # (one output column per pass keeps the stores one contiguous, vectorised stream)
+    # (one output column per pass keeps the stores one contiguous, vectorised stream).  Kept apart
+    # from _dense_update*: one version with a run-time divisor (1 or 3) was measured 3-4x slower,
+    # LLVM no longer vectorising its inner loop.
     for j in range(co):
         o = j * block
         xs = (j // 3) * block
