@@ -145,61 +145,38 @@ def _energy_kernel(offsets, index, q, scale, size, nparts):
 
 
 @njit(cache=True, inline="always", fastmath=True, boundscheck=False)
-def _dense_update(accd, x, w, block, co):
-    # column-major cell x (block * co,): accd[j * block + i] += x[j * block + i] * w[j]
+def _dense_update(accd, x, w, block, co, div):
+    # column-major cell x: accd[j * block + i] += x[(j // div) * block + i] * w[j]; div = 1 for a
+    # full group (Cq = co), 3 for a colour-factored one (code column j // 3 feeds the three
+    # channels of output columns 3k..3k+2).  One output column per pass keeps the stores one
+    # contiguous, vectorised stream.
     for j in range(co):
         o = j * block
-        wj = w[j]
-        for i in range(block):
-            accd[o + i] += _dec(x[o + i]) * wj
-
-
-@njit(cache=True, inline="always", fastmath=True, boundscheck=False)
-def _dense_update4(accd, x0, x1, x2, x3, w, t, block, co):
-    # four cells at once (one accumulator pass for four cells):
-    # accd[j * block + i] += sum_m x_m[j * block + i] * w[t + m, j]
-    for j in range(co):
-        o = j * block
-        w0, w1, w2, w3 = w[t, j], w[t + 1, j], w[t + 2, j], w[t + 3, j]
-        for i in range(block):
-            accd[o + i] += ((_dec(x0[o + i]) * w0 + _dec(x1[o + i]) * w1)
-                            + (_dec(x2[o + i]) * w2 + _dec(x3[o + i]) * w3))
-
-
-@njit(cache=True, inline="always", fastmath=True, boundscheck=False)
-def _dense_update8(accd, x0, x1, x2, x3, x4, x5, x6, x7, w, t, block, co):
-    # eight cells at once: accd[j * block + i] += sum_m x_m[j * block + i] * w[t + m, j]
-    for j in range(co):
-        o = j * block
-        w0, w1, w2, w3 = w[t, j], w[t + 1, j], w[t + 2, j], w[t + 3, j]
-        w4, w5, w6, w7 = w[t + 4, j], w[t + 5, j], w[t + 6, j], w[t + 7, j]
-        for i in range(block):
-            accd[o + i] += (((_dec(x0[o + i]) * w0 + _dec(x1[o + i]) * w1)
-                             + (_dec(x2[o + i]) * w2 + _dec(x3[o + i]) * w3))
-                            + ((_dec(x4[o + i]) * w4 + _dec(x5[o + i]) * w5)
-                               + (_dec(x6[o + i]) * w6 + _dec(x7[o + i]) * w7)))
-
-
-@njit(cache=True, inline="always", fastmath=True, boundscheck=False)
-def _dense_fac(accd, x, w, block, co):
-    # colour-factored cell (block * co / 3,): accd[j * block + i] += x[(j // 3) * block + i] * w[j]
-    # (one output column per pass keeps the stores one contiguous, vectorised stream).  Kept apart
-    # from _dense_update*: one version with a run-time divisor (1 or 3) was measured 3-4x slower,
-    # LLVM no longer vectorising its inner loop.
-    for j in range(co):
-        o = j * block
-        xs = (j // 3) * block
+        xs = (j // div) * block
         wj = w[j]
         for i in range(block):
             accd[o + i] += _dec(x[xs + i]) * wj
 
 
 @njit(cache=True, inline="always", fastmath=True, boundscheck=False)
-def _dense_fac8(accd, x0, x1, x2, x3, x4, x5, x6, x7, w, t, block, co):
-    # eight colour-factored cells at once
+def _dense_update4(accd, x0, x1, x2, x3, w, t, block, co, div):
+    # four cells at once (one accumulator pass for four cells):
+    # accd[j * block + i] += sum_m x_m[(j // div) * block + i] * w[t + m, j]
     for j in range(co):
         o = j * block
-        xs = (j // 3) * block
+        xs = (j // div) * block
+        w0, w1, w2, w3 = w[t, j], w[t + 1, j], w[t + 2, j], w[t + 3, j]
+        for i in range(block):
+            accd[o + i] += ((_dec(x0[xs + i]) * w0 + _dec(x1[xs + i]) * w1)
+                            + (_dec(x2[xs + i]) * w2 + _dec(x3[xs + i]) * w3))
+
+
+@njit(cache=True, inline="always", fastmath=True, boundscheck=False)
+def _dense_update8(accd, x0, x1, x2, x3, x4, x5, x6, x7, w, t, block, co, div):
+    # eight cells at once: accd[j * block + i] += sum_m x_m[(j // div) * block + i] * w[t + m, j]
+    for j in range(co):
+        o = j * block
+        xs = (j // div) * block
         w0, w1, w2, w3 = w[t, j], w[t + 1, j], w[t + 2, j], w[t + 3, j]
         w4, w5, w6, w7 = w[t + 4, j], w[t + 5, j], w[t + 6, j], w[t + 7, j]
         for i in range(block):
@@ -281,23 +258,16 @@ def _relight_kernel(cell, col_ptr, local, sq, dq, scale, keep, lvals, chan, bloc
                 else:
                     _sparse_update(accs, local, sq, e0, e1, w, co)
         t = 0
-        if fac:  # colour-factored (single, baseline)
-            while t + 8 <= nd:
-                _dense_fac8(accd, dq[ids[t]], dq[ids[t + 1]], dq[ids[t + 2]], dq[ids[t + 3]], dq[ids[t + 4]],
-                            dq[ids[t + 5]], dq[ids[t + 6]], dq[ids[t + 7]], wd, t, block, co)
-                t += 8
-            while t < nd:
-                _dense_fac(accd, dq[ids[t]], wd[t], block, co)
-                t += 1
+        div = 3 if fac else 1
         while t + 8 <= nd:
             _dense_update8(accd, dq[ids[t]], dq[ids[t + 1]], dq[ids[t + 2]], dq[ids[t + 3]], dq[ids[t + 4]],
-                           dq[ids[t + 5]], dq[ids[t + 6]], dq[ids[t + 7]], wd, t, block, co)
+                           dq[ids[t + 5]], dq[ids[t + 6]], dq[ids[t + 7]], wd, t, block, co, div)
             t += 8
         while t + 4 <= nd:
-            _dense_update4(accd, dq[ids[t]], dq[ids[t + 1]], dq[ids[t + 2]], dq[ids[t + 3]], wd, t, block, co)
+            _dense_update4(accd, dq[ids[t]], dq[ids[t + 1]], dq[ids[t + 2]], dq[ids[t + 3]], wd, t, block, co, div)
             t += 4
         while t < nd:
-            _dense_update(accd, dq[ids[t]], wd[t], block, co)
+            _dense_update(accd, dq[ids[t]], wd[t], block, co, div)
             t += 1
         for i in range(v1 - v0):
             for j in range(co):
