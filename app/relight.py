@@ -129,7 +129,11 @@ def _dec(x):
 
 @njit(cache=True, parallel=True, fastmath=True)
 def _energy_kernel(offsets, index, q, scale, size, nparts):
-    """Per-coefficient sum over vertices and value columns of (q |q| scale)^2 (size,) float64."""
+    """Per-coefficient sum over vertices and value columns of (q |q| scale)^2 (size,) float64.
+
+    Summed per output column, so a colourless group (the baseline) counts once per
+    channel, like the RGB groups.
+    """
     nv = offsets.shape[0] - 1
     fac = scale.shape[1] == 3 * q.shape[1]  # colour-factored: code column j // 3 (see Group)
     parts = np.zeros((nparts, size), np.float64)
@@ -411,6 +415,8 @@ def _dense_group(name: str, dense: np.ndarray, out_cols: int) -> Group:
     d = np.asarray(dense, dtype=np.float64)
     if d.ndim == 2:
         d = d[:, :, None]
+    if not (d.shape[2] == out_cols or (d.shape[2] == 1 and out_cols == 3)):  # full, or colourless
+        raise TransportError(f"{name}: dense transport with {d.shape[2]} columns for {out_cols} outputs")
     nz = np.any(d != 0, axis=2)
     counts = nz.sum(axis=1)
     offsets = np.zeros(len(d) + 1, np.int64)

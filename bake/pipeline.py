@@ -334,9 +334,9 @@ def build_single(mesh, material: Material, params: BakeParams, vis, clock: _Cloc
                        a["thickness"], material, factors, params.single_samples, params.single_terms,
                        bl_terms, params.bits, _offset_seed(params, 2),
                        basis_resolution=params.resolution,
-                       advance=clock.progress.advance)
+                       advance=clock.progress.advance, report=(colour := {}))
     clock.stages["single"].update({"terms": params.single_terms, "samples": params.single_samples,
-                                   "nnz": int(ss.nnz)})
+                                   "nnz": int(ss.nnz), **colour})
     # the baseline comes out of the same per-vertex kernel pass (its time is in "single")
     clock.stages["baseline"] = {"seconds": 0.0, "reused": False, "computed_in": "single",
                                 "terms": bl_terms, "nnz": int(bl.nnz)}
@@ -352,6 +352,8 @@ def build_single(mesh, material: Material, params: BakeParams, vis, clock: _Cloc
             "size": 6 * params.resolution ** 2, "albedo": albedo,
             "sigma_s": [float(x) for x in material.sigma_s], "sigma_t": [float(x) for x in material.sigma_t],
             "vertices": int(len(mesh.vertices)), "vertex_visibility_key": vis.key,
+            "colour_factored": bool(colour.get("colour_factored", False)),
+            "colour_fit_error": colour.get("colour_fit_error"),
             "material": material.to_dict(), "params": params.single_key_dict()}
     return arrays, meta
 

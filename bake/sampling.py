@@ -94,7 +94,7 @@ def poisson_samples(vertices_mm: np.ndarray, triangles: np.ndarray, spacing_mm: 
                       stacklevel=2)
     try:
         pts, nrm = _sample_in_child(v, t, r)
-    except OSError as e:  # no child interpreter can be started here
+    except _NoChild as e:
         warnings.warn(f"Poisson-disk sampling in this process ({e}); the samples depend on earlier "
                       "sampling calls in the same process", stacklevel=2)
         pts, nrm = _meshlab_poisson(v, t, r)
@@ -108,40 +108,61 @@ def poisson_samples(vertices_mm: np.ndarray, triangles: np.ndarray, spacing_mm: 
     return SampleSet(pts, nrm, areas, r)
 
 
-_CHILD = "import sys; from bake.sampling import _child_main; _child_main(sys.argv[1], sys.argv[2])"
+class _NoChild(Exception):
+    """No child interpreter could be started here."""
+
+
+#: The child's program: the parent's import path first (argv[3], JSON), then the sampler.
+_CHILD = ("import json, sys; sys.path[:0] = json.loads(sys.argv[3]); "
+          "from bake.sampling import _child_main; _child_main(sys.argv[1], sys.argv[2])")
 
 
 def _sample_in_child(v: np.ndarray, t: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`_meshlab_poisson` in a fresh interpreter; OSError if none can be started."""
+    """:func:`_meshlab_poisson` in a fresh interpreter.
+
+    Raises _NoChild when none can be started, MeshError when the sampler fails, crashes
+    or leaves no readable result.  The child gets this process's ``sys.path`` (so it
+    imports the same ``bake`` and ``pymeshlab``), its own working folder, no stdin.
+    """
+    import json
+
     if not sys.executable:
-        raise OSError("no Python executable to start")
+        raise _NoChild("no Python executable to start")
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([root] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
+    path = [root] + [p for p in sys.path if p and os.path.isdir(p) and p != root]
     with tempfile.TemporaryDirectory(prefix="translume-sampling-") as d:
         src, dst = os.path.join(d, "mesh.npz"), os.path.join(d, "samples.npz")
         np.savez(src, v=v, t=t, r=np.float64(r))
-        proc = subprocess.run([sys.executable, "-c", _CHILD, src, dst], env=env, cwd=d,
-                              stdin=subprocess.DEVNULL, capture_output=True, text=True)
-        if not os.path.exists(dst):
-            last = (proc.stderr.strip().splitlines() or ["no message"])[-1]
+        try:
+            proc = subprocess.run([sys.executable, "-c", _CHILD, src, dst, json.dumps(path)], cwd=d,
+                                  stdin=subprocess.DEVNULL, capture_output=True, text=True, errors="replace")
+        except OSError as e:
+            raise _NoChild(str(e)) from None
+        last = (proc.stderr.strip().splitlines() or ["no message"])[-1]
+        if proc.returncode != 0 or not os.path.exists(dst):
             raise MeshError(f"Poisson-disk sampling failed (child exit code {proc.returncode}): {last}")
-        with np.load(dst) as z:
-            if "error" in z:
-                raise MeshError(f"Poisson-disk sampling failed: {z['error']}")
-            return z["points"], z["normals"]
+        try:
+            with np.load(dst) as z:
+                if "error" in z:
+                    raise MeshError(f"Poisson-disk sampling failed: {z['error']}")
+                return np.array(z["points"]), np.array(z["normals"])
+        except (OSError, ValueError, EOFError, KeyError) as e:  # unreadable result
+            raise MeshError(f"Poisson-disk sampling left no readable result ({type(e).__name__}: {e})") from None
 
 
 def _child_main(src: str, dst: str) -> None:
-    """Entry point of the sampling child: mesh from ``src`` (.npz), samples or the error to ``dst``."""
+    """Entry point of the sampling child: mesh from ``src`` (.npz), samples or the error to ``dst``
+    (written under another name and renamed, so the parent never reads half a file)."""
     with np.load(src) as z:
         v, t, r = z["v"], z["t"], float(z["r"])
+    part = dst + ".part.npz"
     try:
         pts, nrm = _meshlab_poisson(v, t, r)
     except Exception as e:  # reported by the parent as one MeshError line
-        np.savez(dst, error=np.array(f"{type(e).__name__}: {e}"))
-        return
-    np.savez(dst, points=pts, normals=nrm)
+        np.savez(part, error=np.array(f"{type(e).__name__}: {e}"))
+    else:
+        np.savez(part, points=pts, normals=nrm)
+    os.replace(part, dst)
 
 
 def _meshlab_poisson(v: np.ndarray, t: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray]:

@@ -201,10 +201,16 @@ def single_coefficients(material: Material) -> tuple[np.ndarray, np.ndarray, flo
     return sigma_s, sigma_t, float(LUMINANCE @ sigma_t)
 
 
+#: Largest per-channel error of the rank-1 colour fit (relative L2 over the kept
+#: single-scattering coefficients) at which the bake stores colour-factored codes.
+COLOUR_FIT_TOLERANCE = 0.01
+
+
 def single_transport(vis16: np.ndarray, normals: np.ndarray, thickness: np.ndarray, material: Material,
                      factors, samples: int, terms: int, bl_terms: int, bits: int,
                      seed: int | None = 0, chunk: int = 8192,
-                     table_nodes: int | None = None, basis_resolution: int = 32, advance=None):
+                     table_nodes: int | None = None, basis_resolution: int = 32, advance=None,
+                     report: dict | None = None):
     """Compressed single-scattering and baseline transport of every vertex.
 
     vis16 : (V, 192) packed visibility; normals : (V, 3) unit; thickness : (V,) mm;
@@ -213,8 +219,10 @@ def single_transport(vis16: np.ndarray, normals: np.ndarray, thickness: np.ndarr
     size 6144; any power of two >= 16); ``ss`` has
     3K value columns (column k*3 + c) sharing one index set per vertex, chosen by the energy
     summed over all columns, stored colour-factored (one code per entry and k, the
-    colour of each vertex and k in its scales: ``bake.transport.pack_colour_factored``);
-    ``bl`` is colourless.  Values use the square-root code per row and column
+    colour of each vertex and k in its scales: ``bake.transport.pack_colour_factored``)
+    when the rank-1 colour fit is within :data:`COLOUR_FIT_TOLERANCE` in every channel,
+    else with RGB codes (3K code columns); ``report`` (a dict, optional) receives
+    ``colour_fit_error`` (per channel) and ``colour_factored``.  ``bl`` is colourless.  Values use the square-root code per row and column
     (``bake.transport_kernels.pack_sparse_parallel``, the semantics of
     ``bake.transport.pack_sparse``; ``seed=None``: no dither).  table_nodes : nodes of the
     per-vertex depth-integral table over cos_t (default
@@ -222,7 +230,7 @@ def single_transport(vis16: np.ndarray, normals: np.ndarray, thickness: np.ndarr
     ``advance(k)`` (optional) is called after every chunk of k vertices.
     """
     from .single_kernels import DEPTH_TABLE_NODES, FACE_TABLE_ARRAY, single_kernel
-    from .transport import concat_sparse, pack_colour_factored
+    from .transport import concat_sparse, factor_colour, pack_factored
     from .transport_kernels import pack_sparse_parallel
 
     r = SINGLE_RESOLUTION
@@ -237,7 +245,8 @@ def single_transport(vis16: np.ndarray, normals: np.ndarray, thickness: np.ndarr
     light = np.ascontiguousarray(np.moveaxis(np.asarray(factors.light, dtype=np.float64), 0, -1))
     nrm = np.ascontiguousarray(normals, dtype=np.float64)
     dmm = np.ascontiguousarray(thickness, dtype=np.float64)
-    ss_parts, bl_parts = [], []
+    fac_parts, rgb_parts, bl_parts = [], [], []
+    res, tot = np.zeros(3), np.zeros(3)
     n = len(nrm)
     for part, lo in enumerate(range(0, max(n, 1), chunk)):
         hi = min(n, lo + chunk)
@@ -247,11 +256,22 @@ def single_transport(vis16: np.ndarray, normals: np.ndarray, thickness: np.ndarr
             sigma_lum, xi, int(terms), int(bl_terms), fine,
             DEPTH_TABLE_NODES if table_nodes is None else int(table_nodes))
         sd = None if seed is None else int(seed) * 7919 + 2 * part
-        ss_parts.append(pack_colour_factored(idx, val, bits, size, sd))
+        K = val.shape[2] // 3
+        a, colour = factor_colour(val, K)
+        fit = np.einsum("nkg,ngc->nkgc", a, colour)
+        v4 = np.asarray(val, np.float64).reshape(fit.shape)
+        res += ((v4 - fit) ** 2).sum(axis=(0, 1, 2))
+        tot += (v4 ** 2).sum(axis=(0, 1, 2))
+        fac_parts.append(pack_factored(idx, a, colour, bits, size, sd))
+        rgb_parts.append(pack_sparse_parallel(idx, val, bits, size, sd))
         bl_parts.append(pack_sparse_parallel(bidx, bval, bits, size, None if sd is None else sd + 1))
         if advance is not None:
             advance(hi - lo)
-    return concat_sparse(ss_parts), concat_sparse(bl_parts)
+    err = np.sqrt(res / np.maximum(tot, 1e-300))
+    factored = bool(err.max() <= COLOUR_FIT_TOLERANCE)
+    if report is not None:
+        report.update(colour_fit_error=[round(float(e), 6) for e in err], colour_factored=factored)
+    return concat_sparse(fac_parts if factored else rgb_parts), concat_sparse(bl_parts)
 
 
 def evaluate_single(ss, view: np.ndarray, normals: np.ndarray, w_o: np.ndarray, eta: float,

@@ -212,15 +212,21 @@ def pack_colour_factored(idx: np.ndarray, vals: np.ndarray, bits: int, size: int
     One colourless code per entry and group (:func:`factor_colour`), quantised like
     :func:`pack_sparse`; the colour goes into the scales, (n, 3G).  Storage and the
     run-time reads fall by 3x; the rank-1 colour fit is the only extra approximation
-    (0.17% relative L2 on the paper teapot's single scattering, docs/BENCHMARKS.md).
+    (0.17% relative L2 on the paper teapot's single scattering, docs/BENCHMARKS.md; the
+    bake checks it per channel and keeps RGB codes where it is worse, bake.single).
     """
+    v = np.asarray(vals)
+    a, colour = factor_colour(v, v.shape[2] // 3)
+    return pack_factored(idx, a, colour, bits, size, seed)
+
+
+def pack_factored(idx: np.ndarray, a: np.ndarray, colour: np.ndarray, bits: int, size: int,
+                  seed: int | None) -> SparseVectors:
+    """Pack the factors of :func:`factor_colour`: codes of ``a`` (n, k, G), scales x ``colour``."""
     from .transport_kernels import pack_sparse_parallel
 
-    v = np.asarray(vals)
-    groups = v.shape[2] // 3
-    a, colour = factor_colour(v, groups)
     sv = pack_sparse_parallel(idx, a, bits, size, seed)
-    scale = (sv.scale[:, :, None] * colour).reshape(len(colour), 3 * groups).astype(np.float32)
+    scale = (sv.scale[:, :, None] * colour).reshape(len(colour), 3 * colour.shape[1]).astype(np.float32)
     return SparseVectors(sv.offsets, sv.index, sv.q, scale, bits, size)
 
 

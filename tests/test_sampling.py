@@ -80,6 +80,13 @@ def test_sampler_failures_are_one_mesh_error(monkeypatch, tmp_path):
     monkeypatch.setattr(sampling, "_CHILD", "import sys; sys.stderr.write('boom\\n'); sys.exit(3)")
     with pytest.raises(MeshError, match=r"exit code 3\): boom"):
         poisson_samples(v, t, 1.0)
+    # stderr that is not UTF-8, and a result file that is not an npz: still one MeshError
+    monkeypatch.setattr(sampling, "_CHILD", "import sys; sys.stderr.buffer.write(b'\\xff\\xfe'); sys.exit(1)")
+    with pytest.raises(MeshError, match="exit code 1"):
+        poisson_samples(v, t, 1.0)
+    monkeypatch.setattr(sampling, "_CHILD", "import sys; open(sys.argv[2], 'wb').write(b'PK')")
+    with pytest.raises(MeshError, match="no readable result"):
+        poisson_samples(v, t, 1.0)
     monkeypatch.undo()
     # an exception inside the sampler comes back as its message
     src, dst = tmp_path / "in.npz", tmp_path / "out.npz"

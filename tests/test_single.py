@@ -495,3 +495,34 @@ def test_kernel_depth_sum_converges_to_the_exact_depth_integral():
         errs.append(np.abs(got / want - 1).max())
     assert all(e2 <= e1 * 1.0001 for e1, e2 in zip(errs, errs[1:])), errs
     assert errs[-1] < 1e-3 and errs[-1] < errs[0] / 20, errs
+
+
+def test_colour_fit_falls_back_to_rgb_codes_when_the_colour_varies(monkeypatch):
+    """The bake keeps colour-factored codes only while the rank-1 colour fit is within
+    COLOUR_FIT_TOLERANCE per channel; a strongly chromatic medium gets RGB codes."""
+    import bake.single as single
+    from assets.materials import Material
+    from bake.phase import factor_phase
+
+    rng = np.random.default_rng(8)
+    nv = 300
+    n = rng.normal(size=(nv, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    vis = rng.integers(0, 256, size=(nv, 192), dtype=np.uint8)  # random packed visibility
+    thick = rng.uniform(0.5, 50.0, size=nv)
+    white = np.ones(6144)
+    for mat, factored in ((Material((1.0, 1.0, 1.0), (0.01, 0.01, 0.01), 1.3, 0.0), True),
+                          (Material((0.05, 2.0, 40.0), (0.001, 0.5, 5.0), 1.0, 0.0), False)):
+        f = factor_phase(mat.g, 1, 16)
+        report = {}
+        ss, _ = single.single_transport(vis, n, thick, mat, f, 8, 32, 32, 8, seed=None, report=report)
+        assert report["colour_factored"] is factored and ss.factored is factored
+        assert (max(report["colour_fit_error"]) <= single.COLOUR_FIT_TOLERANCE) is factored
+        if factored:  # the factored codes decode to the radiance of RGB codes (forced here)
+            monkeypatch.setattr(single, "COLOUR_FIT_TOLERANCE", -1.0)
+            rgb, _ = single.single_transport(vis, n, thick, mat, f, 8, 32, 32, 8, seed=None)
+            monkeypatch.undo()
+            assert not rgb.factored and rgb.q.shape[1] == 3
+            got = single.evaluate_single(ss, f.view, n, n, mat.eta, white)
+            want = single.evaluate_single(rgb, f.view, n, n, mat.eta, white)
+            np.testing.assert_allclose(got, want, atol=0.02 * np.abs(want).max())
