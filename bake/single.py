@@ -245,33 +245,36 @@ def single_transport(vis16: np.ndarray, normals: np.ndarray, thickness: np.ndarr
     light = np.ascontiguousarray(np.moveaxis(np.asarray(factors.light, dtype=np.float64), 0, -1))
     nrm = np.ascontiguousarray(normals, dtype=np.float64)
     dmm = np.ascontiguousarray(thickness, dtype=np.float64)
-    fac_parts, rgb_parts, bl_parts = [], [], []
-    res, tot = np.zeros(3), np.zeros(3)
     n = len(nrm)
-    for part, lo in enumerate(range(0, max(n, 1), chunk)):
-        hi = min(n, lo + chunk)
-        cnt, idx, val, bcnt, bidx, bval = single_kernel(
-            np.ascontiguousarray(vis16[lo:hi]), nrm[lo:hi], dmm[lo:hi], texel_directions(r),
-            texel_solid_angles(r), FACE_TABLE_ARRAY, light, float(material.eta), sigma_s, sigma_t,
-            sigma_lum, xi, int(terms), int(bl_terms), fine,
-            DEPTH_TABLE_NODES if table_nodes is None else int(table_nodes))
-        sd = None if seed is None else int(seed) * 7919 + 2 * part
-        K = val.shape[2] // 3
-        a, colour = factor_colour(val, K)
-        fit = np.einsum("nkg,ngc->nkgc", a, colour)
-        v4 = np.asarray(val, np.float64).reshape(fit.shape)
-        res += ((v4 - fit) ** 2).sum(axis=(0, 1, 2))
-        tot += (v4 ** 2).sum(axis=(0, 1, 2))
-        fac_parts.append(pack_factored(idx, a, colour, bits, size, sd))
-        rgb_parts.append(pack_sparse_parallel(idx, val, bits, size, sd))
+
+    def chunks():
+        for part, lo in enumerate(range(0, max(n, 1), chunk)):
+            hi = min(n, lo + chunk)
+            out = single_kernel(
+                np.ascontiguousarray(vis16[lo:hi]), nrm[lo:hi], dmm[lo:hi], texel_directions(r),
+                texel_solid_angles(r), FACE_TABLE_ARRAY, light, float(material.eta), sigma_s, sigma_t,
+                sigma_lum, xi, int(terms), int(bl_terms), fine,
+                DEPTH_TABLE_NODES if table_nodes is None else int(table_nodes))
+            yield hi - lo, (None if seed is None else int(seed) * 7919 + 2 * part), out
+
+    ss_parts, bl_parts = [], []
+    res, tot = np.zeros(3), np.zeros(3)
+    tolerance = COLOUR_FIT_TOLERANCE
+    for count, sd, (cnt, idx, val, bcnt, bidx, bval) in chunks():
+        a, colour, r2, t2 = factor_colour(val, val.shape[2] // 3, with_error=True)
+        res += r2
+        tot += t2
+        ss_parts.append(pack_factored(idx, a, colour, bits, size, sd))
         bl_parts.append(pack_sparse_parallel(bidx, bval, bits, size, None if sd is None else sd + 1))
         if advance is not None:
-            advance(hi - lo)
+            advance(count)
     err = np.sqrt(res / np.maximum(tot, 1e-300))
-    factored = bool(err.max() <= COLOUR_FIT_TOLERANCE)
+    factored = bool(err.max() <= tolerance)
+    if not factored:  # a second pass with RGB codes (chromatic media only)
+        ss_parts = [pack_sparse_parallel(idx, val, bits, size, sd) for _, sd, (_, idx, val, *_) in chunks()]
     if report is not None:
         report.update(colour_fit_error=[round(float(e), 6) for e in err], colour_factored=factored)
-    return concat_sparse(fac_parts if factored else rgb_parts), concat_sparse(bl_parts)
+    return concat_sparse(ss_parts), concat_sparse(bl_parts)
 
 
 def evaluate_single(ss, view: np.ndarray, normals: np.ndarray, w_o: np.ndarray, eta: float,

@@ -183,26 +183,35 @@ def pack_sparse(idx: np.ndarray, vals: np.ndarray, bits: int, size: int,
     return SparseVectors(offsets, idx[keep].astype(np.uint16), q[keep], scale, bits, size)
 
 
-def factor_colour(vals: np.ndarray, groups: int) -> tuple[np.ndarray, np.ndarray]:
+def factor_colour(vals: np.ndarray, groups: int, with_error: bool = False):
     """Rank-1 colour factorisation per row and group: vals[r, e, 3g + ch] ~ a[r, e, g] * c[r, g, ch].
 
     vals (n, k, 3 groups) float.  ``c[r, g]`` is the dominant right singular vector of
     the (k, 3) block of row r and group g (unit length, sign chosen so that its sum is
     >= 0) and ``a = vals . c`` the projection, which is the best rank-1 fit in L2.
-    Returns a (n, k, groups) float64 and c (n, groups, 3) float64.
+    Returns a (n, k, groups) float64 and c (n, groups, 3) float64; with ``with_error``
+    also the fit's squared residual and the values' squared sum per channel, (3,) each,
+    summed over rows, entries and groups (from the Gram matrices: the residual of
+    channel ch is G[ch, ch] - lambda c[ch]^2).
     """
     v = np.asarray(vals, dtype=np.float64)
     n, k, cols = v.shape
     if cols != 3 * groups:
         raise ValueError(f"expected {3 * groups} columns (groups x RGB), got {cols}")
-    b = v.reshape(n, k, groups, 3)
-    gram = np.einsum("nkgc,nkgd->ngcd", b, b)
-    _, vec = np.linalg.eigh(gram)             # ascending eigenvalues
+    from .transport_kernels import colour_gram, colour_project
+
+    gram = colour_gram(np.ascontiguousarray(v), groups)   # (n, groups, 3, 3)
+    lam, vec = np.linalg.eigh(gram)           # ascending eigenvalues
     c = vec[..., :, -1]                        # (n, groups, 3)
     c = np.where(c.sum(axis=-1, keepdims=True) < 0, -c, c)
     zero = ~np.any(gram.reshape(n, groups, 9) != 0, axis=-1)
     c[zero] = 1.0 / np.sqrt(3.0)
-    return np.einsum("nkgc,ngc->nkg", b, c), c
+    a = colour_project(np.ascontiguousarray(v), np.ascontiguousarray(c))
+    if not with_error:
+        return a, c
+    diag = np.einsum("ngcc->ngc", gram)
+    res = np.maximum(diag - lam[..., -1:] * c * c, 0.0).sum(axis=(0, 1))
+    return a, c, res, diag.sum(axis=(0, 1))
 
 
 def pack_colour_factored(idx: np.ndarray, vals: np.ndarray, bits: int, size: int,

@@ -189,3 +189,34 @@ def pack_sparse_parallel(idx: np.ndarray, vals: np.ndarray, bits: int, size: int
     qk = q[keep]
     return SparseVectors(offsets, np.asarray(idx)[keep].astype(np.uint16), qk[:, 0] if flat else qk,
                          scale[:, 0] if flat else scale, bits, size)
+
+
+@nb.njit(parallel=True, cache=True)
+def colour_gram(vals, groups):
+    """(n, groups, 3, 3) float64 Gram matrices sum_e vals[r, e, 3g + c] vals[r, e, 3g + d]."""
+    n, k, _ = vals.shape
+    out = np.zeros((n, groups, 3, 3))
+    for r in nb.prange(n):
+        for e in range(k):
+            for g in range(groups):
+                for c in range(3):
+                    x = np.float64(vals[r, e, 3 * g + c])
+                    for d in range(3):
+                        out[r, g, c, d] += x * np.float64(vals[r, e, 3 * g + d])
+    return out
+
+
+@nb.njit(parallel=True, cache=True)
+def colour_project(vals, colour):
+    """(n, k, groups) float64 projections sum_c vals[r, e, 3g + c] colour[r, g, c]."""
+    n, k, _ = vals.shape
+    groups = colour.shape[1]
+    out = np.empty((n, k, groups))
+    for r in nb.prange(n):
+        for e in range(k):
+            for g in range(groups):
+                s = 0.0
+                for c in range(3):
+                    s += np.float64(vals[r, e, 3 * g + c]) * colour[r, g, c]
+                out[r, e, g] = s
+    return out

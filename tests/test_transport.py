@@ -214,8 +214,11 @@ def test_colour_factored_pack_is_the_best_rank_one_colour_fit():
     assert np.all(np.abs(got - exact).reshape(n, k, G, 3) <= bound * (1 + 1e-5) + 1e-12)
     # colour varying along the vector: the stored values are the best rank-1 fit (SVD per row and group)
     noisy = exact * rng.uniform(0.7, 1.3, size=exact.shape)
-    fa, fc = factor_colour(noisy, G)
+    fa, fc, res, tot = factor_colour(noisy, G, with_error=True)
     fit = np.einsum("nkg,ngc->nkgc", fa, fc)
+    d = (noisy.reshape(n, k, G, 3) - fit)
+    np.testing.assert_allclose(res, (d ** 2).sum(axis=(0, 1, 2)), rtol=1e-8)
+    np.testing.assert_allclose(tot, (noisy ** 2).reshape(n, k, G, 3).sum(axis=(0, 1, 2)), rtol=1e-12)
     for r in range(0, n, 7):
         for g in range(G):
             m = noisy[r].reshape(k, G, 3)[:, g]
