@@ -277,15 +277,10 @@ class GroundShading:
         if visibility is None and not shadows:
             visibility = np.ones((len(positions), len(self.dirs)), dtype=bool)
         elif visibility is None:
-            sub = cubemap.texel_directions(2 * res).reshape(6, res, 2, res, 2, 3)
-            sub = sub.transpose(0, 1, 3, 2, 4, 5).reshape(-1, 4, 3)[self.upper]
-            shift = 0.25 * float(spacing) * np.array([[1, 1], [-1, 1], [1, -1], [-1, -1]])
-            pos = np.asarray(positions, np.float64)
-            visibility = np.zeros((len(pos), len(self.dirs)), np.float32)
-            for m in range(4):  # sub-direction m from cell quarter 3 - m (decorrelated strata)
-                o = pos + np.array([shift[3 - m, 0], 0.0, shift[3 - m, 1]])
-                visibility += ray_visibility(o, sub[:, m], vertices, triangles)
-            visibility /= 4.0
+            from bake.vis_embree import _scene, box_filtered_visibility
+
+            scene, o3d = _scene(vertices, triangles, "the viewer's ground shadow")
+            visibility = box_filtered_visibility(scene, o3d, positions, self.upper, res, spacing)
         self.visibility = np.asarray(visibility, dtype=np.float32)
 
     def coarse_power(self, cube: np.ndarray) -> np.ndarray:

@@ -73,32 +73,16 @@ class GroundPlane:
         return plane
 
     def _soft_visibility(self, radius: float) -> np.ndarray:
-        """(G*G, 6*16*16) float32 fraction of each upper-hemisphere texel seen past the object.
+        """(G*G, 6*16*16) float32 fraction of each upper-hemisphere texel seen past the object
+        (a box filter over the cell and the texel: bake.vis_embree.box_filtered_visibility)."""
+        from bake.vis_embree import box_filtered_visibility
 
-        Four rays per grid cell and texel: the texel's 2x2 sub-texel directions (the
-        32-resolution texel centres inside it), each from another quarter of the cell,
-        so the value is a box filter of the visibility over the cell and the texel's solid
-        angle: the shadow edge is a smooth ramp rather than a staircase of cells.
-        """
         g = PLANE_SHADOW_GRID
-        r = PLANE_VIS_RES
-        centre_dirs = texel_directions(r).reshape(-1, 3)
+        centre_dirs = texel_directions(PLANE_VIS_RES).reshape(-1, 3)
         up = np.flatnonzero(centre_dirs[:, 1] > 0)
-        sub = texel_directions(2 * r).reshape(6, r, 2, r, 2, 3).transpose(0, 1, 3, 2, 4, 5).reshape(-1, 4, 3)[up]
-        cell = self.size / g
-        quarter = np.array([[-0.25, -0.25], [0.25, -0.25], [-0.25, 0.25], [0.25, 0.25]]) * cell
-        offsets = np.zeros((4, 3))
-        offsets[:, 0], offsets[:, 2] = quarter[[3, 2, 0, 1], 0], quarter[[3, 2, 0, 1], 1]  # decorrelated strata
         pts = self.grid(g).reshape(-1, 3) + [0.0, 1e-3 * radius, 0.0]
         vis = np.zeros((len(pts), len(centre_dirs)), np.float32)
-        seen = np.zeros((len(pts), len(up)), np.float32)
-        for m in range(4):
-            rays = np.empty((len(pts) * len(up), 6), np.float32)
-            rays[:, :3] = np.repeat(pts + offsets[m], len(up), axis=0)
-            rays[:, 3:] = np.tile(sub[:, m], (len(pts), 1))
-            occ = self.scene.test_occlusions(self.o3d.core.Tensor(rays)).numpy().reshape(len(pts), len(up))
-            seen += ~occ
-        vis[:, up] = seen / 4.0
+        vis[:, up] = box_filtered_visibility(self.scene, self.o3d, pts, up, PLANE_VIS_RES, self.size / g)
         return vis
 
     def grid(self, n: int) -> np.ndarray:

@@ -74,6 +74,13 @@ def texel_directions(resolution: int) -> np.ndarray:
     return _texel_directions(int(resolution))
 
 
+def subtexel_directions(resolution: int) -> np.ndarray:
+    """The four texel centres of the ``2R`` cube inside every texel of the ``R`` cube:
+    ``(6 R^2, 4, 3)`` float64, rows in the flat texel order ``f R^2 + row R + col``."""
+    r = int(resolution)
+    return texel_directions(2 * r).reshape(6, r, 2, r, 2, 3).transpose(0, 1, 3, 2, 4, 5).reshape(-1, 4, 3)
+
+
 def _corner_integral(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return np.arctan2(x * y, np.sqrt(x * x + y * y + 1.0))
 

@@ -11,7 +11,7 @@ from typing import Callable
 
 import numpy as np
 
-from .cubemap import _hemisphere_mask, texel_directions
+from .cubemap import _hemisphere_mask, subtexel_directions, texel_directions
 from .errors import BackendError
 
 #: Rays per ``test_occlusions`` call; bounds the temporary (rays x 6 float32) buffer.
@@ -99,3 +99,26 @@ def benchmark_embree(vertices: np.ndarray, triangles: np.ndarray, n_points: int 
     return {"backend": "embree", "points": n_points, "seconds": dt, "rays": rays,
             "rays_per_s": rays / dt, "cubes_per_s": n_points / dt,
             "visible_fraction": float(vis.mean())}
+
+
+def box_filtered_visibility(scene, o3d, points: np.ndarray, texels: np.ndarray, resolution: int,
+                            spacing: float) -> np.ndarray:
+    """(P, D) float32: the fraction of cube texels ``texels`` (flat indices at ``resolution``)
+    that points of a horizontal grid with cell size ``spacing`` see past ``scene``.
+
+    Four rays per point and texel (the ground plane of the renderer and the viewer's
+    ground): the texel's four sub-texel directions (:func:`bake.cubemap.subtexel_directions`),
+    sub-direction m from quarter 3 - m of the point's x-z cell, so the value is a box filter
+    over the cell and the texel's solid angle and a shadow edge is a ramp, not a staircase.
+    ``scene, o3d`` as returned by :func:`_scene`.
+    """
+    pts = np.asarray(points, np.float64)
+    sub = subtexel_directions(resolution)[np.asarray(texels)]
+    shift = 0.25 * float(spacing) * np.array([[1.0, 1.0], [-1.0, 1.0], [1.0, -1.0], [-1.0, -1.0]])
+    seen = np.zeros((len(pts), len(sub)), np.float32)
+    for m in range(4):
+        rays = np.empty((len(pts) * len(sub), 6), np.float32)
+        rays[:, :3] = np.repeat(pts + [shift[3 - m, 0], 0.0, shift[3 - m, 1]], len(sub), axis=0)
+        rays[:, 3:] = np.tile(sub[:, m], (len(pts), 1))
+        seen += ~scene.test_occlusions(o3d.core.Tensor(rays)).numpy().reshape(len(pts), len(sub))
+    return seen / 4.0

@@ -61,3 +61,18 @@ def test_box_downsample_preserves_mean():
     assert b.shape == (3, 6, 4, 4)
     assert np.allclose(b.mean(axis=(-1, -2)), c.mean(axis=(-1, -2)))
     assert b[0, 2, 1, 3] == pytest.approx(c[0, 2, 2:4, 6:8].mean())
+
+
+def test_subtexel_directions_lie_in_their_parent_texel():
+    from bake.cubemap import direction_to_index, subtexel_directions, texel_directions
+
+    for r in (8, 16):
+        sub = subtexel_directions(r)
+        assert sub.shape == (6 * r * r, 4, 3)
+        parent = direction_to_index(sub.reshape(-1, 3), r).reshape(-1, 4)
+        np.testing.assert_array_equal(parent, np.arange(6 * r * r)[:, None].repeat(4, axis=1))
+        # the four are distinct and centred on the parent's centre direction
+        c = sub.mean(axis=1)
+        c /= np.linalg.norm(c, axis=1, keepdims=True)
+        assert np.abs(c - texel_directions(r).reshape(-1, 3)).max() < 5e-3  # gnomonic distortion only
+        assert len(np.unique(sub.reshape(-1, 3).round(12), axis=0)) == 4 * 6 * r * r
