@@ -897,8 +897,6 @@ def _exact_products(data: TransportData, name: str, L: np.ndarray) -> np.ndarray
     vals = g.values()
     rows = g.rows()
     nv = len(g.offsets) - 1
-    if vals.shape[1] == 1:
-        return np.stack([np.bincount(rows, vals[:, 0] * L[g.index, c], minlength=nv) for c in range(3)], 1)
     return np.stack([np.bincount(rows, vals[:, j] * L[g.index, j % 3], minlength=nv)
                      for j in range(vals.shape[1])], 1)
 

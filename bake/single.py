@@ -222,7 +222,8 @@ def single_transport(vis16: np.ndarray, normals: np.ndarray, thickness: np.ndarr
     colour of each vertex and k in its scales: ``bake.transport.pack_colour_factored``)
     when the rank-1 colour fit is within :data:`COLOUR_FIT_TOLERANCE` in every channel,
     else with RGB codes (3K code columns); ``report`` (a dict, optional) receives
-    ``colour_fit_error`` (per channel) and ``colour_factored``.  ``bl`` is colourless.  Values use the square-root code per row and column
+    ``colour_fit_error`` (per channel) and ``colour_factored``.  ``bl`` is colourless.
+    Values use the square-root code per row and column
     (``bake.transport_kernels.pack_sparse_parallel``, the semantics of
     ``bake.transport.pack_sparse``; ``seed=None``: no dither).  table_nodes : nodes of the
     per-vertex depth-integral table over cos_t (default
@@ -259,7 +260,6 @@ def single_transport(vis16: np.ndarray, normals: np.ndarray, thickness: np.ndarr
 
     ss_parts, bl_parts = [], []
     res, tot = np.zeros(3), np.zeros(3)
-    tolerance = COLOUR_FIT_TOLERANCE
     for count, sd, (cnt, idx, val, bcnt, bidx, bval) in chunks():
         a, colour, r2, t2 = factor_colour(val, val.shape[2] // 3, with_error=True)
         res += r2
@@ -269,7 +269,7 @@ def single_transport(vis16: np.ndarray, normals: np.ndarray, thickness: np.ndarr
         if advance is not None:
             advance(count)
     err = np.sqrt(res / np.maximum(tot, 1e-300))
-    factored = bool(err.max() <= tolerance)
+    factored = bool(err.max() <= COLOUR_FIT_TOLERANCE)
     if not factored:  # a second pass with RGB codes (chromatic media only)
         ss_parts = [pack_sparse_parallel(idx, val, bits, size, sd) for _, sd, (_, idx, val, *_) in chunks()]
     if report is not None:

@@ -194,19 +194,19 @@ def factor_colour(vals: np.ndarray, groups: int, with_error: bool = False):
     summed over rows, entries and groups (from the Gram matrices: the residual of
     channel ch is G[ch, ch] - lambda c[ch]^2).
     """
-    v = np.asarray(vals, dtype=np.float64)
+    v = np.ascontiguousarray(vals)  # the kernels accumulate in float64 whatever the input type
     n, k, cols = v.shape
     if cols != 3 * groups:
         raise ValueError(f"expected {3 * groups} columns (groups x RGB), got {cols}")
     from .transport_kernels import colour_gram, colour_project
 
-    gram = colour_gram(np.ascontiguousarray(v), groups)   # (n, groups, 3, 3)
+    gram = colour_gram(v, groups)             # (n, groups, 3, 3)
     lam, vec = np.linalg.eigh(gram)           # ascending eigenvalues
     c = vec[..., :, -1]                        # (n, groups, 3)
     c = np.where(c.sum(axis=-1, keepdims=True) < 0, -c, c)
     zero = ~np.any(gram.reshape(n, groups, 9) != 0, axis=-1)
     c[zero] = 1.0 / np.sqrt(3.0)
-    a = colour_project(np.ascontiguousarray(v), np.ascontiguousarray(c))
+    a = colour_project(v, np.ascontiguousarray(c))
     if not with_error:
         return a, c
     diag = np.einsum("ngcc->ngc", gram)
