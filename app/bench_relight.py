@@ -3,7 +3,7 @@
 Reported (all wall clock on this machine, medians over ``--repeats``):
 
 * ``relight_ms``: one lighting change through ``RelightEngine.set_environment``
-  (rotate + bin the environment, Haar, pick the L terms, all transport products);
+  (rotate + bin the environment, wavelet transforms, pick the L terms per basis, all transport products);
   ``products_ms`` the transport products alone (``set_lighting`` of a ready cube);
   ``fps`` = 1000 / (relight_ms + view_ms).
 * ``view_ms``: one camera change (``shade``: F_t, h_k(w_o'), specular per vertex), median
@@ -13,7 +13,7 @@ Reported (all wall clock on this machine, medians over ``--repeats``):
 * memory bandwidth measured in the same run: numpy ``sum`` over a 256 MB float32
   array (one thread) and a numba ``prange`` read of it (all threads); ``ratio`` =
   achieved / the threaded figure.
-* ``kernel_ms``: the products without the lighting Haar transform and term selection
+* ``kernel_ms``: the products without the lighting transforms and term selection
   (``products_ms`` minus the median selection time); ``achieved_gb_s`` uses it.
 * ``scipy_ms``: the same products as one plain ``scipy.sparse`` CSR mat-vec per
   transport group on the same data (float32; the group's C columns are the rows
@@ -111,23 +111,27 @@ def scipy_matrices(data, groups=None) -> dict:
         r = (rows[:, None] * co + np.arange(co)[None, :]).ravel()
         c = (idx[:, None] * 3 + (np.arange(co) % 3)[None, :]).ravel()
         v = vals.ravel()
-        out[name] = (sp.csr_matrix((v, (r, c)), shape=(nv * co, 6144 * 3), dtype=np.float32), co)
+        out[name] = (sp.csr_matrix((v, (r, c)), shape=(nv * co, 6144 * 3), dtype=np.float32), co, g.basis)
     return out
 
 
-def scipy_products(mats: dict, keep: np.ndarray, lvals: np.ndarray) -> dict:
-    """The products <T, L> of every group, (V, C) float32, with scipy.sparse mat-vecs."""
-    L = np.zeros((6144, 3), np.float32)
-    L[keep] = lvals
-    flat = L.reshape(-1)
-    return {name: (m @ flat).reshape(-1, co) for name, (m, co) in mats.items()}
+def scipy_products(mats: dict, selection: dict) -> dict:
+    """The products <T, L> of every group, (V, C) float32, with scipy.sparse mat-vecs;
+    ``selection`` maps each lighting basis to (kept indices, (L, 3) values), as
+    ``RelightEngine._select`` returns it."""
+    flat = {}
+    for basis, (keep, lvals) in selection.items():
+        L = np.zeros((6144, 3), np.float32)
+        L[keep] = lvals
+        flat[basis] = L.reshape(-1)
+    return {name: (m @ flat[basis]).reshape(-1, co) for name, (m, co, basis) in mats.items()}
 
 
-def scipy_baseline(data, keep: np.ndarray, lvals: np.ndarray, repeats: int, groups=None) -> float:
+def scipy_baseline(data, selection: dict, repeats: int, groups=None) -> float:
     """Median ms of the products as one scipy.sparse CSR mat-vec per transport group."""
     mats = scipy_matrices(data, groups)
-    scipy_products(mats, keep, lvals)
-    return _median_ms(lambda _: scipy_products(mats, keep, lvals), max(3, repeats // 4))
+    scipy_products(mats, selection)
+    return _median_ms(lambda _: scipy_products(mats, selection), max(3, repeats // 4))
 
 
 def cmd_bench_relight(ns) -> int:
@@ -178,10 +182,10 @@ def cmd_bench_relight(ns) -> int:
         view(k)
     view_ms = _median_ms(view, ns.repeats)
     bw = memory_bandwidth()
-    keep, lvals = engine._select(cube)
+    selection = engine._select(cube)
     select_ms = _median_ms(lambda k: engine._select(cube), ns.repeats)
     kernel_ms = max(products_ms - select_ms, 1e-3)
-    scipy_ms = scipy_baseline(data, keep, lvals, ns.repeats, engine.active)
+    scipy_ms = scipy_baseline(data, selection, ns.repeats, engine.active)
 
     eye = centre + [0.0, radius, 3 * radius]
     scatter = tuple(c for c in view_comps if c != "specular")

@@ -26,7 +26,9 @@ def _add_material_args(p: argparse.ArgumentParser) -> None:
 
 def _add_bake_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("bake")
-    g.add_argument("--terms", type=int, default=128, help="Haar coefficients kept per vector (default 128)")
+    g.add_argument("--terms", type=int, default=128, help="wavelet coefficients kept per vector (default 128)")
+    g.add_argument("--wavelet", default="cdf53", choices=("cdf53", "haar"),
+                   help="multiple-scattering transport basis: cdf53 (LeGall 5/3, default) or haar (the paper's)")
     g.add_argument("--bits", type=int, default=8, choices=(6, 7, 8), help="quantisation bits (default 8)")
     g.add_argument("--epsilon", type=float, default=None, help="hierarchy solid-angle criterion (sr)")
     g.add_argument("--profile", default="dipole", help="diffusion profile: dipole, better-dipole, burley")
@@ -113,7 +115,7 @@ def material_from(ns: argparse.Namespace):
 def params_from(ns: argparse.Namespace):
     from bake.pipeline import BakeParams
 
-    kw = dict(resolution=ns.resolution, terms=ns.terms, bits=ns.bits, profile=ns.profile,
+    kw = dict(resolution=ns.resolution, wavelet=getattr(ns, "wavelet", "cdf53"), terms=ns.terms, bits=ns.bits, profile=ns.profile,
               spacing_mm=ns.spacing, shadows=not ns.no_shadows, dither=ns.dither, seed=ns.seed,
               visibility=ns.visibility,
               single=not ns.no_single, phase_terms=ns.phase_terms, single_samples=ns.single_samples,

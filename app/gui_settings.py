@@ -37,7 +37,7 @@ RELIGHT_FIELDS = ("env_rotation_deg", "light_terms", "multiple", "single", "spec
 DISPLAY_FIELDS = ("exposure_ev", "texture")
 SCENE_FIELDS = ("ground", "show_help", "show_overlay", "preset")
 
-#: Light-terms slider range (Haar coefficients of the lighting kept per frame).
+#: Light-terms slider range (lighting coefficients kept per frame, in each transport basis).
 LIGHT_TERMS_RANGE = (8, 1024)
 #: Exposure slider range (stops).
 EXPOSURE_RANGE = (-8.0, 8.0)
@@ -75,7 +75,7 @@ class Settings:
     env           : environment name (assets.envmaps registry) or .ktx/.exr/.hdr path
     env_rotation_deg : environment rotation about +Y in degrees
     exposure_ev   : display exposure in stops (PNG/screen only; EXR stays linear)
-    light_terms   : lighting Haar coefficients kept per frame
+    light_terms   : lighting coefficients kept per frame (per basis)
     multiple, single, specular, baseline : shading components (baseline = shadowed
                     diffuse PRT without scattering, the paper's Table 1 baseline)
     texture       : multiply by the procedural marble factor

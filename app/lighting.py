@@ -1,4 +1,4 @@
-"""Environment -> lighting cube -> Haar lighting vector (the per-frame front of relighting).
+"""Environment -> lighting cube -> lighting vector (Haar or 5/3 dual; the per-frame front of relighting).
 
 Binning (:func:`lighting_cube`).  Every source pixel is a sample with a unit
 direction, its exact solid angle ``dw`` (sr), its radiance and a footprint
@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, lru_cache
 
 import numpy as np
 import numba
@@ -37,7 +37,6 @@ from numba import njit, prange
 
 from assets.envmaps import Environment, load_environment
 from bake import cubemap
-from bake.haar import haar_cube
 
 _FACE_TABLE = np.array(cubemap.FACE_TABLE, dtype=np.int64)
 _FACE_BASES = np.stack([cubemap.face_basis(f) for f in range(6)])
@@ -145,6 +144,33 @@ def _bin(dirs, tan_a, tan_b, dw, power, rot, res, footprint, table, bases, acc):
                     for c in range(3):
                         acc[k, 4 + c] += w * power[i, c]
                     acc[k, 7] += w * dw[i]
+
+
+@njit(cache=True, error_model="numpy")
+def _finish_bins(accs, area, out):
+    """Sum the partial accumulators and normalise (module docstring): out (n, 3) radiance;
+    returns the (n,) mask of texels no sample reached (their ``out`` is undefined)."""
+    parts, n, _ = accs.shape
+    empty = np.zeros(n, np.bool_)
+    for k in range(n):
+        a = np.zeros(8)
+        for p in range(parts):
+            for c in range(8):
+                a[c] += accs[p, k, c]
+        w, wb = a[3], a[7]
+        if w <= 0.0:
+            empty[k] = True
+            continue
+        rest = 1.0 - w / area[k]
+        for c in range(3):
+            band = a[4 + c] / wb if wb > 0.0 else a[c] / w
+            out[k, c] = a[c] / area[k] + band * rest
+    return empty
+
+
+@lru_cache(maxsize=8)
+def _texel_areas(res: int) -> np.ndarray:
+    return cubemap.texel_solid_angles(res).reshape(-1)
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
@@ -340,14 +366,8 @@ class LightingSource:
         accs = np.zeros((parts, 6 * res * res, 8))
         _bin_parallel(self.directions, self.tangent_a, self.tangent_b, self.solid_angles, self.power, rot,
                       res, bool(footprint), _FACE_TABLE, _FACE_BASES, accs)
-        acc = accs.sum(axis=0)
-        area = cubemap.texel_solid_angles(res).reshape(-1)
-        s, w, sb, wb = acc[:, :3], acc[:, 3], acc[:, 4:7], acc[:, 7]
-        with np.errstate(invalid="ignore", divide="ignore"):
-            plain = s / w[:, None]
-            band = np.where(wb[:, None] > 0, sb / wb[:, None], plain)
-            out = s / area[:, None] + band * (1.0 - w / area)[:, None]
-        empty = w <= 0
+        out = np.empty((6 * res * res, 3))
+        empty = _finish_bins(accs, _texel_areas(res), out)
         if np.any(empty):
             centres = cubemap.texel_directions(res).reshape(-1, 3)[empty] @ rot  # back to the source frame
             _, j = self._tree.query(centres)
@@ -384,9 +404,12 @@ def cube_power(cube: np.ndarray) -> np.ndarray:
 
 # --------------------------------------------------------------- wavelets
 
-def lighting_vector(cube: np.ndarray) -> np.ndarray:
-    """Haar coefficients (6 R^2, 3) float64 of a lighting cube (6, R, R, 3) (bake.haar layout)."""
-    return haar_cube(np.moveaxis(np.asarray(cube, dtype=np.float64), -1, 0)).T
+def lighting_vector(cube: np.ndarray, basis: str = "haar") -> np.ndarray:
+    """Lighting coefficients (6 R^2, 3) float64 of a lighting cube (6, R, R, 3) (bake.haar layout):
+    Haar, or the dual LeGall 5/3 basis of the transport (``basis="cdf53"``, bake.wavelet)."""
+    from bake.wavelet import lighting_coefficients
+
+    return lighting_coefficients(cube, basis)
 
 
 def top_terms(coeffs: np.ndarray, L: int, weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -409,6 +432,39 @@ def top_terms(coeffs: np.ndarray, L: int, weights: np.ndarray | None = None) -> 
     cand = np.flatnonzero(imp >= thr)  # every tie at the threshold, then sort
     idx = cand[np.lexsort((cand, -imp[cand]))][:n].astype(np.int64)
     return idx, c[idx]
+
+
+@njit(cache=True)
+def _top_ascending(imp, n):
+    thr = np.partition(imp, imp.shape[0] - n)[imp.shape[0] - n]
+    above = 0
+    for j in range(imp.shape[0]):
+        if imp[j] > thr:
+            above += 1
+    ties = n - above
+    out = np.empty(n, np.int64)
+    m = 0
+    for j in range(imp.shape[0]):
+        if imp[j] > thr or (imp[j] == thr and ties > 0):
+            if imp[j] == thr:
+                ties -= 1
+            out[m] = j
+            m += 1
+    return out
+
+
+def top_terms_by_index(coeffs: np.ndarray, L: int, weights: np.ndarray | None = None) -> np.ndarray:
+    """The indices of :func:`top_terms` (same set, same tie rule), ascending: (L,) int64."""
+    c = np.asarray(coeffs, dtype=np.float64).reshape(len(coeffs), -1)
+    imp = np.einsum("ij,ij->i", c, c)
+    if weights is not None:
+        imp = imp * np.asarray(weights, dtype=np.float64).reshape(-1)
+    n = min(max(int(L), 0), len(imp))
+    if n == 0:
+        return np.zeros(0, np.int64)
+    if n == len(imp):
+        return np.arange(n, dtype=np.int64)
+    return _top_ascending(imp, n)
 
 
 # ------------------------------------------------------------- lookups

@@ -11,9 +11,12 @@ toward the eye, ``n`` the unit vertex normal, ``c = max(n . w_o, 0)``):
 * specular  ``F_r(eta, c) S(r)``, ``r = 2 c n - w_o`` the mirror direction and
   ``S`` the Phong-prefiltered environment (:data:`SPECULAR_EXPONENT`).
 
-``L`` is the Haar transform (bake.haar layout, 6x32x32 = 6144 coefficients) of
-the cube of texel-average *radiance*; transport vectors carry the solid angles,
-so ``<T, L>`` in the Haar basis equals the texel-basis sum.
+``L`` is the lighting vector (6x32x32 = 6144 coefficients, bake.haar layout) of
+the cube of texel-average *radiance* in the basis of the group (``Group.basis``:
+the orthonormal Haar for single scattering and the baseline, the multiple
+scattering's bake basis, Haar or the dual LeGall 5/3 of bake.wavelet); transport
+vectors carry the solid angles, so ``<T, L>`` equals the texel-basis sum.  Each
+basis keeps its own ``light_terms`` largest lighting coefficients.
 
 Run-time layout (built once by :func:`load_transport`, DESIGN.md section 7).
 Every transport *group* (multiple: 3 columns, single: 3K columns ``k*3 + ch``,
@@ -42,9 +45,10 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit, prange
 
-from app.lighting import lighting_cube, lighting_vector, prefiltered_cube, top_terms
+from app.lighting import lighting_cube, lighting_vector, prefiltered_cube, top_terms_by_index
 from bake.errors import TranslumeError
 from bake.haar import coarse_to_fine_index
+from bake.wavelet import WAVELETS
 from bake.profiles import fresnel_reflectance, fresnel_reflectance_scalar
 
 #: Vertices per block of the run-time layout (local index fits uint16; a multiple of 16).
@@ -289,6 +293,7 @@ class Group:
     src(j) = j when Cq == out_cols (multiple), j // 3 when out_cols == 3 Cq
     (colour-factored: single, and the colourless baseline with Cq = 1).
     out_cols : 3 (multiple, baseline) or 3K (single).
+    basis : "haar" or "cdf53" (bake.wavelet): which lighting vector the products use.
     Run-time layout (per block of :data:`BLOCK` vertices and coefficient h, a *cell*):
     cell (nb, 6144) int32 dense cell id or -1; dq (nd, BLOCK * Cq) the dense cells
     (column-major: dq[d, j * BLOCK + r], zeros where a vertex has no entry); col_ptr (nb, 6145) int64,
@@ -303,6 +308,7 @@ class Group:
     q: np.ndarray
     scale: np.ndarray
     out_cols: int
+    basis: str = "haar"
     col_ptr: np.ndarray = field(repr=False, default=None)
     local: np.ndarray = field(repr=False, default=None)
     bq: np.ndarray = field(repr=False, default=None)
@@ -384,7 +390,7 @@ class Group:
         return n, nbytes
 
 
-def _group(name: str, offsets, index, q, scale, size: int, out_cols: int) -> Group:
+def _group(name: str, offsets, index, q, scale, size: int, out_cols: int, basis: str = "haar") -> Group:
     offsets = np.ascontiguousarray(offsets, dtype=np.int64)
     index = np.asarray(index)
     if index.dtype not in (np.uint16, np.int32, np.int64):
@@ -400,17 +406,20 @@ def _group(name: str, offsets, index, q, scale, size: int, out_cols: int) -> Gro
     if scale.shape[1] != out_cols or q.shape[1] not in (out_cols, out_cols // 3):
         raise TransportError(f"{name} transport has {q.shape[1]} code and {scale.shape[1]} scale columns; "
                              f"expected {out_cols} values per entry")
-    if size == SIZE // 4:  # a 6x16x16 basis: coarse levels of the 32 basis, values x 1/2
+    if basis not in WAVELETS:
+        raise TransportError(f"{name} transport is in an unknown basis {basis!r}; rebake with --force")
+    if size == SIZE // 4 and basis == "haar":  # a 6x16x16 basis: coarse levels of the 32 basis, values x 1/2
         index = coarse_to_fine_index(16, 32)[index]
         scale = scale * np.float32(0.5)
     elif size != SIZE:
         raise TransportError(f"{name} transport has basis size {size}; expected {SIZE} (6x32x32)")
     if len(offsets) - 1 != len(scale) or offsets[-1] != len(index) or len(q) != len(index):
         raise TransportError(f"{name} transport arrays are inconsistent")
-    return Group(name, offsets, index, np.ascontiguousarray(q), np.ascontiguousarray(scale), out_cols).build()
+    return Group(name, offsets, index, np.ascontiguousarray(q), np.ascontiguousarray(scale), out_cols,
+                 basis).build()
 
 
-def _dense_group(name: str, dense: np.ndarray, out_cols: int) -> Group:
+def _dense_group(name: str, dense: np.ndarray, out_cols: int, basis: str = "haar") -> Group:
     """A group holding every non-zero of dense (V, 6144, C) as float32 with scale 1 (code sign(x) sqrt|x|)."""
     d = np.asarray(dense, dtype=np.float64)
     if d.ndim == 2:
@@ -425,7 +434,7 @@ def _dense_group(name: str, dense: np.ndarray, out_cols: int) -> Group:
     x = d[v, h]
     q = (np.sign(x) * np.sqrt(np.abs(x))).astype(np.float32)
     scale = np.ones((len(d), out_cols), np.float32)  # colourless (C = 1): the factored case
-    return Group(name, offsets, h.astype(np.int64), q, scale, out_cols).build()
+    return Group(name, offsets, h.astype(np.int64), q, scale, out_cols, basis).build()
 
 
 # ----------------------------------------------------------------------------- data
@@ -469,19 +478,25 @@ class TransportData:
         """Components this data can shade."""
         return tuple(c for c in COMPONENTS if c == "specular" or c in self.groups)
 
-    def weights(self) -> np.ndarray:
-        """Per-coefficient transport energy summed over groups (6144,) float64."""
-        return np.sum([g.energy for g in self.groups.values()], axis=0)
+    def weights(self, basis: str = "haar") -> np.ndarray:
+        """Per-coefficient transport energy summed over the groups in ``basis`` (6144,) float64."""
+        return np.sum([g.energy for g in self.groups.values() if g.basis == basis] or [np.zeros(SIZE)], axis=0)
+
+    @property
+    def bases(self) -> tuple[str, ...]:
+        """The lighting bases the groups use."""
+        return tuple(sorted({g.basis for g in self.groups.values()}))
 
     @classmethod
     def from_dense(cls, vertices, normals, triangles, eta: float, *, multiple=None, single=None,
-                   baseline=None, phase_view=None, albedo=None, material: dict | None = None) -> "TransportData":
-        """Unquantised, untruncated data: multiple (V, 6144, 3), single (V, 6144, 3K)
-        (column k*3 + ch), baseline (V, 6144), all in the Haar basis, float64."""
+                   baseline=None, phase_view=None, albedo=None, material: dict | None = None,
+                   multiple_basis: str = "haar") -> "TransportData":
+        """Unquantised, untruncated data: multiple (V, 6144, 3) in ``multiple_basis``,
+        single (V, 6144, 3K) (column k*3 + ch) and baseline (V, 6144) in the Haar basis, float64."""
         groups, dense = {}, {}
         if multiple is not None:
             dense["multiple"] = np.asarray(multiple, np.float64)
-            groups["multiple"] = _dense_group("multiple", dense["multiple"], 3)
+            groups["multiple"] = _dense_group("multiple", dense["multiple"], 3, multiple_basis)
         K = 0
         if single is not None:
             dense["single"] = np.asarray(single, np.float64)
@@ -515,7 +530,7 @@ def load_transport(result) -> TransportData:
     mat = m.get("material") or {}
     eta = float(mat.get("eta", m.get("eta", 1.3)))
     groups = {"multiple": _group("multiple", a["td_offsets"], a["td_index"], a["td_q"], a["td_scale"],
-                                 int(m.get("size", SIZE)), 3)}
+                                 int(m.get("size", SIZE)), 3, str(m.get("wavelet", "haar")))}
     K, view, albedo = 0, None, None
     if single is not None:
         s, sm = single.arrays, single.meta
@@ -747,7 +762,7 @@ class RelightEngine:
         if self._light_terms < 1:
             raise TranslumeError(f"--light-terms must be >= 1, got {light_terms}")
         self.weighted = bool(weighted)
-        self._weights = data.weights() if self.weighted else None
+        self._weights = {b: data.weights(b) for b in data.bases} if self.weighted else {}
         nv = len(data.vertices)
         self.products = {name: np.zeros((nv, g.out_cols), np.float32) for name, g in data.groups.items()}
         self.cube: np.ndarray | None = None
@@ -812,28 +827,34 @@ class RelightEngine:
         self.stats["relight_ms"] = ms
         return ms
 
-    def _select(self, cube: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        coeffs = lighting_vector(cube)
-        idx, vals = top_terms(coeffs, min(self._light_terms, SIZE), self._weights)
-        order = np.argsort(idx)
-        return idx[order], vals[order].astype(np.float32)
+    def _select(self, cube: np.ndarray) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """Per lighting basis of the active groups: (kept indices ascending, their (L, 3) values)."""
+        out = {}
+        for basis in sorted({self.data.groups[n].basis for n in self.active}):
+            coeffs = lighting_vector(cube, basis)
+            idx = top_terms_by_index(coeffs, min(self._light_terms, SIZE), self._weights.get(basis))
+            out[basis] = (idx, coeffs[idx].astype(np.float32))
+        return out
 
     def _relight(self, cube: np.ndarray) -> float:
         t0 = time.perf_counter()
         self.cube = cube
-        keep, lvals = self._select(cube)
+        sel = self._select(cube)
         touched = 0
         nbytes = 0
         todo = [(g, self.products[name]) for name, g in self.data.groups.items() if name in self.active]
         for g, out in todo:
-            n, b = g.touched(keep)
+            n, b = g.touched(sel[g.basis][0])
             touched += n
             nbytes += b + out.nbytes
         for g, out in todo:
+            keep, lvals = sel[g.basis]
             _relight_kernel(g.cell, g.col_ptr, g.local, g.bq, g.dq, g.scale, keep, lvals, g.chan, BLOCK, out)
         ms = (time.perf_counter() - t0) * 1e3
-        self.stats.update(relight_ms=ms, coefficients=touched, bytes=nbytes, light_terms=int(len(keep)))
-        self.kept = keep
+        self.stats.update(relight_ms=ms, coefficients=touched, bytes=nbytes,
+                          light_terms=max((len(k) for k, _ in sel.values()), default=0))
+        #: kept lighting coefficients per basis of the last lighting change
+        self.kept = {b: k for b, (k, _) in sel.items()}
         return ms
 
     def _specular_table(self) -> np.ndarray:
@@ -885,8 +906,10 @@ class RelightEngine:
 
 # ----------------------------------------------------------------------------- exact path
 
-def _exact_products(data: TransportData, name: str, L: np.ndarray) -> np.ndarray:
-    """<T[v, :, j], L[:, j % 3]> in float64 for every vertex and column (all coefficients)."""
+def _exact_products(data: TransportData, name: str, cube: np.ndarray) -> np.ndarray:
+    """<T[v, :, j], L[:, j % 3]> in float64 for every vertex and column (all coefficients),
+    L the full lighting vector of ``cube`` in the group's basis."""
+    L = lighting_vector(cube, data.groups[name].basis)
     if data.dense is not None and name in data.dense:
         t = data.dense[name]
         if t.ndim == 2:
@@ -912,7 +935,7 @@ def exact_radiance(data: TransportData, cube: np.ndarray, eye, components=("mult
     """Reference per-vertex radiance (V, 3) float64: all 6144 lighting coefficients,
     no run-time layout, float64 numpy; the specular uses prefiltered_cube(cube)."""
     comps = _check_components(components, data)
-    L = lighting_vector(np.asarray(cube, np.float64))
+    cube64 = np.asarray(cube, np.float64)
     p = data.vertices.astype(np.float64)
     n = data.normals.astype(np.float64)
     w = np.asarray(eye, np.float64).reshape(1, 3) - p
@@ -922,14 +945,14 @@ def exact_radiance(data: TransportData, cube: np.ndarray, eye, components=("mult
     ft = 1.0 - fr
     out = np.zeros((len(p), 3))
     if "multiple" in comps:
-        out += ft[:, None] / np.pi * _exact_products(data, "multiple", L)
+        out += ft[:, None] / np.pi * _exact_products(data, "multiple", cube64)
     if "single" in comps:
-        prod = _exact_products(data, "single", L).reshape(len(p), data.K, 3)
+        prod = _exact_products(data, "single", cube64).reshape(len(p), data.K, 3)
         h = _lookup(data.phase_view, refract_view(n, w, data.eta))  # (V, K)
         out += ft[:, None] * np.einsum("vk,vkc->vc", h, prod)
     if "baseline" in comps:
         albedo = data.albedo if data.albedo is not None else np.ones(3)
-        out += albedo[None, :] / np.pi * _exact_products(data, "baseline", L)
+        out += albedo[None, :] / np.pi * _exact_products(data, "baseline", cube64)
     if "specular" in comps:
         pre = prefiltered_cube(np.asarray(cube, np.float64), SPECULAR_EXPONENT, resolution=SPECULAR_RESOLUTION)
         r = 2.0 * c[:, None] * n - w
@@ -1018,16 +1041,18 @@ def reference_untruncated(result, cube: np.ndarray, store=None, chunk: int = 256
     a = irr.arrays
     sv = SparseVectors.from_arrays(a, "e", irr.meta["bits"], irr.meta["size"])
     values = sv.values().astype(np.float64)
-    tree = build_octree(a["points"], a["areas"], sv.offsets, sv.index, values, sv.size, params["node_terms"])
+    wavelet = str(irr.meta.get("wavelet", "haar"))
+    tree = build_octree(a["points"], a["areas"], sv.offsets, sv.index, values, sv.size, params["node_terms"],
+                        wavelet=wavelet)
     v_all = load_mesh(m["mesh"], m.get("unit_mm")).vertices_mm
     table, r_max = profile_lookup(v_all, a["points"], material, params.get("profile", "dipole"))
     v_mm = v_all if subset is None else v_all[np.asarray(subset)]
-    L = lighting_vector(np.asarray(cube, np.float64))
+    L = lighting_vector(np.asarray(cube, np.float64), wavelet)
     out = np.zeros((len(v_mm), 3))
     for s in range(0, len(v_mm), chunk):
         count, idx, val, _ = evaluate_hierarchy(tree, v_mm[s:s + chunk], a["points"], a["areas"], sv.offsets,
                                                 sv.index, values, sv.size, table, r_max, params["epsilon"],
-                                                sv.size, margin=float(irr.meta["spacing_mm"]))
+                                                sv.size, margin=float(irr.meta["spacing_mm"]), wavelet=wavelet)
         keep = np.arange(idx.shape[1])[None, :] < count[:, None]
         out[s:s + chunk] = np.einsum("vkc,vkc->vc", np.where(keep[..., None], val, 0.0), L[idx])
     return out

@@ -32,7 +32,7 @@ from .material import Material
 from .progress import NullProgress, Progress
 
 #: Bumped whenever the numbers a bake produces change meaning.
-BAKE_VERSION = 4
+BAKE_VERSION = 5
 IRRADIANCE_STAGE = "irradiance"
 TRANSPORT_STAGE = "transport"
 VERTEX_VIS_STAGE = "vertex-visibility"
@@ -46,10 +46,13 @@ class BakeParams:
     """Everything besides mesh and material that determines a bake.
 
     resolution : cube face size R of the lighting basis (6 R^2 texels)
-    terms      : Haar coefficients kept per sample and per vertex
+    wavelet    : basis of the multiple-scattering transport (bake.wavelet): "cdf53"
+                 (default, LeGall 5/3: about half the truncation error of Haar on
+                 smooth irradiance lobes, docs/BENCHMARKS.md) or "haar" (the paper's)
+    terms      : wavelet coefficients kept per sample and per vertex
     bits       : quantisation bits (6, 7 or 8) of the square-root code (bake.transport.quantise)
     epsilon    : hierarchy solid-angle criterion (sr); 0 = exact sum over samples
-    node_terms : Haar coefficients kept per octree node
+    node_terms : wavelet coefficients kept per octree node
     profile    : diffusion profile name (bake.profiles.PROFILE_NAMES)
     spacing_mm : Poisson-disk spacing (mm); None = smallest reduced mean free path
     max_samples: cap on the sample count (coarsens the spacing, with a warning)
@@ -71,6 +74,7 @@ class BakeParams:
     """
 
     resolution: int = 32
+    wavelet: str = "cdf53"
     terms: int = 128
     bits: int = 8
     epsilon: float = 0.2
@@ -94,6 +98,10 @@ class BakeParams:
             raise ValueError(f"--resolution must be a power of two in [2, 256], got {r}")
         if not 1 <= self.terms <= 6 * r * r:
             raise ValueError(f"--terms must be in [1, {6 * r * r}], got {self.terms}")
+        from .wavelet import WAVELETS
+
+        if self.wavelet not in WAVELETS:
+            raise ValueError(f"--wavelet must be one of {', '.join(WAVELETS)}, got {self.wavelet!r}")
         if self.bits not in (6, 7, 8):
             raise ValueError(f"--bits must be 6, 7 or 8, got {self.bits}")
         if not (self.epsilon >= 0 and np.isfinite(self.epsilon)):
@@ -210,7 +218,8 @@ def _geometry_group(mesh_id: bytes, unit_mm: float, material: Material, params: 
     from cache.store import make_key
 
     return make_key("irradiance-group", BAKE_VERSION, mesh_id, unit_mm, params.resolution,
-                    material.eta, params.terms, params.bits, params.shadows, params.dither_seed)
+                    material.eta, params.terms, params.bits, params.shadows, params.dither_seed,
+                    params.wavelet)
 
 
 def transport_key(mesh_id: bytes, unit_mm: float, material: Material, params: BakeParams) -> str:
@@ -255,7 +264,7 @@ def build_irradiance(mesh, material: Material, params: BakeParams, spacing_mm: f
             vis = np.ones((hi - lo, 6, r, r), dtype=bool)
         t1 = time.perf_counter()
         parts.append(compress_visibility(vis, samples.normals[lo:hi], material.eta, params.terms,
-                                         params.bits, rng))
+                                         params.bits, rng, params.wavelet))
         t2 = time.perf_counter()
         vis_t += t1 - t0
         irr_t += t2 - t1
@@ -268,7 +277,7 @@ def build_irradiance(mesh, material: Material, params: BakeParams, spacing_mm: f
     arrays = {"points": samples.points, "normals": samples.normals, "areas": samples.areas}
     arrays.update(sv.arrays("e"))
     meta = {"samples": n, "spacing_mm": samples.spacing_mm, "size": sv.size, "bits": sv.bits,
-            "backend": backend, "offset_mm": offset}
+            "backend": backend, "offset_mm": offset, "wavelet": params.wavelet}
     return arrays, meta
 
 
@@ -497,6 +506,22 @@ def profile_lookup(vertices_mm: np.ndarray, points: np.ndarray, material: Materi
     return profile_table(lambda r: evaluate_profile(pp, r), r_max), r_max
 
 
+def _preserve_candidate_means(idx, cand_vals, kept_vals, wavelet: str, resolution: int) -> np.ndarray:
+    """The allocation's cut, mean-preserving (bake.wavelet.fix_face_means): the kept entries
+    ``kept_vals`` (zero where dropped) get the per-face integrals of the candidates
+    ``cand_vals`` (V, k, 3), which carry the vertex's full integrals (the hierarchy's cut is
+    mean-preserving too).  In chunks of vertices; float32."""
+    from .wavelet import face_integrals, fix_face_means, mean_weights
+
+    w = mean_weights(resolution, wavelet)
+    out = np.empty(kept_vals.shape, np.float32)
+    for lo in range(0, len(idx), 8192):
+        sl = slice(lo, lo + 8192)
+        totals = face_integrals(idx[sl], cand_vals[sl], w, resolution)
+        out[sl] = fix_face_means(idx[sl], kept_vals[sl], w, totals, resolution)
+    return out
+
+
 def _integrate(mesh, material: Material, params: BakeParams, irr, clock: _Clock) -> tuple[dict, dict]:
     from .hierarchy import build_octree, evaluate_hierarchy
     from .profiles import profile_params, total_reflectance
@@ -505,8 +530,9 @@ def _integrate(mesh, material: Material, params: BakeParams, irr, clock: _Clock)
     a = irr.arrays
     sv = SparseVectors.from_arrays(a, "e", irr.meta["bits"], irr.meta["size"])
     values = sv.values().astype(np.float64)
+    wavelet = str(irr.meta.get("wavelet", "haar"))
     tree = clock.run("octree", None, build_octree, a["points"], a["areas"], sv.offsets, sv.index,
-                     values, sv.size, params.node_terms)
+                     values, sv.size, params.node_terms, wavelet=wavelet)
     v_mm = mesh.vertices_mm
     table, r_max = profile_lookup(v_mm, a["points"], material, params.profile)
     pp = profile_params(material, params.profile)
@@ -520,7 +546,7 @@ def _integrate(mesh, material: Material, params: BakeParams, irr, clock: _Clock)
             hi = min(len(v_mm), lo + chunk)
             parts.append(evaluate_hierarchy(tree, v_mm[lo:hi], a["points"], a["areas"], sv.offsets, sv.index,
                                             values, sv.size, table, r_max, params.epsilon, candidates,
-                                            margin=float(irr.meta["spacing_mm"])))
+                                            margin=float(irr.meta["spacing_mm"]), wavelet=wavelet))
             clock.progress.advance(hi - lo)
         return tuple(np.concatenate([p[i] for p in parts]) for i in range(4))
 
@@ -535,6 +561,8 @@ def _integrate(mesh, material: Material, params: BakeParams, irr, clock: _Clock)
         else:
             keep = np.arange(idx.shape[1])[None, :] < count[:, None]
         vals = np.where(keep[:, :, None], val, np.float32(0.0))
+        if adaptive and wavelet != "haar":  # the candidates carry the full integrals (hierarchy kernel)
+            vals = _preserve_candidate_means(idx, val, vals, wavelet, params.resolution)
         # entries beyond count are zero and quantise to zero, so the packer drops them
         from .transport_kernels import pack_sparse_parallel
 
@@ -544,6 +572,6 @@ def _integrate(mesh, material: Material, params: BakeParams, irr, clock: _Clock)
     arrays = {"vertices": mesh.vertices.astype(np.float32), "normals": mesh.vertex_normals.astype(np.float32),
               "triangles": mesh.triangles.astype(np.int32)}
     arrays.update(td.arrays("td"))
-    meta = {"size": sv.size, "bits": params.bits, "octree_nodes": tree.nodes,
+    meta = {"size": sv.size, "bits": params.bits, "wavelet": params.wavelet, "octree_nodes": tree.nodes,
             "total_reflectance": [float(x) for x in total_reflectance(pp)]}
     return arrays, meta

@@ -3,7 +3,7 @@
 A *sparse vector set* is stored CSR-style (see ``docs/cache-format.md``):
 
     offsets : (n + 1,) int64     row i owns entries offsets[i]:offsets[i+1]
-    index   : (nnz,) uint16      flat Haar coefficient index (face * R^2 + row * R + col)
+    index   : (nnz,) uint16      flat wavelet coefficient index (face * R^2 + row * R + col)
     q       : (nnz,) or (nnz, C) int8   quantised values (square-root code)
     scale   : (n,) or (n, C) float32    per-row (per-channel) scale; value = q * |q| * scale
               or (n, 3C) for *colour-factored* vectors: column 3c + ch of an entry is
@@ -29,7 +29,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from .cubemap import texel_directions, texel_solid_angles
-from .haar import haar2d
 
 
 def fresnel_transmittance(eta: float, cos_i: np.ndarray) -> np.ndarray:
@@ -253,13 +252,18 @@ def concat_sparse(parts: list[SparseVectors]) -> SparseVectors:
                          np.concatenate([p.scale for p in parts]), parts[0].bits, parts[0].size)
 
 
-def compress_transport(e: np.ndarray, terms: int, bits: int, rng: np.random.Generator | None) -> SparseVectors:
-    """Haar-transform per face, keep the ``terms`` largest coefficients, quantise, drop zeros.
+def compress_transport(e: np.ndarray, terms: int, bits: int, rng: np.random.Generator | None,
+                       wavelet: str = "haar") -> SparseVectors:
+    """Wavelet-transform per face (bake.wavelet), keep the ``terms`` largest coefficients
+    (mean-preserving: bake.wavelet.preserve_face_means), quantise, drop zeros.
 
     e : (n, 6, R, R) transport in the texel basis.  Returns a colourless SparseVectors.
     """
-    c = haar2d(e).reshape(len(e), -1)
+    from .wavelet import mean_weights, preserve_face_means, transport_coefficients
+
+    c = transport_coefficients(e, wavelet).reshape(len(e), -1)
     idx, vals = top_k(c, terms)
+    vals = preserve_face_means(c, idx, vals, mean_weights(e.shape[-1], wavelet), e.shape[-1])
     return pack_sparse(idx, vals, bits, c.shape[1], rng)
 
 

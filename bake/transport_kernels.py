@@ -1,8 +1,9 @@
 """Numba kernels for the per-sample irradiance compression (hot path of the bake).
 
 ``compress_visibility`` computes, for every sample, E = F_t V max(0, n.w) dw in the
-texel basis, its per-face orthonormal Haar transform (the layout of
-:mod:`bake.haar`), keeps the ``terms`` largest coefficients and quantises them
+texel basis, its per-face wavelet transform (orthonormal Haar, :mod:`bake.haar`, or
+the normalised LeGall 5/3 of :mod:`bake.wavelet`, same layout), keeps the ``terms`` largest
+coefficients (mean-preserving, :func:`bake.wavelet.preserve_face_means`) and quantises them
 with the square-root code (optionally dithered), exactly like
 :func:`bake.transport.compress_transport` (which is the numpy reference used in the
 tests).  :func:`encode_sqrt` is the one scalar encoder of the code.
@@ -58,8 +59,74 @@ def haar2d_inplace(face: np.ndarray, tmp: np.ndarray) -> None:
         s = h
 
 
+@nb.njit(cache=True)
+def _preserve_means(flat, sel, m, means, r2):
+    """bake.wavelet.preserve_face_means for one colourless vector: ``flat`` (size,) all
+    coefficients, ``sel[:m]`` the kept ones (ascending); the kept scaling coefficient of
+    each face absorbs the integral of the face's dropped terms (in place)."""
+    for f in range(6):
+        dc = f * r2
+        if means[dc] == 0.0:
+            continue
+        total = 0.0
+        for j in range(dc, dc + r2):
+            total += flat[j] * means[j]
+        kept = 0.0
+        has_dc = False
+        for e in range(m):
+            j = sel[e]
+            if dc <= j < dc + r2:
+                kept += flat[j] * means[j]
+                if j == dc:
+                    has_dc = True
+        if has_dc:
+            flat[dc] += (total - kept) / means[dc]
+
+
+@nb.njit(cache=True, inline="always")
+def _lift53_line(x, n, buf):
+    """One forward 5/3 step (bake.wavelet) of x[:n] in place, buf (>= n) scratch."""
+    h = n // 2
+    for k in range(h):  # predict
+        right = x[2 * k + 2] if k + 1 < h else x[2 * k]
+        buf[h + k] = x[2 * k + 1] - 0.5 * (x[2 * k] + right)
+    for k in range(h):  # update
+        left = buf[h + k - 1] if k > 0 else buf[h]
+        buf[k] = x[2 * k] + 0.25 * (left + buf[h + k])
+    sq = np.sqrt(2.0)
+    for k in range(h):
+        x[k] = buf[k] * sq
+        x[h + k] = buf[h + k] / sq
+
+
+@nb.njit(cache=True)
+def cdf53_face_inplace(face: np.ndarray, weights: np.ndarray, line: np.ndarray, buf: np.ndarray) -> None:
+    """Forward 5/3 pyramid of one (R, R) float64 face in place, times the synthesis norms
+    ``weights`` (R, R): :func:`bake.wavelet.transport_coefficients` for one face.
+    ``line`` and ``buf`` are (R,) scratch."""
+    r = face.shape[0]
+    s = r
+    while s > 1:
+        for i in range(s):  # along columns of every row
+            for j in range(s):
+                line[j] = face[i, j]
+            _lift53_line(line, s, buf)
+            for j in range(s):
+                face[i, j] = line[j]
+        for j in range(s):  # along rows of every column
+            for i in range(s):
+                line[i] = face[i, j]
+            _lift53_line(line, s, buf)
+            for i in range(s):
+                face[i, j] = line[i]
+        s //= 2
+    for i in range(r):
+        for j in range(r):
+            face[i, j] *= weights[i, j]
+
+
 @nb.njit(parallel=True, cache=True)
-def _compress(vis, normals, dirs, dw, eta, use_fresnel, terms, qm, dither, dithered):
+def _compress(vis, normals, dirs, dw, eta, use_fresnel, terms, qm, dither, dithered, cdf53, weights, means):
     n = vis.shape[0]
     r = vis.shape[2]
     size = 6 * r * r
@@ -70,6 +137,8 @@ def _compress(vis, normals, dirs, dw, eta, use_fresnel, terms, qm, dither, dithe
     for s in nb.prange(n):
         cube = np.zeros((6, r, r))
         tmp = np.empty((r, r))
+        line = np.empty(r)
+        buf = np.empty(r)
         nx, ny, nz = normals[s, 0], normals[s, 1], normals[s, 2]
         for f in range(6):
             for i in range(r):
@@ -79,7 +148,10 @@ def _compress(vis, normals, dirs, dw, eta, use_fresnel, terms, qm, dither, dithe
                         if c > 0.0:
                             ft = fresnel_transmittance_scalar(eta, c) if use_fresnel else 1.0
                             cube[f, i, j] = ft * c * dw[f, i, j]
-            haar2d_inplace(cube[f], tmp)
+            if cdf53:
+                cdf53_face_inplace(cube[f], weights, line, buf)
+            else:
+                haar2d_inplace(cube[f], tmp)
         flat = cube.reshape(size)
         mags = np.abs(flat)
         k = min(terms, size)
@@ -97,6 +169,10 @@ def _compress(vis, normals, dirs, dw, eta, use_fresnel, terms, qm, dither, dithe
             if mags[j] == thr and m < k:
                 sel[m] = j
                 m += 1
+        sel[:m].sort()
+        _preserve_means(flat, sel, m, means, r * r)
+        for e in range(m):
+            mags[sel[e]] = abs(flat[sel[e]])
         peak = 0.0
         for e in range(m):
             peak = max(peak, mags[sel[e]])
@@ -116,19 +192,24 @@ def _compress(vis, normals, dirs, dw, eta, use_fresnel, terms, qm, dither, dithe
 
 
 def compress_visibility(vis: np.ndarray, normals: np.ndarray, eta: float, terms: int, bits: int,
-                        rng: np.random.Generator | None):
-    """Visibility (n, 6, R, R) bool + unit normals (n, 3) -> colourless SparseVectors of E."""
+                        rng: np.random.Generator | None, wavelet: str = "haar"):
+    """Visibility (n, 6, R, R) bool + unit normals (n, 3) -> colourless SparseVectors of E
+    in the ``wavelet`` basis (bake.wavelet)."""
     from .cubemap import texel_directions, texel_solid_angles
     from .transport import SparseVectors, qmax
+    from .wavelet import check_wavelet, mean_weights, synthesis_norms
 
     r = vis.shape[-1]
     n = len(vis)
     size = 6 * r * r
     k = min(terms, size)
     dither = rng.uniform(-0.5, 0.5, size=(n, k)) if rng is not None else np.zeros((n, k))
+    cdf53 = check_wavelet(wavelet) == "cdf53"
+    weights = np.ascontiguousarray(synthesis_norms(r)) if cdf53 else np.ones((r, r))
     cnt, idx, q, scale = _compress(np.ascontiguousarray(vis), np.ascontiguousarray(normals, dtype=np.float64),
                                    texel_directions(r), texel_solid_angles(r), float(eta), eta != 1.0,
-                                   k, float(qmax(bits)), dither, rng is not None)
+                                   k, float(qmax(bits)), dither, rng is not None, cdf53, weights,
+                                   np.ascontiguousarray(mean_weights(r, wavelet)) if cdf53 else np.zeros(size))
     keep = np.arange(k)[None, :] < cnt[:, None]
     offsets = np.zeros(n + 1, dtype=np.int64)
     np.cumsum(cnt, out=offsets[1:])

@@ -289,3 +289,15 @@ def test_benchmark_rotation_reports_timings():
     result = lg.benchmark_rotation(repeats=3)
     print("rotation timing (ms):", {k: round(v["median_ms"], 2) for k, v in result.items()})
     assert set(result) == {"fast", "accurate"} and all(v["median_ms"] > 0 for v in result.values())
+
+
+def test_top_terms_by_index_is_the_same_selection():
+    """The engine's fast selection (ascending indices) against top_terms, with ties and weights."""
+    rng = np.random.default_rng(0)
+    for trial in range(60):
+        c = rng.random((6144, 3)) if trial % 3 else np.round(rng.random((6144, 3)) * 4) / 4  # many ties
+        w = rng.random(6144) if trial % 2 else None
+        n = int(rng.integers(1, 6145))
+        idx, _ = lg.top_terms(c, n, w)
+        got = lg.top_terms_by_index(c, n, w)
+        assert len(got) == n and np.array_equal(np.sort(idx), got), trial

@@ -13,6 +13,7 @@ from bake.haar import haar_cube
 from bake.phase import factor_phase
 from bake.profiles import fresnel_transmittance
 from bake.transport import decode, pack_sparse, top_k
+from bake.wavelet import transport_coefficients, transport_from_coefficients
 
 R = 32
 S = 6 * R * R
@@ -36,8 +37,9 @@ def _random_cube(seed=1):
     return rng.uniform(0.0, 2.0, size=(6, R, R, 3)) ** 3
 
 
-def _dense_data(n=300, K=3, seed=0):
-    """Random dense transport of every kind, given in the texel basis and Haar transformed."""
+def _dense_data(n=300, K=3, seed=0, wavelet="haar"):
+    """Random dense transport of every kind, given in the texel basis and transformed (Haar;
+    multiple scattering in ``wavelet``)."""
     v, nrm, tri = _sphere(n, seed)
     rng = np.random.default_rng(seed + 7)
     base = _cosine_texels(nrm)
@@ -46,16 +48,18 @@ def _dense_data(n=300, K=3, seed=0):
     ss_tex = base[..., None, None] * rng.uniform(0, 1, size=(n, 6, R, R, K, 3))
     to_haar = lambda t: np.moveaxis(haar_cube(np.moveaxis(t.reshape(n, 6, R, R, -1), -1, 1)), 1, -1)
     factors = factor_phase(0.5, K, 16)
-    data = TransportData.from_dense(v, nrm, tri, 1.3, multiple=to_haar(ms_tex),
+    ms = np.moveaxis(transport_coefficients(np.moveaxis(ms_tex, -1, 1), wavelet), 1, -1)
+    data = TransportData.from_dense(v, nrm, tri, 1.3, multiple=ms, multiple_basis=wavelet,
                                     single=to_haar(ss_tex.reshape(n, 6, R, R, 3 * K)),
                                     baseline=haar_cube(base), phase_view=factors.view,
                                     albedo=np.array([0.8, 0.5, 0.3]))
     return data, ms_tex, ss_tex.reshape(n, 6, R, R, 3 * K), base
 
 
-def test_exact_path_equals_texel_basis_sum():
-    """The Haar-basis reference equals the plain texel-basis sum (independent of Haar)."""
-    data, ms_tex, ss_tex, base = _dense_data(60)
+@pytest.mark.parametrize("wavelet", ["haar", "cdf53"])
+def test_exact_path_equals_texel_basis_sum(wavelet):
+    """The wavelet-basis reference equals the plain texel-basis sum (independent of the basis)."""
+    data, ms_tex, ss_tex, base = _dense_data(60, wavelet=wavelet)
     cube = _random_cube()
     eye = np.array([5.0, 30.0, 40.0])
     w = eye - data.vertices.astype(np.float64)
@@ -73,8 +77,10 @@ def test_exact_path_equals_texel_basis_sum():
                                ft[:, None] * np.einsum("vk,vkc->vc", h, prod), rtol=1e-6, atol=1e-12)  # h_k stored as float32
 
 
-def test_engine_with_all_terms_equals_exact_path():
-    data, *_ = _dense_data(300)
+@pytest.mark.parametrize("wavelet", ["haar", "cdf53"])
+def test_engine_with_all_terms_equals_exact_path(wavelet):
+    """Also with the multiple scattering in the 5/3 basis beside Haar single scattering (two lighting bases)."""
+    data, *_ = _dense_data(300, wavelet=wavelet)
     cube = _random_cube(3)
     eng = RelightEngine(data, light_terms=S)
     eng.set_lighting(cube)
@@ -113,7 +119,7 @@ def test_quantised_store_layout_equals_exact_path():
     # the touched count is exactly the stored entries on the kept coefficients
     eng.light_terms = 40
     counts = np.bincount(sv.index.astype(int), minlength=S)
-    assert eng.stats["coefficients"] == counts[eng.kept].sum()
+    assert eng.stats["coefficients"] == counts[eng.kept["haar"]].sum()
     assert eng.stats["light_terms"] == 40
 
 
@@ -230,15 +236,19 @@ def small_bake(tmp_path_factory):
 
 
 def test_uniform_environment_on_a_bake(small_bake):
-    """<T_d, 1> from the stored scaling coefficients: Haar of a constant face is 32 at (f, 0, 0)."""
+    """(1/pi) F_t <T_d, 1>, with <T_d, 1> the texel sum of the stored vectors taken back to the
+    texel basis (the bake's 5/3 synthesis, independent of the lighting side's dual transform)."""
     res, _ = small_bake
     data = load_transport(res)
     g = data.groups["multiple"]
-    dc = np.isin(g.index, np.arange(6) * 1024)
-    rows = g.rows()
-    vals = g.values()
-    want = np.stack([np.bincount(rows[dc], 32.0 * vals[dc, c], minlength=len(data.vertices)) for c in range(3)], 1)
-    eng = RelightEngine(data)
+    assert g.basis == res.entry.meta["wavelet"] == "cdf53"
+    dense = np.zeros((len(data.vertices), S, 3))
+    dense[g.rows(), g.index.astype(np.int64)] = g.values()
+    texels = transport_from_coefficients(np.moveaxis(dense, -1, 1), g.basis, R)  # (V, 3, 6, R, R)
+    want = texels.sum(axis=(2, 3, 4))
+    # all lighting terms: a constant is 6 Haar coefficients but ~1,300 in the 5/3 dual (the
+    # boundary synthesis functions do not integrate to zero; docs/BENCHMARKS.md)
+    eng = RelightEngine(data, light_terms=S)
     eng.set_lighting(np.ones((6, R, R, 3), np.float32))
     eye = np.array([0.0, 80.0, 150.0])
     w = eye - data.vertices
@@ -266,20 +276,44 @@ def test_compression_error_on_teapot_small_under_park(small_bake):
           f"compression error vs untruncated transport {100 * total:.2f}%")
     assert runtime < 0.005
     # Issue 4's 3% target at 128 terms, 8 bits (square-root code), 256 lighting terms:
-    # measured 2.56% here (3,000 samples); the paper's uniform dithered code gave 3.2%.
-    # At the default sampling (40k samples) it is 3.7% (docs/BENCHMARKS.md).
+    # 1.55% measured here (3,000 samples, 5/3 basis); the default sampling is checked in
+    # test_compression_error_at_the_default_sampling (2.3%, docs/BENCHMARKS.md).
     assert total < 0.03
     from assets.materials import get_material
     from bake.pipeline import BakeParams, bake
 
-    fixed = bake("teapot-small", get_material("marble"),
-                 BakeParams(max_samples=3000, allocation="fixed"), store=store)
-    eng_f = RelightEngine(load_transport(fixed))
-    eng_f.set_lighting(cube)
-    eng_f.shade(eye, ("multiple",))
-    total_fixed = np.linalg.norm(eng_f.products["multiple"] - ref) / np.linalg.norm(ref)
-    print(f"fixed per-vertex top-128: {100 * total_fixed:.2f}%")
+    def error_of(params):
+        other = bake("teapot-small", get_material("marble"), params, store=store)
+        eng_o = RelightEngine(load_transport(other))
+        eng_o.set_lighting(cube)
+        ref_o = reference_untruncated(other, cube, store)
+        return np.linalg.norm(eng_o.products["multiple"] - ref_o) / np.linalg.norm(ref_o)
+
+    total_fixed = error_of(BakeParams(max_samples=3000, allocation="fixed"))
+    total_haar = error_of(BakeParams(max_samples=3000, wavelet="haar"))
+    print(f"fixed per-vertex top-128: {100 * total_fixed:.2f}%, Haar basis: {100 * total_haar:.2f}%")
     assert total < total_fixed
+    assert total < 0.75 * total_haar  # the paper's Haar: 2.56% at these settings
+
+
+def test_compression_error_at_the_default_sampling(tmp_path):
+    """The same 3% target with every bake default (40k samples on teapot-small): the bake's
+    own transport, no per-vertex truncation or quantisation, against the engine's products."""
+    from app.relight import reference_untruncated
+    from assets.materials import get_material
+    from bake.pipeline import BakeParams, bake
+    from cache.store import CacheStore
+
+    store = CacheStore(tmp_path / "cache")
+    res = bake("teapot-small", get_material("marble"), BakeParams(single=False), store=store)
+    assert res.samples > 20000  # the default spacing, not a capped test sampling
+    cube = lighting_cube(load_environment("park"))
+    eng = RelightEngine(load_transport(res))
+    eng.set_lighting(cube)
+    ref = reference_untruncated(res, cube, store)
+    total = np.linalg.norm(eng.products["multiple"] - ref) / np.linalg.norm(ref)
+    print(f"\nteapot-small/park, default sampling ({res.samples} samples): {100 * total:.2f}%")
+    assert total < 0.03
 
 
 def test_fresnel_table_interpolates_exact_fresnel():
@@ -317,8 +351,7 @@ def test_engine_products_equal_an_independent_scipy_sparse_product(small_bake):
     eng = RelightEngine(data)
     eng.set_environment(LightingSource.from_environment(load_environment("park"), 32), 40.0)
     eng.shade(np.array([0.0, 80.0, 150.0]), ("multiple", "single", "baseline"))
-    keep, lvals = eng._select(eng.cube)
-    ref = scipy_products(scipy_matrices(data), keep, lvals)
+    ref = scipy_products(scipy_matrices(data), eng._select(eng.cube))
     for name, want in ref.items():
         got = eng.products[name]
         assert got.shape == want.shape, name

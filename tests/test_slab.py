@@ -7,11 +7,11 @@ must equal the profile's closed-form total diffuse reflectance (semi-infinite me
 import numpy as np
 import pytest
 
-from bake.haar import haar_cube
 from bake.material import Material
 from bake.pipeline import BakeParams, bake
 from bake.profiles import profile_params, total_reflectance
 from bake.transport import SparseVectors
+from bake.wavelet import lighting_coefficients
 from tests.meshgen import box_mesh
 
 
@@ -34,7 +34,8 @@ def test_slab_centre_matches_total_reflectance(tmp_path, store, profile):
     res = bake(str(mesh), mat, params, store=store)
     a = res.entry.arrays
     td = SparseVectors.from_arrays(a, "td", res.entry.meta["bits"], res.entry.meta["size"])
-    light = haar_cube(np.ones((6, 32, 32)))  # uniform white, radiance 1
+    # uniform white, radiance 1, in the bake's basis (the 5/3 dual by default)
+    light = lighting_coefficients(np.ones((6, 32, 32, 1)), res.entry.meta["wavelet"])[:, 0]
     verts = a["vertices"].astype(np.float64)
     centre = (np.abs(verts[:, 0]) < 2.1) & (np.abs(verts[:, 2]) < 2.1) & (verts[:, 1] > -1e-6)
     assert centre.sum() >= 9

@@ -118,10 +118,10 @@ def test_numba_compression_matches_numpy_reference():
     n = rng.normal(size=(40, 3))
     n /= np.linalg.norm(n, axis=1, keepdims=True)
     vis = rng.uniform(size=(40, 6, 16, 16)) > 0.3
-    for eta in (1.0, 1.3):
+    for eta, wavelet in ((1.0, "haar"), (1.3, "haar"), (1.3, "cdf53")):
         e = irradiance_transport(vis, n, eta)
-        ref = compress_transport(e, 64, 8, None).dense()
-        got = compress_visibility(vis, n, eta, 64, 8, None).dense()
+        ref = compress_transport(e, 64, 8, None, wavelet).dense()
+        got = compress_visibility(vis, n, eta, 64, 8, None, wavelet).dense()
         step = np.abs(ref).max(axis=1, keepdims=True) / 127**2
         # identical selection and quantisation up to float rounding at the threshold
         assert np.mean(np.abs(got - ref) <= step * 1e-3 + 1e-12) > 0.999

@@ -1,0 +1,140 @@
+"""Transport bases (bake.wavelet): LeGall 5/3 against analytic properties and a second implementation."""
+
+import numpy as np
+import pytest
+
+from bake.wavelet import (WAVELETS, cdf53_2d, icdf53_2d, lighting_coefficients, lighting_coefficients_dense,
+                          synthesis_norms, transport_coefficients, transport_from_coefficients)
+
+R = 32
+
+
+def _random_cubes(n, seed=0, r=R):
+    return np.random.default_rng(seed).normal(size=(n, 6, r, r))
+
+
+@pytest.mark.parametrize("wavelet", WAVELETS)
+def test_round_trip_and_duality(wavelet):
+    """Perfect reconstruction, and <coefficients(x), lighting(L)> = sum over texels x L for any x, L."""
+    x = _random_cubes(3, 1)
+    c = transport_coefficients(x, wavelet)
+    assert c.shape == (3, 6 * R * R)
+    np.testing.assert_allclose(transport_from_coefficients(c, wavelet, R), x, atol=1e-12)
+    L = np.random.default_rng(2).normal(size=(6, R, R, 3))
+    got = c @ lighting_coefficients(L, wavelet)
+    want = np.einsum("nfij,fijc->nc", x, L)
+    np.testing.assert_allclose(got, want, rtol=1e-11, atol=1e-10)
+
+
+def test_linear_functions_have_no_interior_details():
+    """Two vanishing moments: a plane a + b i + c j has zero finest-level details away from the
+    right and bottom ends (where the symmetric extension folds the ramp)."""
+    i, j = np.meshgrid(np.arange(R), np.arange(R), indexing="ij")
+    c = cdf53_2d(0.3 + 0.05 * i - 0.02 * j)
+    h = R // 2
+    assert np.abs(c[:h - 1, h:-1]).max() < 1e-12      # high along columns
+    assert np.abs(c[h:-1, :h - 1]).max() < 1e-12      # high along rows
+    assert np.abs(c[h:-1, h:-1]).max() < 1e-12        # both
+    assert np.abs(c[:h, h:]).max() > 1e-3            # the boundary terms are there (not a vacuous check)
+
+
+def test_coarse_terms_synthesise_piecewise_linear_functions():
+    """Without the finest details the 5/3 synthesis interpolates linearly: odd rows and columns are the
+    mean of their neighbours (Haar would repeat the even ones)."""
+    c = np.random.default_rng(3).normal(size=(R, R))
+    h = R // 2
+    c[:, h:] = 0.0
+    c[h:, :] = 0.0
+    x = icdf53_2d(c)
+    np.testing.assert_allclose(x[1:-1:2], 0.5 * (x[0:-2:2] + x[2::2]), atol=1e-12)
+    np.testing.assert_allclose(x[:, 1:-1:2], 0.5 * (x[:, 0:-2:2] + x[:, 2::2]), atol=1e-12)
+    assert np.abs(x[1:-1:2] - x[0:-2:2]).max() > 1e-3  # not constant in pairs
+
+
+def test_dual_transform_two_implementations():
+    """The lifted dual (transposed lifting, numba) equals the explicit operator diag(1/w) S^T."""
+    for r in (2, 8, 32):
+        cube = np.random.default_rng(r).random((6, r, r, 3))
+        np.testing.assert_allclose(lighting_coefficients(cube, "cdf53"), lighting_coefficients_dense(cube),
+                                   rtol=1e-12, atol=1e-12)
+
+
+def test_normalised_coefficients_measure_the_l2_size_of_their_term():
+    """|c_i| is the L2 norm of the term c_i S_i / w_i (the synthesis functions are normalised)."""
+    w = synthesis_norms(R)
+    rng = np.random.default_rng(4)
+    for _ in range(5):
+        f, i, j = rng.integers(6), rng.integers(R), rng.integers(R)
+        c = np.zeros(6 * R * R)
+        c[(f * R + i) * R + j] = -2.5
+        term = transport_from_coefficients(c, "cdf53", R)
+        assert np.linalg.norm(term) == pytest.approx(2.5, rel=1e-12)
+    assert w.min() > 0.3 and w.max() < 2.0  # well conditioned: no term is nearly free or nearly invisible
+
+
+def test_numba_face_transform_matches_numpy():
+    from bake.transport_kernels import cdf53_face_inplace
+
+    x = _random_cubes(1, 5)[0]
+    want = transport_coefficients(x[None], "cdf53").reshape(6, R, R)
+    w = np.ascontiguousarray(synthesis_norms(R))
+    for f in range(6):
+        face = x[f].copy()
+        cdf53_face_inplace(face, w, np.empty(R), np.empty(R))
+        np.testing.assert_allclose(face, want[f], atol=1e-12)
+
+
+def test_smooth_irradiance_lobes_compress_better_than_haar():
+    """The reason for the basis: the unshadowed lobe F_t max(0, n.w) dw of random normals keeps far
+    more of its energy in 128 coefficients (relative L2 in the texel basis)."""
+    from bake.transport import irradiance_weights
+
+    rng = np.random.default_rng(6)
+    n = rng.normal(size=(40, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    e = irradiance_weights(n, R, 1.3)
+    err = {}
+    for wavelet in WAVELETS:
+        c = transport_coefficients(e, wavelet)
+        thr = -np.partition(-np.abs(c), 127, axis=1)[:, 127:128]
+        kept = np.where(np.abs(c) >= thr, c, 0.0)
+        back = transport_from_coefficients(kept, wavelet, R)
+        err[wavelet] = np.linalg.norm(back - e) / np.linalg.norm(e)
+    assert err["cdf53"] < 0.5 * err["haar"], err
+
+
+def test_mean_preserving_truncation_keeps_face_integrals():
+    """After the cut every face integrates to what the whole vector did (a uniform environment
+    gets the exact answer), in the numpy reference and in the per-sample numba kernel."""
+    from bake.transport import compress_transport, irradiance_weights
+    from bake.transport_kernels import compress_visibility
+    from bake.wavelet import mean_weights, preserve_face_means
+
+    rng = np.random.default_rng(8)
+    n = rng.normal(size=(30, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    vis = rng.random((30, 6, R, R)) > 0.2
+    e = irradiance_weights(n, R, 1.3) * vis
+    want = e.reshape(30, 6, -1).sum(axis=2)                     # per-face texel sums
+    c = transport_coefficients(e, "cdf53")
+    idx = np.sort(np.argsort(-np.abs(c), axis=1)[:, :40], axis=1)
+    vals = np.take_along_axis(c, idx, axis=1)
+    w = mean_weights(R, "cdf53")
+    kept = np.zeros_like(c)
+    np.put_along_axis(kept, idx, vals, axis=1)
+    plain = transport_from_coefficients(kept, "cdf53", R).reshape(30, 6, -1).sum(axis=2)
+    assert np.abs(plain - want).max() > 1e-3 * np.abs(want).max()   # the plain cut moves the integrals
+    fixed = np.zeros_like(c)
+    np.put_along_axis(fixed, idx, preserve_face_means(c, idx, vals, w, R), axis=1)
+    got = transport_from_coefficients(fixed, "cdf53", R).reshape(30, 6, -1).sum(axis=2)
+    has_dc = np.stack([np.any(idx == f * R * R, axis=1) for f in range(6)], 1)  # faces that kept theirs
+    assert has_dc.mean() > 0.5
+    np.testing.assert_allclose(got[has_dc], want[has_dc], atol=1e-12 * np.abs(want).max())
+    for sv in (compress_transport(e, 40, 8, None, "cdf53"), compress_visibility(vis, n, 1.3, 40, 8, None, "cdf53")):
+        back = transport_from_coefficients(sv.dense(), "cdf53", R).reshape(30, 6, -1).sum(axis=2)
+        dc = np.stack([np.isin(f * R * R, sv.index[sv.offsets[i]:sv.offsets[i + 1]]) for i in range(30)
+                       for f in range(6)]).reshape(30, 6)
+        # what is left is the 8-bit quantisation, zero-mean: far below the plain cut's bias
+        err, bias = np.abs(back - want)[dc], np.abs(plain - want)[dc]
+        print(f"face-sum error: quantised {err.mean():.2e}, plain cut {bias.mean():.2e}")
+        assert err.mean() < 0.2 * bias.mean()
