@@ -1042,8 +1042,7 @@ def reference_untruncated(result, cube: np.ndarray, store=None, chunk: int = 256
     sv = SparseVectors.from_arrays(a, "e", irr.meta["bits"], irr.meta["size"])
     values = sv.values().astype(np.float64)
     wavelet = str(irr.meta.get("wavelet", "haar"))
-    tree = build_octree(a["points"], a["areas"], sv.offsets, sv.index, values, sv.size, params["node_terms"],
-                        wavelet=wavelet)
+    tree = build_octree(a["points"], a["areas"], sv.offsets, sv.index, values, sv.size, params["node_terms"])
     v_all = load_mesh(m["mesh"], m.get("unit_mm")).vertices_mm
     table, r_max = profile_lookup(v_all, a["points"], material, params.get("profile", "dipole"))
     v_mm = v_all if subset is None else v_all[np.asarray(subset)]
@@ -1052,7 +1051,7 @@ def reference_untruncated(result, cube: np.ndarray, store=None, chunk: int = 256
     for s in range(0, len(v_mm), chunk):
         count, idx, val, _ = evaluate_hierarchy(tree, v_mm[s:s + chunk], a["points"], a["areas"], sv.offsets,
                                                 sv.index, values, sv.size, table, r_max, params["epsilon"],
-                                                sv.size, margin=float(irr.meta["spacing_mm"]), wavelet=wavelet)
+                                                sv.size, margin=float(irr.meta["spacing_mm"]))
         keep = np.arange(idx.shape[1])[None, :] < count[:, None]
         out[s:s + chunk] = np.einsum("vkc,vkc->vc", np.where(keep[..., None], val, 0.0), L[idx])
     return out

@@ -126,19 +126,9 @@ def _build_topology(codes: np.ndarray, leaf_size: int):
     return lo[:count].copy(), hi[:count].copy(), child0[:count].copy(), nchild[:count].copy()
 
 
-@nb.njit(cache=True, inline="always")
-def _face_fix(out_idx, out_val, n, dc, c, deficit, means):
-    """Add ``deficit / means[dc]`` to channel c of the kept entry with index dc, if any."""
-    for e in range(n):
-        if out_idx[e] == dc:
-            out_val[e, c] += deficit / means[dc]
-            return
-
-
 @nb.njit(cache=True)
-def _select(acc, touched, nt, k, out_idx, out_val, mags, means, r2):
-    """Write the k largest (sum of squares over channels) touched entries, sorted by index,
-    mean-preserving per face and channel (bake.wavelet.preserve_face_means; ``means`` (size,))."""
+def _select(acc, touched, nt, k, out_idx, out_val, mags):
+    """Write the k largest (sum of squares over channels) touched entries, sorted by index."""
     nc = acc.shape[1]
     for j in range(nt):
         m = 0.0
@@ -164,24 +154,7 @@ def _select(acc, touched, nt, k, out_idx, out_val, mags, means, r2):
         out_idx[j] = sel[j]
         for c in range(nc):
             out_val[j, c] = acc[sel[j], c]
-    n = sel.shape[0]
-    if n < nt:
-        for f in range(6):
-            dc = f * r2
-            if means[dc] == 0.0:
-                continue
-            for c in range(nc):
-                d = 0.0
-                for j in range(nt):
-                    h = touched[j]
-                    if dc <= h < dc + r2:
-                        d += acc[h, c] * means[h]
-                for e in range(n):
-                    h = out_idx[e]
-                    if dc <= h < dc + r2:
-                        d -= out_val[e, c] * means[h]
-                _face_fix(out_idx, out_val, n, dc, c, d, means)
-    return n
+    return sel.shape[0]
 
 
 @nb.njit(cache=True)
@@ -213,7 +186,7 @@ def _node_geometry(points, areas, order, lo, hi, child0, nchild):
 
 
 @nb.njit(cache=True)
-def _node_vectors(s_off, s_idx, s_val, areas, order, lo, hi, child0, nchild, size, k, means, r2):
+def _node_vectors(s_off, s_idx, s_val, areas, order, lo, hi, child0, nchild, size, k):
     nn = lo.shape[0]
     vcount = np.zeros(nn, dtype=np.int64)
     vidx = np.zeros((nn, k), dtype=np.int32)
@@ -247,7 +220,7 @@ def _node_vectors(s_off, s_idx, s_val, areas, order, lo, hi, child0, nchild, siz
                         touched[nt] = j
                         nt += 1
                     acc[j, 0] += vval[ch, e]
-        m = _select(acc, touched, nt, k, oi, ov, mags, means, r2)
+        m = _select(acc, touched, nt, k, oi, ov, mags)
         vcount[node] = m
         for e in range(m):
             vidx[node, e] = oi[e]
@@ -256,13 +229,11 @@ def _node_vectors(s_off, s_idx, s_val, areas, order, lo, hi, child0, nchild, siz
 
 
 def build_octree(points: np.ndarray, areas: np.ndarray, offsets: np.ndarray, index: np.ndarray,
-                 values: np.ndarray, size: int, node_terms: int = 128, leaf_size: int = 8,
-                 wavelet: str = "haar") -> Octree:
+                 values: np.ndarray, size: int, node_terms: int = 128, leaf_size: int = 8) -> Octree:
     """Build the octree and its clustered, truncated node vectors.
 
     points (S, 3) mm, areas (S,) mm^2, sample vectors in CSR form
-    (offsets (S+1,), index (nnz,), values (nnz,) float) of dense length ``size`` (6 R^2)
-    in the ``wavelet`` basis (the node cut is mean-preserving per face).
+    (offsets (S+1,), index (nnz,), values (nnz,) float) of dense length ``size``.
     """
     points = np.ascontiguousarray(points, dtype=np.float64)
     lo_c = points.min(axis=0)
@@ -273,8 +244,7 @@ def build_octree(points: np.ndarray, areas: np.ndarray, offsets: np.ndarray, ind
     area, cen, bmin, bmax = _node_geometry(points, np.asarray(areas, np.float64), order, lo, hi, child0, nchild)
     vcount, vidx, vval = _node_vectors(np.asarray(offsets, np.int64), np.asarray(index, np.int64),
                                        np.asarray(values, np.float64), np.asarray(areas, np.float64),
-                                       order, lo, hi, child0, nchild, int(size), int(node_terms),
-                                       *_means(size, wavelet))
+                                       order, lo, hi, child0, nchild, int(size), int(node_terms))
     return Octree(order, lo, hi, child0, nchild, area, cen, bmin, bmax, vcount, vidx, vval)
 
 
@@ -287,9 +257,8 @@ def _rd(table, c, r, inv_rmax):
 
 
 @nb.njit(cache=True)
-def _select_dense(acc, nc, k, out_idx, out_val, mags, cand, means, r2):
-    """Top-k (sum of squares over channels) nonzero entries of a dense (size * nc) accumulator,
-    mean-preserving per face and channel (bake.wavelet.preserve_face_means)."""
+def _select_dense(acc, nc, k, out_idx, out_val, mags, cand):
+    """Top-k (sum of squares over channels) nonzero entries of a dense (size * nc) accumulator."""
     size = acc.shape[0] // nc
     n = 0
     for j in range(size):
@@ -320,26 +289,13 @@ def _select_dense(acc, nc, k, out_idx, out_val, mags, cand, means, r2):
     for e in range(n):
         for c in range(nc):
             out_val[e, c] = acc[out_idx[e] * nc + c]
-    for f in range(6):
-        dc = f * r2
-        if means[dc] == 0.0:
-            continue
-        for c in range(nc):
-            d = 0.0
-            for h in range(dc, dc + r2):
-                d += acc[h * nc + c] * means[h]
-            for e in range(n):
-                h = out_idx[e]
-                if dc <= h < dc + r2:
-                    d -= out_val[e, c] * means[h]
-            _face_fix(out_idx, out_val, n, dc, c, d, means)
     return n
 
 
 @nb.njit(parallel=True, cache=True, fastmath=True)
 def _evaluate(x, points, areas, s_off, s_idx, s_val, order, lo, hi, child0, nchild,
               narea, cen, bmin, bmax, vcount, vidx, vval, table, r_max, epsilon, margin,
-              size, terms, chunk, means, r2):
+              size, terms, chunk):
     nv = x.shape[0]
     nc = 3  # RGB; the kernel is specialised for three channels
     out_n = np.zeros(nv, dtype=np.int64)
@@ -402,22 +358,21 @@ def _evaluate(x, points, areas, s_off, s_idx, s_val, order, lo, hi, child0, nchi
                         stack[sp] = ch
                         sp += 1
             visited[v] = nvis
-            out_n[v] = _select_dense(acc, nc, terms, out_idx[v], out_val[v], mags, cand, means, r2)
+            out_n[v] = _select_dense(acc, nc, terms, out_idx[v], out_val[v], mags, cand)
     return out_n, out_idx, out_val, visited
 
 
 def evaluate_hierarchy(tree: Octree, vertices_mm: np.ndarray, points: np.ndarray, areas: np.ndarray,
                        offsets: np.ndarray, index: np.ndarray, values: np.ndarray, size: int,
                        table: np.ndarray, r_max: float, epsilon: float, terms: int,
-                       margin: float = 0.0, chunk: int = 64, wavelet: str = "haar"):
+                       margin: float = 0.0, chunk: int = 64):
     """Per-vertex T_d by hierarchical evaluation.
 
     vertices_mm (V, 3); samples and their CSR vectors as for :func:`build_octree`;
     table (C, T) from :func:`profile_table` with the same ``r_max``.
     Returns (count (V,), index (V, terms) int32, values (V, terms, C) float32,
     visited nodes (V,)), entries beyond ``count`` being zero.  Pass
-    ``terms=size`` to keep every touched coefficient (no truncation); the cut is
-    mean-preserving per face in the ``wavelet`` basis of the sample vectors.
+    ``terms=size`` to keep every touched coefficient (no truncation).
     """
     return _evaluate(np.ascontiguousarray(vertices_mm, dtype=np.float64),
                      np.ascontiguousarray(points, dtype=np.float64), np.asarray(areas, np.float64),
@@ -425,17 +380,4 @@ def evaluate_hierarchy(tree: Octree, vertices_mm: np.ndarray, points: np.ndarray
                      np.asarray(values, np.float32), tree.order, tree.lo, tree.hi, tree.child0,
                      tree.nchild, tree.area, tree.centroid, tree.bmin, tree.bmax, tree.vcount,
                      tree.vidx, tree.vval, np.ascontiguousarray(table, dtype=np.float64),
-                     float(r_max), float(epsilon), float(margin), int(size), int(terms), int(chunk),
-                     *_means(size, wavelet))
-
-
-def _means(size: int, wavelet: str) -> tuple[np.ndarray, int]:
-    """(mean weights (size,), R^2) of a 6 R^2 basis (bake.wavelet.mean_weights)."""
-    from .wavelet import mean_weights
-
-    if wavelet == "haar":  # details integrate to zero: the correction is a no-op
-        return np.zeros(int(size)), 1
-    r = int(round(np.sqrt(size // 6)))
-    if 6 * r * r != size:
-        raise ValueError(f"basis size {size} is not 6 R^2")
-    return np.ascontiguousarray(mean_weights(r, wavelet)), r * r
+                     float(r_max), float(epsilon), float(margin), int(size), int(terms), int(chunk))

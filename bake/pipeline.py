@@ -506,22 +506,6 @@ def profile_lookup(vertices_mm: np.ndarray, points: np.ndarray, material: Materi
     return profile_table(lambda r: evaluate_profile(pp, r), r_max), r_max
 
 
-def _preserve_candidate_means(idx, cand_vals, kept_vals, wavelet: str, resolution: int) -> np.ndarray:
-    """The allocation's cut, mean-preserving (bake.wavelet.fix_face_means): the kept entries
-    ``kept_vals`` (zero where dropped) get the per-face integrals of the candidates
-    ``cand_vals`` (V, k, 3), which carry the vertex's full integrals (the hierarchy's cut is
-    mean-preserving too).  In chunks of vertices; float32."""
-    from .wavelet import face_integrals, fix_face_means, mean_weights
-
-    w = mean_weights(resolution, wavelet)
-    out = np.empty(kept_vals.shape, np.float32)
-    for lo in range(0, len(idx), 8192):
-        sl = slice(lo, lo + 8192)
-        totals = face_integrals(idx[sl], cand_vals[sl], w, resolution)
-        out[sl] = fix_face_means(idx[sl], kept_vals[sl], w, totals, resolution)
-    return out
-
-
 def _integrate(mesh, material: Material, params: BakeParams, irr, clock: _Clock) -> tuple[dict, dict]:
     from .hierarchy import build_octree, evaluate_hierarchy
     from .profiles import profile_params, total_reflectance
@@ -530,9 +514,8 @@ def _integrate(mesh, material: Material, params: BakeParams, irr, clock: _Clock)
     a = irr.arrays
     sv = SparseVectors.from_arrays(a, "e", irr.meta["bits"], irr.meta["size"])
     values = sv.values().astype(np.float64)
-    wavelet = str(irr.meta.get("wavelet", "haar"))
     tree = clock.run("octree", None, build_octree, a["points"], a["areas"], sv.offsets, sv.index,
-                     values, sv.size, params.node_terms, wavelet=wavelet)
+                     values, sv.size, params.node_terms)
     v_mm = mesh.vertices_mm
     table, r_max = profile_lookup(v_mm, a["points"], material, params.profile)
     pp = profile_params(material, params.profile)
@@ -546,7 +529,7 @@ def _integrate(mesh, material: Material, params: BakeParams, irr, clock: _Clock)
             hi = min(len(v_mm), lo + chunk)
             parts.append(evaluate_hierarchy(tree, v_mm[lo:hi], a["points"], a["areas"], sv.offsets, sv.index,
                                             values, sv.size, table, r_max, params.epsilon, candidates,
-                                            margin=float(irr.meta["spacing_mm"]), wavelet=wavelet))
+                                            margin=float(irr.meta["spacing_mm"])))
             clock.progress.advance(hi - lo)
         return tuple(np.concatenate([p[i] for p in parts]) for i in range(4))
 
@@ -561,8 +544,6 @@ def _integrate(mesh, material: Material, params: BakeParams, irr, clock: _Clock)
         else:
             keep = np.arange(idx.shape[1])[None, :] < count[:, None]
         vals = np.where(keep[:, :, None], val, np.float32(0.0))
-        if adaptive and wavelet != "haar":  # the candidates carry the full integrals (hierarchy kernel)
-            vals = _preserve_candidate_means(idx, val, vals, wavelet, params.resolution)
         # entries beyond count are zero and quantise to zero, so the packer drops them
         from .transport_kernels import pack_sparse_parallel
 

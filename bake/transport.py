@@ -254,16 +254,15 @@ def concat_sparse(parts: list[SparseVectors]) -> SparseVectors:
 
 def compress_transport(e: np.ndarray, terms: int, bits: int, rng: np.random.Generator | None,
                        wavelet: str = "haar") -> SparseVectors:
-    """Wavelet-transform per face (bake.wavelet), keep the ``terms`` largest coefficients
-    (mean-preserving: bake.wavelet.preserve_face_means), quantise, drop zeros.
+    """Wavelet-transform per face (bake.wavelet), keep the ``terms`` largest coefficients,
+    quantise, drop zeros.
 
     e : (n, 6, R, R) transport in the texel basis.  Returns a colourless SparseVectors.
     """
-    from .wavelet import mean_weights, preserve_face_means, transport_coefficients
+    from .wavelet import transport_coefficients
 
     c = transport_coefficients(e, wavelet).reshape(len(e), -1)
     idx, vals = top_k(c, terms)
-    vals = preserve_face_means(c, idx, vals, mean_weights(e.shape[-1], wavelet), e.shape[-1])
     return pack_sparse(idx, vals, bits, c.shape[1], rng)
 
 

@@ -3,7 +3,7 @@
 ``compress_visibility`` computes, for every sample, E = F_t V max(0, n.w) dw in the
 texel basis, its per-face wavelet transform (orthonormal Haar, :mod:`bake.haar`, or
 the normalised LeGall 5/3 of :mod:`bake.wavelet`, same layout), keeps the ``terms`` largest
-coefficients (mean-preserving, :func:`bake.wavelet.preserve_face_means`) and quantises them
+coefficients and quantises them
 with the square-root code (optionally dithered), exactly like
 :func:`bake.transport.compress_transport` (which is the numpy reference used in the
 tests).  :func:`encode_sqrt` is the one scalar encoder of the code.
@@ -59,30 +59,6 @@ def haar2d_inplace(face: np.ndarray, tmp: np.ndarray) -> None:
         s = h
 
 
-@nb.njit(cache=True)
-def _preserve_means(flat, sel, m, means, r2):
-    """bake.wavelet.preserve_face_means for one colourless vector: ``flat`` (size,) all
-    coefficients, ``sel[:m]`` the kept ones (ascending); the kept scaling coefficient of
-    each face absorbs the integral of the face's dropped terms (in place)."""
-    for f in range(6):
-        dc = f * r2
-        if means[dc] == 0.0:
-            continue
-        total = 0.0
-        for j in range(dc, dc + r2):
-            total += flat[j] * means[j]
-        kept = 0.0
-        has_dc = False
-        for e in range(m):
-            j = sel[e]
-            if dc <= j < dc + r2:
-                kept += flat[j] * means[j]
-                if j == dc:
-                    has_dc = True
-        if has_dc:
-            flat[dc] += (total - kept) / means[dc]
-
-
 @nb.njit(cache=True, inline="always")
 def _lift53_line(x, n, buf):
     """One forward 5/3 step (bake.wavelet) of x[:n] in place, buf (>= n) scratch."""
@@ -100,10 +76,13 @@ def _lift53_line(x, n, buf):
 
 
 @nb.njit(cache=True)
-def cdf53_face_inplace(face: np.ndarray, weights: np.ndarray, line: np.ndarray, buf: np.ndarray) -> None:
+def cdf53_face_inplace(face: np.ndarray, weights: np.ndarray, ratio: np.ndarray, norms: np.ndarray,
+                       line: np.ndarray, buf: np.ndarray) -> None:
     """Forward 5/3 pyramid of one (R, R) float64 face in place, times the synthesis norms
-    ``weights`` (R, R): :func:`bake.wavelet.transport_coefficients` for one face.
-    ``line`` and ``buf`` are (R,) scratch."""
+    ``weights`` (R, R); the scaling coefficient takes ``sum ratio * c`` of the others and
+    all are then scaled by ``norms`` (bake.wavelet.dc_ratios, basis_norms):
+    :func:`bake.wavelet.transport_coefficients` for one face.  ``line`` and ``buf`` are
+    (R,) scratch."""
     r = face.shape[0]
     s = r
     while s > 1:
@@ -120,13 +99,19 @@ def cdf53_face_inplace(face: np.ndarray, weights: np.ndarray, line: np.ndarray, 
             for i in range(s):
                 face[i, j] = line[i]
         s //= 2
+    dc = 0.0
     for i in range(r):
         for j in range(r):
             face[i, j] *= weights[i, j]
+            dc += ratio[i, j] * face[i, j]
+    face[0, 0] += dc
+    for i in range(r):
+        for j in range(r):
+            face[i, j] *= norms[i, j]
 
 
 @nb.njit(parallel=True, cache=True)
-def _compress(vis, normals, dirs, dw, eta, use_fresnel, terms, qm, dither, dithered, cdf53, weights, means):
+def _compress(vis, normals, dirs, dw, eta, use_fresnel, terms, qm, dither, dithered, cdf53, weights, ratio, norms):
     n = vis.shape[0]
     r = vis.shape[2]
     size = 6 * r * r
@@ -149,7 +134,7 @@ def _compress(vis, normals, dirs, dw, eta, use_fresnel, terms, qm, dither, dithe
                             ft = fresnel_transmittance_scalar(eta, c) if use_fresnel else 1.0
                             cube[f, i, j] = ft * c * dw[f, i, j]
             if cdf53:
-                cdf53_face_inplace(cube[f], weights, line, buf)
+                cdf53_face_inplace(cube[f], weights, ratio, norms, line, buf)
             else:
                 haar2d_inplace(cube[f], tmp)
         flat = cube.reshape(size)
@@ -170,9 +155,6 @@ def _compress(vis, normals, dirs, dw, eta, use_fresnel, terms, qm, dither, dithe
                 sel[m] = j
                 m += 1
         sel[:m].sort()
-        _preserve_means(flat, sel, m, means, r * r)
-        for e in range(m):
-            mags[sel[e]] = abs(flat[sel[e]])
         peak = 0.0
         for e in range(m):
             peak = max(peak, mags[sel[e]])
@@ -197,7 +179,7 @@ def compress_visibility(vis: np.ndarray, normals: np.ndarray, eta: float, terms:
     in the ``wavelet`` basis (bake.wavelet)."""
     from .cubemap import texel_directions, texel_solid_angles
     from .transport import SparseVectors, qmax
-    from .wavelet import check_wavelet, mean_weights, synthesis_norms
+    from .wavelet import basis_norms, check_wavelet, dc_ratios, synthesis_norms
 
     r = vis.shape[-1]
     n = len(vis)
@@ -206,10 +188,12 @@ def compress_visibility(vis: np.ndarray, normals: np.ndarray, eta: float, terms:
     dither = rng.uniform(-0.5, 0.5, size=(n, k)) if rng is not None else np.zeros((n, k))
     cdf53 = check_wavelet(wavelet) == "cdf53"
     weights = np.ascontiguousarray(synthesis_norms(r)) if cdf53 else np.ones((r, r))
+    ratio = np.ascontiguousarray(dc_ratios(r)) if cdf53 else np.zeros((r, r))
+    norms = np.ascontiguousarray(basis_norms(r)) if cdf53 else np.ones((r, r))
     cnt, idx, q, scale = _compress(np.ascontiguousarray(vis), np.ascontiguousarray(normals, dtype=np.float64),
                                    texel_directions(r), texel_solid_angles(r), float(eta), eta != 1.0,
-                                   k, float(qmax(bits)), dither, rng is not None, cdf53, weights,
-                                   np.ascontiguousarray(mean_weights(r, wavelet)) if cdf53 else np.zeros(size))
+                                   k, float(qmax(bits)), dither, rng is not None, cdf53, weights, ratio,
+                                   norms)
     keep = np.arange(k)[None, :] < cnt[:, None]
     offsets = np.zeros(n + 1, dtype=np.int64)
     np.cumsum(cnt, out=offsets[1:])

@@ -16,16 +16,26 @@ the hierarchy, the cache and the relight kernels do not depend on the basis.
              low = sqrt(2) s, high = d / sqrt(2)
 
          (whole-sample symmetric extension at both ends).  Its synthesis functions
-         are piecewise linear (the coarse ones hats), and its analysis wavelets have
+         ``S_i`` are piecewise linear (the coarse ones hats), and its analysis wavelets have
          two vanishing moments, so a smooth lobe such as F_t max(0, n.w) dw needs far
          fewer coefficients than with Haar's piecewise constants: on ``teapot-small``
-         under ``park`` 128 terms give 3.1% against 7.1% (brute-force reference,
-         docs/BENCHMARKS.md).  The basis is not orthogonal.  Transport coefficients are
-         ``c = w * (A x)`` with ``A`` the analysis and ``w`` the norms of the synthesis
-         functions (columns of ``S = A^-1``), so ``|c_i|`` is the L2 size of the term it
-         stands for and the largest-magnitude truncation everywhere stays meaningful;
-         the lighting vector is the dual ``l = (S^T L) / w``, so ``<c, l> = <x, L>``
-         exactly: radiance is still one sparse dot product.
+         under ``park`` 128 terms give 3.2% against 7.1% (brute-force reference,
+         docs/BENCHMARKS.md).
+
+         Two changes of basis make it behave like Haar where Haar is right.  At the face
+         borders the symmetric extension leaves synthesis functions with a non-zero texel
+         sum, so dropping one would change the transport's integral (a uniform sky would
+         light a truncated vector wrongly, by 2-3% on a slab) and a constant sky would need
+         ~1,300 lighting terms.  So each ``U_i = S_i / w_i`` (``w_i = |S_i|``) except the
+         scaling function ``U_0`` gets ``rho_i U_0`` subtracted, ``rho_i`` = sum U_i /
+         sum U_0, and is normalised again: ``B_i = (U_i - rho_i U_0) / n_i``, ``B_0 = U_0``.
+         Every ``B_i`` but ``B_0`` sums to zero, every ``|B_i| = 1``.  Coefficients:
+         ``c = w * (A x)`` (``A`` the analysis), ``c_0 += sum_i rho_i c_i``, ``c *= n``.
+         The lighting vector is ``l_i = <B_i, L>`` (a transposed lifting, :func:`_dual_faces`),
+         so ``<c, l> = <x, L>`` exactly: radiance is still one sparse dot product; a
+         constant sky is the six scaling terms, and any cut keeps each face's integral
+         as long as its scaling term stays.  The basis is not orthogonal; ``|c_i|`` is the
+         L2 size of the term it stands for, so the largest-magnitude cuts stay meaningful.
 
 A 16 x 16 table maps onto the coarse levels of the 32 x 32 basis only in Haar
 (:func:`bake.haar.coarse_to_fine_index`): single scattering and the baseline stay Haar.
@@ -102,21 +112,40 @@ def icdf53_2d(c: np.ndarray) -> np.ndarray:
 
 
 @lru_cache(maxsize=4)
-def cdf53_operators(resolution: int) -> tuple[np.ndarray, np.ndarray]:
-    """(w (R, R) synthesis norms, M (R^2, R^2) lighting operator ``diag(1/w) S^T``), float64."""
+def cdf53_operators(resolution: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(w (R, R) synthesis norms, rho (R, R) scaling-term ratios, n (R, R) norms of the
+    zero-sum functions, M (R^2, R^2) lighting operator whose row i is the basis function B_i),
+    float64 (see the module docstring)."""
     r = int(resolution)
     eye = np.eye(r * r).reshape(r * r, r, r)
     synth = icdf53_2d(eye).reshape(r * r, r * r)     # row i = synthesis function of coefficient i
     w = np.linalg.norm(synth, axis=1)
-    lighting = synth / w[:, None]                    # l_i = <S_i, L> / w_i
-    w.setflags(write=False)
-    lighting.setflags(write=False)
-    return w.reshape(r, r), lighting
+    unit = synth / w[:, None]                        # S_i / w_i
+    mass = unit.sum(axis=1)                          # their texel sums
+    rho = mass / mass[0]
+    rho[0] = 0.0
+    zero_sum = unit - rho[:, None] * unit[0][None, :]  # S_i / w_i - rho_i S_0 / w_0 (row 0: S_0 / w_0)
+    norm = np.linalg.norm(zero_sum, axis=1)
+    basis = zero_sum / norm[:, None]
+    for a in (w, rho, norm, basis):
+        a.setflags(write=False)
+    return w.reshape(r, r), rho.reshape(r, r), norm.reshape(r, r), basis
 
 
 def synthesis_norms(resolution: int) -> np.ndarray:
     """(R, R) float64: L2 norm of the 5/3 synthesis function of each coefficient."""
     return cdf53_operators(resolution)[0]
+
+
+def dc_ratios(resolution: int) -> np.ndarray:
+    """(R, R) float64: rho_i, the texel sum of S_i / w_i over that of the scaling function
+    (0 at the scaling coefficient itself)."""
+    return cdf53_operators(resolution)[1]
+
+
+def basis_norms(resolution: int) -> np.ndarray:
+    """(R, R) float64: norms of S_i / w_i - rho_i S_0 / w_0 (1 at the scaling coefficient)."""
+    return cdf53_operators(resolution)[2]
 
 
 def transport_coefficients(cube: np.ndarray, wavelet: str) -> np.ndarray:
@@ -128,7 +157,10 @@ def transport_coefficients(cube: np.ndarray, wavelet: str) -> np.ndarray:
     if wavelet == "haar":
         c = haar2d(x)
     else:
-        c = cdf53_2d(x) * synthesis_norms(x.shape[-1])
+        r = x.shape[-1]
+        c = cdf53_2d(x) * synthesis_norms(r)
+        c[..., 0, 0] += np.einsum("...ij,ij->...", c, dc_ratios(r))
+        c *= basis_norms(r)
     return c.reshape(*x.shape[:-3], -1)
 
 
@@ -139,6 +171,8 @@ def transport_from_coefficients(coeffs: np.ndarray, wavelet: str, resolution: in
     c = np.asarray(coeffs, dtype=np.float64).reshape(*np.shape(coeffs)[:-1], 6, r, r)
     if wavelet == "haar":
         return ihaar2d(c)
+    c = c / basis_norms(r)
+    c[..., 0, 0] -= np.einsum("...ij,ij->...", c, dc_ratios(r))
     return icdf53_2d(c / synthesis_norms(r))
 
 
@@ -166,8 +200,9 @@ def _dual_line(x: np.ndarray, n: int, buf: np.ndarray) -> None:
         x[h + k] = buf[h + k] * sq
 
 
-def _dual_faces(faces: np.ndarray, weights: np.ndarray) -> None:
-    """In place over faces (m, R, R): the 2D pyramid of :func:`_dual_line`, then / weights."""
+def _dual_faces(faces: np.ndarray, weights: np.ndarray, ratio: np.ndarray, norms: np.ndarray) -> None:
+    """In place over faces (m, R, R): the 2D pyramid of :func:`_dual_line`, then / weights,
+    minus ``ratio`` times the scaling term, / norms (the basis B_i of the module docstring)."""
     m, r, _ = faces.shape
     line = np.empty(r)
     buf = np.empty(r)
@@ -191,6 +226,10 @@ def _dual_faces(faces: np.ndarray, weights: np.ndarray) -> None:
         for i in range(r):
             for j in range(r):
                 face[i, j] /= weights[i, j]
+        dc = face[0, 0]
+        for i in range(r):
+            for j in range(r):
+                face[i, j] = (face[i, j] - ratio[i, j] * dc) / norms[i, j]
 
 
 def _haar_faces(faces: np.ndarray) -> None:
@@ -242,7 +281,8 @@ def lighting_coefficients(cube: np.ndarray, wavelet: str) -> np.ndarray:
     if wavelet == "haar":  # orthonormal: the lighting vector is the same transform (bake.haar.haar2d)
         _haar_faces(faces)
     else:
-        _dual_faces(faces, np.ascontiguousarray(synthesis_norms(r)))
+        _dual_faces(faces, np.ascontiguousarray(synthesis_norms(r)), np.ascontiguousarray(dc_ratios(r)),
+                    np.ascontiguousarray(basis_norms(r)))
     return np.moveaxis(faces.reshape(6, ch, r * r), 1, -1).reshape(6 * r * r, ch)
 
 
@@ -251,70 +291,6 @@ def lighting_coefficients_dense(cube: np.ndarray) -> np.ndarray:
     (a second, matrix implementation of the dual transform; for tests)."""
     cube = np.asarray(cube, dtype=np.float64)
     r, ch = cube.shape[1], cube.shape[3]
-    _, op = cdf53_operators(r)
+    op = cdf53_operators(r)[3]
     return np.einsum("ij,fjc->fic", op, cube.reshape(6, r * r, ch)).reshape(6 * r * r, ch)
 
-
-@lru_cache(maxsize=8)
-def _mean_weights(resolution: int, wavelet: str) -> np.ndarray:
-    w = lighting_coefficients(np.ones((6, resolution, resolution, 1)), wavelet)[:, 0]
-    w.setflags(write=False)
-    return w
-
-
-def mean_weights(resolution: int, wavelet: str) -> np.ndarray:
-    """(6 R^2,) float64: the texel sum of the term each unit coefficient stands for (the dual
-    coefficients of a constant 1).  Haar: R at each face's scaling coefficient, 0 elsewhere
-    (details integrate to zero); 5/3: also ~1,300 boundary terms, whose synthesis functions
-    do not integrate to zero (see :func:`preserve_face_means`)."""
-    return _mean_weights(int(resolution), check_wavelet(wavelet))
-
-
-def face_integrals(idx: np.ndarray, vals: np.ndarray, weights: np.ndarray, resolution: int) -> np.ndarray:
-    """Per face (and channel) texel sums of sparse vectors: idx (n, k), vals (n, k[, C]) ->
-    (n, 6[, C]) float64, with ``weights`` = :func:`mean_weights`."""
-    r2 = int(resolution) ** 2
-    idx = np.asarray(idx, dtype=np.int64)
-    v = np.asarray(vals, dtype=np.float64)
-    wk = np.asarray(weights, dtype=np.float64)[idx]
-    face = idx // r2
-    return np.stack([np.einsum("nk...,nk->n...", v, (face == f) * wk) for f in range(6)], axis=1)
-
-
-def fix_face_means(idx: np.ndarray, vals: np.ndarray, weights: np.ndarray, totals: np.ndarray,
-                   resolution: int) -> np.ndarray:
-    """Change each face's kept scaling coefficient (index f R^2) so that the sparse vectors
-    ``idx``, ``vals`` (n, k[, C]) integrate per face to ``totals`` (n, 6[, C]) (see
-    :func:`preserve_face_means`).  A face whose scaling coefficient is not among ``idx`` is
-    left as it is.  Returns a new float64 array."""
-    r2 = int(resolution) ** 2
-    idx = np.asarray(idx, dtype=np.int64)
-    v = np.array(vals, dtype=np.float64, copy=True)
-    w = np.asarray(weights, dtype=np.float64)
-    deficit = np.asarray(totals, dtype=np.float64) - face_integrals(idx, v, w, resolution)
-    for f in range(6):
-        if w[f * r2] == 0:
-            continue
-        rows, cols = np.nonzero(idx == f * r2)
-        v[rows, cols] += deficit[rows, f] / w[f * r2]
-    return v
-
-
-def preserve_face_means(full: np.ndarray, idx: np.ndarray, vals: np.ndarray, weights: np.ndarray,
-                        resolution: int) -> np.ndarray:
-    """Mean-preserving truncation: ``vals`` (n, k[, C]) of the coefficients ``idx`` (n, k) kept
-    out of ``full`` (n, 6 R^2[, C]) with each face's scaling coefficient (index f R^2) changed
-    so that the kept terms integrate, per face and channel, to what all of them did.
-
-    Dropping a 5/3 term changes the transport's integral (Haar details have none), so a
-    truncated vector would answer a uniform environment wrong (2-3% on a slab, tests/test_slab.py);
-    with this the uniform response is exact again for the price of a slightly larger L2
-    error (3.08 -> 3.16% under park, docs/BENCHMARKS.md).  A face whose scaling coefficient
-    was not kept is left as it is.  Returns a new float64 array.
-    """
-    r = int(resolution)
-    f = np.asarray(full, dtype=np.float64)
-    w = np.asarray(weights, dtype=np.float64)
-    totals = np.stack([np.einsum("ni...,i->n...", f[:, k * r * r:(k + 1) * r * r], w[k * r * r:(k + 1) * r * r])
-                       for k in range(6)], axis=1)
-    return fix_face_means(idx, vals, w, totals, r)

@@ -57,8 +57,7 @@ def test_hierarchy_within_one_percent_of_brute_force(teapot_bake):
     a = irr.arrays
     pts, areas = a["points"].astype(np.float64), a["areas"].astype(np.float64)
     values = sv.values().astype(np.float64)
-    wavelet = irr.meta["wavelet"]
-    tree = build_octree(pts, areas, sv.offsets, sv.index, values, sv.size, params.node_terms, wavelet=wavelet)
+    tree = build_octree(pts, areas, sv.offsets, sv.index, values, sv.size, params.node_terms)
     v_mm = mesh.vertices_mm.astype(np.float64)
     rng = np.random.default_rng(3)
     sub = np.sort(rng.choice(len(v_mm), 160, replace=False))
@@ -66,7 +65,7 @@ def test_hierarchy_within_one_percent_of_brute_force(teapot_bake):
     pp = profile_params(mat, params.profile)
     count, idx, val, visited = evaluate_hierarchy(tree, v_mm[sub], pts, areas, sv.offsets, sv.index,
                                                   values, sv.size, table, r_max, params.epsilon, sv.size,
-                                                  margin=float(irr.meta["spacing_mm"]), wavelet=wavelet)
+                                                  margin=float(irr.meta["spacing_mm"]))
     hier = np.zeros((len(sub), sv.size, 3))
     for row in range(len(sub)):
         hier[row, idx[row, :count[row]]] = val[row, :count[row]]
@@ -129,8 +128,7 @@ def test_hierarchy_selection_keeps_the_largest_unique_coefficients():
     acc[100 * nc:100 * nc + nc] = acc[101 * nc:101 * nc + nc] = 5.0  # an exact tie
     out_idx = np.zeros(k, np.int32)
     out_val = np.zeros((k, nc), np.float32)
-    # no mean weights (Haar: details integrate to zero): a plain top-k
-    n = _select_dense(acc, nc, k, out_idx, out_val, np.zeros(size), np.zeros(size, np.int64), np.zeros(size), 50)
+    n = _select_dense(acc, nc, k, out_idx, out_val, np.zeros(size), np.zeros(size, np.int64))
     mags = (acc.reshape(size, nc) ** 2).sum(1)
     want = np.sort(np.argsort(-mags, kind="stable")[:k])
     assert n == k

@@ -246,9 +246,8 @@ def test_uniform_environment_on_a_bake(small_bake):
     dense[g.rows(), g.index.astype(np.int64)] = g.values()
     texels = transport_from_coefficients(np.moveaxis(dense, -1, 1), g.basis, R)  # (V, 3, 6, R, R)
     want = texels.sum(axis=(2, 3, 4))
-    # all lighting terms: a constant is 6 Haar coefficients but ~1,300 in the 5/3 dual (the
-    # boundary synthesis functions do not integrate to zero; docs/BENCHMARKS.md)
-    eng = RelightEngine(data, light_terms=S)
+    # default 256 lighting terms: a constant sky is the six scaling terms in both bases
+    eng = RelightEngine(data)
     eng.set_lighting(np.ones((6, R, R, 3), np.float32))
     eye = np.array([0.0, 80.0, 150.0])
     w = eye - data.vertices

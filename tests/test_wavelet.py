@@ -59,16 +59,22 @@ def test_dual_transform_two_implementations():
                                    rtol=1e-12, atol=1e-12)
 
 
-def test_normalised_coefficients_measure_the_l2_size_of_their_term():
-    """|c_i| is the L2 norm of the term c_i S_i / w_i (the synthesis functions are normalised)."""
-    w = synthesis_norms(R)
+def test_basis_functions_are_unit_and_sum_to_zero_except_the_scaling_one():
+    """Each coefficient's term c_i B_i has L2 norm |c_i|, and every B_i but the scaling function
+    has texel sum 0: a constant sky is six lighting terms, and a cut keeps the face integrals."""
     rng = np.random.default_rng(4)
-    for _ in range(5):
-        f, i, j = rng.integers(6), rng.integers(R), rng.integers(R)
+    for k in [0, 1, 31, 32 * 16 + 3, 1023] + list(rng.integers(0, 6 * R * R, 6)):
         c = np.zeros(6 * R * R)
-        c[(f * R + i) * R + j] = -2.5
+        c[k] = -2.5
         term = transport_from_coefficients(c, "cdf53", R)
         assert np.linalg.norm(term) == pytest.approx(2.5, rel=1e-12)
+        if k % (R * R):
+            assert abs(term.sum()) < 1e-12
+        else:
+            assert abs(term.sum()) > 1.0
+    sky = lighting_coefficients(np.full((6, R, R, 3), 0.7), "cdf53")
+    assert np.count_nonzero(np.abs(sky) > 1e-12 * np.abs(sky).max()) == 6 * 3
+    w = synthesis_norms(R)
     assert w.min() > 0.3 and w.max() < 2.0  # well conditioned: no term is nearly free or nearly invisible
 
 
@@ -77,10 +83,12 @@ def test_numba_face_transform_matches_numpy():
 
     x = _random_cubes(1, 5)[0]
     want = transport_coefficients(x[None], "cdf53").reshape(6, R, R)
-    w = np.ascontiguousarray(synthesis_norms(R))
+    from bake.wavelet import basis_norms, dc_ratios
+
+    w, rho, nrm = (np.ascontiguousarray(a(R)) for a in (synthesis_norms, dc_ratios, basis_norms))
     for f in range(6):
         face = x[f].copy()
-        cdf53_face_inplace(face, w, np.empty(R), np.empty(R))
+        cdf53_face_inplace(face, w, rho, nrm, np.empty(R), np.empty(R))
         np.testing.assert_allclose(face, want[f], atol=1e-12)
 
 
@@ -103,38 +111,27 @@ def test_smooth_irradiance_lobes_compress_better_than_haar():
     assert err["cdf53"] < 0.5 * err["haar"], err
 
 
-def test_mean_preserving_truncation_keeps_face_integrals():
-    """After the cut every face integrates to what the whole vector did (a uniform environment
-    gets the exact answer), in the numpy reference and in the per-sample numba kernel."""
+def test_truncation_keeps_face_integrals():
+    """Any cut that keeps a face's scaling coefficient keeps the face's texel sum (what a uniform
+    environment sees); in the numpy reference and the per-sample numba kernel up to quantisation."""
     from bake.transport import compress_transport, irradiance_weights
     from bake.transport_kernels import compress_visibility
-    from bake.wavelet import mean_weights, preserve_face_means
 
     rng = np.random.default_rng(8)
     n = rng.normal(size=(30, 3))
     n /= np.linalg.norm(n, axis=1, keepdims=True)
     vis = rng.random((30, 6, R, R)) > 0.2
     e = irradiance_weights(n, R, 1.3) * vis
-    want = e.reshape(30, 6, -1).sum(axis=2)                     # per-face texel sums
+    want = e.reshape(30, 6, -1).sum(axis=2)
     c = transport_coefficients(e, "cdf53")
-    idx = np.sort(np.argsort(-np.abs(c), axis=1)[:, :40], axis=1)
-    vals = np.take_along_axis(c, idx, axis=1)
-    w = mean_weights(R, "cdf53")
-    kept = np.zeros_like(c)
-    np.put_along_axis(kept, idx, vals, axis=1)
-    plain = transport_from_coefficients(kept, "cdf53", R).reshape(30, 6, -1).sum(axis=2)
-    assert np.abs(plain - want).max() > 1e-3 * np.abs(want).max()   # the plain cut moves the integrals
-    fixed = np.zeros_like(c)
-    np.put_along_axis(fixed, idx, preserve_face_means(c, idx, vals, w, R), axis=1)
-    got = transport_from_coefficients(fixed, "cdf53", R).reshape(30, 6, -1).sum(axis=2)
-    has_dc = np.stack([np.any(idx == f * R * R, axis=1) for f in range(6)], 1)  # faces that kept theirs
-    assert has_dc.mean() > 0.5
-    np.testing.assert_allclose(got[has_dc], want[has_dc], atol=1e-12 * np.abs(want).max())
+    keep = rng.random(c.shape) < 0.05
+    keep[:, np.arange(6) * R * R] = True
+    got = transport_from_coefficients(np.where(keep, c, 0.0), "cdf53", R).reshape(30, 6, -1).sum(axis=2)
+    np.testing.assert_allclose(got, want, atol=1e-12 * np.abs(want).max())
     for sv in (compress_transport(e, 40, 8, None, "cdf53"), compress_visibility(vis, n, 1.3, 40, 8, None, "cdf53")):
         back = transport_from_coefficients(sv.dense(), "cdf53", R).reshape(30, 6, -1).sum(axis=2)
-        dc = np.stack([np.isin(f * R * R, sv.index[sv.offsets[i]:sv.offsets[i + 1]]) for i in range(30)
-                       for f in range(6)]).reshape(30, 6)
-        # what is left is the 8-bit quantisation, zero-mean: far below the plain cut's bias
-        err, bias = np.abs(back - want)[dc], np.abs(plain - want)[dc]
-        print(f"face-sum error: quantised {err.mean():.2e}, plain cut {bias.mean():.2e}")
-        assert err.mean() < 0.2 * bias.mean()
+        dc = np.array([[np.isin(f * R * R, sv.index[sv.offsets[i]:sv.offsets[i + 1]]) for f in range(6)]
+                       for i in range(30)])
+        assert dc.mean() > 0.5
+        # what is left is the 8-bit code of the scaling terms: a fraction of a percent
+        assert np.abs(back - want)[dc].max() < 5e-3 * np.abs(want).max()
