@@ -275,8 +275,8 @@ def test_compression_error_on_teapot_small_under_park(small_bake):
           f"compression error vs untruncated transport {100 * total:.2f}%")
     assert runtime < 0.005
     # Issue 4's 3% target at 128 terms, 8 bits (square-root code), 256 lighting terms:
-    # 1.55% measured here (3,000 samples, 5/3 basis); the default sampling is checked in
-    # test_compression_error_at_the_default_sampling (2.3%, docs/BENCHMARKS.md).
+    # 1.7% measured here (3,000 samples, 5/3 basis); the default sampling is checked in
+    # test_compression_error_at_the_default_sampling (2.5%, docs/BENCHMARKS.md).
     assert total < 0.03
     from assets.materials import get_material
     from bake.pipeline import BakeParams, bake
