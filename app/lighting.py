@@ -406,7 +406,8 @@ def cube_power(cube: np.ndarray) -> np.ndarray:
 
 def lighting_vector(cube: np.ndarray, basis: str = "haar") -> np.ndarray:
     """Lighting coefficients (6 R^2, 3) float64 of a lighting cube (6, R, R, 3) (bake.haar layout):
-    Haar, or the dual LeGall 5/3 basis of the transport (``basis="cdf53"``, bake.wavelet)."""
+    Haar, or against the LeGall 5/3 basis functions of the transport (``basis="cdf53"``,
+    bake.wavelet.lighting_coefficients)."""
     from bake.wavelet import lighting_coefficients
 
     return lighting_coefficients(cube, basis)

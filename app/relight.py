@@ -14,7 +14,8 @@ toward the eye, ``n`` the unit vertex normal, ``c = max(n . w_o, 0)``):
 ``L`` is the lighting vector (6x32x32 = 6144 coefficients, bake.haar layout) of
 the cube of texel-average *radiance* in the basis of the group (``Group.basis``:
 the orthonormal Haar for single scattering and the baseline, the multiple
-scattering's bake basis, Haar or the dual LeGall 5/3 of bake.wavelet); transport
+scattering's bake basis, Haar or the LeGall 5/3 basis of bake.wavelet, whose lighting
+vector is l_i = <B_i, L>); transport
 vectors carry the solid angles, so ``<T, L>`` equals the texel-basis sum.  Each
 basis keeps its own ``light_terms`` largest lighting coefficients.
 
