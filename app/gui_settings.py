@@ -28,10 +28,10 @@ Vec3 = tuple[float, float, float]
 #: Fields whose change needs a bake (the cache makes a repeated bake a lookup).
 BAKE_FIELDS = ("mesh", "unit_mm", "sigma_s", "sigma_a", "eta", "g", "shadows", "max_samples",
                "terms", "resolution", "profile", "spacing_mm", "bits", "epsilon", "bake_single",
-               "phase_terms", "single_samples", "single_terms", "allocation")
+               "phase_terms", "single_samples", "single_terms", "allocation", "wavelet")
 #: The bake fields that only bake.pipeline.BakeParams validates (not the mesh, material or shadows).
 PARAM_FIELDS = ("mesh", "max_samples", "terms", "resolution", "profile", "spacing_mm", "bits", "epsilon",
-                "bake_single", "phase_terms", "single_samples", "single_terms", "allocation")
+                "bake_single", "phase_terms", "single_samples", "single_terms", "allocation", "wavelet")
 ENV_FIELDS = ("env",)
 RELIGHT_FIELDS = ("env_rotation_deg", "light_terms", "multiple", "single", "specular", "baseline")
 DISPLAY_FIELDS = ("exposure_ev", "texture")
@@ -71,7 +71,7 @@ class Settings:
                     (see bake.pipeline.BakeParams; None = its default)
     bake_single   : bake single scattering and the baseline (BakeParams.single; ``--no-single``
                     clears it; the ``single`` toggle below only shows/hides what was baked)
-    phase_terms, single_samples, single_terms, allocation : BakeParams fields of the same names
+    phase_terms, single_samples, single_terms, allocation, wavelet : BakeParams fields of the same names
     env           : environment name (assets.envmaps registry) or .ktx/.exr/.hdr path
     env_rotation_deg : environment rotation about +Y in degrees
     exposure_ev   : display exposure in stops (PNG/screen only; EXR stays linear)
@@ -103,6 +103,7 @@ class Settings:
     single_samples: int = 8
     single_terms: int = 32
     allocation: str = "adaptive"
+    wavelet: str = "cdf53"
     env: str = "park"
     env_rotation_deg: float = 0.0
     exposure_ev: float = 0.0
@@ -149,7 +150,7 @@ class Settings:
         kw = dict(resolution=self.resolution, terms=self.terms, bits=self.bits, profile=self.profile,
                   spacing_mm=self.spacing_mm, shadows=self.shadows, single=self.bake_single,
                   phase_terms=self.phase_terms, single_samples=self.single_samples,
-                  single_terms=self.single_terms, allocation=self.allocation)
+                  single_terms=self.single_terms, allocation=self.allocation, wavelet=self.wavelet)
         if self.max_samples is not None:
             kw["max_samples"] = int(self.max_samples)
         if self.epsilon is not None:
@@ -213,7 +214,7 @@ def from_args(ns) -> Settings:
               resolution=ns.resolution, profile=ns.profile, spacing_mm=ns.spacing, bits=ns.bits,
               max_samples=ns.max_samples, epsilon=ns.epsilon, texture=ns.texture, bake_single=not ns.no_single,
               phase_terms=ns.phase_terms, single_samples=ns.single_samples, single_terms=ns.single_terms,
-              allocation=ns.allocation)
+              allocation=ns.allocation, wavelet=getattr(ns, "wavelet", "cdf53"))
     s = Settings(**kw)
     s.bake_params()
     return s

@@ -23,7 +23,7 @@ Run-time layout (built once by :func:`load_transport`, DESIGN.md section 7).
 Every transport *group* (multiple: 3 columns, single: 3K columns ``k*3 + ch``,
 baseline: 1 column) keeps one index set per vertex shared by all its columns.
 Vertices are cut into blocks of :data:`BLOCK` consecutive vertices; inside a
-block the entries are sorted by Haar coefficient (a CSC per block), so a
+block the entries are sorted by basis coefficient (a CSC per block), so a
 lighting change touches, per block, only the entries of the ``L`` kept
 lighting coefficients, reading a 2-byte local vertex index and the int8 values
 (square-root code, decoded ``q |q|`` in the kernel); the per-vertex scales are
@@ -413,7 +413,9 @@ def _group(name: str, offsets, index, q, scale, size: int, out_cols: int, basis:
         index = coarse_to_fine_index(16, 32)[index]
         scale = scale * np.float32(0.5)
     elif size != SIZE:
-        raise TransportError(f"{name} transport has basis size {size}; expected {SIZE} (6x32x32)")
+        hint = " (a 5/3 bake maps onto no other resolution; bake at --resolution 32 or with --wavelet haar)" \
+            if basis != "haar" else ""
+        raise TransportError(f"{name} transport has basis size {size}; expected {SIZE} (6x32x32){hint}")
     if len(offsets) - 1 != len(scale) or offsets[-1] != len(index) or len(q) != len(index):
         raise TransportError(f"{name} transport arrays are inconsistent")
     return Group(name, offsets, index, np.ascontiguousarray(q), np.ascontiguousarray(scale), out_cols,
@@ -988,7 +990,7 @@ def reference_multiple(result, cube: np.ndarray, store=None, chunk: int = 512) -
     irradiance stage) at full resolution, the exact irradiance
     ``sum_j F_t V max(0, n . w_j) dw_j L(w_j)`` of every sample, and the plain
     dipole sum ``sum_i R_d(|x_i - x_o|) A_i E_i`` over *all* samples (no octree,
-    no Haar truncation, no quantisation, all lighting texels).  Cost: one
+    no wavelet truncation, no quantisation, all lighting texels).  Cost: one
     visibility pass over the samples (seconds for a few thousand samples).
     """
     from bake.mesh import load_mesh
@@ -1030,7 +1032,7 @@ def reference_untruncated(result, cube: np.ndarray, store=None, chunk: int = 256
     epsilon and octree) keeping *every* coefficient (``terms = 6144``) in float
     (no top-k, no quantisation) and dots it with all 6144 lighting coefficients.
     The difference to the engine is then exactly the run-time compression: the
-    per-vertex Haar truncation, the quantisation and the lighting truncation.
+    per-vertex wavelet truncation, the quantisation and the lighting truncation.
     ``subset`` (indices) evaluates only those vertices: (len(subset), 3).
     """
     from bake.hierarchy import build_octree, evaluate_hierarchy

@@ -1,4 +1,4 @@
-"""Jensen-Buhler two-pass hierarchy in the space of sparse Haar transport vectors.
+"""Jensen-Buhler two-pass hierarchy in the space of sparse wavelet transport vectors (any basis).
 
 Pass 1 (elsewhere) gives per-sample irradiance transport vectors ``E_i``.  Here:
 

@@ -32,7 +32,7 @@ from .material import Material
 from .progress import NullProgress, Progress
 
 #: Bumped whenever the numbers a bake produces change meaning.
-BAKE_VERSION = 5
+BAKE_VERSION = 6
 IRRADIANCE_STAGE = "irradiance"
 TRANSPORT_STAGE = "transport"
 VERTEX_VIS_STAGE = "vertex-visibility"
@@ -102,6 +102,11 @@ class BakeParams:
 
         if self.wavelet not in WAVELETS:
             raise ValueError(f"--wavelet must be one of {', '.join(WAVELETS)}, got {self.wavelet!r}")
+        from .wavelet import MAX_CDF53_RESOLUTION
+
+        if self.wavelet == "cdf53" and r > MAX_CDF53_RESOLUTION:
+            raise ValueError(f"--wavelet cdf53 supports --resolution up to {MAX_CDF53_RESOLUTION}, got {r}; "
+                             "use --wavelet haar")
         if self.bits not in (6, 7, 8):
             raise ValueError(f"--bits must be 6, 7 or 8, got {self.bits}")
         if not (self.epsilon >= 0 and np.isfinite(self.epsilon)):

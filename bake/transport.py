@@ -1,4 +1,4 @@
-"""Irradiance transport vectors and their compression (Haar, top-k, square-root quantisation).
+"""Irradiance transport vectors and their compression (wavelets, top-k, square-root quantisation).
 
 A *sparse vector set* is stored CSR-style (see ``docs/cache-format.md``):
 
@@ -14,7 +14,7 @@ Indices within a row are sorted ascending.
 
 The quantiser (:func:`quantise`) is a square-root compander: ``q = round(sqrt(|v| /
 scale))`` with the sign of ``v`` and ``scale = peak / m^2`` (``m`` = 127 at 8 bits),
-decoded as ``q |q| scale``.  Haar coefficients are heavy-tailed (a few large scaling
+decoded as ``q |q| scale``.  Wavelet coefficients are heavy-tailed (a few large scaling
 and coarse terms, many small details), and a uniform step of ``peak / m`` spends its
 levels on the large ones: on ``teapot-small`` under ``park`` the uniform dithered
 8-bit code of the paper adds ~2% to the relighting error, the square-root code ~0.8%

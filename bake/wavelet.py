@@ -111,41 +111,64 @@ def icdf53_2d(c: np.ndarray) -> np.ndarray:
     return out
 
 
+#: Largest face resolution of the 5/3 basis (its per-coefficient tables take R^2
+#: inverse transforms of O(R^2) each to build; the relight engine uses R = 32).
+MAX_CDF53_RESOLUTION = 64
+
+
 @lru_cache(maxsize=4)
-def cdf53_operators(resolution: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """(w (R, R) synthesis norms, rho (R, R) scaling-term ratios, n (R, R) norms of the
-    zero-sum functions, M (R^2, R^2) lighting operator whose row i is the basis function B_i),
-    float64 (see the module docstring)."""
+def cdf53_tables(resolution: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(w, rho, n), each (R, R) float64 (the module docstring): w_i = |S_i|, rho_i = sum U_i /
+    sum U_0 (0 for i = 0) and n_i = |U_i - rho_i U_0| = sqrt(1 - rho_i^2), since U_0 = S_0 / w_0
+    is the constant 1 / R and so <U_i, U_0> = sum U_i / R = rho_i."""
     r = int(resolution)
-    eye = np.eye(r * r).reshape(r * r, r, r)
-    synth = icdf53_2d(eye).reshape(r * r, r * r)     # row i = synthesis function of coefficient i
-    w = np.linalg.norm(synth, axis=1)
-    unit = synth / w[:, None]                        # S_i / w_i
-    mass = unit.sum(axis=1)                          # their texel sums
-    rho = mass / mass[0]
+    if r > MAX_CDF53_RESOLUTION:
+        raise ValueError(f"the 5/3 basis supports face resolutions up to {MAX_CDF53_RESOLUTION}, got {r}; "
+                         "use --wavelet haar")
+    w = np.empty(r * r)
+    mass = np.empty(r * r)
+    for lo in range(0, r * r, 256):  # batches of unit coefficients: memory O(256 R^2)
+        hi = min(r * r, lo + 256)
+        unit = np.zeros((hi - lo, r * r))
+        unit[np.arange(hi - lo), np.arange(lo, hi)] = 1.0
+        synth = icdf53_2d(unit.reshape(-1, r, r)).reshape(hi - lo, -1)
+        w[lo:hi] = np.linalg.norm(synth, axis=1)
+        mass[lo:hi] = synth.sum(axis=1)
+    rho = mass / w / r
     rho[0] = 0.0
-    zero_sum = unit - rho[:, None] * unit[0][None, :]  # S_i / w_i - rho_i S_0 / w_0 (row 0: S_0 / w_0)
-    norm = np.linalg.norm(zero_sum, axis=1)
-    basis = zero_sum / norm[:, None]
-    for a in (w, rho, norm, basis):
+    norm = np.sqrt(np.maximum(1.0 - rho * rho, 0.0))
+    out = tuple(a.reshape(r, r) for a in (w, rho, norm))
+    for a in out:
         a.setflags(write=False)
-    return w.reshape(r, r), rho.reshape(r, r), norm.reshape(r, r), basis
+    return out
+
+
+def cdf53_basis(resolution: int) -> np.ndarray:
+    """(R^2, R^2) float64, row i the basis function B_i over one face's texels, built directly
+    from the synthesis functions (for tests and :func:`lighting_coefficients_dense`)."""
+    r = int(resolution)
+    synth = icdf53_2d(np.eye(r * r).reshape(r * r, r, r)).reshape(r * r, r * r)
+    unit = synth / np.linalg.norm(synth, axis=1)[:, None]
+    rho = unit.sum(axis=1) / unit[0].sum()
+    rho[0] = 0.0
+    zero_sum = unit - rho[:, None] * unit[0][None, :]
+    return zero_sum / np.linalg.norm(zero_sum, axis=1)[:, None]
 
 
 def synthesis_norms(resolution: int) -> np.ndarray:
     """(R, R) float64: L2 norm of the 5/3 synthesis function of each coefficient."""
-    return cdf53_operators(resolution)[0]
+    return cdf53_tables(resolution)[0]
 
 
 def dc_ratios(resolution: int) -> np.ndarray:
     """(R, R) float64: rho_i, the texel sum of S_i / w_i over that of the scaling function
     (0 at the scaling coefficient itself)."""
-    return cdf53_operators(resolution)[1]
+    return cdf53_tables(resolution)[1]
 
 
 def basis_norms(resolution: int) -> np.ndarray:
     """(R, R) float64: norms of S_i / w_i - rho_i S_0 / w_0 (1 at the scaling coefficient)."""
-    return cdf53_operators(resolution)[2]
+    return cdf53_tables(resolution)[2]
 
 
 def transport_coefficients(cube: np.ndarray, wavelet: str) -> np.ndarray:
@@ -269,7 +292,8 @@ except ImportError:  # pragma: no cover
 
 def lighting_coefficients(cube: np.ndarray, wavelet: str) -> np.ndarray:
     """Lighting cube (6, R, R, C) radiance -> (6 R^2, C) float64 coefficients ``l`` with
-    ``<transport_coefficients(x), l> = sum over texels of x L`` (the dual basis)."""
+    ``<transport_coefficients(x), l> = sum over texels of x L``: for ``cdf53`` the inner
+    products l_i = <B_i, L> with the basis functions (module docstring)."""
     check_wavelet(wavelet)
     cube = np.asarray(cube, dtype=np.float64)
     if cube.ndim != 4 or cube.shape[0] != 6:
@@ -277,7 +301,7 @@ def lighting_coefficients(cube: np.ndarray, wavelet: str) -> np.ndarray:
     r, ch = cube.shape[1], cube.shape[3]
     if r & (r - 1):
         raise ValueError(f"cube faces must be a power of two, got {r}")
-    faces = np.ascontiguousarray(np.moveaxis(cube, -1, 1)).reshape(6 * ch, r, r)  # (6 C, R, R)
+    faces = np.array(np.moveaxis(cube, -1, 1), copy=True, order="C").reshape(6 * ch, r, r)  # (6 C, R, R), own copy
     if wavelet == "haar":  # orthonormal: the lighting vector is the same transform (bake.haar.haar2d)
         _haar_faces(faces)
     else:
@@ -287,10 +311,10 @@ def lighting_coefficients(cube: np.ndarray, wavelet: str) -> np.ndarray:
 
 
 def lighting_coefficients_dense(cube: np.ndarray) -> np.ndarray:
-    """:func:`lighting_coefficients` for ``cdf53`` from the explicit operator ``diag(1/w) S^T``
-    (a second, matrix implementation of the dual transform; for tests)."""
+    """:func:`lighting_coefficients` for ``cdf53`` from the explicit basis functions
+    (:func:`cdf53_basis`: a second, matrix implementation of the transposed lifting; for tests)."""
     cube = np.asarray(cube, dtype=np.float64)
     r, ch = cube.shape[1], cube.shape[3]
-    op = cdf53_operators(r)[3]
+    op = cdf53_basis(r)
     return np.einsum("ij,fjc->fic", op, cube.reshape(6, r * r, ch)).reshape(6 * r * r, ch)
 

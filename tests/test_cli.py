@@ -98,6 +98,8 @@ def test_damaged_cache_entry_is_detected_and_rebuilt(tmp_path):
     (["bake", "no-such-mesh.obj"], "no-such-mesh.obj"),
     (["bake", "teapot-small", "--material", "unobtainium"], "unobtainium"),
     (["bake", "teapot-small", "--bits", "5"], "--bits"),
+    (["bake", "teapot-small", "--wavelet", "daub4"], "--wavelet"),
+    (["bake", "teapot-small", "--resolution", "128"], "--wavelet haar"),
     (["bake", "teapot-small", "--unit-mm", "-1"], "unit"),
     (["bake", "teapot-small", "--sigma-s", "1", "1"], "--sigma-s"),
     (["bake", "teapot-small", "--frobnicate"], "frobnicate"),

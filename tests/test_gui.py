@@ -104,13 +104,14 @@ def test_view_passes_single_scattering_and_allocation_options_to_the_bake():
     from app.gui_settings import from_args
 
     argv = ["view", "teapot-small", "--no-single", "--phase-terms", "3", "--single-samples", "4",
-            "--single-terms", "16", "--allocation", "fixed"]
+            "--single-terms", "16", "--allocation", "fixed", "--wavelet", "haar"]
     ns = build_parser().parse_args(argv)
     s = from_args(ns)
     p, ref = s.bake_params(), params_from(ns)  # what `translume bake` would use
-    got = (p.single, p.phase_terms, p.single_samples, p.single_terms, p.allocation)
-    assert got == (False, 3, 4, 16, "fixed")
-    assert got == (ref.single, ref.phase_terms, ref.single_samples, ref.single_terms, ref.allocation)
+    got = (p.single, p.phase_terms, p.single_samples, p.single_terms, p.allocation, p.wavelet)
+    assert got == (False, 3, 4, 16, "fixed", "haar")
+    assert got == (ref.single, ref.phase_terms, ref.single_samples, ref.single_terms, ref.allocation, ref.wavelet)
+    assert from_args(build_parser().parse_args(["view", "teapot-small"])).bake_params().wavelet == "cdf53"
     d = Settings(mesh="teapot-small").bake_params()
     assert (d.single, d.phase_terms, d.single_samples, d.single_terms, d.allocation) == (True, 6, 8, 32, "adaptive")
     for change in ({"bake_single": True}, {"phase_terms": 6}, {"single_samples": 8}, {"single_terms": 32},

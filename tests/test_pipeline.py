@@ -11,7 +11,7 @@ import pytest
 import scipy.sparse as sp
 
 from assets.materials import get_material
-from bake.haar import haar_cube
+from bake.wavelet import lighting_coefficients
 from bake.hierarchy import build_octree, evaluate_hierarchy
 from bake.mesh import load_mesh
 from bake.pipeline import IRRADIANCE_STAGE, BakeParams, bake, profile_lookup
@@ -90,7 +90,7 @@ def test_baked_radiance_matches_brute_force_under_lighting(teapot_bake):
     cube[:] = 0.2
     cube[2, 10:14, 12:16] = 40.0  # a bright patch overhead (+Y face)
     cube[0, 15:17, 15:17] = 80.0  # a sun toward +X
-    L = haar_cube(cube).ravel()
+    L = lighting_coefficients(cube[..., None], irr.meta["wavelet"])[:, 0]  # the bake's basis
     pp = profile_params(mat, params.profile)
     e_l = E @ L  # per-sample irradiance under L
     d = np.linalg.norm(verts[sub][:, None, :] - pts[None, :, :], axis=2)
@@ -102,7 +102,8 @@ def test_baked_radiance_matches_brute_force_under_lighting(teapot_bake):
     np.add.at(full, row_of, per_entry)
     got = full[sub]
     err = np.linalg.norm(got - ref) / np.linalg.norm(ref)
-    # 128-term truncation dominates under this sharp light (measured ~4.7%; untruncated ~0.3%)
+    print(f"\nbaked radiance vs the bake's own samples, summed directly: {100 * err:.2f}%")
+    # 128-term truncation dominates under this sharp light (Haar measured ~4.7%)
     assert err < 0.06, f"baked radiance off by {err:.4f}"
 
 

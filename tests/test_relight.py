@@ -13,7 +13,7 @@ from bake.haar import haar_cube
 from bake.phase import factor_phase
 from bake.profiles import fresnel_transmittance
 from bake.transport import decode, pack_sparse, top_k
-from bake.wavelet import transport_coefficients, transport_from_coefficients
+from bake.wavelet import transport_coefficients
 
 R = 32
 S = 6 * R * R
@@ -236,16 +236,17 @@ def small_bake(tmp_path_factory):
 
 
 def test_uniform_environment_on_a_bake(small_bake):
-    """(1/pi) F_t <T_d, 1>, with <T_d, 1> the texel sum of the stored vectors taken back to the
-    texel basis (the bake's 5/3 synthesis, independent of the lighting side's dual transform)."""
+    """(1/pi) F_t <T_d, 1> from the stored scaling coefficients alone: in both bases every other
+    basis function sums to zero and the scaling function of a face is the constant 1/32, so
+    <T_d, 1> = 32 x the sum of the six scaling coefficients (checked on the 5/3 default bake)."""
     res, _ = small_bake
     data = load_transport(res)
     g = data.groups["multiple"]
     assert g.basis == res.entry.meta["wavelet"] == "cdf53"
-    dense = np.zeros((len(data.vertices), S, 3))
-    dense[g.rows(), g.index.astype(np.int64)] = g.values()
-    texels = transport_from_coefficients(np.moveaxis(dense, -1, 1), g.basis, R)  # (V, 3, 6, R, R)
-    want = texels.sum(axis=(2, 3, 4))
+    dc = np.isin(g.index, np.arange(6) * 1024)
+    rows = g.rows()
+    vals = g.values()
+    want = np.stack([np.bincount(rows[dc], 32.0 * vals[dc, c], minlength=len(data.vertices)) for c in range(3)], 1)
     # default 256 lighting terms: a constant sky is the six scaling terms in both bases
     eng = RelightEngine(data)
     eng.set_lighting(np.ones((6, R, R, 3), np.float32))

@@ -34,7 +34,7 @@ def test_slab_centre_matches_total_reflectance(tmp_path, store, profile):
     res = bake(str(mesh), mat, params, store=store)
     a = res.entry.arrays
     td = SparseVectors.from_arrays(a, "td", res.entry.meta["bits"], res.entry.meta["size"])
-    # uniform white, radiance 1, in the bake's basis (the 5/3 dual by default)
+    # uniform white, radiance 1, in the bake's basis (5/3 by default: six scaling terms)
     light = lighting_coefficients(np.ones((6, 32, 32, 1)), res.entry.meta["wavelet"])[:, 0]
     verts = a["vertices"].astype(np.float64)
     centre = (np.abs(verts[:, 0]) < 2.1) & (np.abs(verts[:, 2]) < 2.1) & (verts[:, 1] > -1e-6)

@@ -52,11 +52,31 @@ def test_coarse_terms_synthesise_piecewise_linear_functions():
 
 
 def test_dual_transform_two_implementations():
-    """The lifted dual (transposed lifting, numba) equals the explicit operator diag(1/w) S^T."""
+    """The lighting vector by transposed lifting (numba) equals the inner products with the explicit
+    basis functions B_i built from the synthesis functions; the input is left untouched."""
     for r in (2, 8, 32):
-        cube = np.random.default_rng(r).random((6, r, r, 3))
-        np.testing.assert_allclose(lighting_coefficients(cube, "cdf53"), lighting_coefficients_dense(cube),
-                                   rtol=1e-12, atol=1e-12)
+        for ch in (1, 3):
+            cube = np.random.default_rng(r).random((6, r, r, ch))
+            keep = cube.copy()
+            np.testing.assert_allclose(lighting_coefficients(cube, "cdf53"), lighting_coefficients_dense(cube),
+                                       rtol=1e-12, atol=1e-12)
+            np.testing.assert_array_equal(cube, keep)
+            np.testing.assert_array_equal(lighting_coefficients(cube, "haar")[:, 0],
+                                          lighting_coefficients(keep, "haar")[:, 0])
+
+
+def test_closed_form_tables_match_the_explicit_basis():
+    """rho and n from the closed form (U_0 constant) against the basis built from synthesis functions."""
+    from bake.wavelet import basis_norms, cdf53_basis, dc_ratios
+
+    for r in (4, 16, 32):
+        b = cdf53_basis(r)
+        np.testing.assert_allclose(np.linalg.norm(b, axis=1), 1.0, atol=1e-12)
+        np.testing.assert_allclose(np.abs(b[1:].sum(axis=1)), 0.0, atol=1e-12)
+        assert dc_ratios(r)[0, 0] == 0.0 and basis_norms(r)[0, 0] == 1.0
+        x = np.random.default_rng(r).normal(size=(2, 6, r, r))
+        c = transport_coefficients(x, "cdf53").reshape(2, 6, r * r)
+        np.testing.assert_allclose(np.einsum("nfi,ij->nfj", c, b).reshape(x.shape), x, atol=1e-11)
 
 
 def test_basis_functions_are_unit_and_sum_to_zero_except_the_scaling_one():
