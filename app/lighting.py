@@ -413,6 +413,15 @@ def lighting_vector(cube: np.ndarray, basis: str = "haar") -> np.ndarray:
     return lighting_coefficients(cube, basis)
 
 
+def _importance(coeffs: np.ndarray, weights: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """(coefficients (n, C) float64, importance (n,)): sum over RGB of coeff^2, times ``weights``."""
+    c = np.asarray(coeffs, dtype=np.float64).reshape(len(coeffs), -1)
+    imp = np.einsum("ij,ij->i", c, c)
+    if weights is not None:
+        imp = imp * np.asarray(weights, dtype=np.float64).reshape(-1)
+    return c, imp
+
+
 def top_terms(coeffs: np.ndarray, L: int, weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Keep the ``L`` largest coefficients: indices (L,) int64 and values (L, 3).
 
@@ -421,17 +430,9 @@ def top_terms(coeffs: np.ndarray, L: int, weights: np.ndarray | None = None) -> 
     Ng et al. 2003's transport-weighted selection).  Sorted by decreasing
     importance; ties go to the lower index, so the choice is deterministic.
     """
-    c = np.asarray(coeffs, dtype=np.float64).reshape(len(coeffs), -1)
-    imp = np.sum(c * c, axis=1)
-    if weights is not None:
-        imp = imp * np.asarray(weights, dtype=np.float64).reshape(-1)
-    n = min(max(int(L), 0), len(imp))
-    if n == 0:
-        return np.zeros(0, np.int64), np.zeros((0, c.shape[1]))
-    cand = np.argpartition(-imp, n - 1)[:n] if n < len(imp) else np.arange(len(imp))
-    thr = imp[cand].min()
-    cand = np.flatnonzero(imp >= thr)  # every tie at the threshold, then sort
-    idx = cand[np.lexsort((cand, -imp[cand]))][:n].astype(np.int64)
+    c, imp = _importance(coeffs, weights)
+    idx = _top_set(imp, L)
+    idx = idx[np.lexsort((idx, -imp[idx]))]
     return idx, c[idx]
 
 
@@ -454,18 +455,19 @@ def _top_ascending(imp, n):
     return out
 
 
-def top_terms_by_index(coeffs: np.ndarray, L: int, weights: np.ndarray | None = None) -> np.ndarray:
-    """The indices of :func:`top_terms` (same set, same tie rule), ascending: (L,) int64."""
-    c = np.asarray(coeffs, dtype=np.float64).reshape(len(coeffs), -1)
-    imp = np.einsum("ij,ij->i", c, c)
-    if weights is not None:
-        imp = imp * np.asarray(weights, dtype=np.float64).reshape(-1)
+def _top_set(imp: np.ndarray, L: int) -> np.ndarray:
+    """Ascending indices of the ``L`` largest ``imp``; at the threshold the lower indices."""
     n = min(max(int(L), 0), len(imp))
     if n == 0:
         return np.zeros(0, np.int64)
     if n == len(imp):
         return np.arange(n, dtype=np.int64)
     return _top_ascending(imp, n)
+
+
+def top_terms_by_index(coeffs: np.ndarray, L: int, weights: np.ndarray | None = None) -> np.ndarray:
+    """The indices of :func:`top_terms` (same set, same tie rule), ascending: (L,) int64."""
+    return _top_set(_importance(coeffs, weights)[1], L)
 
 
 # ------------------------------------------------------------- lookups

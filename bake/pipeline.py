@@ -98,12 +98,10 @@ class BakeParams:
             raise ValueError(f"--resolution must be a power of two in [2, 256], got {r}")
         if not 1 <= self.terms <= 6 * r * r:
             raise ValueError(f"--terms must be in [1, {6 * r * r}], got {self.terms}")
-        from .wavelet import WAVELETS
+        from .wavelet import MAX_CDF53_RESOLUTION, WAVELETS
 
         if self.wavelet not in WAVELETS:
             raise ValueError(f"--wavelet must be one of {', '.join(WAVELETS)}, got {self.wavelet!r}")
-        from .wavelet import MAX_CDF53_RESOLUTION
-
         if self.wavelet == "cdf53" and r > MAX_CDF53_RESOLUTION:
             raise ValueError(f"--wavelet cdf53 supports --resolution up to {MAX_CDF53_RESOLUTION}, got {r}; "
                              "use --wavelet haar")

@@ -75,6 +75,60 @@ def _lift53_line(x, n, buf):
         x[h + k] = buf[h + k] / sq
 
 
+@nb.njit(cache=True, inline="always")
+def _dual_line(x, n, buf):
+    """x[:n] <- S^T x[:n] for one 1D 5/3 synthesis step (transposed lifting), buf scratch (>= n)."""
+    h = n // 2
+    for k in range(h):          # de-interleave: a = even, b = odd
+        buf[k] = x[2 * k]
+        buf[h + k] = x[2 * k + 1]
+    # a += P^T b with (P s)_k = (s_k + s_min(k+1, h-1)) / 2
+    prev = 0.0
+    for j in range(h):
+        bj = buf[h + j]
+        extra = bj if j == h - 1 else 0.0
+        buf[j] += 0.5 * (bj + prev + extra)
+        prev = bj
+    # b -= U^T a with (U d)_k = (d_max(k-1, 0) + d_k) / 4
+    for j in range(h):
+        nxt = buf[j + 1] if j + 1 < h else 0.0
+        extra = buf[0] if j == 0 else 0.0
+        buf[h + j] -= 0.25 * (buf[j] + nxt + extra)
+    sq = np.sqrt(2.0)
+    for k in range(h):
+        x[k] = buf[k] / sq
+        x[h + k] = buf[h + k] * sq
+
+
+@nb.njit(cache=True)
+def _pyramid53(face, line, buf, dual):
+    """The 5/3 pyramid of one (R, R) face in place: at every level a 1D step along the columns
+    of each row, then along the rows of each column, of the top-left s x s block; the forward
+    analysis (:func:`_lift53_line`) or, with ``dual``, the transposed synthesis
+    (:func:`_dual_line`, which gives the lighting side).  ``line``, ``buf``: (R,) scratch."""
+    s = face.shape[0]
+    while s > 1:
+        for i in range(s):
+            for j in range(s):
+                line[j] = face[i, j]
+            if dual:
+                _dual_line(line, s, buf)
+            else:
+                _lift53_line(line, s, buf)
+            for j in range(s):
+                face[i, j] = line[j]
+        for j in range(s):
+            for i in range(s):
+                line[i] = face[i, j]
+            if dual:
+                _dual_line(line, s, buf)
+            else:
+                _lift53_line(line, s, buf)
+            for i in range(s):
+                face[i, j] = line[i]
+        s //= 2
+
+
 @nb.njit(cache=True)
 def cdf53_face_inplace(face: np.ndarray, weights: np.ndarray, ratio: np.ndarray, norms: np.ndarray,
                        line: np.ndarray, buf: np.ndarray) -> None:
@@ -84,21 +138,7 @@ def cdf53_face_inplace(face: np.ndarray, weights: np.ndarray, ratio: np.ndarray,
     :func:`bake.wavelet.transport_coefficients` for one face.  ``line`` and ``buf`` are
     (R,) scratch."""
     r = face.shape[0]
-    s = r
-    while s > 1:
-        for i in range(s):  # along columns of every row
-            for j in range(s):
-                line[j] = face[i, j]
-            _lift53_line(line, s, buf)
-            for j in range(s):
-                face[i, j] = line[j]
-        for j in range(s):  # along rows of every column
-            for i in range(s):
-                line[i] = face[i, j]
-            _lift53_line(line, s, buf)
-            for i in range(s):
-                face[i, j] = line[i]
-        s //= 2
+    _pyramid53(face, line, buf, False)
     dc = 0.0
     for i in range(r):
         for j in range(r):
@@ -108,6 +148,31 @@ def cdf53_face_inplace(face: np.ndarray, weights: np.ndarray, ratio: np.ndarray,
     for i in range(r):
         for j in range(r):
             face[i, j] *= norms[i, j]
+
+
+@nb.njit(cache=True)
+def cdf53_lighting_faces(faces, weights, ratio, norms):
+    """In place over faces (m, R, R) of lighting: the transposed 5/3 synthesis, then / weights,
+    minus ``ratio`` times the scaling term, / norms, so face i holds <B_i, L> (bake.wavelet
+    module docstring; :func:`bake.wavelet.lighting_coefficients`)."""
+    m, r, _ = faces.shape
+    line = np.empty(r)
+    buf = np.empty(r)
+    for f in range(m):
+        face = faces[f]
+        _pyramid53(face, line, buf, True)
+        dc = face[0, 0] / weights[0, 0]
+        for i in range(r):
+            for j in range(r):
+                face[i, j] = (face[i, j] / weights[i, j] - ratio[i, j] * dc) / norms[i, j]
+
+
+@nb.njit(cache=True)
+def haar_faces(faces):
+    """:func:`haar2d_inplace` over faces (m, R, R) in place (the Haar lighting vector)."""
+    tmp = np.empty((faces.shape[1], faces.shape[2]))
+    for f in range(faces.shape[0]):
+        haar2d_inplace(faces[f], tmp)
 
 
 @nb.njit(parallel=True, cache=True)

@@ -31,7 +31,8 @@ the hierarchy, the cache and the relight kernels do not depend on the basis.
          sum U_0, and is normalised again: ``B_i = (U_i - rho_i U_0) / n_i``, ``B_0 = U_0``.
          Every ``B_i`` but ``B_0`` sums to zero, every ``|B_i| = 1``.  Coefficients:
          ``c = w * (A x)`` (``A`` the analysis), ``c_0 += sum_i rho_i c_i``, ``c *= n``.
-         The lighting vector is ``l_i = <B_i, L>`` (a transposed lifting, :func:`_dual_faces`),
+         The lighting vector is ``l_i = <B_i, L>`` (a transposed lifting,
+         :func:`bake.transport_kernels.cdf53_lighting_faces`),
          so ``<c, l> = <x, L>`` exactly: radiance is still one sparse dot product; a
          constant sky is the six scaling terms, and any cut keeps each face's integral
          as long as its scaling term stays.  The basis is not orthogonal; ``|c_i|`` is the
@@ -199,97 +200,6 @@ def transport_from_coefficients(coeffs: np.ndarray, wavelet: str, resolution: in
     return icdf53_2d(c / synthesis_norms(r))
 
 
-def _dual_line(x: np.ndarray, n: int, buf: np.ndarray) -> None:
-    """x[:n] <- S^T x[:n] for one 1D 5/3 synthesis step (transposed lifting), buf scratch (>= n)."""
-    h = n // 2
-    for k in range(h):          # de-interleave: a = even, b = odd
-        buf[k] = x[2 * k]
-        buf[h + k] = x[2 * k + 1]
-    # a += P^T b with (P s)_k = (s_k + s_min(k+1, h-1)) / 2
-    prev = 0.0
-    for j in range(h):
-        bj = buf[h + j]
-        extra = bj if j == h - 1 else 0.0
-        buf[j] += 0.5 * (bj + prev + extra)
-        prev = bj
-    # b -= U^T a with (U d)_k = (d_max(k-1, 0) + d_k) / 4
-    for j in range(h):
-        nxt = buf[j + 1] if j + 1 < h else 0.0
-        extra = buf[0] if j == 0 else 0.0
-        buf[h + j] -= 0.25 * (buf[j] + nxt + extra)
-    sq = np.sqrt(2.0)
-    for k in range(h):
-        x[k] = buf[k] / sq
-        x[h + k] = buf[h + k] * sq
-
-
-def _dual_faces(faces: np.ndarray, weights: np.ndarray, ratio: np.ndarray, norms: np.ndarray) -> None:
-    """In place over faces (m, R, R): the 2D pyramid of :func:`_dual_line`, then / weights,
-    minus ``ratio`` times the scaling term, / norms (the basis B_i of the module docstring)."""
-    m, r, _ = faces.shape
-    line = np.empty(r)
-    buf = np.empty(r)
-    for f in range(m):
-        face = faces[f]
-        s = r
-        while s > 1:
-            for i in range(s):
-                for j in range(s):
-                    line[j] = face[i, j]
-                _dual_line(line, s, buf)
-                for j in range(s):
-                    face[i, j] = line[j]
-            for j in range(s):
-                for i in range(s):
-                    line[i] = face[i, j]
-                _dual_line(line, s, buf)
-                for i in range(s):
-                    face[i, j] = line[i]
-            s //= 2
-        for i in range(r):
-            for j in range(r):
-                face[i, j] /= weights[i, j]
-        dc = face[0, 0]
-        for i in range(r):
-            for j in range(r):
-                face[i, j] = (face[i, j] - ratio[i, j] * dc) / norms[i, j]
-
-
-def _haar_faces(faces: np.ndarray) -> None:
-    """In place over faces (m, R, R): the orthonormal non-standard Haar of bake.haar."""
-    m, r, _ = faces.shape
-    tmp = np.empty((r, r))
-    for f in range(m):
-        face = faces[f]
-        s = r
-        while s > 1:
-            h = s // 2
-            for i in range(h):
-                for j in range(h):
-                    a = face[2 * i, 2 * j]
-                    b = face[2 * i, 2 * j + 1]
-                    c = face[2 * i + 1, 2 * j]
-                    d = face[2 * i + 1, 2 * j + 1]
-                    tmp[i, j] = (a + b + c + d) * 0.5
-                    tmp[i, h + j] = (a - b + c - d) * 0.5
-                    tmp[h + i, j] = (a + b - c - d) * 0.5
-                    tmp[h + i, h + j] = (a - b - c + d) * 0.5
-            for i in range(s):
-                for j in range(s):
-                    face[i, j] = tmp[i, j]
-            s = h
-
-
-try:  # numba is a dependency of the bake; the plain-Python loops are the same code
-    import numba as _nb
-
-    _dual_line = _nb.njit(cache=True, inline="always")(_dual_line)
-    _dual_faces = _nb.njit(cache=True)(_dual_faces)
-    _haar_faces = _nb.njit(cache=True)(_haar_faces)
-except ImportError:  # pragma: no cover
-    pass
-
-
 def lighting_coefficients(cube: np.ndarray, wavelet: str) -> np.ndarray:
     """Lighting cube (6, R, R, C) radiance -> (6 R^2, C) float64 coefficients ``l`` with
     ``<transport_coefficients(x), l> = sum over texels of x L``: for ``cdf53`` the inner
@@ -301,12 +211,14 @@ def lighting_coefficients(cube: np.ndarray, wavelet: str) -> np.ndarray:
     r, ch = cube.shape[1], cube.shape[3]
     if r & (r - 1):
         raise ValueError(f"cube faces must be a power of two, got {r}")
+    from .transport_kernels import cdf53_lighting_faces, haar_faces
+
     faces = np.array(np.moveaxis(cube, -1, 1), copy=True, order="C").reshape(6 * ch, r, r)  # (6 C, R, R), own copy
     if wavelet == "haar":  # orthonormal: the lighting vector is the same transform (bake.haar.haar2d)
-        _haar_faces(faces)
+        haar_faces(faces)
     else:
-        _dual_faces(faces, np.ascontiguousarray(synthesis_norms(r)), np.ascontiguousarray(dc_ratios(r)),
-                    np.ascontiguousarray(basis_norms(r)))
+        cdf53_lighting_faces(faces, np.ascontiguousarray(synthesis_norms(r)), np.ascontiguousarray(dc_ratios(r)),
+                             np.ascontiguousarray(basis_norms(r)))
     return np.moveaxis(faces.reshape(6, ch, r * r), 1, -1).reshape(6 * r * r, ch)
 
 
