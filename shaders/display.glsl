@@ -21,19 +21,28 @@ uniform mat4 u_view_proj;
 uniform vec3 u_marble_centre;
 uniform float u_marble_scale;
 
-out vec3 v_radiance;
-out vec3 v_marble_pos;
+// With MSAA the fragment shader runs once per pixel.  At a pixel that a triangle
+// covers only in part, plain interpolation evaluates at the pixel centre, outside the
+// triangle, and extrapolates the per-vertex radiance: negative or overshooting values
+// along silhouettes.  ``centroid`` keeps the evaluation point inside the covered part.
+// The perspective division is done here by hand (``noperspective`` attributes carry
+// a / w and 1 / w): Mesa's llvmpipe evaluates perspective-correct centroid
+// attributes with 1 / w taken at the pixel centre, which scales even a constant
+// attribute by up to 1.5% near edges; linear attributes at the centroid are exact.
+noperspective centroid out vec4 v_radiance_w;    // (radiance / w, 1 / w)
+noperspective centroid out vec3 v_marble_pos_w;  // marble position / w
 
 void main() {
     gl_Position = u_view_proj * vec4(in_pos, 1.0);
-    v_radiance = in_radiance;
-    v_marble_pos = (in_pos - u_marble_centre) * u_marble_scale;
+    float inv_w = 1.0 / gl_Position.w;
+    v_radiance_w = vec4(in_radiance * inv_w, inv_w);
+    v_marble_pos_w = (in_pos - u_marble_centre) * u_marble_scale * inv_w;
 }
 
 #elif defined FRAGMENT_SHADER
 
-in vec3 v_radiance;
-in vec3 v_marble_pos;
+noperspective centroid in vec4 v_radiance_w;
+noperspective centroid in vec3 v_marble_pos_w;
 
 uniform int u_texture;        // 0: plain vertex radiance, 1: times the marble factor
 uniform float u_turbulence;   // phase amplitude of the turbulence in the stripes (radians)
@@ -97,9 +106,9 @@ vec3 marble_factor(vec3 p) {
 }
 
 void main() {
-    vec3 radiance = v_radiance;
+    vec3 radiance = v_radiance_w.xyz / v_radiance_w.w;
     if (u_texture == 1) {
-        radiance *= marble_factor(v_marble_pos);
+        radiance *= marble_factor(v_marble_pos_w / v_radiance_w.w);
     }
     f_colour = vec4(radiance, 1.0);
 }

@@ -320,6 +320,28 @@ def test_msaa_smooths_edges_and_samples_one_does_not(renderer):
     assert abs(soft.mean() - hard.mean()) < 0.01
 
 
+def test_msaa_silhouettes_never_extrapolate_vertex_radiance(renderer):
+    """Edge pixels that a triangle covers only in part must still interpolate *inside* it.
+
+    A sphere of many small triangles whose vertex radiance alternates between 0 and
+    1 (steep gradients everywhere, silhouettes all round) is drawn over a black
+    background with 4x MSAA.  Every pixel is a convex combination of vertex values and
+    the background, so it must lie in [0, 1]; evaluating at the pixel centre outside a
+    triangle (no centroid sampling) extrapolates and gives negative pixels and overshoot.
+    """
+    v, f = uv_sphere(24, 48)
+    rng = np.random.default_rng(7)
+    rad = rng.integers(0, 2, (len(v), 1)).astype(np.float32) * np.array([[1.0, 0.5, 0.25]], np.float32)
+    cam = Camera(eye=(0.4, 0.9, 3.2), target=(0.0, 0.0, 0.0), fov_deg=40.0, width=96, height=96)
+    img = renderer.render(v, f, rad, cam, samples=4)
+    coverage = (img.max(axis=-1) > 0).mean()
+    assert coverage > 0.2  # the sphere is in view
+    assert int((img < 0).sum()) == 0, f"{int((img < 0).sum())} negative values, min {img.min()}"
+    # float32 rounding of the hand-made perspective division (2e-4 seen on llvmpipe);
+    # without centroid sampling the overshoot is several hundred percent
+    assert float(img[..., 0].max()) <= 1.001
+
+
 def test_mesh_buffers_are_cached_and_radiance_updates(renderer):
     v, f = unit_cube()
     cam = frame_object(v, 32, 32)
