@@ -99,6 +99,10 @@ def build_parser() -> argparse.ArgumentParser:
     from app import bench_relight, render_cmd
 
     render_cmd.add_parser(sub)
+    from app import doctor
+
+    doctor.add_parser(sub)
+    COMMANDS.setdefault("doctor", doctor.cmd_doctor)
     bench_relight.add_parser(bsub)
     return ap
 

@@ -127,7 +127,7 @@ def add_parser(sub, add_material_args, add_bake_args) -> None:
     g.add_argument("--env", default="park", help="environment name (see `translume envs`) or .ktx/.exr/.hdr file")
     g.add_argument("--env-rotate", type=float, default=0.0, help="environment rotation about +Y (degrees)")
     g.add_argument("--exposure", type=float, default=None,
-                   help="display exposure in stops (default: automatic from the first frame)")
+                   help="display exposure in stops (default: automatic from the first lit frame, as `render`)")
     g.add_argument("--light-terms", type=int, default=256, help="lighting coefficients kept per frame")
     g.add_argument("--texture", action="store_true", help="start with the marble texture on")
     g.add_argument("--width", type=int, default=1280, help="window width (pixels)")
@@ -244,6 +244,7 @@ class RelightRequest:
     eye: np.ndarray
     loaded: Loaded
     env_choice: int = 0   # counts the user's environment choices: a new choice of a failed file retries it
+    auto_exposure: bool = False  # pick the exposure from this frame as `render` does (no --exposure given)
 
 
 @dataclass
@@ -263,6 +264,7 @@ class RelightResult:
     eye: np.ndarray | None = None
     env: str | None = None         # the environment actually used (the old one if the new one failed)
     env_error: str | None = None   # why settings.env could not be loaded (one line), else None
+    auto_ev: float | None = None   # the automatic exposure this frame was coloured with (auto_exposure requests)
 
 
 class RelightJob:
@@ -316,9 +318,6 @@ class RelightJob:
                 self.env_spec, self.sky_ev = s.env, None
                 self.light_key = None
                 self.failed_env = None
-        if self.sky_ev != s.exposure_ev or sky is not None:
-            sky_colours = display_colours(self.sky.radiance, s.exposure_ev)
-            self.sky_ev = s.exposure_ev
         eng = ld.engine
         if eng is not self.engine:
             self.engine, self.light_key = eng, None
@@ -341,6 +340,15 @@ class RelightJob:
         else:
             radiance = np.zeros((len(ld.data.vertices), 3), np.float32)
         shade_ms = (time.perf_counter() - ta) * 1e3
+        auto_ev = None
+        if req.auto_exposure and np.any(radiance > 0):  # the first lit frame is already well exposed
+            from app.imageio import auto_exposure  # what `render` applies to the same shaded vertices
+
+            s = s.edited(exposure_ev=auto_exposure(radiance))
+            auto_ev = s.exposure_ev
+        if self.sky_ev != s.exposure_ev or sky is not None:
+            sky_colours = display_colours(self.sky.radiance, s.exposure_ev)
+            self.sky_ev = s.exposure_ev
         if s.texture:
             radiance = radiance * ld.marble
         colours = display_colours(radiance, s.exposure_ev)
@@ -352,7 +360,7 @@ class RelightJob:
             self.ground_key = gkey
         return RelightResult(req.seq, ld, colours, radiance, sky, sky_colours, ground_colours, ground_radiance,
                              relight_ms, shade_ms, (time.perf_counter() - t0) * 1e3, s, req.eye,
-                             self.env_spec, env_error)
+                             self.env_spec, env_error, auto_ev)
 
 
 def load_for_view(settings, store, progress=None, visibility: str = "auto", seed: int = 0,
@@ -804,7 +812,7 @@ class Viewer:
         self._seq += 1
         eye = self._eye if self._eye is not None else self._default_eye(self.loaded)
         self.relight_worker.submit(RelightRequest(self._seq, self.settings, np.array(eye, np.float64), self.loaded,
-                                                  self._env_choice))
+                                                  self._env_choice, getattr(self, "auto_exposure_pending", False)))
 
     def _default_eye(self, loaded: Loaded) -> np.ndarray:
         from app.camera import frame_object
@@ -844,11 +852,9 @@ class Viewer:
         if res.ground_radiance is None and self._last_result is not None and self._last_result.loaded is res.loaded:
             res.ground_radiance = self._last_result.ground_radiance
         self._last_result = res
-        if getattr(self, "auto_exposure_pending", False) and np.any(res.radiance > 0):
-            from app.imageio import auto_exposure
-
-            self.auto_exposure_pending = False  # once, on the first lit frame; then the user's
-            self.edit(exposure_ev=round(auto_exposure(res.radiance) * 2.0) / 2.0)
+        if getattr(self, "auto_exposure_pending", False) and res.auto_ev is not None:
+            self.auto_exposure_pending = False  # once, on the first lit frame (shown with it); then the user's
+            self.edit(exposure_ev=res.auto_ev)
         self.stats["results"] += 1
         self.stats["relight_ms"] = res.relight_ms if res.relight_ms else self.stats["relight_ms"]
         self.stats["shade_ms"] = res.shade_ms

@@ -35,11 +35,26 @@ if [ ! -x .venv/bin/python ]; then
 fi
 stamp=".venv/.translume-installed"
 
-
-want="$(sha1sum pyproject.toml | cut -c1-40)"
+# Python packages: the exact versions (and hashes) of requirements.lock, made for CPython
+# 3.11 by scripts/lock.sh; then translume itself, editable, without dependencies (built with
+# the locked setuptools). The stamp is keyed on the lock and pyproject.toml, so a change to
+# either reinstalls. Another Python version installs from the ranges in pyproject.toml.
+want="$({ cat pyproject.toml; cat requirements.lock 2>/dev/null || true; } | sha1sum | cut -c1-40)"
 if [ ! -f "$stamp" ] || ! grep -qx -- "$want" "$stamp"; then
     echo "translume: installing Python packages into .venv (first run takes a few minutes)" >&2
-    .venv/bin/python -m pip install -q --upgrade pip >/dev/null
-    .venv/bin/python -m pip install -q -e ".[test]"
+    if [ -f requirements.lock ] && .venv/bin/python -c 'import sys; sys.exit(sys.version_info[:2] != (3, 11))'; then
+        .venv/bin/python -m pip install -q --require-hashes -r requirements.lock
+        # (setuptools' build warnings only shown when the install fails)
+        if ! log="$(.venv/bin/python -m pip install -q --no-deps --no-build-isolation -e . 2>&1)"; then
+            echo "$log" >&2
+            exit 1
+        fi
+    else
+        echo "translume: warning: requirements.lock is for Python 3.11, .venv has" \
+             "$(.venv/bin/python -c 'import platform; print(platform.python_version())');" \
+             "installing the newest versions pyproject.toml allows" >&2
+        .venv/bin/python -m pip install -q --upgrade pip >/dev/null
+        .venv/bin/python -m pip install -q -e ".[test]"
+    fi
     echo "$want" > "$stamp"
 fi
