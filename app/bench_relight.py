@@ -22,7 +22,9 @@ Reported (all wall clock on this machine, medians over ``--repeats``):
   ``speedup`` = scipy_ms / products_ms.
 * ``error_vs_exact``: relative L2 over vertices of the engine's scattering radiance
   (multiple + single, no specular) against :func:`app.relight.exact_radiance` on the
-  stored transport with all 6144 lighting terms in float64: the run-time's own error.
+  stored transport with all 6144 lighting terms in float64: the run-time's own error
+  (measured with the key lights off, since they replace the stored single scattering of
+  a sun by exact terms; ``bench quality`` judges the whole against exact references).
 * ``compression_error``: the multiple-scattering products against
   :func:`app.relight.reference_untruncated` on ``--reference N`` random vertices
   (default 1000; the bake's own hierarchy with no per-vertex truncation or
@@ -189,7 +191,11 @@ def cmd_bench_relight(ns) -> int:
 
     eye = centre + [0.0, radius, 3 * radius]
     scatter = tuple(c for c in view_comps if c != "specular")
-    got = engine.shade(eye, scatter).astype(np.float64)
+    # the layout and the lighting truncation against the stored transport: key lights off
+    # (they replace part of the stored single scattering by exact terms, app.keylight)
+    plain = RelightEngine(data, ns.light_terms, ns.weighted, groups=("multiple", "single"), key_lights=False)
+    plain.set_lighting(cube)
+    got = plain.shade(eye, scatter).astype(np.float64)
     ref = exact_radiance(data, cube, eye, scatter)
     err = float(np.linalg.norm(got - ref) / np.linalg.norm(ref))
     achieved = stats["bytes"] / (kernel_ms * 1e-3) / 1e9

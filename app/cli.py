@@ -104,6 +104,9 @@ def build_parser() -> argparse.ArgumentParser:
     doctor.add_parser(sub)
     COMMANDS.setdefault("doctor", doctor.cmd_doctor)
     bench_relight.add_parser(bsub)
+    from app import bench_quality
+
+    bench_quality.add_parser(bsub)
     return ap
 
 
@@ -220,6 +223,10 @@ def cmd_bench(ns: argparse.Namespace) -> int:
         from app.bench_relight import cmd_bench_relight
 
         return cmd_bench_relight(ns)
+    if ns.bench == "quality":
+        from app.bench_quality import cmd_bench_quality
+
+        return cmd_bench_quality(ns)
     return 2
 
 

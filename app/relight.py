@@ -46,6 +46,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit, prange
 
+from app.keylight import key_light_terms, key_single_shade, split_key_lights, visibility_taps
 from app.lighting import lighting_cube, lighting_vector, prefiltered_cube, top_terms_by_index
 from bake.errors import TranslumeError
 from bake.haar import coarse_to_fine_index
@@ -64,6 +65,8 @@ SPECULAR_EXPONENT = 32.0
 #: Face resolution of the prefiltered specular cube.
 SPECULAR_RESOLUTION = 16
 COMPONENTS: tuple[str, ...] = ("multiple", "single", "specular", "baseline")
+#: Groups whose key lights (a sun) the engine evaluates exactly (app.keylight).
+KEYED_GROUPS = ("single", "baseline")
 
 
 class TransportError(TranslumeError):
@@ -464,6 +467,19 @@ class TransportData:
     albedo: np.ndarray | None = None
     dense: dict[str, np.ndarray] | None = None
     name: str = ""
+    #: (V, 192) uint8 packed 6x16x16 vertex visibility and (V,) thickness (mm), for the
+    #: exact key-light terms (app.keylight); None for data without them
+    vis16: np.ndarray | None = None
+    thickness: np.ndarray | None = None
+    #: single-scattering coefficients (3,) mm^-1 and HG g, with vis16
+    sigma_s: np.ndarray | None = None
+    sigma_t: np.ndarray | None = None
+    g: float = 0.0
+
+    @property
+    def has_key_lights(self) -> bool:
+        """Whether the engine can take key lights out of the wavelet path (needs vis16)."""
+        return self.vis16 is not None and self.thickness is not None and self.sigma_s is not None
 
     @property
     def has_single(self) -> bool:
@@ -530,13 +546,28 @@ def load_transport(result) -> TransportData:
     if entry is None or not hasattr(entry, "arrays"):
         raise TransportError("no transport entry to load")
     a, m = entry.arrays, entry.meta
+    from cache.validate import EntryInvalid, check_arrays
+
+    try:  # the layout kernels run without bounds checks: bounds, offsets, finiteness first
+        check_arrays("transport", a, {"size": SIZE, **m}, require=False, claimed_only=False)
+        if single is not None:
+            check_arrays("single", single.arrays, {"size": m.get("size", SIZE), **single.meta},
+                         require=False, claimed_only=False)
+    except EntryInvalid as exc:
+        raise TransportError(f"unusable bake: {exc.reason}; rebake with --force") from None
     mat = m.get("material") or {}
     eta = float(mat.get("eta", m.get("eta", 1.3)))
     groups = {"multiple": _group("multiple", a["td_offsets"], a["td_index"], a["td_q"], a["td_scale"],
                                  int(m.get("size", SIZE)), 3, str(m.get("wavelet", "haar")))}
     K, view, albedo = 0, None, None
+    extra = {}
     if single is not None:
         s, sm = single.arrays, single.meta
+        if "vis16" in s and "thickness" in s and "sigma_s" in sm and "sigma_t" in sm:
+            extra = {"vis16": np.ascontiguousarray(s["vis16"], np.uint8),
+                     "thickness": np.ascontiguousarray(s["thickness"], np.float64),
+                     "sigma_s": np.asarray(sm["sigma_s"], np.float64).reshape(3),
+                     "sigma_t": np.asarray(sm["sigma_t"], np.float64).reshape(3), "g": float(sm.get("g", 0.0))}
         size = int(sm.get("size", m.get("size", SIZE)))
         if "ss_offsets" in s:
             K = int(sm.get("phase_terms", s["ss_scale"].shape[1] // 3))
@@ -557,9 +588,12 @@ def load_transport(result) -> TransportData:
                                  "(entries from different bakes); rebake with --force")
     if view is not None and view.shape[0] != K:
         raise TransportError(f"phase_view has {view.shape[0]} terms, the single transport {K}")
+    if extra and (extra["vis16"].shape != (nv, 192) or extra["thickness"].shape != (nv,)
+                  or not np.all(np.isfinite(extra["thickness"]))):
+        raise TransportError("the single entry's vis16/thickness do not match the mesh; rebake with --force")
     return TransportData(np.asarray(a["vertices"], np.float32), _unit(a["normals"]),
                          np.asarray(a["triangles"], np.int32), eta, mat, groups, K, view, albedo,
-                         name=str(m.get("mesh", "")))
+                         name=str(m.get("mesh", "")), **extra)
 
 
 # ----------------------------------------------------------------------------- view kernels
@@ -756,8 +790,12 @@ class RelightEngine:
     """
 
     def __init__(self, data: TransportData, light_terms: int = 256, weighted: bool = False,
-                 groups: tuple[str, ...] | None = None):
+                 groups: tuple[str, ...] | None = None, key_lights: bool = True):
         self.data = data
+        #: take a sun out of the wavelet path of single scattering and the baseline and
+        #: evaluate it exactly (app.keylight); needs data.has_key_lights
+        self.key_lights = bool(key_lights)
+        self._keys = None
         #: groups whose products a lighting change computes (default all); a shade that
         #: needs another one computes it then and adds it here.
         self.active = set(data.groups if groups is None else groups) & set(data.groups)
@@ -830,10 +868,13 @@ class RelightEngine:
         self.stats["relight_ms"] = ms
         return ms
 
-    def _select(self, cube: np.ndarray) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-        """Per lighting basis of the active groups: (kept indices ascending, their (L, 3) values)."""
+    def _select(self, cube: np.ndarray, bases=None) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """Per lighting basis of the active groups (or of ``bases``): (kept indices ascending,
+        their (L, 3) values)."""
         out = {}
-        for basis in sorted({self.data.groups[n].basis for n in self.active}):
+        if bases is None:
+            bases = {self.data.groups[n].basis for n in self.active}
+        for basis in sorted(bases):
             coeffs = lighting_vector(cube, basis)
             idx = top_terms_by_index(coeffs, min(self._light_terms, SIZE), self._weights.get(basis))
             out[basis] = (idx, coeffs[idx].astype(np.float32))
@@ -842,23 +883,50 @@ class RelightEngine:
     def _relight(self, cube: np.ndarray) -> float:
         t0 = time.perf_counter()
         self.cube = cube
+        d = self.data
+        keyed = {n for n in KEYED_GROUPS if n in self.active} if self.key_lights and d.has_key_lights else set()
+        split = None
+        if keyed:
+            rem, kd, kw, kl = split_key_lights(cube)
+            split = (rem, kd, kw, kl) if len(kd) else None
         sel = self._select(cube)
+        sel_rem = self._select(split[0], {d.groups[n].basis for n in keyed}) if split else sel
         touched = 0
         nbytes = 0
-        todo = [(g, self.products[name]) for name, g in self.data.groups.items() if name in self.active]
-        for g, out in todo:
-            n, b = g.touched(sel[g.basis][0])
+        todo = [(name, g, self.products[name]) for name, g in d.groups.items() if name in self.active]
+        for name, g, out in todo:
+            n, b = g.touched((sel_rem if name in keyed else sel)[g.basis][0])
             touched += n
             nbytes += b + out.nbytes
-        for g, out in todo:
-            keep, lvals = sel[g.basis]
+        for name, g, out in todo:
+            keep, lvals = (sel_rem if name in keyed else sel)[g.basis]
             _relight_kernel(g.cell, g.col_ptr, g.local, g.bq, g.dq, g.scale, keep, lvals, g.chan, BLOCK, out)
+        self._keys = None
+        if split:
+            self._key_terms(split[1:], keyed)
         ms = (time.perf_counter() - t0) * 1e3
         self.stats.update(relight_ms=ms, coefficients=touched, bytes=nbytes,
                           light_terms=max((len(k) for k, _ in sel.values()), default=0))
         #: kept lighting coefficients per basis of the last lighting change
         self.kept = {b: k for b, (k, _) in sel.items()}
         return ms
+
+    def _key_terms(self, keys, keyed) -> None:
+        """Exact key-light terms (app.keylight): baseline products added in place, the
+        single-scattering light side kept for :meth:`shade`."""
+        d = self.data
+        kd, kw, kl = keys
+        taps, tapw = visibility_taps(kd)
+        nv, m = len(d.vertices), len(kd)
+        base = self.products["baseline"] if "baseline" in keyed else np.zeros((0, 3), np.float32)
+        rows = nv if "single" in keyed else 0
+        ka = np.zeros((rows, m, 3), np.float32)
+        kwo = np.zeros((rows, m, 3), np.float32)
+        key_light_terms(d.normals, d.vis16, d.thickness, kd, kw, kl, taps, tapw, float(d.eta), d.sigma_s,
+                        d.sigma_t, base, ka, kwo)
+        if rows:
+            self._keys = (ka, kwo)
+        self.stats["key_lights"] = m
 
     def _specular_table(self) -> np.ndarray:
         if self._spec is None:
@@ -903,6 +971,9 @@ class RelightEngine:
         out = np.empty((len(d.vertices), 3), np.float32)
         _shade_kernel(d.vertices, d.normals, np.asarray(eye, np.float32).reshape(3), np.float32(d.eta), ms, ss,
                       view, bl, np.asarray(albedo, np.float32), spec, np.ascontiguousarray(self._spec_rot, np.float32), flags, self._fresnel, out)
+        if flags[1] and self._keys is not None:
+            key_single_shade(d.vertices, d.normals, np.asarray(eye, np.float64).reshape(3), float(d.eta), float(d.g),
+                             self._keys[0], self._keys[1], out)
         self.stats["view_ms"] = (time.perf_counter() - t0) * 1e3
         return out
 

@@ -10,6 +10,7 @@ resting on y = 0 with its bounding box centred in x and z.
 * ``bunny``        the Stanford bunny as shipped by pymeshlab
                    (``pymeshlab/tests/sample_meshes/bunny.obj``, 28,088 vertices,
                    closed), already +Y up in that file, scaled to 60 mm tall.
+* ``sphere``, ``torus``, ``rounded-box``: smooth procedural shapes (:mod:`assets.shapes`).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import numpy as np
 
 from bake.errors import MeshError
 
+from . import shapes as _shapes
 from . import teapot as _teapot
 
 #: Tessellation (cells per patch side) of the two teapots.
@@ -116,6 +118,16 @@ BUNDLED_MESHES: dict[str, MeshAsset] = {
         "bunny", "Stanford bunny from pymeshlab's samples (28,088 vertices, closed)",
         1.0, "60 mm tall, 61 mm wide, 47 mm deep",
         _bunny_loader, _bunny_identity),
+    # smooth procedural shapes (assets.shapes): artefact hunting, accuracy and furnace tests
+    "sphere": MeshAsset(
+        "sphere", "icosphere, 5 subdivisions (10,242 vertices)", 1.0, "30 mm across",
+        _shapes.icosphere, partial(_shapes.shape_identity, "sphere")),
+    "torus": MeshAsset(
+        "torus", "torus with a thin tube (18,432 vertices)", 1.0, "33 mm across, tube 9 mm thick",
+        _shapes.torus, partial(_shapes.shape_identity, "torus")),
+    "rounded-box": MeshAsset(
+        "rounded-box", "box with rounded edges and corners", 1.0, "30 x 20 x 20 mm, 4 mm rounding",
+        _shapes.rounded_box, partial(_shapes.shape_identity, "rounded-box")),
 }
 
 

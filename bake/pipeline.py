@@ -32,7 +32,7 @@ from .material import Material
 from .progress import NullProgress, Progress
 
 #: Bumped whenever the numbers a bake produces change meaning.
-BAKE_VERSION = 6
+BAKE_VERSION = 7
 IRRADIANCE_STAGE = "irradiance"
 TRANSPORT_STAGE = "transport"
 VERTEX_VIS_STAGE = "vertex-visibility"
@@ -331,7 +331,9 @@ def build_single(mesh, material: Material, params: BakeParams, vis, clock: _Cloc
     Arrays: ``ss_offsets`` (V+1,) int64, ``ss_index`` (nnz,) uint16 (32x32-basis Haar
     index), ``ss_q`` (nnz, K) int8 (one colourless code per k), ``ss_scale`` (V, 3K) float32
     (column k*3 + c: value = q|q| scale, colour-factored, bake.transport);
-    ``phase_light``/``phase_view`` (K, 6, 16, 16) float32; baseline ``bl_offsets``,
+    ``phase_light``/``phase_view`` (K, 6, 16, 16) float32; ``vis16`` (V, 192) uint8 and
+    ``thickness`` (V,) float32 mm, copied from the vertex-visibility stage (the engine's
+    exact key-light terms, app.keylight); baseline ``bl_offsets``,
     ``bl_index``, ``bl_q`` (nnz,) int8, ``bl_scale`` (V,) float32.
     """
     from .phase import factor_phase
@@ -353,7 +355,10 @@ def build_single(mesh, material: Material, params: BakeParams, vis, clock: _Cloc
     clock.stages["baseline"] = {"seconds": 0.0, "reused": False, "computed_in": "single",
                                 "terms": bl_terms, "nnz": int(bl.nnz)}
     albedo = [float(x) for x in total_reflectance(profile_params(material, params.profile))]
-    arrays = {"phase_light": factors.light.astype(np.float32), "phase_view": factors.view.astype(np.float32)}
+    arrays = {"phase_light": factors.light.astype(np.float32), "phase_view": factors.view.astype(np.float32),
+              # the relight engine evaluates key lights (a sun) exactly from these (app.keylight)
+              "vis16": np.ascontiguousarray(a["vis16"], np.uint8),
+              "thickness": np.ascontiguousarray(a["thickness"], np.float32)}
     arrays.update(ss.arrays("ss"))
     arrays.update(bl.arrays("bl"))
     meta = {"phase_terms": int(factors.terms), "phase_error": float(factors.relative_error),

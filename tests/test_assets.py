@@ -190,7 +190,7 @@ def test_bunny_missing_sample(monkeypatch, tmp_path):
 
 
 def test_registry():
-    assert list(BUNDLED_MESHES) == ["teapot", "teapot-small", "bunny"]
+    assert list(BUNDLED_MESHES) == ["teapot", "teapot-small", "bunny", "sphere", "torus", "rounded-box"]
     assert [a.name for a in list_meshes()] == list(BUNDLED_MESHES)
     for asset in list_meshes():
         assert isinstance(asset, MeshAsset) and asset.unit_mm == 1.0

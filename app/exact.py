@@ -1,0 +1,172 @@
+"""Exact per-vertex references for the three scattering components, by brute force.
+
+What the relight engine approximates, computed without any of its approximations
+(the judge of ``translume bench quality``; the physics of the model itself is judged
+against path tracing elsewhere).  Units: mm, mm^-1, sr; radiance in the lighting's
+units.  ``cubes`` is (S, 6, R, R, 3): S lighting cubes of texel-average radiance
+(``app.lighting.lighting_cube``) evaluated together, so the visibility, the most
+expensive part, is traced once for all of them.
+
+* :func:`exact_multiple`: ``<T_d[v], L> = sum_i R_d(|x_v - x_i|) A_i E_i(L)`` over
+  *every* surface sample of the bake (no octree), with the sample irradiance
+  ``E_i(L) = sum_j F_t(eta, n_i . w_j) V(x_i, w_j) max(0, n_i . w_j) dw_j L_j`` from
+  visibility traced again at the full lighting resolution (no wavelet truncation, no
+  quantisation, all lighting texels).  (S, V, 3), the engine's ``products["multiple"]``.
+* :func:`exact_single`: the single-scattering radiance seen from an eye, with the
+  vertex's own visibility traced at the lighting resolution (the bake tabulates
+  6x16x16), the exact Henyey-Greenstein phase function at the refracted light and
+  view directions (the bake keeps K separable terms), the depth integral in closed
+  form per channel, ``int_0^{d_m} exp(-sigma_t s (1 + 1/cos_t)) ds =
+  (1 - exp(-a d_m)) / a`` with ``a = sigma_t (1 + 1/cos_t)`` (the bake takes N
+  deterministic samples) and every lighting texel.  (S, V, 3); zero where the vertex
+  faces away from the eye.
+* :func:`exact_baseline`: ``albedo / pi sum_j V max(0, n . w_j) dw_j L_j`` with the
+  visibility at the lighting resolution.  (S, V, 3).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+#: Vertices (or samples) per chunk of the brute-force sums.
+CHUNK = 256
+
+
+def _cubes(cubes) -> np.ndarray:
+    c = np.asarray(cubes, np.float64)
+    if c.ndim == 4:
+        c = c[None]
+    if c.ndim != 5 or c.shape[1] != 6 or c.shape[2] != c.shape[3] or c.shape[4] != 3:
+        raise ValueError(f"cubes must be (S, 6, R, R, 3), got {c.shape}")
+    return c
+
+
+def _visibility(mesh, points, normals, resolution, offset, shadows) -> np.ndarray:
+    from bake.cubemap import hemisphere_mask
+    from bake.visibility import compute_visibility
+
+    if not shadows:
+        return hemisphere_mask(normals, resolution)
+    return compute_visibility(mesh.vertices_mm, mesh.triangles, points, normals, resolution, offset, "embree")
+
+
+def sample_irradiance(mesh, points, normals, eta: float, cubes, offset: float, shadows: bool = True,
+                      progress=None) -> np.ndarray:
+    """(N, S, 3) exact irradiance E_i(L) of every sample under every cube."""
+    from bake.transport import irradiance_transport
+
+    c = _cubes(cubes)
+    r = c.shape[2]
+    flat = c.reshape(len(c), -1, 3)
+    out = np.zeros((len(points), len(c), 3))
+    for lo in range(0, len(points), 2048):
+        hi = min(len(points), lo + 2048)
+        vis = _visibility(mesh, points[lo:hi], normals[lo:hi], r, offset, shadows)
+        e = irradiance_transport(vis, normals[lo:hi], eta).reshape(hi - lo, -1)
+        out[lo:hi] = np.einsum("nt,stc->nsc", e, flat)
+        if progress is not None:
+            progress(hi - lo)
+    return out
+
+
+def exact_multiple(mesh, points, normals, areas, material, profile: str, cubes, offset: float,
+                   shadows: bool = True, progress=None) -> np.ndarray:
+    """(S, V, 3) brute-force multiple-scattering products of every mesh vertex (module docstring)."""
+    from bake.profiles import evaluate_profile, profile_params
+
+    c = _cubes(cubes)
+    src = sample_irradiance(mesh, points, normals, material.eta, c, offset, shadows) * areas[:, None, None]
+    pp = profile_params(material, profile)
+    v = mesh.vertices_mm
+    out = np.zeros((len(c), len(v), 3))
+    pts = np.asarray(points, np.float64)
+    for lo in range(0, len(v), CHUNK):
+        hi = min(len(v), lo + CHUNK)
+        d = np.sqrt(np.maximum(0.0, ((v[lo:hi, None, :] - pts[None, :, :]) ** 2).sum(-1)))
+        rd = evaluate_profile(pp, d)  # (n, N, 3)
+        out[:, lo:hi] = np.einsum("vnc,nsc->svc", rd, src)
+        if progress is not None:
+            progress(hi - lo)
+    return out
+
+
+def _fresnel_t(eta: float, cos: np.ndarray) -> np.ndarray:
+    from bake.profiles import fresnel_transmittance
+
+    return fresnel_transmittance(eta, np.clip(cos, 0.0, 1.0))
+
+
+def _refract(w, n, eta):
+    c = np.clip(np.sum(w * n, axis=-1, keepdims=True), 0.0, 1.0)
+    cos_t = np.sqrt(np.maximum(0.0, 1.0 - (1.0 - c * c) / (eta * eta)))
+    out = cos_t * n + (w - c * n) / eta
+    return out / np.linalg.norm(out, axis=-1, keepdims=True), cos_t[..., 0]
+
+
+def _hg(cos_theta, g):
+    return (1.0 - g * g) / (4.0 * math.pi * (1.0 + g * g - 2.0 * g * cos_theta) ** 1.5)
+
+
+def exact_single(mesh, normals, thickness, material, cubes, eye, offset: float, shadows: bool = True,
+                 progress=None) -> np.ndarray:
+    """(S, V, 3) exact single-scattering radiance toward ``eye`` (module docstring)."""
+    from bake.cubemap import texel_directions, texel_solid_angles
+
+    c = _cubes(cubes)
+    r = c.shape[2]
+    flat = c.reshape(len(c), -1, 3)
+    dirs = texel_directions(r).reshape(-1, 3)
+    dw = texel_solid_angles(r).reshape(-1)
+    v = mesh.vertices_mm
+    nrm = np.asarray(normals, np.float64)
+    eta, g = float(material.eta), float(material.g)
+    s_s = np.asarray(material.sigma_s, np.float64)
+    s_t = np.asarray(material.sigma_t, np.float64)
+    out = np.zeros((len(c), len(v), 3))
+    e = np.asarray(eye, np.float64).reshape(3)
+    for lo in range(0, len(v), CHUNK):
+        hi = min(len(v), lo + CHUNK)
+        n = nrm[lo:hi]
+        wo = e - v[lo:hi]
+        wo /= np.linalg.norm(wo, axis=1, keepdims=True)
+        cos_o = np.sum(wo * n, axis=1)
+        front = cos_o > 0
+        if not front.any():
+            continue
+        vis = _visibility(mesh, v[lo:hi], n, r, offset, shadows).reshape(hi - lo, -1)
+        cos_i = n @ dirs.T                                           # (n, T)
+        wi_in, cos_t = _refract(np.broadcast_to(dirs, (hi - lo,) + dirs.shape), n[:, None, :], eta)
+        wo_in, _ = _refract(wo, n, eta)
+        phase = _hg(-np.einsum("ntk,nk->nt", wi_in, wo_in), g)      # scattering cosine -w_i . w_o
+        weight = np.where(vis & (cos_i > 0), _fresnel_t(eta, cos_i) * dw * phase, 0.0)
+        a = s_t[None, None, :] * (1.0 + 1.0 / np.maximum(cos_t, 1e-9))[..., None]   # (n, T, 3)
+        depth = s_s * -np.expm1(-a * np.asarray(thickness[lo:hi], np.float64)[:, None, None]) / a
+        rad = np.einsum("nt,ntc,stc->snc", weight, depth, flat)
+        out[:, lo:hi] = np.where(front[None, :, None], _fresnel_t(eta, cos_o)[None, :, None] * rad, 0.0)
+        if progress is not None:
+            progress(hi - lo)
+    return out
+
+
+def exact_baseline(mesh, normals, albedo, cubes, offset: float, shadows: bool = True, progress=None) -> np.ndarray:
+    """(S, V, 3) exact no-scattering baseline (module docstring)."""
+    from bake.cubemap import texel_directions, texel_solid_angles
+
+    c = _cubes(cubes)
+    r = c.shape[2]
+    flat = c.reshape(len(c), -1, 3)
+    dirs = texel_directions(r).reshape(-1, 3)
+    dw = texel_solid_angles(r).reshape(-1)
+    v = mesh.vertices_mm
+    nrm = np.asarray(normals, np.float64)
+    out = np.zeros((len(c), len(v), 3))
+    for lo in range(0, len(v), 2048):
+        hi = min(len(v), lo + 2048)
+        vis = _visibility(mesh, v[lo:hi], nrm[lo:hi], r, offset, shadows).reshape(hi - lo, -1)
+        w = np.where(vis, np.maximum(nrm[lo:hi] @ dirs.T, 0.0) * dw, 0.0)
+        out[:, lo:hi] = np.einsum("nt,stc->snc", w, flat)
+        if progress is not None:
+            progress(hi - lo)
+    return out * (np.asarray(albedo, np.float64) / math.pi)[None, None, :]

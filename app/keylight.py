@@ -1,0 +1,225 @@
+"""Key lights: the few texels of a lighting cube that hold a sun, evaluated exactly.
+
+Why.  A transport vector truncated to a few wavelet terms is accurate in the L2
+sense, which is what a smooth sky averages over; a sun reads the vector at *one*
+direction, where a 32-term Haar cut of a 16x16 table rings (bands with staircase
+edges, negative speckle) and the K-term phase products have negative lobes.  The
+single-scattering and baseline transports have closed forms in the vertex's own
+visibility ``V``, its normal and thickness, so the bright compact part of the
+lighting need not go through the wavelets at all.
+
+Split (:func:`split_key_lights`, per lighting change).  The key texels are the up to
+:data:`MAX_KEYS` texels of largest power ``lum(L_j) dw_j`` that carry at least
+:data:`KEY_FRACTION` of the cube's power and are at least :data:`KEY_CONTRAST`
+times brighter than the median of their in-face 3x3 neighbourhood.  Each is
+replaced in the cube by that median (the smooth *remainder*, which goes through the
+wavelet path as before), and its excess ``dL_j = L_j - median >= 0`` becomes a key
+light of direction ``w_j`` (texel centre) and solid angle ``dw_j``.  Nothing is
+lost or counted twice: remainder + keys is the cube, texel by texel.
+
+Exact per-vertex terms (:func:`key_light_terms`, view independent; same model and
+notation as :mod:`bake.single` and :mod:`app.exact`):
+
+* baseline products ``sum_j V(x, w_j) max(0, n . w_j) dw_j dL_j`` (added to the
+  engine's ``<B, L>``);
+* single scattering, light side: ``a_j,c = V F_t(eta, cos_i) dw_j sigma_s,c
+  (1 - exp(-a d_m)) / a`` with ``a = sigma_t,c (1 + 1/cos_t)`` (the depth integral in
+  closed form) and ``w_j'`` the refracted light direction; at a view change
+  (:func:`key_single_shade`) ``L_1 += F_t(eta, n . w_o) sum_j p(-w_j' . w_o') a_j``
+  with the exact Henyey-Greenstein phase function.
+
+``V(x, w_j)`` is the bilinear interpolation of the stored 6x16x16 visibility bits
+(``vis16``) at ``w_j`` within its face: a soft fraction at shadow edges, like the
+texel-average visibility of a sun that covers part of a texel.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+#: Most key texels taken out of one lighting cube.
+MAX_KEYS = 8
+#: A key texel carries at least this fraction of the cube's power (luminance x solid angle).
+KEY_FRACTION = 0.01
+#: ... and is at least this many times brighter than the median of its 3x3 neighbourhood.
+KEY_CONTRAST = 4.0
+_LUM = np.array([0.2126, 0.7152, 0.0722])
+
+
+def split_key_lights(cube: np.ndarray):
+    """(remainder (6, R, R, 3) float32, directions (M, 3), solid angles (M,), excess (M, 3)).
+
+    M = 0 (no key light) for a cube without a compact bright source.
+    """
+    from bake.cubemap import texel_directions, texel_solid_angles
+
+    c = np.asarray(cube, np.float64)
+    r = c.shape[1]
+    dw = texel_solid_angles(r)
+    lum = c @ _LUM
+    power = lum * dw
+    total = float(power.sum())
+    rem = c.copy()
+    empty = (np.zeros((0, 3)), np.zeros(0), np.zeros((0, 3)))
+    if not total > 0:
+        return rem.astype(np.float32), *empty
+    order = np.argsort(power.ravel())[::-1][:MAX_KEYS]
+    dirs = texel_directions(r)
+    keys = []
+    for flat in order:
+        f, i, j = np.unravel_index(flat, power.shape)
+        if power[f, i, j] < KEY_FRACTION * total:
+            break
+        keys.append((f, i, j))
+    chosen = set(keys)
+    out_d, out_w, out_l = [], [], []
+    for f, i, j in keys:
+        nb = [(f, a, b) for a in range(max(0, i - 1), min(r, i + 2)) for b in range(max(0, j - 1), min(r, j + 2))
+              if (f, a, b) not in chosen]
+        if not nb:
+            continue
+        vals = np.array([c[t] for t in nb])
+        bg = np.median(vals, axis=0)
+        if lum[f, i, j] < KEY_CONTRAST * max(float(bg @ _LUM), 1e-30):
+            continue
+        excess = np.maximum(c[f, i, j] - bg, 0.0)
+        rem[f, i, j] = c[f, i, j] - excess
+        out_d.append(dirs[f, i, j])
+        out_w.append(dw[f, i, j])
+        out_l.append(excess)
+    if not out_d:
+        return rem.astype(np.float32), *empty
+    return rem.astype(np.float32), np.array(out_d), np.array(out_w), np.array(out_l)
+
+
+def visibility_taps(directions: np.ndarray, resolution: int = 16):
+    """Bilinear taps of each direction in the packed visibility: (M, 4) bit indices, (M, 4) weights."""
+    from bake.cubemap import direction_to_face_uv
+
+    d = np.asarray(directions, np.float64).reshape(-1, 3)
+    face, u, v = direction_to_face_uv(d)
+    r = resolution
+    x = np.clip((np.asarray(u) + 1.0) * 0.5 * r - 0.5, 0.0, r - 1.0)
+    y = np.clip((np.asarray(v) + 1.0) * 0.5 * r - 0.5, 0.0, r - 1.0)
+    c0 = np.minimum(np.floor(x).astype(np.int64), r - 1)
+    r0 = np.minimum(np.floor(y).astype(np.int64), r - 1)
+    c1, r1 = np.minimum(c0 + 1, r - 1), np.minimum(r0 + 1, r - 1)
+    fx, fy = x - c0, y - r0
+    base = np.asarray(face, np.int64) * r * r
+    idx = np.stack([base + r0 * r + c0, base + r0 * r + c1, base + r1 * r + c0, base + r1 * r + c1], 1)
+    w = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], 1)
+    return idx, w
+
+
+@njit(cache=True, inline="always")
+def _fresnel_t(eta, c):
+    """Unpolarised dielectric Fresnel transmittance from outside at cosine c (0 < c <= 1)."""
+    s2 = (1.0 - c * c) / (eta * eta)
+    if s2 >= 1.0:
+        return 0.0
+    ct = math.sqrt(1.0 - s2)
+    rs = (c - eta * ct) / (c + eta * ct)
+    rp = (eta * c - ct) / (eta * c + ct)
+    return 1.0 - 0.5 * (rs * rs + rp * rp)
+
+
+@njit(cache=True, parallel=True, error_model="numpy")
+def key_light_terms(nrm, vis, thickness, dirs, dw, excess, taps, tapw, eta, sigma_s, sigma_t,
+                    base_out, key_a, key_w):
+    """Per-vertex exact key-light terms (module docstring).
+
+    nrm (V, 3); vis (V, 192) uint8 packed 6x16x16 bits (np.packbits, big-endian);
+    thickness (V,) mm; dirs (M, 3), dw (M,), excess (M, 3); taps/tapw (M, 4) bit
+    indices and bilinear weights; sigma_s, sigma_t (3,) mm^-1.  Adds the baseline
+    products into ``base_out`` (V, 3) when it has V rows; writes ``key_a`` (V, M, 3)
+    and ``key_w`` (V, M, 3) (refracted light directions) when they have V rows.
+    """
+    nv = nrm.shape[0]
+    m = dirs.shape[0]
+    do_base = base_out.shape[0] == nv
+    do_single = key_a.shape[0] == nv
+    inv_eta = 1.0 / eta
+    for i in prange(nv):
+        nx, ny, nz = nrm[i, 0], nrm[i, 1], nrm[i, 2]
+        for k in range(m):
+            wx, wy, wz = dirs[k, 0], dirs[k, 1], dirs[k, 2]
+            c = nx * wx + ny * wy + nz * wz
+            if do_single:
+                for ch in range(3):
+                    key_a[i, k, ch] = 0.0
+            if c <= 0.0:
+                continue
+            v = 0.0
+            for t in range(4):
+                b = taps[k, t]
+                if (vis[i, b >> 3] >> (7 - (b & 7))) & 1:
+                    v += tapw[k, t]
+            if v <= 0.0:
+                continue
+            if do_base:
+                s = v * c * dw[k]
+                for ch in range(3):
+                    base_out[i, ch] += s * excess[k, ch]
+            if do_single:
+                st2 = (1.0 - c * c) * inv_eta * inv_eta
+                ct = math.sqrt(max(1.0 - st2, 0.0))
+                tx, ty, tz = (wx - c * nx) * inv_eta + ct * nx, (wy - c * ny) * inv_eta + ct * ny, \
+                    (wz - c * nz) * inv_eta + ct * nz
+                ln = math.sqrt(tx * tx + ty * ty + tz * tz)
+                key_w[i, k, 0] = tx / ln
+                key_w[i, k, 1] = ty / ln
+                key_w[i, k, 2] = tz / ln
+                s = v * _fresnel_t(eta, c) * dw[k]
+                path = 1.0 + 1.0 / max(ct, 1e-6)
+                for ch in range(3):
+                    a = sigma_t[ch] * path
+                    depth = -math.expm1(-a * thickness[i]) / a
+                    key_a[i, k, ch] = s * sigma_s[ch] * depth * excess[k, ch]
+
+
+@njit(cache=True, parallel=True, error_model="numpy", fastmath=True)
+def key_single_shade(pos, nrm, eye, eta, g, key_a, key_w, out):
+    """Add the key lights' single scattering toward ``eye`` to ``out`` (V, 3) float32."""
+    nv = pos.shape[0]
+    m = key_a.shape[1]
+    inv_eta = 1.0 / eta
+    g2 = g * g
+    norm = (1.0 - g2) / (4.0 * math.pi)
+    for i in prange(nv):
+        wx = eye[0] - pos[i, 0]
+        wy = eye[1] - pos[i, 1]
+        wz = eye[2] - pos[i, 2]
+        l = math.sqrt(wx * wx + wy * wy + wz * wz)
+        if l <= 0.0:
+            continue
+        wx /= l
+        wy /= l
+        wz /= l
+        nx, ny, nz = nrm[i, 0], nrm[i, 1], nrm[i, 2]
+        c = nx * wx + ny * wy + nz * wz
+        if c <= 0.0:
+            continue
+        c = min(c, 1.0)
+        ft = _fresnel_t(eta, c)
+        st2 = (1.0 - c * c) * inv_eta * inv_eta
+        ct = math.sqrt(max(1.0 - st2, 0.0))
+        ox, oy, oz = (wx - c * nx) * inv_eta + ct * nx, (wy - c * ny) * inv_eta + ct * ny, \
+            (wz - c * nz) * inv_eta + ct * nz
+        ln = math.sqrt(ox * ox + oy * oy + oz * oz)
+        s0 = 0.0
+        s1 = 0.0
+        s2 = 0.0
+        for k in range(m):
+            if key_a[i, k, 0] == 0.0 and key_a[i, k, 1] == 0.0 and key_a[i, k, 2] == 0.0:
+                continue
+            mu = -(key_w[i, k, 0] * ox + key_w[i, k, 1] * oy + key_w[i, k, 2] * oz) / ln
+            p = norm / (1.0 + g2 - 2.0 * g * mu) ** 1.5
+            s0 += p * key_a[i, k, 0]
+            s1 += p * key_a[i, k, 1]
+            s2 += p * key_a[i, k, 2]
+        out[i, 0] += ft * s0
+        out[i, 1] += ft * s1
+        out[i, 2] += ft * s2
