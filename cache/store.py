@@ -10,8 +10,10 @@ Layout (see ``docs/cache-format.md``)::
 Rules: every change to a key's files (save, moving a damaged entry aside, removing
 temp or lock files) happens while holding that key's lock; readers need no lock,
 because entries only ever appear by atomic ``os.replace`` and a reader keeps the inode
-it opened. Damaged or foreign entries are reported through ``on_warning`` and read as a
-miss.
+it opened. Damaged or foreign entries, and entries of a bake stage that fail its schema
+(``cache.validate``: bounds, offsets, finiteness, shapes, dtypes), are reported through
+``on_warning`` and read as a miss; the next ``save`` of such a key through the same store
+(or ``get_or_build``) first moves the bad file aside to ``<key>.tlc.damaged``.
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ from bake.errors import CacheError
 
 from .format import (FORMAT_VERSION, ArrayInfo, EntryDamaged, Header, encode_header, make_key,
                      prepare_arrays, read_arrays, read_header, write_entry)
+from .validate import check_arrays, check_header
 
 __all__ = ["ENV_VAR", "FORMAT_VERSION", "CacheStore", "Entry", "EntryInfo", "default_root",
            "make_key"]
@@ -123,6 +126,11 @@ def _listdir(path: Path) -> list[str]:
         return []
 
 
+def _file_id(st: os.stat_result) -> tuple[int, int, int, int]:
+    """What identifies one version of a file at a path (a replaced entry is a new inode)."""
+    return st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns
+
+
 def _rmdir(path: Path) -> None:
     with contextlib.suppress(OSError):
         os.rmdir(path)
@@ -152,6 +160,8 @@ class CacheStore:
         self.base: Path = self.root / f"v{FORMAT_VERSION}"
         self.on_warning: Callable[[str], None] = on_warning or _stderr_warning
         self._local = threading.local()
+        #: entry path -> _file_id of the file found unusable there (moved aside by the next save)
+        self._damaged: dict[Path, tuple[int, int, int, int]] = {}
 
     def __repr__(self) -> str:
         return f"CacheStore({str(self.root)!r})"
@@ -254,14 +264,28 @@ class CacheStore:
     # --- reading -------------------------------------------------------------------
     def _read(self, stage: str, key: str, path: Path, *, arrays: bool, verify: bool = True
               ) -> tuple[Header, dict[str, np.ndarray]]:
-        """Read an entry file; raises FileNotFoundError (miss) or EntryDamaged."""
+        """Read an entry file; raises FileNotFoundError (miss) or EntryDamaged.
+
+        Besides the format's checks, an entry of a bake stage must pass its schema
+        (``cache.validate``): dtypes, shapes and meta before any array is read, the
+        values (bounds, offsets, finiteness) after. A damaged entry's exception carries
+        ``file_id``, the identity of the file that was read.
+        """
         try:
             with open(path, "rb") as f:
-                header = read_header(f, os.fstat(f.fileno()).st_size)
-                if (header.stage, header.key) != (stage, key):
-                    raise EntryDamaged(f"header names {header.stage}/{header.key}, "
-                                       f"not the entry at this path")
-                data = read_arrays(f, header, verify=verify) if arrays else {}
+                st = os.fstat(f.fileno())
+                try:
+                    header = read_header(f, st.st_size)
+                    if (header.stage, header.key) != (stage, key):
+                        raise EntryDamaged(f"header names {header.stage}/{header.key}, "
+                                           f"not the entry at this path")
+                    check_header(stage, header.meta, {a.name: (a.dtype, a.shape) for a in header.arrays})
+                    data = read_arrays(f, header, verify=verify) if arrays else {}
+                    if arrays:
+                        check_arrays(stage, data, header.meta)
+                except EntryDamaged as exc:
+                    exc.file_id = _file_id(st)
+                    raise
         except (FileNotFoundError, EntryDamaged):
             raise
         except OSError as exc:
@@ -281,14 +305,17 @@ class CacheStore:
             return None, None
         except EntryDamaged as exc:
             self._report(stage, key, path, exc.reason)
+            if getattr(exc, "file_id", None) is not None:
+                self._damaged[path] = exc.file_id
             return None, exc.reason
         return Entry(stage=stage, key=key, path=path, meta=header.meta, arrays=arrays,
                      nbytes=header.file_size, created=header.created), None
 
     def load(self, stage: str, key: str, *, verify: bool = True) -> Entry | None:
-        """The entry, or None on a miss. A damaged or foreign entry is reported via
-        ``on_warning`` and returned as None (the file is left in place). With
-        ``verify=False`` array checksums are skipped (header and sizes still checked)."""
+        """The entry, or None on a miss. A damaged, foreign or invalid entry is reported via
+        ``on_warning`` and returned as None; the file is left in place, and the next
+        ``save`` of the key through this store moves it to ``<key>.tlc.damaged`` first.
+        With ``verify=False`` array checksums are skipped (every other check stays)."""
         return self._load(stage, key, verify)[0]
 
     # --- writing -------------------------------------------------------------------
@@ -302,6 +329,8 @@ class CacheStore:
         returned entry holds the arrays as stored (little-endian, C order; they may
         share memory with the inputs) and the meta as it reads back. Raises
         ``CacheError`` when the file cannot be written; the old entry then remains.
+        If this store found the entry at that path unusable and it is still the same
+        file, it is moved to ``<key>.tlc.damaged`` just before the new one replaces it.
         """
         path = self.entry_path(stage, key)
         normalised, blobs = prepare_arrays(arrays, compress)
@@ -320,6 +349,7 @@ class CacheStore:
                     write_entry(f, start, blobs)
                     f.flush()
                     os.fsync(f.fileno())
+                self._quarantine_known(path)
                 os.replace(tmp, path)
             except BaseException as exc:
                 _unlink(tmp)
@@ -332,8 +362,22 @@ class CacheStore:
 
     def _quarantine(self, path: Path) -> None:
         """Move a damaged entry aside (caller holds its lock); keeps the latest one."""
+        self._damaged.pop(path, None)
         with contextlib.suppress(FileNotFoundError):
             os.replace(path, path.with_name(path.stem + DAMAGED_SUFFIX))
+
+    def _quarantine_known(self, path: Path) -> None:
+        """Move aside the file at ``path`` if this store found it unusable and it has not
+        been replaced since (caller holds the key's lock)."""
+        bad = self._damaged.pop(path, None)
+        if bad is None:
+            return
+        try:
+            same = _file_id(os.stat(path)) == bad
+        except FileNotFoundError:
+            return
+        if same:
+            self._quarantine(path)
 
     def get_or_build(self, stage: str, key: str,
                      build: Callable[[], tuple[Mapping[str, np.ndarray], Mapping[str, Any]]],
@@ -400,7 +444,8 @@ class CacheStore:
         return sorted(self._infos(None), key=lambda i: (i.stage, i.key))
 
     def verify(self) -> list[tuple[EntryInfo | Path, bool, str]]:
-        """Fully check every entry file (header, sizes, every array checksum and stream).
+        """Fully check every entry file (header, sizes, every array checksum and stream,
+        and the stage's schema: bounds, offsets, finiteness, shapes, dtypes).
 
         Returns ``(info, True, "ok")`` for good entries and ``(path, False, reason)``
         for damaged ones; changes nothing and does not call ``on_warning``.
