@@ -53,6 +53,8 @@ def add_parser(bsub) -> None:
                    help="comma-separated environments, ENV or ENV@DEGREES (rotation about +Y)")
     p.add_argument("--components", default=",".join(COMPONENTS))
     p.add_argument("--light-terms", type=int, default=256)
+    p.add_argument("--plain", action="store_true",
+                   help="engine without key lights and without the non-negative projection (the paper's path)")
     _add_bake_args(p)
     p.add_argument("--json", action="store_true")
 
@@ -112,7 +114,7 @@ def _mesh_edge(mesh) -> float:
 
 
 def quality_scenes(mesh_name: str, material, params, lights, components, light_terms: int, store,
-                   log=None) -> list[dict]:
+                   log=None, plain: bool = False) -> list[dict]:
     """All lightings of one (mesh, material): a list of row dicts (one per lighting and component)."""
     from app.camera import frame_object
     from app.exact import exact_baseline, exact_multiple, exact_single
@@ -161,7 +163,7 @@ def quality_scenes(mesh_name: str, material, params, lights, components, light_t
     if log:
         log(f"{mesh_name} / {material.name}: {len(v)} vertices, {int(irr.meta.get('samples', len(a['points'])))} "
             f"samples, bake {bake_s:.1f} s, exact references {exact_s:.1f} s")
-    engine = RelightEngine(data, light_terms)
+    engine = RelightEngine(data, light_terms, key_lights=not plain, nonnegative=not plain)
     w = eye[None, :] - v
     facing = np.sum(w * nrm, axis=1) > 0
     rows = []
@@ -222,7 +224,7 @@ def cmd_bench_quality(ns) -> int:
     for mesh in meshes:
         for name in mats:
             material = material_from_args(name, None, None, None, None)
-            for r in quality_scenes(mesh, material, params, lights, comps, ns.light_terms, store, log):
+            for r in quality_scenes(mesh, material, params, lights, comps, ns.light_terms, store, log, ns.plain):
                 rows.append(r)
                 if not ns.json:
                     print(format_row(r), flush=True)

@@ -40,7 +40,8 @@ def _add_bake_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--allocation", default="adaptive", choices=("adaptive", "fixed"),
                    help="per-vertex truncation: adaptive (--terms on average, default) or fixed (--terms each)")
     g.add_argument("--no-single", action="store_true", help="skip single scattering and the no-scattering baseline")
-    g.add_argument("--phase-terms", type=int, default=6, help="K, separable phase-function terms (default 6)")
+    g.add_argument("--phase-terms", type=int, default=9,
+                   help="K, separable phase-function terms (default 9: complete degrees 0-2; 6 splits a group)")
     g.add_argument("--single-samples", type=int, default=8, help="N, depth samples per vertex for single scattering (default 8)")
     g.add_argument("--single-terms", type=int, default=32, help="Haar coefficients kept per vertex for single scattering (default 32)")
     g.add_argument("--dither", action="store_true",

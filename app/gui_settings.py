@@ -99,7 +99,7 @@ class Settings:
     bits: int = 8
     epsilon: float | None = None
     bake_single: bool = True
-    phase_terms: int = 6
+    phase_terms: int = 9
     single_samples: int = 8
     single_terms: int = 32
     allocation: str = "adaptive"

@@ -47,6 +47,7 @@ import numpy as np
 from numba import njit, prange
 
 from app.keylight import key_light_terms, key_single_shade, split_key_lights, visibility_taps
+from app.positivity import project_nonnegative, vertex_areas
 from app.lighting import lighting_cube, lighting_vector, prefiltered_cube, top_terms_by_index
 from bake.errors import TranslumeError
 from bake.haar import coarse_to_fine_index
@@ -67,6 +68,8 @@ SPECULAR_RESOLUTION = 16
 COMPONENTS: tuple[str, ...] = ("multiple", "single", "specular", "baseline")
 #: Groups whose key lights (a sun) the engine evaluates exactly (app.keylight).
 KEYED_GROUPS = ("single", "baseline")
+#: Groups whose products are projected to non-negative values, mean kept (app.positivity).
+NONNEGATIVE_GROUPS = ("multiple", "baseline")
 
 
 class TransportError(TranslumeError):
@@ -790,12 +793,16 @@ class RelightEngine:
     """
 
     def __init__(self, data: TransportData, light_terms: int = 256, weighted: bool = False,
-                 groups: tuple[str, ...] | None = None, key_lights: bool = True):
+                 groups: tuple[str, ...] | None = None, key_lights: bool = True, nonnegative: bool = True):
         self.data = data
         #: take a sun out of the wavelet path of single scattering and the baseline and
         #: evaluate it exactly (app.keylight); needs data.has_key_lights
         self.key_lights = bool(key_lights)
         self._keys = None
+        #: project the multiple-scattering and baseline products to non-negative values,
+        #: keeping each channel's surface mean (app.positivity)
+        self.nonnegative = bool(nonnegative)
+        self._areas = None
         #: groups whose products a lighting change computes (default all); a shade that
         #: needs another one computes it then and adds it here.
         self.active = set(data.groups if groups is None else groups) & set(data.groups)
@@ -904,6 +911,11 @@ class RelightEngine:
         self._keys = None
         if split:
             self._key_terms(split[1:], keyed)
+        if self.nonnegative:
+            if self._areas is None:
+                self._areas = vertex_areas(d.vertices, d.triangles)
+            self.stats["projected"] = sum(project_nonnegative(self.products[n], self._areas)
+                                          for n in NONNEGATIVE_GROUPS if n in self.active)
         ms = (time.perf_counter() - t0) * 1e3
         self.stats.update(relight_ms=ms, coefficients=touched, bytes=nbytes,
                           light_terms=max((len(k) for k, _ in sel.values()), default=0))

@@ -87,7 +87,7 @@ class BakeParams:
     seed: int = 0
     visibility: str = "auto"
     single: bool = True
-    phase_terms: int = 6
+    phase_terms: int = 9
     single_samples: int = 8
     single_terms: int = 32
     allocation: str = "adaptive"

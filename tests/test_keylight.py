@@ -1,0 +1,180 @@
+"""Key lights (app.keylight) and the non-negative projection (app.positivity).
+
+The split is checked texel by texel; the exact per-vertex terms against a plain numpy
+evaluation of the same formulas from the unpacked visibility; and on a real bake with
+the paper's g = 0.5 under a sun, the engine's single scattering against the brute-force
+reference of app.exact (exact HG phase, visibility at the lighting resolution, closed-form
+depth integral): the pure wavelet path shows bands and negative speckle there, the key
+lights do not.
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+from app.keylight import KEY_FRACTION, key_light_terms, split_key_lights, visibility_taps
+from app.positivity import project_nonnegative, vertex_areas
+from bake.cubemap import texel_directions, texel_solid_angles
+
+
+def sun_cube(direction=(0.3, 0.8, -0.5), sky=0.2, sun=5e3, r=32):
+    cube = np.full((6, r, r, 3), sky, np.float64)
+    cube[..., 2] *= 1.5  # a bluish sky
+    d = np.asarray(direction, np.float64)
+    d /= np.linalg.norm(d)
+    dots = texel_directions(r) @ d
+    f, i, j = np.unravel_index(np.argmax(dots), dots.shape)
+    cube[f, i, j] = [sun, 0.9 * sun, 0.8 * sun]
+    return cube, (f, i, j)
+
+
+def test_split_is_exact_texel_by_texel():
+    cube, (f, i, j) = sun_cube()
+    rem, dirs, dw, excess = split_key_lights(cube)
+    assert len(dirs) == 1
+    back = rem.astype(np.float64).copy()
+    back[f, i, j] += excess[0]
+    np.testing.assert_allclose(back, cube, rtol=1e-6)
+    np.testing.assert_allclose(dirs[0], texel_directions(32)[f, i, j])
+    assert dw[0] == pytest.approx(texel_solid_angles(32)[f, i, j])
+    # the remainder is the sky: the sun texel now holds its neighbourhood's median
+    np.testing.assert_allclose(rem[f, i, j], cube[f, i, j - 1 if j else j + 1], rtol=1e-6)
+
+
+@pytest.mark.parametrize("cube", [np.ones((6, 32, 32, 3)), np.zeros((6, 32, 32, 3))])
+def test_no_key_light_in_a_smooth_or_black_sky(cube):
+    rem, dirs, _, _ = split_key_lights(cube)
+    assert len(dirs) == 0
+    np.testing.assert_array_equal(rem, cube)
+
+
+def test_a_dim_spot_is_not_a_key_light():
+    cube, (f, i, j) = sun_cube(sun=1.0)  # 5x the sky, but far below KEY_FRACTION of the power
+    power = (cube @ [0.2126, 0.7152, 0.0722]) * texel_solid_angles(32)
+    assert power[f, i, j] < KEY_FRACTION * power.sum()
+    assert len(split_key_lights(cube)[1]) == 0
+
+
+def test_key_terms_match_a_numpy_evaluation_of_the_same_formulas():
+    """Baseline products and single-scattering light side from key_light_terms against numpy,
+    on random normals, random visibility bits, random thickness."""
+    from bake.profiles import fresnel_transmittance
+    from bake.single import refract, unpack_visibility
+
+    rng = np.random.default_rng(5)
+    nv = 200
+    n = rng.normal(size=(nv, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    vis = rng.integers(0, 256, (nv, 192), dtype=np.uint8)
+    thick = rng.uniform(0.2, 20.0, nv)
+    dirs = rng.normal(size=(3, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    dw = np.array([1e-3, 2e-3, 5e-4])
+    excess = rng.uniform(1.0, 100.0, (3, 3))
+    eta, s_s, s_t = 1.3, np.array([1.4, 1.6, 2.0]), np.array([1.5, 2.0, 2.1])
+    taps, tapw = visibility_taps(dirs)
+    base = np.zeros((nv, 3), np.float32)
+    ka = np.zeros((nv, 3, 3), np.float32)
+    kw = np.zeros((nv, 3, 3), np.float32)
+    key_light_terms(n.astype(np.float32), vis, thick, dirs, dw, excess, taps, tapw, eta, s_s, s_t, base, ka, kw)
+
+    bits = unpack_visibility(vis).reshape(nv, -1).astype(np.float64)
+    v = np.einsum("vmt,mt->vm", bits[:, taps], tapw)                     # bilinear visibility
+    cos = n @ dirs.T
+    lit = cos > 0
+    want_base = np.einsum("vm,mc->vc", np.where(lit, v * cos, 0.0) * dw, excess)
+    np.testing.assert_allclose(base, want_base, rtol=1e-5, atol=1e-6)
+    for m in range(3):  # (unlit vertices give junk below the horizon: masked out)
+        wi = refract(np.broadcast_to(dirs[m], n.shape), n, eta)
+        cos_t = np.sum(wi * n, axis=1)
+        a = s_t[None, :] * (1.0 + 1.0 / np.where(lit[:, m], cos_t, 1.0))[:, None]
+        depth = -np.expm1(-a * thick[:, None]) / a
+        want = (v[:, m] * fresnel_transmittance(eta, np.clip(cos[:, m], 0, 1)) * dw[m])[:, None] * s_s * depth \
+            * excess[m]
+        want = np.where(lit[:, m, None], want, 0.0)
+        np.testing.assert_allclose(ka[:, m], want, rtol=2e-5, atol=1e-6)
+        seen = lit[:, m] & (v[:, m] > 0)  # directions are written where the key light arrives
+        np.testing.assert_allclose(kw[seen, m], wi[seen], atol=1e-5)
+
+
+def test_projection_keeps_the_mean_and_removes_negatives():
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0], [2, 0, 0], [2, 1, 0]], np.float64)
+    t = np.array([[0, 1, 2], [1, 3, 2], [1, 4, 3], [4, 5, 3]])
+    area = vertex_areas(v, t)
+    assert area.sum() == pytest.approx(2.0)
+    x = np.array([[1.0, 2.0], [-0.1, 2.0], [0.5, -0.3], [2.0, 1.0], [0.3, 0.0], [1.0, 1.0]], np.float32)
+    before = area @ x.astype(np.float64)
+    assert project_nonnegative(x, area) == 2
+    assert (x >= 0).all()
+    np.testing.assert_allclose(area @ x.astype(np.float64), before, rtol=1e-6)
+    y = np.ones((6, 2), np.float32)
+    assert project_nonnegative(y, area) == 0 and (y == 1).all()  # nothing negative: untouched
+
+
+# ----------------------------------------------------------------------------- on a real bake
+
+@pytest.fixture(scope="module")
+def paper_bake(tmp_path_factory):
+    from assets.materials import get_material
+    from bake.pipeline import BakeParams, bake
+    from cache.store import CacheStore
+
+    store = CacheStore(tmp_path_factory.mktemp("cache"))
+    res = bake("teapot-small", get_material("paper-teapot"), BakeParams(max_samples=800), store=store)
+    return res, store
+
+
+def test_single_scattering_under_a_sun_has_no_bands_with_g_one_half(paper_bake):
+    """g = 0.5, the sun behind the teapot (forward scattering toward the eye): the 32-term
+    Haar cut read at the sun's direction rings (bands, negative speckle); with key lights
+    the engine follows the exact reference."""
+    from app.bench_quality import compare
+    from app.camera import frame_object
+    from app.exact import exact_single
+    from app.relight import RelightEngine, _bake_inputs, load_transport
+    from bake.mesh import load_mesh
+    from bake.single import vertex_thickness
+
+    res, store = paper_bake
+    data = load_transport(res)
+    assert data.has_key_lights and data.g == 0.5
+    m, _, material, _ = _bake_inputs(res, store)
+    mesh = load_mesh(m["mesh"], m.get("unit_mm"))
+    v, nrm = mesh.vertices_mm, mesh.vertex_normals
+    eye = np.asarray(frame_object(data.vertices, 320, 240).eye, np.float64)
+    sun_dir = -(eye - v.mean(0)) / np.linalg.norm(eye - v.mean(0)) + np.array([0.0, 0.6, 0.0])
+    cube, _ = sun_cube(direction=sun_dir)
+    diag = float(np.linalg.norm(v.max(0) - v.min(0)))
+    offset = 2e-4 * diag
+    thick = vertex_thickness(v, mesh.triangles, v, nrm, offset, diag)
+    exact = exact_single(mesh, nrm, thick, material, cube, eye, offset)[0]
+    facing = np.sum((eye - v) * nrm, axis=1) > 0
+    stats = {}
+    for keys in (False, True):
+        eng = RelightEngine(data, key_lights=keys, nonnegative=keys)
+        eng.set_lighting(cube.astype(np.float32))
+        stats[keys] = compare(eng.shade(eye, ("single",)).astype(np.float64), exact, facing)
+    assert stats[False]["p99"] > 0.5 and stats[False]["negative"] > 0.01, stats[False]  # the bands
+    assert stats[True]["negative"] == 0.0, stats[True]
+    # what remains is the sky's share through the K = 9 phase products (about 20% at
+    # p99 on a white sky alone, docs/BENCHMARKS.md): the sun's share is exact
+    assert stats[True]["p99"] < 0.5 * stats[False]["p99"], stats
+    assert stats[True]["mean"] < 0.5 * stats[False]["mean"], stats
+
+
+def test_engine_products_are_never_negative_and_keep_the_mean(paper_bake):
+    from app.relight import RelightEngine, load_transport
+
+    res, _ = paper_bake
+    data = load_transport(res)
+    cube, _ = sun_cube(direction=(-0.4, 0.3, 0.9))
+    plain = RelightEngine(data, key_lights=False, nonnegative=False)
+    plain.set_lighting(cube.astype(np.float32))
+    eng = RelightEngine(data, key_lights=False)
+    eng.set_lighting(cube.astype(np.float32))
+    area = vertex_areas(data.vertices, data.triangles)
+    for name in ("multiple", "baseline"):
+        got = eng.products[name].astype(np.float64)
+        assert got.min() >= 0.0, name
+        np.testing.assert_allclose(area @ got, area @ plain.products[name].astype(np.float64), rtol=1e-4)
