@@ -466,8 +466,12 @@ def _bake_multiple(mesh, mesh_id: bytes, unit: float, material: Material, params
     area = surface_area(mesh.vertices_mm, mesh.triangles)
     spacing, coarsened = effective_spacing(area, requested, params.max_samples)
     if coarsened:
+        radius = float(1.0 / np.max(material.sigma_tr))  # narrowest channel's diffusion radius
         progress.message(f"sample spacing coarsened from {requested:.4g} mm to {spacing:.4g} mm "
-                         f"to stay within {params.max_samples} samples (raise --max-samples)")
+                         f"to stay within {params.max_samples} samples (raise --max-samples); quality drops: "
+                         f"the narrowest diffusion radius 1/sigma_tr = {radius:.3g} mm now spans "
+                         f"{radius / spacing:.2g} sample spacings instead of {radius / requested:.2g}, and the "
+                         "multiple scattering turns blotchy (see 'Coarse sampling' in docs/BENCHMARKS.md)")
     group = _geometry_group(mesh_id, unit, material, params)
     ikey = make_key(IRRADIANCE_STAGE, group, spacing)
     irr = None
