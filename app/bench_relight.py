@@ -193,7 +193,8 @@ def cmd_bench_relight(ns) -> int:
     scatter = tuple(c for c in view_comps if c != "specular")
     # the layout and the lighting truncation against the stored transport: key lights off
     # (they replace part of the stored single scattering by exact terms, app.keylight)
-    plain = RelightEngine(data, ns.light_terms, ns.weighted, groups=("multiple", "single"), key_lights=False)
+    plain = RelightEngine(data, ns.light_terms, ns.weighted, groups=("multiple", "single"), key_lights=False,
+                           nonnegative=False)
     plain.set_lighting(cube)
     got = plain.shade(eye, scatter).astype(np.float64)
     ref = exact_radiance(data, cube, eye, scatter)

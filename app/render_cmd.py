@@ -38,6 +38,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
                         "single is skipped when the bake has none unless named)")
     g.add_argument("--light-terms", type=int, default=256, metavar="L", help="lighting coefficients kept (default 256)")
     g.add_argument("--weighted", action="store_true", help="pick lighting terms weighted by transport energy")
+    g.add_argument("--paper-path", action="store_true",
+                   help="relight as the paper does: no exact key lights (sun) and no non-negative "
+                        "projection (for comparisons; see docs/BENCHMARKS.md)")
     g.add_argument("--exposure", type=float, default=None, metavar="EV",
                    help="PNG exposure in stops (default: automatic, the object's bright parts just below white)")
     g.add_argument("--texture", choices=("marble",), default=None, help="procedural texture on the object")
@@ -127,7 +130,8 @@ def cmd_render(ns: argparse.Namespace) -> int:
     data = load_transport(result)
     if not explicit:
         comps = tuple(c for c in comps if c in ("plane", "specular") or c in data.groups)
-    engine = RelightEngine(data, ns.light_terms, ns.weighted)
+    engine = RelightEngine(data, ns.light_terms, ns.weighted, key_lights=not ns.paper_path,
+                           nonnegative=not ns.paper_path)
     src = LightingSource.from_environment(env, 32)
     engine.set_environment(src, ns.env_rotate)
     camera = make_camera(ns, data.vertices)
