@@ -351,7 +351,7 @@ def test_pipeline_single_entry_layout(baked):
     store, mat, res = baked
     assert not res.cache_hit and res.single is not None
     a, m = res.single.arrays, res.single.meta
-    V, K = res.vertices, 6
+    V, K = res.vertices, 9
     assert m["phase_terms"] == K and m["size"] == 6144 and m["bits"] == 8
     assert a["ss_offsets"].shape == (V + 1,) and a["ss_offsets"].dtype == np.int64
     nnz = int(a["ss_offsets"][-1])
@@ -447,13 +447,13 @@ def test_phase_error_in_bake_meta_falls_with_k(baked):
 
     store, mat, res = baked
     errs = []
-    for k in (1, 4, 9):
+    for k in (1, 4, 16):
         r = bake("teapot-small", mat, BakeParams(**SMALL, phase_terms=k), store=store)
         assert r.stages["integration"]["reused"] is True and r.stages["vertex-visibility"]["reused"] is True
         assert r.single.meta["phase_terms"] == k
         errs.append(r.single.meta["phase_error"])
-    np.testing.assert_allclose(errs, reconstruction_errors(0.5, 9, R)[[0, 3, 8]], rtol=1e-9)
-    assert errs[0] > errs[1] > res.single.meta["phase_error"] > errs[2]
+    np.testing.assert_allclose(errs, reconstruction_errors(0.5, 16, R)[[0, 3, 15]], rtol=1e-9)
+    assert errs[0] > errs[1] > res.single.meta["phase_error"] > errs[2]  # the default K = 9 in between
 
 
 def test_cli_flags_and_bad_input(capsys):
@@ -464,7 +464,7 @@ def test_cli_flags_and_bad_input(capsys):
     p = params_from(ns)
     assert (p.single, p.phase_terms, p.single_samples, p.single_terms) == (False, 4, 16, 48)
     d = params_from(build_parser().parse_args(["bake", "teapot-small"]))
-    assert (d.single, d.phase_terms, d.single_samples, d.single_terms) == (True, 6, 8, 32)
+    assert (d.single, d.phase_terms, d.single_samples, d.single_terms) == (True, 9, 8, 32)
     for bad, needle in ((["--phase-terms", "0"], "--phase-terms"), (["--single-terms", "5000"], "--single-terms"),
                         (["--single-samples", "0"], "--single-samples")):
         assert main(["bake", "teapot-small", *bad]) == 2
