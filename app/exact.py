@@ -43,6 +43,15 @@ def _cubes(cubes) -> np.ndarray:
     return c
 
 
+def _texels(cubes):
+    """(cubes (S, 6, R, R, 3), flat (S, 6R^2, 3), texel directions (6R^2, 3), solid angles (6R^2,))."""
+    from bake.cubemap import texel_directions, texel_solid_angles
+
+    c = _cubes(cubes)
+    r = c.shape[2]
+    return c, c.reshape(len(c), -1, 3), texel_directions(r).reshape(-1, 3), texel_solid_angles(r).reshape(-1)
+
+
 def _visibility(mesh, points, normals, resolution, offset, shadows) -> np.ndarray:
     from bake.cubemap import hemisphere_mask
     from bake.visibility import compute_visibility
@@ -112,13 +121,8 @@ def _hg(cos_theta, g):
 def exact_single(mesh, normals, thickness, material, cubes, eye, offset: float, shadows: bool = True,
                  progress=None) -> np.ndarray:
     """(S, V, 3) exact single-scattering radiance toward ``eye`` (module docstring)."""
-    from bake.cubemap import texel_directions, texel_solid_angles
-
-    c = _cubes(cubes)
+    c, flat, dirs, dw = _texels(cubes)
     r = c.shape[2]
-    flat = c.reshape(len(c), -1, 3)
-    dirs = texel_directions(r).reshape(-1, 3)
-    dw = texel_solid_angles(r).reshape(-1)
     v = mesh.vertices_mm
     nrm = np.asarray(normals, np.float64)
     eta, g = float(material.eta), float(material.g)
@@ -152,13 +156,8 @@ def exact_single(mesh, normals, thickness, material, cubes, eye, offset: float, 
 
 def exact_baseline(mesh, normals, albedo, cubes, offset: float, shadows: bool = True, progress=None) -> np.ndarray:
     """(S, V, 3) exact no-scattering baseline (module docstring)."""
-    from bake.cubemap import texel_directions, texel_solid_angles
-
-    c = _cubes(cubes)
+    c, flat, dirs, dw = _texels(cubes)
     r = c.shape[2]
-    flat = c.reshape(len(c), -1, 3)
-    dirs = texel_directions(r).reshape(-1, 3)
-    dw = texel_solid_angles(r).reshape(-1)
     v = mesh.vertices_mm
     nrm = np.asarray(normals, np.float64)
     out = np.zeros((len(c), len(v), 3))

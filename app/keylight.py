@@ -40,6 +40,8 @@ import math
 import numpy as np
 from numba import njit, prange
 
+from bake.profiles import fresnel_reflectance_scalar
+
 #: Most key texels taken out of one lighting cube.
 MAX_KEYS = 8
 #: A key texel carries at least this fraction of the cube's power (luminance x solid angle).
@@ -116,14 +118,8 @@ def visibility_taps(directions: np.ndarray, resolution: int = 16):
 
 @njit(cache=True, inline="always")
 def _fresnel_t(eta, c):
-    """Unpolarised dielectric Fresnel transmittance from outside at cosine c (0 < c <= 1)."""
-    s2 = (1.0 - c * c) / (eta * eta)
-    if s2 >= 1.0:
-        return 0.0
-    ct = math.sqrt(1.0 - s2)
-    rs = (c - eta * ct) / (c + eta * ct)
-    rp = (eta * c - ct) / (eta * c + ct)
-    return 1.0 - 0.5 * (rs * rs + rp * rp)
+    """Fresnel transmittance from outside at cosine c: 1 - bake.profiles' reflectance."""
+    return 1.0 - fresnel_reflectance_scalar(eta, c)
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
