@@ -152,13 +152,18 @@ class CacheStore:
     which wins over ``platformdirs.user_cache_dir("translume")``. ``on_warning`` is
     called with a one-line message whenever an entry is found damaged or foreign;
     the default prints it on stderr. It is a plain attribute and may be reassigned.
+    ``on_lock_wait``, when set, is called with the lock file's path each time ``lock``
+    finds a key locked by another process or thread and is about to wait for it (the CLI
+    prints one line, once, so a wait is not mistaken for a hang).
     """
 
     def __init__(self, root: str | os.PathLike[str] | None = None, *,
-                 on_warning: Callable[[str], None] | None = None) -> None:
+                 on_warning: Callable[[str], None] | None = None,
+                 on_lock_wait: Callable[[Path], None] | None = None) -> None:
         self.root: Path = Path(root).expanduser() if root is not None else default_root()
         self.base: Path = self.root / f"v{FORMAT_VERSION}"
         self.on_warning: Callable[[str], None] = on_warning or _stderr_warning
+        self.on_lock_wait: Callable[[Path], None] | None = on_lock_wait
         self._local = threading.local()
         #: entry path -> _file_id of the file found unusable there (moved aside by the next save)
         self._damaged: dict[Path, tuple[int, int, int, int]] = {}
@@ -194,8 +199,11 @@ class CacheStore:
         return held
 
     @staticmethod
-    def _acquire(path: Path, timeout: float | None, *, create_dirs: bool = True) -> int | None:
+    def _acquire(path: Path, timeout: float | None, *, create_dirs: bool = True,
+                 on_wait: Callable[[Path], None] | None = None) -> int | None:
         """flock ``path`` exclusively; the fd, or None if not obtained within ``timeout``.
+
+        ``on_wait(path)`` is called once, before waiting, when the lock is held elsewhere.
 
         After locking it checks that ``path`` still names the locked inode (``clear``
         may unlink a lock file while holding it) and retries on the new file if not.
@@ -211,13 +219,22 @@ class CacheStore:
                 continue
             try:
                 if deadline is None:
-                    fcntl.flock(fd, fcntl.LOCK_EX)
+                    try:
+                        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                    except BlockingIOError:
+                        if on_wait is not None:
+                            on_wait(path)
+                            on_wait = None
+                        fcntl.flock(fd, fcntl.LOCK_EX)
                 else:
                     while True:
                         try:
                             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
                             break
                         except BlockingIOError:
+                            if on_wait is not None and timeout:
+                                on_wait(path)
+                                on_wait = None
                             if time.monotonic() >= deadline:
                                 os.close(fd)
                                 return None
@@ -251,7 +268,7 @@ class CacheStore:
             finally:
                 held[path][1] -= 1
             return
-        fd = self._acquire(path, timeout)
+        fd = self._acquire(path, timeout, on_wait=self.on_lock_wait)
         if fd is None:
             raise CacheError(f"timed out after {timeout} s waiting for cache lock {path}")
         held[path] = [fd, 1]
