@@ -10,7 +10,7 @@ resting on y = 0 with its bounding box centred in x and z.
 * ``bunny``        the Stanford bunny as shipped by pymeshlab
                    (``pymeshlab/tests/sample_meshes/bunny.obj``, 28,088 vertices,
                    closed), already +Y up in that file, scaled to 60 mm tall.
-* ``sphere``, ``torus``, ``rounded-box``: smooth procedural shapes (:mod:`assets.shapes`).
+* ``sphere``, ``torus``, ``rounded-box``, ``slab``: smooth procedural shapes (:mod:`assets.shapes`).
 """
 
 from __future__ import annotations
@@ -128,6 +128,10 @@ BUNDLED_MESHES: dict[str, MeshAsset] = {
     "rounded-box": MeshAsset(
         "rounded-box", "box with rounded edges and corners", 1.0, "30 x 20 x 20 mm, 4 mm rounding",
         _shapes.rounded_box, partial(_shapes.shape_identity, "rounded-box")),
+    "slab": MeshAsset(
+        "slab", "thin leaf standing in x-y, rim rounded (14,978 vertices)", 1.0,
+        "30 x 30 x 2 mm, faces towards +-Z",
+        _shapes.slab, partial(_shapes.shape_identity, "slab")),
 }
 
 

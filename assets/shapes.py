@@ -13,6 +13,11 @@ rest on y = 0 with the bounding box centred in x and z, +Y up.
 * ``rounded-box`` 30 x 20 x 20 mm box with edges and corners rounded at
                   :data:`BOX_ROUND_MM`, a cube grid projected onto the rounded
                   surface (24 cells per 10 mm).
+* ``slab``        a thin leaf: 30 x 30 x 2 mm (:data:`SLAB_SIZE_MM`), standing in the
+                  x-y plane with its faces towards +-Z, the rim rounded with the half
+                  thickness (a half cylinder; quarter spheres at the corners), the same
+                  projected grid with the rim nodes spaced evenly in angle
+                  (:data:`SLAB_RIM_SEGMENTS` per 45 degrees): 14,978 vertices.
 """
 
 from __future__ import annotations
@@ -29,6 +34,9 @@ TORUS_SEGMENTS = (192, 96)
 BOX_SIZE_MM = (30.0, 20.0, 20.0)
 BOX_ROUND_MM = 4.0
 BOX_CELLS_PER_10MM = 24
+SLAB_SIZE_MM = (30.0, 30.0, 2.0)
+SLAB_SPACING_MM = 0.5
+SLAB_RIM_SEGMENTS = 8
 #: Bumped whenever a generator's output changes (it is part of the mesh identity).
 SHAPES_VERSION = 1
 
@@ -88,24 +96,52 @@ def rounded_box(size=BOX_SIZE_MM, rounding: float = BOX_ROUND_MM,
     shrunk by ``rounding`` (flat faces stay flat; edges and corners become round).
     """
     half = np.asarray(size, np.float64) / 2
-    inner = half - rounding
     n = np.maximum(2, np.round(np.asarray(size) / 10.0 * cells_per_10mm).astype(int))
+    nodes = [np.linspace(-half[a], half[a], n[a] + 1) for a in range(3)]
+    return _rounded_grid(half, rounding, nodes)
+
+
+def slab(size=SLAB_SIZE_MM, spacing: float = SLAB_SPACING_MM,
+         rim_segments: int = SLAB_RIM_SEGMENTS) -> tuple[np.ndarray, np.ndarray]:
+    """Thin slab of ``size`` (mm, the last axis the thickness) rounded with half its thickness.
+
+    The same projection as :func:`rounded_box`, with the grid nodes of each axis laid out
+    so that the rim is evenly divided in angle: a node at ``inner + r tan(theta)`` lands
+    at angle ``theta`` on the round, so the ``rim_segments`` nodes per 45 degrees use
+    equal steps of ``theta``; the flat part has nodes ``spacing`` mm apart.
+    """
+    half = np.asarray(size, np.float64) / 2
+    r = float(half.min())
+    steps = r * np.tan(np.linspace(0.0, np.pi / 4, rim_segments + 1)[1:])
+    nodes = []
+    for a in range(3):
+        inner = half[a] - r
+        cells = int(np.ceil(2 * inner / spacing - 1e-9))
+        core = np.linspace(-inner, inner, cells + 1) if cells > 0 else np.zeros(1)
+        nodes.append(np.concatenate([-inner - steps[::-1], core, inner + steps]))
+    return _rounded_grid(half, r, nodes)
+
+
+def _rounded_grid(half: np.ndarray, rounding: float, nodes: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Grid (``nodes[a]``: the coordinates along axis a, from -half to +half) on the six
+    faces of the box of half-size ``half``, welded, projected onto the box rounded by
+    ``rounding`` and rested on the ground."""
+    inner = half - rounding
     verts, faces = [], []
     base = 0
     for axis in range(3):
         for sign in (1.0, -1.0):
             a1, a2 = (axis + 1) % 3, (axis + 2) % 3
-            s = np.linspace(-half[a1], half[a1], n[a1] + 1)
-            t = np.linspace(-half[a2], half[a2], n[a2] + 1)
-            ss, tt = np.meshgrid(s, t, indexing="ij")
+            n1, n2 = len(nodes[a1]) - 1, len(nodes[a2]) - 1
+            ss, tt = np.meshgrid(nodes[a1], nodes[a2], indexing="ij")
             q = np.zeros(ss.shape + (3,))
             q[..., axis] = sign * half[axis]
             q[..., a1] = ss
             q[..., a2] = tt
             verts.append(q.reshape(-1, 3))
-            i, j = np.meshgrid(np.arange(n[a1]), np.arange(n[a2]), indexing="ij")
-            k = base + i * (n[a2] + 1) + j
-            quad = [k, k + n[a2] + 1, k + n[a2] + 2, k + 1]
+            i, j = np.meshgrid(np.arange(n1), np.arange(n2), indexing="ij")
+            k = base + i * (n2 + 1) + j
+            quad = [k, k + n2 + 1, k + n2 + 2, k + 1]
             tri = np.concatenate([np.stack([quad[0], quad[1], quad[2]], -1).reshape(-1, 3),
                                   np.stack([quad[0], quad[2], quad[3]], -1).reshape(-1, 3)])
             faces.append(tri if sign > 0 else tri[:, ::-1])
@@ -127,8 +163,9 @@ def shape_identity(name: str) -> bytes:
     """Digest of a generator's name, parameters and version (cheap: nothing is tessellated)."""
     params = {"sphere": (SPHERE_RADIUS_MM, SPHERE_LEVELS),
               "torus": (TORUS_MAJOR_MM, TORUS_TUBE_MM, TORUS_SEGMENTS),
-              "rounded-box": (BOX_SIZE_MM, BOX_ROUND_MM, BOX_CELLS_PER_10MM)}[name]
+              "rounded-box": (BOX_SIZE_MM, BOX_ROUND_MM, BOX_CELLS_PER_10MM),
+              "slab": (SLAB_SIZE_MM, SLAB_SPACING_MM, SLAB_RIM_SEGMENTS)}[name]
     return hashlib.blake2b(f"shape:{name}:{params!r}:v{SHAPES_VERSION}".encode(), digest_size=32).digest()
 
 
-GENERATORS = {"sphere": icosphere, "torus": torus, "rounded-box": rounded_box}
+GENERATORS = {"sphere": icosphere, "torus": torus, "rounded-box": rounded_box, "slab": slab}

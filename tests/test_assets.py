@@ -190,7 +190,8 @@ def test_bunny_missing_sample(monkeypatch, tmp_path):
 
 
 def test_registry():
-    assert list(BUNDLED_MESHES) == ["teapot", "teapot-small", "bunny", "sphere", "torus", "rounded-box"]
+    assert list(BUNDLED_MESHES) == ["teapot", "teapot-small", "bunny", "sphere", "torus", "rounded-box",
+                                   "slab"]
     assert [a.name for a in list_meshes()] == list(BUNDLED_MESHES)
     for asset in list_meshes():
         assert isinstance(asset, MeshAsset) and asset.unit_mm == 1.0
@@ -252,3 +253,20 @@ def test_material_from_args():
         with pytest.raises(TranslumeError, match=fragment) as info:
             material_from_args(**kwargs)
         assert "\n" not in str(info.value)
+
+
+def test_slab_shape():
+    """The thin leaf: closed, outward wound, 30 x 30 x 2 mm standing in x-y, an even rim."""
+    m = load_mesh("slab")
+    assert 10_000 <= m.n_vertices <= 20_000 and m.notes == ()
+    lo, hi = m.bbox_mm
+    assert np.allclose(hi - lo, [30.0, 30.0, 2.0], atol=1e-9) and lo[1] == pytest.approx(0.0, abs=1e-12)
+    assert m.signed_volume_mm3 > 0
+    # the rim is a half cylinder of radius 1 mm: every vertex lies on the rounded surface
+    v = m.vertices_mm - [0.0, 15.0, 0.0]
+    c = np.clip(v, [-14.0, -14.0, 0.0], [14.0, 14.0, 0.0])
+    assert np.allclose(np.linalg.norm(v - c, axis=1), 1.0, atol=1e-9)
+    # smooth: neighbouring vertex normals never turn by more than ~9 degrees (rim steps 5.6)
+    e = m.triangles[:, [0, 1]]
+    cos = (m.vertex_normals[e[:, 0]] * m.vertex_normals[e[:, 1]]).sum(1)
+    assert cos.min() > np.cos(np.radians(9.0))
