@@ -6,12 +6,19 @@ DESIGN.md section 4).  :func:`load_mesh` accepts a bundled asset name
 path (OBJ, PLY, OFF, STL, glTF/GLB, read with Open3D).  Every problem is a
 :class:`~bake.errors.MeshError` whose message is one line naming the file.
 
-Repairs (a :class:`MeshWarning` plus an entry in ``Mesh.notes``): vertices at exactly
-the same position are merged, zero-area and duplicate triangles removed, unreferenced
-vertices dropped.  Open or non-manifold meshes are accepted; that is only noted.
+Positions are rounded to float32 precision first (the precision of STL, glTF and the
+cached transport), so one geometry read from any format gives the same arrays.
+Repairs (a :class:`MeshWarning` plus an entry in ``Mesh.notes`` and ``Mesh.repairs``):
+vertices at exactly the same position are merged, zero-area and duplicate triangles
+removed, unreferenced vertices dropped, and a closed, consistently wound mesh whose
+signed volume is negative (inward-facing) is turned outward.  Open or non-manifold
+meshes are accepted; that is only noted ("open mesh: N boundary edges; light leaks at
+the boundary").
 
 :func:`mesh_identity` gives the ``source_id`` of a spec without loading it (hash of the
-file bytes or of the generator parameters), so a cache hit can skip the load.
+file bytes or of the generator parameters); :func:`geometry_id` the digest of the loaded
+arrays, which the bake keys on (``bake.pipeline``), so the same geometry saved as OBJ,
+PLY, STL or glTF shares one bake.
 """
 
 from __future__ import annotations
@@ -34,7 +41,8 @@ import numpy as np
 from .errors import MeshError
 
 #: Bumped whenever loading/repair can produce different arrays from the same input.
-LOADER_VERSION = 1
+#: 2: positions rounded to float32; inward-facing closed meshes reoriented.
+LOADER_VERSION = 2
 #: File formats read through ``open3d.io.read_triangle_mesh`` (lower-case suffixes).
 SUPPORTED_EXTENSIONS = (".obj", ".ply", ".off", ".stl", ".gltf", ".glb")
 #: A triangle is degenerate when |e1 x e2| <= DEGENERATE_RTOL * (longest edge)^2.
@@ -58,6 +66,7 @@ class Mesh:
     source_id      : bytes identifying the source content (cache keys), see mesh_identity
     unit_mm        : mm per mesh unit (finite, > 0)
     notes          : repairs made and structural remarks (open, non-manifold, ...)
+    repairs        : the notes that are repairs (warned once, when loading)
     """
 
     vertices: np.ndarray
@@ -67,6 +76,7 @@ class Mesh:
     source_id: bytes
     unit_mm: float = 1.0
     notes: tuple[str, ...] = ()
+    repairs: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         v = np.array(self.vertices, dtype=np.float64, order="C")
@@ -82,6 +92,12 @@ class Mesh:
         object.__setattr__(self, "unit_mm", _check_unit(self.unit_mm))
         object.__setattr__(self, "source_id", bytes(self.source_id))
         object.__setattr__(self, "notes", tuple(self.notes))
+        object.__setattr__(self, "repairs", tuple(self.repairs))
+
+    @property
+    def remarks(self) -> tuple[str, ...]:
+        """The notes that are not repairs: open or non-manifold structure, units."""
+        return tuple(n for n in self.notes if n not in self.repairs)
 
     # --- sizes ------------------------------------------------------------------------
     @property
@@ -283,6 +299,9 @@ def clean_arrays(vertices: np.ndarray, triangles: np.ndarray, where: str) -> tup
         raise MeshError(f"{where}: {len(bad)} vertices have non-finite coordinates (NaN/inf), first is vertex {bad[0]}")
     if np.abs(v).max() > MAX_COORDINATE:
         raise MeshError(f"{where}: coordinates exceed {MAX_COORDINATE:g} mesh units")
+    # float32 precision: what STL, glTF and the cached transport hold, so one geometry
+    # gives the same arrays (and the same bake) from every format
+    v = v.astype(np.float32).astype(np.float64)
     t = t.astype(np.int64)
     out = (t < 0) | (t >= len(v))
     if out.any():
@@ -335,24 +354,43 @@ def clean_arrays(vertices: np.ndarray, triangles: np.ndarray, where: str) -> tup
     return np.ascontiguousarray(v), t.astype(np.int32), repairs
 
 
-def structure_notes(triangles: np.ndarray, n_vertices: int) -> list[str]:
-    """Remarks that are not errors: open boundary, non-manifold edges, flipped neighbours."""
+def edge_structure(triangles: np.ndarray, n_vertices: int) -> tuple[int, int, int]:
+    """(boundary edges, non-manifold edges, edges traversed twice in the same direction)."""
     he, key = _edge_keys(triangles, n_vertices)
     ks = np.sort(key)
     starts = np.flatnonzero(np.concatenate([[True], ks[1:] != ks[:-1]]))
     counts = np.diff(np.append(starts, len(ks)))
-    notes = []
-    n_boundary = int((counts == 1).sum())
-    if n_boundary:
-        notes.append(f"open mesh: {n_boundary} boundary edges")
-    n_nonmanifold = int((counts > 2).sum())
-    if n_nonmanifold:
-        notes.append(f"non-manifold: {n_nonmanifold} edges shared by more than two triangles")
     directed = np.sort(he[:, 0] * n_vertices + he[:, 1])
-    same_dir = int(np.count_nonzero(directed[1:] == directed[:-1]))
+    return (int((counts == 1).sum()), int((counts > 2).sum()),
+            int(np.count_nonzero(directed[1:] == directed[:-1])))
+
+
+def structure_notes(triangles: np.ndarray, n_vertices: int) -> list[str]:
+    """Remarks that are not errors: open boundary, non-manifold edges, flipped neighbours."""
+    n_boundary, n_nonmanifold, same_dir = edge_structure(triangles, n_vertices)
+    notes = []
+    if n_boundary:
+        notes.append(f"open mesh: {n_boundary} boundary edges; light leaks at the boundary")
+    if n_nonmanifold:
+        notes.append(f"non-manifold: {n_nonmanifold} edges shared by more than two triangles; "
+                     "light leaks there")
     if same_dir:
         notes.append(f"inconsistent winding: {same_dir} edges traversed twice in the same direction")
     return notes
+
+
+def orient_outward(vertices: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray, str | None]:
+    """Flip every triangle of a closed, manifold, consistently wound mesh whose signed
+    volume is negative (wound inward, so its normals point into the object and it would
+    render black); returns (triangles, the repair note or None).  Open or inconsistent
+    meshes have no well-defined inside and are returned unchanged."""
+    if any(edge_structure(triangles, len(vertices))):
+        return triangles, None
+    vol = signed_volume(vertices, triangles)
+    if not vol < 0:
+        return triangles, None
+    return (np.ascontiguousarray(triangles[:, [0, 2, 1]]),
+            f"reoriented an inward-facing closed mesh (signed volume {vol:.4g} units^3): triangles flipped")
 
 
 def mesh_from_arrays(vertices: np.ndarray, triangles: np.ndarray, *, name: str, unit_mm: float = 1.0,
@@ -367,6 +405,9 @@ def mesh_from_arrays(vertices: np.ndarray, triangles: np.ndarray, *, name: str, 
     where = where or name
     unit = _check_unit(unit_mm)
     v, t, repairs = clean_arrays(vertices, triangles, where)
+    t, flipped = orient_outward(v, t)
+    if flipped:
+        repairs.append(flipped)
     if repairs and warn:
         warnings.warn(f"{where}: " + "; ".join(repairs), MeshWarning, stacklevel=2)
     notes = tuple(repairs) + tuple(structure_notes(t, len(v)))
@@ -375,7 +416,20 @@ def mesh_from_arrays(vertices: np.ndarray, triangles: np.ndarray, *, name: str, 
         h.update(v.tobytes())
         h.update(t.tobytes())
         source_id = h.digest()
-    return Mesh(v, t, vertex_normals(v, t), name, source_id, unit, notes)
+    return Mesh(v, t, vertex_normals(v, t), name, source_id, unit, notes, tuple(repairs))
+
+
+def geometry_id(mesh: Mesh) -> bytes:
+    """Digest (32 bytes) of the loaded geometry: positions (float32-exact, mesh units) and
+    triangles after loading and repair, with the loader version.  Not the unit (the bake
+    keys carry it) nor the name or file format: one geometry saved as OBJ, PLY, STL or
+    glTF has one id when the files list the vertices in the same order (an STL soup's
+    merged vertices come in the order the triangles first use them)."""
+    h = hashlib.blake2b(digest_size=32, person=b"translume-geom")
+    h.update(b"geometry\0loader=%d\0v=%d\0t=%d\0" % (LOADER_VERSION, mesh.n_vertices, mesh.n_triangles))
+    h.update(np.ascontiguousarray(mesh.vertices, dtype="<f8").tobytes())
+    h.update(np.ascontiguousarray(mesh.triangles, dtype="<i4").tobytes())
+    return h.digest()
 
 
 # --- loading ----------------------------------------------------------------------------------
@@ -486,10 +540,71 @@ def read_mesh_file(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
         m = o3d.io.read_triangle_mesh(str(path), enable_post_processing=False, print_progress=False)
     v = np.asarray(m.vertices, dtype=np.float64).copy()
     t = np.asarray(m.triangles, dtype=np.int64).copy()
+    if len(v) == 0 or len(t) == 0:
+        # the native readers stop at the first token they cannot parse and say so
+        # vaguely (or not at all): find out what the text file really holds
+        problem = _text_problem(path)
+        if problem:
+            raise MeshError(f"{path}: {problem}")
     if len(v) == 0:
         reason = _reason(log.text) or "corrupt file or unsupported content"
         raise MeshError(f"{path}: could not be read as {path.suffix.lower()[1:].upper()} ({reason})")
     return v, t
+
+
+def _text_problem(path: Path) -> str | None:
+    """What is wrong with a text OBJ or ASCII PLY that the reader returned without
+    triangles: a coordinate that is not a finite number, or no faces at all."""
+    ext = path.suffix.lower()
+    try:
+        with open(path, "rb") as f:
+            head = f.read(4096)
+            if ext == ".ply" and (not head.startswith(b"ply") or b"format ascii" not in head):
+                return None
+            text = (head + f.read()).decode("utf-8", "replace")
+    except OSError:
+        return None
+    if ext == ".obj":
+        counts: dict[str, int] = {}
+        for line in text.splitlines():
+            tok = line.split(None, 1)
+            if tok:
+                counts[tok[0]] = counts.get(tok[0], 0) + 1
+        nv, nf = counts.get("v", 0), counts.get("f", 0)
+        if nv and not nf:
+            other = [f"{counts[k]} {name}" for k, name in (("l", "lines"), ("p", "points")) if counts.get(k)]
+            extra = f" and {', '.join(other)}" if other else ""
+            return (f"has no triangles ({nv} vertices{extra} only, no 'f' faces; "
+                    "point clouds are not meshes)")
+        return None
+    if ext != ".ply":
+        return None
+    lines = text.splitlines()
+    n_vertex = n_face = 0
+    body = None
+    for i, line in enumerate(lines):
+        words = line.split()
+        if words[:2] == ["element", "vertex"] and len(words) > 2 and words[2].isdigit():
+            n_vertex = int(words[2])
+        elif words[:2] == ["element", "face"] and len(words) > 2 and words[2].isdigit():
+            n_face = int(words[2])
+        elif words[:1] == ["end_header"]:
+            body = i + 1
+            break
+    if body is None:
+        return None
+    for k in range(min(n_vertex, len(lines) - body)):
+        for tok in lines[body + k].split()[:3]:
+            try:
+                x = float(tok)
+            except ValueError:
+                return f"vertex {k} (line {body + k + 1}) has the coordinate {tok[:20]!r}, which is not a number"
+            if not np.isfinite(x):
+                return (f"vertex {k} (line {body + k + 1}) has the non-finite coordinate {tok[:20]!r}; "
+                        "coordinates must be finite numbers")
+    if n_vertex and not n_face:
+        return f"has no triangles ({n_vertex} vertices only; point clouds are not meshes)"
+    return None
 
 
 class _Log:

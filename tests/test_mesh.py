@@ -180,7 +180,7 @@ def test_clean_mesh_keeps_order_and_open_mesh_is_only_noted():
     m = mesh_from_arrays(v[:5], t[:4], name="cap")  # upper half: open, 4 boundary edges
     np.testing.assert_array_equal(m.vertices, v[:5])
     np.testing.assert_array_equal(m.triangles, t[:4])
-    assert m.notes == ("open mesh: 4 boundary edges",)
+    assert m.notes == ("open mesh: 4 boundary edges; light leaks at the boundary",)
     loops = boundary_loops(m.triangles)
     assert len(loops) == 1 and sorted(loops[0].tolist()) == [0, 1, 2, 3]
     assert len(boundary_edges(m.triangles)) == 4
