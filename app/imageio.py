@@ -1,26 +1,28 @@
-"""Image files: linear EXR (float32), tone-mapped 8-bit PNG, and the tone map between them.
+"""Image files: linear EXR (float32), tone-mapped 8-bit PNG / JPEG / TIFF, and the tone map.
 
 Every image here is a numpy array ``(H, W, 3)`` with row 0 at the *top* of the
 picture (DESIGN.md section 4).  Linear images are radiance in the environment
-map's units (float32, unclipped, may exceed 1); PNG images are ``uint8`` sRGB.
+map's units (float32, unclipped, may exceed 1); 8-bit images are ``uint8`` sRGB.
+An optional alpha plane ``(H, W)`` in ``[0, 1]`` is the object's coverage.
 
-* ``write_exr`` / ``read_exr``: OpenEXR 3.x Python API, channels ``R, G, B`` of
-  pixel type FLOAT, lossless ZIP compression, so a round trip is bit-exact.
+* ``write_exr`` / ``read_exr``: OpenEXR 3.x Python API, channels ``R, G, B`` (and
+  ``A`` with an alpha plane; colour premultiplied by it, as OpenEXR defines) of pixel
+  type FLOAT, lossless ZIP compression, so a round trip is bit-exact.
 * ``tonemap``: scale by ``2**exposure_ev``, clip to ``[0, 1]``, sRGB OETF, round.
-* ``write_png`` / ``read_png``: a minimal PNG codec on ``zlib`` + ``struct``
-  (8-bit RGB, non-interlaced, filter type 0 on every row).  ``read_png`` reads
-  exactly what ``write_png`` writes (plus filter 0 files from other writers).
-* ``save_image``: pick the format from the file extension.
+* ``write_png`` / ``read_png``: Pillow; 8-bit RGB or RGBA (straight alpha), with an
+  ``sRGB`` chunk (rendering intent perceptual) and the matching ``gAMA``.
+* ``write_jpeg`` / ``write_tiff``: Pillow, 8-bit sRGB (JPEG quality
+  :data:`JPEG_QUALITY`, no alpha; TIFF RGB or RGBA, lossless).
+* ``save_image``: pick the format from the file extension (:data:`IMAGE_SUFFIXES`).
 
-Failures a user can cause (missing file, bad extension, foreign PNG) raise
+Failures a user can cause (missing file, bad extension, damaged PNG) raise
 ``bake.errors.TranslumeError`` with a one-line message.
 """
 
 from __future__ import annotations
 
+import io
 import os
-import struct
-import zlib
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +33,15 @@ from bake.errors import TranslumeError
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 #: zlib level for PNG image data (6 = zlib's default speed/size trade-off).
 PNG_ZLIB_LEVEL = 6
+#: JPEG quality (Pillow's 1-95 scale).
+JPEG_QUALITY = 92
+#: Output extensions save_image accepts, and what each holds.
+IMAGE_SUFFIXES = {".exr": "linear float", ".png": "tone-mapped 8-bit", ".jpg": "tone-mapped 8-bit",
+                  ".jpeg": "tone-mapped 8-bit", ".tif": "tone-mapped 8-bit", ".tiff": "tone-mapped 8-bit"}
+#: Extensions whose format has an alpha channel.
+ALPHA_SUFFIXES = (".exr", ".png", ".tif", ".tiff")
+#: gAMA value written with the sRGB chunk (1/2.2 in units of 1e-5, what the PNG spec asks).
+_SRGB_GAMA = 45455
 
 PathLike = str | os.PathLike
 
@@ -42,15 +53,27 @@ def _check_rgb(rgb: np.ndarray, what: str) -> np.ndarray:
     return a
 
 
+def _check_alpha(alpha, shape: tuple[int, ...]) -> np.ndarray | None:
+    if alpha is None:
+        return None
+    a = np.asarray(alpha)
+    if a.shape != tuple(shape[:2]):
+        raise ValueError(f"alpha must be an (H, W) array matching the image {shape[:2]}, got {a.shape}")
+    return a
+
+
 # ----------------------------------------------------------------------------- EXR
 
 
-def write_exr(path: PathLike, rgb: np.ndarray) -> None:
-    """Write a linear image as an OpenEXR file with float32 ``R, G, B`` channels.
+def write_exr(path: PathLike, rgb: np.ndarray, alpha: np.ndarray | None = None) -> None:
+    """Write a linear image as an OpenEXR file with float32 ``R, G, B`` (and ``A``) channels.
 
     Args:
         path: output file (overwritten).
-        rgb: ``(H, W, 3)`` linear radiance, row 0 = top; converted to float32.
+        rgb: ``(H, W, 3)`` linear radiance, row 0 = top; converted to float32. With
+            ``alpha`` it is premultiplied (the colour of a pixel half covered is half the
+            object's), which is what OpenEXR readers expect.
+        alpha: optional ``(H, W)`` coverage in ``[0, 1]``, written as channel ``A``.
 
     Raises:
         TranslumeError: the file could not be written.
@@ -58,8 +81,11 @@ def write_exr(path: PathLike, rgb: np.ndarray) -> None:
     import OpenEXR
 
     a = _check_rgb(rgb, "rgb").astype(np.float32, copy=False)
+    cov = _check_alpha(alpha, a.shape)
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
     channels = {name: np.ascontiguousarray(a[:, :, i]) for i, name in enumerate("RGB")}
+    if cov is not None:
+        channels["A"] = np.ascontiguousarray(cov, dtype=np.float32)
     try:
         with OpenEXR.File(header, channels) as exr:
             exr.write(str(path))
@@ -67,14 +93,16 @@ def write_exr(path: PathLike, rgb: np.ndarray) -> None:
         raise TranslumeError(f"cannot write EXR {path}: {_one_line(exc)}") from None
 
 
-def read_exr(path: PathLike) -> np.ndarray:
+def read_exr(path: PathLike, *, alpha: bool = False):
     """Read the ``R, G, B`` channels of an OpenEXR file.
 
     HALF and FLOAT channels are returned as float32; a luminance-only file
     (single ``Y`` channel) is replicated into three channels.
 
     Returns:
-        ``(H, W, 3)`` float32 linear image, row 0 = top (OpenEXR's first scan line).
+        ``(H, W, 3)`` float32 linear image, row 0 = top (OpenEXR's first scan line);
+        with ``alpha=True`` the pair ``(rgb, a)``, ``a`` the ``(H, W)`` channel ``A``
+        (ones when the file has none).
 
     Raises:
         TranslumeError: missing or unreadable file, or no RGB/Y channels.
@@ -94,7 +122,12 @@ def read_exr(path: PathLike) -> np.ndarray:
         planes = [channels["Y"]] * 3
     else:
         raise TranslumeError(f"EXR {path} has no R, G, B (or Y) channels: {sorted(channels)}")
-    return np.stack([np.asarray(p, dtype=np.float32) for p in planes], axis=-1)
+    rgb = np.stack([np.asarray(p, dtype=np.float32) for p in planes], axis=-1)
+    if not alpha:
+        return rgb
+    a = channels.get("A")
+    a = np.ones(rgb.shape[:2], np.float32) if a is None else np.asarray(a, dtype=np.float32)
+    return rgb, a
 
 
 # ----------------------------------------------------------------------------- tone map
@@ -125,95 +158,144 @@ def tonemap(rgb: np.ndarray, exposure_ev: float = 0.0) -> np.ndarray:
     return np.clip(np.rint(encoded * 255.0), 0, 255).astype(np.uint8)
 
 
-# ----------------------------------------------------------------------------- PNG
+# ----------------------------------------------------------------------------- 8-bit files (Pillow)
 
 
-def _png_chunk(kind: bytes, data: bytes) -> bytes:
-    crc = zlib.crc32(kind + data) & 0xFFFFFFFF
-    return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", crc)
+def _pillow_image(rgb_uint8: np.ndarray, alpha_uint8: np.ndarray | None = None):
+    from PIL import Image
 
-
-def encode_png(rgb_uint8: np.ndarray) -> bytes:
-    """PNG file bytes for an ``(H, W, 3)`` uint8 image (8-bit RGB, filter 0, no interlace)."""
     a = _check_rgb(rgb_uint8, "rgb_uint8")
     if a.dtype != np.uint8:
-        raise ValueError(f"PNG data must be uint8, got {a.dtype}; use tonemap() for linear images")
-    h, w, _ = a.shape
-    rows = np.empty((h, 1 + 3 * w), dtype=np.uint8)
-    rows[:, 0] = 0  # filter type "None" on every scan line
-    rows[:, 1:] = a.reshape(h, 3 * w)
-    ihdr = struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0)  # 8 bit, colour type 2 (RGB)
-    return (PNG_SIGNATURE + _png_chunk(b"IHDR", ihdr)
-            + _png_chunk(b"IDAT", zlib.compress(rows.tobytes(), PNG_ZLIB_LEVEL))
-            + _png_chunk(b"IEND", b""))
+        raise ValueError(f"8-bit image data must be uint8, got {a.dtype}; use tonemap() for linear images")
+    if alpha_uint8 is None:
+        return Image.fromarray(np.ascontiguousarray(a), "RGB")
+    cov = _check_alpha(alpha_uint8, a.shape)
+    if cov.dtype != np.uint8:
+        raise ValueError(f"8-bit alpha must be uint8, got {cov.dtype}")
+    return Image.fromarray(np.ascontiguousarray(np.dstack([a, cov])), "RGBA")
 
 
-def write_png(path: PathLike, rgb_uint8: np.ndarray) -> None:
-    """Write an ``(H, W, 3)`` uint8 sRGB image (row 0 = top) as an 8-bit RGB PNG.
+def _srgb_chunks():
+    """PNG ancillary chunks that declare sRGB: ``sRGB`` (intent 0, perceptual) and ``gAMA``."""
+    from PIL.PngImagePlugin import PngInfo
+
+    info = PngInfo()
+    info.add(b"sRGB", b"\x00")
+    info.add(b"gAMA", _SRGB_GAMA.to_bytes(4, "big"))
+    return info
+
+
+def _srgb_icc() -> bytes | None:
+    """An sRGB ICC profile for JPEG and TIFF (None when Pillow lacks littleCMS)."""
+    try:
+        from PIL import ImageCms
+
+        return ImageCms.ImageCmsProfile(ImageCms.createProfile("sRGB")).tobytes()
+    except Exception:  # ImageCms is optional in Pillow builds
+        return None
+
+
+def alpha_to_uint8(alpha: np.ndarray) -> np.ndarray:
+    """Coverage in ``[0, 1]`` (NaN as 0) to 8-bit alpha, rounded."""
+    a = np.nan_to_num(np.asarray(alpha, dtype=np.float64), nan=0.0, posinf=1.0, neginf=0.0)
+    return np.clip(np.rint(a * 255.0), 0, 255).astype(np.uint8)
+
+
+def encode_png(rgb_uint8: np.ndarray, alpha_uint8: np.ndarray | None = None) -> bytes:
+    """PNG file bytes for an ``(H, W, 3)`` uint8 sRGB image (8-bit RGB, or RGBA with an
+    ``(H, W)`` uint8 straight alpha), with the ``sRGB`` and ``gAMA`` chunks."""
+    im = _pillow_image(rgb_uint8, alpha_uint8)
+    buf = io.BytesIO()
+    im.save(buf, "PNG", pnginfo=_srgb_chunks(), compress_level=PNG_ZLIB_LEVEL)
+    return buf.getvalue()
+
+
+def _write(path: PathLike, data: bytes, kind: str) -> None:
+    try:
+        Path(path).write_bytes(data)
+    except OSError as exc:
+        raise TranslumeError(f"cannot write {kind} {path}: {exc.strerror or exc}") from None
+
+
+def write_png(path: PathLike, rgb_uint8: np.ndarray, alpha_uint8: np.ndarray | None = None) -> None:
+    """Write an ``(H, W, 3)`` uint8 sRGB image (row 0 = top) as an 8-bit RGB PNG (RGBA with
+    ``alpha_uint8``), tagged sRGB.
 
     Raises:
         TranslumeError: the file could not be written.
     """
-    data = encode_png(rgb_uint8)
-    try:
-        Path(path).write_bytes(data)
-    except OSError as exc:
-        raise TranslumeError(f"cannot write PNG {path}: {exc.strerror or exc}") from None
+    _write(path, encode_png(rgb_uint8, alpha_uint8), "PNG")
 
 
-def decode_png(data: bytes, name: str = "<bytes>") -> np.ndarray:
-    """Decode PNG bytes as written by ``encode_png``: ``(H, W, 3)`` uint8.
+def write_jpeg(path: PathLike, rgb_uint8: np.ndarray) -> None:
+    """Write an ``(H, W, 3)`` uint8 sRGB image as a JPEG (quality :data:`JPEG_QUALITY`)."""
+    buf = io.BytesIO()
+    icc = _srgb_icc()
+    _pillow_image(rgb_uint8).save(buf, "JPEG", quality=JPEG_QUALITY, **({"icc_profile": icc} if icc else {}))
+    _write(path, buf.getvalue(), "JPEG")
 
-    Only 8-bit RGB, non-interlaced files whose rows all use filter type 0 are
-    supported; anything else raises ``TranslumeError``.
+
+def write_tiff(path: PathLike, rgb_uint8: np.ndarray, alpha_uint8: np.ndarray | None = None) -> None:
+    """Write an 8-bit sRGB TIFF (RGB, or RGBA with unassociated alpha), LZW-compressed."""
+    buf = io.BytesIO()
+    icc = _srgb_icc()
+    _pillow_image(rgb_uint8, alpha_uint8).save(buf, "TIFF", compression="tiff_lzw",
+                                               **({"icc_profile": icc} if icc else {}))
+    _write(path, buf.getvalue(), "TIFF")
+
+
+def decode_image(data: bytes, name: str = "<bytes>", *, alpha: bool = False):
+    """Decode 8-bit image bytes (PNG, JPEG, TIFF, ...) through Pillow.
+
+    Returns ``(H, W, 3)`` uint8, or with ``alpha=True`` the pair ``(rgb, a)`` with ``a``
+    the ``(H, W)`` uint8 alpha (255 where the file has none). A PNG's chunk checksums are
+    verified first; a damaged or foreign file raises ``TranslumeError``.
     """
+    from PIL import Image, UnidentifiedImageError
+
+    is_png = data.startswith(PNG_SIGNATURE)
+    try:
+        if is_png:
+            with Image.open(io.BytesIO(data)) as probe:
+                probe.verify()  # every chunk's CRC, IDAT included
+        with Image.open(io.BytesIO(data)) as im:
+            im.load()
+            rgba = np.asarray(im.convert("RGBA"))
+    except UnidentifiedImageError:
+        raise TranslumeError(f"PNG {name} is corrupt" if is_png else f"{name} is not an image file Pillow can read") from None
+    except Exception as exc:  # Pillow raises SyntaxError / OSError / ValueError on damage
+        raise TranslumeError(f"{'PNG ' if is_png else ''}{name} is corrupt or truncated: {_one_line(exc)}") from None
+    rgb = np.ascontiguousarray(rgba[:, :, :3])
+    return (rgb, np.ascontiguousarray(rgba[:, :, 3])) if alpha else rgb
+
+
+def decode_png(data: bytes, name: str = "<bytes>", *, alpha: bool = False):
+    """Decode PNG bytes: ``(H, W, 3)`` uint8 (see :func:`decode_image`)."""
     if not data.startswith(PNG_SIGNATURE):
         raise TranslumeError(f"{name} is not a PNG file")
-    pos, header, idat = len(PNG_SIGNATURE), None, []
-    while pos + 8 <= len(data):
-        length, kind = struct.unpack(">I4s", data[pos:pos + 8])
-        body = data[pos + 8:pos + 8 + length]
-        crc_bytes = data[pos + 8 + length:pos + 12 + length]
-        if len(body) != length or len(crc_bytes) != 4:
-            raise TranslumeError(f"PNG {name} is truncated in chunk {kind!r}")
-        if zlib.crc32(kind + body) & 0xFFFFFFFF != struct.unpack(">I", crc_bytes)[0]:
-            raise TranslumeError(f"PNG {name} has a bad CRC in chunk {kind!r}")
-        pos += 12 + length
-        if kind == b"IHDR":
-            header = struct.unpack(">IIBBBBB", body)
-        elif kind == b"IDAT":
-            idat.append(body)
-        elif kind == b"IEND":
-            break
-    if header is None or not idat:
-        raise TranslumeError(f"PNG {name} lacks an IHDR or IDAT chunk")
-    w, h, depth, colour, _, _, interlace = header
-    if (depth, colour, interlace) != (8, 2, 0):
-        raise TranslumeError(f"PNG {name}: only 8-bit RGB non-interlaced is supported "
-                             f"(got bit depth {depth}, colour type {colour}, interlace {interlace})")
-    try:
-        raw = zlib.decompress(b"".join(idat))
-    except zlib.error as exc:
-        raise TranslumeError(f"PNG {name} has corrupt image data: {exc}") from None
-    if len(raw) != h * (1 + 3 * w):
-        raise TranslumeError(f"PNG {name}: image data has {len(raw)} bytes, expected {h * (1 + 3 * w)}")
-    rows = np.frombuffer(raw, dtype=np.uint8).reshape(h, 1 + 3 * w)
-    if np.any(rows[:, 0] != 0):
-        raise TranslumeError(f"PNG {name} uses scan-line filters other than 0 (not supported)")
-    return rows[:, 1:].reshape(h, w, 3).copy()
+    return decode_image(data, name, alpha=alpha)
 
 
-def read_png(path: PathLike) -> np.ndarray:
-    """Read a PNG written by ``write_png``: ``(H, W, 3)`` uint8, row 0 = top.
+def read_png(path: PathLike, *, alpha: bool = False):
+    """Read a PNG: ``(H, W, 3)`` uint8, row 0 = top (with ``alpha=True``: ``(rgb, a)``).
 
     Raises:
-        TranslumeError: missing file or an unsupported / damaged PNG.
+        TranslumeError: missing file or a damaged PNG.
     """
     try:
         data = Path(path).read_bytes()
     except OSError as exc:
         raise TranslumeError(f"cannot read PNG {path}: {exc.strerror or exc}") from None
-    return decode_png(data, str(path))
+    return decode_png(data, str(path), alpha=alpha)
+
+
+def read_image(path: PathLike, *, alpha: bool = False):
+    """Read any 8-bit image Pillow knows (PNG, JPEG, TIFF): as :func:`decode_image`."""
+    try:
+        data = Path(path).read_bytes()
+    except OSError as exc:
+        raise TranslumeError(f"cannot read image {path}: {exc.strerror or exc}") from None
+    return decode_image(data, str(path), alpha=alpha)
 
 
 # ----------------------------------------------------------------------------- dispatch
@@ -237,29 +319,62 @@ def auto_exposure(linear_rgb: np.ndarray, percentile: float = 98.0, target: floa
     return float(np.clip(np.log2(target / ref), -24.0, 24.0))
 
 
-def save_image(path: PathLike, linear_rgb: np.ndarray, exposure_ev: float = 0.0) -> None:
-    """Save a linear render: ``.exr`` as linear float32, ``.png`` tone-mapped with ``exposure_ev``.
+def unpremultiply(rgb: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+    """Premultiplied colour to straight colour: ``rgb / alpha`` where alpha > 0, else 0."""
+    a = np.asarray(alpha, dtype=np.float64)[..., None]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = np.where(a > 0, np.asarray(rgb, dtype=np.float64) / np.where(a > 0, a, 1.0), 0.0)
+    return out.astype(np.float32)
+
+
+def check_image_path(path: PathLike, alpha: bool = False) -> str:
+    """The lower-case extension of an output image, checked (TranslumeError otherwise)."""
+    suffix = Path(path).suffix.lower()
+    if suffix not in IMAGE_SUFFIXES:
+        raise TranslumeError(f"unsupported image extension {suffix or '(none)'!r} for {path}: use "
+                             f"{', '.join(IMAGE_SUFFIXES)}")
+    if alpha and suffix not in ALPHA_SUFFIXES:
+        raise TranslumeError(f"{path}: JPEG has no alpha channel; use .png, .tif or .exr with --alpha")
+    return suffix
+
+
+def save_image(path: PathLike, linear_rgb: np.ndarray, exposure_ev: float = 0.0,
+               alpha: np.ndarray | None = None) -> None:
+    """Save a linear render: ``.exr`` as linear float32, ``.png``/``.jpg``/``.tif`` tone-mapped.
 
     Args:
         path: output file; its (case-insensitive) extension picks the format.
-        linear_rgb: ``(H, W, 3)`` linear radiance, row 0 = top.
-        exposure_ev: exposure in stops, used for PNG only (EXR stays linear).
+        linear_rgb: ``(H, W, 3)`` linear radiance, row 0 = top; premultiplied by
+            ``alpha`` when one is given (as the renderer produces it).
+        exposure_ev: exposure in stops, used for the 8-bit formats only (EXR stays linear).
+        alpha: optional ``(H, W)`` coverage in ``[0, 1]``: EXR gets channel ``A`` with the
+            premultiplied colour; PNG and TIFF get 8-bit straight alpha (the colour
+            divided by the coverage before the tone map); JPEG refuses it.
 
     Raises:
         TranslumeError: unsupported extension or the file could not be written.
     """
-    suffix = Path(path).suffix.lower()
+    suffix = check_image_path(path, alpha is not None)
     if suffix == ".exr":
-        write_exr(path, linear_rgb)
-    elif suffix == ".png":
-        write_png(path, tonemap(linear_rgb, exposure_ev))
+        write_exr(path, linear_rgb, alpha)
+        return
+    if alpha is not None:
+        rgb8 = tonemap(unpremultiply(linear_rgb, alpha), exposure_ev)
+        a8 = alpha_to_uint8(alpha)
     else:
-        raise TranslumeError(f"unsupported image extension {suffix or '(none)'!r} for {path}: use .exr or .png")
+        rgb8, a8 = tonemap(linear_rgb, exposure_ev), None
+    if suffix == ".png":
+        write_png(path, rgb8, a8)
+    elif suffix in (".jpg", ".jpeg"):
+        write_jpeg(path, rgb8)
+    else:
+        write_tiff(path, rgb8, a8)
 
 
 def _one_line(exc: BaseException) -> str:
     return " ".join(str(exc).split()) or type(exc).__name__
 
 
-__all__ = ["decode_png", "encode_png", "read_exr", "read_png", "save_image", "srgb_oetf",
-           "tonemap", "write_exr", "write_png"]
+__all__ = ["IMAGE_SUFFIXES", "alpha_to_uint8", "check_image_path", "decode_image", "decode_png", "encode_png",
+           "read_exr", "read_image", "read_png", "save_image", "srgb_oetf", "tonemap", "unpremultiply",
+           "write_exr", "write_jpeg", "write_png", "write_tiff"]

@@ -292,7 +292,7 @@ class HeadlessRenderer:
                camera: Camera, *, environment_cube: np.ndarray | None = None,
                background_color: tuple[float, float, float] = (0.0, 0.0, 0.0),
                plane: PlaneSpec | dict | None = None, texture: str | None = None,
-               samples: int = 4, environment_filter: str = "linear") -> np.ndarray:
+               samples: int = 4, environment_filter: str = "linear", alpha: bool = False) -> np.ndarray:
         """Render one frame.
 
         Args:
@@ -308,9 +308,13 @@ class HeadlessRenderer:
                 (object-space, per fragment); None draws the vertex radiance as is.
             samples: MSAA samples per pixel (1 = none); clamped to ``max_samples``.
             environment_filter: ``"linear"`` (seamless, mip-mapped) or ``"nearest"``.
+            alpha: also return the coverage: the mesh and the plane write alpha 1, the
+                clear colour and the environment background 0, so after the MSAA resolve
+                alpha is the fraction of each pixel they cover.
 
         Returns:
-            ``(H, W, 3)`` float32 linear radiance, row 0 at the top.
+            ``(H, W, 3)`` float32 linear radiance, row 0 at the top; with ``alpha`` an
+            ``(H, W, 4)`` array whose last channel is the coverage.
         """
         import moderngl
 
@@ -336,7 +340,7 @@ class HeadlessRenderer:
         targets.draw.use()
         ctx.viewport = (0, 0, width, height)
         bg = [float(c) for c in background_color]
-        ctx.clear(bg[0], bg[1], bg[2], 1.0, depth=1.0)
+        ctx.clear(bg[0], bg[1], bg[2], 0.0, depth=1.0)
         ctx.disable(moderngl.CULL_FACE | moderngl.BLEND)
         view_proj = camera.view_projection()
 
@@ -354,7 +358,7 @@ class HeadlessRenderer:
             ctx.copy_framebuffer(targets.resolve, targets.draw)  # MSAA resolve (sample average)
         data = targets.resolve.read(components=4, dtype="f4")
         image = np.frombuffer(data, dtype=np.float32).reshape(height, width, 4)
-        return np.ascontiguousarray(image[::-1, :, :3])  # GL rows start at the bottom
+        return np.ascontiguousarray(image[::-1, :, :4 if alpha else 3])  # GL rows start at the bottom
 
     def _draw_background(self, cube: np.ndarray, camera: Camera, filtering: str) -> None:
         import moderngl

@@ -136,11 +136,15 @@ class GroundPlane:
 
 
 def render_frame(renderer, engine, camera: Camera, components, *, env_cube: np.ndarray | None = None,
-                 plane: GroundPlane | None = None, texture: str | None = None, samples: int = 4) -> np.ndarray:
+                 plane: GroundPlane | None = None, texture: str | None = None, samples: int = 4,
+                 alpha: bool = False):
     """Shade the engine's mesh for ``camera`` and draw it (H, W, 3) float32 linear.
 
     components : subset of relight.COMPONENTS (``"plane"`` is handled by ``plane``);
     env_cube : rotated environment (6, N, N, 3) for the background (None: black).
+    alpha : return ``(rgb, coverage)`` instead: the background is not drawn (the plane
+        still reflects ``env_cube``), so ``rgb`` is premultiplied by the (H, W) coverage
+        of the object and the plane.
     """
     d = engine.data
     comps = [c for c in components if c != "plane"]
@@ -149,6 +153,10 @@ def render_frame(renderer, engine, camera: Camera, components, *, env_cube: np.n
     if plane is not None:
         bg = env_cube if env_cube is not None else engine.cube
         spec = plane.radiance(engine.cube, camera, d.vertices, d.triangles, rad, bg)
+    if alpha:
+        img = renderer.render(d.vertices, d.triangles, rad, camera, environment_cube=None, plane=spec,
+                              texture=texture, samples=samples, alpha=True)
+        return np.ascontiguousarray(img[:, :, :3]), np.ascontiguousarray(img[:, :, 3])
     return renderer.render(d.vertices, d.triangles, rad, camera, environment_cube=env_cube, plane=spec,
                            texture=texture, samples=samples)
 

@@ -33,7 +33,7 @@ void main() {
     vec2 ndc = gl_FragCoord.xy / u_viewport * 2.0 - 1.0;
     vec4 h = u_inv_view_proj * vec4(ndc, 1.0, 1.0);
     vec3 direction = normalize(h.xyz / h.w);
-    f_colour = vec4(texture(u_environment, direction).rgb, 1.0);
+    f_colour = vec4(texture(u_environment, direction).rgb, 0.0);  // alpha 0: not the object
 }
 
 #endif

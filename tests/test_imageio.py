@@ -1,4 +1,4 @@
-"""Image files and tone mapping (no GL needed): EXR float round trip, PNG codec, tonemap."""
+"""Image files and tone mapping (no GL needed): EXR float round trip, PNG/JPEG/TIFF through Pillow, alpha, tonemap."""
 
 import struct
 import zlib
@@ -103,19 +103,46 @@ def test_png_round_trip(tmp_path):
     np.testing.assert_array_equal(back, img)
 
 
-def test_png_layout_is_plain_8bit_rgb():
+def _chunks(data: bytes) -> list[tuple[bytes, bytes]]:
+    """(type, body) of every chunk of a PNG, checking each CRC."""
+    out, pos = [], len(PNG_SIGNATURE)
+    while pos < len(data):
+        (length, kind) = struct.unpack(">I4s", data[pos:pos + 8])
+        body = data[pos + 8:pos + 8 + length]
+        (crc,) = struct.unpack(">I", data[pos + 8 + length:pos + 12 + length])
+        assert zlib.crc32(kind + body) & 0xFFFFFFFF == crc, kind
+        out.append((kind, body))
+        pos += 12 + length
+    return out
+
+
+def test_png_is_8bit_rgb_tagged_srgb():
     img = np.zeros((2, 3, 3), np.uint8)
     img[0, 0] = (255, 0, 0)  # top-left red
     data = encode_png(img)
     assert data.startswith(PNG_SIGNATURE)
-    length, kind = struct.unpack(">I4s", data[8:16])
-    assert (length, kind) == (13, b"IHDR")
-    assert struct.unpack(">IIBBBBB", data[16:29]) == (3, 2, 8, 2, 0, 0, 0)
-    assert data.endswith(b"IEND" + struct.pack(">I", zlib.crc32(b"IEND")))
-    idat = data.index(b"IDAT")
-    (n,) = struct.unpack(">I", data[idat - 4:idat])
-    raw = zlib.decompress(data[idat + 4:idat + 4 + n])
-    assert raw[:4] == b"\x00\xff\x00\x00"  # filter byte 0, then the top-left pixel first
+    chunks = _chunks(data)
+    kinds = [k for k, _ in chunks]
+    assert kinds[0] == b"IHDR" and kinds[-1] == b"IEND"
+    assert struct.unpack(">IIBBBBB", chunks[0][1]) == (3, 2, 8, 2, 0, 0, 0)  # 8-bit RGB, no interlace
+    assert b"sRGB" in kinds and kinds.index(b"sRGB") < kinds.index(b"IDAT")
+    assert dict(chunks)[b"sRGB"] == b"\x00"  # perceptual intent
+    assert struct.unpack(">I", dict(chunks)[b"gAMA"]) == (45455,)
+    np.testing.assert_array_equal(decode_png(data), img)  # top-left stays top-left
+
+
+def test_png_alpha_channel_round_trips(tmp_path):
+    rng = np.random.default_rng(5)
+    img = rng.integers(0, 256, (9, 11, 3), dtype=np.uint8)
+    a = rng.integers(0, 256, (9, 11), dtype=np.uint8)
+    write_png(tmp_path / "a.png", img, a)
+    data = (tmp_path / "a.png").read_bytes()
+    assert struct.unpack(">IIBBBBB", _chunks(data)[0][1])[3] == 6  # colour type RGBA
+    rgb, alpha = read_png(tmp_path / "a.png", alpha=True)
+    np.testing.assert_array_equal(rgb, img)
+    np.testing.assert_array_equal(alpha, a)
+    _, opaque = decode_png(encode_png(img), alpha=True)
+    assert (opaque == 255).all()
 
 
 def test_png_damage_is_reported():
@@ -136,8 +163,8 @@ def test_save_image_dispatch(tmp_path):
     save_image(tmp_path / "b.PNG", img, exposure_ev=-2.0)
     np.testing.assert_array_equal(read_png(tmp_path / "b.PNG"), tonemap(img, -2.0))
     with pytest.raises(TranslumeError) as info:
-        save_image(tmp_path / "c.jpg", img)
-    assert "\n" not in str(info.value) and ".jpg" in str(info.value)
+        save_image(tmp_path / "c.gif", img)
+    assert "\n" not in str(info.value) and ".gif" in str(info.value)
     with pytest.raises(TranslumeError):
         save_image(tmp_path / "missing-dir" / "d.png", img)
 
@@ -153,3 +180,36 @@ def test_auto_exposure_maps_the_percentile_to_the_target():
     assert auto_exposure(img * 4.0) == pytest.approx(ev - 2.0)  # 4x brighter -> 2 stops less
     assert auto_exposure(np.zeros((4, 4, 3))) == 0.0
     assert auto_exposure(np.full((4, 3), np.nan)) == 0.0
+
+
+def test_jpeg_and_tiff_outputs(tmp_path):
+    from app.imageio import read_image
+
+    y, x = np.mgrid[0:16, 0:20] / 20.0
+    img = np.stack([x, y, 0.5 * (x + y)], axis=-1).astype(np.float32) ** 2  # smooth, as JPEG likes
+    want = tonemap(img, 0.5)
+    save_image(tmp_path / "a.tif", img, 0.5)
+    np.testing.assert_array_equal(read_image(tmp_path / "a.tif"), want)  # lossless
+    save_image(tmp_path / "a.jpg", img, 0.5)
+    back = read_image(tmp_path / "a.jpg")
+    assert back.shape == want.shape and np.abs(back.astype(int) - want.astype(int)).mean() < 4
+    assert (tmp_path / "a.jpg").read_bytes()[:2] == b"\xff\xd8"
+
+
+def test_alpha_in_every_format_that_has_one(tmp_path):
+    from app.imageio import read_image
+
+    cov = np.array([[0.0, 0.5, 1.0, 1.0]], np.float32)
+    colour = np.array([[[0.3, 0.3, 0.3]]], np.float32) * cov[..., None]  # premultiplied, as rendered
+    save_image(tmp_path / "a.exr", colour, 0.0, alpha=cov)
+    rgb, a = read_exr(tmp_path / "a.exr", alpha=True)
+    np.testing.assert_array_equal(a, cov)
+    np.testing.assert_array_equal(rgb, colour)  # EXR keeps the premultiplied colour
+    for name in ("a.png", "a.tif"):
+        save_image(tmp_path / name, colour, 0.0, alpha=cov)
+        rgb8, a8 = read_image(tmp_path / name, alpha=True)
+        assert a8.tolist() == [[0, 128, 255, 255]]
+        # straight alpha: the half-covered pixel has the object's full colour
+        assert rgb8[0, 1].tolist() == rgb8[0, 2].tolist() == tonemap(np.full((1, 1, 3), 0.3, np.float32))[0, 0].tolist()
+    with pytest.raises(TranslumeError, match="alpha"):
+        save_image(tmp_path / "a.jpg", colour, 0.0, alpha=cov)
