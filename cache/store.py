@@ -23,6 +23,7 @@ import fcntl
 import os
 import re
 import secrets
+import stat
 import sys
 import threading
 import time
@@ -136,6 +137,18 @@ def _rmdir(path: Path) -> None:
         os.rmdir(path)
 
 
+def _probe_write(folder: Path) -> None:
+    """Create ``folder`` (and parents), then write and remove a small file in it."""
+    folder.mkdir(parents=True, exist_ok=True)
+    probe = folder / f".probe.{os.getpid()}-{secrets.token_hex(4)}{TEMP_SUFFIX}"
+    fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o644)
+    try:
+        os.write(fd, b"translume")
+    finally:
+        os.close(fd)
+        _unlink(probe)
+
+
 def _fsync_dir(path: Path) -> None:
     with contextlib.suppress(OSError):
         fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
@@ -182,6 +195,35 @@ class CacheStore:
         cls._check_stage(stage)
         if not isinstance(key, str) or not _KEY_RE.fullmatch(key):
             raise ValueError(f"bad cache key {key!r} (lowercase hex from make_key)")
+
+    def check_folder(self) -> None:
+        """Raise ``CacheError`` ("not a directory") when the root, or the nearest of its
+        parents that exists, is not a folder (a regular file, ``/dev/null``); a root
+        that does not exist yet is fine (it is created on the first save)."""
+        for p in (self.base, self.root, *self.root.parents):
+            try:
+                st = os.stat(p)
+            except FileNotFoundError:
+                continue
+            except NotADirectoryError:
+                continue  # a parent is a file: found further up
+            except OSError as exc:
+                raise CacheError(f"cache folder {self.root}: cannot be read ({exc.strerror or exc})") from None
+            if not stat.S_ISDIR(st.st_mode):
+                what = "" if p == self.root else f" ({p} is not a folder)"
+                raise CacheError(f"cache folder {self.root}: not a directory{what}; pass --cache-dir DIR "
+                                 f"or set {ENV_VAR} to a folder")
+            return
+
+    def check_writable(self) -> None:
+        """Raise ``CacheError`` unless entries can be written here: the folder is created
+        if needed and a probe file written and removed (call it before a long bake)."""
+        self.check_folder()
+        try:
+            _probe_write(self.base)
+        except OSError as exc:
+            raise CacheError(f"cache folder {self.root} is not writable ({exc.strerror or exc}); "
+                             f"pass --cache-dir DIR or set {ENV_VAR} to a writable folder") from None
 
     def entry_path(self, stage: str, key: str) -> Path:
         """Where the entry for (stage, key) lives (whether or not it exists)."""
@@ -383,6 +425,16 @@ class CacheStore:
         with contextlib.suppress(FileNotFoundError):
             os.replace(path, path.with_name(path.stem + DAMAGED_SUFFIX))
 
+    def _still_damaged(self, path: Path) -> bool:
+        """Whether this store found the file now at ``path`` unusable (not replaced since)."""
+        bad = self._damaged.get(path)
+        if bad is None:
+            return False
+        try:
+            return _file_id(os.stat(path)) == bad
+        except OSError:
+            return False
+
     def _quarantine_known(self, path: Path) -> None:
         """Move aside the file at ``path`` if this store found it unusable and it has not
         been replaced since (caller holds the key's lock)."""
@@ -409,11 +461,15 @@ class CacheStore:
         """
         with self.lock(stage, key):
             if not force:
-                entry, damage = self._load(stage, key, verify=True)
-                if entry is not None:
-                    return entry, True
-                if damage is not None:
-                    self._quarantine(self.entry_path(stage, key))
+                path = self.entry_path(stage, key)
+                if self._still_damaged(path):
+                    self._quarantine(path)  # found (and reported) by an earlier load: not twice
+                else:
+                    entry, damage = self._load(stage, key, verify=True)
+                    if entry is not None:
+                        return entry, True
+                    if damage is not None:
+                        self._quarantine(path)
             result = build()
             if not (isinstance(result, tuple) and len(result) == 2):
                 raise TypeError("build() must return a tuple (arrays, meta)")
@@ -453,11 +509,13 @@ class CacheStore:
         raised by ``predicate`` propagates. Use ``load`` on a result to get its arrays.
         """
         self._check_stage(stage)
+        self.check_folder()
         found = [info for info in self._infos(stage) if predicate(info.meta)]
         return sorted(found, key=lambda i: i.created, reverse=True)
 
     def list(self) -> list[EntryInfo]:
         """Every readable entry of every stage, sorted by (stage, key); headers only."""
+        self.check_folder()
         return sorted(self._infos(None), key=lambda i: (i.stage, i.key))
 
     def verify(self) -> list[tuple[EntryInfo | Path, bool, str]]:
@@ -467,6 +525,7 @@ class CacheStore:
         Returns ``(info, True, "ok")`` for good entries and ``(path, False, reason)``
         for damaged ones; changes nothing and does not call ``on_warning``.
         """
+        self.check_folder()
         results: list[tuple[EntryInfo | Path, bool, str]] = []
         for st, key, path in self._entry_files():
             try:
@@ -500,6 +559,7 @@ class CacheStore:
         """
         if stage is not None:
             self._check_stage(stage)
+        self.check_folder()
         removed = 0
         for st in ([stage] if stage is not None else self.stages()):
             stage_dir = self.base / st

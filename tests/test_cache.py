@@ -287,7 +287,7 @@ def test_damage_is_reported_treated_as_miss_and_rebuilt(store: CacheStore, warni
     warnings_.messages.clear()
     entry, hit = store.get_or_build(STAGE, key, build, compress=COMPRESS)
     assert (hit, len(builds)) == (False, 1)
-    assert len(warnings_.messages) == 1 and reason in warnings_.messages[0]
+    assert warnings_.messages == []  # the load above reported this file: one line per damage
     assert path.with_name(f"{key}.tlc.damaged").exists()
     assert [ok for _, ok, _ in store.verify()] == [True]
     loaded = store.load(STAGE, key)
