@@ -518,6 +518,14 @@ class CacheStore:
         self.check_folder()
         return sorted(self._infos(None), key=lambda i: (i.stage, i.key))
 
+    def entry_paths(self, stage: str | None = None) -> list[tuple[str, str, Path]]:
+        """``(stage, key, path)`` of every entry file, readable or not, sorted: what
+        ``clear(stage)`` would remove (``cache clear --dry-run``)."""
+        if stage is not None:
+            self._check_stage(stage)
+        self.check_folder()
+        return sorted(self._entry_files(stage))
+
     def verify(self) -> list[tuple[EntryInfo | Path, bool, str]]:
         """Fully check every entry file (header, sizes, every array checksum and stream,
         and the stage's schema: bounds, offsets, finiteness, shapes, dtypes).
