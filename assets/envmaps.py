@@ -66,6 +66,10 @@ FILE_EXTENSIONS: tuple[str, ...] = (".ktx", ".exr", ".hdr", ".pic")
 #: pixels whose centre lies in the disc.
 SUN_DIRECTION: tuple[float, float, float] = tuple(float(x) for x in np.array([1.0, 0.65625, 0.21875]) / np.linalg.norm([1.0, 0.65625, 0.21875]))
 SUN_RADIUS_DEG = 0.5
+#: Largest radiance a map may hold: the lighting cube, the plane and the exposure sum up
+#: to ~1e8 texels in float32 (max 3.4e38), so larger values overflow to inf.  A sun in
+#: physical units (W m^-2 sr^-1) is ~1e9.
+MAX_RADIANCE = 1e20
 SUN_RADIANCE = 20000.0
 SUN_SKY, SUN_GROUND = 0.2, 0.05
 
@@ -137,8 +141,20 @@ def _sanitize(img: np.ndarray, source: str) -> tuple[np.ndarray, list[str]]:
     return img, notes
 
 
+def _check_range(img: np.ndarray, source: str) -> None:
+    """An environment's radiance must stay summable in float32 (MAX_RADIANCE)."""
+    big = np.abs(img) > MAX_RADIANCE
+    if big.any():
+        where = np.unravel_index(int(np.argmax(np.abs(img))), img.shape)
+        at = "face {}, row {}, column {}".format(*where[:3]) if img.ndim == 4 else "row {}, column {}".format(*where[:2])
+        raise EnvMapError(f"{source}: {int(big.sum())} values above {MAX_RADIANCE:.0e} (largest "
+                          f"{float(np.abs(img).max()):.3g} at {at}); sums of them overflow 32-bit floats: "
+                          "rescale the map")
+
+
 def _finish(kind: str, img: np.ndarray, name: str, source: str, notes: list[str]) -> Environment:
     img, more = _sanitize(img, source)
+    _check_range(img, source)
     notes = notes + more
     if kind == "equirect":
         h, w = img.shape[:2]
