@@ -92,6 +92,20 @@ def make_camera(ns, vertices):
         raise TranslumeError(f"bad camera: {exc}") from None
 
 
+def check_out_path(text: str) -> None:
+    """--out must name a file in a writable folder (checked before baking): a trailing '/'
+    or an existing folder is an error, not a file written beside it."""
+    import os
+
+    if text.endswith(("/", os.sep)):
+        raise TranslumeError(f"--out {text!r} ends in '/': name an image file, not a folder")
+    if Path(text).is_dir():
+        raise TranslumeError(f"--out {text!r} is a folder: name an image file")
+    folder = Path(text).parent
+    if folder.is_dir() and not os.access(folder, os.W_OK | os.X_OK):
+        raise TranslumeError(f"--out {text!r}: the folder {str(folder)!r} is not writable")
+
+
 def cmd_render(ns: argparse.Namespace) -> int:
     """Bake (cached), relight and write ``ns.out``."""
     import numpy as np
@@ -107,6 +121,7 @@ def cmd_render(ns: argparse.Namespace) -> int:
     from bake.pipeline import bake
     from cache.store import CacheStore
 
+    check_out_path(ns.out)
     out = Path(ns.out)
     if out.suffix.lower() not in (".exr", ".png"):
         raise TranslumeError(f"--out must end in .exr or .png, got {ns.out!r}")
