@@ -207,6 +207,15 @@ class _Clock:
         self.progress.finish(name, 0.0, True)
 
 
+def describe(mesh, material: Material | None, params: BakeParams | None) -> dict:
+    """The readable ``description`` every bake entry carries in its header meta (what
+    ``translume cache list`` shows): mesh name, mm per unit, vertices, and the material
+    and profile where the stage depends on them (None where it does not)."""
+    return {"mesh": mesh.name, "unit_mm": float(mesh.unit_mm), "vertices": int(len(mesh.vertices)),
+            "material": None if material is None else material.name,
+            "profile": None if params is None else params.profile}
+
+
 def _offset_seed(params: BakeParams, offset: int) -> int | None:
     """The dither seed of one quantisation pass (None without dither)."""
     return None if params.dither_seed is None else params.dither_seed + offset
@@ -280,7 +289,8 @@ def build_irradiance(mesh, material: Material, params: BakeParams, spacing_mm: f
     arrays = {"points": samples.points, "normals": samples.normals, "areas": samples.areas}
     arrays.update(sv.arrays("e"))
     meta = {"samples": n, "spacing_mm": samples.spacing_mm, "size": sv.size, "bits": sv.bits,
-            "backend": backend, "offset_mm": offset, "wavelet": params.wavelet}
+            "backend": backend, "offset_mm": offset, "wavelet": params.wavelet,
+            "description": describe(mesh, None, None)}
     return arrays, meta
 
 
@@ -321,7 +331,7 @@ def build_vertex_visibility(mesh, params: BakeParams, clock: _Clock) -> tuple[di
     arrays = {"vis16": vis16, "thickness": thick}
     meta = {"vertices": int(len(v_mm)), "resolution": 16, "shadows": params.shadows,
             "offset_mm": offset, "backend": backend if params.shadows else "none", "rays": int(rays),
-            "thickness_cap_mm": diag}
+            "thickness_cap_mm": diag, "description": describe(mesh, None, None)}
     return arrays, meta
 
 
@@ -371,7 +381,8 @@ def build_single(mesh, material: Material, params: BakeParams, vis, clock: _Cloc
             "vertices": int(len(mesh.vertices)), "vertex_visibility_key": vis.key,
             "colour_factored": bool(colour.get("colour_factored", False)),
             "colour_fit_error": colour.get("colour_fit_error"),
-            "material": material.to_dict(), "params": params.single_key_dict()}
+            "material": material.to_dict(), "params": params.single_key_dict(),
+            "description": describe(mesh, material, params)}
     return arrays, meta
 
 
@@ -502,7 +513,8 @@ def _bake_multiple(mesh, mesh_id: bytes, unit: float, material: Material, params
                  "triangles": int(len(mesh.triangles)), "samples": int(irr.meta["samples"]),
                  "irradiance_key": irr.key, "spacing_mm": irr.meta["spacing_mm"],
                  "material": material.to_dict(), "params": params.key_dict(),
-                 "mesh": mesh.name, "unit_mm": unit})
+                 "mesh": mesh.name, "unit_mm": unit,
+                 "description": describe(mesh, material, params)})
     return store.save(TRANSPORT_STAGE, tkey, arrays, meta, compress={"td_index"})
 
 
