@@ -50,7 +50,7 @@ def add_parser(bsub) -> None:
     p.add_argument("mesh")
     _add_material_args(p)
     _add_bake_args(p)
-    p.add_argument("--env", default="park", help="environment (default park)")
+    p.add_argument("--env", default="park", help="environment")
     p.add_argument("--light-terms", type=int, default=256)
     p.add_argument("--weighted", action="store_true")
     p.add_argument("--repeats", type=int, default=20)

@@ -12,13 +12,17 @@ import os
 
 
 def add_parser(sub) -> None:
+    from app.cli import add_progress_arg
+
     d = sub.add_parser("demo", help="bake the default scene and show it (headless: render an image)")
-    d.add_argument("--mesh", default="teapot", help="bundled mesh name or mesh file (default teapot)")
-    d.add_argument("--material", default="marble", help="material preset (default marble)")
-    d.add_argument("--env", default="park", help="environment map (default park)")
-    d.add_argument("--out", default=None, help="image written when headless (default out/<mesh>.png)")
+    d.add_argument("--mesh", default="teapot", help="bundled mesh name or mesh file")
+    d.add_argument("--material", default="marble", help="material preset")
+    d.add_argument("--env", default="park", help="environment map")
+    d.add_argument("--out", default=None, help="image written when headless (default: out/<mesh>.png)")
     d.add_argument("--headless", action="store_true", help="render an image even if a display is available")
-    d.add_argument("--cache-dir", default=None, help="cache location (default: the user cache directory)")
+    d.add_argument("--cache-dir", default=None,
+                   help="cache location (default: $TRANSLUME_CACHE_DIR, else the user cache directory)")
+    add_progress_arg(d)
 
 
 def has_display() -> bool:
@@ -31,17 +35,20 @@ def run(ns: argparse.Namespace) -> int:
     common = ["--material", ns.material, "--env", ns.env]
     if ns.cache_dir:
         common += ["--cache-dir", ns.cache_dir]
-    # bake first, in its own step, so the progress bars show before any window opens
-    bake_args = ["bake", ns.mesh, "--material", ns.material] + (["--cache-dir", ns.cache_dir] if ns.cache_dir else [])
+    output = (["-q"] if ns.quiet else []) + ["-v"] * int(ns.verbose or 0)
+    # bake first, in its own step, so the progress shows before any window opens
+    bake_args = ["bake", ns.mesh, "--material", ns.material, "--progress", ns.progress, *output] \
+        + (["--cache-dir", ns.cache_dir] if ns.cache_dir else [])
     rc = main(bake_args)
     if rc != 0:
         return rc
     if has_display() and not ns.headless:
-        return main(["view", ns.mesh, *common])
+        return main(["view", ns.mesh, *common, *output])
     stem = os.path.splitext(os.path.basename(ns.mesh))[0] or "translume"
     out = ns.out or os.path.join("out", f"{stem}.png")
     os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
-    rc = main(["render", ns.mesh, *common, "--components", "multiple,single,specular,plane", "--out", out])
-    if rc == 0:
+    rc = main(["render", ns.mesh, *common, "--components", "multiple,single,specular,plane", "--out", out,
+               "--progress", ns.progress, *output])
+    if rc == 0 and not ns.quiet:
         print(f"no display: rendered {out} (open it with any image viewer; `translume view` needs a desktop)")
     return rc

@@ -88,7 +88,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.add_argument("--cache-dir", default=None, help="check this cache location (default: as `bake` would use)")
     p.add_argument("--timeout", type=float, default=30.0, metavar="S",
-                   help="seconds each subprocess check may take (default 30)")
+                   help="seconds each subprocess check may take")
     return p
 
 

@@ -118,11 +118,15 @@ def check_display() -> None:
 
 def add_parser(sub, add_material_args, add_bake_args) -> None:
     """Register ``translume view`` on the CLI's subparsers (material/bake options shared with bake)."""
+    from app.scene_file import add_scene_args
+
     v = sub.add_parser("view", help="open the interactive relighting window (Open3D)")
     v.add_argument("mesh", nargs="?", default="teapot",
-                   help="bundled name (teapot, teapot-small, bunny) or a mesh file (default teapot)")
+                   help="bundled name (teapot, teapot-small, bunny), a mesh file, or a scene file (.toml; flags "
+                        "override it) (default: teapot)")
     add_material_args(v)
     add_bake_args(v)
+    add_scene_args(v)
     g = v.add_argument_group("view")
     g.add_argument("--env", default="park", help="environment name (see `translume envs`) or .ktx/.exr/.hdr file")
     g.add_argument("--env-rotate", type=float, default=0.0, help="environment rotation about +Y (degrees)")
@@ -132,7 +136,7 @@ def add_parser(sub, add_material_args, add_bake_args) -> None:
     g.add_argument("--texture", action="store_true", help="start with the marble texture on")
     g.add_argument("--width", type=int, default=1280, help="window width (pixels)")
     g.add_argument("--height", type=int, default=800, help="window height (pixels)")
-    g.add_argument("--screenshot-dir", default=".", help="where the screenshot button writes (default .)")
+    g.add_argument("--screenshot-dir", default=".", help="where the screenshot button writes")
     g.add_argument("--test-script", default=None, help=argparse_suppress())
     g.add_argument("--test-log", default=None, help=argparse_suppress())
 

@@ -1,4 +1,12 @@
-"""``translume render``: bake on demand (through the cache), relight, draw headless, write EXR/PNG.
+"""``translume render``: bake on demand (through the cache), relight, draw headless, write an image.
+
+Outputs: ``.exr`` linear float (RGBA with ``--alpha``, colour premultiplied), ``.png`` and
+``.tif`` tone-mapped 8-bit sRGB (RGBA with ``--alpha``, straight alpha), ``.jpg``
+tone-mapped (no alpha). ``--alpha`` drops the environment background: alpha is the
+coverage of the object and, when drawn, of the ground plane. ``--json`` prints one
+object: ``out``, ``format``, ``mesh``, ``material``, ``env``, ``env_rotate``,
+``components``, ``size``, ``exposure``, ``alpha``, ``camera`` (eye, target, up, fov) and
+``bake`` (the ``bake --json`` report).
 
 Camera and environment conventions: DESIGN.md section 4 (look-at camera in mesh
 units, vertical fov in degrees, image row 0 at the top; ``--env-rotate`` turns
@@ -21,31 +29,45 @@ def add_parser(sub) -> argparse.ArgumentParser:
     """Register ``render`` on the CLI's subparsers."""
     from app.cli import _add_bake_args, _add_material_args
 
-    p = sub.add_parser("render", help="relight a mesh under an environment and write an EXR or PNG image")
-    p.add_argument("mesh", help="bundled name (teapot, teapot-small, bunny) or a mesh file")
+    from app.cli import add_progress_arg
+    from app.scene_file import add_scene_args
+
+    p = sub.add_parser("render", help="relight a mesh under an environment and write an image (EXR, PNG, TIFF, JPEG)")
+    p.add_argument("mesh", help="bundled name (teapot, teapot-small, bunny), a mesh file, or a scene file "
+                                "(.toml; flags override it)")
     _add_material_args(p)
     _add_bake_args(p)
+    add_progress_arg(p)
+    add_scene_args(p)
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout (keys: app.render_cmd)")
     g = p.add_argument_group("render")
-    g.add_argument("--env", required=True, help="environment: bundled name (see `translume envs`) or .ktx/.exr/.hdr")
+    g.add_argument("--env", default=None,
+                   help="environment (required, here or in the scene file): bundled name (see `translume envs`) "
+                        "or .ktx/.exr/.hdr")
     g.add_argument("--env-rotate", type=float, default=0.0, metavar="DEG", help="rotate the environment about +Y")
     g.add_argument("--eye", nargs=3, type=float, metavar=("X", "Y", "Z"), help="camera position (mesh units)")
     g.add_argument("--target", nargs=3, type=float, metavar=("X", "Y", "Z"), help="point looked at")
-    g.add_argument("--up", nargs=3, type=float, metavar=("X", "Y", "Z"), help="up direction (default +Y)")
-    g.add_argument("--fov", type=float, default=None, metavar="DEG", help="vertical field of view (default 35)")
+    g.add_argument("--up", nargs=3, type=float, metavar=("X", "Y", "Z"), help="up direction (default: +Y)")
+    g.add_argument("--fov", type=float, default=None, metavar="DEG", help="vertical field of view (default: 35)")
     g.add_argument("--size", nargs=2, type=int, default=(640, 480), metavar=("W", "H"), help="image size")
     g.add_argument("--components", default=",".join(DEFAULT_COMPONENTS),
-                   help=f"comma list of {','.join(RENDER_COMPONENTS)} (default: {','.join(DEFAULT_COMPONENTS)}; "
-                        "single is skipped when the bake has none unless named)")
-    g.add_argument("--light-terms", type=int, default=256, metavar="L", help="lighting coefficients kept (default 256)")
+                   help=f"comma list of {','.join(RENDER_COMPONENTS)} "
+                        "(single is skipped when the bake has none unless named)")
+    g.add_argument("--light-terms", type=int, default=256, metavar="L", help="lighting coefficients kept")
     g.add_argument("--weighted", action="store_true", help="pick lighting terms weighted by transport energy")
     g.add_argument("--paper-path", action="store_true",
                    help="relight as the paper does: no exact key lights (sun) and no non-negative "
                         "projection (for comparisons; see docs/BENCHMARKS.md)")
     g.add_argument("--exposure", type=float, default=None, metavar="EV",
-                   help="PNG exposure in stops (default: automatic, the object's bright parts just below white)")
+                   help="exposure of the 8-bit formats in stops (default: automatic, the object's bright parts "
+                        "just below white)")
     g.add_argument("--texture", choices=("marble",), default=None, help="procedural texture on the object")
     g.add_argument("--samples", type=int, default=4, help="MSAA samples per pixel")
-    g.add_argument("--out", required=True, help="output FILE.exr (linear float) or FILE.png (tone-mapped)")
+    g.add_argument("--alpha", action="store_true",
+                   help="add an alpha channel from the object's coverage (the environment background is dropped; "
+                        "EXR, PNG, TIFF)")
+    g.add_argument("--out", required=True,
+                   help="output FILE.exr (linear float), FILE.png, FILE.tif or FILE.jpg (tone-mapped sRGB)")
     return p
 
 
@@ -110,21 +132,24 @@ def cmd_render(ns: argparse.Namespace) -> int:
     """Bake (cached), relight and write ``ns.out``."""
     import numpy as np
 
-    from app.cli import material_from, params_from
-    from app.imageio import auto_exposure, save_image
+    from app.cli import material_from, params_from, progress_from, say, store_from
+    from app.imageio import auto_exposure, check_image_path, save_image
     from app.lighting import LightingSource, lighting_cube, rotation_y
-    from app.progress import TerminalProgress
     from app.relight import RelightEngine, load_transport
     from app.render_gl import HeadlessRenderer
     from app.scene import GroundPlane, render_frame
     from assets.envmaps import load_environment
     from bake.pipeline import bake
-    from cache.store import CacheStore
 
     check_out_path(ns.out)
     out = Path(ns.out)
-    if out.suffix.lower() not in (".exr", ".png"):
-        raise TranslumeError(f"--out must end in .exr or .png, got {ns.out!r}")
+    try:
+        suffix = check_image_path(out, ns.alpha)
+    except TranslumeError as exc:
+        raise TranslumeError(f"--out: {exc}") from None
+    if ns.env is None:
+        raise TranslumeError("render needs an environment: --env NAME (or map = \"...\" under [environment] "
+                             "in the scene file)")
     if not out.parent.exists():
         raise TranslumeError(f"output folder {str(out.parent)!r} does not exist")
     explicit = ns.components != ",".join(DEFAULT_COMPONENTS)
@@ -140,8 +165,8 @@ def cmd_render(ns: argparse.Namespace) -> int:
     if ns.resolution != 32:
         raise TranslumeError(f"the relight engine works in the 6x32x32 lighting basis: --resolution must be 32 "
                              f"here, got {ns.resolution} (other resolutions are for `translume bake` only)")
-    result = bake(ns.mesh, material, params, unit_mm=ns.unit_mm, store=CacheStore(ns.cache_dir),
-                  force=ns.force, progress=TerminalProgress())
+    result = bake(ns.mesh, material, params, unit_mm=ns.unit_mm, store=store_from(ns),
+                  force=ns.force, progress=progress_from(ns))
     data = load_transport(result)
     if not explicit:
         comps = tuple(c for c in comps if c in ("plane", "specular") or c in data.groups)
@@ -152,16 +177,30 @@ def cmd_render(ns: argparse.Namespace) -> int:
     camera = make_camera(ns, data.vertices)
     background = lighting_cube(env, 256, rotation_y(ns.env_rotate)).astype(np.float32)
     plane = GroundPlane.for_mesh(data.vertices, data.triangles, not ns.no_shadows) if "plane" in comps else None
+    coverage = None
     with HeadlessRenderer() as renderer:
         img = render_frame(renderer, engine, camera, comps, env_cube=background, plane=plane,
-                           texture=ns.texture, samples=ns.samples)
+                           texture=ns.texture, samples=ns.samples, alpha=ns.alpha)
+    if ns.alpha:
+        img, coverage = img
     ev = ns.exposure
     if ev is None:
         shown = [c for c in comps if c != "plane"]
         ev = auto_exposure(engine.shade(camera.eye, shown)) if shown else auto_exposure(img)
-    save_image(out, img, ev)
-    note = f", exposure {ev:+.2f} EV" if out.suffix.lower() == ".png" else ""
-    print(f"rendered {ns.mesh} ({material.name}) under {ns.env} [{','.join(comps)}]{note} -> {out}")
+    save_image(out, img, ev, alpha=coverage)
+    if ns.json:
+        import json
+
+        print(json.dumps({"out": str(out), "format": suffix.lstrip("."), "mesh": ns.mesh, "material": material.name,
+                          "env": ns.env, "env_rotate": ns.env_rotate, "components": list(comps),
+                          "size": [camera.width, camera.height],
+                          "exposure": None if suffix == ".exr" else round(float(ev), 4), "alpha": bool(ns.alpha),
+                          "camera": {"eye": [float(x) for x in camera.eye], "target": [float(x) for x in camera.target],
+                                     "up": [float(x) for x in camera.up], "fov": float(camera.fov_deg)},
+                          "bake": result.report()}))
+        return 0
+    note = f", exposure {ev:+.2f} EV" if suffix != ".exr" else ""
+    say(ns, f"rendered {ns.mesh} ({material.name}) under {ns.env} [{','.join(comps)}]{note} -> {out}")
     return 0
 
 

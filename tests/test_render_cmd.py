@@ -59,7 +59,7 @@ def test_baseline_component_differs_from_scattering(tmp_path, cache_dir, capsys)
 
 @pytest.mark.parametrize("args,msg", [
     (["--components", "glitter"], "unknown component"),
-    (["--out", "x.jpg"], ".exr or .png"),
+    (["--out", "x.gif"], ".gif"),
     (["--env", "no-such-env"], "unknown environment"),
     (["--size", "0", "10"], "--size"),
     (["--light-terms", "0"], "--light-terms"),
