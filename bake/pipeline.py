@@ -1,12 +1,20 @@
 """The bake: mesh -> samples -> visibility -> irradiance transport -> octree -> per-vertex T_d.
 
-Two cache stages (DESIGN.md section 6):
+Cache stages (DESIGN.md section 6); every stage is built under its key's lock, so
+concurrent identical bakes compute each stage once, and every entry is a pure function
+of its key:
 
+* ``geometry``: the mesh source (file bytes or generator, loader version, unit) ->
+  :func:`bake.mesh.geometry_id` of the loaded, repaired arrays, the object's size and
+  the loader's remarks (no arrays); lets a cache hit skip loading the mesh.  Every other
+  key is built from the geometry id, so one geometry saved as OBJ, PLY, STL or glTF
+  shares one bake.
 * ``irradiance``: Poisson samples and their compressed irradiance transport
   vectors; depends on geometry, spacing, cube resolution, eta, terms, bits,
-  shadows and dither (with its seed) - not on the scattering coefficients, so a material change
-  reuses it.  A cached entry of the same geometry with a finer spacing (at
-  most 2x finer) is also accepted.
+  shadows and dither (with its seed) - not on the scattering coefficients, so a material
+  change with the same sample spacing reuses it.  (Until bake version 7 a cached entry
+  with a finer spacing was also accepted, which made the content depend on the cache's
+  history; it no longer is.)
 * ``transport``: the per-vertex multiple-scattering vectors for one material.
 * ``vertex-visibility``: per-vertex 6x16x16 visibility (``vis16``, packed bits) and
   thickness along -n (``thickness``, mm); geometry only (mesh, unit, shadows), so
@@ -32,11 +40,18 @@ from .material import Material
 from .progress import NullProgress, Progress
 
 #: Bumped whenever the numbers a bake produces change meaning.
-BAKE_VERSION = 7
+#: 8: keys on the loaded geometry (bake.mesh.geometry_id, float32 positions, loader 2),
+#: no reuse of finer samplings.
+BAKE_VERSION = 8
+GEOMETRY_STAGE = "geometry"
 IRRADIANCE_STAGE = "irradiance"
 TRANSPORT_STAGE = "transport"
 VERTEX_VIS_STAGE = "vertex-visibility"
 SINGLE_STAGE = "single"
+#: An object smaller than this many sample spacings is refused (no useful sampling).
+MIN_SPACINGS_ACROSS = 3.0
+#: An object larger than this many mean free paths gets a warning (it looks opaque).
+MAX_FREE_PATHS_ACROSS = 1e4
 #: BakeParams fields that only affect the single-scattering stage (not the transport key).
 SINGLE_FIELDS = ("single", "phase_terms", "single_samples", "single_terms")
 
@@ -169,6 +184,8 @@ class BakeResult:
     entry: object = None  # cache.store.Entry of the transport stage
     extra: dict = field(default_factory=dict)
     single: object = None  # cache.store.Entry of the single stage (None with single=False)
+    size_mm: tuple = ()  # bounding-box size of the object (x, y, z) in mm
+    mesh_notes: tuple = ()  # the loader's remarks (open mesh, glTF units, ...)
 
     def report(self) -> dict:
         """The JSON-able summary printed by ``translume bake --json``."""
@@ -182,6 +199,8 @@ class BakeResult:
                         "phase_terms": m["phase_terms"], "phase_error": m["phase_error"]})
         else:
             out.update({"single_path": None, "single_bytes": 0, "phase_terms": 0, "phase_error": None})
+        out["size_mm"] = [round(float(x), 6) for x in self.size_mm]
+        out["mesh_notes"] = list(self.mesh_notes)
         out.update(self.extra)
         return out
 
@@ -227,6 +246,7 @@ def default_spacing(material: Material) -> float:
 
 
 def _geometry_group(mesh_id: bytes, unit_mm: float, material: Material, params: BakeParams) -> str:
+    """Everything of an irradiance key but the spacing (``mesh_id``: the geometry id)."""
     from cache.store import make_key
 
     return make_key("irradiance-group", BAKE_VERSION, mesh_id, unit_mm, params.resolution,
@@ -235,7 +255,8 @@ def _geometry_group(mesh_id: bytes, unit_mm: float, material: Material, params: 
 
 
 def transport_key(mesh_id: bytes, unit_mm: float, material: Material, params: BakeParams) -> str:
-    """Content address of the per-vertex transport (computable without loading the mesh)."""
+    """Content address of the per-vertex transport; ``mesh_id`` is the geometry id
+    (:func:`bake.mesh.geometry_id`, cached in the ``geometry`` stage)."""
     from cache.store import make_key
 
     return make_key("transport", BAKE_VERSION, mesh_id, unit_mm, material.to_dict() | {"name": ""},
@@ -304,7 +325,7 @@ def vertex_visibility_key(mesh_id: bytes, unit_mm: float, params: BakeParams) ->
 
 
 def single_key(mesh_id: bytes, unit_mm: float, material: Material, params: BakeParams) -> str:
-    """Content address of the single-scattering stage (computable without loading the mesh)."""
+    """Content address of the single-scattering stage (``mesh_id``: the geometry id)."""
     from cache.store import make_key
 
     return make_key(SINGLE_STAGE, BAKE_VERSION, vertex_visibility_key(mesh_id, unit_mm, params),
@@ -386,6 +407,79 @@ def build_single(mesh, material: Material, params: BakeParams, vis, clock: _Cloc
     return arrays, meta
 
 
+def geometry_key(mesh_spec: str, unit_mm: float | None) -> str:
+    """Key of the ``geometry`` stage: the source identity (file bytes or generator,
+    loader version, unit; :func:`bake.mesh.mesh_identity`) and whether a unit was given."""
+    from cache.store import make_key
+
+    from .mesh import mesh_identity
+
+    # whether the unit was given: a glTF without --unit-mm carries a note about metres
+    return make_key(GEOMETRY_STAGE, BAKE_VERSION, mesh_identity(mesh_spec, unit_mm), unit_mm is None)
+
+
+def _geometry_meta_ok(meta: dict) -> bool:
+    """A ``geometry`` entry as this bake writes it (anything else is rebuilt)."""
+    gid, size = meta.get("geometry_id"), meta.get("size_mm")
+    return (isinstance(gid, str) and len(gid) == 64 and all(c in "0123456789abcdef" for c in gid)
+            and isinstance(size, list) and len(size) == 3
+            and all(isinstance(x, (int, float)) and np.isfinite(x) and x >= 0 for x in size)
+            and all(isinstance(meta.get(k), list) and all(isinstance(n, str) for n in meta[k])
+                    for k in ("remarks", "repairs")))
+
+
+def _geometry(mesh_spec: str, unit_mm: float | None, store, force: bool, clock: "_Clock"):
+    """(geometry id, geometry meta, the loaded Mesh or None when the cached id was used)."""
+    from bake.errors import CacheError
+
+    from .mesh import geometry_id, load_mesh
+
+    key = geometry_key(mesh_spec, unit_mm)
+    if not force:
+        e = store.load(GEOMETRY_STAGE, key)
+        if e is not None and _geometry_meta_ok(e.meta):
+            return bytes.fromhex(e.meta["geometry_id"]), e.meta, None
+    mesh = clock.run("mesh", None, load_mesh, mesh_spec, unit_mm)
+    gid = geometry_id(mesh)
+    meta = {"geometry_id": gid.hex(), "mesh": mesh.name, "vertices": mesh.n_vertices,
+            "triangles": mesh.n_triangles, "unit_mm": mesh.unit_mm,
+            "size_mm": [float(x) for x in mesh.extent_mm],
+            "remarks": list(mesh.remarks), "repairs": list(mesh.repairs)}
+    try:
+        meta = dict(store.save(GEOMETRY_STAGE, key, {}, meta).meta)
+    except CacheError:
+        pass  # a read-only cache: computed again next time (a bake checks writability itself)
+    return gid, meta, mesh
+
+
+def suggest_unit_mm(unit_mm: float, size_mm: float, target_mm: float = 100.0) -> float:
+    """A --unit-mm (a power of ten times the current one) that makes an object of
+    ``size_mm`` about ``target_mm`` across (metres: 1000, cm: 10, ...)."""
+    return float(unit_mm) * 10.0 ** round(np.log10(target_mm / size_mm))
+
+
+def check_scale(where: str, size_mm: float, unit_mm: float, material: Material,
+                requested_spacing_mm: float, explicit_spacing: bool) -> None:
+    """Refuse an object too small to sample, warn about one so large that it looks opaque;
+    both name a --unit-mm that would make the object about 10 cm across."""
+    from .errors import MeshError
+
+    if not size_mm > 0:
+        return
+    sug = suggest_unit_mm(unit_mm, size_mm)
+    hint = f"--unit-mm {sug:g} makes it {size_mm * sug / unit_mm:.3g} mm"
+    if size_mm < MIN_SPACINGS_ACROSS * requested_spacing_mm:
+        what = "--spacing" if explicit_spacing else "the material's mean free path"
+        raise MeshError(f"{where}: the object is only {size_mm:.3g} mm across, less than "
+                        f"{MIN_SPACINGS_ACROSS:g} sample spacings ({requested_spacing_mm:.3g} mm, {what}); "
+                        f"if one mesh unit is not {unit_mm:g} mm, {hint} (or pass a finer --spacing)")
+    mfp = default_spacing(material)
+    if size_mm > MAX_FREE_PATHS_ACROSS * mfp:
+        warnings.warn(f"{where}: the object is {size_mm:.3g} mm across, over {MAX_FREE_PATHS_ACROSS:.0e} "
+                      f"mean free paths ({mfp:.3g} mm): the light diffuses through a negligible part of it and "
+                      f"it looks opaque; if one mesh unit is not {unit_mm:g} mm, {hint}", stacklevel=3)
+
+
 def bake(mesh_spec: str, material: Material, params: BakeParams = BakeParams(), *,
          unit_mm: float | None = None, store=None, force: bool = False,
          progress: Progress | None = None) -> BakeResult:
@@ -395,18 +489,27 @@ def bake(mesh_spec: str, material: Material, params: BakeParams = BakeParams(), 
     ``params.single`` is False.
     mesh_spec : bundled mesh name or file path; unit_mm : mm per mesh unit
     store     : cache.store.CacheStore (default location when None)
+    The loader's remarks (open mesh, glTF units) go to ``progress.message`` as
+    ``note: ...`` lines.  A cache folder that is not a folder, or (when anything is to be
+    built) not writable, is a CacheError before any work.
     """
     from cache.store import CacheStore
 
-    from .mesh import load_mesh, mesh_identity
+    from .mesh import load_mesh
 
     t_start = time.perf_counter()
     progress = progress or NullProgress()
     store = store or CacheStore()
+    store.check_folder()
     unit = 1.0 if unit_mm is None else float(unit_mm)
-    mesh_id = mesh_identity(mesh_spec, unit_mm)
-    tkey = transport_key(mesh_id, unit, material, params)
-    skey = single_key(mesh_id, unit, material, params) if params.single else None
+    clock = _Clock(progress)
+    gid, geom, mesh = _geometry(mesh_spec, unit_mm, store, force, clock)
+    remarks = tuple(geom["remarks"])
+    for note in remarks:
+        progress.message(f"note: {mesh_spec}: {note}")
+    size = tuple(float(x) for x in geom["size_mm"])
+    tkey = transport_key(gid, unit, material, params)
+    skey = single_key(gid, unit, material, params) if params.single else None
     entry = sentry = None
     if not force:
         entry = store.load(TRANSPORT_STAGE, tkey)
@@ -420,102 +523,117 @@ def bake(mesh_spec: str, material: Material, params: BakeParams = BakeParams(), 
         return BakeResult(str(entry.path), True, time.perf_counter() - t_start, stages,
                           m["vertices"], m["triangles"], m["samples"],
                           entry.nbytes + (sentry.nbytes if sentry is not None else 0), entry,
-                          single=sentry)
+                          single=sentry, size_mm=size, mesh_notes=remarks)
 
-    clock = _Clock(progress)
-    mesh = clock.run("mesh", None, load_mesh, mesh_spec, unit_mm)
+    store.check_writable()  # before any work, not after it
+    if mesh is None:
+        mesh = clock.run("mesh", None, load_mesh, mesh_spec, unit_mm)
     if entry is None:
-        entry = _bake_multiple(mesh, mesh_id, unit, material, params, store, force, clock, tkey)
+        entry = _bake_multiple(mesh, gid, unit, material, params, store, force, clock, tkey, mesh_spec)
     else:
         for name, st in entry.meta["stages"].items():
             if name != "mesh":
                 clock.stages[name] = dict(st, reused=True)
     if skey is not None and sentry is None:
-        sentry = _bake_single(mesh, mesh_id, unit, material, params, store, force, clock, skey)
+        sentry = _bake_single(mesh, gid, unit, material, params, store, force, clock, skey)
     elif sentry is not None:
         for name, st in sentry.meta["stages"].items():
             clock.stages[name] = dict(st, reused=True)
     m = entry.meta
     return BakeResult(str(entry.path), False, time.perf_counter() - t_start, clock.stages,
                       m["vertices"], m["triangles"], m["samples"],
-                      entry.nbytes + (sentry.nbytes if sentry is not None else 0), entry, single=sentry)
+                      entry.nbytes + (sentry.nbytes if sentry is not None else 0), entry, single=sentry,
+                      size_mm=size, mesh_notes=remarks)
+
+
+def _reuse_stages(clock: _Clock, entry, skip: tuple[str, ...] = ()) -> None:
+    """Record the stages of an entry another process built while this one waited."""
+    for name, st in entry.meta.get("stages", {}).items():
+        if name not in skip:
+            clock.stages[name] = dict(st, reused=True)
 
 
 def _bake_single(mesh, mesh_id: bytes, unit: float, material: Material, params: BakeParams, store,
                  force: bool, clock: _Clock, skey: str):
-    """Build (reusing the vertex-visibility entry when cached) and save the single stage."""
+    """Build (reusing the vertex-visibility entry when cached) and save the single stage,
+    under the single key's lock (a concurrent identical bake waits and gets a hit)."""
     vkey = vertex_visibility_key(mesh_id, unit, params)
     mark = set(clock.stages)
 
     def build_vis():
         return build_vertex_visibility(mesh, params, clock)
 
-    vis, hit = store.get_or_build(VERTEX_VIS_STAGE, vkey, build_vis, force=force)
+    def build():
+        vis, hit = store.get_or_build(VERTEX_VIS_STAGE, vkey, build_vis, force=force)
+        if hit:
+            for name in ("thickness", "vertex-visibility"):
+                clock.reused(name)
+        if len(vis.arrays["thickness"]) != len(mesh.vertices) or \
+                vis.arrays["vis16"].shape != (len(mesh.vertices), 192):
+            # a foreign or inconsistent entry under this key: report it and rebuild, never use it
+            clock.progress.message(f"cache entry {VERTEX_VIS_STAGE}/{vkey[:16]} does not match the mesh "
+                                   f"({len(vis.arrays['thickness'])} vertices, the mesh {len(mesh.vertices)}); "
+                                   "rebuilding it")
+            vis, _ = store.get_or_build(VERTEX_VIS_STAGE, vkey, build_vis, force=True)
+        arrays, meta = build_single(mesh, material, params, vis, clock)
+        meta["stages"] = {k: v for k, v in clock.stages.items() if k not in mark}
+        return arrays, meta
+
+    sentry, hit = store.get_or_build(SINGLE_STAGE, skey, build, compress={"ss_index", "bl_index"}, force=force)
     if hit:
-        for name in ("thickness", "vertex-visibility"):
-            clock.reused(name)
-    if len(vis.arrays["thickness"]) != len(mesh.vertices) or vis.arrays["vis16"].shape != (len(mesh.vertices), 192):
-        # a foreign or inconsistent entry under this key: report it and rebuild, never use it
-        clock.progress.message(f"cache entry {VERTEX_VIS_STAGE}/{vkey[:16]} does not match the mesh "
-                               f"({len(vis.arrays['thickness'])} vertices, the mesh {len(mesh.vertices)}); "
-                               "rebuilding it")
-        vis, _ = store.get_or_build(VERTEX_VIS_STAGE, vkey, build_vis, force=True)
-    arrays, meta = build_single(mesh, material, params, vis, clock)
-    meta["stages"] = {k: v for k, v in clock.stages.items() if k not in mark}
-    return store.save(SINGLE_STAGE, skey, arrays, meta, compress={"ss_index", "bl_index"})
+        _reuse_stages(clock, sentry)
+    return sentry
 
 
 def _bake_multiple(mesh, mesh_id: bytes, unit: float, material: Material, params: BakeParams, store,
-                   force: bool, clock: _Clock, tkey: str):
-    """The multiple-scattering stages (irradiance, transport); returns the transport entry."""
+                   force: bool, clock: _Clock, tkey: str, where: str | None = None):
+    """The multiple-scattering stages (irradiance, transport) under their keys' locks;
+    returns the transport entry.  The irradiance key names its spacing exactly: an entry
+    is a pure function of its key, whatever else the cache holds."""
     from cache.store import make_key
 
     from .sampling import effective_spacing, surface_area
 
     progress = clock.progress
     requested = params.spacing_mm or default_spacing(material)
+    check_scale(where or mesh.name, float(np.max(mesh.extent_mm)), unit, material, requested,
+                params.spacing_mm is not None)
     area = surface_area(mesh.vertices_mm, mesh.triangles)
     spacing, coarsened = effective_spacing(area, requested, params.max_samples)
-    if coarsened:
-        radius = float(1.0 / np.max(material.sigma_tr))  # narrowest channel's diffusion radius
-        progress.message(f"sample spacing coarsened from {requested:.4g} mm to {spacing:.4g} mm "
-                         f"to stay within {params.max_samples} samples (raise --max-samples); quality drops: "
-                         f"the narrowest diffusion radius 1/sigma_tr = {radius:.3g} mm now spans "
-                         f"{radius / spacing:.2g} sample spacings instead of {radius / requested:.2g}, and the "
-                         "multiple scattering turns blotchy (see 'Coarse sampling' in docs/BENCHMARKS.md)")
     group = _geometry_group(mesh_id, unit, material, params)
     ikey = make_key(IRRADIANCE_STAGE, group, spacing)
-    irr = None
-    if not force:
-        # A cached finer sampling of the same geometry (at most 2x finer) is also good enough.
-        cands = store.find(IRRADIANCE_STAGE, lambda m: m.get("group") == group
-                           and 0.5 * spacing <= m.get("spacing_mm", -1) <= spacing)
-        if not any(c.key == ikey for c in cands):
-            for cand in sorted(cands, key=lambda c: -c.meta["spacing_mm"]):
-                irr = store.load(IRRADIANCE_STAGE, cand.key)
-                if irr is not None:
-                    break
 
     def build_irr():
         arrays, meta = build_irradiance(mesh, material, params, spacing, clock)
         meta["group"] = group
         return arrays, meta
 
-    hit = irr is not None
-    if irr is None:
+    def build():
+        if coarsened:
+            radius = float(1.0 / np.max(material.sigma_tr))  # narrowest channel's diffusion radius
+            progress.message(f"sample spacing coarsened from {requested:.4g} mm to {spacing:.4g} mm "
+                             f"to stay within {params.max_samples} samples (raise --max-samples); quality drops: "
+                             f"the narrowest diffusion radius 1/sigma_tr = {radius:.3g} mm now spans "
+                             f"{radius / spacing:.2g} sample spacings instead of {radius / requested:.2g}, and the "
+                             "multiple scattering turns blotchy (see 'Coarse sampling' in docs/BENCHMARKS.md)")
         irr, hit = store.get_or_build(IRRADIANCE_STAGE, ikey, build_irr, compress={"e_index"}, force=force)
-    if hit:
-        for name in ("sampling", "visibility", "irradiance"):
-            clock.reused(name)
+        if hit:
+            for name in ("sampling", "visibility", "irradiance"):
+                clock.reused(name)
+        arrays, meta = _integrate(mesh, material, params, irr, clock)
+        meta.update({"stages": dict(clock.stages), "vertices": int(len(mesh.vertices)),
+                     "triangles": int(len(mesh.triangles)), "samples": int(irr.meta["samples"]),
+                     "irradiance_key": irr.key, "spacing_mm": irr.meta["spacing_mm"],
+                     "material": material.to_dict(), "params": params.key_dict(),
+                     "mesh": mesh.name, "unit_mm": unit,
+                     "size_mm": [float(x) for x in mesh.extent_mm],
+                     "description": describe(mesh, material, params)})
+        return arrays, meta
 
-    arrays, meta = _integrate(mesh, material, params, irr, clock)
-    meta.update({"stages": dict(clock.stages), "vertices": int(len(mesh.vertices)),
-                 "triangles": int(len(mesh.triangles)), "samples": int(irr.meta["samples"]),
-                 "irradiance_key": irr.key, "spacing_mm": irr.meta["spacing_mm"],
-                 "material": material.to_dict(), "params": params.key_dict(),
-                 "mesh": mesh.name, "unit_mm": unit,
-                 "description": describe(mesh, material, params)})
-    return store.save(TRANSPORT_STAGE, tkey, arrays, meta, compress={"td_index"})
+    entry, hit = store.get_or_build(TRANSPORT_STAGE, tkey, build, compress={"td_index"}, force=force)
+    if hit:
+        _reuse_stages(clock, entry, skip=("mesh",))
+    return entry
 
 
 def profile_lookup(vertices_mm: np.ndarray, points: np.ndarray, material: Material, profile: str):

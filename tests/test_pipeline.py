@@ -138,13 +138,13 @@ def test_hierarchy_selection_keeps_the_largest_unique_coefficients():
 
 
 def test_foreign_vertex_visibility_entry_is_rebuilt_not_used(tmp_path):
-    from bake.mesh import mesh_identity
+    from bake.mesh import geometry_id
     from bake.pipeline import VERTEX_VIS_STAGE, vertex_visibility_key
     from cache.store import CacheStore
 
     store = CacheStore(tmp_path / "c")
     params = BakeParams(max_samples=800)
-    vkey = vertex_visibility_key(mesh_identity("teapot-small", None), 1.0, params)
+    vkey = vertex_visibility_key(geometry_id(load_mesh("teapot-small")), 1.0, params)
     store.save(VERTEX_VIS_STAGE, vkey, {"vis16": np.zeros((7, 192), np.uint8),
                                         "thickness": np.ones(7, np.float32)}, {"vertices": 7})
     messages = []
