@@ -275,7 +275,8 @@ def cmd_bake(ns: argparse.Namespace) -> int:
         print(json.dumps(res.report()))
     else:
         state = "cache hit" if res.cache_hit else "baked"
-        say(ns, f"{state}: {ns.mesh} in {material.name}, {res.vertices} vertices, {res.samples} samples, "
+        size = " x ".join(f"{x:.4g}" for x in res.size_mm)
+        say(ns, f"{state}: {ns.mesh} in {material.name}, {size} mm, {res.vertices} vertices, {res.samples} samples, "
                 f"{res.bytes / 1e6:.1f} MB, {res.seconds:.2f} s\n{res.cache_path}")
     return 0
 
