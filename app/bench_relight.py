@@ -56,7 +56,7 @@ def add_parser(bsub) -> None:
     p.add_argument("--repeats", type=int, default=20)
     p.add_argument("--reference", type=int, default=1000, metavar="N",
                    help="vertices for the compression error against the untruncated transport "
-                        "(default 1000; 0 skips it)")
+                        "(0 skips it)")
     p.add_argument("--json", action="store_true")
 
 
