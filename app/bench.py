@@ -26,7 +26,7 @@ def machine_info() -> dict:
 
 def bench_bake(ns, material, params) -> int:
     """Bake ``ns.mesh`` from an empty cache (a temporary one unless --cache-dir) and report."""
-    from app.progress import TerminalProgress
+    from app.cli import progress_from
     from bake.pipeline import bake
     from cache.store import CacheStore
 
@@ -34,7 +34,7 @@ def bench_bake(ns, material, params) -> int:
         store = CacheStore(ns.cache_dir or tmp)
         t0 = time.perf_counter()
         res = bake(ns.mesh, material, params, unit_mm=ns.unit_mm, store=store, force=True,
-                   progress=TerminalProgress())
+                   progress=progress_from(ns))
         wall = time.perf_counter() - t0
         total_bytes = store.total_bytes()
     st = res.stages
