@@ -52,7 +52,8 @@ def test_teapot_counts_like_paper_table_1(teapot):
 def test_teapot_small_size(teapot_small):
     assert 2000 <= teapot_small.n_vertices <= 8000
     v, t = tp.teapot_mesh(TEAPOT_SMALL_N)
-    np.testing.assert_array_equal(teapot_small.vertices, v)  # nothing left to repair
+    # nothing left to repair; the loader keeps float32 precision (bake.mesh)
+    np.testing.assert_array_equal(teapot_small.vertices, v.astype(np.float32).astype(np.float64))
     np.testing.assert_array_equal(teapot_small.triangles, t)
 
 
@@ -60,11 +61,12 @@ def test_teapot_small_size(teapot_small):
 def test_teapot_placement(request, fixture, tol):
     m = request.getfixturevalue(fixture)
     lo, hi = m.bbox_mm
-    assert 100.0 - tol <= hi[0] - lo[0] <= 100.0 + 1e-9  # largest horizontal extent = 100 mm
+    f32 = 1e-5  # the loader rounds positions to float32 (~6e-8 relative)
+    assert 100.0 - tol <= hi[0] - lo[0] <= 100.0 + f32  # largest horizontal extent = 100 mm
     assert hi[2] - lo[2] < hi[0] - lo[0]
-    assert lo[1] == pytest.approx(0.0, abs=1e-9)  # resting on y = 0
-    assert hi[1] == pytest.approx(3.15 * SCALE, abs=1e-6)  # knob top
-    assert (lo[2] + hi[2]) / 2 == pytest.approx(0.0, abs=1e-9)
+    assert lo[1] == pytest.approx(0.0, abs=f32)  # resting on y = 0
+    assert hi[1] == pytest.approx(3.15 * SCALE, abs=f32)  # knob top
+    assert (lo[2] + hi[2]) / 2 == pytest.approx(0.0, abs=f32)
     assert abs((lo[0] + hi[0]) / 2) < tol
     # +Y up, spout to +X: the spout tip is high, the handle on the -X side
     tip = m.vertices[np.argmax(m.vertices[:, 0])]
@@ -106,13 +108,13 @@ def test_boundary_loops_lie_where_the_teapot_is_open(teapot_small):
     found = []
     for loop in loops:
         x, y, z = p_all[loop].T
-        if np.allclose(z, 2.4, atol=1e-9) and np.ptp(np.hypot(x, y)) < 0.01:
+        if np.allclose(z, 2.4, atol=1e-6) and np.ptp(np.hypot(x, y)) < 0.01:  # float32 positions
             r = np.hypot(x, y).mean()
             found.append("rim" if abs(r - 1.4) < 0.01 else "lid" if abs(r - 1.3) < 0.01 else "?")
             continue
         for part, segs in ends.items():
             for (x0, z0), (x1, z1) in segs:
-                if np.abs((x - x0) * (z1 - z0) - (z - z0) * (x1 - x0)).max() < 1e-9:
+                if np.abs((x - x0) * (z1 - z0) - (z - z0) * (x1 - x0)).max() < 1e-6:
                     found.append(part)
     assert sorted(found) == ["handle", "handle", "lid", "rim", "spout", "spout"]
 
