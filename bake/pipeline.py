@@ -444,7 +444,8 @@ def _geometry(mesh_spec: str, unit_mm: float | None, store, force: bool, clock: 
     meta = {"geometry_id": gid.hex(), "mesh": mesh.name, "vertices": mesh.n_vertices,
             "triangles": mesh.n_triangles, "unit_mm": mesh.unit_mm,
             "size_mm": [float(x) for x in mesh.extent_mm],
-            "remarks": list(mesh.remarks), "repairs": list(mesh.repairs)}
+            "remarks": list(mesh.remarks), "repairs": list(mesh.repairs),
+            "description": describe(mesh, None, None)}
     try:
         meta = dict(store.save(GEOMETRY_STAGE, key, {}, meta).meta)
     except CacheError:
