@@ -708,6 +708,8 @@ def cmd_reference(ns: argparse.Namespace) -> int:
     if getattr(ns, "verbose", 0):
         for note in res.notes:
             progress.message(note)
+    if getattr(ns, "quiet", False):
+        return 0
     print(f"reference {ns.mesh} ({material.name}) under {ns.env}: {res.spp} spp with Mitsuba {res.variant}, "
           f"{res.seconds:.1f} s ({res.seconds / res.spp:.3g} s/spp) -> {out}" + (f", mask {ns.mask}" if ns.mask else ""))
     return 0
