@@ -153,7 +153,8 @@ def quality_scenes(mesh_name: str, material, params, lights, components, light_t
     a = irr.arrays
     if "multiple" in components and data.has_multiple:
         exact["multiple"] = exact_multiple(mesh, a["points"], a["normals"], a["areas"], mat,
-                                           bp.get("profile", "dipole"), cubes, float(irr.meta["offset_mm"]), shadows)
+                                           bp.get("profile", "dipole"), cubes, float(irr.meta["offset_mm"]), shadows,
+                                           spacing_mm=spacing)
     if "single" in components and data.has_single:
         thick = vertex_thickness(v, mesh.triangles, v, nrm, offset, diag)
         exact["single"] = exact_single(mesh, nrm, thick, mat, cubes, eye, offset, shadows)

@@ -8,7 +8,8 @@ units.  ``cubes`` is (S, 6, R, R, 3): S lighting cubes of texel-average radiance
 expensive part, is traced once for all of them.
 
 * :func:`exact_multiple`: ``<T_d[v], L> = sum_i R_d(|x_v - x_i|) A_i E_i(L)`` over
-  *every* surface sample of the bake (no octree), with the sample irradiance
+  *every* surface sample of the bake (no octree; the oriented "thin-*" profiles use
+  ``bake.profiles.evaluate_oriented`` with the vertex and sample normals), with the sample irradiance
   ``E_i(L) = sum_j F_t(eta, n_i . w_j) V(x_i, w_j) max(0, n_i . w_j) dw_j L_j`` from
   visibility traced again at the full lighting resolution (no wavelet truncation, no
   quantisation, all lighting texels).  (S, V, 3), the engine's ``products["multiple"]``.
@@ -81,9 +82,14 @@ def sample_irradiance(mesh, points, normals, eta: float, cubes, offset: float, s
 
 
 def exact_multiple(mesh, points, normals, areas, material, profile: str, cubes, offset: float,
-                   shadows: bool = True, progress=None) -> np.ndarray:
-    """(S, V, 3) brute-force multiple-scattering products of every mesh vertex (module docstring)."""
-    from bake.profiles import evaluate_profile, profile_params
+                   shadows: bool = True, progress=None, spacing_mm: float | None = None) -> np.ndarray:
+    """(S, V, 3) brute-force multiple-scattering products of every mesh vertex (module docstring).
+
+    ``spacing_mm``: the bake's sample spacing, for the same near-field disk rule as the
+    hierarchy (``bake.hierarchy.near_field``); None: a point rule everywhere.
+    """
+    from bake.hierarchy import apply_near_field, near_field
+    from bake.profiles import evaluate_oriented, evaluate_profile, profile_params
 
     c = _cubes(cubes)
     src = sample_irradiance(mesh, points, normals, material.eta, c, offset, shadows) * areas[:, None, None]
@@ -91,10 +97,18 @@ def exact_multiple(mesh, points, normals, areas, material, profile: str, cubes, 
     v = mesh.vertices_mm
     out = np.zeros((len(c), len(v), 3))
     pts = np.asarray(points, np.float64)
-    for lo in range(0, len(v), CHUNK):
-        hi = min(len(v), lo + CHUNK)
-        d = np.sqrt(np.maximum(0.0, ((v[lo:hi, None, :] - pts[None, :, :]) ** 2).sum(-1)))
-        rd = evaluate_profile(pp, d)  # (n, N, 3)
+    vn = np.asarray(mesh.vertex_normals, np.float64)
+    sn = np.asarray(normals, np.float64)
+    step = max(1, CHUNK // 16) if pp.oriented else CHUNK  # (n, N, 3, 3) temporaries
+    for lo in range(0, len(v), step):
+        hi = min(len(v), lo + step)
+        if pp.oriented:
+            rd = evaluate_oriented(pp, v[lo:hi, None, :], vn[lo:hi, None, :], pts[None, :, :], sn[None, :, :])
+        else:
+            d = np.sqrt(np.maximum(0.0, ((v[lo:hi, None, :] - pts[None, :, :]) ** 2).sum(-1)))
+            rd = evaluate_profile(pp, d)  # (n, N, 3)
+        if spacing_mm is not None:
+            rd = apply_near_field(rd, near_field(pp, spacing_mm), v[lo:hi], vn[lo:hi], pts, sn, areas)
         out[:, lo:hi] = np.einsum("vnc,nsc->svc", rd, src)
         if progress is not None:
             progress(hi - lo)

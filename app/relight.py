@@ -478,6 +478,10 @@ class TransportData:
     sigma_s: np.ndarray | None = None
     sigma_t: np.ndarray | None = None
     g: float = 0.0
+    #: (M + 1, 3) factor of the multiple term against the view cosine, c = m / M
+    #: (:func:`multiple_view_table`: the first order taken out of the diffusion term
+    #: for the profiles that add single scattering without counting it twice); None: 1
+    multiple_view: np.ndarray | None = None
 
     @property
     def has_key_lights(self) -> bool:
@@ -594,6 +598,19 @@ def load_transport(result) -> TransportData:
     if extra and (extra["vis16"].shape != (nv, 192) or extra["thickness"].shape != (nv,)
                   or not np.all(np.isfinite(extra["thickness"]))):
         raise TransportError("the single entry's vis16/thickness do not match the mesh; rebake with --force")
+    profile = str((m.get("params") or {}).get("profile", "dipole"))
+    if "single" in groups and mat and "total_reflectance" in m:
+        from bake.profiles import SUBTRACTS_SINGLE
+
+        if profile in SUBTRACTS_SINGLE:
+            from bake.material import Material
+
+            try:
+                material = Material(tuple(mat["sigma_s_prime"]), tuple(mat["sigma_a"]), eta=eta,
+                                    g=float(mat.get("g", 0.0)))
+                extra["multiple_view"] = multiple_view_table(material, m["total_reflectance"])
+            except (KeyError, TypeError, ValueError) as exc:
+                raise TransportError(f"unusable bake: material record {exc}; rebake with --force") from None
     return TransportData(np.asarray(a["vertices"], np.float32), _unit(a["normals"]),
                          np.asarray(a["triangles"], np.int32), eta, mat, groups, K, view, albedo,
                          name=str(m.get("mesh", "")), **extra)
@@ -652,7 +669,7 @@ def _tap_last(table, face, r0, c0, r1, c1, fx, fy, k):
 
 
 @njit(cache=True, parallel=True, error_model="numpy", boundscheck=False, fastmath=True)
-def _shade_kernel(pos, nrm, eye, eta, ms, ss, view, bl, albedo, spec, spec_rot, flags, fresnel, out):
+def _shade_kernel(pos, nrm, eye, eta, ms, ss, view, bl, albedo, spec, spec_rot, flags, fresnel, msview, out):
     """Per-vertex view-dependent combination (see the module docstring), all float32.
 
     pos, nrm (V, 3), eye (3,), albedo (3,), spec_rot (3, 3), fresnel: float32 arrays;
@@ -661,8 +678,12 @@ def _shade_kernel(pos, nrm, eye, eta, ms, ss, view, bl, albedo, spec, spec_rot, 
     a cache line); spec_rot maps a world direction into the frame spec was filtered
     in; fresnel (N + 1,) F_r(eta, c) at c = m / N (linear interpolation, see
     :func:`fresnel_table`); empty: the exact formula per vertex (float64, cast).
+    msview (M + 1, 3) per-channel factor of the multiple term at c = m / M (linear
+    interpolation; :func:`multiple_view_table`), one row of ones for none.
     """
     nv = pos.shape[0]
+    nm = msview.shape[0] - 1
+    nmf = np.float32(nm)
     K = view.shape[3]
     rv = view.shape[1]
     rs = spec.shape[1]
@@ -699,9 +720,17 @@ def _shade_kernel(pos, nrm, eye, eta, ms, ss, view, bl, albedo, spec, spec_rot, 
         r2 = _F0
         if f_mul:
             s = ft * inv_pi
-            r0 += s * ms[i, 0]
-            r1 += s * ms[i, 1]
-            r2 += s * ms[i, 2]
+            if nm > 0:
+                xm = c * nmf
+                mm = min(int(xm), nm - 1)
+                tm = xm - np.float32(mm)
+                r0 += s * ms[i, 0] * (msview[mm, 0] + tm * (msview[mm + 1, 0] - msview[mm, 0]))
+                r1 += s * ms[i, 1] * (msview[mm, 1] + tm * (msview[mm + 1, 1] - msview[mm, 1]))
+                r2 += s * ms[i, 2] * (msview[mm, 2] + tm * (msview[mm + 1, 2] - msview[mm, 2]))
+            else:
+                r0 += s * ms[i, 0] * msview[0, 0]
+                r1 += s * ms[i, 1] * msview[0, 1]
+                r2 += s * ms[i, 2] * msview[0, 2]
         if f_sin and ft > _F0:
             # refracted view direction (toward the viewer, inside): t / eta + n sqrt(1 - |t|^2 / eta^2)
             tx, ty, tz = wx - c * nx, wy - c * ny, wz - c * nz
@@ -744,6 +773,35 @@ def _shade_kernel(pos, nrm, eye, eta, ms, ss, view, bl, albedo, spec, spec_rot, 
 
 #: Intervals of the per-engine Fresnel table on cos in [0, 1] (linear interpolation error < 1e-6).
 FRESNEL_TABLE_SIZE = 4096
+
+#: Intervals of :func:`multiple_view_table` on cos in [0, 1].
+MULTIPLE_VIEW_SIZE = 64
+
+
+def multiple_view_table(material, total_reflectance, size: int = MULTIPLE_VIEW_SIZE) -> np.ndarray:
+    """Per-channel factor (size + 1, 3) of the diffusion term that removes its first order.
+
+    A dipole's total diffuse reflectance ``R_d`` approximates the sum over *all* orders
+    of scattering (it is exactly 1 for a non-absorbing half-space at eta = 1), so adding
+    the separate single-scattering term counts the first order twice.  Under uniform
+    unit radiance on a flat half-space the diffusion term gives ``F_t(c) R_d E_t / pi``
+    (E_t = ``bake.single.transmitted_irradiance``) and the single term
+    ``F_t(c) S(c)`` (``bake.single.halfspace_single``); the factor
+
+        k(c) = max(0, 1 - pi S(c) / (R_d E_t))
+
+    scales the diffusion term so that diffusion + single equals the dipole's total there
+    (in a white furnace: exactly 1 at every view angle).  c is the view cosine n . w_o.
+    """
+    from bake.single import halfspace_single, transmitted_irradiance
+
+    c = np.arange(size + 1) / size
+    single = halfspace_single(material, np.maximum(c, 0.5 / size))
+    rd = np.asarray(total_reflectance, np.float64).reshape(1, 3)
+    e_t = transmitted_irradiance(float(material.eta))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        k = np.where(rd > 0.0, 1.0 - math.pi * single / (rd * e_t), 0.0)
+    return np.ascontiguousarray(np.clip(k, 0.0, 1.0), np.float32)
 
 
 def fresnel_table(eta: float, size: int = FRESNEL_TABLE_SIZE) -> np.ndarray:
@@ -821,6 +879,8 @@ class RelightEngine:
         self._rotation = np.eye(3)
         self.stats: dict = {"relight_ms": 0.0, "view_ms": 0.0, "coefficients": 0, "bytes": 0}
         self._fresnel = fresnel_table(data.eta).astype(np.float32)
+        self._msview = (np.ones((1, 3), np.float32) if data.multiple_view is None
+                        else np.ascontiguousarray(data.multiple_view, np.float32))
         self._empty = np.zeros((1, 3), np.float32)
         self._no_spec = np.zeros((6, 1, 1, 3), np.float32)
         self._view_last = None                       # (6, R, R, K) channel-last phase_view
@@ -982,7 +1042,8 @@ class RelightEngine:
             spec = self._no_spec
         out = np.empty((len(d.vertices), 3), np.float32)
         _shade_kernel(d.vertices, d.normals, np.asarray(eye, np.float32).reshape(3), np.float32(d.eta), ms, ss,
-                      view, bl, np.asarray(albedo, np.float32), spec, np.ascontiguousarray(self._spec_rot, np.float32), flags, self._fresnel, out)
+                      view, bl, np.asarray(albedo, np.float32), spec, np.ascontiguousarray(self._spec_rot, np.float32), flags, self._fresnel,
+                      self._msview, out)
         if flags[1] and self._keys is not None:
             key_single_shade(d.vertices, d.normals, np.asarray(eye, np.float64).reshape(3), float(d.eta), float(d.g),
                              self._keys[0], self._keys[1], out)
@@ -1118,26 +1179,18 @@ def reference_untruncated(result, cube: np.ndarray, store=None, chunk: int = 256
     per-vertex wavelet truncation, the quantisation and the lighting truncation.
     ``subset`` (indices) evaluates only those vertices: (len(subset), 3).
     """
-    from bake.hierarchy import build_octree, evaluate_hierarchy
     from bake.mesh import load_mesh
-    from bake.pipeline import profile_lookup
-    from bake.transport import SparseVectors
+    from bake.pipeline import integrator
 
     m, irr, material, params = _bake_inputs(result, store)
-    a = irr.arrays
-    sv = SparseVectors.from_arrays(a, "e", irr.meta["bits"], irr.meta["size"])
-    values = sv.values().astype(np.float64)
     wavelet = str(irr.meta.get("wavelet", "haar"))
-    tree = build_octree(a["points"], a["areas"], sv.offsets, sv.index, values, sv.size, params["node_terms"])
-    v_all = load_mesh(m["mesh"], m.get("unit_mm")).vertices_mm
-    table, r_max = profile_lookup(v_all, a["points"], material, params.get("profile", "dipole"))
-    v_mm = v_all if subset is None else v_all[np.asarray(subset)]
+    integ = integrator(load_mesh(m["mesh"], m.get("unit_mm")), material, params.get("profile", "dipole"),
+                       params["node_terms"], params["epsilon"], irr)
+    rows = np.arange(len(integ.vertices)) if subset is None else np.asarray(subset)
     L = lighting_vector(np.asarray(cube, np.float64), wavelet)
-    out = np.zeros((len(v_mm), 3))
-    for s in range(0, len(v_mm), chunk):
-        count, idx, val, _ = evaluate_hierarchy(tree, v_mm[s:s + chunk], a["points"], a["areas"], sv.offsets,
-                                                sv.index, values, sv.size, table, r_max, params["epsilon"],
-                                                sv.size, margin=float(irr.meta["spacing_mm"]))
+    out = np.zeros((len(rows), 3))
+    for s in range(0, len(rows), chunk):
+        count, idx, val, _ = integ.evaluate(rows[s:s + chunk], integ.size)
         keep = np.arange(idx.shape[1])[None, :] < count[:, None]
         out[s:s + chunk] = np.einsum("vkc,vkc->vc", np.where(keep[..., None], val, 0.0), L[idx])
     return out

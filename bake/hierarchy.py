@@ -25,8 +25,30 @@ from dataclasses import dataclass
 import numba as nb
 import numpy as np
 
+from .profiles import oriented_scalar
+
 MAX_LEVEL = 10  # Morton bits per axis
 TABLE_SIZE = 8192
+#: Oriented profiles: a cluster is used only if its mean normal is at least this long.
+ORIENTED_COHERENCE = 0.7
+#: Near-field disk radius in sample spacings (:func:`near_field`).
+NEAR_SPACINGS = 5.0
+#: Sampled share of the near disk's area above which it counts as complete.
+NEAR_FULL = 0.85
+#: Most samples one vertex's near disk can hold (the rest get the point rule).
+NEAR_CAPACITY = 256
+
+
+def near_field(params, spacing_mm: float, spacings: float = NEAR_SPACINGS) -> tuple[float, np.ndarray]:
+    """``near`` argument of :func:`evaluate_hierarchy`: (radius mm, disk integral (3,)).
+
+    The disk integral is the base profile's closed form (for the oriented profiles the
+    near samples are coplanar to first order, where they equal their base profile).
+    """
+    from .profiles import disk_reflectance
+
+    radius = float(spacings) * float(spacing_mm)
+    return radius, np.asarray(disk_reflectance(params, radius), np.float64).reshape(3)
 
 
 @dataclass(frozen=True)
@@ -38,6 +60,8 @@ class Octree:
     child0, nchild : (N,) int64 first child and child count (0 for leaves)
     area       : (N,) float64 mm^2;  centroid, bmin, bmax : (N, 3) float64 mm
     vcount     : (N,) int64 number of stored coefficients;  vidx (N, K) int32;  vval (N, K) float32
+    normal     : (N, 3) float64 area-weighted mean sample normal (length <= 1; zeros
+                 when the tree was built without normals)
     """
 
     order: np.ndarray
@@ -52,6 +76,7 @@ class Octree:
     vcount: np.ndarray
     vidx: np.ndarray
     vval: np.ndarray
+    normal: np.ndarray
 
     @property
     def nodes(self) -> int:
@@ -158,10 +183,11 @@ def _select(acc, touched, nt, k, out_idx, out_val, mags):
 
 
 @nb.njit(cache=True)
-def _node_geometry(points, areas, order, lo, hi, child0, nchild):
+def _node_geometry(points, normals, areas, order, lo, hi, child0, nchild):
     nn = lo.shape[0]
     area = np.zeros(nn)
     cen = np.zeros((nn, 3))
+    nrm = np.zeros((nn, 3))
     bmin = np.full((nn, 3), np.inf)
     bmax = np.full((nn, 3), -np.inf)
     for node in range(nn - 1, -1, -1):
@@ -171,6 +197,7 @@ def _node_geometry(points, areas, order, lo, hi, child0, nchild):
                 area[node] += areas[i]
                 for a in range(3):
                     cen[node, a] += areas[i] * points[i, a]
+                    nrm[node, a] += areas[i] * normals[i, a]
                     bmin[node, a] = min(bmin[node, a], points[i, a])
                     bmax[node, a] = max(bmax[node, a], points[i, a])
         else:
@@ -178,11 +205,13 @@ def _node_geometry(points, areas, order, lo, hi, child0, nchild):
                 area[node] += area[ch]
                 for a in range(3):
                     cen[node, a] += area[ch] * cen[ch, a]
+                    nrm[node, a] += area[ch] * nrm[ch, a]
                     bmin[node, a] = min(bmin[node, a], bmin[ch, a])
                     bmax[node, a] = max(bmax[node, a], bmax[ch, a])
         for a in range(3):
             cen[node, a] /= max(area[node], 1e-300)
-    return area, cen, bmin, bmax
+            nrm[node, a] /= max(area[node], 1e-300)
+    return area, cen, bmin, bmax, nrm
 
 
 @nb.njit(cache=True)
@@ -229,11 +258,13 @@ def _node_vectors(s_off, s_idx, s_val, areas, order, lo, hi, child0, nchild, siz
 
 
 def build_octree(points: np.ndarray, areas: np.ndarray, offsets: np.ndarray, index: np.ndarray,
-                 values: np.ndarray, size: int, node_terms: int = 128, leaf_size: int = 8) -> Octree:
+                 values: np.ndarray, size: int, node_terms: int = 128, leaf_size: int = 8,
+                 normals: np.ndarray | None = None) -> Octree:
     """Build the octree and its clustered, truncated node vectors.
 
     points (S, 3) mm, areas (S,) mm^2, sample vectors in CSR form
-    (offsets (S+1,), index (nnz,), values (nnz,) float) of dense length ``size``.
+    (offsets (S+1,), index (nnz,), values (nnz,) float) of dense length ``size``;
+    normals (S, 3) unit sample normals for oriented profiles (None: zeros).
     """
     points = np.ascontiguousarray(points, dtype=np.float64)
     lo_c = points.min(axis=0)
@@ -241,11 +272,14 @@ def build_octree(points: np.ndarray, areas: np.ndarray, offsets: np.ndarray, ind
     codes = _morton(points, lo_c, (1 << MAX_LEVEL) / (extent * (1 + 1e-9)))
     order = np.argsort(codes, kind="stable")
     lo, hi, child0, nchild = _build_topology(codes[order], leaf_size)
-    area, cen, bmin, bmax = _node_geometry(points, np.asarray(areas, np.float64), order, lo, hi, child0, nchild)
+    nrm_s = (np.zeros_like(points) if normals is None
+             else np.ascontiguousarray(normals, dtype=np.float64).reshape(points.shape))
+    area, cen, bmin, bmax, nrm = _node_geometry(points, nrm_s, np.asarray(areas, np.float64), order, lo, hi,
+                                                child0, nchild)
     vcount, vidx, vval = _node_vectors(np.asarray(offsets, np.int64), np.asarray(index, np.int64),
                                        np.asarray(values, np.float64), np.asarray(areas, np.float64),
                                        order, lo, hi, child0, nchild, int(size), int(node_terms))
-    return Octree(order, lo, hi, child0, nchild, area, cen, bmin, bmax, vcount, vidx, vval)
+    return Octree(order, lo, hi, child0, nchild, area, cen, bmin, bmax, vcount, vidx, vval, nrm)
 
 
 @nb.njit(cache=True, inline="always")
@@ -293,9 +327,9 @@ def _select_dense(acc, nc, k, out_idx, out_val, mags, cand):
 
 
 @nb.njit(parallel=True, cache=True, fastmath=True)
-def _evaluate(x, points, areas, s_off, s_idx, s_val, order, lo, hi, child0, nchild,
-              narea, cen, bmin, bmax, vcount, vidx, vval, table, r_max, epsilon, margin,
-              size, terms, chunk):
+def _evaluate(x, xn, points, snrm, areas, s_off, s_idx, s_val, order, lo, hi, child0, nchild,
+              narea, cen, bmin, bmax, nnrm, vcount, vidx, vval, table, r_max, epsilon, margin,
+              size, terms, chunk, packed, kind_code, oriented, coherence2, near_r2, near_w, use_normals):
     nv = x.shape[0]
     nc = 3  # RGB; the kernel is specialised for three channels
     out_n = np.zeros(nv, dtype=np.int64)
@@ -309,11 +343,14 @@ def _evaluate(x, points, areas, s_off, s_idx, s_val, order, lo, hi, child0, nchi
         mags = np.empty(size)
         cand = np.empty(size, dtype=np.int64)
         stack = np.empty(8 * (MAX_LEVEL + 2) + 64, dtype=np.int64)
+        near = np.empty(NEAR_CAPACITY, dtype=np.int64)
+        near_rw = np.empty((NEAR_CAPACITY, 3))
         for v in range(ck * chunk, min(nv, (ck + 1) * chunk)):
             acc[:] = 0.0
             sp = 1
             stack[0] = 0
             nvis = 0
+            nnear = 0
             while sp > 0:
                 sp -= 1
                 node = stack[sp]
@@ -325,11 +362,28 @@ def _evaluate(x, points, areas, s_off, s_idx, s_val, order, lo, hi, child0, nchi
                     d2 += dd * dd
                     if x[v, a] < bmin[node, a] - margin or x[v, a] > bmax[node, a] + margin:
                         inside = False
-                if (not inside) and narea[node] < epsilon * d2:
-                    r = np.sqrt(d2)
-                    w0 = np.float32(_rd(table, 0, r, inv_rmax))
-                    w1 = np.float32(_rd(table, 1, r, inv_rmax))
-                    w2 = np.float32(_rd(table, 2, r, inv_rmax))
+                coherent = True
+                if oriented:
+                    nn_i = nnrm[node, 0] ** 2 + nnrm[node, 1] ** 2 + nnrm[node, 2] ** 2
+                    coherent = nn_i >= coherence2
+                if (not inside) and coherent and narea[node] < epsilon * d2:
+                    if oriented:
+                        dno = 0.0
+                        dni = 0.0
+                        cio = 0.0
+                        for a in range(3):
+                            dd = x[v, a] - cen[node, a]
+                            dno += dd * xn[v, a]
+                            dni += dd * nnrm[node, a]
+                            cio += nnrm[node, a] * xn[v, a]
+                        w0 = np.float32(oriented_scalar(packed, 0, d2, dno, dni, cio, nn_i, kind_code))
+                        w1 = np.float32(oriented_scalar(packed, 1, d2, dno, dni, cio, nn_i, kind_code))
+                        w2 = np.float32(oriented_scalar(packed, 2, d2, dno, dni, cio, nn_i, kind_code))
+                    else:
+                        r = np.sqrt(d2)
+                        w0 = np.float32(_rd(table, 0, r, inv_rmax))
+                        w1 = np.float32(_rd(table, 1, r, inv_rmax))
+                        w2 = np.float32(_rd(table, 2, r, inv_rmax))
                     for e in range(vcount[node]):
                         base = vidx[node, e] * 3
                         val = vval[node, e]
@@ -343,10 +397,38 @@ def _evaluate(x, points, areas, s_off, s_idx, s_val, order, lo, hi, child0, nchi
                         for a in range(3):
                             dd = points[i, a] - x[v, a]
                             d2 += dd * dd
-                        r = np.sqrt(d2)
-                        w0 = np.float32(_rd(table, 0, r, inv_rmax) * areas[i])
-                        w1 = np.float32(_rd(table, 1, r, inv_rmax) * areas[i])
-                        w2 = np.float32(_rd(table, 2, r, inv_rmax) * areas[i])
+                        is_near = False
+                        if d2 < near_r2 and nnear < NEAR_CAPACITY:
+                            cio = 0.0
+                            for a in range(3):
+                                cio += snrm[i, a] * xn[v, a]
+                            is_near = cio > 0.5 or not use_normals
+                        if oriented:
+                            dno = 0.0
+                            dni = 0.0
+                            cio = 0.0
+                            nn_i = 0.0
+                            for a in range(3):
+                                dd = x[v, a] - points[i, a]
+                                dno += dd * xn[v, a]
+                                dni += dd * snrm[i, a]
+                                cio += snrm[i, a] * xn[v, a]
+                                nn_i += snrm[i, a] * snrm[i, a]
+                            w0 = np.float32(oriented_scalar(packed, 0, d2, dno, dni, cio, nn_i, kind_code) * areas[i])
+                            w1 = np.float32(oriented_scalar(packed, 1, d2, dno, dni, cio, nn_i, kind_code) * areas[i])
+                            w2 = np.float32(oriented_scalar(packed, 2, d2, dno, dni, cio, nn_i, kind_code) * areas[i])
+                        else:
+                            r = np.sqrt(d2)
+                            w0 = np.float32(_rd(table, 0, r, inv_rmax) * areas[i])
+                            w1 = np.float32(_rd(table, 1, r, inv_rmax) * areas[i])
+                            w2 = np.float32(_rd(table, 2, r, inv_rmax) * areas[i])
+                        if is_near:  # weighed again after the traversal
+                            near[nnear] = i
+                            near_rw[nnear, 0] = w0
+                            near_rw[nnear, 1] = w1
+                            near_rw[nnear, 2] = w2
+                            nnear += 1
+                            continue
                         for e in range(s_off[i], s_off[i + 1]):
                             base = s_idx[e] * 3
                             val = s_val[e]
@@ -357,6 +439,34 @@ def _evaluate(x, points, areas, s_off, s_idx, s_val, order, lo, hi, child0, nchi
                     for ch in range(child0[node], child0[node] + nchild[node]):
                         stack[sp] = ch
                         sp += 1
+            if nnear > 0:
+                # near_field(): the samples in the disk keep their point weights' shape but
+                # are scaled to the profile's exact integral over the disk (times its
+                # sampled coverage when that is clearly short, as at a thin edge)
+                a_near = 0.0
+                t0 = 0.0
+                t1 = 0.0
+                t2 = 0.0
+                for e in range(nnear):
+                    a_near += areas[near[e]]
+                    t0 += near_rw[e, 0]
+                    t1 += near_rw[e, 1]
+                    t2 += near_rw[e, 2]
+                cover = min(1.0, a_near / (np.pi * near_r2 * NEAR_FULL))
+                f0 = near_w[0] * cover / t0 if t0 > 0.0 else 0.0
+                f1 = near_w[1] * cover / t1 if t1 > 0.0 else 0.0
+                f2 = near_w[2] * cover / t2 if t2 > 0.0 else 0.0
+                for e in range(nnear):
+                    i = near[e]
+                    w0 = np.float32(near_rw[e, 0] * f0)
+                    w1 = np.float32(near_rw[e, 1] * f1)
+                    w2 = np.float32(near_rw[e, 2] * f2)
+                    for q in range(s_off[i], s_off[i + 1]):
+                        base = s_idx[q] * 3
+                        val = s_val[q]
+                        acc[base] += w0 * val
+                        acc[base + 1] += w1 * val
+                        acc[base + 2] += w2 * val
             visited[v] = nvis
             out_n[v] = _select_dense(acc, nc, terms, out_idx[v], out_val[v], mags, cand)
     return out_n, out_idx, out_val, visited
@@ -365,19 +475,109 @@ def _evaluate(x, points, areas, s_off, s_idx, s_val, order, lo, hi, child0, nchi
 def evaluate_hierarchy(tree: Octree, vertices_mm: np.ndarray, points: np.ndarray, areas: np.ndarray,
                        offsets: np.ndarray, index: np.ndarray, values: np.ndarray, size: int,
                        table: np.ndarray, r_max: float, epsilon: float, terms: int,
-                       margin: float = 0.0, chunk: int = 64):
+                       margin: float = 0.0, chunk: int = 64, oriented=None,
+                       coherence: float = ORIENTED_COHERENCE, near: tuple | None = None,
+                       normals: tuple | None = None):
     """Per-vertex T_d by hierarchical evaluation.
 
     vertices_mm (V, 3); samples and their CSR vectors as for :func:`build_octree`;
     table (C, T) from :func:`profile_table` with the same ``r_max``.
+    oriented: None for a radial profile (the table), or ``(params, vertex_normals (V, 3),
+    sample_normals (S, 3))`` for an oriented ``bake.profiles.ProfileParams``; the tree
+    must then have been built with the sample normals.  A cluster is used only if its
+    mean normal is at least ``coherence`` long (its samples roughly face one way).
     Returns (count (V,), index (V, terms) int32, values (V, terms, C) float32,
     visited nodes (V,)), entries beyond ``count`` being zero.  Pass
     ``terms=size`` to keep every touched coefficient (no truncation).
+    near: None (a point rule everywhere) or ``(radius_mm, disk (3,))`` from
+    :func:`near_field`: the point weights of the samples within ``radius_mm`` of a
+    vertex (and facing its way: n_i . n_o > 0.5, when normals are known) are scaled
+    so that they sum to ``disk``, the profile's exact integral over that disk, times
+    the disk's sampled coverage (sum of their areas / (pi radius^2 NEAR_FULL), at most
+    1).  normals: ``(vertex_normals (V, 3), sample_normals (S, 3))`` for that facing
+    test when the profile is not oriented (oriented profiles pass them in ``oriented``).
     """
+    nv = len(vertices_mm)
+    near_r2, near_w = (0.0, np.zeros(3)) if near is None else (float(near[0]) ** 2,
+                                                               np.asarray(near[1], np.float64).reshape(3))
+    if oriented is None:
+        packed, kind, flag = np.zeros((3, 7)), 0, False
+        xn, sn = (np.zeros((nv, 3)), np.zeros((1, 3))) if normals is None else normals
+    else:
+        pp, xn, sn = oriented
+        packed, kind, flag = pp.as_array(), pp.kind_code, True
     return _evaluate(np.ascontiguousarray(vertices_mm, dtype=np.float64),
-                     np.ascontiguousarray(points, dtype=np.float64), np.asarray(areas, np.float64),
+                     np.ascontiguousarray(xn, dtype=np.float64),
+                     np.ascontiguousarray(points, dtype=np.float64),
+                     np.ascontiguousarray(sn, dtype=np.float64), np.asarray(areas, np.float64),
                      np.asarray(offsets, np.int64), np.asarray(index, np.int32),
                      np.asarray(values, np.float32), tree.order, tree.lo, tree.hi, tree.child0,
-                     tree.nchild, tree.area, tree.centroid, tree.bmin, tree.bmax, tree.vcount,
-                     tree.vidx, tree.vval, np.ascontiguousarray(table, dtype=np.float64),
-                     float(r_max), float(epsilon), float(margin), int(size), int(terms), int(chunk))
+                     tree.nchild, tree.area, tree.centroid, tree.bmin, tree.bmax, tree.normal,
+                     tree.vcount, tree.vidx, tree.vval, np.ascontiguousarray(table, dtype=np.float64),
+                     float(r_max), float(epsilon), float(margin), int(size), int(terms), int(chunk),
+                     packed, int(kind), flag, float(coherence) ** 2, near_r2, near_w,
+                     bool(oriented is not None or normals is not None))
+
+
+def apply_near_field(rd: np.ndarray, near: tuple, x_o: np.ndarray, n_o: np.ndarray, points: np.ndarray,
+                     normals: np.ndarray, areas: np.ndarray) -> np.ndarray:
+    """The near-field rule of :func:`evaluate_hierarchy` on dense point weights (numpy reference).
+
+    rd (V, S, 3) profile values R(x_o, x_i) of vertices x_o (V, 3) with normals n_o and
+    samples (S, 3) with normals and areas (S,); near from :func:`near_field`.  Returns rd
+    with the near samples' values rescaled (a new array).
+    """
+    radius, disk = near
+    dist2 = ((x_o[:, None, :] - points[None, :, :]) ** 2).sum(-1)
+    inside = (dist2 < radius * radius) & ((np.asarray(n_o) @ np.asarray(normals).T) > 0.5)
+    ar = np.asarray(areas, np.float64)[None, :]
+    a_near = (inside * ar).sum(1)
+    cover = np.minimum(1.0, a_near / (np.pi * radius * radius * NEAR_FULL))
+    t = np.einsum("vn,vnc->vc", inside * ar, rd)
+    scale = np.where(t > 0, np.asarray(disk)[None, :] * cover[:, None] / np.where(t > 0, t, 1.0), 0.0)
+    return np.where(inside[..., None], rd * scale[:, None, :], rd)
+
+
+class Integrator:
+    """Everything the per-vertex hierarchical integration of one bake needs, built once.
+
+    points, normals, areas: the samples (mm, unit, mm^2); offsets, index, values, size:
+    their transport vectors in CSR form; vertices_mm, vertex_normals (V, 3); material
+    and profile name; spacing_mm the sample spacing (the near-field disk and the
+    octree's margin); epsilon the solid-angle criterion.  ``evaluate(rows, terms)`` runs
+    :func:`evaluate_hierarchy` on a slice or index array of vertices.  The bake
+    (bake.pipeline) and the untruncated reference (app.relight) share it, so both
+    integrate with the same tree, profile table, orientation and near field.
+    """
+
+    def __init__(self, points, normals, areas, offsets, index, values, size: int, node_terms: int,
+                 vertices_mm, vertex_normals, material, profile: str, spacing_mm: float, epsilon: float):
+        from .profiles import evaluate_profile, profile_params
+
+        self.params = profile_params(material, profile)
+        self.points = np.ascontiguousarray(points, np.float64)
+        self.normals = np.ascontiguousarray(normals, np.float64)
+        self.areas = np.asarray(areas, np.float64)
+        self.offsets, self.index, self.values, self.size = offsets, index, values, int(size)
+        self.vertices = np.ascontiguousarray(vertices_mm, np.float64)
+        self.vertex_normals = np.ascontiguousarray(vertex_normals, np.float64)
+        self.tree = build_octree(self.points, self.areas, offsets, index, values, self.size, node_terms,
+                                 normals=self.normals if self.params.oriented else None)
+        lo = np.minimum(self.vertices.min(0), self.points.min(0))
+        hi = np.maximum(self.vertices.max(0), self.points.max(0))
+        self.r_max = 1.01 * float(np.linalg.norm(hi - lo)) + 1e-9
+        pp = self.params
+        self.table = profile_table(lambda r: evaluate_profile(pp, r), self.r_max)
+        self.near = near_field(pp, spacing_mm)
+        # every node within the near disk is opened, so that its samples join the disk's rule
+        self.margin = max(float(spacing_mm), self.near[0])
+        self.epsilon = float(epsilon)
+
+    def evaluate(self, rows, terms: int):
+        """``evaluate_hierarchy`` for ``self.vertices[rows]`` keeping ``terms`` coefficients."""
+        xn = self.vertex_normals[rows]
+        oriented = (self.params, xn, self.normals) if self.params.oriented else None
+        return evaluate_hierarchy(self.tree, self.vertices[rows], self.points, self.areas, self.offsets,
+                                  self.index, self.values, self.size, self.table, self.r_max, self.epsilon,
+                                  terms, margin=self.margin, oriented=oriented, near=self.near,
+                                  normals=(xn, self.normals))

@@ -41,8 +41,9 @@ from .progress import NullProgress, Progress
 
 #: Bumped whenever the numbers a bake produces change meaning.
 #: 8: keys on the loaded geometry (bake.mesh.geometry_id, float32 positions, loader 2),
-#: no reuse of finer samplings.
-BAKE_VERSION = 8
+#: no reuse of finer samplings.  9: the near-field disk rule of the integration
+#: (bake.hierarchy.near_field), for every profile.
+BAKE_VERSION = 9
 GEOMETRY_STAGE = "geometry"
 IRRADIANCE_STAGE = "irradiance"
 TRANSPORT_STAGE = "transport"
@@ -649,30 +650,33 @@ def profile_lookup(vertices_mm: np.ndarray, points: np.ndarray, material: Materi
     return profile_table(lambda r: evaluate_profile(pp, r), r_max), r_max
 
 
-def _integrate(mesh, material: Material, params: BakeParams, irr, clock: _Clock) -> tuple[dict, dict]:
-    from .hierarchy import build_octree, evaluate_hierarchy
-    from .profiles import profile_params, total_reflectance
+def integrator(mesh, material: Material, profile: str, node_terms: int, epsilon: float, irr):
+    """The ``bake.hierarchy.Integrator`` of a bake, from its mesh and cached irradiance stage."""
+    from .hierarchy import Integrator
     from .transport import SparseVectors
 
     a = irr.arrays
     sv = SparseVectors.from_arrays(a, "e", irr.meta["bits"], irr.meta["size"])
-    values = sv.values().astype(np.float64)
-    tree = clock.run("octree", None, build_octree, a["points"], a["areas"], sv.offsets, sv.index,
-                     values, sv.size, params.node_terms)
-    v_mm = mesh.vertices_mm
-    table, r_max = profile_lookup(v_mm, a["points"], material, params.profile)
-    pp = profile_params(material, params.profile)
+    return Integrator(a["points"], a["normals"], a["areas"], sv.offsets, sv.index, sv.values().astype(np.float64),
+                      sv.size, node_terms, mesh.vertices_mm, mesh.vertex_normals, material, profile,
+                      float(irr.meta["spacing_mm"]), epsilon)
+
+
+def _integrate(mesh, material: Material, params: BakeParams, irr, clock: _Clock) -> tuple[dict, dict]:
+    from .profiles import total_reflectance
+
+    integ = clock.run("octree", None, integrator, mesh, material, params.profile, params.node_terms,
+                      params.epsilon, irr)
+    tree, pp, v_mm, size = integ.tree, integ.params, integ.vertices, integ.size
 
     adaptive = params.allocation == "adaptive"
-    candidates = min(sv.size, 2 * params.terms) if adaptive else params.terms
+    candidates = min(size, 2 * params.terms) if adaptive else params.terms
 
     def integrate(chunk: int = 16384):
         parts = []
         for lo in range(0, len(v_mm), chunk):  # chunks only for progress; the kernel is parallel inside
             hi = min(len(v_mm), lo + chunk)
-            parts.append(evaluate_hierarchy(tree, v_mm[lo:hi], a["points"], a["areas"], sv.offsets, sv.index,
-                                            values, sv.size, table, r_max, params.epsilon, candidates,
-                                            margin=float(irr.meta["spacing_mm"])))
+            parts.append(integ.evaluate(slice(lo, hi), candidates))
             clock.progress.advance(hi - lo)
         return tuple(np.concatenate([p[i] for p in parts]) for i in range(4))
 
@@ -690,12 +694,12 @@ def _integrate(mesh, material: Material, params: BakeParams, irr, clock: _Clock)
         # entries beyond count are zero and quantise to zero, so the packer drops them
         from .transport_kernels import pack_sparse_parallel
 
-        return pack_sparse_parallel(idx, vals, params.bits, sv.size, _offset_seed(params, 1))
+        return pack_sparse_parallel(idx, vals, params.bits, size, _offset_seed(params, 1))
 
     td = clock.run("compress", None, compress)
     arrays = {"vertices": mesh.vertices.astype(np.float32), "normals": mesh.vertex_normals.astype(np.float32),
               "triangles": mesh.triangles.astype(np.int32)}
     arrays.update(td.arrays("td"))
-    meta = {"size": sv.size, "bits": params.bits, "wavelet": params.wavelet, "octree_nodes": tree.nodes,
+    meta = {"size": size, "bits": params.bits, "wavelet": params.wavelet, "octree_nodes": tree.nodes,
             "total_reflectance": [float(x) for x in total_reflectance(pp)]}
     return arrays, meta

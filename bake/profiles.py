@@ -35,6 +35,7 @@ int_0^rho 2 pi r R dr = A (1 - e^{-rho/d}/4 - 3 e^{-rho/(3d)}/4).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -44,7 +45,22 @@ from numpy.typing import ArrayLike
 
 from bake.material import Material
 
-PROFILE_NAMES: tuple[str, ...] = ("dipole", "better-dipole", "burley")
+PROFILE_NAMES: tuple[str, ...] = ("dipole", "better-dipole", "burley", "thin-dipole", "thin-better-dipole")
+
+#: Profiles that use both surface normals (``ProfileParams.oriented``): the base
+#: profile's constants with the two-plane geometry of ``evaluate_oriented``.
+ORIENTED_PROFILES: dict[str, str] = {"thin-dipole": "dipole", "thin-better-dipole": "better-dipole"}
+
+#: Profiles whose diffusion term leaves out the first order of scattering when single
+#: scattering is added (``app.relight.multiple_view_table``); the others add both, as
+#: Jensen et al. 2001 and the paper do.
+SUBTRACTS_SINGLE: frozenset[str] = frozenset(ORIENTED_PROFILES)
+
+#: Exponent of ``image_weight`` (its docstring gives the measurement behind it).
+IMAGE_POWER = 2.0
+
+#: The profile a bake uses unless told otherwise (chosen by docs/ACCURACY.md).
+DEFAULT_PROFILE = "dipole"
 
 #: ``kind_code`` values for the numba kernels (index into ``PROFILE_NAMES``).
 KIND_DIPOLE = 0
@@ -181,6 +197,8 @@ class ProfileParams:
     w_e            : flux-term weight (dimensionless)
     burley_albedo  : Burley surface albedo A (total diffuse reflectance)
     burley_d       : Burley shape length d = l / s (mm); inf for dipoles
+    oriented       : True for the "thin-*" profiles: evaluate with both normals
+                     (``evaluate_oriented``); ``evaluate_profile`` is then the coplanar case
     """
 
     kind: str
@@ -197,6 +215,7 @@ class ProfileParams:
     w_e: np.ndarray
     burley_albedo: np.ndarray
     burley_d: np.ndarray
+    oriented: bool = False
 
     def __post_init__(self) -> None:
         if self.kind not in PROFILE_NAMES:
@@ -206,6 +225,11 @@ class ProfileParams:
             object.__setattr__(self, name, _ro(getattr(self, name)))
         for name in ("eta", "a_boundary", "c_phi", "c_e"):
             object.__setattr__(self, name, float(getattr(self, name)))
+
+    @property
+    def name(self) -> str:
+        """The profile's name in PROFILE_NAMES ("thin-" + kind when oriented)."""
+        return f"thin-{self.kind}" if self.oriented else self.kind
 
     @property
     def kind_code(self) -> int:
@@ -252,6 +276,8 @@ def profile_params(material: Material, kind: str = "dipole") -> ProfileParams:
     """
     if kind not in PROFILE_NAMES:
         raise ValueError(f"unknown profile {kind!r}; expected one of {PROFILE_NAMES}")
+    if kind in ORIENTED_PROFILES:
+        return dataclasses.replace(profile_params(material, ORIENTED_PROFILES[kind]), oriented=True)
     zeros = np.zeros(3)
     if kind in ("dipole", "burley"):
         c = _jensen_dipole_constants(material)
@@ -307,6 +333,78 @@ def evaluate_profile(params: ProfileParams, r: ArrayLike) -> np.ndarray:
     if params.kind == "better-dipole":
         out = out + params.w_phi * (e_r / d_r - e_v / d_v)
     return out
+
+
+def image_weight(cos_io: ArrayLike) -> np.ndarray:
+    """Weight of the receiver-plane images, ((1 - n_i . n_o) / 2)^IMAGE_POWER in [0, 1].
+
+    0 when the two tangent planes coincide (a flat half-space: the classical dipole),
+    1 when they face apart (the two faces of a slab: the multipole's first two pairs).
+    The exponent 2 is the measured choice: in a white furnace (sigma_a = 0, eta = 1, a
+    sphere of radius 22 mean free paths, brute force over the samples) the median
+    total is 1.026 with exponent 1, 1.004 with 2 and 0.998 with 3 (1 is exact).
+    """
+    return np.clip(0.5 * (1.0 - np.asarray(cos_io, dtype=np.float64)), 0.0, 1.0) ** IMAGE_POWER
+
+
+def evaluate_oriented(params: ProfileParams, x_o: ArrayLike, n_o: ArrayLike, x_i: ArrayLike,
+                      n_i: ArrayLike) -> np.ndarray:
+    """Two-plane diffusion response (mm^-2) of receivers (x_o, n_o) to sources (x_i, n_i).
+
+    Broadcasting (..., 3) positions in mm and unit normals (a sample cluster may pass
+    its area-weighted mean normal, of length <= 1) -> (..., 3) RGB.
+
+    The classical dipole puts a real source at depth z_r below x_i and a negative
+    image at height z_v above it, mirrored in the *source's* extrapolated boundary,
+    and reads the exitant flux along that plane's normal at the Euclidean distance.
+    In thin parts (the receiver on the far face) that flux is taken across the line
+    joining the two points and the light that crosses the object is lost.  Here:
+
+    * the flux is read along the receiver's normal: E = sum_k s_k ((x_o - p_k) . n_o)
+      (1 + s d_k) e^{-s d_k} / d_k^3 (and the fluence term sum_k s_k e^{-s d_k} / d_k
+      for the better dipole), s = sigma_tr, with the base profile's weights w_e, w_phi;
+    * both sources are mirrored once more in the *receiver's* extrapolated boundary
+      (the plane at z_b = (z_v - z_r) / 2 above x_o), with weight
+      ``image_weight(n_i . n_o)``, so that the exit face also holds zero fluence.
+
+    For coplanar points this is exactly the base profile; for the two faces of a flat
+    slab of thickness T (n_o = -n_i) it is the pole pairs i = 0 and i = 1 of the
+    Donner-Jensen 2005 multipole, i.e. the slab's transmission profile up to poles
+    three thicknesses away.  A receiver that sees the real source from outside
+    ((x_o - p_r) . n_o <= 0: light would have to cross air) gets nothing, and the
+    total is clamped at zero.  Only dipole constants are used ("burley" has none).
+    """
+    if params.kind == "burley":
+        raise ValueError("the burley profile has no source geometry; use evaluate_profile")
+    xo = np.asarray(x_o, dtype=np.float64)[..., None, :]
+    no = np.asarray(n_o, dtype=np.float64)[..., None, :]
+    xi = np.asarray(x_i, dtype=np.float64)[..., None, :]
+    ni = np.asarray(n_i, dtype=np.float64)[..., None, :]
+    s = params.sigma_tr[:, None]            # (3, 1): channel axis before the xyz axis
+    z_r, z_v = params.z_r[:, None], params.z_v[:, None]
+    z_b = 0.5 * (z_v - z_r)
+    p_r = xi - z_r * ni                      # (..., 3 channels, 3 xyz)
+    p_v = xi + z_v * ni
+    w = image_weight(np.sum(ni * no, axis=-1))  # (..., 1) broadcast over channels
+    flux = np.zeros(np.broadcast_shapes(p_r.shape, xo.shape, no.shape)[:-1])
+    fluence = np.zeros_like(flux)
+    a_r = np.sum((xo - p_r) * no, axis=-1)
+    for p, strength in ((p_r, 1.0), (p_v, -1.0)):
+        for mirrored in (False, True):
+            if mirrored:  # image in the plane through x_o + z_b n_o with normal n_o
+                h = np.sum((xo - p) * no, axis=-1) + z_b[:, 0]
+                p = p + 2.0 * h[..., None] * no
+                k = -strength * w
+            else:
+                k = strength
+            d_vec = xo - p
+            d = np.sqrt(np.sum(d_vec * d_vec, axis=-1))
+            a = np.sum(d_vec * no, axis=-1)
+            e = np.exp(-s[..., 0] * d)
+            flux = flux + k * a * (1.0 + s[..., 0] * d) * e / d**3
+            fluence = fluence + k * e / d
+    out = params.w_e * flux + params.w_phi * fluence
+    return np.where(a_r > 0.0, np.maximum(out, 0.0), 0.0)
 
 
 def _one_minus_exp_over(s: np.ndarray, length: np.ndarray) -> np.ndarray:
@@ -440,3 +538,50 @@ def disk_reflectance_scalar(packed: np.ndarray, channel: int, radius: float,
         val += packed[channel, _WPHI] * (ez_r * _one_minus_exp_over_scalar(s, r2 / (d_r + z_r))
                                          - ez_v * _one_minus_exp_over_scalar(s, r2 / (d_v + z_v)))
     return 2.0 * math.pi * val
+
+
+@numba.njit(cache=True, inline="always")
+def _pole(k, dist2, a, s):
+    """One source of strength k: its flux along n_o and its fluence at distance sqrt(dist2)."""
+    d = math.sqrt(max(dist2, 1e-30))
+    e = math.exp(-s * d)
+    return k * a * (1.0 + s * d) * e / (d * d * d), k * e / d
+
+
+@numba.njit(cache=True)
+def oriented_scalar(packed: np.ndarray, channel: int, d2: float, dn_o: float, dn_i: float,
+                    c_io: float, nn_i: float, kind_code: int) -> float:
+    """Scalar ``evaluate_oriented`` (mm^-2) of one channel, from the pair's invariants.
+
+    With D = x_o - x_i: d2 = |D|^2, dn_o = D . n_o, dn_i = D . n_i, c_io = n_i . n_o and
+    nn_i = |n_i|^2 (1 for a sample, <= 1 for a cluster's mean normal); n_o is a unit
+    vector.  Dipole kinds only (KIND_DIPOLE, KIND_BETTER_DIPOLE).  Cost: 4 sqrt + 4 exp.
+    """
+    s = packed[channel, _SIG]
+    z_r = packed[channel, _ZR]
+    z_v = packed[channel, _ZV]
+    z_b = 0.5 * (z_v - z_r)
+    w = min(max(0.5 * (1.0 - c_io), 0.0), 1.0) ** IMAGE_POWER
+    # real source p_r = x_i - z_r n_i and negative image p_v = x_i + z_v n_i
+    a_r = dn_o + z_r * c_io
+    if a_r <= 0.0:
+        return 0.0
+    q_r = d2 + 2.0 * z_r * dn_i + z_r * z_r * nn_i
+    a_v = dn_o - z_v * c_io
+    q_v = d2 - 2.0 * z_v * dn_i + z_v * z_v * nn_i
+    f1, p1 = _pole(1.0, q_r, a_r, s)
+    f2, p2 = _pole(-1.0, q_v, a_v, s)
+    flux = f1 + f2
+    flu = p1 + p2
+    if w > 0.0:
+        # mirror images in the receiver's extrapolated plane (height z_b above x_o)
+        h = a_r + z_b
+        f3, p3 = _pole(-w, q_r - 4.0 * h * a_r + 4.0 * h * h, -a_r - 2.0 * z_b, s)
+        h = a_v + z_b
+        f4, p4 = _pole(w, q_v - 4.0 * h * a_v + 4.0 * h * h, -a_v - 2.0 * z_b, s)
+        flux += f3 + f4
+        flu += p3 + p4
+    val = packed[channel, _WE] * flux
+    if kind_code == KIND_BETTER_DIPOLE:
+        val += packed[channel, _WPHI] * flu
+    return max(val, 0.0)

@@ -312,3 +312,54 @@ def evaluate_baseline(bl, albedo: np.ndarray, lighting: np.ndarray) -> np.ndarra
     if light.ndim == 1:
         light = np.repeat(light[:, None], 3, axis=1)
     return (dense @ light) * np.asarray(albedo, dtype=np.float64) / math.pi
+
+
+def halfspace_single(material: Material, cos_o: np.ndarray, nodes: int = 96) -> np.ndarray:
+    """Single scattering of a flat half-space under uniform unit radiance, per channel.
+
+    The model of this module with ``d_m`` infinite and ``V = 1``:
+
+        L_1(w_o) / F_t(eta, n . w_o) = int_{n . w > 0} F_t(eta, cos_i) p(-w' . w_o')
+                                      sigma_s / (sigma_t (1 + 1 / cos_t)) dw
+
+    with p the Henyey-Greenstein phase function of ``material.g`` at the refracted
+    directions.  cos_o (n,) view cosines in (0, 1] -> (n, 3), dimensionless.  The
+    "thin-*" profiles subtract it from the diffusion term (app.relight): a dipole's
+    total reflectance already holds every order of scattering, the first included.
+    Gauss-Legendre in cos_i and the trapezoid rule in azimuth (``nodes`` each; the
+    integrand is smooth, relative error < 1e-6 for |g| <= 0.9 at 96).
+    """
+    from .profiles import fresnel_transmittance
+
+    c_o = np.clip(np.asarray(cos_o, dtype=np.float64).reshape(-1), 1e-6, 1.0)
+    eta, g = float(material.eta), float(material.g)
+    x, wq = np.polynomial.legendre.leggauss(nodes)
+    mu = 0.5 * (x + 1.0)                       # cos_i in (0, 1)
+    w_mu = 0.5 * wq
+    phi = (np.arange(2 * nodes) + 0.5) * (math.pi / nodes)
+    w_phi = math.pi / nodes
+    sin_i = np.sqrt(1.0 - mu * mu)
+    cos_t = np.sqrt(np.maximum(0.0, 1.0 - (1.0 - mu * mu) / (eta * eta)))
+    sin_t = sin_i / eta
+    sin_o = np.sqrt(1.0 - c_o * c_o)
+    cos_to = np.sqrt(np.maximum(0.0, 1.0 - (1.0 - c_o * c_o) / (eta * eta)))
+    sin_to = sin_o / eta
+    # refracted light direction w' (toward the light) at azimuth phi; view w_o' at azimuth 0
+    dot = (cos_t[None, :, None] * cos_to[:, None, None]
+           + sin_t[None, :, None] * sin_to[:, None, None] * np.cos(phi)[None, None, :])  # (n, mu, phi)
+    cos_s = -dot                                 # scattering angle cosine, light travelling -w'
+    p = (1.0 - g * g) / (4.0 * math.pi * (1.0 + g * g - 2.0 * g * cos_s) ** 1.5)
+    ang = (p.sum(axis=2) * w_phi) * (fresnel_transmittance(eta, mu) * w_mu)[None, :]    # (n, mu)
+    s_s = np.asarray(material.sigma_s, np.float64)
+    s_t = np.asarray(material.sigma_t, np.float64)
+    depth = s_s[None, :] / (s_t[None, :] * (1.0 + 1.0 / np.maximum(cos_t, 1e-12))[:, None])  # (mu, 3)
+    return ang @ depth
+
+
+def transmitted_irradiance(eta: float, nodes: int = 96) -> float:
+    """int_{n . w > 0} F_t(eta, cos_i) cos_i dw (sr): irradiance inside under uniform unit radiance."""
+    from .profiles import fresnel_transmittance
+
+    x, wq = np.polynomial.legendre.leggauss(nodes)
+    mu = 0.5 * (x + 1.0)
+    return float(2.0 * math.pi * np.sum(0.5 * wq * fresnel_transmittance(eta, mu) * mu))

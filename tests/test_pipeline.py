@@ -12,7 +12,7 @@ import scipy.sparse as sp
 
 from assets.materials import get_material
 from bake.wavelet import lighting_coefficients
-from bake.hierarchy import build_octree, evaluate_hierarchy
+from bake.hierarchy import apply_near_field, build_octree, evaluate_hierarchy, near_field
 from bake.mesh import load_mesh
 from bake.pipeline import IRRADIANCE_STAGE, BakeParams, bake, profile_lookup
 from bake.profiles import evaluate_profile, profile_params
@@ -94,7 +94,11 @@ def test_baked_radiance_matches_brute_force_under_lighting(teapot_bake):
     pp = profile_params(mat, params.profile)
     e_l = E @ L  # per-sample irradiance under L
     d = np.linalg.norm(verts[sub][:, None, :] - pts[None, :, :], axis=2)
-    ref = np.einsum("snc,n->sc", evaluate_profile(pp, d), areas * e_l)
+    # the bake's quadrature: the point rule, rescaled to the profile's disk integral near the vertex
+    rd = apply_near_field(evaluate_profile(pp, d), near_field(pp, float(irr.meta["spacing_mm"])),
+                          verts[sub], res.entry.arrays["normals"][sub].astype(np.float64), pts,
+                          a["normals"].astype(np.float64), areas)
+    ref = np.einsum("snc,n->sc", rd, areas * e_l)
     vals = td.values()
     row_of = np.repeat(np.arange(td.rows), np.diff(td.offsets))
     per_entry = vals * L[td.index.astype(np.int64)][:, None]

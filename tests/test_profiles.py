@@ -11,7 +11,7 @@ from scipy.integrate import quad
 
 from bake.material import Material
 from bake.profiles import (
-    KIND_BETTER_DIPOLE, KIND_BURLEY, KIND_DIPOLE, PACKED_COLUMNS, PROFILE_NAMES,
+    KIND_BETTER_DIPOLE, KIND_BURLEY, KIND_DIPOLE, ORIENTED_PROFILES, PACKED_COLUMNS, PROFILE_NAMES,
     ProfileParams, burley_scaling, diffuse_fresnel_reflectance, disk_reflectance,
     disk_reflectance_scalar, energy_radius, evaluate_profile, fresnel_moments,
     fresnel_reflectance, fresnel_reflectance_scalar, fresnel_transmittance,
@@ -205,7 +205,8 @@ def test_monte_carlo_reference_index_matched() -> None:
 @pytest.mark.parametrize("kind", PROFILE_NAMES)
 def test_params_layout_and_immutability(kind: str) -> None:
     p = profile_params(material("skin1", 1.3), kind)
-    assert p.kind == kind and p.kind_code == PROFILE_NAMES.index(kind)
+    assert p.name == kind and p.kind == ORIENTED_PROFILES.get(kind, kind)
+    assert p.kind_code == PROFILE_NAMES.index(p.kind) and p.oriented == (kind in ORIENTED_PROFILES)
     packed = p.as_array()
     assert packed.shape == (3, len(PACKED_COLUMNS)) and packed.dtype == np.float64
     assert packed.flags.c_contiguous

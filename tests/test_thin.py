@@ -1,0 +1,195 @@
+"""The two-plane ("thin-*") profiles, the near-field disk rule and the first-order
+subtraction: analytic identities, a brute-force cross-check and the white furnace."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from assets.materials import get_material
+from bake.material import Material
+from bake.profiles import (ORIENTED_PROFILES, SUBTRACTS_SINGLE, evaluate_oriented,
+                           evaluate_profile, oriented_scalar, profile_params)
+from bake.single import halfspace_single, transmitted_irradiance
+
+
+@pytest.mark.parametrize("kind", sorted(ORIENTED_PROFILES))
+def test_coplanar_pairs_are_the_base_profile(kind):
+    mat = get_material("skin1")
+    pp, base = profile_params(mat, kind), profile_params(mat, ORIENTED_PROFILES[kind])
+    r = np.linspace(0.0, 12.0, 61)
+    x_o = np.stack([r * 0.6, r * 0.8, np.zeros_like(r)], axis=1)
+    n = np.array([0.0, 0.0, 1.0])
+    np.testing.assert_allclose(evaluate_oriented(pp, x_o, n, np.zeros(3), n), evaluate_profile(base, r),
+                               rtol=1e-12, atol=0.0)
+
+
+def _multipole_transmittance(base, thickness: float, poles: int) -> np.ndarray:
+    """Total transmittance of a slab, Donner & Jensen 2005 pole pairs -poles..poles (flux term):
+    each pole at height z contributes 2 pi w_e sign(T - z) e^{-s |T - z|} (the plane integral
+    of z (1 + s d) e^{-s d} / d^3)."""
+    s, l = base.sigma_tr, base.z_r
+    z_b = 0.5 * (base.z_v - base.z_r)
+    total = np.zeros(3)
+    for i in range(-poles, poles + 1):
+        z_r = 2 * i * (thickness + 2 * z_b) + l
+        z_v = 2 * i * (thickness + 2 * z_b) - l - 2 * z_b
+        total += (np.sign(thickness - z_r) * np.exp(-s * abs(thickness - z_r))
+                  - np.sign(thickness - z_v) * np.exp(-s * np.abs(thickness - z_v)))
+    return 2 * math.pi * base.w_e * total
+
+
+def test_slab_transmission_is_the_multipole_first_two_pairs():
+    """Receivers on the far face of a flat slab (n_o = -n_i): the plane integral of the
+    thin dipole equals the multipole's pole pairs 0 and 1 in closed form, and is several
+    times the classical dipole at the Euclidean distance (the light it loses)."""
+    mat = get_material("paper-teapot")
+    pp, base = profile_params(mat, "thin-dipole"), profile_params(mat, "dipole")
+    thickness = 9.0
+    r = np.linspace(0.0, 400.0, 400001)
+    x_o = np.stack([r, np.zeros_like(r), np.full_like(r, -thickness)], axis=1)
+    vals = evaluate_oriented(pp, x_o, np.array([0, 0, -1.0]), np.zeros(3), np.array([0, 0, 1.0]))
+    total = np.trapezoid(vals * 2 * math.pi * r[:, None], r, axis=0)
+    want = _multipole_transmittance(base, thickness, 1)  # pairs -1, 0, 1
+    # the closed form of pairs 0 and 1 alone (1: the receiver-plane images)
+    s, l = base.sigma_tr, base.z_r
+    z_b = 0.5 * (base.z_v - base.z_r)
+    pair0 = np.exp(-s * (thickness - l)) - np.exp(-s * (thickness + l + 2 * z_b))
+    pair1 = np.exp(-s * (thickness + 2 * z_b - l)) - np.exp(-s * (thickness + 4 * z_b + l))
+    np.testing.assert_allclose(total, 2 * math.pi * base.w_e * (pair0 + pair1), rtol=2e-3)
+    # the far pair -1 adds < 1% here: the two pairs are the slab's transmission
+    np.testing.assert_allclose(total, want, rtol=1e-2)
+    classical = np.trapezoid(evaluate_profile(base, np.hypot(r, thickness)) * 2 * math.pi * r[:, None], r, axis=0)
+    assert np.all(total > 2.5 * classical)
+
+
+def test_scalar_kernel_matches_numpy_and_air_gaps_carry_nothing():
+    rng = np.random.default_rng(5)
+    mat = get_material("marble")
+    for kind in sorted(ORIENTED_PROFILES):
+        pp = profile_params(mat, kind)
+        packed = pp.as_array()
+        x_o, x_i = rng.normal(size=(300, 3)) * 3, rng.normal(size=(300, 3)) * 3
+        n_o = rng.normal(size=(300, 3))
+        n_o /= np.linalg.norm(n_o, axis=1, keepdims=True)
+        n_i = rng.normal(size=(300, 3))
+        n_i *= rng.uniform(0.4, 1.0, (300, 1)) / np.linalg.norm(n_i, axis=1, keepdims=True)
+        want = evaluate_oriented(pp, x_o, n_o, x_i, n_i)
+        d = x_o - x_i
+        got = np.array([[oriented_scalar(packed, c, d[j] @ d[j], d[j] @ n_o[j], d[j] @ n_i[j], n_i[j] @ n_o[j],
+                                         n_i[j] @ n_i[j], pp.kind_code) for c in range(3)] for j in range(300)])
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-300)
+        assert np.all(want >= 0.0) and (want > 0).mean() > 0.2
+    # two faces looking at each other across 2 mm of air: no subsurface transport
+    pp = profile_params(mat, "thin-dipole")
+    assert np.all(evaluate_oriented(pp, [0, 0, 2.0], [0, 0, -1.0], [0, 0, 0.0], [0, 0, 1.0]) == 0.0)
+
+
+def test_halfspace_single_analytic_and_brute_force():
+    # g = 0, eta = 1, sigma_a = 0: (1/4pi) 2pi int mu / (1 + mu) dmu = (1 - ln 2) / 2 at every view
+    iso = Material((1.0, 1.0, 1.0), (0.0, 0.0, 0.0), eta=1.0, g=0.0)
+    np.testing.assert_allclose(halfspace_single(iso, [1.0, 0.5, 0.05]), 0.5 * (1 - math.log(2)), rtol=1e-9)
+    assert transmitted_irradiance(1.0) == pytest.approx(math.pi, rel=1e-12)
+    # g = 0.5, eta = 1.3: Monte Carlo over uniform outside directions (independent of the quadrature)
+    mat = Material((1.0, 0.8, 0.5), (0.02, 0.1, 0.3), eta=1.3, g=0.5)
+    rng = np.random.default_rng(2)
+    n = 400000
+    mu = rng.random(n)
+    phi = rng.random(n) * 2 * math.pi
+    w = np.stack([np.sqrt(1 - mu * mu) * np.cos(phi), np.sqrt(1 - mu * mu) * np.sin(phi), mu], axis=1)
+    from bake.profiles import fresnel_transmittance
+    cos_t = np.sqrt(1 - (1 - mu * mu) / 1.69)
+    w_in = np.stack([w[:, 0] / 1.3, w[:, 1] / 1.3, cos_t], axis=1)
+    for c_o in (0.9, 0.4):
+        s_o = math.sqrt(1 - c_o * c_o)
+        wo_in = np.array([s_o / 1.3, 0.0, math.sqrt(1 - s_o * s_o / 1.69)])
+        cs = -(w_in @ wo_in)
+        p = (1 - 0.25) / (4 * math.pi * (1 + 0.25 - 2 * 0.5 * cs) ** 1.5)
+        f = fresnel_transmittance(1.3, mu) * p
+        depth = mat.sigma_s / (mat.sigma_t * (1 + 1 / cos_t)[:, None])
+        mc = 2 * math.pi * np.mean(f[:, None] * depth, axis=0)
+        np.testing.assert_allclose(halfspace_single(mat, [c_o])[0], mc, rtol=1.5e-2)
+
+
+def test_first_order_subtraction_restores_the_furnace_on_a_half_space():
+    from app.relight import multiple_view_table
+    from bake.profiles import total_reflectance
+
+    mat = Material((1.5, 1.5, 1.5), (0.0, 0.0, 0.0), eta=1.0, g=0.5)
+    pp = profile_params(mat, "thin-dipole")
+    rd = total_reflectance(pp)
+    np.testing.assert_allclose(rd, 1.0, rtol=1e-12)  # all orders, exactly 1
+    k = multiple_view_table(mat, rd, size=16)
+    c = np.maximum(np.arange(17) / 16, 1 / 32)
+    total = k * rd * transmitted_irradiance(1.0) / math.pi + halfspace_single(mat, c)
+    np.testing.assert_allclose(total, 1.0, atol=2e-6)  # float32 table
+    assert set(SUBTRACTS_SINGLE) == set(ORIENTED_PROFILES)
+
+
+def test_near_disk_rule_matches_the_disk_integral_on_a_dense_plane():
+    """A uniformly lit flat square of samples: with the near rule every interior vertex gets
+    the profile's plane integral to within the far-field point rule's error, much closer
+    than the point rule alone on samples one mean free path apart."""
+    from bake.hierarchy import build_octree, evaluate_hierarchy, near_field, profile_table
+
+    mat = get_material("marble")
+    pp = profile_params(mat, "dipole")
+    spacing = float(np.min(mat.mean_free_path))
+    g = np.arange(-30, 31) * spacing
+    xx, yy = np.meshgrid(g, g)
+    jitter = np.random.default_rng(0).uniform(-0.3, 0.3, (2,) + xx.shape) * spacing
+    pts = np.stack([(xx + jitter[0]).ravel(), (yy + jitter[1]).ravel(), np.zeros(xx.size)], axis=1)
+    areas = np.full(len(pts), spacing * spacing)
+    offsets = np.arange(len(pts) + 1)
+    index = np.zeros(len(pts), np.int32)
+    values = np.ones(len(pts))
+    tree = build_octree(pts, areas, offsets, index, values, 1, node_terms=1)
+    rng = np.random.default_rng(1)
+    x = np.concatenate([rng.uniform(-5 * spacing, 5 * spacing, (200, 2)), np.zeros((200, 1))], axis=1)
+    r_max = 100.0
+    table = profile_table(lambda r: evaluate_profile(pp, r), r_max)
+    nrm = (np.tile([0, 0, 1.0], (200, 1)), np.tile([0, 0, 1.0], (len(pts), 1)))
+    # the plane integral over the square by a fine midpoint rule (spacing / 8)
+    h = spacing / 8
+    f = (np.arange(-30 * 8 - 4, 30 * 8 + 4) + 0.5) * h
+    fx, fy = np.meshgrid(f, f)
+    fine = np.stack([fx.ravel(), fy.ravel()], axis=1)
+    want = np.array([(evaluate_profile(pp, np.hypot(*(fine - p[:2]).T)) * h * h).sum(0) for p in x])
+    got = {}
+    for label, near in (("point", None), ("near", near_field(pp, spacing))):
+        count, idx, val, _ = evaluate_hierarchy(tree, x, pts, areas, offsets, index, values, 1, table, r_max,
+                                                0.0, 1, margin=spacing, near=near, normals=nrm)
+        got[label] = val[:, 0, :] / want
+    spread = {k: float(np.abs(v - 1).max()) for k, v in got.items()}
+    assert spread["near"] < 0.02 < spread["point"], spread
+
+
+def test_white_furnace_on_a_sphere(tmp_path):
+    """Issue 11's furnace: a sphere of radius 20 mean free paths, sigma_a = 0, eta = 1, under a
+    uniform white sky returns 1 within 3% at every vertex the eye sees, for the thin dipole
+    with single scattering on (multiple + single, the first order counted once)."""
+    from app.relight import RelightEngine, load_transport
+    from assets.envmaps import load_environment
+    from assets.shapes import SPHERE_RADIUS_MM
+    from bake.pipeline import BakeParams, bake
+    from cache.store import CacheStore
+
+    s = 20.0 / SPHERE_RADIUS_MM  # mean free path = radius / 20
+    mat = Material((s, s, s), (0.0, 0.0, 0.0), eta=1.0, g=0.0, name="furnace")
+    res = bake("sphere", mat, BakeParams(profile="thin-dipole"), store=CacheStore(tmp_path))
+    data = load_transport(res)
+    eng = RelightEngine(data)
+    eng.set_environment(load_environment("white"))
+    v = data.vertices.astype(np.float64)
+    eye = v.mean(0) + np.array([0.0, 0.0, 10 * SPHERE_RADIUS_MM])
+    w = eye - v
+    seen = np.sum(data.normals * w, axis=1) > 0.05 * np.linalg.norm(w, axis=1)
+    total = eng.shade(eye, ("multiple", "single"))[seen]
+    assert np.abs(total - 1.0).max() < 0.03, (total.min(), total.max())
+    # without the subtraction the first order is counted twice: 15% too bright
+    paper = RelightEngine(load_transport(bake("sphere", mat, BakeParams(profile="dipole"),
+                                              store=CacheStore(tmp_path))))
+    paper.set_environment(load_environment("white"))
+    assert paper.shade(eye, ("multiple", "single"))[seen].mean() > 1.08
