@@ -201,6 +201,9 @@ def build_parser() -> argparse.ArgumentParser:
     from app import bench_quality
 
     bench_quality.add_parser(bsub)
+    from app import bench_accuracy
+
+    bench_accuracy.add_parser(bsub)
     from app import compare, reference
 
     reference.add_parser(sub)
@@ -448,6 +451,10 @@ def cmd_bench(ns: argparse.Namespace) -> int:
         from app.bench_quality import cmd_bench_quality
 
         return cmd_bench_quality(ns)
+    if ns.bench == "accuracy":
+        from app.bench_accuracy import cmd_bench_accuracy
+
+        return cmd_bench_accuracy(ns)
     return 2
 
 

@@ -1,0 +1,175 @@
+"""``translume bench accuracy``: each diffusion profile against the path-traced reference.
+
+For every scene (mesh, material, eta, lighting) the bench renders the Mitsuba 3
+reference (``app.reference``, two seeds: their difference is the reference's own
+noise) and translume's image (``render``'s framing, multiple + single scattering, plus
+the specular reflection where eta != 1; no ground plane on either side) once per
+profile, and compares them over the object (``app.compare.compare_images``: signed
+mean luminance error and relative MAE after a 1-pixel blur).  The table is
+docs/ACCURACY.md.  Lighting: ``park`` rotated so that its sun lights the object from
+the camera's side (front, 330 degrees), from the side (240) or from behind (150),
+and ``hall`` (no sun: the only lighting under which eta = 1.3 references converge in
+minutes; a smooth dielectric hides a point-like sun from the path tracer).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+LIGHTS = {"front": ("park", 330.0), "side": ("park", 240.0), "back": ("park", 150.0), "hall": ("hall", 0.0)}
+PROFILES = ("dipole", "better-dipole", "thin-dipole", "thin-better-dipole")
+
+
+@dataclass(frozen=True)
+class Scene:
+    mesh: str
+    material: str
+    eta: float
+    light: str  # a LIGHTS key
+
+    @property
+    def label(self) -> str:
+        return f"{self.mesh} / {self.material} / eta {self.eta:g} / {self.light}"
+
+
+#: The table of docs/ACCURACY.md: thin and thick, front- and backlit, five materials.
+SCENES = (
+    Scene("torus", "paper-teapot", 1.0, "back"),
+    Scene("torus", "paper-teapot", 1.0, "front"),
+    Scene("torus", "skin1", 1.0, "side"),
+    Scene("slab", "skin1", 1.0, "back"),
+    Scene("slab", "wholemilk", 1.0, "front"),
+    Scene("sphere", "skin1", 1.0, "front"),
+    Scene("sphere", "marble", 1.0, "back"),
+    Scene("teapot-small", "ketchup", 1.0, "side"),
+    Scene("teapot-small", "marble", 1.0, "back"),
+    Scene("bunny", "wholemilk", 1.0, "front"),
+    Scene("torus", "paper-teapot", 1.3, "hall"),
+    Scene("sphere", "skin1", 1.3, "hall"),
+    Scene("bunny", "ketchup", 1.3, "hall"),
+)
+
+
+def add_parser(bsub) -> argparse.ArgumentParser:
+    p = bsub.add_parser("accuracy", help="profiles against the Mitsuba path-traced reference (docs/ACCURACY.md)")
+    p.add_argument("--scenes", default=None, help="comma list of scene numbers (1-based, see docs/ACCURACY.md); default all")
+    p.add_argument("--profiles", default=",".join(PROFILES), help="comma list of profiles")
+    p.add_argument("--size", nargs=2, type=int, default=(128, 96), metavar=("W", "H"), help="image size")
+    p.add_argument("--spp", type=int, default=128, help="reference samples per pixel per seed (eta = 1)")
+    p.add_argument("--spp-dielectric", type=int, default=192, help="reference spp per seed where eta != 1")
+    p.add_argument("--cache-dir", default=None, help="transport cache")
+    p.add_argument("--json", action="store_true", help="one JSON object per scene on stdout")
+    return p
+
+
+def _translume_image(scene: Scene, profile: str, camera, store):
+    from app.lighting import LightingSource, lighting_cube, rotation_y
+    from app.relight import RelightEngine, load_transport
+    from app.render_gl import HeadlessRenderer
+    from app.scene import render_frame
+    from assets.envmaps import load_environment
+    from assets.materials import get_material
+    from bake.pipeline import BakeParams, bake
+
+    env_name, deg = LIGHTS[scene.light]
+    mat = get_material(scene.material).with_overrides(eta=scene.eta)
+    res = bake(scene.mesh, mat, BakeParams(profile=profile), store=store)
+    engine = RelightEngine(load_transport(res))
+    env = load_environment(env_name)
+    engine.set_environment(LightingSource.from_environment(env, 32), deg)
+    comps = ("multiple", "single") + (("specular",) if scene.eta != 1.0 else ())
+    background = lighting_cube(env, 64, rotation_y(deg)).astype(np.float32)
+    with HeadlessRenderer() as renderer:
+        return render_frame(renderer, engine, camera, comps, env_cube=background, samples=4)
+
+
+def run_scene(scene: Scene, profiles, size, spp: int, store, log=None) -> dict:
+    from app.camera import frame_object
+    from app.compare import compare_images
+    from app.reference import render_reference
+    from assets.materials import get_material
+    from bake.mesh import load_mesh
+
+    env_name, deg = LIGHTS[scene.light]
+    mat = get_material(scene.material).with_overrides(eta=scene.eta)
+    mesh = load_mesh(scene.mesh)
+    camera = frame_object(mesh.vertices.astype(np.float32), int(size[0]), int(size[1]))
+    t0 = time.perf_counter()
+    refs = [render_reference(scene.mesh, mat, env_name, deg, camera, None, spp, seed) for seed in (0, 1)]
+    ref_s = time.perf_counter() - t0
+    mask = refs[0][1]
+    ref = 0.5 * (refs[0][0] + refs[1][0])
+    noise = compare_images(refs[0][0], refs[1][0], mask)
+    row = {"scene": scene.label, "mesh": scene.mesh, "material": scene.material, "eta": scene.eta,
+           "light": scene.light, "env": env_name, "env_rotate": deg, "spp": 2 * spp, "reference_s": round(ref_s, 1),
+           # two independent halves: the mean of both has half their difference's variance
+           "noise_mean_pct": round(100 * abs(noise["mean_error"]) / 2, 2),
+           "noise_mae_pct": round(100 * noise["mae"] / 2, 2), "profiles": {}}
+    for prof in profiles:
+        t1 = time.perf_counter()
+        img = _translume_image(scene, prof, camera, store)
+        c = compare_images(img, ref, mask)
+        row["profiles"][prof] = {"mean_pct": round(100 * c["mean_error"], 2), "mae_pct": round(100 * c["mae"], 2),
+                                 "ratios": [round(float(x), 3) for x in c["channel_ratios"]],
+                                 "seconds": round(time.perf_counter() - t1, 1)}
+        if log:
+            log(f"  {prof}: mean {row['profiles'][prof]['mean_pct']:+.1f}%  MAE {row['profiles'][prof]['mae_pct']:.1f}%")
+    return row
+
+
+def markdown(rows: list[dict], profiles) -> str:
+    head = "| # | scene | ref spp | ref noise mean / MAE % | " + " | ".join(
+        f"{p} mean / MAE %" for p in profiles) + " |"
+    lines = [head, "|" + "---|" * (4 + len(profiles))]
+    for i, r in enumerate(rows, 1):
+        cells = [f"{r['profiles'][p]['mean_pct']:+.1f} / {r['profiles'][p]['mae_pct']:.1f}" for p in profiles]
+        lines.append(f"| {r.get('index', i)} | {r['scene']} | {r['spp']} | {r['noise_mean_pct']:.1f} / "
+                     f"{r['noise_mae_pct']:.1f} | " + " | ".join(cells) + " |")
+    means = [np.mean([abs(r["profiles"][p]["mean_pct"]) for r in rows]) for p in profiles]
+    maes = [np.mean([r["profiles"][p]["mae_pct"] for r in rows]) for p in profiles]
+    lines.append("| | **mean of abs** | | | " + " | ".join(f"**{a:.1f} / {b:.1f}**" for a, b in zip(means, maes)) + " |")
+    return "\n".join(lines)
+
+
+def cmd_bench_accuracy(ns: argparse.Namespace) -> int:
+    from app.cli import store_from
+    from bake.errors import TranslumeError
+    from bake.profiles import PROFILE_NAMES
+
+    profiles = tuple(p.strip() for p in ns.profiles.split(",") if p.strip())
+    bad = [p for p in profiles if p not in PROFILE_NAMES]
+    if bad or not profiles:
+        raise TranslumeError(f"unknown profile {bad[0] if bad else ''!r} in --profiles; choose from {', '.join(PROFILE_NAMES)}")
+    try:
+        picks = (range(1, len(SCENES) + 1) if ns.scenes is None
+                 else [int(x) for x in ns.scenes.split(",") if x.strip()])
+    except ValueError:
+        raise TranslumeError(f"--scenes takes scene numbers, got {ns.scenes!r}") from None
+    if any(not 1 <= k <= len(SCENES) for k in picks):
+        raise TranslumeError(f"--scenes: numbers from 1 to {len(SCENES)}")
+    store = store_from(ns)
+    rows = []
+
+    def log(msg):
+        print(msg, file=sys.stderr, flush=True)
+
+    for k in picks:
+        sc = SCENES[k - 1]
+        log(f"[{k}] {sc.label}")
+        row = run_scene(sc, profiles, ns.size, ns.spp if sc.eta == 1.0 else ns.spp_dielectric, store, log)
+        row["index"] = k
+        rows.append(row)
+        if ns.json:
+            print(json.dumps(row), flush=True)
+    if not ns.json:
+        print(markdown(rows, profiles))
+    return 0
+
+
+__all__ = ["LIGHTS", "PROFILES", "SCENES", "Scene", "add_parser", "cmd_bench_accuracy", "markdown", "run_scene"]
