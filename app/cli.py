@@ -60,7 +60,10 @@ def _add_bake_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--bits", type=int, default=8, choices=(6, 7, 8), help="quantisation bits")
     g.add_argument("--epsilon", type=float, default=None,
                    help=f"hierarchy solid-angle criterion (sr; default: {BakeParams.epsilon})")
-    g.add_argument("--profile", default="dipole", help="diffusion profile: dipole, better-dipole, burley")
+    g.add_argument("--profile", default="dipole",
+                   help="diffusion profile: dipole (the paper's), better-dipole, burley, thin-dipole, "
+                        "thin-better-dipole (two-plane transport through thin parts, first order counted once; "
+                        "docs/ACCURACY.md compares them with path tracing)")
     g.add_argument("--resolution", type=int, default=32, help="cube face resolution")
     g.add_argument("--spacing", type=float, default=None, help="sample spacing in mm (default: smallest mean free path)")
     g.add_argument("--max-samples", type=int, default=None,
