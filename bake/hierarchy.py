@@ -39,6 +39,17 @@ NEAR_FULL = 0.85
 NEAR_CAPACITY = 256
 
 
+def profile_lookup(vertices_mm: np.ndarray, points: np.ndarray, params) -> tuple[np.ndarray, float]:
+    """(table, r_max) of the tabulated profile ``params`` (``bake.profiles.ProfileParams``) that
+    the hierarchy evaluates for these vertices and samples: r_max spans both point sets."""
+    from .profiles import evaluate_profile
+
+    lo = np.minimum(vertices_mm.min(0), points.min(0))
+    hi = np.maximum(vertices_mm.max(0), points.max(0))
+    r_max = 1.01 * float(np.linalg.norm(hi - lo)) + 1e-9
+    return profile_table(lambda r: evaluate_profile(params, r), r_max), r_max
+
+
 def near_field(params, spacing_mm: float, spacings: float = NEAR_SPACINGS) -> tuple[float, np.ndarray]:
     """``near`` argument of :func:`evaluate_hierarchy`: (radius mm, disk integral (3,)).
 
@@ -290,6 +301,30 @@ def _rd(table, c, r, inv_rmax):
     return table[c, i] * (1.0 - f) + table[c, i + 1] * f
 
 
+@nb.njit(cache=True, inline="always")
+def _pair_weights(x, xn, v, pos, pnrm, j, d2, scale, oriented, packed, kind_code, table, inv_rmax):
+    """float32 RGB weights of source j (a sample or a cluster: position pos[j], normal pnrm[j])
+    at vertex v (x[v], normal xn[v]), d2 their squared distance, times ``scale``: the
+    oriented profile from the pair's invariants, or the radial table."""
+    if oriented:
+        dno = 0.0
+        dni = 0.0
+        cio = 0.0
+        nn_i = 0.0
+        for a in range(3):
+            dd = x[v, a] - pos[j, a]
+            dno += dd * xn[v, a]
+            dni += dd * pnrm[j, a]
+            cio += pnrm[j, a] * xn[v, a]
+            nn_i += pnrm[j, a] * pnrm[j, a]
+        return (np.float32(oriented_scalar(packed, 0, d2, dno, dni, cio, nn_i, kind_code) * scale),
+                np.float32(oriented_scalar(packed, 1, d2, dno, dni, cio, nn_i, kind_code) * scale),
+                np.float32(oriented_scalar(packed, 2, d2, dno, dni, cio, nn_i, kind_code) * scale))
+    r = np.sqrt(d2)
+    return (np.float32(_rd(table, 0, r, inv_rmax) * scale), np.float32(_rd(table, 1, r, inv_rmax) * scale),
+            np.float32(_rd(table, 2, r, inv_rmax) * scale))
+
+
 @nb.njit(cache=True)
 def _select_dense(acc, nc, k, out_idx, out_val, mags, cand):
     """Top-k (sum of squares over channels) nonzero entries of a dense (size * nc) accumulator."""
@@ -367,23 +402,8 @@ def _evaluate(x, xn, points, snrm, areas, s_off, s_idx, s_val, order, lo, hi, ch
                     nn_i = nnrm[node, 0] ** 2 + nnrm[node, 1] ** 2 + nnrm[node, 2] ** 2
                     coherent = nn_i >= coherence2
                 if (not inside) and coherent and narea[node] < epsilon * d2:
-                    if oriented:
-                        dno = 0.0
-                        dni = 0.0
-                        cio = 0.0
-                        for a in range(3):
-                            dd = x[v, a] - cen[node, a]
-                            dno += dd * xn[v, a]
-                            dni += dd * nnrm[node, a]
-                            cio += nnrm[node, a] * xn[v, a]
-                        w0 = np.float32(oriented_scalar(packed, 0, d2, dno, dni, cio, nn_i, kind_code))
-                        w1 = np.float32(oriented_scalar(packed, 1, d2, dno, dni, cio, nn_i, kind_code))
-                        w2 = np.float32(oriented_scalar(packed, 2, d2, dno, dni, cio, nn_i, kind_code))
-                    else:
-                        r = np.sqrt(d2)
-                        w0 = np.float32(_rd(table, 0, r, inv_rmax))
-                        w1 = np.float32(_rd(table, 1, r, inv_rmax))
-                        w2 = np.float32(_rd(table, 2, r, inv_rmax))
+                    w0, w1, w2 = _pair_weights(x, xn, v, cen, nnrm, node, d2, 1.0, oriented, packed, kind_code,
+                                               table, inv_rmax)
                     for e in range(vcount[node]):
                         base = vidx[node, e] * 3
                         val = vval[node, e]
@@ -403,25 +423,8 @@ def _evaluate(x, xn, points, snrm, areas, s_off, s_idx, s_val, order, lo, hi, ch
                             for a in range(3):
                                 cio += snrm[i, a] * xn[v, a]
                             is_near = cio > 0.5 or not use_normals
-                        if oriented:
-                            dno = 0.0
-                            dni = 0.0
-                            cio = 0.0
-                            nn_i = 0.0
-                            for a in range(3):
-                                dd = x[v, a] - points[i, a]
-                                dno += dd * xn[v, a]
-                                dni += dd * snrm[i, a]
-                                cio += snrm[i, a] * xn[v, a]
-                                nn_i += snrm[i, a] * snrm[i, a]
-                            w0 = np.float32(oriented_scalar(packed, 0, d2, dno, dni, cio, nn_i, kind_code) * areas[i])
-                            w1 = np.float32(oriented_scalar(packed, 1, d2, dno, dni, cio, nn_i, kind_code) * areas[i])
-                            w2 = np.float32(oriented_scalar(packed, 2, d2, dno, dni, cio, nn_i, kind_code) * areas[i])
-                        else:
-                            r = np.sqrt(d2)
-                            w0 = np.float32(_rd(table, 0, r, inv_rmax) * areas[i])
-                            w1 = np.float32(_rd(table, 1, r, inv_rmax) * areas[i])
-                            w2 = np.float32(_rd(table, 2, r, inv_rmax) * areas[i])
+                        w0, w1, w2 = _pair_weights(x, xn, v, points, snrm, i, d2, areas[i], oriented, packed,
+                                                   kind_code, table, inv_rmax)
                         if is_near:  # weighed again after the traversal
                             near[nnear] = i
                             near_rw[nnear, 0] = w0
@@ -552,7 +555,7 @@ class Integrator:
 
     def __init__(self, points, normals, areas, offsets, index, values, size: int, node_terms: int,
                  vertices_mm, vertex_normals, material, profile: str, spacing_mm: float, epsilon: float):
-        from .profiles import evaluate_profile, profile_params
+        from .profiles import profile_params
 
         self.params = profile_params(material, profile)
         self.points = np.ascontiguousarray(points, np.float64)
@@ -563,12 +566,8 @@ class Integrator:
         self.vertex_normals = np.ascontiguousarray(vertex_normals, np.float64)
         self.tree = build_octree(self.points, self.areas, offsets, index, values, self.size, node_terms,
                                  normals=self.normals if self.params.oriented else None)
-        lo = np.minimum(self.vertices.min(0), self.points.min(0))
-        hi = np.maximum(self.vertices.max(0), self.points.max(0))
-        self.r_max = 1.01 * float(np.linalg.norm(hi - lo)) + 1e-9
-        pp = self.params
-        self.table = profile_table(lambda r: evaluate_profile(pp, r), self.r_max)
-        self.near = near_field(pp, spacing_mm)
+        self.table, self.r_max = profile_lookup(self.vertices, self.points, self.params)
+        self.near = near_field(self.params, spacing_mm)
         # every node within the near disk is opened, so that its samples join the disk's rule
         self.margin = max(float(spacing_mm), self.near[0])
         self.epsilon = float(epsilon)

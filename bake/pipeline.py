@@ -640,14 +640,10 @@ def _bake_multiple(mesh, mesh_id: bytes, unit: float, material: Material, params
 
 def profile_lookup(vertices_mm: np.ndarray, points: np.ndarray, material: Material, profile: str):
     """(table, r_max) of the tabulated R_d the hierarchy evaluates for these vertices and samples."""
-    from .hierarchy import profile_table
-    from .profiles import evaluate_profile, profile_params
+    from . import hierarchy
+    from .profiles import profile_params
 
-    lo = np.minimum(vertices_mm.min(0), points.min(0))
-    hi = np.maximum(vertices_mm.max(0), points.max(0))
-    r_max = 1.01 * float(np.linalg.norm(hi - lo)) + 1e-9
-    pp = profile_params(material, profile)
-    return profile_table(lambda r: evaluate_profile(pp, r), r_max), r_max
+    return hierarchy.profile_lookup(vertices_mm, points, profile_params(material, profile))
 
 
 def integrator(mesh, material: Material, profile: str, node_terms: int, epsilon: float, irr):
