@@ -156,14 +156,14 @@ def add_parser(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("compare", help="error of an image against a reference (mean, MAE, channel ratios)")
     p.add_argument("a", metavar="A.exr", help="the image to judge (linear EXR, e.g. from translume render)")
     p.add_argument("b", metavar="B.exr", help="the reference (linear EXR, e.g. from translume reference)")
-    p.add_argument("--mask", default=None, metavar="M", help="object mask (.png or .exr; default: whole image)")
+    p.add_argument("--mask", default=None, metavar="M", help="object mask (.png or .exr; none: the whole image)")
     p.add_argument("--blur", type=float, default=DEFAULT_BLUR, metavar="PX",
-                   help=f"Gaussian blur (pixels) before the MAE, for Monte Carlo noise (default {DEFAULT_BLUR:g})")
+                   help="Gaussian blur (pixels) before the MAE, for Monte Carlo noise")
     p.add_argument("--erode", type=int, default=DEFAULT_ERODE, metavar="PX",
-                   help=f"shrink the mask by this many pixels (silhouette pixels; default {DEFAULT_ERODE})")
+                   help="shrink the mask by this many pixels (silhouette pixels)")
     p.add_argument("--png", default=None, metavar="FILE", help="write a false-colour difference image")
     p.add_argument("--scale", type=float, default=DEFAULT_SCALE,
-                   help=f"relative difference at full colour in --png (default {DEFAULT_SCALE:g})")
+                   help="relative difference at full colour in --png")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     return p
 

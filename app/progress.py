@@ -18,6 +18,8 @@ from __future__ import annotations
 import sys
 import time
 
+from bake.progress import NullProgress
+
 PROGRESS_MODES = ("auto", "bar", "lines", "none")
 
 
@@ -123,21 +125,12 @@ class LineProgress:
             _say(self.stream, text)
 
 
-class SilentProgress:
+class SilentProgress(NullProgress):
     """No progress (``--progress none`` or ``--quiet``); messages unless quiet."""
 
     def __init__(self, stream=None, *, quiet: bool = False):
         self.stream = stream or sys.stderr
         self.quiet = quiet
-
-    def start(self, stage: str, total: int | None) -> None:
-        pass
-
-    def advance(self, n: int) -> None:
-        pass
-
-    def finish(self, stage: str, seconds: float, reused: bool) -> None:
-        pass
 
     def message(self, text: str) -> None:
         if not self.quiet:

@@ -629,6 +629,7 @@ def read_mask(path) -> np.ndarray:
 def add_parser(sub) -> argparse.ArgumentParser:
     """Register ``reference`` on the CLI's subparsers."""
     from app.cli import _add_material_args
+    from app.render_cmd import add_camera_args
 
     p = sub.add_parser("reference", help="path trace the same scene with Mitsuba 3 (a reference for render)")
     p.add_argument("mesh", help="bundled name (see `translume meshes`) or a mesh file")
@@ -636,22 +637,18 @@ def add_parser(sub) -> argparse.ArgumentParser:
     g = p.add_argument_group("reference")
     g.add_argument("--env", required=True, help="environment: bundled name (see `translume envs`) or .ktx/.exr/.hdr")
     g.add_argument("--env-rotate", type=float, default=0.0, metavar="DEG", help="rotate the environment about +Y")
-    g.add_argument("--eye", nargs=3, type=float, metavar=("X", "Y", "Z"), help="camera position (mesh units)")
-    g.add_argument("--target", nargs=3, type=float, metavar=("X", "Y", "Z"), help="point looked at")
-    g.add_argument("--up", nargs=3, type=float, metavar=("X", "Y", "Z"), help="up direction (default +Y)")
-    g.add_argument("--fov", type=float, default=None, metavar="DEG", help="vertical field of view (default 35)")
-    g.add_argument("--size", nargs=2, type=int, default=(640, 480), metavar=("W", "H"), help="image size")
+    add_camera_args(g)
     g.add_argument("--spp", type=int, required=True, help="samples per pixel")
-    g.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    g.add_argument("--seed", type=int, default=0, help="random seed")
     g.add_argument("--max-depth", type=int, default=-1, metavar="D",
-                   help="path depth limit (-1: unlimited, default; 2: at most one scattering event)")
+                   help="path depth limit (-1: unlimited; 2: at most one scattering event)")
     g.add_argument("--ground", action="store_true",
                    help="add render's ground plane (off by default; here it also lights the object)")
     g.add_argument("--variant", default="auto",
-                   help="Mitsuba variant (default auto: LLVM/CUDA if they work here, else scalar_rgb)")
+                   help="Mitsuba variant (auto: LLVM/CUDA if they work here, else scalar_rgb)")
     g.add_argument("--mask", default=None, metavar="FILE", help="also write the object mask (.png or .exr)")
     g.add_argument("--out", required=True, help="output FILE.exr (linear float) or FILE.png (tone-mapped)")
-    g.add_argument("--exposure", type=float, default=None, metavar="EV", help="PNG exposure (default automatic)")
+    g.add_argument("--exposure", type=float, default=None, metavar="EV", help="PNG exposure (automatic when not given)")
     g.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     from app import cli
 

@@ -45,11 +45,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
                    help="environment (required, here or in the scene file): bundled name (see `translume envs`) "
                         "or .ktx/.exr/.hdr")
     g.add_argument("--env-rotate", type=float, default=0.0, metavar="DEG", help="rotate the environment about +Y")
-    g.add_argument("--eye", nargs=3, type=float, metavar=("X", "Y", "Z"), help="camera position (mesh units)")
-    g.add_argument("--target", nargs=3, type=float, metavar=("X", "Y", "Z"), help="point looked at")
-    g.add_argument("--up", nargs=3, type=float, metavar=("X", "Y", "Z"), help="up direction (default: +Y)")
-    g.add_argument("--fov", type=float, default=None, metavar="DEG", help="vertical field of view (default: 35)")
-    g.add_argument("--size", nargs=2, type=int, default=(640, 480), metavar=("W", "H"), help="image size")
+    add_camera_args(g)
     g.add_argument("--components", default=",".join(DEFAULT_COMPONENTS),
                    help=f"comma list of {','.join(RENDER_COMPONENTS)} "
                         "(single is skipped when the bake has none unless named)")
@@ -69,6 +65,15 @@ def add_parser(sub) -> argparse.ArgumentParser:
     g.add_argument("--out", required=True,
                    help="output FILE.exr (linear float), FILE.png, FILE.tif or FILE.jpg (tone-mapped sRGB)")
     return p
+
+
+def add_camera_args(g) -> None:
+    """The look-at camera options that ``render`` and ``reference`` share (read by :func:`make_camera`)."""
+    g.add_argument("--eye", nargs=3, type=float, metavar=("X", "Y", "Z"), help="camera position (mesh units)")
+    g.add_argument("--target", nargs=3, type=float, metavar=("X", "Y", "Z"), help="point looked at")
+    g.add_argument("--up", nargs=3, type=float, metavar=("X", "Y", "Z"), help="up direction (default: +Y)")
+    g.add_argument("--fov", type=float, default=None, metavar="DEG", help="vertical field of view (default: 35)")
+    g.add_argument("--size", nargs=2, type=int, default=(640, 480), metavar=("W", "H"), help="image size")
 
 
 def parse_components(text: str) -> tuple[str, ...]:
@@ -204,4 +209,4 @@ def cmd_render(ns: argparse.Namespace) -> int:
     return 0
 
 
-__all__ = ["add_parser", "cmd_render", "make_camera", "parse_components"]
+__all__ = ["add_camera_args", "add_parser", "cmd_render", "make_camera", "parse_components"]

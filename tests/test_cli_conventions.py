@@ -233,8 +233,6 @@ def test_every_help_shows_its_defaults_once():
         block = block[:block.index("\n  -")] if "\n  -" in block else block
         assert f"default: {shown}" in " ".join(block.split()), (opt, block)
     for name, p in leaves.items():
-        if name in ("translume reference", "translume compare"):
-            continue  # app/reference.py and app/compare.py word their own help
         text = " ".join(p.format_help().split())
         assert "(default " not in text, name  # the old hand-written form is gone
         assert not re.search(r"default: [^)]*\(default: ", text), name
