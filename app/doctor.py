@@ -480,12 +480,10 @@ def check_numba(result) -> Check:
     info, err = result
     if info is None:
         return Check("numba", FAIL, f"cannot compile with numba: {err}", _fix_for_import_error(err, "numba"))
-    env = os.environ.get("NUMBA_CACHE_DIR", "").strip()
-    if env:
-        where, label = Path(env).expanduser(), f"NUMBA_CACHE_DIR={env}"
-    else:
-        where = ROOT / "bake" / "__pycache__"
-        label = f"NUMBA_CACHE_DIR unset, next to the sources: {where}"
+    from bake import kernel_cache_dir
+
+    where = kernel_cache_dir()  # $NUMBA_CACHE_DIR (or bake/__pycache__/numba) / source digest
+    label = f"{where} (one folder per version of the sources)"
     ok, why, _ = _writable(where)
     text = (f"{info['numba']}, a test function compiled in {info['compile_s']:.2f} s "
             f"(import {info['import_s']:.2f} s); cache: {label} ({why})")

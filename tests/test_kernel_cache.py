@@ -1,0 +1,42 @@
+"""numba's kernel cache follows the sources: a change to any kernel module compiles afresh."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+from bake import kernel_cache_dir, source_digest
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _copy_sources(dst: Path) -> None:
+    for pkg in ("bake", "app"):
+        (dst / pkg).mkdir(parents=True)
+        for f in (ROOT / pkg).glob("*.py"):
+            shutil.copy(f, dst / pkg / f.name)
+
+
+def test_a_change_to_an_inlined_module_moves_the_cache(tmp_path):
+    _copy_sources(tmp_path)
+    before = kernel_cache_dir(tmp_path, base=str(tmp_path / "nb"))
+    assert before.parent == tmp_path / "nb" and before.name == source_digest(tmp_path)
+    # bake.hierarchy's kernel inlines bake.profiles.oriented_scalar: editing profiles.py only
+    prof = tmp_path / "bake" / "profiles.py"
+    prof.write_bytes(prof.read_bytes() + b"\n# a change\n")
+    after = kernel_cache_dir(tmp_path, base=str(tmp_path / "nb"))
+    assert after.parent == before.parent and after != before
+    # a base that already carries this digest (set by a parent process) is kept as it is
+    assert kernel_cache_dir(tmp_path, base=str(after)) == after
+
+
+def test_numba_uses_it_in_a_fresh_process(tmp_path):
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "nb"))
+    code = ("import numba, bake.hierarchy as h; import bake; "
+            "print(numba.config.CACHE_DIR); print(bake.kernel_cache_dir())")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True,
+                         check=True).stdout.split()
+    assert out[0] == out[1] == str(tmp_path / "nb" / source_digest())
