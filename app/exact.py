@@ -108,7 +108,7 @@ def exact_multiple(mesh, points, normals, areas, material, profile: str, cubes, 
             d = np.sqrt(np.maximum(0.0, ((v[lo:hi, None, :] - pts[None, :, :]) ** 2).sum(-1)))
             rd = evaluate_profile(pp, d)  # (n, N, 3)
         if spacing_mm is not None:
-            rd = apply_near_field(rd, near_field(pp, spacing_mm), v[lo:hi], vn[lo:hi], pts, sn, areas)
+            rd = apply_near_field(rd, near_field(pp, spacing_mm), v[lo:hi], vn[lo:hi], pts, sn, areas, pp)
         out[:, lo:hi] = np.einsum("vnc,nsc->svc", rd, src)
         if progress is not None:
             progress(hi - lo)

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numba as nb
 import numpy as np
 
-from .profiles import oriented_scalar
+from .profiles import oriented_scalar, slab_disk_scalar
 
 MAX_LEVEL = 10  # Morton bits per axis
 TABLE_SIZE = 8192
@@ -35,6 +35,9 @@ ORIENTED_COHERENCE = 0.7
 NEAR_SPACINGS = 5.0
 #: Sampled share of the near disk's area above which it counts as complete.
 NEAR_FULL = 0.85
+#: The far face of a thin part joins the near rule while its depth is below this
+#: fraction of the near radius (its disk then keeps a lateral radius >= 0.6 of it).
+NEAR_FAR_DEPTH = 0.8
 #: Most samples one vertex's near disk can hold (the rest get the point rule).
 NEAR_CAPACITY = 256
 
@@ -326,6 +329,60 @@ def _pair_weights(x, xn, v, pos, pnrm, j, d2, scale, oriented, packed, kind_code
 
 
 @nb.njit(cache=True)
+def _add_near(acc, near, near_rw, near_side, near_depth, nnear, areas, s_off, s_idx, s_val, near_r2, near_w,
+              packed, kind_code):
+    """The near-field rule (:func:`near_field`) for one vertex: add its near samples to ``acc``.
+
+    The samples in the disk keep their point weights' shape but are scaled to the
+    profile's exact integral over the disk, times its sampled coverage when that is
+    clearly short (as at a thin edge).  Side 0 (the vertex's own face): ``near_w``.
+    Side 1 (the far face of a thin part, oriented profiles): a flat slab of the samples'
+    mean depth T through a disk of lateral radius sqrt(near_r2 - T^2)
+    (``bake.profiles.slab_disk_scalar``); when T > NEAR_FAR_DEPTH * radius the point rule stays.
+    """
+    for side in range(2):
+        a_near = 0.0
+        t = np.zeros(3)
+        depth = 0.0
+        for e in range(nnear):
+            if near_side[e] == side:
+                a_near += areas[near[e]]
+                lum = near_rw[e, 0] + near_rw[e, 1] + near_rw[e, 2]
+                for c in range(3):
+                    t[c] += near_rw[e, c]
+                depth += lum * near_depth[e]
+        if a_near == 0.0:
+            continue
+        f = np.ones(3)
+        if side == 0:
+            cover = min(1.0, a_near / (np.pi * near_r2 * NEAR_FULL))
+            for c in range(3):
+                f[c] = near_w[c] * cover / t[c] if t[c] > 0.0 else 0.0
+        else:
+            lum = t[0] + t[1] + t[2]
+            depth = depth / lum if lum > 0.0 else 0.0
+            rho2 = near_r2 - depth * depth
+            if lum > 0.0 and depth * depth < NEAR_FAR_DEPTH * NEAR_FAR_DEPTH * near_r2:
+                cover = min(1.0, a_near / (np.pi * rho2 * NEAR_FULL))
+                for c in range(3):
+                    want = slab_disk_scalar(packed, c, depth, np.sqrt(rho2), kind_code)
+                    f[c] = want * cover / t[c] if t[c] > 0.0 else 0.0
+        for e in range(nnear):
+            if near_side[e] != side:
+                continue
+            i = near[e]
+            w0 = np.float32(near_rw[e, 0] * f[0])
+            w1 = np.float32(near_rw[e, 1] * f[1])
+            w2 = np.float32(near_rw[e, 2] * f[2])
+            for q in range(s_off[i], s_off[i + 1]):
+                base = s_idx[q] * 3
+                val = s_val[q]
+                acc[base] += w0 * val
+                acc[base + 1] += w1 * val
+                acc[base + 2] += w2 * val
+
+
+@nb.njit(cache=True)
 def _select_dense(acc, nc, k, out_idx, out_val, mags, cand):
     """Top-k (sum of squares over channels) nonzero entries of a dense (size * nc) accumulator."""
     size = acc.shape[0] // nc
@@ -380,6 +437,8 @@ def _evaluate(x, xn, points, snrm, areas, s_off, s_idx, s_val, order, lo, hi, ch
         stack = np.empty(8 * (MAX_LEVEL + 2) + 64, dtype=np.int64)
         near = np.empty(NEAR_CAPACITY, dtype=np.int64)
         near_rw = np.empty((NEAR_CAPACITY, 3))
+        near_side = np.empty(NEAR_CAPACITY, dtype=np.int64)   # 0: the vertex's face, 1: the far face
+        near_depth = np.empty(NEAR_CAPACITY)                   # far face: (x_o - x_i) . n_o
         for v in range(ck * chunk, min(nv, (ck + 1) * chunk)):
             acc[:] = 0.0
             sp = 1
@@ -417,19 +476,26 @@ def _evaluate(x, xn, points, snrm, areas, s_off, s_idx, s_val, order, lo, hi, ch
                         for a in range(3):
                             dd = points[i, a] - x[v, a]
                             d2 += dd * dd
-                        is_near = False
+                        side = -1
                         if d2 < near_r2 and nnear < NEAR_CAPACITY:
                             cio = 0.0
+                            dno = 0.0
                             for a in range(3):
                                 cio += snrm[i, a] * xn[v, a]
-                            is_near = cio > 0.5 or not use_normals
+                                dno += (x[v, a] - points[i, a]) * xn[v, a]
+                            if cio > 0.5 or not use_normals:
+                                side = 0
+                            elif oriented and cio < -0.5 and dno > 0.0:
+                                side = 1
                         w0, w1, w2 = _pair_weights(x, xn, v, points, snrm, i, d2, areas[i], oriented, packed,
                                                    kind_code, table, inv_rmax)
-                        if is_near:  # weighed again after the traversal
+                        if side >= 0:  # weighed again after the traversal
                             near[nnear] = i
                             near_rw[nnear, 0] = w0
                             near_rw[nnear, 1] = w1
                             near_rw[nnear, 2] = w2
+                            near_side[nnear] = side
+                            near_depth[nnear] = dno
                             nnear += 1
                             continue
                         for e in range(s_off[i], s_off[i + 1]):
@@ -443,33 +509,8 @@ def _evaluate(x, xn, points, snrm, areas, s_off, s_idx, s_val, order, lo, hi, ch
                         stack[sp] = ch
                         sp += 1
             if nnear > 0:
-                # near_field(): the samples in the disk keep their point weights' shape but
-                # are scaled to the profile's exact integral over the disk (times its
-                # sampled coverage when that is clearly short, as at a thin edge)
-                a_near = 0.0
-                t0 = 0.0
-                t1 = 0.0
-                t2 = 0.0
-                for e in range(nnear):
-                    a_near += areas[near[e]]
-                    t0 += near_rw[e, 0]
-                    t1 += near_rw[e, 1]
-                    t2 += near_rw[e, 2]
-                cover = min(1.0, a_near / (np.pi * near_r2 * NEAR_FULL))
-                f0 = near_w[0] * cover / t0 if t0 > 0.0 else 0.0
-                f1 = near_w[1] * cover / t1 if t1 > 0.0 else 0.0
-                f2 = near_w[2] * cover / t2 if t2 > 0.0 else 0.0
-                for e in range(nnear):
-                    i = near[e]
-                    w0 = np.float32(near_rw[e, 0] * f0)
-                    w1 = np.float32(near_rw[e, 1] * f1)
-                    w2 = np.float32(near_rw[e, 2] * f2)
-                    for q in range(s_off[i], s_off[i + 1]):
-                        base = s_idx[q] * 3
-                        val = s_val[q]
-                        acc[base] += w0 * val
-                        acc[base + 1] += w1 * val
-                        acc[base + 2] += w2 * val
+                _add_near(acc, near, near_rw, near_side, near_depth, nnear, areas, s_off, s_idx, s_val,
+                          near_r2, near_w, packed, kind_code)
             visited[v] = nvis
             out_n[v] = _select_dense(acc, nc, terms, out_idx[v], out_val[v], mags, cand)
     return out_n, out_idx, out_val, visited
@@ -523,22 +564,46 @@ def evaluate_hierarchy(tree: Octree, vertices_mm: np.ndarray, points: np.ndarray
 
 
 def apply_near_field(rd: np.ndarray, near: tuple, x_o: np.ndarray, n_o: np.ndarray, points: np.ndarray,
-                     normals: np.ndarray, areas: np.ndarray) -> np.ndarray:
+                     normals: np.ndarray, areas: np.ndarray, params=None) -> np.ndarray:
     """The near-field rule of :func:`evaluate_hierarchy` on dense point weights (numpy reference).
 
     rd (V, S, 3) profile values R(x_o, x_i) of vertices x_o (V, 3) with normals n_o and
-    samples (S, 3) with normals and areas (S,); near from :func:`near_field`.  Returns rd
-    with the near samples' values rescaled (a new array).
+    samples (S, 3) with normals and areas (S,); near from :func:`near_field`; params the
+    ``ProfileParams`` (its far-face rule applies when it is oriented).  Returns rd with
+    the near samples' values rescaled (a new array).
     """
     radius, disk = near
-    dist2 = ((x_o[:, None, :] - points[None, :, :]) ** 2).sum(-1)
-    inside = (dist2 < radius * radius) & ((np.asarray(n_o) @ np.asarray(normals).T) > 0.5)
+    r2 = radius * radius
+    delta = x_o[:, None, :] - points[None, :, :]
+    dist2 = (delta ** 2).sum(-1)
+    cos_io = np.asarray(n_o) @ np.asarray(normals).T
+    depth = np.einsum("vsk,vk->vs", delta, np.asarray(n_o, np.float64))
     ar = np.asarray(areas, np.float64)[None, :]
-    a_near = (inside * ar).sum(1)
-    cover = np.minimum(1.0, a_near / (np.pi * radius * radius * NEAR_FULL))
-    t = np.einsum("vn,vnc->vc", inside * ar, rd)
-    scale = np.where(t > 0, np.asarray(disk)[None, :] * cover[:, None] / np.where(t > 0, t, 1.0), 0.0)
-    return np.where(inside[..., None], rd * scale[:, None, :], rd)
+    out = np.array(rd, dtype=np.float64)
+    sides = [(dist2 < r2) & (cos_io > 0.5)]
+    if params is not None and params.oriented:
+        sides.append((dist2 < r2) & (cos_io < -0.5) & (depth > 0.0))
+    w = rd * ar[..., None]                                                    # point weights (V, S, 3)
+    for side, inside in enumerate(sides):
+        a_near = (inside * ar).sum(1)
+        t = np.einsum("vs,vsc->vc", inside.astype(np.float64), w)
+        if side == 0:
+            cover = np.minimum(1.0, a_near / (np.pi * r2 * NEAR_FULL))
+            want = np.asarray(disk)[None, :] * cover[:, None]
+        else:
+            lum = t.sum(1)
+            mean_depth = np.einsum("vs,vs->v", inside * w.sum(-1), depth) / np.where(lum > 0, lum, 1.0)
+            rho2 = r2 - mean_depth ** 2
+            ok = (lum > 0) & (mean_depth ** 2 < NEAR_FAR_DEPTH ** 2 * r2)
+            cover = np.minimum(1.0, a_near / (np.pi * np.where(ok, rho2, 1.0) * NEAR_FULL))
+            packed = params.as_array()
+            slab = np.array([[slab_disk_scalar(packed, c, float(mean_depth[k]), float(np.sqrt(max(rho2[k], 0.0))),
+                                               params.kind_code) if ok[k] else 0.0 for c in range(3)]
+                             for k in range(len(x_o))])
+            want = np.where(ok[:, None], slab * cover[:, None], t)              # not ok: the point rule
+        scale = np.where(t > 0, want / np.where(t > 0, t, 1.0), 0.0)
+        out = np.where(inside[..., None], out * scale[:, None, :], out)
+    return out
 
 
 class Integrator:

@@ -42,8 +42,9 @@ from .progress import NullProgress, Progress
 #: Bumped whenever the numbers a bake produces change meaning.
 #: 8: keys on the loaded geometry (bake.mesh.geometry_id, float32 positions, loader 2),
 #: no reuse of finer samplings.  9: the near-field disk rule of the integration
-#: (bake.hierarchy.near_field), for every profile.
-BAKE_VERSION = 9
+#: (bake.hierarchy.near_field), for every profile.  10: its far-face part for the
+#: oriented profiles (the transmission through thin parts, bake.profiles.slab_disk_scalar).
+BAKE_VERSION = 10
 GEOMETRY_STAGE = "geometry"
 IRRADIANCE_STAGE = "irradiance"
 TRANSPORT_STAGE = "transport"

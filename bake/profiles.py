@@ -585,3 +585,45 @@ def oriented_scalar(packed: np.ndarray, channel: int, d2: float, dn_o: float, dn
     if kind_code == KIND_BETTER_DIPOLE:
         val += packed[channel, _WPHI] * flu
     return max(val, 0.0)
+
+
+@numba.njit(cache=True, inline="always")
+def _disk_pole(k, a, s, rho):
+    """Plane integrals over the disk r < rho of one pole of strength k at axial distance a:
+    the flux term int a (1 + s d) e^{-s d} / d^3 2 pi r dr and the fluence term
+    int e^{-s d} / d 2 pi r dr, d = sqrt(r^2 + a^2) (module docstring's closed forms)."""
+    d_rho = math.sqrt(rho * rho + a * a)
+    aa = abs(a)
+    sign = 1.0 if a > 0.0 else (-1.0 if a < 0.0 else 0.0)
+    flux = 2.0 * math.pi * (sign * math.exp(-s * aa) - a * math.exp(-s * d_rho) / d_rho)
+    if s > 0.0:
+        flu = 2.0 * math.pi * (math.exp(-s * aa) - math.exp(-s * d_rho)) / s
+    else:
+        flu = 2.0 * math.pi * (d_rho - aa)
+    return k * flux, k * flu
+
+
+@numba.njit(cache=True)
+def slab_disk_scalar(packed: np.ndarray, channel: int, thickness: float, rho: float, kind_code: int) -> float:
+    """Transmission of a flat slab through a disk: the plane integral of ``oriented_scalar``
+    over sources on the far face (n_i = -n_o, depth ``thickness`` mm) within lateral
+    radius ``rho`` mm of the point below the receiver.  The four poles of
+    ``evaluate_oriented`` (image weight 1), in closed form; 0 when the real source
+    would lie outside the receiver's face (thickness <= z_r).  Dipole kinds only.
+    """
+    s = packed[channel, _SIG]
+    z_r = packed[channel, _ZR]
+    z_v = packed[channel, _ZV]
+    z_b = 0.5 * (z_v - z_r)
+    a_r = thickness - z_r
+    if a_r <= 0.0:
+        return 0.0
+    a_v = thickness + z_v
+    f1, p1 = _disk_pole(1.0, a_r, s, rho)
+    f2, p2 = _disk_pole(-1.0, a_v, s, rho)
+    f3, p3 = _disk_pole(-1.0, -a_r - 2.0 * z_b, s, rho)
+    f4, p4 = _disk_pole(1.0, -a_v - 2.0 * z_b, s, rho)
+    val = packed[channel, _WE] * (f1 + f2 + f3 + f4)
+    if kind_code == KIND_BETTER_DIPOLE:
+        val += packed[channel, _WPHI] * (p1 + p2 + p3 + p4)
+    return max(val, 0.0)

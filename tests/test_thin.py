@@ -193,3 +193,52 @@ def test_white_furnace_on_a_sphere(tmp_path):
                                               store=CacheStore(tmp_path))))
     paper.set_environment(load_environment("white"))
     assert paper.shade(eye, ("multiple", "single"))[seen].mean() > 1.08
+
+
+def test_far_face_rule_removes_the_mottling_of_a_backlit_thin_slab():
+    """Two faces of a flat slab 2 mm thick (skin1: samples 0.7 mm apart, so the far face's
+    kernel is a few samples wide), light entering only through the back face: the
+    transmission at the front vertices is uniform to 2% with the far-face rule, against
+    the plane integral by a fine midpoint rule, and blotchy without it."""
+    from bake.hierarchy import apply_near_field, build_octree, evaluate_hierarchy, near_field, profile_lookup
+
+    mat = get_material("skin1")
+    pp = profile_params(mat, "thin-dipole")
+    spacing = float(np.min(mat.mean_free_path))
+    thick = 2.0
+    g = np.arange(-25, 26) * spacing
+    xx, yy = np.meshgrid(g, g)
+    rng = np.random.default_rng(4)
+    faces = []
+    for z, nz in ((0.0, 1.0), (-thick, -1.0)):
+        j = rng.uniform(-0.3, 0.3, (2,) + xx.shape) * spacing
+        faces.append((np.stack([(xx + j[0]).ravel(), (yy + j[1]).ravel(), np.full(xx.size, z)], axis=1),
+                      np.tile([0.0, 0.0, nz], (xx.size, 1))))
+    pts = np.concatenate([f[0] for f in faces])
+    nrm = np.concatenate([f[1] for f in faces])
+    back = np.arange(len(pts)) >= xx.size
+    areas = np.full(len(pts), spacing * spacing)
+    offsets = np.arange(len(pts) + 1)
+    index = np.zeros(len(pts), np.int32)
+    values = back.astype(np.float64)        # unit irradiance on the back face only
+    tree = build_octree(pts, areas, offsets, index, values, 1, node_terms=1, normals=nrm)
+    x = np.concatenate([rng.uniform(-4 * spacing, 4 * spacing, (120, 2)), np.zeros((120, 1))], axis=1)
+    xn = np.tile([0.0, 0.0, 1.0], (len(x), 1))
+    table, r_max = profile_lookup(x, pts, pp)
+    h = spacing / 8
+    f = (np.arange(-25 * 8 - 4, 25 * 8 + 4) + 0.5) * h
+    fx, fy = np.meshgrid(f, f)
+    fine = np.stack([fx.ravel(), fy.ravel(), np.full(fx.size, -thick)], axis=1)
+    want = np.array([(evaluate_oriented(pp, p, [0, 0, 1.0], fine, [0, 0, -1.0]) * h * h).sum(0) for p in x])
+    got = {}
+    for label, near in (("point", None), ("near", near_field(pp, spacing))):
+        _, _, val, _ = evaluate_hierarchy(tree, x, pts, areas, offsets, index, values, 1, table, r_max, 0.0, 1,
+                                          margin=5 * spacing, oriented=(pp, xn, nrm), near=near)
+        got[label] = val[:, 0, :].astype(np.float64)
+    red = {k: float(np.abs(v[:, 0] / want[:, 0] - 1).max()) for k, v in got.items()}
+    assert red["near"] < 0.02 < red["point"], red
+    # the numpy reference of the rule (app.exact) gives the same numbers
+    rd = evaluate_oriented(pp, x[:, None, :], xn[:, None, :], pts[None], nrm[None])
+    ref = np.einsum("vsc,s->vc", apply_near_field(rd, near_field(pp, spacing), x, xn, pts, nrm, areas, pp),
+                    areas * values)
+    np.testing.assert_allclose(got["near"], ref, rtol=2e-4)
