@@ -26,7 +26,7 @@ import pytest
 
 from app.cli import main
 from tests.test_cache_hardening import forge_array, fuzz
-from tests.test_mesh import _ply, write_glb
+from tests.test_mesh import BROKEN, _ply, write_glb
 
 REPO = Path(__file__).resolve().parents[1]
 #: Cheap bake options (also what the damage cases rebuild with).
@@ -108,28 +108,18 @@ def write_stl(path: Path, v, t) -> Path:
 # ============================================================ meshes: one error line each
 
 def _mesh_cases() -> dict[str, tuple[bytes | None, str]]:
-    """file name -> (content, a fragment of the message); None: written by the case."""
-    rng = np.random.default_rng(12)
+    """file name -> (content, a fragment of the message); None: written by the case.
+
+    The loader's own table (tests.test_mesh.BROKEN), through the command line here, and
+    the cases only the command line meets."""
     return {
-        "empty.obj": (b"", "empty"),
-        "garbage.ply": (bytes(rng.integers(0, 256, 600, dtype=np.uint8)), "could not be read"),
-        "garbage.stl": (bytes(rng.integers(0, 256, 600, dtype=np.uint8)), "could not be read"),
-        "garbage.glb": (bytes(rng.integers(0, 256, 600, dtype=np.uint8)), "could not be read"),
-        "text.off": (b"this is not an OFF file\n", ""),
-        "nan.obj": (b"v nan 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n", "non-finite"),
+        **BROKEN,
         "inf.obj": (b"v inf 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n", "non-finite"),
-        "nan.ply": (_ply("nan 0 0\n1 0 0\n0 1 0\n", "3 0 1 2\n", 3, 1).encode(), "non-finite"),
         "inf.ply": (_ply("inf 0 0\n1 0 0\n0 1 0\n", "3 0 1 2\n", 3, 1).encode(), "non-finite coordinate 'inf'"),
         "word.ply": (_ply("0 zero 0\n1 0 0\n0 1 0\n", "3 0 1 2\n", 3, 1).encode(), "not a number"),
-        "range.obj": (b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 9\n", "out of range"),
-        "range.ply": (_ply("0 0 0\n1 0 0\n0 1 0\n", "3 0 1 9\n", 3, 1).encode(), "references vertex 9"),
-        "range.off": (b"OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 7\n", "references vertex 7"),
-        "points.ply": (_ply("0 0 0\n1 0 0\n0 1 0\n", "", 3, 0).encode(), "no triangles"),
         "points.obj": (b"v 0 0 0\nv 1 0 0\nv 0 1 0\n", "has no triangles (3 vertices only"),
         "lines.obj": (b"v 0 0 0\nv 1 0 0\nv 0 1 0\nl 1 2\nl 2 3\n", "no triangles"),
-        "flat.off": (b"OFF\n3 1 0\n0 0 0\n1 0 0\n2 0 0\n3 0 1 2\n", "degenerate"),
         "huge.obj": (b"v 1e16 0 0\nv 0 1 0\nv 0 0 1\nf 1 2 3\n", "exceed"),
-        "cloud.xyz": (b"0 0 0\n1 0 0\n", "unsupported mesh format '.xyz'"),
         "missing.obj": (None, "no such file"),
         "folder.obj": (None, "is a directory"),
         "metres.obj": (None, "--unit-mm 1000"),
