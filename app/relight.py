@@ -606,8 +606,7 @@ def load_transport(result) -> TransportData:
             from bake.material import Material
 
             try:
-                material = Material(tuple(mat["sigma_s_prime"]), tuple(mat["sigma_a"]), eta=eta,
-                                    g=float(mat.get("g", 0.0)))
+                material = Material.from_dict({**mat, "eta": eta})
                 extra["multiple_view"] = multiple_view_table(material, m["total_reflectance"])
             except (KeyError, TypeError, ValueError) as exc:
                 raise TransportError(f"unusable bake: material record {exc}; rebake with --force") from None
@@ -1123,8 +1122,7 @@ def _bake_inputs(result, store=None):
     irr = (store or CacheStore()).load(IRRADIANCE_STAGE, m["irradiance_key"])
     if irr is None:
         raise TransportError("the bake's irradiance stage is not in the cache")
-    mat = dict(m["material"])
-    return m, irr, Material(mat["sigma_s_prime"], mat["sigma_a"], mat["eta"], mat.get("g", 0.0)), m["params"]
+    return m, irr, Material.from_dict(m["material"]), m["params"]
 
 
 def reference_multiple(result, cube: np.ndarray, store=None, chunk: int = 512) -> np.ndarray:

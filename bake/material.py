@@ -92,3 +92,10 @@ class Material:
     def to_dict(self) -> dict:
         return {"name": self.name, "sigma_s_prime": list(self.sigma_s_prime),
                 "sigma_a": list(self.sigma_a), "eta": self.eta, "g": self.g}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Material":
+        """Inverse of :meth:`to_dict` (the record a bake stores); KeyError/TypeError/ValueError
+        for a record that lacks or mangles a field."""
+        return cls(tuple(d["sigma_s_prime"]), tuple(d["sigma_a"]), float(d["eta"]), float(d.get("g", 0.0)),
+                   str(d.get("name") or "custom"))
