@@ -1,0 +1,67 @@
+"""Guards for refactoring: the cache keys of teapot-small are pinned, and the engine's products
+for one fixed scene are compared with a stored fingerprint.
+
+A change that moves code must leave both alone.  A deliberate change of numbers comes in a
+commit of its own with a bake-version bump, which changes the pinned keys: update them (and
+regenerate the fingerprint with ``python tests/test_guards.py``) in that commit.
+
+The fingerprint is compared by value (relative 1e-4 of each component's largest value), not
+by bytes: numba compiles for the host CPU, and the last bit of a float may differ between
+machines.
+"""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from assets.materials import get_material
+from bake.mesh import geometry_id, load_mesh
+from bake.pipeline import BakeParams, bake, single_key, transport_key
+
+FINGERPRINT = Path(__file__).parent / "data" / "products-teapot-small.npz"
+
+# transport_key, single_key of teapot-small (unit 1 mm) at the default BakeParams
+PINNED = {
+    "marble": ("c2700fa38bc72548a34c2c50374b535ed407276d", "34e3fdc0bb4e1c54a793fb47308f855f62ffbd71"),
+    "paper-teapot": ("313a97234fc43e6e8babfb6809bb92b57fff54fd", "241d11dcdb39b787dedaeed99dda24e40b51c06e"),
+}
+
+
+@pytest.mark.parametrize("material", sorted(PINNED))
+def test_cache_keys_are_pinned(material):
+    gid = geometry_id(load_mesh("teapot-small"))
+    mat = get_material(material)
+    assert (transport_key(gid, 1.0, mat, BakeParams()), single_key(gid, 1.0, mat, BakeParams())) == PINNED[material]
+
+
+def products(cache_dir) -> dict[str, np.ndarray]:
+    """Every component of teapot-small in skin1 (1,500 samples) under park rotated 150 degrees,
+    seen from (0, 80, 150) mm: every 8th vertex, (406, 3) float32 each."""
+    from app.relight import RelightEngine, load_transport
+    from assets.envmaps import load_environment
+    from cache.store import CacheStore
+
+    res = bake("teapot-small", get_material("skin1"), BakeParams(max_samples=1500), store=CacheStore(cache_dir))
+    eng = RelightEngine(load_transport(res))
+    eng.set_environment(load_environment("park"), 150.0)
+    eye = np.array([0.0, 80.0, 150.0])
+    return {c: eng.shade(eye, (c,))[::8] for c in ("multiple", "single", "baseline", "specular")}
+
+
+def test_engine_products_match_the_fingerprint(tmp_path):
+    want = np.load(FINGERPRINT)
+    got = products(tmp_path / "cache")
+    assert sorted(got) == sorted(want.files)
+    for name, value in got.items():
+        ref = want[name]
+        assert value.shape == ref.shape, name
+        np.testing.assert_allclose(value, ref, rtol=0, atol=1e-4 * float(np.abs(ref).max()), err_msg=name)
+
+
+if __name__ == "__main__":  # regenerate the fingerprint (only in a commit that changes numbers on purpose)
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        np.savez_compressed(FINGERPRINT, **products(Path(d)))
+    print(f"wrote {FINGERPRINT}")
