@@ -1,3 +1,1 @@
-"""translume application: relight engine, renderers, GUI and the command line."""
-
-__version__ = "0.1.0"
+"""translume.app: relight engine, renderers, viewer and the command line."""

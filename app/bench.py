@@ -26,9 +26,9 @@ def machine_info() -> dict:
 
 def bench_bake(ns, material, params) -> int:
     """Bake ``ns.mesh`` from an empty cache (a temporary one unless --cache-dir) and report."""
-    from app.cli import progress_from
-    from bake.pipeline import bake
-    from cache.store import CacheStore
+    from translume.app.cli import progress_from
+    from translume.bake.pipeline import bake
+    from translume.cache.store import CacheStore
 
     with tempfile.TemporaryDirectory(prefix="translume-bench-") as tmp:
         store = CacheStore(ns.cache_dir or tmp)

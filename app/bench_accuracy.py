@@ -69,13 +69,13 @@ def add_parser(bsub) -> argparse.ArgumentParser:
 
 
 def _translume_image(scene: Scene, profile: str, camera, store):
-    from app.lighting import LightingSource, lighting_cube, rotation_y
-    from app.relight import RelightEngine, load_transport
-    from app.render_gl import HeadlessRenderer
-    from app.scene import render_frame
-    from assets.envmaps import load_environment
-    from assets.materials import get_material
-    from bake.pipeline import BakeParams, bake
+    from translume.app.lighting import LightingSource, lighting_cube, rotation_y
+    from translume.app.relight import RelightEngine, load_transport
+    from translume.app.render_gl import HeadlessRenderer
+    from translume.app.scene import render_frame
+    from translume.assets.envmaps import load_environment
+    from translume.assets.materials import get_material
+    from translume.bake.pipeline import BakeParams, bake
 
     env_name, deg = LIGHTS[scene.light]
     mat = get_material(scene.material).with_overrides(eta=scene.eta)
@@ -90,11 +90,11 @@ def _translume_image(scene: Scene, profile: str, camera, store):
 
 
 def run_scene(scene: Scene, profiles, size, spp: int, store, log=None) -> dict:
-    from app.camera import frame_object
-    from app.compare import compare_images
-    from app.reference import render_reference
-    from assets.materials import get_material
-    from bake.mesh import load_mesh
+    from translume.app.camera import frame_object
+    from translume.app.compare import compare_images
+    from translume.app.reference import render_reference
+    from translume.assets.materials import get_material
+    from translume.bake.mesh import load_mesh
 
     env_name, deg = LIGHTS[scene.light]
     mat = get_material(scene.material).with_overrides(eta=scene.eta)
@@ -138,9 +138,9 @@ def markdown(rows: list[dict], profiles) -> str:
 
 
 def cmd_bench_accuracy(ns: argparse.Namespace) -> int:
-    from app.cli import store_from
-    from bake.errors import TranslumeError
-    from bake.profiles import PROFILE_NAMES
+    from translume.app.cli import store_from
+    from translume.errors import TranslumeError
+    from translume.bake.profiles import PROFILE_NAMES
 
     profiles = tuple(p.strip() for p in ns.profiles.split(",") if p.strip())
     bad = [p for p in profiles if p not in PROFILE_NAMES]

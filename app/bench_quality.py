@@ -30,7 +30,7 @@ import time
 
 import numpy as np
 
-from bake.errors import TranslumeError
+from translume.errors import TranslumeError
 
 LIT_FRACTION = 0.1
 BLOTCH_SCALE = 3.0
@@ -44,7 +44,7 @@ LUM = np.array([0.2126, 0.7152, 0.0722])
 
 def add_parser(bsub) -> None:
     """Register ``bench quality`` on the ``bench`` subparsers."""
-    from app.cli import _add_bake_args
+    from translume.app.cli import _add_bake_args
 
     p = bsub.add_parser("quality", help="per-vertex error of every component against exact references")
     p.add_argument("--meshes", default=",".join(DEFAULT_MESHES), help="comma-separated meshes")
@@ -116,14 +116,14 @@ def _mesh_edge(mesh) -> float:
 def quality_scenes(mesh_name: str, material, params, lights, components, light_terms: int, store,
                    log=None, plain: bool = False) -> list[dict]:
     """All lightings of one (mesh, material): a list of row dicts (one per lighting and component)."""
-    from app.camera import frame_object
-    from app.exact import exact_baseline, exact_multiple, exact_single
-    from app.lighting import LightingSource, lighting_cube, rotation_y
-    from app.relight import RelightEngine, _bake_inputs, load_transport
-    from assets.envmaps import load_environment
-    from bake.mesh import load_mesh
-    from bake.pipeline import bake
-    from bake.single import vertex_thickness
+    from translume.app.camera import frame_object
+    from translume.app.exact import exact_baseline, exact_multiple, exact_single
+    from translume.app.lighting import LightingSource, lighting_cube, rotation_y
+    from translume.app.relight import RelightEngine, _bake_inputs, load_transport
+    from translume.assets.envmaps import load_environment
+    from translume.bake.mesh import load_mesh
+    from translume.bake.pipeline import bake
+    from translume.bake.single import vertex_thickness
 
     t0 = time.perf_counter()
     res = bake(mesh_name, material, params, store=store)
@@ -202,10 +202,10 @@ HEADER = ("| mesh | material | light | component | mean % | p99 % | max % | nega
 def cmd_bench_quality(ns) -> int:
     import sys
 
-    from app.bench import machine_info
-    from app.cli import params_from
-    from assets.materials import material_from_args
-    from cache.store import CacheStore
+    from translume.app.bench import machine_info
+    from translume.app.cli import params_from
+    from translume.assets.materials import material_from_args
+    from translume.cache.store import CacheStore
 
     meshes = [s for s in ns.meshes.split(",") if s]
     mats = [s for s in ns.materials.split(",") if s]

@@ -39,12 +39,12 @@ import time
 import numpy as np
 from numba import njit, prange
 
-from bake.errors import TranslumeError
+from translume.errors import TranslumeError
 
 
 def add_parser(bsub) -> None:
     """Register ``bench relight`` on the ``bench`` subparsers."""
-    from app.cli import _add_bake_args, _add_material_args
+    from translume.app.cli import _add_bake_args, _add_material_args
 
     p = bsub.add_parser("relight", help="time lighting and view changes of the relight engine")
     p.add_argument("mesh")
@@ -137,14 +137,14 @@ def scipy_baseline(data, selection: dict, repeats: int, groups=None) -> float:
 
 
 def cmd_bench_relight(ns) -> int:
-    from app.bench import machine_info
-    from app.cli import material_from, params_from
-    from app.lighting import LightingSource, lighting_cube
-    from app.progress import TerminalProgress
-    from app.relight import RelightEngine, exact_radiance, load_transport, reference_untruncated
-    from assets.envmaps import load_environment
-    from bake.pipeline import bake
-    from cache.store import CacheStore
+    from translume.app.bench import machine_info
+    from translume.app.cli import material_from, params_from
+    from translume.app.lighting import LightingSource, lighting_cube
+    from translume.app.console import TerminalProgress
+    from translume.app.relight import RelightEngine, exact_radiance, load_transport, reference_untruncated
+    from translume.assets.envmaps import load_environment
+    from translume.bake.pipeline import bake
+    from translume.cache.store import CacheStore
 
     if ns.repeats < 1 or ns.light_terms < 1:
         raise TranslumeError("--repeats and --light-terms must be >= 1")

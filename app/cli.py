@@ -25,13 +25,15 @@ import os
 import sys
 import warnings
 
+from translume import __version__
+
 #: Exit status when stdout is closed early (as a process killed by SIGPIPE: 128 + 13).
 EXIT_BROKEN_PIPE = 141
 
 
 def cache_stages() -> tuple[str, ...]:
     """The stages ``cache clear --stage`` accepts: the bake's (every ``*_STAGE`` of bake.pipeline)."""
-    from bake import pipeline
+    from translume.bake import pipeline
 
     return tuple(sorted({v for k, v in vars(pipeline).items() if k.endswith("_STAGE") and isinstance(v, str)}))
 
@@ -52,7 +54,7 @@ def _add_material_args(p: argparse.ArgumentParser) -> None:
 
 def _add_bake_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("bake")
-    from bake.pipeline import BakeParams
+    from translume.bake.pipeline import BakeParams
 
     g.add_argument("--terms", type=int, default=128, help="wavelet coefficients kept per vector")
     g.add_argument("--wavelet", default="cdf53", choices=("cdf53", "haar"),
@@ -88,7 +90,7 @@ def _add_bake_args(p: argparse.ArgumentParser) -> None:
 
 def add_progress_arg(p: argparse.ArgumentParser) -> None:
     """``--progress`` on a command that bakes on the terminal."""
-    from app.progress import PROGRESS_MODES
+    from translume.app.console import PROGRESS_MODES
 
     p.add_argument("--progress", default="auto", choices=PROGRESS_MODES,
                    help="bake progress on stderr: a bar, one line per stage with its time, or none "
@@ -147,12 +149,12 @@ def _add_common_args(parser: argparse.ArgumentParser) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     ap = _Parser(prog="translume", description="Interactive relighting of translucent objects (PRT + dipole BSSRDF)")
-    ap.add_argument("--version", action="version", version=f"translume {__import__('app').__version__}")
+    ap.add_argument("--version", action="version", version=f"translume {__version__}")
     sub = ap.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
 
     b = sub.add_parser("bake", help="bake (or fetch from the cache) the transport of a mesh")
-    from app.scene_file import add_scene_args
+    from translume.app.scene_file import add_scene_args
 
     b.add_argument("mesh", help="bundled name (teapot, teapot-small, bunny), a mesh file, or a scene file "
                                 "(.toml; flags override it)")
@@ -176,11 +178,11 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--dry-run", action="store_true", help="clear: list what would be removed, remove nothing")
     c.add_argument("--json", action="store_true", help="print one JSON value on stdout")
 
-    from app import demo
+    from translume.app import demo
 
     demo.add_parser(sub)
 
-    from app import gui as _gui
+    from translume.app import gui as _gui
 
     _gui.add_parser(sub, _add_material_args, _add_bake_args)
 
@@ -193,21 +195,21 @@ def build_parser() -> argparse.ArgumentParser:
     _add_bake_args(bb)
     add_progress_arg(bb)
     bb.add_argument("--json", action="store_true", help="print one JSON object on stdout")
-    from app import bench_relight, render_cmd
+    from translume.app import bench_relight, render_cmd
 
     render_cmd.add_parser(sub)
-    from app import doctor
+    from translume.app import doctor
 
     doctor.add_parser(sub)
     COMMANDS.setdefault("doctor", doctor.cmd_doctor)
     bench_relight.add_parser(bsub)
-    from app import bench_quality
+    from translume.app import bench_quality
 
     bench_quality.add_parser(bsub)
-    from app import bench_accuracy
+    from translume.app import bench_accuracy
 
     bench_accuracy.add_parser(bsub)
-    from app import compare, reference
+    from translume.app import compare, reference
 
     reference.add_parser(sub)
     compare.add_parser(sub)
@@ -216,7 +218,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def material_from(ns: argparse.Namespace):
-    from assets.materials import material_from_args
+    from translume.assets.materials import material_from_args
 
     name = ns.material
     if name is None and ns.sigma_s is None and ns.sigma_a is None:
@@ -225,7 +227,7 @@ def material_from(ns: argparse.Namespace):
 
 
 def params_from(ns: argparse.Namespace):
-    from bake.pipeline import BakeParams
+    from translume.bake.pipeline import BakeParams
 
     kw = dict(resolution=ns.resolution, wavelet=getattr(ns, "wavelet", "cdf53"), terms=ns.terms, bits=ns.bits, profile=ns.profile,
               spacing_mm=ns.spacing, shadows=not ns.no_shadows, dither=ns.dither, seed=ns.seed,
@@ -241,7 +243,7 @@ def params_from(ns: argparse.Namespace):
 
 def progress_from(ns: argparse.Namespace):
     """The bake progress reporter for ``--progress``, ``--quiet`` and ``--verbose``."""
-    from app.progress import make_progress
+    from translume.app.console import make_progress
 
     return make_progress(getattr(ns, "progress", "auto"), quiet=bool(getattr(ns, "quiet", False)),
                          verbose=int(getattr(ns, "verbose", 0) or 0))
@@ -250,8 +252,8 @@ def progress_from(ns: argparse.Namespace):
 def store_from(ns: argparse.Namespace, root: str | None = None):
     """The cache of ``--cache-dir``, with its warnings and lock-wait notice on stderr
     (silenced by ``--quiet``)."""
-    from app.progress import LockWaitNotice
-    from cache.store import CacheStore
+    from translume.app.console import LockWaitNotice
+    from translume.cache.store import CacheStore
 
     quiet = bool(getattr(ns, "quiet", False))
 
@@ -270,7 +272,7 @@ def say(ns: argparse.Namespace, text: str) -> None:
 
 
 def cmd_bake(ns: argparse.Namespace) -> int:
-    from bake.pipeline import bake
+    from translume.bake.pipeline import bake
 
     material = material_from(ns)
     params = params_from(ns)
@@ -288,7 +290,7 @@ def cmd_bake(ns: argparse.Namespace) -> int:
 
 
 def cmd_materials(ns: argparse.Namespace) -> int:
-    from assets.materials import PRESETS
+    from translume.assets.materials import PRESETS
 
     if ns.json:
         print(json.dumps([{"name": name, "sigma_s_prime": list(m.sigma_s_prime), "sigma_a": list(m.sigma_a),
@@ -303,7 +305,7 @@ def cmd_materials(ns: argparse.Namespace) -> int:
 
 
 def cmd_envs(ns: argparse.Namespace) -> int:
-    from assets.envmaps import SYNTHETIC_NAMES, bundled_environments, list_environments
+    from translume.assets.envmaps import SYNTHETIC_NAMES, bundled_environments, list_environments
 
     items = [(item, None) if isinstance(item, str) else (item[0], item[1]) for item in list_environments()]
     if ns.json:
@@ -318,7 +320,7 @@ def cmd_envs(ns: argparse.Namespace) -> int:
 
 
 def cmd_meshes(ns: argparse.Namespace) -> int:
-    from assets.meshes import BUNDLED_MESHES
+    from translume.assets.meshes import BUNDLED_MESHES
 
     if ns.json:
         print(json.dumps([{"name": name, "description": a.description, "size": a.size, "unit_mm": a.unit_mm}
@@ -442,37 +444,37 @@ def cmd_cache(ns: argparse.Namespace) -> int:
 
 
 def cmd_bench(ns: argparse.Namespace) -> int:
-    from app.bench import bench_bake
+    from translume.app.bench import bench_bake
 
     if ns.bench == "bake":
         return bench_bake(ns, material_from(ns), params_from(ns))
     if ns.bench == "relight":
-        from app.bench_relight import cmd_bench_relight
+        from translume.app.bench_relight import cmd_bench_relight
 
         return cmd_bench_relight(ns)
     if ns.bench == "quality":
-        from app.bench_quality import cmd_bench_quality
+        from translume.app.bench_quality import cmd_bench_quality
 
         return cmd_bench_quality(ns)
     if ns.bench == "accuracy":
-        from app.bench_accuracy import cmd_bench_accuracy
+        from translume.app.bench_accuracy import cmd_bench_accuracy
 
         return cmd_bench_accuracy(ns)
     return 2
 
 
 def cmd_demo(ns: argparse.Namespace) -> int:
-    from app.demo import run
+    from translume.app.demo import run
 
     return run(ns)
 
 
 COMMANDS = {"demo": cmd_demo, "bake": cmd_bake, "materials": cmd_materials, "envs": cmd_envs, "meshes": cmd_meshes,
             "cache": cmd_cache, "bench": cmd_bench}
-COMMANDS["render"] = lambda ns: __import__("app.render_cmd", fromlist=["cmd_render"]).cmd_render(ns)
-COMMANDS["view"] = lambda ns: __import__("app.gui", fromlist=["run"]).run(ns)
-COMMANDS["reference"] = lambda ns: __import__("app.reference", fromlist=["cmd_reference"]).cmd_reference(ns)
-COMMANDS["compare"] = lambda ns: __import__("app.compare", fromlist=["cmd_compare"]).cmd_compare(ns)
+COMMANDS["render"] = lambda ns: __import__("translume.app.render_cmd", fromlist=["cmd_render"]).cmd_render(ns)
+COMMANDS["view"] = lambda ns: __import__("translume.app.gui", fromlist=["run"]).run(ns)
+COMMANDS["reference"] = lambda ns: __import__("translume.app.reference", fromlist=["cmd_reference"]).cmd_reference(ns)
+COMMANDS["compare"] = lambda ns: __import__("translume.app.compare", fromlist=["cmd_compare"]).cmd_compare(ns)
 
 
 def _one_line(exc: BaseException) -> str:
@@ -503,10 +505,10 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
 
     warnings.showwarning = show_warning
-    from bake.errors import BackendError, TranslumeError
+    from translume.errors import BackendError, TranslumeError
 
     try:
-        from app import scene_file
+        from translume.app import scene_file
 
         scene_file.apply_scene(parser, ns, argv)
         target = getattr(ns, "save_scene", None)

@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bake.errors import TranslumeError
+from translume.errors import TranslumeError
 
 LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 DEFAULT_BLUR = 1.0
@@ -169,7 +169,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
 
 
 def _read_linear(path: str, what: str) -> np.ndarray:
-    from app.imageio import read_exr
+    from translume.app.imageio import read_exr
 
     p = Path(path)
     if p.suffix.lower() != ".exr":
@@ -179,7 +179,7 @@ def _read_linear(path: str, what: str) -> np.ndarray:
 
 def cmd_compare(ns: argparse.Namespace) -> int:
     """``translume compare``: print the metrics (and write the difference image)."""
-    from app.reference import read_mask
+    from translume.app.reference import read_mask
 
     if ns.png is not None:
         out = Path(ns.png)
@@ -192,7 +192,7 @@ def cmd_compare(ns: argparse.Namespace) -> int:
     mask = read_mask(ns.mask) if ns.mask is not None else None
     res = compare_images(a, b, mask, blur=ns.blur, erode=ns.erode)
     if ns.png is not None:
-        from app.imageio import write_png
+        from translume.app.imageio import write_png
 
         write_png(ns.png, difference_image(a, b, mask, blur=ns.blur, erode=ns.erode, scale=ns.scale))
     if ns.json:

@@ -12,7 +12,7 @@ import os
 
 
 def add_parser(sub) -> None:
-    from app.cli import add_progress_arg
+    from translume.app.cli import add_progress_arg
 
     d = sub.add_parser("demo", help="bake the default scene and show it (headless: render an image)")
     d.add_argument("--mesh", default="teapot", help="bundled mesh name or mesh file")
@@ -30,7 +30,7 @@ def has_display() -> bool:
 
 
 def run(ns: argparse.Namespace) -> int:
-    from app.cli import main
+    from translume.app.cli import main
 
     common = ["--material", ns.material, "--env", ns.env]
     if ns.cache_dir:

@@ -309,7 +309,7 @@ def run_probe(source: str, timeout: float) -> tuple[dict | None, str]:
 def probe_egl(timeout: float) -> tuple[bool, str]:
     """(ok, renderer or reason), from the same subprocess probe the GL tests use."""
     try:
-        from bake.vis_gl import gl_available
+        from translume.bake.vis_gl import gl_available
     except Exception as exc:  # numpy missing, say
         return False, f"cannot import the GL backend: {_one_line(exc)}"
     return gl_available(timeout)
@@ -451,7 +451,7 @@ def check_vulkan(result) -> Check:
 
 def check_display_env() -> Check:
     try:
-        from app.gui import check_display
+        from translume.app.gui import check_display
     except Exception as exc:
         return Check("display", WARN, f"cannot check: {_one_line(exc)}")
     try:
@@ -480,7 +480,7 @@ def check_numba(result) -> Check:
     info, err = result
     if info is None:
         return Check("numba", FAIL, f"cannot compile with numba: {err}", _fix_for_import_error(err, "numba"))
-    from bake import kernel_cache_dir
+    from translume.bake import kernel_cache_dir
 
     where = kernel_cache_dir()  # $NUMBA_CACHE_DIR (or bake/__pycache__/numba) / source digest
     label = f"{where} (one folder per version of the sources)"
@@ -501,7 +501,7 @@ def check_cache(cache_dir: str | None) -> Check:
         root, source = Path(os.environ["TRANSLUME_CACHE_DIR"].strip()).expanduser(), "$TRANSLUME_CACHE_DIR"
     else:
         try:
-            from cache.store import default_root
+            from translume.cache.store import default_root
 
             root, source = default_root(), "platformdirs user cache"
         except Exception as exc:
@@ -517,7 +517,7 @@ def check_cache(cache_dir: str | None) -> Check:
     entries = nbytes = 0
     if root.is_dir():
         try:
-            from cache.store import CacheStore
+            from translume.cache.store import CacheStore
 
             infos = CacheStore(root, on_warning=lambda msg: None).list()
             entries, nbytes = len(infos), sum(i.nbytes for i in infos)
@@ -579,7 +579,7 @@ def cmd_doctor(ns: argparse.Namespace) -> int:
         print(json.dumps({"exit_code": code, "render_ready": not ready["render"], "view_ready": not ready["view"],
                           "seconds": round(seconds, 2), "checks": [asdict(c) for c in checks]}))
         return code
-    from app import __version__
+    from translume import __version__
 
     print(f"translume {__version__} doctor ({sys.executable})")
     width = max(len(c.name) for c in checks)

@@ -46,7 +46,7 @@ def _cubes(cubes) -> np.ndarray:
 
 def _texels(cubes):
     """(cubes (S, 6, R, R, 3), flat (S, 6R^2, 3), texel directions (6R^2, 3), solid angles (6R^2,))."""
-    from bake.cubemap import texel_directions, texel_solid_angles
+    from translume.bake.cubemap import texel_directions, texel_solid_angles
 
     c = _cubes(cubes)
     r = c.shape[2]
@@ -54,8 +54,8 @@ def _texels(cubes):
 
 
 def _visibility(mesh, points, normals, resolution, offset, shadows) -> np.ndarray:
-    from bake.cubemap import hemisphere_mask
-    from bake.visibility import compute_visibility
+    from translume.bake.cubemap import hemisphere_mask
+    from translume.bake.visibility import compute_visibility
 
     if not shadows:
         return hemisphere_mask(normals, resolution)
@@ -65,7 +65,7 @@ def _visibility(mesh, points, normals, resolution, offset, shadows) -> np.ndarra
 def sample_irradiance(mesh, points, normals, eta: float, cubes, offset: float, shadows: bool = True,
                       progress=None) -> np.ndarray:
     """(N, S, 3) exact irradiance E_i(L) of every sample under every cube."""
-    from bake.transport import irradiance_transport
+    from translume.bake.transport import irradiance_transport
 
     c = _cubes(cubes)
     r = c.shape[2]
@@ -88,8 +88,8 @@ def exact_multiple(mesh, points, normals, areas, material, profile: str, cubes, 
     ``spacing_mm``: the bake's sample spacing, for the same near-field disk rule as the
     hierarchy (``bake.hierarchy.near_field``); None: a point rule everywhere.
     """
-    from bake.hierarchy import apply_near_field, near_field
-    from bake.profiles import evaluate_oriented, evaluate_profile, profile_params
+    from translume.bake.hierarchy import apply_near_field, near_field
+    from translume.bake.profiles import evaluate_oriented, evaluate_profile, profile_params
 
     c = _cubes(cubes)
     src = sample_irradiance(mesh, points, normals, material.eta, c, offset, shadows) * areas[:, None, None]
@@ -116,7 +116,7 @@ def exact_multiple(mesh, points, normals, areas, material, profile: str, cubes, 
 
 
 def _fresnel_t(eta: float, cos: np.ndarray) -> np.ndarray:
-    from bake.profiles import fresnel_transmittance
+    from translume.bake.profiles import fresnel_transmittance
 
     return fresnel_transmittance(eta, np.clip(cos, 0.0, 1.0))
 

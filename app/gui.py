@@ -47,7 +47,7 @@ from typing import Any
 
 import numpy as np
 
-from bake.errors import TranslumeError
+from translume.errors import TranslumeError
 
 #: (key, action) pairs shown in the help panel.
 SHORTCUTS: tuple[tuple[str, str], ...] = (
@@ -118,7 +118,7 @@ def check_display() -> None:
 
 def add_parser(sub, add_material_args, add_bake_args) -> None:
     """Register ``translume view`` on the CLI's subparsers (material/bake options shared with bake)."""
-    from app.scene_file import add_scene_args
+    from translume.app.scene_file import add_scene_args
 
     v = sub.add_parser("view", help="open the interactive relighting window (Open3D)")
     v.add_argument("mesh", nargs="?", default="teapot",
@@ -150,7 +150,7 @@ def argparse_suppress():
 def run(ns) -> int:
     """Entry point of ``translume view`` (after argument parsing)."""
     check_display()
-    from app.gui_settings import from_args
+    from translume.app.gui_settings import from_args
 
     settings = from_args(ns)
     _check_env(settings.env)
@@ -163,7 +163,7 @@ def run(ns) -> int:
     if ns.width < 320 or ns.height < 240:
         raise TranslumeError("--width/--height must be at least 320 x 240")
     _threadsafe_numba()
-    from cache.store import CacheStore
+    from translume.cache.store import CacheStore
 
     viewer = Viewer(settings, CacheStore(ns.cache_dir), ns.width, ns.height, screenshot_dir=ns.screenshot_dir,
                     script=script, log_path=ns.test_log, visibility=ns.visibility, seed=ns.seed,
@@ -294,9 +294,9 @@ class RelightJob:
         self.failed_env: tuple[str, int, str] | None = None  # (spec, env_choice, error line) of the last failure
 
     def __call__(self, req: RelightRequest) -> RelightResult:
-        from app.gui_env import display_colours, sky_sphere
-        from app.lighting import LightingSource
-        from assets.envmaps import load_environment
+        from translume.app.gui_env import display_colours, sky_sphere
+        from translume.app.lighting import LightingSource
+        from translume.assets.envmaps import load_environment
 
         t0 = time.perf_counter()
         s, ld = req.settings, req.loaded
@@ -346,7 +346,7 @@ class RelightJob:
         shade_ms = (time.perf_counter() - ta) * 1e3
         auto_ev = None
         if req.auto_exposure and np.any(radiance > 0):  # the first lit frame is already well exposed
-            from app.imageio import auto_exposure  # what `render` applies to the same shaded vertices
+            from translume.app.imageio import auto_exposure  # what `render` applies to the same shaded vertices
 
             s = s.edited(exposure_ev=auto_exposure(radiance))
             auto_ev = s.exposure_ev
@@ -372,11 +372,11 @@ def load_for_view(settings, store, progress=None, visibility: str = "auto", seed
     """Bake (through the cache) and build everything the window needs for ``settings``."""
     from dataclasses import replace
 
-    from app.camera import bounding_sphere
-    from app.gui_env import GROUND_N, GroundShading, ground_grid, marble_factor
-    from app.relight import RelightEngine, load_transport
-    from app.render_gl import MARBLE_CELLS_PER_RADIUS
-    from bake.pipeline import bake
+    from translume.app.camera import bounding_sphere
+    from translume.app.gui_env import GROUND_N, GroundShading, ground_grid, marble_factor
+    from translume.app.relight import RelightEngine, load_transport
+    from translume.app.render_gl import MARBLE_CELLS_PER_RADIUS
+    from translume.bake.pipeline import bake
 
     params = replace(settings.bake_params(), visibility=visibility, seed=seed, dither=dither)
     t0 = time.perf_counter()
@@ -406,7 +406,7 @@ class Viewer:
         import open3d.visualization.gui as gui
         import open3d.visualization.rendering as rendering
 
-        from app.gui_workers import LatestWorker
+        from translume.app.gui_workers import LatestWorker
 
         self.gui, self.rendering = gui, rendering
         self.store, self.visibility, self.seed, self.force = store, visibility, seed, force
@@ -487,7 +487,7 @@ class Viewer:
 
         # environment
         env_box = section("Environment")
-        from assets.envmaps import list_environments
+        from translume.assets.envmaps import list_environments
 
         self._env_names = list(list_environments())
         combo = gui.Combobox()
@@ -504,7 +504,7 @@ class Viewer:
         row(env_box, "rotation", rot)
 
         # material
-        from assets.materials import PRESETS
+        from translume.assets.materials import PRESETS
 
         mat_box = section("Material")
         presets = gui.Combobox()
@@ -544,7 +544,7 @@ class Viewer:
             self._reg(name, cb, (lambda n: lambda v: self.edit(**{n: bool(v)}))(name), cb.set_on_checked)
             sh_box.add_child(cb)
         ev = gui.Slider(gui.Slider.DOUBLE)
-        from app.gui_settings import EXPOSURE_RANGE, LIGHT_TERMS_RANGE
+        from translume.app.gui_settings import EXPOSURE_RANGE, LIGHT_TERMS_RANGE
 
         ev.set_limits(*EXPOSURE_RANGE)
         self._reg("exposure_ev", ev, lambda v: self.edit(exposure_ev=v), ev.set_on_value_changed)
@@ -605,7 +605,7 @@ class Viewer:
 
     def edit(self, **changes) -> None:
         """Apply the current settings with ``changes`` (invalid values: one status line)."""
-        from app.gui_settings import SettingsError
+        from translume.app.gui_settings import SettingsError
 
         try:
             new = self.settings.edited(**changes)
@@ -617,7 +617,7 @@ class Viewer:
 
     def apply(self, new) -> None:
         """The one place where settings take effect."""
-        from app.gui_settings import PARAM_FIELDS, SettingsError, plan
+        from translume.app.gui_settings import PARAM_FIELDS, SettingsError, plan
 
         try:
             if new.key(PARAM_FIELDS) != (self.applied.key(PARAM_FIELDS) if self.applied else None):
@@ -735,7 +735,7 @@ class Viewer:
 
     def _bake_job(self, req: BakeRequest) -> Loaded:
         """Runs on the bake worker; ``--force`` applies to the first bake only (later ones use the cache)."""
-        from app.gui_workers import PostingProgress
+        from translume.app.gui_workers import PostingProgress
 
         prog = PostingProgress(lambda msg: self._post(lambda: self._on_progress(msg)))
         force, self.force = self.force, False
@@ -776,7 +776,7 @@ class Viewer:
             if self.loaded is not None:
                 from dataclasses import replace
 
-                from app.gui_settings import BAKE_FIELDS
+                from translume.app.gui_settings import BAKE_FIELDS
 
                 good = self.loaded.settings
                 back = {n: getattr(good, n) for n in BAKE_FIELDS + ("preset",)}
@@ -819,7 +819,7 @@ class Viewer:
                                                   self._env_choice, getattr(self, "auto_exposure_pending", False)))
 
     def _default_eye(self, loaded: Loaded) -> np.ndarray:
-        from app.camera import frame_object
+        from translume.app.camera import frame_object
 
         cam = frame_object(loaded.data.vertices, 640, 480)
         return np.array(cam.eye)
@@ -909,7 +909,7 @@ class Viewer:
         if self.shown is None:
             return
         o3d = _o3d()
-        from app.camera import bounding_sphere, frame_object
+        from translume.app.camera import bounding_sphere, frame_object
 
         v = self.shown.data.vertices
         fr = self.scene.frame
@@ -944,8 +944,8 @@ class Viewer:
         sc = self.scene.scene
         if not sc.has_geometry(self.SKY) or self.shown is None:
             return
-        from app.gui_env import transform
-        from app.lighting import rotation_y
+        from translume.app.gui_env import transform
+        from translume.app.lighting import rotation_y
 
         eye = self._camera_eye()
         sc.set_geometry_transform(self.SKY, transform(rotation_y(self.settings.env_rotation_deg), eye,
@@ -1133,7 +1133,7 @@ class Viewer:
             rgb = np.asarray(image)[..., :3].copy()
 
             def write():
-                from app.imageio import write_png
+                from translume.app.imageio import write_png
 
                 errors = []  # one line per failed file; any exception ends up here, never in a traceback
                 written = png
@@ -1171,8 +1171,8 @@ class Viewer:
             on_done(png)
 
     def _camera_spec(self):
-        """app.camera.Camera of the current view (None before the first frame)."""
-        from app.camera import Camera
+        """translume.app.camera.Camera of the current view (None before the first frame)."""
+        from translume.app.camera import Camera
 
         if self.shown is None:
             return None
@@ -1200,10 +1200,10 @@ class Viewer:
 
 def write_linear_exr(path: Path, res: RelightResult, camera, settings) -> None:
     """The linear radiance of a view (object, rotated environment, ground) as EXR, via app.render_gl."""
-    from app.imageio import write_exr
-    from app.lighting import LightingSource, rotation_y
-    from app.render_gl import HeadlessRenderer, PlaneSpec
-    from assets.envmaps import load_environment
+    from translume.app.imageio import write_exr
+    from translume.app.lighting import LightingSource, rotation_y
+    from translume.app.render_gl import HeadlessRenderer, PlaneSpec
+    from translume.assets.envmaps import load_environment
 
     src = LightingSource.from_environment(load_environment(settings.env), 64)
     env_cube = src.cube(64, rotation_y(settings.env_rotation_deg)).astype(np.float32)
@@ -1231,7 +1231,7 @@ def _error_line(exc: BaseException) -> str:
 
 
 def _check_env(spec: str) -> None:
-    from assets.envmaps import list_environments
+    from translume.assets.envmaps import list_environments
 
     if spec in list_environments():
         return
@@ -1409,8 +1409,8 @@ class ScriptRunner:
         x11.XFlush(dpy)
 
     def _orbit(self, deg: float) -> None:
-        from app.camera import bounding_sphere
-        from app.lighting import rotation_y
+        from translume.app.camera import bounding_sphere
+        from translume.app.lighting import rotation_y
 
         v = self.v
         if v.shown is None:

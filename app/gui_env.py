@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from bake import cubemap
+from translume.bake import cubemap
 
 #: Lat-long rows / columns of the background sphere (vertex grid (rows+1) x (cols+1)).
 SKY_ROWS, SKY_COLS = 96, 192
@@ -112,7 +112,7 @@ def sky_sphere(env, rows: int = SKY_ROWS, cols: int = SKY_COLS) -> SkySphere:
     point-sampled away); cells that received nothing (near the poles, or a source
     coarser than the grid) take the radiance of the source pixel in their direction.
     """
-    from app.lighting import sample_cube, source_samples
+    from translume.app.lighting import sample_cube, source_samples
 
     dirs = latlong_directions(rows, cols)
     # Split source pixels so each is finer than a grid cell (res 2 cols / 8 ~ cell size).
@@ -135,7 +135,7 @@ def sky_sphere(env, rows: int = SKY_ROWS, cols: int = SKY_COLS) -> SkySphere:
 
 def display_colours(radiance: np.ndarray, exposure_ev: float = 0.0) -> np.ndarray:
     """(N, 3) linear radiance -> (N, 3) float32 in [0, 1]: exactly ``tonemap(radiance, ev) / 255``."""
-    from app.imageio import tonemap
+    from translume.app.imageio import tonemap
 
     r = np.asarray(radiance).reshape(1, -1, 3)
     return (tonemap(r, exposure_ev)[0].astype(np.float32) / np.float32(255.0))
@@ -207,7 +207,7 @@ def marble_factor(points: np.ndarray, centre, scale: float, stripes: float | Non
     (scale should be MARBLE_CELLS_PER_RADIUS / bounding radius).  1 on the light
     stone, ``vein`` in the darkest veins.
     """
-    from app import render_gl as rg
+    from translume.app import render_gl as rg
 
     stripes = rg.MARBLE_STRIPES if stripes is None else stripes
     turbulence = rg.MARBLE_TURBULENCE if turbulence is None else turbulence
@@ -277,7 +277,7 @@ class GroundShading:
         if visibility is None and not shadows:
             visibility = np.ones((len(positions), len(self.dirs)), dtype=bool)
         elif visibility is None:
-            from bake.vis_embree import _scene, box_filtered_visibility
+            from translume.bake.vis_embree import _scene, box_filtered_visibility
 
             scene, o3d = _scene(vertices, triangles, "the viewer's ground shadow")
             visibility = box_filtered_visibility(scene, o3d, positions, self.upper, res, spacing)

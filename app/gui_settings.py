@@ -21,7 +21,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
-from bake.errors import TranslumeError
+from translume.errors import TranslumeError
 
 Vec3 = tuple[float, float, float]
 
@@ -135,7 +135,7 @@ class Settings:
 
     def material(self):
         """The bake.material.Material of these settings (SettingsError if invalid)."""
-        from bake.material import Material
+        from translume.bake.material import Material
 
         try:
             return Material(self.sigma_s, self.sigma_a, self.eta, self.g,
@@ -144,8 +144,8 @@ class Settings:
             raise SettingsError(f"invalid material: {exc}") from None
 
     def bake_params(self):
-        """bake.pipeline.BakeParams of these settings (SettingsError if invalid)."""
-        from bake.pipeline import BakeParams
+        """translume.bake.pipeline.BakeParams of these settings (SettingsError if invalid)."""
+        from translume.bake.pipeline import BakeParams
 
         kw = dict(resolution=self.resolution, terms=self.terms, bits=self.bits, profile=self.profile,
                   spacing_mm=self.spacing_mm, shadows=self.shadows, single=self.bake_single,
@@ -170,7 +170,7 @@ class Settings:
 
     def with_preset(self, name: str) -> "Settings":
         """These settings with the coefficients, eta and g of preset ``name``."""
-        from assets.materials import get_material
+        from translume.assets.materials import get_material
 
         m = get_material(name)
         return replace(self, preset=m.name, sigma_s=m.sigma_s_prime, sigma_a=m.sigma_a, eta=m.eta, g=m.g)
@@ -201,7 +201,7 @@ def plan(old: Settings | None, new: Settings) -> set[str]:
 
 def from_args(ns) -> Settings:
     """Settings from the ``translume view`` argparse namespace (material options as in ``bake``)."""
-    from assets.materials import material_from_args
+    from translume.assets.materials import material_from_args
 
     name = ns.material
     if name is None and ns.sigma_s is None and ns.sigma_a is None:

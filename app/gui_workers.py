@@ -100,7 +100,7 @@ class LatestWorker:
 
 
 class PostingProgress:
-    """bake.progress.Progress -> post(dict) with keys stage, done, total, fraction, text, final.
+    """translume.progress.Progress -> post(dict) with keys stage, done, total, fraction, text, final.
 
     ``advance`` posts at most every ``interval`` seconds; start / finish / message always post.
     ``fraction`` is done / total in [0, 1], or None for a stage of unknown length.

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bake.errors import TranslumeError
+from translume.errors import TranslumeError
 
 #: The eight bytes every PNG file starts with.
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"

@@ -40,7 +40,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from bake.profiles import fresnel_reflectance_scalar
+from translume.bake.profiles import fresnel_reflectance_scalar
 
 #: Most key texels taken out of one lighting cube.
 MAX_KEYS = 8
@@ -56,7 +56,7 @@ def split_key_lights(cube: np.ndarray):
 
     M = 0 (no key light) for a cube without a compact bright source.
     """
-    from bake.cubemap import texel_directions, texel_solid_angles
+    from translume.bake.cubemap import texel_directions, texel_solid_angles
 
     c = np.asarray(cube, np.float64)
     r = c.shape[1]
@@ -99,7 +99,7 @@ def split_key_lights(cube: np.ndarray):
 
 def visibility_taps(directions: np.ndarray, resolution: int = 16):
     """Bilinear taps of each direction in the packed visibility: (M, 4) bit indices, (M, 4) weights."""
-    from bake.cubemap import direction_to_face_uv
+    from translume.bake.cubemap import direction_to_face_uv
 
     d = np.asarray(directions, np.float64).reshape(-1, 3)
     face, u, v = direction_to_face_uv(d)

@@ -35,8 +35,8 @@ import numpy as np
 import numba
 from numba import njit, prange
 
-from assets.envmaps import Environment, load_environment
-from bake import cubemap
+from translume.assets.envmaps import Environment, load_environment
+from translume.bake import cubemap
 
 _FACE_TABLE = np.array(cubemap.FACE_TABLE, dtype=np.int64)
 _FACE_BASES = np.stack([cubemap.face_basis(f) for f in range(6)])
@@ -408,7 +408,7 @@ def lighting_vector(cube: np.ndarray, basis: str = "haar") -> np.ndarray:
     """Lighting coefficients (6 R^2, 3) float64 of a lighting cube (6, R, R, 3) (bake.haar layout):
     Haar, or against the LeGall 5/3 basis functions of the transport (``basis="cdf53"``,
     bake.wavelet.lighting_coefficients)."""
-    from bake.wavelet import lighting_coefficients
+    from translume.bake.wavelet import lighting_coefficients
 
     return lighting_coefficients(cube, basis)
 

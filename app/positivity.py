@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-import bake  # noqa: F401  (before the kernels: numba's cache folder, bake.kernel_cache_dir)
+import translume.bake  # noqa: F401  (before the kernels: numba's cache folder, bake.kernel_cache_dir)
 from numba import njit, prange
 
 

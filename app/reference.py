@@ -59,7 +59,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bake.errors import BackendError, TranslumeError
+from translume.errors import BackendError, TranslumeError
 
 #: One line telling how to get Mitsuba.
 INSTALL_HINT = "install the optional extra: pip install 'translume[reference]' (or: pip install mitsuba)"
@@ -223,7 +223,7 @@ def choose_variant(requested: str | None = None) -> tuple[str, tuple[str, ...]]:
 
 def _source_lookup(env):
     """(directions (M, 3)) -> radiance (M, 3), nearest source pixel in translume's mapping."""
-    from app.lighting import direction_index
+    from translume.app.lighting import direction_index
 
     data = np.asarray(env.data, np.float32)
     if env.kind == "cube":
@@ -417,7 +417,7 @@ def medium_coefficients(material, unit_mm: float) -> tuple[np.ndarray, np.ndarra
 def scene_dict(mi, ply_path: Path, material, unit_mm: float, env_bitmap: np.ndarray, env_rotate_deg: float,
                camera, spp: int, max_depth: int = -1, ground=None) -> dict:
     """The Mitsuba scene description (see the module docstring)."""
-    from app.lighting import rotation_y
+    from translume.app.lighting import rotation_y
 
     sigma_t, albedo = medium_coefficients(material, unit_mm)
     rot = np.eye(4)
@@ -452,7 +452,7 @@ def scene_dict(mi, ply_path: Path, material, unit_mm: float, env_bitmap: np.ndar
         },
     }
     if ground is not None:
-        from app.scene import PLANE_ALBEDO
+        from translume.app.scene import PLANE_ALBEDO
 
         height, size, (cx, cz) = ground
         scene["ground"] = {
@@ -466,8 +466,8 @@ def scene_dict(mi, ply_path: Path, material, unit_mm: float, env_bitmap: np.ndar
 
 def _ground_geometry(vertices: np.ndarray) -> tuple[float, float, tuple[float, float]]:
     """Height, side and centre (x, z) of render's ground plane (app.scene.GroundPlane)."""
-    from app.camera import bounding_sphere
-    from app.scene import PLANE_SIZE
+    from translume.app.camera import bounding_sphere
+    from translume.app.scene import PLANE_SIZE
 
     centre, radius = bounding_sphere(vertices)
     return float(vertices[:, 1].min()) - 1e-4 * radius, PLANE_SIZE * radius, (float(centre[0]), float(centre[2]))
@@ -488,7 +488,7 @@ def object_mask(vertices: np.ndarray, triangles: np.ndarray, camera) -> np.ndarr
 
 
 def _camera_for(camera, vertices: np.ndarray, size) -> object:
-    from app.camera import Camera, frame_object
+    from translume.app.camera import Camera, frame_object
 
     if camera is None:
         w, h = (640, 480) if size is None else size
@@ -525,8 +525,8 @@ def reference_render(mesh, material, env, env_rotate_deg: float = 0.0, camera=No
     variant  : Mitsuba variant, None = automatic (see choose_variant)
     progress : object with start(stage, total)/advance(n)/finish(stage, seconds, reused), or None
     """
-    from assets.envmaps import Environment, load_environment
-    from bake.mesh import Mesh, load_mesh
+    from translume.assets.envmaps import Environment, load_environment
+    from translume.bake.mesh import Mesh, load_mesh
 
     t0 = time.perf_counter()
     if int(spp) != spp or spp < 1:
@@ -593,7 +593,7 @@ def render_reference(mesh_name_or_path, material, env, env_rotate_deg: float = 0
 
 def write_mask(path, mask: np.ndarray) -> None:
     """A mask as ``.png`` (white = object) or ``.exr`` (1 = object, all three channels)."""
-    from app.imageio import write_exr, write_png
+    from translume.app.imageio import write_exr, write_png
 
     p = Path(path)
     m = np.asarray(mask, bool)
@@ -607,7 +607,7 @@ def write_mask(path, mask: np.ndarray) -> None:
 
 def read_mask(path) -> np.ndarray:
     """(H, W) bool from a mask written by :func:`write_mask` (or any image: > half grey is object)."""
-    from app.imageio import read_exr, read_png
+    from translume.app.imageio import read_exr, read_png
 
     p = Path(path)
     if not p.is_file():
@@ -628,8 +628,8 @@ def read_mask(path) -> np.ndarray:
 
 def add_parser(sub) -> argparse.ArgumentParser:
     """Register ``reference`` on the CLI's subparsers."""
-    from app.cli import _add_material_args
-    from app.render_cmd import add_camera_args
+    from translume.app.cli import _add_material_args
+    from translume.app.render_cmd import add_camera_args
 
     p = sub.add_parser("reference", help="path trace the same scene with Mitsuba 3 (a reference for render)")
     p.add_argument("mesh", help="bundled name (see `translume meshes`) or a mesh file")
@@ -650,7 +650,7 @@ def add_parser(sub) -> argparse.ArgumentParser:
     g.add_argument("--out", required=True, help="output FILE.exr (linear float) or FILE.png (tone-mapped)")
     g.add_argument("--exposure", type=float, default=None, metavar="EV", help="PNG exposure (automatic when not given)")
     g.add_argument("--json", action="store_true", help="print one JSON object on stdout")
-    from app import cli
+    from translume.app import cli
 
     if hasattr(cli, "add_progress_arg"):  # --progress bar|lines|none, where the CLI has it
         cli.add_progress_arg(p)
@@ -668,12 +668,12 @@ def _check_out(path: str, what: str, suffixes: tuple[str, ...]) -> Path:
 
 def cmd_reference(ns: argparse.Namespace) -> int:
     """``translume reference``: render, write the image (and mask), report."""
-    from app.cli import material_from
-    from app.imageio import auto_exposure, save_image
-    from app.progress import make_progress
-    from app.render_cmd import check_view_args, make_camera
-    from assets.envmaps import load_environment
-    from bake.mesh import load_mesh
+    from translume.app.cli import material_from
+    from translume.app.imageio import auto_exposure, save_image
+    from translume.app.console import make_progress
+    from translume.app.render_cmd import check_view_args, make_camera
+    from translume.assets.envmaps import load_environment
+    from translume.bake.mesh import load_mesh
 
     out = _check_out(ns.out, "--out", (".exr", ".png"))
     if ns.mask is not None:

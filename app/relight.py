@@ -46,13 +46,13 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit, prange
 
-from app.keylight import key_light_terms, key_single_shade, split_key_lights, visibility_taps
-from app.positivity import project_nonnegative, vertex_areas
-from app.lighting import lighting_cube, lighting_vector, prefiltered_cube, top_terms_by_index
-from bake.errors import TranslumeError
-from bake.haar import coarse_to_fine_index
-from bake.wavelet import WAVELETS
-from bake.profiles import fresnel_reflectance, fresnel_reflectance_scalar
+from translume.app.keylight import key_light_terms, key_single_shade, split_key_lights, visibility_taps
+from translume.app.positivity import project_nonnegative, vertex_areas
+from translume.app.lighting import lighting_cube, lighting_vector, prefiltered_cube, top_terms_by_index
+from translume.errors import TranslumeError
+from translume.bake.haar import coarse_to_fine_index
+from translume.bake.wavelet import WAVELETS
+from translume.bake.profiles import fresnel_reflectance, fresnel_reflectance_scalar
 
 #: Vertices per block of the run-time layout (local index fits uint16; a multiple of 16).
 BLOCK = 2048
@@ -553,7 +553,7 @@ def load_transport(result) -> TransportData:
     if entry is None or not hasattr(entry, "arrays"):
         raise TransportError("no transport entry to load")
     a, m = entry.arrays, entry.meta
-    from cache.validate import EntryInvalid, check_arrays
+    from translume.cache.validate import EntryInvalid, check_arrays
 
     try:  # the layout kernels run without bounds checks: bounds, offsets, finiteness first
         check_arrays("transport", a, {"size": SIZE, **m}, require=False, claimed_only=False)
@@ -600,10 +600,10 @@ def load_transport(result) -> TransportData:
         raise TransportError("the single entry's vis16/thickness do not match the mesh; rebake with --force")
     profile = str((m.get("params") or {}).get("profile", "dipole"))
     if "single" in groups and mat and "total_reflectance" in m:
-        from bake.profiles import SUBTRACTS_SINGLE
+        from translume.bake.profiles import SUBTRACTS_SINGLE
 
         if profile in SUBTRACTS_SINGLE:
-            from bake.material import Material
+            from translume.bake.material import Material
 
             try:
                 material = Material.from_dict({**mat, "eta": eta})
@@ -792,7 +792,7 @@ def multiple_view_table(material, total_reflectance, size: int = MULTIPLE_VIEW_S
     scales the diffusion term so that diffusion + single equals the dipole's total there
     (in a white furnace: exactly 1 at every view angle).  c is the view cosine n . w_o.
     """
-    from bake.single import halfspace_single, transmitted_irradiance
+    from translume.bake.single import halfspace_single, transmitted_irradiance
 
     c = np.arange(size + 1) / size
     single = halfspace_single(material, np.maximum(c, 0.5 / size))
@@ -918,7 +918,7 @@ class RelightEngine:
         The specular prefilter is computed once per source in the source frame and
         looked up along the back-rotated mirror direction.  Returns ms (binning included).
         """
-        from app.lighting import rotation_y
+        from translume.app.lighting import rotation_y
 
         t0 = time.perf_counter()
         rot = rotation_y(rotation_deg)
@@ -1071,7 +1071,7 @@ def _exact_products(data: TransportData, name: str, cube: np.ndarray) -> np.ndar
 
 
 def _lookup(table: np.ndarray, dirs: np.ndarray) -> np.ndarray:
-    from bake.phase import cube_table_lookup
+    from translume.bake.phase import cube_table_lookup
 
     return cube_table_lookup(np.asarray(table, np.float64), dirs)
 
@@ -1114,9 +1114,9 @@ __all__ = ["BLOCK", "COMPONENTS", "RelightEngine", "TransportData", "TransportEr
 
 def _bake_inputs(result, store=None):
     """(transport meta, cached irradiance entry, Material, bake params dict) of a bake result."""
-    from bake.material import Material
-    from bake.pipeline import IRRADIANCE_STAGE
-    from cache.store import CacheStore
+    from translume.bake.material import Material
+    from translume.bake.pipeline import IRRADIANCE_STAGE
+    from translume.cache.store import CacheStore
 
     m = getattr(result, "entry", result).meta
     irr = (store or CacheStore()).load(IRRADIANCE_STAGE, m["irradiance_key"])
@@ -1135,10 +1135,10 @@ def reference_multiple(result, cube: np.ndarray, store=None, chunk: int = 512) -
     no wavelet truncation, no quantisation, all lighting texels).  Cost: one
     visibility pass over the samples (seconds for a few thousand samples).
     """
-    from bake.mesh import load_mesh
-    from bake.profiles import evaluate_profile, profile_params
-    from bake.transport import irradiance_transport
-    from bake.visibility import choose_backend, compute_visibility
+    from translume.bake.mesh import load_mesh
+    from translume.bake.profiles import evaluate_profile, profile_params
+    from translume.bake.transport import irradiance_transport
+    from translume.bake.visibility import choose_backend, compute_visibility
 
     m, irr, material, params = _bake_inputs(result, store)
     mesh = load_mesh(m["mesh"], m.get("unit_mm"))
@@ -1177,8 +1177,8 @@ def reference_untruncated(result, cube: np.ndarray, store=None, chunk: int = 256
     per-vertex wavelet truncation, the quantisation and the lighting truncation.
     ``subset`` (indices) evaluates only those vertices: (len(subset), 3).
     """
-    from bake.mesh import load_mesh
-    from bake.pipeline import integrator
+    from translume.bake.mesh import load_mesh
+    from translume.bake.pipeline import integrator
 
     m, irr, material, params = _bake_inputs(result, store)
     wavelet = str(irr.meta.get("wavelet", "haar"))

@@ -19,7 +19,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from bake.errors import TranslumeError
+from translume.errors import TranslumeError
 
 RENDER_COMPONENTS = ("multiple", "single", "specular", "plane", "baseline")
 DEFAULT_COMPONENTS = ("multiple", "single", "specular", "plane")
@@ -27,10 +27,10 @@ DEFAULT_COMPONENTS = ("multiple", "single", "specular", "plane")
 
 def add_parser(sub) -> argparse.ArgumentParser:
     """Register ``render`` on the CLI's subparsers."""
-    from app.cli import _add_bake_args, _add_material_args
+    from translume.app.cli import _add_bake_args, _add_material_args
 
-    from app.cli import add_progress_arg
-    from app.scene_file import add_scene_args
+    from translume.app.cli import add_progress_arg
+    from translume.app.scene_file import add_scene_args
 
     p = sub.add_parser("render", help="relight a mesh under an environment and write an image (EXR, PNG, TIFF, JPEG)")
     p.add_argument("mesh", help="bundled name (teapot, teapot-small, bunny), a mesh file, or a scene file "
@@ -99,7 +99,7 @@ def check_view_args(ns) -> None:
 
 def make_camera(ns, vertices):
     """Camera from --eye/--target/--up/--fov/--size; frames the object when none is given."""
-    from app.camera import Camera, frame_object
+    from translume.app.camera import Camera, frame_object
 
     check_view_args(ns)
     w, h = ns.size
@@ -137,14 +137,14 @@ def cmd_render(ns: argparse.Namespace) -> int:
     """Bake (cached), relight and write ``ns.out``."""
     import numpy as np
 
-    from app.cli import material_from, params_from, progress_from, say, store_from
-    from app.imageio import auto_exposure, check_image_path, save_image
-    from app.lighting import LightingSource, lighting_cube, rotation_y
-    from app.relight import RelightEngine, load_transport
-    from app.render_gl import HeadlessRenderer
-    from app.scene import GroundPlane, render_frame
-    from assets.envmaps import load_environment
-    from bake.pipeline import bake
+    from translume.app.cli import material_from, params_from, progress_from, say, store_from
+    from translume.app.imageio import auto_exposure, check_image_path, save_image
+    from translume.app.lighting import LightingSource, lighting_cube, rotation_y
+    from translume.app.relight import RelightEngine, load_transport
+    from translume.app.render_gl import HeadlessRenderer
+    from translume.app.scene import GroundPlane, render_frame
+    from translume.assets.envmaps import load_environment
+    from translume.bake.pipeline import bake
 
     check_out_path(ns.out)
     out = Path(ns.out)

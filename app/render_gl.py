@@ -36,10 +36,10 @@ from typing import Any
 
 import numpy as np
 
-from app.camera import Camera, bounding_sphere
-from bake.errors import BackendError
-from bake.vis_gl import create_gl_context
-from shaders import load_program_source
+from translume.app.camera import Camera, bounding_sphere
+from translume.errors import BackendError
+from translume.bake.vis_gl import create_gl_context
+from translume.shaders import load_program_source
 
 #: Programs used here (``shaders/<name>.glsl``).
 PROGRAMS: tuple[str, ...] = ("display", "background", "plane")

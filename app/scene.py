@@ -30,10 +30,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from app.camera import Camera, bounding_sphere
-from app.lighting import sample_cube
-from app.render_gl import PlaneSpec
-from bake.cubemap import texel_directions, texel_solid_angles
+from translume.app.camera import Camera, bounding_sphere
+from translume.app.lighting import sample_cube
+from translume.app.render_gl import PlaneSpec
+from translume.bake.cubemap import texel_directions, texel_solid_angles
 
 PLANE_SIZE = 6.0           # side of the plane in bounding-sphere radii
 PLANE_SHADOW_GRID = 64     # shadow (visibility) grid per side
@@ -44,7 +44,7 @@ PLANE_VIS_RES = 16         # cube resolution of the plane visibility
 
 
 def _ray_scene(vertices: np.ndarray, triangles: np.ndarray):
-    from bake.vis_embree import _scene
+    from translume.bake.vis_embree import _scene
 
     return _scene(vertices, triangles)
 
@@ -75,7 +75,7 @@ class GroundPlane:
     def _soft_visibility(self, radius: float) -> np.ndarray:
         """(G*G, 6*16*16) float32 fraction of each upper-hemisphere texel seen past the object
         (a box filter over the cell and the texel: bake.vis_embree.box_filtered_visibility)."""
-        from bake.vis_embree import box_filtered_visibility
+        from translume.bake.vis_embree import box_filtered_visibility
 
         g = PLANE_SHADOW_GRID
         centre_dirs = texel_directions(PLANE_VIS_RES).reshape(-1, 3)

@@ -65,7 +65,7 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from bake.errors import TranslumeError
+from translume.errors import TranslumeError
 
 SCENE_SUFFIX = ".toml"
 
@@ -361,7 +361,7 @@ def _file_value(field: Field, value, base: Path):
 
 def scene_text(ns: argparse.Namespace, base: str | os.PathLike = ".") -> str:
     """The TOML text of the scene in ``ns`` (the settings its command uses); paths relative to ``base``."""
-    from app import __version__
+    from translume import __version__
 
     base = Path(base)
     lines = [f"# translume {__version__} scene (`translume render|view|bake FILE.toml`; flags override it)"]

@@ -54,8 +54,8 @@ from pathlib import Path
 
 import numpy as np
 
-from bake import cubemap
-from bake.errors import EnvMapError
+from translume.bake import cubemap
+from translume.errors import EnvMapError
 
 SYNTHETIC_NAMES: tuple[str, ...] = ("white", "sun", "markers")
 FILE_EXTENSIONS: tuple[str, ...] = (".ktx", ".exr", ".hdr", ".pic")

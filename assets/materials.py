@@ -19,8 +19,8 @@ from typing import Sequence
 
 import numpy as np
 
-from bake.errors import TranslumeError
-from bake.material import Material
+from translume.errors import TranslumeError
+from translume.bake.material import Material
 
 _TABLE = {  # name: (sigma_s' RGB, sigma_a RGB), mm^-1
     "apple": ((2.29, 2.39, 1.97), (0.0030, 0.0034, 0.046)),

@@ -24,7 +24,7 @@ from typing import Callable
 
 import numpy as np
 
-from bake.errors import MeshError
+from translume.errors import MeshError
 
 from . import shapes as _shapes
 from . import teapot as _teapot
@@ -84,7 +84,7 @@ def bunny_path() -> Path:
 
 def _bunny_loader() -> Arrays:
     """The bunny scaled to BUNNY_HEIGHT_MM along +Y (the file is Y up), base at y = 0."""
-    from bake.mesh import read_mesh_file
+    from translume.bake.mesh import read_mesh_file
 
     v, t = read_mesh_file(bunny_path())
     lo, hi = v.min(axis=0), v.max(axis=0)

@@ -38,7 +38,7 @@ from typing import Iterator
 
 import numpy as np
 
-from .errors import MeshError
+from translume.errors import MeshError
 
 #: Bumped whenever loading/repair can produce different arrays from the same input.
 #: 2: positions rounded to float32; inward-facing closed meshes reoriented.
@@ -451,7 +451,7 @@ def _hasher(kind: bytes, unit_mm: float) -> "hashlib._Hash":
 
 def _resolve(spec: str) -> tuple[str, object]:
     """('bundled', MeshAsset) or ('file', Path); raises MeshError for missing/unsupported."""
-    from assets.meshes import BUNDLED_MESHES
+    from translume.assets.meshes import BUNDLED_MESHES
 
     if not isinstance(spec, (str, os.PathLike)) or not str(spec).strip():
         raise MeshError(f"mesh must be a bundled name or a file path, got {spec!r}")

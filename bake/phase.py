@@ -66,7 +66,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from bake.cubemap import direction_to_face_uv, texel_directions, texel_solid_angles
+from translume.bake.cubemap import direction_to_face_uv, texel_directions, texel_solid_angles
 
 _INV_4PI = 1.0 / (4.0 * math.pi)
 

@@ -37,7 +37,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from .material import Material
-from .progress import NullProgress, Progress
+from translume.progress import NullProgress, Progress
 
 #: Bumped whenever the numbers a bake produces change meaning.
 #: 8: keys on the loaded geometry (bake.mesh.geometry_id, float32 positions, loader 2),
@@ -249,7 +249,7 @@ def default_spacing(material: Material) -> float:
 
 def _geometry_group(mesh_id: bytes, unit_mm: float, material: Material, params: BakeParams) -> str:
     """Everything of an irradiance key but the spacing (``mesh_id``: the geometry id)."""
-    from cache.store import make_key
+    from translume.cache.store import make_key
 
     return make_key("irradiance-group", BAKE_VERSION, mesh_id, unit_mm, params.resolution,
                     material.eta, params.terms, params.bits, params.shadows, params.dither_seed,
@@ -259,7 +259,7 @@ def _geometry_group(mesh_id: bytes, unit_mm: float, material: Material, params: 
 def transport_key(mesh_id: bytes, unit_mm: float, material: Material, params: BakeParams) -> str:
     """Content address of the per-vertex transport; ``mesh_id`` is the geometry id
     (:func:`bake.mesh.geometry_id`, cached in the ``geometry`` stage)."""
-    from cache.store import make_key
+    from translume.cache.store import make_key
 
     return make_key("transport", BAKE_VERSION, mesh_id, unit_mm, material.to_dict() | {"name": ""},
                     params.key_dict())
@@ -319,7 +319,7 @@ def build_irradiance(mesh, material: Material, params: BakeParams, spacing_mm: f
 
 def vertex_visibility_key(mesh_id: bytes, unit_mm: float, params: BakeParams) -> str:
     """Content address of the per-vertex visibility/thickness stage (geometry only)."""
-    from cache.store import make_key
+    from translume.cache.store import make_key
 
     from .single import SINGLE_RESOLUTION
 
@@ -328,7 +328,7 @@ def vertex_visibility_key(mesh_id: bytes, unit_mm: float, params: BakeParams) ->
 
 def single_key(mesh_id: bytes, unit_mm: float, material: Material, params: BakeParams) -> str:
     """Content address of the single-scattering stage (``mesh_id``: the geometry id)."""
-    from cache.store import make_key
+    from translume.cache.store import make_key
 
     return make_key(SINGLE_STAGE, BAKE_VERSION, vertex_visibility_key(mesh_id, unit_mm, params),
                     material.to_dict() | {"name": ""}, params.single_key_dict())
@@ -412,7 +412,7 @@ def build_single(mesh, material: Material, params: BakeParams, vis, clock: _Cloc
 def geometry_key(mesh_spec: str, unit_mm: float | None) -> str:
     """Key of the ``geometry`` stage: the source identity (file bytes or generator,
     loader version, unit; :func:`bake.mesh.mesh_identity`) and whether a unit was given."""
-    from cache.store import make_key
+    from translume.cache.store import make_key
 
     from .mesh import mesh_identity
 
@@ -432,7 +432,7 @@ def _geometry_meta_ok(meta: dict) -> bool:
 
 def _geometry(mesh_spec: str, unit_mm: float | None, store, force: bool, clock: "_Clock"):
     """(geometry id, geometry meta, the loaded Mesh or None when the cached id was used)."""
-    from bake.errors import CacheError
+    from translume.errors import CacheError
 
     from .mesh import geometry_id, load_mesh
 
@@ -465,7 +465,7 @@ def check_scale(where: str, size_mm: float, unit_mm: float, material: Material,
                 requested_spacing_mm: float, explicit_spacing: bool) -> None:
     """Refuse an object too small to sample, warn about one so large that it looks opaque;
     both name a --unit-mm that would make the object about 10 cm across."""
-    from .errors import MeshError
+    from translume.errors import MeshError
 
     if not size_mm > 0:
         return
@@ -496,7 +496,7 @@ def bake(mesh_spec: str, material: Material, params: BakeParams = BakeParams(), 
     ``note: ...`` lines.  A cache folder that is not a folder, or (when anything is to be
     built) not writable, is a CacheError before any work.
     """
-    from cache.store import CacheStore
+    from translume.cache.store import CacheStore
 
     from .mesh import load_mesh
 
@@ -593,7 +593,7 @@ def _bake_multiple(mesh, mesh_id: bytes, unit: float, material: Material, params
     """The multiple-scattering stages (irradiance, transport) under their keys' locks;
     returns the transport entry.  The irradiance key names its spacing exactly: an entry
     is a pure function of its key, whatever else the cache holds."""
-    from cache.store import make_key
+    from translume.cache.store import make_key
 
     from .sampling import effective_spacing, surface_area
 

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import MeshError
+from translume.errors import MeshError
 
 #: Surface area per sample of MeshLab's Poisson-disk sampler, in units of radius^2
 #: (measured: 1.51 on a finely tessellated sphere at two radii).

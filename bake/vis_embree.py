@@ -12,7 +12,7 @@ from typing import Callable
 import numpy as np
 
 from .cubemap import _hemisphere_mask, subtexel_directions, texel_directions
-from .errors import BackendError
+from translume.errors import BackendError
 
 #: Rays per ``test_occlusions`` call; bounds the temporary (rays x 6 float32) buffer.
 RAY_BATCH = 1 << 21

@@ -37,9 +37,9 @@ from typing import Callable
 
 import numpy as np
 
-from bake.cubemap import _hemisphere_mask, face_basis, hemisphere_mask, texel_directions
-from bake.errors import BackendError
-from shaders import load_program_source
+from translume.bake.cubemap import _hemisphere_mask, face_basis, hemisphere_mask, texel_directions
+from translume.errors import BackendError
+from translume.shaders import load_program_source
 
 #: Largest atlas side in pixels we ask for (llvmpipe allows 16384; 4096 keeps clears cheap).
 MAX_ATLAS_SIDE = 4096

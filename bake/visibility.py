@@ -11,7 +11,7 @@ from typing import Callable
 
 import numpy as np
 
-from .errors import BackendError
+from translume.errors import BackendError
 
 BACKENDS = ("auto", "gl", "embree")
 

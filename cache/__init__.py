@@ -1,6 +1,6 @@
 """The on-disk transport cache (the only code that reads or writes cache files)."""
 
-from bake.errors import CacheError
+from translume.errors import CacheError
 
 from .format import (FORMAT_VERSION, ArrayInfo, EntryDamaged, ForeignVersion, make_key)
 from .store import ENV_VAR, CacheStore, Entry, EntryInfo, default_root

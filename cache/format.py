@@ -32,7 +32,7 @@ from typing import Any, BinaryIO
 
 import numpy as np
 
-from bake.errors import CacheError
+from translume.errors import CacheError
 
 #: Version of the byte layout *and* of the key recipe. Bump it on any change to either;
 #: entries of another version are never read (they live under another ``v<N>`` folder

@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 import platformdirs
 
-from bake.errors import CacheError
+from translume.errors import CacheError
 
 from .format import (FORMAT_VERSION, ArrayInfo, EntryDamaged, Header, encode_header, make_key,
                      prepare_arrays, read_arrays, read_header, write_entry)

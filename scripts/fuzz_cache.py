@@ -101,11 +101,11 @@ class SmallBake:
 
 def make_small_bake(root: Path) -> SmallBake:
     """Bake the icosphere into ``root / 'cache'`` (a few seconds) and read its entries back."""
-    from app.lighting import lighting_cube
-    from assets.envmaps import load_environment
-    from assets.materials import get_material
-    from bake.pipeline import BakeParams, bake
-    from cache.store import CacheStore
+    from translume.app.lighting import lighting_cube
+    from translume.assets.envmaps import load_environment
+    from translume.assets.materials import get_material
+    from translume.bake.pipeline import BakeParams, bake
+    from translume.cache.store import CacheStore
 
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
@@ -136,7 +136,7 @@ def make_small_bake(root: Path) -> SmallBake:
 
 def read_entry(path: Path):
     """(header, arrays) of an entry file, read with the format's checks only (no schema)."""
-    import cache.format as fmt
+    import translume.cache.format as fmt
 
     with open(path, "rb") as f:
         header = fmt.read_header(f, path.stat().st_size)
@@ -147,7 +147,7 @@ def forge(path: Path, stage: str, key: str, arrays: dict[str, np.ndarray], meta:
           compress: set[str] = frozenset()) -> None:
     """Write an entry holding ``arrays`` and ``meta`` with valid header and array checksums,
     as someone with write access to the cache folder could."""
-    import cache.format as fmt
+    import translume.cache.format as fmt
 
     normalised, blobs = fmt.prepare_arrays(arrays, compress & set(arrays))
     start, _, _ = fmt.encode_header(stage, key, time.time(), meta, blobs)
@@ -395,7 +395,7 @@ def byte_mutation(rng: np.random.Generator, data: bytes, header) -> tuple[bytes,
 
 def mutate(rng: np.random.Generator, bake: SmallBake) -> tuple[str, str, str]:
     """Damage or forge one entry on disk; returns (stage, mutation kind, description)."""
-    import cache.format as fmt
+    import translume.cache.format as fmt
 
     stage = STAGES[int(rng.choice(len(STAGES), p=STAGE_WEIGHTS))]
     path = bake.paths[stage]
@@ -436,7 +436,7 @@ class Failure(Exception):
 
 
 def _shade(data, cube: np.ndarray) -> None:
-    from app.relight import RelightEngine
+    from translume.app.relight import RelightEngine
 
     eng = RelightEngine(data)
     eng.set_lighting(cube)
@@ -449,9 +449,9 @@ def _shade(data, cube: np.ndarray) -> None:
 def run_case(bake: SmallBake, stage: str, full: bool = False, log: list[str] | None = None) -> str:
     """Load the (mutated) bake like the renderer; returns 'rebuild', 'error' or 'ok'.
     The warning or error message, if any, is appended to ``log``."""
-    from app.relight import load_transport
-    from bake.errors import TranslumeError
-    from cache.store import CacheStore
+    from translume.app.relight import load_transport
+    from translume.errors import TranslumeError
+    from translume.cache.store import CacheStore
 
     warnings: list[str] = []
     store = CacheStore(bake.root, on_warning=warnings.append)
@@ -470,7 +470,7 @@ def run_case(bake: SmallBake, stage: str, full: bool = False, log: list[str] | N
                 return reported(1)
             if not full:
                 return "ok"
-            from bake.pipeline import bake as run_bake
+            from translume.bake.pipeline import bake as run_bake
 
             dependent = "transport" if stage == "irradiance" else "single"
             bake.paths[dependent].unlink()

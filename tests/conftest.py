@@ -7,14 +7,14 @@ import pytest
 
 @pytest.fixture
 def store(tmp_path):
-    from cache.store import CacheStore
+    from translume.cache.store import CacheStore
 
     return CacheStore(tmp_path / "cache")
 
 
 def require_gl():
     """Skip (locally) or fail (CI=true) when no EGL context can be created."""
-    from bake.vis_gl import gl_available
+    from translume.bake.vis_gl import gl_available
 
     ok, reason = gl_available()
     if not ok:

@@ -5,12 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-import assets.teapot as tp
-from assets.materials import PRESETS, get_material, material_from_args
-from assets.meshes import BUNDLED_MESHES, TEAPOT_N, TEAPOT_SMALL_N, MeshAsset, list_meshes
-from bake.errors import MeshError, TranslumeError
-from bake.material import Material
-from bake.mesh import boundary_loops, load_mesh, signed_volume, triangle_areas
+import translume.assets.teapot as tp
+from translume.assets.materials import PRESETS, get_material, material_from_args
+from translume.assets.meshes import BUNDLED_MESHES, TEAPOT_N, TEAPOT_SMALL_N, MeshAsset, list_meshes
+from translume.errors import MeshError, TranslumeError
+from translume.bake.material import Material
+from translume.bake.mesh import boundary_loops, load_mesh, signed_volume, triangle_areas
 
 SCALE, OFFSET = tp.placement()  # mm per Newell unit; Newell-unit shift after the Y-up turn
 
@@ -185,7 +185,7 @@ def test_bunny_missing_sample(monkeypatch, tmp_path):
     import pymeshlab
 
     monkeypatch.setattr(pymeshlab, "__file__", str(tmp_path / "__init__.py"))
-    for call in (load_mesh, __import__("bake.mesh", fromlist=["mesh_identity"]).mesh_identity):
+    for call in (load_mesh, __import__("translume.bake.mesh", fromlist=["mesh_identity"]).mesh_identity):
         with pytest.raises(MeshError, match="bunny.obj is missing") as info:
             call("bunny")
         assert "\n" not in str(info.value)

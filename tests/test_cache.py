@@ -17,10 +17,10 @@ import numpy as np
 import platformdirs
 import pytest
 
-import cache
-import cache.format as fmt
-import cache.store as store_mod
-from cache import FORMAT_VERSION, CacheError, CacheStore, EntryInfo, make_key
+from translume import cache
+import translume.cache.format as fmt
+import translume.cache.store as store_mod
+from translume.cache import FORMAT_VERSION, CacheError, CacheStore, EntryInfo, make_key
 
 STAGE = "irradiance"
 

@@ -20,7 +20,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from app.cli import main
+from translume.app.cli import main
 from tests.conftest import require_gl
 
 REPO = Path(__file__).resolve().parents[1]
@@ -101,7 +101,7 @@ def test_crafted_transport_entry_is_flagged_then_rebuilt_by_render(name, teapot_
 
     image = tmp_path / "out.exr"
     t0 = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-m", "app.cli", "render", "teapot-small", "--env", "park", *BAKE,
+    proc = subprocess.run([sys.executable, "-m", "translume.app.cli", "render", "teapot-small", "--env", "park", *BAKE,
                            "--size", "32", "32", "--samples", "1", "--cache-dir", str(root), "--out", str(image)],
                           capture_output=True, text=True, cwd=REPO, env=dict(os.environ), timeout=600)
     print(f"\n{name}: render with a rebuild took {time.perf_counter() - t0:.1f} s")
@@ -110,7 +110,7 @@ def test_crafted_transport_entry_is_flagged_then_rebuilt_by_render(name, teapot_
     reports = [ln for ln in proc.stderr.splitlines() if "is unusable" in ln]
     assert len(reports) == 1 and f"invalid content: {name}" in reports[0], proc.stderr
     assert reports[0].startswith("translume: warning: cache entry transport/")
-    from app.imageio import read_exr
+    from translume.app.imageio import read_exr
 
     pixels = read_exr(image)
     assert pixels.shape == (32, 32, 3) and np.isfinite(pixels).all() and pixels.max() > 0
@@ -154,7 +154,7 @@ STAGE_CASES = {
 
 @pytest.mark.parametrize("case", sorted(STAGE_CASES))
 def test_crafted_entry_of_each_stage_is_flagged_and_read_as_a_miss(case, small, tmp_path, capsys):
-    from cache.store import CacheStore
+    from translume.cache.store import CacheStore
 
     stage, name, edit, reason = STAGE_CASES[case]
     paths = _copy(small, tmp_path / "cache")
@@ -170,7 +170,7 @@ def test_crafted_entry_of_each_stage_is_flagged_and_read_as_a_miss(case, small, 
 
 
 def test_shape_dtype_and_meta_forgeries_are_caught_from_the_header(small, tmp_path):
-    from cache.store import CacheStore
+    from translume.cache.store import CacheStore
 
     paths = _copy(small, tmp_path / "cache")
     header, arrays = fuzz.read_entry(paths["transport"])
@@ -195,8 +195,8 @@ def test_shape_dtype_and_meta_forgeries_are_caught_from_the_header(small, tmp_pa
 
 def test_rebuilt_transport_and_single_entries_keep_a_damaged_copy(small, tmp_path):
     """Item 7: the bake loads, then saves; the store moves what it found unusable aside first."""
-    from bake.pipeline import bake
-    from cache.store import CacheStore
+    from translume.bake.pipeline import bake
+    from translume.cache.store import CacheStore
 
     paths = _copy(small, tmp_path / "cache")
     forged = forge_array(paths["single"], "ss_scale", _set(0, np.nan))
@@ -215,7 +215,7 @@ def test_rebuilt_transport_and_single_entries_keep_a_damaged_copy(small, tmp_pat
 
 
 def test_save_moves_aside_only_the_file_it_found_damaged(tmp_path):
-    from cache.store import CacheStore, make_key
+    from translume.cache.store import CacheStore, make_key
 
     key = make_key("hardening", 1)
     a, b = CacheStore(tmp_path / "c", on_warning=lambda m: None), CacheStore(tmp_path / "c")
@@ -235,7 +235,7 @@ def test_save_moves_aside_only_the_file_it_found_damaged(tmp_path):
 
 def test_load_transport_refuses_unsound_arrays_given_in_memory(small):
     """Entries that did not come through the store are checked too, before the kernels."""
-    from app.relight import TransportError, load_transport
+    from translume.app.relight import TransportError, load_transport
 
     arrays = dict(small.arrays["transport"])
     good = SimpleNamespace(entry=SimpleNamespace(arrays=arrays, meta=small.meta["transport"]), single=None)

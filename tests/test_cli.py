@@ -18,7 +18,7 @@ def translume(*args: str, cache: Path | None = None, check: bool = True) -> subp
     env = dict(os.environ)
     if cache is not None:
         env["TRANSLUME_CACHE_DIR"] = str(cache)
-    proc = subprocess.run([sys.executable, "-m", "app.cli", *args], capture_output=True, text=True,
+    proc = subprocess.run([sys.executable, "-m", "translume.app.cli", *args], capture_output=True, text=True,
                           env=env, timeout=600)
     if check and proc.returncode != 0:
         raise AssertionError(f"translume {' '.join(args)} failed ({proc.returncode}): {proc.stderr}")

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.cli import build_parser, describe_entry, main
+from translume.app.cli import build_parser, describe_entry, main
 from tests.conftest import require_gl
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -23,7 +23,7 @@ TINY = ["--max-samples", "300", "--no-single"]
 
 def run(*args, cache, stdout=subprocess.PIPE, stderr=subprocess.PIPE):
     env = dict(os.environ, TRANSLUME_CACHE_DIR=str(cache))
-    return subprocess.run([sys.executable, "-m", "app.cli", *args], cwd=ROOT, env=env, stdout=stdout,
+    return subprocess.run([sys.executable, "-m", "translume.app.cli", *args], cwd=ROOT, env=env, stdout=stdout,
                           stderr=stderr, text=True, timeout=300)
 
 
@@ -65,7 +65,7 @@ def test_progress_none_and_quiet_print_no_stage_lines(tmp_path, flags):
 
 
 def test_progress_bar_and_lines_modes(capsys):
-    from app.progress import LineProgress, SilentProgress, TerminalProgress, make_progress, resolve_mode
+    from translume.app.console import LineProgress, SilentProgress, TerminalProgress, make_progress, resolve_mode
 
     class Tty:
         def isatty(self):
@@ -90,8 +90,8 @@ def test_progress_bar_and_lines_modes(capsys):
 
 
 def test_waiting_for_another_process_lock_is_said_once(tmp_path, capsys):
-    from app.cli import store_from
-    from cache.store import CacheStore, make_key
+    from translume.app.cli import store_from
+    from translume.cache.store import CacheStore, make_key
 
     ns = argparse.Namespace(cache_dir=str(tmp_path), quiet=False)
     mine, other = store_from(ns), CacheStore(tmp_path)
@@ -138,7 +138,7 @@ def test_every_command_takes_quiet_and_verbose():
 
 def test_stdout_closed_early_is_a_silent_exit(tmp_path):
     env = dict(os.environ, TRANSLUME_CACHE_DIR=str(tmp_path))
-    proc = subprocess.Popen([sys.executable, "-m", "app.cli", "materials"], cwd=ROOT, env=env,
+    proc = subprocess.Popen([sys.executable, "-m", "translume.app.cli", "materials"], cwd=ROOT, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     proc.stdout.close()  # as `| head` does, before the command writes
     err = proc.stderr.read().decode()
@@ -240,7 +240,7 @@ def test_every_help_shows_its_defaults_once():
 
 def test_render_json_alpha_and_formats(tmp_path, capsys):
     require_gl()
-    from app.imageio import read_exr, read_image
+    from translume.app.imageio import read_exr, read_image
 
     base = ["render", "teapot-small", *TINY, "--env", "sun", "--size", "64", "48", "--samples", "4",
             "--components", "multiple,specular", "--cache-dir", str(tmp_path / "c"), "-q"]

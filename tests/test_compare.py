@@ -6,8 +6,8 @@ import json
 import numpy as np
 import pytest
 
-from app.compare import compare_images, difference_image, luminance
-from bake.errors import TranslumeError
+from translume.app.compare import compare_images, difference_image, luminance
+from translume.errors import TranslumeError
 
 
 def _disc(n=48, r=16):
@@ -117,9 +117,9 @@ def test_difference_image_colours():
 
 
 def test_cli_json_png_and_mask(tmp_path, capsys):
-    from app.cli import main
-    from app.imageio import read_png, write_exr
-    from app.reference import write_mask
+    from translume.app.cli import main
+    from translume.app.imageio import read_png, write_exr
+    from translume.app.reference import write_mask
 
     b = _image().astype(np.float32)
     m = _disc()
@@ -150,8 +150,8 @@ def test_cli_json_png_and_mask(tmp_path, capsys):
     (["a.exr", "b.exr", "--blur", "-1"], "--blur"),
 ])
 def test_cli_bad_input_one_line_exit_2(tmp_path, capsys, monkeypatch, args, msg):
-    from app.cli import main
-    from app.imageio import write_exr
+    from translume.app.cli import main
+    from translume.app.imageio import write_exr
 
     monkeypatch.chdir(tmp_path)
     write_exr("a.exr", _image().astype(np.float32))

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from bake.cubemap import (FACE_NAMES, box_downsample, direction_to_index, direction_to_texel,
+from translume.bake.cubemap import (FACE_NAMES, box_downsample, direction_to_index, direction_to_texel,
                           texel_directions, texel_solid_angles)
 
 
@@ -64,7 +64,7 @@ def test_box_downsample_preserves_mean():
 
 
 def test_subtexel_directions_lie_in_their_parent_texel():
-    from bake.cubemap import direction_to_index, subtexel_directions, texel_directions
+    from translume.bake.cubemap import direction_to_index, subtexel_directions, texel_directions
 
     for r in (8, 16):
         sub = subtexel_directions(r)

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from app import doctor
+from translume.app import doctor
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -42,7 +42,7 @@ def canned(monkeypatch, tmp_path):
 
 
 def _run(capsys, *argv) -> tuple[int, str]:
-    from app.cli import build_parser
+    from translume.app.cli import build_parser
 
     ns = build_parser().parse_args(["doctor", *argv])
     code = doctor.cmd_doctor(ns)
@@ -60,7 +60,7 @@ def _line(out: str, name: str) -> tuple[str, str]:
 
 
 def test_doctor_is_registered_on_the_cli():
-    from app.cli import COMMANDS, build_parser
+    from translume.app.cli import COMMANDS, build_parser
 
     ns = build_parser().parse_args(["doctor", "--json", "--cache-dir", "x", "--timeout", "5"])
     assert (ns.command, ns.json, ns.cache_dir, ns.timeout) == ("doctor", True, "x", 5.0)
@@ -116,7 +116,7 @@ def test_cache_from_the_environment_variable_is_checked(canned, capsys):
 def test_cache_entries_and_free_space_are_reported(canned, capsys, tmp_path):
     import numpy as np
 
-    from cache.store import CacheStore
+    from translume.cache.store import CacheStore
 
     CacheStore(tmp_path / "cache").save("demo", "ab" * 16, {"x": np.zeros(4)}, {"n": 1})
     code, out = _run(capsys, "--json")
@@ -200,7 +200,7 @@ def _real(tmp_path, extra_env=None, *argv):
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
     env.setdefault("NUMBA_CACHE_DIR", str(ROOT / ".venv" / "numba-cache"))
     env.update(extra_env or {})
-    return subprocess.run([sys.executable, "-m", "app.cli", "doctor", *argv], cwd=ROOT, env=env,
+    return subprocess.run([sys.executable, "-m", "translume.app.cli", "doctor", *argv], cwd=ROOT, env=env,
                           capture_output=True, text=True, timeout=120)
 
 

@@ -8,8 +8,8 @@ import warnings
 import numpy as np
 import pytest
 
-from assets import envmaps as em
-from bake.errors import EnvMapError
+from translume.assets import envmaps as em
+from translume.errors import EnvMapError
 
 KTX1 = b"\xabKTX 11\xbb\r\n\x1a\n"
 GL_R11F_G11F_B10F, GL_RGB16F, GL_RGBA32F = 0x8C3A, 0x881B, 0x8814
@@ -130,7 +130,7 @@ def test_ktx_orientation_has_continuous_seams(name):
 
 @needs_open3d
 def test_ktx_up_is_sky_and_park_sun_is_above_horizon():
-    from bake import cubemap
+    from translume.bake import cubemap
 
     for name in ("park", "brightday", "pillars"):
         data = em.load_environment(name).data.astype(np.float64)
@@ -329,7 +329,7 @@ def test_ktx_handedness_matches_open3d_renderer(tmp_path):
     import subprocess
     import sys
 
-    from bake import cubemap
+    from translume.bake import cubemap
 
     out = tmp_path / "views.npz"
     prefix = str(em.bundled_environments()["park"])[: -len("_skybox.ktx")]

@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from assets.materials import get_material
-from bake.mesh import geometry_id, load_mesh
-from bake.pipeline import BakeParams, bake, single_key, transport_key
+from translume.assets.materials import get_material
+from translume.bake.mesh import geometry_id, load_mesh
+from translume.bake.pipeline import BakeParams, bake, single_key, transport_key
 
 FINGERPRINT = Path(__file__).parent / "data" / "products-teapot-small.npz"
 
@@ -38,9 +38,9 @@ def test_cache_keys_are_pinned(material):
 def products(cache_dir) -> dict[str, np.ndarray]:
     """Every component of teapot-small in skin1 (1,500 samples) under park rotated 150 degrees,
     seen from (0, 80, 150) mm: every 8th vertex, (406, 3) float32 each."""
-    from app.relight import RelightEngine, load_transport
-    from assets.envmaps import load_environment
-    from cache.store import CacheStore
+    from translume.app.relight import RelightEngine, load_transport
+    from translume.assets.envmaps import load_environment
+    from translume.cache.store import CacheStore
 
     res = bake("teapot-small", get_material("skin1"), BakeParams(max_samples=1500), store=CacheStore(cache_dir))
     eng = RelightEngine(load_transport(res))

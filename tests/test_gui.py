@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.gui_settings import Settings, SettingsError, plan
+from translume.app.gui_settings import Settings, SettingsError, plan
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -55,7 +55,7 @@ def test_plan_names_the_cheapest_work():
 
 
 def test_settings_presets_and_validation():
-    from assets.materials import PRESETS
+    from translume.assets.materials import PRESETS
 
     s = Settings().with_preset("skin1")
     m = PRESETS["skin1"]
@@ -73,8 +73,8 @@ def test_settings_presets_and_validation():
 
 
 def test_view_arguments_build_settings():
-    from app.cli import build_parser
-    from app.gui_settings import from_args
+    from translume.app.cli import build_parser
+    from translume.app.gui_settings import from_args
 
     ns = build_parser().parse_args(["view", "teapot-small", "--material", "ketchup", "--env", "sun",
                                     "--env-rotate", "30", "--max-samples", "500", "--no-shadows"])
@@ -86,10 +86,10 @@ def test_view_arguments_build_settings():
 
 
 def test_view_passes_dither_and_seed_to_the_bake(tmp_path):
-    from app.cli import build_parser
-    from app.gui import load_for_view
-    from app.gui_settings import from_args
-    from cache.store import CacheStore
+    from translume.app.cli import build_parser
+    from translume.app.gui import load_for_view
+    from translume.app.gui_settings import from_args
+    from translume.cache.store import CacheStore
 
     ns = build_parser().parse_args(["view", "teapot-small", "--max-samples", "300", "--no-single",
                                     "--dither", "--seed", "4"])
@@ -100,8 +100,8 @@ def test_view_passes_dither_and_seed_to_the_bake(tmp_path):
 
 
 def test_view_passes_single_scattering_and_allocation_options_to_the_bake():
-    from app.cli import build_parser, params_from
-    from app.gui_settings import from_args
+    from translume.app.cli import build_parser, params_from
+    from translume.app.gui_settings import from_args
 
     argv = ["view", "teapot-small", "--no-single", "--phase-terms", "3", "--single-samples", "4",
             "--single-terms", "16", "--allocation", "fixed", "--wavelet", "haar"]
@@ -123,7 +123,7 @@ def test_view_passes_single_scattering_and_allocation_options_to_the_bake():
 
 def test_no_display_is_one_line_and_exit_2():
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
-    p = subprocess.run([sys.executable, "-m", "app.cli", "view"], cwd=ROOT, env=env, capture_output=True,
+    p = subprocess.run([sys.executable, "-m", "translume.app.cli", "view"], cwd=ROOT, env=env, capture_output=True,
                        text=True, timeout=60)
     assert p.returncode == 2
     lines = p.stderr.strip().splitlines()
@@ -133,7 +133,7 @@ def test_no_display_is_one_line_and_exit_2():
 # ----------------------------------------------------------------------------- mouse and workers
 
 def test_env_drag_routing():
-    from app.gui import EnvDrag
+    from translume.app.gui import EnvDrag
 
     d = EnvDrag(0.5)
     assert d.event("down", 10, False, True, False) == (False, 0.0)      # plain left: camera orbit
@@ -149,7 +149,7 @@ def test_env_drag_routing():
 
 
 def test_drawn_fps_counts_frames_in_the_wall_clock_window():
-    from app.gui import drawn_fps
+    from translume.app.gui import drawn_fps
 
     draws = [10.0 + 0.1 * k for k in range(21)]            # 10 fps from t = 10 to t = 12
     assert drawn_fps(draws, 12.0, 2.0, start=10.0) == pytest.approx(10.0)  # (10, 12]: 20 frames
@@ -160,7 +160,7 @@ def test_drawn_fps_counts_frames_in_the_wall_clock_window():
 
 
 def test_latest_worker_drops_stale_requests():
-    from app.gui_workers import LatestWorker
+    from translume.app.gui_workers import LatestWorker
 
     gate = threading.Event()
     seen, results = [], []
@@ -186,7 +186,7 @@ def test_latest_worker_drops_stale_requests():
 
 
 def test_latest_worker_reports_errors_and_keeps_running():
-    from app.gui_workers import LatestWorker
+    from translume.app.gui_workers import LatestWorker
 
     errors, results = [], []
 
@@ -205,7 +205,7 @@ def test_latest_worker_reports_errors_and_keeps_running():
 
 
 def test_posting_progress():
-    from app.gui_workers import PostingProgress
+    from translume.app.gui_workers import PostingProgress
 
     msgs = []
     p = PostingProgress(msgs.append, interval=1e9)  # advance never posts on its own
@@ -226,7 +226,7 @@ def test_posting_progress():
 # ----------------------------------------------------------------------------- environment drawing
 
 def test_latlong_mapping_round_trip():
-    from app.gui_env import direction_to_latlong, latlong_directions
+    from translume.app.gui_env import direction_to_latlong, latlong_directions
 
     d = latlong_directions(8, 16)
     assert np.allclose(np.linalg.norm(d, axis=-1), 1.0)
@@ -238,7 +238,7 @@ def test_latlong_mapping_round_trip():
 
 
 def test_bin_latlong_conserves_power_and_keeps_a_sun():
-    from app.gui_env import bin_latlong, latlong_directions
+    from translume.app.gui_env import bin_latlong, latlong_directions
 
     rng = np.random.default_rng(1)
     d = rng.normal(size=(20000, 3))
@@ -260,10 +260,10 @@ def test_bin_latlong_conserves_power_and_keeps_a_sun():
 
 
 def test_sky_sphere_faces_inward_and_rotates_like_the_lighting():
-    from app.gui_env import sky_sphere, transform
-    from app.lighting import lighting_cube, rotation_y
-    from assets.envmaps import load_environment
-    from bake import cubemap
+    from translume.app.gui_env import sky_sphere, transform
+    from translume.app.lighting import lighting_cube, rotation_y
+    from translume.assets.envmaps import load_environment
+    from translume.bake import cubemap
 
     env = load_environment("sun")
     sky = sky_sphere(env, 48, 96)
@@ -282,8 +282,8 @@ def test_sky_sphere_faces_inward_and_rotates_like_the_lighting():
 
 
 def test_display_colours_are_the_png_tonemap():
-    from app.gui_env import display_colours
-    from app.imageio import tonemap
+    from translume.app.gui_env import display_colours
+    from translume.app.imageio import tonemap
 
     r = np.random.default_rng(0).uniform(0, 3, size=(100, 3)).astype(np.float32)
     for ev in (-1.0, 0.0, 2.0):
@@ -291,7 +291,7 @@ def test_display_colours_are_the_png_tonemap():
 
 
 def test_ground_shading_uniform_sky_and_shadow():
-    from app.gui_env import GroundShading, ground_grid
+    from translume.app.gui_env import GroundShading, ground_grid
 
     # An unoccluded plane under a uniform sky of radiance 1 has radiance albedo (cos integral = pi).
     v = np.array([[0, 0, 0], [1, 0, 0], [0, 0, 1]], np.float32)
@@ -321,9 +321,9 @@ def test_marble_factor_matches_the_display_shader():
     from conftest import require_gl
 
     require_gl()
-    from app.camera import Camera, bounding_sphere
-    from app.gui_env import marble_factor
-    from app.render_gl import MARBLE_CELLS_PER_RADIUS, HeadlessRenderer
+    from translume.app.camera import Camera, bounding_sphere
+    from translume.app.gui_env import marble_factor
+    from translume.app.render_gl import MARBLE_CELLS_PER_RADIUS, HeadlessRenderer
 
     verts = np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], np.float32)
     tris = np.array([[0, 1, 2], [0, 2, 3]], np.int32)
@@ -432,7 +432,7 @@ def session(xvfb, tmp_path_factory):
     env = dict(os.environ, DISPLAY=xvfb)
     env.pop("WAYLAND_DISPLAY", None)
     env.setdefault("NUMBA_CACHE_DIR", str(ROOT / ".venv" / "numba-cache"))
-    cmd = [sys.executable, "-m", "app.cli", "view", "teapot-small", "--max-samples", "2000", "--env", "sun",
+    cmd = [sys.executable, "-m", "translume.app.cli", "view", "teapot-small", "--max-samples", "2000", "--env", "sun",
            "--env-rotate", "257", "--width", "960", "--height", "600", "--cache-dir", str(out / "cache"),
            "--screenshot-dir", str(shots), "--test-script", str(script), "--test-log", str(log)]
     p = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=240)
@@ -443,7 +443,7 @@ def session(xvfb, tmp_path_factory):
 
 
 def _img(path):
-    from app.imageio import read_png
+    from translume.app.imageio import read_png
 
     return read_png(path).astype(np.float64)
 
@@ -578,8 +578,8 @@ def test_window_bad_environment_and_failed_bake_recover(session):
 def test_ground_shadow_visibility_is_fractional_at_the_edge():
     """Four rays per vertex and texel: a straight occluder edge gives a ramp of partial
     visibility, and the mean over the ground matches a dense boolean sampling."""
-    from app.gui_env import GROUND_RES, GroundShading, ground_grid, ray_visibility
-    from bake import cubemap
+    from translume.app.gui_env import GROUND_RES, GroundShading, ground_grid, ray_visibility
+    from translume.bake import cubemap
 
     v = np.array([[-1, 0, -1], [1, 0, -1], [1, 0, 1]], np.float32)
     gpos, _, h, side = ground_grid(v, n=24)

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from bake.cubemap import box_downsample
-from bake.haar import coarse_to_fine_index, haar2d, haar_cube, ihaar2d, ihaar_cube
+from translume.bake.cubemap import box_downsample
+from translume.bake.haar import coarse_to_fine_index, haar2d, haar_cube, ihaar2d, ihaar_cube
 
 
 @pytest.mark.parametrize("r", [1, 2, 8, 32])

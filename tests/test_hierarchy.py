@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from bake.hierarchy import build_octree, evaluate_hierarchy, profile_table
-from bake.material import Material
-from bake.profiles import evaluate_profile, profile_params
+from translume.bake.hierarchy import build_octree, evaluate_hierarchy, profile_table
+from translume.bake.material import Material
+from translume.bake.profiles import evaluate_profile, profile_params
 
 
 def _dense(count, idx, val, size):

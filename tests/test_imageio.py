@@ -6,9 +6,9 @@ import zlib
 import numpy as np
 import pytest
 
-from app.imageio import (PNG_SIGNATURE, decode_png, encode_png, read_exr, read_png, save_image,
+from translume.app.imageio import (PNG_SIGNATURE, decode_png, encode_png, read_exr, read_png, save_image,
                          srgb_oetf, tonemap, write_exr, write_png)
-from bake.errors import TranslumeError
+from translume.errors import TranslumeError
 
 
 def _hard_floats(rng, shape):
@@ -170,7 +170,7 @@ def test_save_image_dispatch(tmp_path):
 
 
 def test_auto_exposure_maps_the_percentile_to_the_target():
-    from app.imageio import auto_exposure
+    from translume.app.imageio import auto_exposure
 
     rng = np.random.default_rng(0)
     img = rng.uniform(0.0, 1.0, size=(64, 64, 3)) * 37.0
@@ -183,7 +183,7 @@ def test_auto_exposure_maps_the_percentile_to_the_target():
 
 
 def test_jpeg_and_tiff_outputs(tmp_path):
-    from app.imageio import read_image
+    from translume.app.imageio import read_image
 
     y, x = np.mgrid[0:16, 0:20] / 20.0
     img = np.stack([x, y, 0.5 * (x + y)], axis=-1).astype(np.float32) ** 2  # smooth, as JPEG likes
@@ -197,7 +197,7 @@ def test_jpeg_and_tiff_outputs(tmp_path):
 
 
 def test_alpha_in_every_format_that_has_one(tmp_path):
-    from app.imageio import read_image
+    from translume.app.imageio import read_image
 
     cov = np.array([[0.0, 0.5, 1.0, 1.0]], np.float32)
     colour = np.array([[[0.3, 0.3, 0.3]]], np.float32) * cov[..., None]  # premultiplied, as rendered

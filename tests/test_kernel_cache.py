@@ -8,7 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from bake import kernel_cache_dir, source_digest
+from translume.bake import kernel_cache_dir, source_digest
 
 ROOT = Path(__file__).resolve().parent.parent
 

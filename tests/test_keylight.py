@@ -13,9 +13,9 @@ import math
 import numpy as np
 import pytest
 
-from app.keylight import KEY_FRACTION, key_light_terms, split_key_lights, visibility_taps
-from app.positivity import project_nonnegative, vertex_areas
-from bake.cubemap import texel_directions, texel_solid_angles
+from translume.app.keylight import KEY_FRACTION, key_light_terms, split_key_lights, visibility_taps
+from translume.app.positivity import project_nonnegative, vertex_areas
+from translume.bake.cubemap import texel_directions, texel_solid_angles
 
 
 def sun_cube(direction=(0.3, 0.8, -0.5), sky=0.2, sun=5e3, r=32):
@@ -59,8 +59,8 @@ def test_a_dim_spot_is_not_a_key_light():
 def test_key_terms_match_a_numpy_evaluation_of_the_same_formulas():
     """Baseline products and single-scattering light side from key_light_terms against numpy,
     on random normals, random visibility bits, random thickness."""
-    from bake.profiles import fresnel_transmittance
-    from bake.single import refract, unpack_visibility
+    from translume.bake.profiles import fresnel_transmittance
+    from translume.bake.single import refract, unpack_visibility
 
     rng = np.random.default_rng(5)
     nv = 200
@@ -116,9 +116,9 @@ def test_projection_keeps_the_mean_and_removes_negatives():
 
 @pytest.fixture(scope="module")
 def paper_bake(tmp_path_factory):
-    from assets.materials import get_material
-    from bake.pipeline import BakeParams, bake
-    from cache.store import CacheStore
+    from translume.assets.materials import get_material
+    from translume.bake.pipeline import BakeParams, bake
+    from translume.cache.store import CacheStore
 
     store = CacheStore(tmp_path_factory.mktemp("cache"))
     res = bake("teapot-small", get_material("paper-teapot"), BakeParams(max_samples=800), store=store)
@@ -129,12 +129,12 @@ def test_single_scattering_under_a_sun_has_no_bands_with_g_one_half(paper_bake):
     """g = 0.5, the sun behind the teapot (forward scattering toward the eye): the 32-term
     Haar cut read at the sun's direction rings (bands, negative speckle); with key lights
     the engine follows the exact reference."""
-    from app.bench_quality import compare
-    from app.camera import frame_object
-    from app.exact import exact_single
-    from app.relight import RelightEngine, _bake_inputs, load_transport
-    from bake.mesh import load_mesh
-    from bake.single import vertex_thickness
+    from translume.app.bench_quality import compare
+    from translume.app.camera import frame_object
+    from translume.app.exact import exact_single
+    from translume.app.relight import RelightEngine, _bake_inputs, load_transport
+    from translume.bake.mesh import load_mesh
+    from translume.bake.single import vertex_thickness
 
     res, store = paper_bake
     data = load_transport(res)
@@ -164,7 +164,7 @@ def test_single_scattering_under_a_sun_has_no_bands_with_g_one_half(paper_bake):
 
 
 def test_engine_products_are_never_negative_and_keep_the_mean(paper_bake):
-    from app.relight import RelightEngine, load_transport
+    from translume.app.relight import RelightEngine, load_transport
 
     res, _ = paper_bake
     data = load_transport(res)

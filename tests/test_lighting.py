@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from app import lighting as lg
-from assets import envmaps as em
-from bake import cubemap
-from bake.haar import ihaar_cube
+from translume.app import lighting as lg
+from translume.assets import envmaps as em
+from translume.bake import cubemap
+from translume.bake.haar import ihaar_cube
 
 needs_open3d = pytest.mark.skipif(not em.bundled_environments(), reason="Open3D skyboxes not installed")
 

@@ -127,7 +127,7 @@ def test_scripts_use_the_lock():
     assert "pyproject.toml" in stamp and "requirements.lock" in stamp  # a lock change reinstalls
     lock_sh = (ROOT / "scripts" / "lock.sh").read_text()
     assert "--generate-hashes" in lock_sh and "--python-version 3.11" in lock_sh
-    from app.doctor import LOCK_PYTHON
+    from translume.app.doctor import LOCK_PYTHON
 
     assert LOCK_PYTHON == (3, 11)
     assert "scripts/lock.sh" in LOCK.read_text().splitlines()[1]  # the header names the refresh command

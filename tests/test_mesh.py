@@ -1,4 +1,4 @@
-"""bake.mesh: file formats, validation errors, repairs, normals, units and identity."""
+"""translume.bake.mesh: file formats, validation errors, repairs, normals, units and identity."""
 
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ import warnings
 import numpy as np
 import pytest
 
-from bake import mesh as mesh_mod
-from bake.errors import MeshError
-from bake.mesh import (Mesh, MeshWarning, boundary_edges, boundary_loops, load_mesh, mesh_from_arrays,
+from translume.bake import mesh as mesh_mod
+from translume.errors import MeshError
+from translume.bake.mesh import (Mesh, MeshWarning, boundary_edges, boundary_loops, load_mesh, mesh_from_arrays,
                        mesh_identity, signed_volume, vertex_normals)
 
 
@@ -284,7 +284,7 @@ def test_mesh_identity_matches_and_tracks_bytes(tmp_path, monkeypatch):
         raise AssertionError("loaded")
 
     monkeypatch.setattr(mesh_mod, "read_mesh_file", boom)
-    import assets.teapot as tp
+    import translume.assets.teapot as tp
 
     monkeypatch.setattr(tp, "_build", boom)
     tp._cached.cache_clear()

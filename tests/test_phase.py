@@ -7,8 +7,8 @@ import pytest
 from scipy import integrate
 from scipy.special import eval_legendre
 
-from bake.cubemap import texel_directions, texel_solid_angles, uv_to_direction
-from bake.phase import (factor_phase, henyey_greenstein, legendre_spectrum, phase_cosine,
+from translume.bake.cubemap import texel_directions, texel_solid_angles, uv_to_direction
+from translume.bake.phase import (factor_phase, henyey_greenstein, legendre_spectrum, phase_cosine,
                         reconstruction_errors, tabulate_phase)
 
 R = 16

@@ -10,20 +10,20 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from assets.materials import get_material
-from bake.wavelet import lighting_coefficients
-from bake.hierarchy import apply_near_field, build_octree, evaluate_hierarchy, near_field
-from bake.mesh import load_mesh
-from bake.pipeline import IRRADIANCE_STAGE, BakeParams, bake, profile_lookup
-from bake.profiles import evaluate_profile, profile_params
-from bake.transport import SparseVectors
+from translume.assets.materials import get_material
+from translume.bake.wavelet import lighting_coefficients
+from translume.bake.hierarchy import apply_near_field, build_octree, evaluate_hierarchy, near_field
+from translume.bake.mesh import load_mesh
+from translume.bake.pipeline import IRRADIANCE_STAGE, BakeParams, bake, profile_lookup
+from translume.bake.profiles import evaluate_profile, profile_params
+from translume.bake.transport import SparseVectors
 
 SMALL = dict(max_samples=3000)
 
 
 @pytest.fixture(scope="module")
 def teapot_bake(tmp_path_factory):
-    from cache.store import CacheStore
+    from translume.cache.store import CacheStore
 
     store = CacheStore(tmp_path_factory.mktemp("cache"))
     mat = get_material("marble")
@@ -124,7 +124,7 @@ def test_stored_rows_are_sorted_and_unique(teapot_bake):
 
 
 def test_hierarchy_selection_keeps_the_largest_unique_coefficients():
-    from bake.hierarchy import _select_dense
+    from translume.bake.hierarchy import _select_dense
 
     rng = np.random.default_rng(2)
     size, nc, k = 300, 3, 40
@@ -142,9 +142,9 @@ def test_hierarchy_selection_keeps_the_largest_unique_coefficients():
 
 
 def test_foreign_vertex_visibility_entry_is_rebuilt_not_used(tmp_path):
-    from bake.mesh import geometry_id
-    from bake.pipeline import VERTEX_VIS_STAGE, vertex_visibility_key
-    from cache.store import CacheStore
+    from translume.bake.mesh import geometry_id
+    from translume.bake.pipeline import VERTEX_VIS_STAGE, vertex_visibility_key
+    from translume.cache.store import CacheStore
 
     store = CacheStore(tmp_path / "c")
     params = BakeParams(max_samples=800)

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from scipy.integrate import quad
 
-from bake.material import Material
-from bake.profiles import (
+from translume.bake.material import Material
+from translume.bake.profiles import (
     KIND_BETTER_DIPOLE, KIND_BURLEY, KIND_DIPOLE, ORIENTED_PROFILES, PACKED_COLUMNS, PROFILE_NAMES,
     ProfileParams, burley_scaling, diffuse_fresnel_reflectance, disk_reflectance,
     disk_reflectance_scalar, energy_radius, evaluate_profile, fresnel_moments,

@@ -9,8 +9,8 @@ import sys
 import numpy as np
 import pytest
 
-from app.camera import Camera
-from bake.material import Material
+from translume.app.camera import Camera
+from translume.bake.material import Material
 
 
 def require_mitsuba():
@@ -70,7 +70,7 @@ def slab_expected(camera: Camera, eta: float, thickness_mm: float) -> np.ndarray
 def test_absorbing_slab_matches_the_analytic_transmission(mi, eta, unit_mm):
     """A pure absorber against a white sky: sigma_t in mm^-1 times unit_mm (the slab is 2 units thick,
     so 2 mm or 1 mm), the dielectric boundary with int_ior = eta (or none at eta = 1)."""
-    from app.reference import reference_render
+    from translume.app.reference import reference_render
 
     cam = slab_camera()
     res = reference_render("slab", absorber(eta), "white", 0.0, cam, spp=128, seed=3, unit_mm=unit_mm,
@@ -90,7 +90,7 @@ def test_scattering_medium_dims_and_colours_a_backlit_slab(mi):
     """The same slab with scattering: less gets straight through than for the absorber alone
     (scattering removes it from the straight path, sigma_s = sigma_s'/(1-g)) but more than
     exp(-sigma_t L): forward scattering (g = 0.8) brings some back."""
-    from app.reference import reference_render
+    from translume.app.reference import reference_render
 
     cam = slab_camera(32)
     m = Material((0.2, 0.2, 0.2), tuple(SIGMA_A), eta=1.0, g=0.8)
@@ -103,7 +103,7 @@ def test_scattering_medium_dims_and_colours_a_backlit_slab(mi):
 
 def test_camera_rays_are_translume_cameras(mi):
     """Mitsuba's sensor built from a Camera shoots, through every pixel centre, Camera.ray_directions."""
-    from app.reference import scene_dict
+    from translume.app.reference import scene_dict
 
     cam = Camera((10.0, 20.0, 30.0), (1.0, 2.0, -3.0), (0.1, 1.0, 0.0), 40.0, 16, 10, near=0.1, far=1000.0)
     d = scene_dict(mi, "unused.ply", absorber(1.0), 1.0, np.ones((5, 8, 3), np.float32), 0.0, cam, 4)
@@ -132,9 +132,9 @@ def test_envmap_reads_translume_mapping_and_rotation(mi, deg):
     bright source column of a 64 x 128 lat-long map are centred, along a meridian and along a
     parallel, where their pixel centres are (within 1/20 of a pixel; Mitsuba's own reading of a
     bitmap, rows on the poles, is half a row off); each marker of `markers` is at its direction."""
-    from app.lighting import rotation_y
-    from app.reference import environment_bitmap, scene_dict
-    from assets.envmaps import MARKERS, Environment, make_markers
+    from translume.app.lighting import rotation_y
+    from translume.app.reference import environment_bitmap, scene_dict
+    from translume.assets.envmaps import MARKERS, Environment, make_markers
 
     rot = rotation_y(deg)
     cam = slab_camera(8)
@@ -172,9 +172,9 @@ def test_envmap_reads_translume_mapping_and_rotation(mi, deg):
 def test_environment_bitmap_keeps_the_power():
     """The resampled maps carry the source's power (park's sun: 80% of it in ten texels)."""
     require_mitsuba()
-    from app.lighting import source_samples
-    from app.reference import bitmap_power, environment_bitmap
-    from assets.envmaps import bundled_environments, load_environment
+    from translume.app.lighting import source_samples
+    from translume.app.reference import bitmap_power, environment_bitmap
+    from translume.assets.envmaps import bundled_environments, load_environment
 
     names = ["white", "sun", "markers"] + (["park"] if "park" in bundled_environments() else [])
     for name in names:
@@ -206,13 +206,13 @@ def test_markers_in_the_background_land_where_render_draws_them(mi, deg):
     from tests.conftest import require_gl
 
     require_gl()
-    from app.lighting import lighting_cube, rotation_y
-    from app.reference import reference_render
-    from app.relight import RelightEngine, TransportData
-    from app.render_gl import HeadlessRenderer
-    from app.scene import render_frame
-    from assets.envmaps import MARKERS, make_markers
-    from bake.mesh import load_mesh
+    from translume.app.lighting import lighting_cube, rotation_y
+    from translume.app.reference import reference_render
+    from translume.app.relight import RelightEngine, TransportData
+    from translume.app.render_gl import HeadlessRenderer
+    from translume.app.scene import render_frame
+    from translume.assets.envmaps import MARKERS, make_markers
+    from translume.bake.mesh import load_mesh
 
     env = make_markers(512)
     rot = rotation_y(deg)
@@ -253,9 +253,9 @@ def test_markers_light_the_object_from_the_same_side_in_render_and_reference(tmp
     from tests.conftest import require_gl
 
     require_gl()
-    from app.cli import main
-    from app.imageio import read_exr
-    from app.reference import read_mask
+    from translume.app.cli import main
+    from translume.app.imageio import read_exr
+    from translume.app.reference import read_mask
 
     common = ["sphere", "--sigma-s", "1", "1", "1", "--sigma-a", "0.05", "0.05", "0.05", "--eta", "1.0", "--env", "markers",
               "--size", "64", "64", "--eye", "0", "15", "70", "--target", "0", "15", "0", "--fov", "32"]
@@ -277,8 +277,8 @@ def test_markers_light_the_object_from_the_same_side_in_render_and_reference(tmp
 
 
 def test_object_mask_is_the_silhouette(mi):
-    from app.reference import object_mask
-    from bake.mesh import load_mesh
+    from translume.app.reference import object_mask
+    from translume.bake.mesh import load_mesh
 
     m = load_mesh("sphere")  # radius 15 around (0, 15, 0)
     cam = Camera((0.0, 15.0, 100.0), (0.0, 15.0, 0.0), (0, 1, 0), 30.0, 64, 64, near=1.0, far=1000.0)
@@ -293,7 +293,7 @@ def test_object_mask_is_the_silhouette(mi):
 
 
 def test_same_seed_same_image_other_seed_other_noise(mi):
-    from app.reference import reference_render
+    from translume.app.reference import reference_render
 
     m = Material((1.0, 1.0, 1.0), (0.1, 0.1, 0.1), eta=1.3, g=0.3)
     kw = dict(size=(24, 24), spp=4, variant="scalar_rgb")
@@ -307,7 +307,7 @@ def test_same_seed_same_image_other_seed_other_noise(mi):
 def test_variant_probe_reports_a_crash_and_falls_back(mi, monkeypatch):
     """A variant whose probe aborts (as the LLVM variants do with Debian 12's LLVM 15) is reported
     as crashed and skipped; scalar_rgb is used."""
-    import app.reference as ref
+    import translume.app.reference as ref
 
     monkeypatch.setattr(ref, "_PROBE", "import os\nos.abort()\n")
     ok, why = ref.probe_variant.__wrapped__("scalar_rgb", 60.0)
@@ -328,7 +328,7 @@ def test_variant_probe_reports_a_crash_and_falls_back(mi, monkeypatch):
     assert variant == "scalar_rgb"
     tried = [v for v in ref.PROBED_VARIANTS if v in mi.variants()]
     assert calls == tried and len(notes) == len(tried) and all("SIGABRT" in n for n in notes)
-    from bake.errors import BackendError
+    from translume.errors import BackendError
 
     with pytest.raises(BackendError, match="does not work here"):
         ref.choose_variant.__wrapped__("llvm_ad_rgb" if "llvm_ad_rgb" in mi.variants() else "cuda_ad_rgb")
@@ -337,15 +337,15 @@ def test_variant_probe_reports_a_crash_and_falls_back(mi, monkeypatch):
 
 
 def test_the_real_probe_of_scalar_rgb_works(mi):
-    from app.reference import probe_variant
+    from translume.app.reference import probe_variant
 
     assert probe_variant.__wrapped__("scalar_rgb", 120.0) == (True, "works")
 
 
 def test_cli_writes_image_mask_and_json(tmp_path, capsys, mi):
-    from app.cli import main
-    from app.imageio import read_exr, read_png
-    from app.reference import read_mask
+    from translume.app.cli import main
+    from translume.app.imageio import read_exr, read_png
+    from translume.app.reference import read_mask
 
     out, mask = tmp_path / "ref.exr", tmp_path / "mask.png"
     rc = main(["reference", "slab", "--material", "skin1", "--eta", "1.0", "--env", "white", "--size", "32", "24",
@@ -363,9 +363,9 @@ def test_cli_writes_image_mask_and_json(tmp_path, capsys, mi):
     # white sky, eta = 1: the background is exactly 1; the object (absorbing, scattering) darker
     assert np.allclose(img[0, 0], 1.0, atol=1e-5) and img[m].mean() < 0.9
     # the default camera is render's framing
-    from app.render_cmd import make_camera
+    from translume.app.render_cmd import make_camera
     from argparse import Namespace
-    from bake.mesh import load_mesh
+    from translume.bake.mesh import load_mesh
 
     cam = make_camera(Namespace(size=(32, 24), fov=None, eye=None, target=None, up=None),
                       load_mesh("slab").vertices)
@@ -388,7 +388,7 @@ def test_cli_writes_image_mask_and_json(tmp_path, capsys, mi):
     (["--variant", "scalar_nonsense"], "not in this build"),
 ])
 def test_bad_input_is_one_line(tmp_path, capsys, mi, args, msg):
-    from app.cli import main
+    from translume.app.cli import main
 
     base = ["reference", "slab", "--env", "white", "--spp", "1", "--size", "8", "8", "--out", str(tmp_path / "x.exr")]
     rc = main(base + args)
@@ -398,7 +398,7 @@ def test_bad_input_is_one_line(tmp_path, capsys, mi, args, msg):
 
 def test_without_mitsuba_one_line_says_how_to_install(tmp_path, capsys, monkeypatch):
     """Runs with or without the extra: mitsuba is hidden from the import system."""
-    from app.cli import main
+    from translume.app.cli import main
 
     monkeypatch.setitem(sys.modules, "mitsuba", None)  # import mitsuba -> ImportError
     rc = main(["reference", "slab", "--env", "white", "--spp", "1", "--out", str(tmp_path / "x.exr")])

@@ -5,15 +5,15 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from app.lighting import LightingSource, lighting_cube, rotation_y
-from app.relight import RelightEngine, TransportData, exact_radiance, load_transport, refract_view
-from assets.envmaps import MARKERS, Environment, equirect_directions, load_environment, make_markers
-from bake.cubemap import texel_directions, texel_solid_angles
-from bake.haar import haar_cube
-from bake.phase import factor_phase
-from bake.profiles import fresnel_transmittance
-from bake.transport import decode, pack_sparse, top_k
-from bake.wavelet import transport_coefficients
+from translume.app.lighting import LightingSource, lighting_cube, rotation_y
+from translume.app.relight import RelightEngine, TransportData, exact_radiance, load_transport, refract_view
+from translume.assets.envmaps import MARKERS, Environment, equirect_directions, load_environment, make_markers
+from translume.bake.cubemap import texel_directions, texel_solid_angles
+from translume.bake.haar import haar_cube
+from translume.bake.phase import factor_phase
+from translume.bake.profiles import fresnel_transmittance
+from translume.bake.transport import decode, pack_sparse, top_k
+from translume.bake.wavelet import transport_coefficients
 
 R = 32
 S = 6 * R * R
@@ -204,7 +204,7 @@ def test_view_change_reuses_the_products():
 
 
 def test_bad_requests_are_one_line_errors():
-    from bake.errors import TranslumeError
+    from translume.errors import TranslumeError
 
     v, nrm, tri = _sphere(10)
     data = TransportData.from_dense(v, nrm, tri, 1.3, multiple=np.ones((10, S, 3)))
@@ -226,9 +226,9 @@ def test_bad_requests_are_one_line_errors():
 
 @pytest.fixture(scope="module")
 def small_bake(tmp_path_factory):
-    from assets.materials import get_material
-    from bake.pipeline import BakeParams, bake
-    from cache.store import CacheStore
+    from translume.assets.materials import get_material
+    from translume.bake.pipeline import BakeParams, bake
+    from translume.cache.store import CacheStore
 
     store = CacheStore(tmp_path_factory.mktemp("cache"))
     res = bake("teapot-small", get_material("marble"), BakeParams(max_samples=3000), store=store)
@@ -259,7 +259,7 @@ def test_uniform_environment_on_a_bake(small_bake):
 
 
 def test_compression_error_on_teapot_small_under_park(small_bake):
-    from app.relight import reference_untruncated
+    from translume.app.relight import reference_untruncated
 
     res, store = small_bake
     data = load_transport(res)
@@ -279,8 +279,8 @@ def test_compression_error_on_teapot_small_under_park(small_bake):
     # 1.7% measured here (3,000 samples, 5/3 basis); the default sampling is checked in
     # test_compression_error_at_the_default_sampling (2.5%, docs/BENCHMARKS.md).
     assert total < 0.03
-    from assets.materials import get_material
-    from bake.pipeline import BakeParams, bake
+    from translume.assets.materials import get_material
+    from translume.bake.pipeline import BakeParams, bake
 
     def error_of(params):
         other = bake("teapot-small", get_material("marble"), params, store=store)
@@ -299,10 +299,10 @@ def test_compression_error_on_teapot_small_under_park(small_bake):
 def test_compression_error_at_the_default_sampling(tmp_path):
     """The same 3% target with every bake default (40k samples on teapot-small): the bake's
     own transport, no per-vertex truncation or quantisation, against the engine's products."""
-    from app.relight import reference_untruncated
-    from assets.materials import get_material
-    from bake.pipeline import BakeParams, bake
-    from cache.store import CacheStore
+    from translume.app.relight import reference_untruncated
+    from translume.assets.materials import get_material
+    from translume.bake.pipeline import BakeParams, bake
+    from translume.cache.store import CacheStore
 
     store = CacheStore(tmp_path / "cache")
     res = bake("teapot-small", get_material("marble"), BakeParams(single=False), store=store)
@@ -317,8 +317,8 @@ def test_compression_error_at_the_default_sampling(tmp_path):
 
 
 def test_fresnel_table_interpolates_exact_fresnel():
-    from app.relight import FRESNEL_TABLE_SIZE, fresnel_table
-    from bake.profiles import fresnel_reflectance
+    from translume.app.relight import FRESNEL_TABLE_SIZE, fresnel_table
+    from translume.bake.profiles import fresnel_reflectance
 
     c = np.random.default_rng(3).random(20000)
     grid = np.arange(FRESNEL_TABLE_SIZE + 1) / FRESNEL_TABLE_SIZE
@@ -343,7 +343,7 @@ def test_shade_with_eta_below_one_uses_exact_fresnel():
 def test_engine_products_equal_an_independent_scipy_sparse_product(small_bake):
     """The blocked run-time layout against plain scipy.sparse mat-vecs on the same stored data
     (the benchmark's baseline), for every group of a real bake, multiple + single + baseline."""
-    from app.bench_relight import scipy_matrices, scipy_products
+    from translume.app.bench_relight import scipy_matrices, scipy_products
 
     res, _ = small_bake
     data = load_transport(res)
@@ -361,7 +361,7 @@ def test_engine_products_equal_an_independent_scipy_sparse_product(small_bake):
 def test_bench_relight_json_smoke(tmp_path, capsys):
     import json
 
-    from app.cli import main
+    from translume.app.cli import main
 
     rc = main(["bench", "relight", "teapot-small", "--max-samples", "800", "--repeats", "3",
                "--reference", "50", "--json", "--cache-dir", str(tmp_path / "c")])
@@ -378,7 +378,7 @@ def test_bench_relight_json_smoke(tmp_path, capsys):
 
 def test_mismatched_entries_are_refused_with_one_error(small_bake):
     """Transport and single entries of different meshes never reach the unchecked kernels."""
-    from app.relight import TransportError
+    from translume.app.relight import TransportError
 
     res, _ = small_bake
     short = SimpleNamespace(arrays={k: v for k, v in res.single.arrays.items()}, meta=res.single.meta)
@@ -395,8 +395,8 @@ def test_engine_on_a_real_bake_matches_the_bake_side_reference_evaluations(small
     (all lighting terms) against bake.single.evaluate_single / evaluate_baseline, which read
     the stored arrays directly: column order, the 16->32 basis mapping, scales, albedo, the
     refracted view direction and F_t must all agree."""
-    from bake.single import evaluate_baseline, evaluate_single
-    from bake.transport import SparseVectors
+    from translume.bake.single import evaluate_baseline, evaluate_single
+    from translume.bake.transport import SparseVectors
 
     res, _ = small_bake
     s, sm = res.single.arrays, res.single.meta
@@ -433,8 +433,8 @@ def test_engine_on_a_real_bake_matches_the_bake_side_reference_evaluations(small
 
 def test_float32_face_lookup_matches_the_cubemap_face_table():
     """The shade kernel's branch-coded float32 face lookup == bake.cubemap (ties: lower axis wins)."""
-    from app.relight import _face_uv32
-    from bake.cubemap import direction_to_face_uv
+    from translume.app.relight import _face_uv32
+    from translume.bake.cubemap import direction_to_face_uv
 
     rng = np.random.default_rng(11)
     d = rng.normal(size=(3000, 3))
@@ -453,7 +453,7 @@ def test_relight_kernel_grouped_dense_cells_equal_a_float64_sum(cols, out_cols):
     """Blocks with 0..19 dense cells (the 8-, 4- and 1-cell paths), a short last block and sparse
     entries: the products equal a float64 numpy sum over the kept coefficients.  out_cols ==
     3 cols is a colour-factored group (code column j // 3, the colour in the scales)."""
-    from app.relight import BLOCK, SIZE, _group, _relight_kernel
+    from translume.app.relight import BLOCK, SIZE, _group, _relight_kernel
 
     rng = np.random.default_rng(cols)
     nv = 2 * BLOCK + 37

@@ -12,8 +12,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from app.camera import Camera, bounding_sphere, frame_object
-from bake.cubemap import direction_to_face_uv, direction_to_texel, texel_directions
+from translume.app.camera import Camera, bounding_sphere, frame_object
+from translume.bake.cubemap import direction_to_face_uv, direction_to_texel, texel_directions
 
 # ----------------------------------------------------------------------------- helpers
 
@@ -145,15 +145,15 @@ def renderer():
     from conftest import require_gl
 
     require_gl()
-    from app.render_gl import HeadlessRenderer
+    from translume.app.render_gl import HeadlessRenderer
 
     with HeadlessRenderer() as r:
         yield r
 
 
 def test_each_shader_program_compiles(renderer):
-    from app.render_gl import PROGRAMS
-    from shaders import list_programs
+    from translume.app.render_gl import PROGRAMS
+    from translume.shaders import list_programs
 
     for name in PROGRAMS:
         assert name in list_programs()
@@ -277,7 +277,7 @@ def test_marble_changes_the_image_but_keeps_it_sensible(renderer):
 
 
 def test_ground_plane_radiance_image_and_depth(renderer):
-    from app.render_gl import PlaneSpec
+    from translume.app.render_gl import PlaneSpec
 
     grid = np.array([[[1, 0, 0], [0, 1, 0]], [[0, 0, 1], [1, 1, 1]]], np.float32)  # rows along +z
     plane = PlaneSpec(grid, height=-0.5, size=4.0, center=(0.0, 0.0))
@@ -372,7 +372,7 @@ def test_closed_renderer_refuses_work():
     from conftest import require_gl
 
     require_gl()
-    from app.render_gl import HeadlessRenderer
+    from translume.app.render_gl import HeadlessRenderer
 
     r = HeadlessRenderer()
     r.close()

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from app.cli import main
-from app.imageio import read_exr, read_png
+from translume.app.cli import main
+from translume.app.imageio import read_exr, read_png
 from tests.conftest import require_gl
 
 FAST = ["--max-samples", "1500", "--size", "96", "72", "--samples", "1"]
@@ -39,7 +39,7 @@ def test_render_png_and_exr(tmp_path, cache_dir, capsys):
     lin = read_exr(exr)
     assert lin.shape == (72, 96, 3) and lin.dtype == np.float32 and np.isfinite(lin).all()
     # linear: the PNG is the tone map of the EXR (same render), so they agree after tonemapping
-    from app.imageio import tonemap
+    from translume.app.imageio import tonemap
 
     assert np.abs(tonemap(lin, ev).astype(int) - img.astype(int)).max() <= 1
     # the object (centre) is lit: something other than the background there
@@ -76,12 +76,12 @@ def test_bad_flags_are_one_line_exit_2(tmp_path, cache_dir, capsys, args, msg):
 
 def test_marker_appears_where_design_puts_it_in_the_background():
     require_gl()
-    from app.camera import Camera
-    from app.lighting import lighting_cube, rotation_y
-    from app.relight import RelightEngine, TransportData
-    from app.render_gl import HeadlessRenderer
-    from app.scene import render_frame
-    from assets.envmaps import MARKERS, make_markers
+    from translume.app.camera import Camera
+    from translume.app.lighting import lighting_cube, rotation_y
+    from translume.app.relight import RelightEngine, TransportData
+    from translume.app.render_gl import HeadlessRenderer
+    from translume.app.scene import render_frame
+    from translume.assets.envmaps import MARKERS, make_markers
 
     env = make_markers(512)
     # a tiny object far behind the camera: only the background is visible
@@ -105,12 +105,12 @@ def test_marker_appears_where_design_puts_it_in_the_background():
 
 
 def test_plane_shows_the_shadow_of_the_object():
-    from app.lighting import lighting_cube
-    from app.scene import GroundPlane
-    from assets.envmaps import make_sun, SUN_DIRECTION
+    from translume.app.lighting import lighting_cube
+    from translume.app.scene import GroundPlane
+    from translume.assets.envmaps import make_sun, SUN_DIRECTION
 
     # a box floating above the plane, the sun high up: the shadow lies along -sun from the box
-    from bake.mesh import load_mesh
+    from translume.bake.mesh import load_mesh
 
     m = load_mesh("teapot-small")
     plane = GroundPlane.for_mesh(m.vertices, m.triangles, shadows=True)
@@ -132,10 +132,10 @@ def test_plane_shows_the_shadow_of_the_object():
 
 def test_plane_visibility_is_a_box_filter_over_cell_and_texel():
     """Fractional visibility (4 rays per cell and texel) agrees with a 16x denser boolean sampling."""
-    from app.scene import PLANE_SHADOW_GRID, PLANE_SIZE, PLANE_VIS_RES, GroundPlane
-    from assets.envmaps import SUN_DIRECTION
-    from bake.cubemap import direction_to_index, texel_directions
-    from bake.mesh import load_mesh
+    from translume.app.scene import PLANE_SHADOW_GRID, PLANE_SIZE, PLANE_VIS_RES, GroundPlane
+    from translume.assets.envmaps import SUN_DIRECTION
+    from translume.bake.cubemap import direction_to_index, texel_directions
+    from translume.bake.mesh import load_mesh
 
     m = load_mesh("teapot-small")
     plane = GroundPlane.for_mesh(m.vertices, m.triangles, shadows=True)

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.cli import main
+from translume.app.cli import main
 from tests.test_cache_hardening import forge_array, fuzz
 from tests.test_mesh import BROKEN, _ply, write_glb
 
@@ -216,7 +216,7 @@ def test_bad_flag(name, tmp_path, capsys):
 # ============================================================ environment maps
 
 def _write_env(path: Path, kind: str) -> None:
-    from assets.envmaps import write_exr
+    from translume.assets.envmaps import write_exr
 
     img = np.ones((16, 32, 3), np.float32)
     if kind == "overflow":  # finite in float32, but its sums are not
@@ -297,7 +297,7 @@ def test_cache_dir_not_a_directory(cmd, kind, tmp_path, capsys):
 
 def test_read_only_cache_is_refused_before_baking(tmp_path, capsys, monkeypatch):
     """Root ignores permission bits, so the write probe is made to fail as EACCES would."""
-    import cache.store as store_mod
+    import translume.cache.store as store_mod
 
     def denied(folder):
         raise PermissionError(13, "Permission denied", str(folder))
@@ -331,7 +331,7 @@ def baked(tmp_path_factory):
     d = tmp_path_factory.mktemp("baked")
     mesh = write_obj(d / "ball.obj", *sphere())
     root = d / "cache"
-    proc = subprocess.run([sys.executable, "-m", "app.cli", "bake", str(mesh), *SMALL, "--json",
+    proc = subprocess.run([sys.executable, "-m", "translume.app.cli", "bake", str(mesh), *SMALL, "--json",
                            "--cache-dir", str(root)], capture_output=True, text=True, cwd=REPO, timeout=600)
     assert proc.returncode == 0, proc.stderr
     return mesh, root, json.loads(proc.stdout)
@@ -418,7 +418,7 @@ def test_damaged_cache_entry_is_reported_once_and_rebuilt(name, baked, tmp_path,
 # ============================================================ behaviour the issue asks to show
 
 def test_inward_mesh_is_reoriented_with_one_warning(tmp_path, capsys):
-    from bake.mesh import load_mesh
+    from translume.bake.mesh import load_mesh
 
     v, t = sphere()
     inward = write_obj(tmp_path / "inward.obj", v, t[:, [0, 2, 1]])
@@ -429,7 +429,7 @@ def test_inward_mesh_is_reoriented_with_one_warning(tmp_path, capsys):
     m = load_mesh(str(inward))
     assert m.signed_volume_mm3 > 0
     # what was baked faces outward too
-    from bake.mesh import signed_volume
+    from translume.bake.mesh import signed_volume
 
     _, arrays = fuzz.read_entry(Path(json.loads(out)["cache_path"]))
     assert signed_volume(arrays["vertices"].astype(np.float64), arrays["triangles"]) > 0
@@ -461,8 +461,8 @@ def test_large_object_warns_with_a_unit(tmp_path):
     the CLI prints a warning as one 'translume: warning:' line)."""
     import warnings
 
-    from assets.materials import get_material
-    from bake.pipeline import check_scale
+    from translume.assets.materials import get_material
+    from translume.bake.pipeline import check_scale
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -526,7 +526,7 @@ def test_one_geometry_in_four_formats_is_one_bake(tmp_path, capsys):
 def test_six_concurrent_bakes_build_each_stage_once(tmp_path):
     mesh = write_obj(tmp_path / "ball.obj", *sphere(9.0))
     root = tmp_path / "cache"
-    procs = [subprocess.Popen([sys.executable, "-m", "app.cli", "bake", str(mesh), *SMALL, "--json",
+    procs = [subprocess.Popen([sys.executable, "-m", "translume.app.cli", "bake", str(mesh), *SMALL, "--json",
                                "--cache-dir", str(root)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                               text=True, cwd=REPO) for _ in range(6)]
     results = [p.communicate(timeout=600) for p in procs]

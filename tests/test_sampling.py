@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from bake.errors import MeshError
-from bake.sampling import AREA_PER_SAMPLE, poisson_samples, surface_area
+from translume.errors import MeshError
+from translume.bake.sampling import AREA_PER_SAMPLE, poisson_samples, surface_area
 from tests.meshgen import box_mesh
 
 
@@ -73,7 +73,7 @@ def test_zero_area_mesh_is_a_mesh_error():
 
 
 def test_sampler_failures_are_one_mesh_error(monkeypatch, tmp_path):
-    import bake.sampling as sampling
+    import translume.bake.sampling as sampling
 
     v, t = _box()
     # the child dies before writing its result (a crash, an out-of-memory kill)

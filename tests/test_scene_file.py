@@ -6,9 +6,9 @@ import argparse
 import numpy as np
 import pytest
 
-from app.cli import build_parser, main
-from app.scene_file import apply_scene, explicit_dests, read_scene, scene_text
-from bake.errors import TranslumeError
+from translume.app.cli import build_parser, main
+from translume.app.scene_file import apply_scene, explicit_dests, read_scene, scene_text
+from translume.errors import TranslumeError
 from tests.conftest import require_gl
 
 FLAGS = ["--material", "skin1", "--max-samples", "700", "--terms", "96", "--no-shadows", "--env", "sun",
@@ -144,7 +144,7 @@ def test_missing_scene_file_and_bad_save_target(tmp_path, capsys):
 
 def test_scene_file_renders_the_same_image_as_the_flags(tmp_path, capsys):
     require_gl()
-    from app.imageio import read_exr
+    from translume.app.imageio import read_exr
 
     cache = ["--cache-dir", str(tmp_path / "cache"), "-q"]
     a, b = tmp_path / "flags.exr", tmp_path / "scene.exr"

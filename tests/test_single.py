@@ -14,15 +14,15 @@ import math
 import numpy as np
 import pytest
 
-from bake.cubemap import box_downsample, texel_directions, texel_solid_angles
-from bake.haar import coarse_to_fine_index, haar_cube
-from bake.material import LUMINANCE, Material
-from bake.phase import factor_phase, henyey_greenstein, reconstruction_errors
-from bake.profiles import fresnel_transmittance
-from bake.single import (depth_samples, evaluate_baseline, evaluate_single, refract,
+from translume.bake.cubemap import box_downsample, texel_directions, texel_solid_angles
+from translume.bake.haar import coarse_to_fine_index, haar_cube
+from translume.bake.material import LUMINANCE, Material
+from translume.bake.phase import factor_phase, henyey_greenstein, reconstruction_errors
+from translume.bake.profiles import fresnel_transmittance
+from translume.bake.single import (depth_samples, evaluate_baseline, evaluate_single, refract,
                          single_transport, unpack_visibility, vertex_thickness, vertex_visibility)
-from bake.single_kernels import FACE_TABLE_ARRAY, cube_lookup, single_kernel, top_k_select
-from bake.transport import SparseVectors
+from translume.bake.single_kernels import FACE_TABLE_ARRAY, cube_lookup, single_kernel, top_k_select
+from translume.bake.transport import SparseVectors
 from tests.meshgen import box_mesh
 
 R = 16
@@ -150,8 +150,8 @@ def test_thickness_of_slab():
 
 
 def test_fast_visibility_equals_compute_visibility_and_box_filtered_32():
-    from bake.mesh import load_mesh
-    from bake.visibility import compute_visibility
+    from translume.bake.mesh import load_mesh
+    from translume.bake.visibility import compute_visibility
 
     mesh = load_mesh("teapot-small")
     v, nrm = mesh.vertices_mm, mesh.vertex_normals
@@ -310,7 +310,7 @@ def test_tilted_view_g05_matches_brute_force_hg_integral(slab):
     def env(d):
         return (np.exp(4.0 * (d @ lobe - 1)) + 0.05)[:, None] * np.array([1.0, 0.8, 0.6])
 
-    from bake.cubemap import texel_directions as td
+    from translume.bake.cubemap import texel_directions as td
     light = haar_cube(np.moveaxis(env(td(32).reshape(-1, 3)).reshape(6, 32, 32, 3), -1, 0)).T  # (6144, 3)
     theta = math.radians(50)
     # Back-scattering geometry (light and viewer above) is where HG g = 0.5 is small, so the
@@ -335,9 +335,9 @@ SMALL = dict(max_samples=600, terms=32, node_terms=32)
 
 @pytest.fixture(scope="module")
 def baked(tmp_path_factory):
-    from assets.materials import get_material
-    from bake.pipeline import BakeParams, bake
-    from cache.store import CacheStore
+    from translume.assets.materials import get_material
+    from translume.bake.pipeline import BakeParams, bake
+    from translume.cache.store import CacheStore
 
     store = CacheStore(tmp_path_factory.mktemp("single-cache"))
     mat = get_material("paper-teapot")
@@ -346,7 +346,7 @@ def baked(tmp_path_factory):
 
 
 def test_pipeline_single_entry_layout(baked):
-    from bake.profiles import profile_params, total_reflectance
+    from translume.bake.profiles import profile_params, total_reflectance
 
     store, mat, res = baked
     assert not res.cache_hit and res.single is not None
@@ -391,7 +391,7 @@ def test_pipeline_single_entry_layout(baked):
 
 
 def test_cache_hit_loads_single(baked):
-    from bake.pipeline import BakeParams, bake
+    from translume.bake.pipeline import BakeParams, bake
 
     store, mat, res = baked
     again = bake("teapot-small", mat, BakeParams(**SMALL), store=store)
@@ -402,8 +402,8 @@ def test_cache_hit_loads_single(baked):
 
 
 def test_material_change_reuses_vertex_visibility(baked):
-    from assets.materials import get_material
-    from bake.pipeline import BakeParams, bake
+    from translume.assets.materials import get_material
+    from translume.bake.pipeline import BakeParams, bake
 
     store, mat, res = baked
     skin = bake("teapot-small", get_material("skin1"), BakeParams(**SMALL), store=store)
@@ -417,7 +417,7 @@ def test_material_change_reuses_vertex_visibility(baked):
 
 
 def test_no_shadows_is_a_separate_entry(baked):
-    from bake.pipeline import BakeParams, bake
+    from translume.bake.pipeline import BakeParams, bake
 
     store, mat, res = baked
     flat = bake("teapot-small", mat, BakeParams(**SMALL, shadows=False), store=store)
@@ -432,7 +432,7 @@ def test_no_shadows_is_a_separate_entry(baked):
 
 
 def test_no_single_skips_it_and_keeps_the_transport_key(baked):
-    from bake.pipeline import BakeParams, bake
+    from translume.bake.pipeline import BakeParams, bake
 
     store, mat, res = baked
     only = bake("teapot-small", mat, BakeParams(**SMALL, single=False), store=store)
@@ -443,7 +443,7 @@ def test_no_single_skips_it_and_keeps_the_transport_key(baked):
 
 
 def test_phase_error_in_bake_meta_falls_with_k(baked):
-    from bake.pipeline import BakeParams, bake
+    from translume.bake.pipeline import BakeParams, bake
 
     store, mat, res = baked
     errs = []
@@ -457,7 +457,7 @@ def test_phase_error_in_bake_meta_falls_with_k(baked):
 
 
 def test_cli_flags_and_bad_input(capsys):
-    from app.cli import build_parser, main, params_from
+    from translume.app.cli import build_parser, main, params_from
 
     ns = build_parser().parse_args(["bake", "teapot-small", "--no-single", "--phase-terms", "4",
                                     "--single-samples", "16", "--single-terms", "48"])
@@ -500,9 +500,9 @@ def test_kernel_depth_sum_converges_to_the_exact_depth_integral():
 def test_colour_fit_falls_back_to_rgb_codes_when_the_colour_varies(monkeypatch):
     """The bake keeps colour-factored codes only while the rank-1 colour fit is within
     COLOUR_FIT_TOLERANCE per channel; a strongly chromatic medium gets RGB codes."""
-    import bake.single as single
-    from assets.materials import Material
-    from bake.phase import factor_phase
+    import translume.bake.single as single
+    from translume.assets.materials import Material
+    from translume.bake.phase import factor_phase
 
     rng = np.random.default_rng(8)
     nv = 300

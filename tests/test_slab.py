@@ -7,11 +7,11 @@ must equal the profile's closed-form total diffuse reflectance (semi-infinite me
 import numpy as np
 import pytest
 
-from bake.material import Material
-from bake.pipeline import BakeParams, bake
-from bake.profiles import profile_params, total_reflectance
-from bake.transport import SparseVectors
-from bake.wavelet import lighting_coefficients
+from translume.bake.material import Material
+from translume.bake.pipeline import BakeParams, bake
+from translume.bake.profiles import profile_params, total_reflectance
+from translume.bake.transport import SparseVectors
+from translume.bake.wavelet import lighting_coefficients
 from tests.meshgen import box_mesh
 
 

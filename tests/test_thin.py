@@ -8,11 +8,11 @@ import math
 import numpy as np
 import pytest
 
-from assets.materials import get_material
-from bake.material import Material
-from bake.profiles import (ORIENTED_PROFILES, SUBTRACTS_SINGLE, evaluate_oriented,
+from translume.assets.materials import get_material
+from translume.bake.material import Material
+from translume.bake.profiles import (ORIENTED_PROFILES, SUBTRACTS_SINGLE, evaluate_oriented,
                            evaluate_profile, oriented_scalar, profile_params)
-from bake.single import halfspace_single, transmitted_irradiance
+from translume.bake.single import halfspace_single, transmitted_irradiance
 
 
 @pytest.mark.parametrize("kind", sorted(ORIENTED_PROFILES))
@@ -99,7 +99,7 @@ def test_halfspace_single_analytic_and_brute_force():
     mu = rng.random(n)
     phi = rng.random(n) * 2 * math.pi
     w = np.stack([np.sqrt(1 - mu * mu) * np.cos(phi), np.sqrt(1 - mu * mu) * np.sin(phi), mu], axis=1)
-    from bake.profiles import fresnel_transmittance
+    from translume.bake.profiles import fresnel_transmittance
     cos_t = np.sqrt(1 - (1 - mu * mu) / 1.69)
     w_in = np.stack([w[:, 0] / 1.3, w[:, 1] / 1.3, cos_t], axis=1)
     for c_o in (0.9, 0.4):
@@ -114,8 +114,8 @@ def test_halfspace_single_analytic_and_brute_force():
 
 
 def test_first_order_subtraction_restores_the_furnace_on_a_half_space():
-    from app.relight import multiple_view_table
-    from bake.profiles import total_reflectance
+    from translume.app.relight import multiple_view_table
+    from translume.bake.profiles import total_reflectance
 
     mat = Material((1.5, 1.5, 1.5), (0.0, 0.0, 0.0), eta=1.0, g=0.5)
     pp = profile_params(mat, "thin-dipole")
@@ -132,7 +132,7 @@ def test_near_disk_rule_matches_the_disk_integral_on_a_dense_plane():
     """A uniformly lit flat square of samples: with the near rule every interior vertex gets
     the profile's plane integral to within the far-field point rule's error, much closer
     than the point rule alone on samples one mean free path apart."""
-    from bake.hierarchy import build_octree, evaluate_hierarchy, near_field, profile_table
+    from translume.bake.hierarchy import build_octree, evaluate_hierarchy, near_field, profile_table
 
     mat = get_material("marble")
     pp = profile_params(mat, "dipole")
@@ -170,11 +170,11 @@ def test_white_furnace_on_a_sphere(tmp_path):
     """Issue 11's furnace: a sphere of radius 20 mean free paths, sigma_a = 0, eta = 1, under a
     uniform white sky returns 1 within 3% at every vertex the eye sees, for the thin dipole
     with single scattering on (multiple + single, the first order counted once)."""
-    from app.relight import RelightEngine, load_transport
-    from assets.envmaps import load_environment
-    from assets.shapes import SPHERE_RADIUS_MM
-    from bake.pipeline import BakeParams, bake
-    from cache.store import CacheStore
+    from translume.app.relight import RelightEngine, load_transport
+    from translume.assets.envmaps import load_environment
+    from translume.assets.shapes import SPHERE_RADIUS_MM
+    from translume.bake.pipeline import BakeParams, bake
+    from translume.cache.store import CacheStore
 
     s = 20.0 / SPHERE_RADIUS_MM  # mean free path = radius / 20
     mat = Material((s, s, s), (0.0, 0.0, 0.0), eta=1.0, g=0.0, name="furnace")
@@ -200,7 +200,7 @@ def test_far_face_rule_removes_the_mottling_of_a_backlit_thin_slab():
     kernel is a few samples wide), light entering only through the back face: the
     transmission at the front vertices is uniform to 2% with the far-face rule, against
     the plane integral by a fine midpoint rule, and blotchy without it."""
-    from bake.hierarchy import apply_near_field, build_octree, evaluate_hierarchy, near_field, profile_lookup
+    from translume.bake.hierarchy import apply_near_field, build_octree, evaluate_hierarchy, near_field, profile_lookup
 
     mat = get_material("skin1")
     pp = profile_params(mat, "thin-dipole")

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from bake.haar import haar2d
-from bake.transport import (compress_transport, concat_sparse, decode, irradiance_transport,
+from translume.bake.haar import haar2d
+from translume.bake.transport import (compress_transport, concat_sparse, decode, irradiance_transport,
                             irradiance_weights, pack_sparse, qmax, quantise, top_k)
 
 
@@ -112,7 +112,7 @@ def test_pack_and_concat():
 
 
 def test_numba_compression_matches_numpy_reference():
-    from bake.transport_kernels import compress_visibility
+    from translume.bake.transport_kernels import compress_visibility
 
     rng = np.random.default_rng(11)
     n = rng.normal(size=(40, 3))
@@ -128,8 +128,8 @@ def test_numba_compression_matches_numpy_reference():
 
 
 def test_parallel_pack_matches_reference_and_bound():
-    from bake.transport import pack_sparse
-    from bake.transport_kernels import pack_sparse_parallel
+    from translume.bake.transport import pack_sparse
+    from translume.bake.transport_kernels import pack_sparse_parallel
 
     rng = np.random.default_rng(11)
     n, k = 400, 64
@@ -160,7 +160,7 @@ def test_parallel_pack_matches_reference_and_bound():
 
 
 def test_adaptive_allocation_budget_floor_and_optimality():
-    from bake.transport import allocate_terms
+    from translume.bake.transport import allocate_terms
 
     rng = np.random.default_rng(4)
     n, k, terms, floor = 300, 64, 32, 8
@@ -194,7 +194,7 @@ def test_adaptive_allocation_budget_floor_and_optimality():
 
 
 def test_colour_factored_pack_is_the_best_rank_one_colour_fit():
-    from bake.transport import factor_colour, pack_colour_factored
+    from translume.bake.transport import factor_colour, pack_colour_factored
 
     rng = np.random.default_rng(21)
     n, k, G = 60, 24, 4

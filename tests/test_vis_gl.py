@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bake.cubemap import texel_directions
-from bake.vis_gl import create_gl_context, gl_available, gl_visibility, hemisphere_mask
-from shaders import list_programs, load_program_source, program_stages
+from translume.bake.cubemap import texel_directions
+from translume.bake.vis_gl import create_gl_context, gl_available, gl_visibility, hemisphere_mask
+from translume.shaders import list_programs, load_program_source, program_stages
 
 _GL_OK, _GL_WHY = gl_available()
 if not _GL_OK:
@@ -185,7 +185,7 @@ def _soup(seed: int, n_tri: int, n_pts: int):
 
 def test_batches_progress_and_shared_context(monkeypatch):
     """Several small atlases (non-square) give the same answer; progress increments sum to N."""
-    import bake.vis_gl as vis_gl
+    import translume.bake.vis_gl as vis_gl
 
     verts, tris, origins, normals = _soup(3, 60, 9)
     ctx = create_gl_context()
@@ -205,7 +205,7 @@ def test_batches_progress_and_shared_context(monkeypatch):
 
 def test_cluster_culling_is_exact(monkeypatch):
     """Clustered multi-draw (tiny clusters, culling active) == one plain instanced draw."""
-    import bake.vis_gl as vis_gl
+    import translume.bake.vis_gl as vis_gl
 
     verts, tris, origins, normals = _soup(11, 80, 12)
     monkeypatch.setattr(vis_gl, "INDIRECT_GL_VERSION", 10 ** 6)  # force the plain path

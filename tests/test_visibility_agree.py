@@ -7,13 +7,13 @@ import os
 import numpy as np
 import pytest
 
-from bake.vis_gl import gl_available, gl_visibility, hemisphere_mask
+from translume.bake.vis_gl import gl_available, gl_visibility, hemisphere_mask
 
 _GL_OK, _GL_WHY = gl_available()
 if not _GL_OK:
     pytest.skip(f"EGL OpenGL context unavailable ({_GL_WHY})", allow_module_level=True)
 
-vis_embree = pytest.importorskip("bake.vis_embree", reason="bake/vis_embree.py not available")
+vis_embree = pytest.importorskip("translume.bake.vis_embree", reason="bake/vis_embree.py not available")
 pymeshlab = pytest.importorskip("pymeshlab")
 
 pytestmark = pytest.mark.gl

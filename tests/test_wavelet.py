@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from bake.wavelet import (WAVELETS, cdf53_2d, icdf53_2d, lighting_coefficients, lighting_coefficients_dense,
+from translume.bake.wavelet import (WAVELETS, cdf53_2d, icdf53_2d, lighting_coefficients, lighting_coefficients_dense,
                           synthesis_norms, transport_coefficients, transport_from_coefficients)
 
 R = 32
@@ -67,7 +67,7 @@ def test_dual_transform_two_implementations():
 
 def test_closed_form_tables_match_the_explicit_basis():
     """rho and n from the closed form (U_0 constant) against the basis built from synthesis functions."""
-    from bake.wavelet import basis_norms, cdf53_basis, dc_ratios
+    from translume.bake.wavelet import basis_norms, cdf53_basis, dc_ratios
 
     for r in (4, 16, 32):
         b = cdf53_basis(r)
@@ -99,11 +99,11 @@ def test_basis_functions_are_unit_and_sum_to_zero_except_the_scaling_one():
 
 
 def test_numba_face_transform_matches_numpy():
-    from bake.transport_kernels import cdf53_face_inplace
+    from translume.bake.transport_kernels import cdf53_face_inplace
 
     x = _random_cubes(1, 5)[0]
     want = transport_coefficients(x[None], "cdf53").reshape(6, R, R)
-    from bake.wavelet import basis_norms, dc_ratios
+    from translume.bake.wavelet import basis_norms, dc_ratios
 
     w, rho, nrm = (np.ascontiguousarray(a(R)) for a in (synthesis_norms, dc_ratios, basis_norms))
     for f in range(6):
@@ -115,7 +115,7 @@ def test_numba_face_transform_matches_numpy():
 def test_smooth_irradiance_lobes_compress_better_than_haar():
     """The reason for the basis: the unshadowed lobe F_t max(0, n.w) dw of random normals keeps far
     more of its energy in 128 coefficients (relative L2 in the texel basis)."""
-    from bake.transport import irradiance_weights
+    from translume.bake.transport import irradiance_weights
 
     rng = np.random.default_rng(6)
     n = rng.normal(size=(40, 3))
@@ -134,8 +134,8 @@ def test_smooth_irradiance_lobes_compress_better_than_haar():
 def test_truncation_keeps_face_integrals():
     """Any cut that keeps a face's scaling coefficient keeps the face's texel sum (what a uniform
     environment sees); in the numpy reference and the per-sample numba kernel up to quantisation."""
-    from bake.transport import compress_transport, irradiance_weights
-    from bake.transport_kernels import compress_visibility
+    from translume.bake.transport import compress_transport, irradiance_weights
+    from translume.bake.transport_kernels import compress_visibility
 
     rng = np.random.default_rng(8)
     n = rng.normal(size=(30, 3))

@@ -18,7 +18,7 @@ from __future__ import annotations
 import sys
 import time
 
-from bake.progress import NullProgress
+from translume.progress import NullProgress
 
 PROGRESS_MODES = ("auto", "bar", "lines", "none")
 
