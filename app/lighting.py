@@ -539,6 +539,43 @@ def benchmark_rotation(name: str = "park", resolution: int = 32, repeats: int = 
     return out
 
 
+# --- a check of cube maps read from files (assets/envmaps.py: the KTX orientation) --------------
+def cube_seam_error(faces: np.ndarray) -> float:
+    """Seam discontinuity of a cube map (6, N, N, C) in bake.cubemap's layout.
+
+    Mean |log1p(Y_a) - log1p(Y_b)| (Y = channel mean) over all texel pairs
+    that touch across the 12 cube edges, divided by the same mean over
+    horizontally and vertically adjacent pairs inside faces.  About 1 for a
+    continuous map; a wrongly oriented face gives several times more.
+    """
+    f = np.asarray(faces, dtype=np.float64)
+    lum = np.log1p(np.maximum(f.mean(axis=-1), 0.0))
+    a, b = _seam_pairs(lum.shape[1])
+    seam = np.abs(lum.reshape(-1)[a] - lum.reshape(-1)[b]).mean()
+    inner = 0.5 * (np.abs(np.diff(lum, axis=1)).mean() + np.abs(np.diff(lum, axis=2)).mean())
+    return float(seam / max(inner, 1e-12))
+
+
+@lru_cache(maxsize=8)
+def _seam_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Flat texel indices (a, b) of pairs adjacent across cube edges (each pair once)."""
+    i = np.arange(n)
+    z, e = np.zeros(n, int), np.full(n, n - 1)
+    pa, pb = [], []
+    for face in range(6):
+        for r, c, dr, dc in ((z, i, -1, 0), (e, i, 1, 0), (i, z, 0, -1), (i, e, 0, 1)):
+            u = (c + 0.5 + dc) / n * 2.0 - 1.0  # one texel beyond the border
+            v = (r + 0.5 + dr) / n * 2.0 - 1.0
+            pa.append((face * n + r) * n + c)
+            pb.append(cubemap.direction_to_index(cubemap.uv_to_direction(face, u, v), n))
+    a, b = np.concatenate(pa), np.concatenate(pb)
+    keep = a < b
+    return a[keep], b[keep]
+
+
+# ------------------------------------------------------------------- OpenEXR
+
+
 if __name__ == "__main__":
     for key, row in benchmark_rotation().items():
         print(key, ", ".join(f"{k} {v:.1f}" for k, v in row.items()))

@@ -20,7 +20,7 @@ from typing import Sequence
 import numpy as np
 
 from translume.errors import TranslumeError
-from translume.bake.material import Material
+from translume.material import Material
 
 _TABLE = {  # name: (sigma_s' RGB, sigma_a RGB), mm^-1
     "apple": ((2.29, 2.39, 1.97), (0.0030, 0.0034, 0.046)),

@@ -47,7 +47,10 @@ class MeshAsset:
     description : one line for listings
     unit_mm     : mm per mesh unit of the generated arrays (1: they are in mm)
     size        : physical size in words ("100 mm across, 49 mm tall")
-    loader      : () -> (vertices (V, 3) float64 mesh units, triangles (F, 3) int)
+    loader      : () -> (vertices (V, 3) float64 mesh units, triangles (F, 3) int); for a
+                  mesh shipped as a file, (read) -> the same, where ``read(path)`` is the
+                  mesh-file reader that :mod:`translume.bake.mesh` passes in (assets
+                  import nothing from bake)
     identity    : () -> bytes digest of generator name, parameters and version (or of
                   the source file bytes), cheap: no tessellation or mesh parsing
     """
@@ -56,8 +59,13 @@ class MeshAsset:
     description: str
     unit_mm: float
     size: str
-    loader: Callable[[], Arrays]
+    loader: Callable[..., Arrays]
     identity: Callable[[], bytes]
+    reads_file: bool = False
+
+    def arrays(self, read: Callable[[Path], Arrays]) -> Arrays:
+        """(vertices, triangles) in mesh units; ``read``: the mesh-file reader."""
+        return self.loader(read) if self.reads_file else self.loader()
 
     def line(self) -> str:
         """``name  size  description`` for ``translume`` listings."""
@@ -82,11 +90,9 @@ def bunny_path() -> Path:
     return path
 
 
-def _bunny_loader() -> Arrays:
+def _bunny_loader(read: Callable[[Path], Arrays]) -> Arrays:
     """The bunny scaled to BUNNY_HEIGHT_MM along +Y (the file is Y up), base at y = 0."""
-    from translume.bake.mesh import read_mesh_file
-
-    v, t = read_mesh_file(bunny_path())
+    v, t = read(bunny_path())
     lo, hi = v.min(axis=0), v.max(axis=0)
     scale = BUNNY_HEIGHT_MM / (hi[1] - lo[1])
     centre = np.array([(lo[0] + hi[0]) / 2, lo[1], (lo[2] + hi[2]) / 2])
@@ -117,7 +123,7 @@ BUNDLED_MESHES: dict[str, MeshAsset] = {
     "bunny": MeshAsset(
         "bunny", "Stanford bunny from pymeshlab's samples (28,088 vertices, closed)",
         1.0, "60 mm tall, 61 mm wide, 47 mm deep",
-        _bunny_loader, _bunny_identity),
+        _bunny_loader, _bunny_identity, reads_file=True),
     # smooth procedural shapes (assets.shapes): artefact hunting, accuracy and furnace tests
     "sphere": MeshAsset(
         "sphere", "icosphere, 5 subdivisions (10,242 vertices)", 1.0, "30 mm across",

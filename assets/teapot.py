@@ -254,7 +254,7 @@ def _check_n(n: int) -> int:
 
 def _build(n: int) -> tuple[np.ndarray, np.ndarray, TeapotReport]:
     n = _check_n(n)
-    from translume.bake.mesh import boundary_edges, boundary_loops
+    from translume.topology import boundary_edges, boundary_loops
 
     cp = control_points()
     _, _, parts = newell_data()

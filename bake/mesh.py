@@ -39,6 +39,7 @@ from typing import Iterator
 import numpy as np
 
 from translume.errors import MeshError
+from translume.topology import edge_keys
 
 #: Bumped whenever loading/repair can produce different arrays from the same input.
 #: 2: positions rounded to float32; inward-facing closed meshes reoriented.
@@ -222,59 +223,6 @@ def vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     return acc / np.linalg.norm(acc, axis=1)[:, None]
 
 
-def _edge_keys(triangles: np.ndarray, nv: int) -> tuple[np.ndarray, np.ndarray]:
-    """Directed half-edges (3F, 2) int64 in triangle order and their undirected keys."""
-    t = triangles.astype(np.int64)
-    he = np.stack([t, np.roll(t, -1, axis=1)], axis=2).reshape(-1, 2)
-    lo, hi = np.minimum(he[:, 0], he[:, 1]), np.maximum(he[:, 0], he[:, 1])
-    return he, lo * nv + hi
-
-
-def _run_counts(keys: np.ndarray) -> np.ndarray:
-    """For each element of keys (N,) int64, how many elements share its value."""
-    order = np.argsort(keys, kind="stable")
-    ks = keys[order]
-    starts = np.flatnonzero(np.concatenate([[True], ks[1:] != ks[:-1]]))
-    runs = np.diff(np.append(starts, len(ks)))
-    out = np.empty(len(keys), dtype=np.int64)
-    out[order] = np.repeat(runs, runs)
-    return out
-
-
-def boundary_edges(triangles: np.ndarray, n_vertices: int | None = None) -> np.ndarray:
-    """(B, 2) int64 directed boundary half-edges: edges used by exactly one triangle."""
-    nv = int(triangles.max()) + 1 if n_vertices is None else int(n_vertices)
-    he, key = _edge_keys(triangles, nv)
-    return he[_run_counts(key) == 1]
-
-
-def boundary_loops(triangles: np.ndarray, n_vertices: int | None = None) -> list[np.ndarray]:
-    """Closed boundary walks, each an int64 array of vertex indices (in edge order).
-
-    A vertex with several outgoing boundary edges (a pinch) splits into separate walks;
-    chains that do not close (only on broken input) are returned open.
-    """
-    edges = boundary_edges(triangles, n_vertices)
-    outgoing: dict[int, list[int]] = {}
-    for i, a in enumerate(edges[:, 0].tolist()):
-        outgoing.setdefault(a, []).append(i)
-    used = np.zeros(len(edges), bool)
-    loops = []
-    for start in range(len(edges)):
-        if used[start]:
-            continue
-        walk, e = [], start
-        while not used[e]:
-            used[e] = True
-            walk.append(int(edges[e, 0]))
-            nxt = [j for j in outgoing.get(int(edges[e, 1]), []) if not used[j]]
-            if not nxt:
-                break
-            e = nxt[0]
-        loops.append(np.array(walk, dtype=np.int64))
-    return loops
-
-
 # --- validation and repair --------------------------------------------------------------------
 def clean_arrays(vertices: np.ndarray, triangles: np.ndarray, where: str) -> tuple[np.ndarray, np.ndarray, list[str]]:
     """Validate and repair raw arrays; returns (vertices (V,3) f8, triangles (F,3) i4, repairs).
@@ -356,7 +304,7 @@ def clean_arrays(vertices: np.ndarray, triangles: np.ndarray, where: str) -> tup
 
 def edge_structure(triangles: np.ndarray, n_vertices: int) -> tuple[int, int, int]:
     """(boundary edges, non-manifold edges, edges traversed twice in the same direction)."""
-    he, key = _edge_keys(triangles, n_vertices)
+    he, key = edge_keys(triangles, n_vertices)
     ks = np.sort(key)
     starts = np.flatnonzero(np.concatenate([[True], ks[1:] != ks[:-1]]))
     counts = np.diff(np.append(starts, len(ks)))
@@ -509,7 +457,7 @@ def load_mesh(spec: str, unit_mm: float | None = None) -> Mesh:
     kind, target = _resolve(spec)
     if kind == "bundled":
         unit = _check_unit(target.unit_mm if unit_mm is None else unit_mm)
-        v, t = target.loader()
+        v, t = target.arrays(read_mesh_file)
         return mesh_from_arrays(v, t, name=target.name, unit_mm=unit, source_id=mesh_identity(spec, unit),
                                 where=f"bundled mesh '{target.name}'")
     path: Path = target

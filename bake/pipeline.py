@@ -36,7 +36,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from .material import Material
+from translume.material import Material
 from translume.progress import NullProgress, Progress
 
 #: Bumped whenever the numbers a bake produces change meaning.

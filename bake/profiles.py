@@ -43,7 +43,7 @@ import numba
 import numpy as np
 from numpy.typing import ArrayLike
 
-from translume.bake.material import Material
+from translume.material import Material
 
 PROFILE_NAMES: tuple[str, ...] = ("dipole", "better-dipole", "burley", "thin-dipole", "thin-better-dipole")
 

@@ -61,7 +61,7 @@ import numpy as np
 
 from .cubemap import hemisphere_mask, texel_directions, texel_solid_angles
 from .vis_embree import _scene
-from .material import LUMINANCE, Material
+from translume.material import LUMINANCE, Material
 
 #: Face resolution of the single-scattering and visibility tables.
 SINGLE_RESOLUTION = 16

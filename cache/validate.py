@@ -29,7 +29,7 @@ its readers stop at the first missing field. ``claimed_only=False`` checks regar
 vectorised numpy pass: nothing here can loop forever.
 
 This package must not import ``bake`` or ``app`` (beyond ``bake.errors``), so the
-limits below restate the bake's own rules (``bake.material``, ``bake.transport``).
+limits below restate the bake's own rules (``translume.material``, ``bake.transport``).
 ``docs/cache-format.md`` section 8 lists the same schemas; keep the two in step.
 """
 
@@ -53,7 +53,7 @@ MAX_COORD = 1e12
 MAX_SCALE = 1e3
 #: Largest magnitude of a tabulated function (phase factors h_k, g_k).
 MAX_TABLE = 1e6
-#: Relative index of refraction, as ``bake.material.Material`` accepts it.
+#: Relative index of refraction, as ``translume.material.Material`` accepts it.
 ETA_RANGE = (0.5, 3.0)
 #: Per-channel total diffuse reflectance (physically at most 1).
 ALBEDO_RANGE = (0.0, 10.0)

@@ -9,8 +9,9 @@ import translume.assets.teapot as tp
 from translume.assets.materials import PRESETS, get_material, material_from_args
 from translume.assets.meshes import BUNDLED_MESHES, TEAPOT_N, TEAPOT_SMALL_N, MeshAsset, list_meshes
 from translume.errors import MeshError, TranslumeError
-from translume.bake.material import Material
-from translume.bake.mesh import boundary_loops, load_mesh, signed_volume, triangle_areas
+from translume.material import Material
+from translume.bake.mesh import load_mesh, signed_volume, triangle_areas
+from translume.topology import boundary_loops
 
 SCALE, OFFSET = tp.placement()  # mm per Newell unit; Newell-unit shift after the Y-up turn
 

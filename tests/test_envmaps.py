@@ -8,7 +8,9 @@ import warnings
 import numpy as np
 import pytest
 
+from translume.app.lighting import cube_seam_error
 from translume.assets import envmaps as em
+from translume.assets import imageio
 from translume.errors import EnvMapError
 
 KTX1 = b"\xabKTX 11\xbb\r\n\x1a\n"
@@ -113,19 +115,19 @@ def test_ktx_orientation_has_continuous_seams(name):
     flip/transpose and every bare face swap is clearly worse; the cube's mirror
     symmetries are invisible to seams (why the handedness check used Open3D's renderer)."""
     faces = em.load_environment(name).data
-    base = em.cube_seam_error(faces)
+    base = cube_seam_error(faces)
     assert base < 1.2, base
     worse = []
     for f in range(6):
         for t in D4:
-            worse.append(em.cube_seam_error(_reoriented(faces, per_face={f: t})))
+            worse.append(cube_seam_error(_reoriented(faces, per_face={f: t})))
     for perm in [(1, 0, 2, 3, 4, 5), (0, 1, 2, 3, 5, 4), (1, 0, 2, 3, 5, 4), (0, 1, 3, 2, 4, 5),
                  (4, 5, 2, 3, 0, 1)]:
-        worse.append(em.cube_seam_error(_reoriented(faces, perm)))
+        worse.append(cube_seam_error(_reoriented(faces, perm)))
     print(f"{name}: seam error {base:.3f}, best alternative {min(worse):.3f}")
     assert min(worse) > 1.5 * base
     mirror_x = _reoriented(faces, (1, 0, 2, 3, 4, 5), {f: "flipH" for f in range(6)})
-    assert em.cube_seam_error(mirror_x) == pytest.approx(base, rel=1e-9)
+    assert cube_seam_error(mirror_x) == pytest.approx(base, rel=1e-9)
 
 
 @needs_open3d
@@ -211,7 +213,7 @@ def test_hdr_round_trip_within_rgbe_precision(tmp_path, rle):
 
 def test_hdr_other_orientation_exposure_and_flat_small_width(tmp_path):
     img = _test_image(h=3, w=6)  # width < 8: always flat scanlines
-    rgbe = em.float_to_rgbe(img)
+    rgbe = imageio.float_to_rgbe(img)
     p = tmp_path / "b.hdr"
     p.write_bytes(b"#?RGBE\nFORMAT=32-bit_rle_rgbe\nEXPOSURE=2.0\n\n+Y 3 -X 6\n" + rgbe[::-1, ::-1].tobytes())
     got = em.read_hdr(p).data

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from translume.bake.hierarchy import build_octree, evaluate_hierarchy, profile_table
-from translume.bake.material import Material
+from translume.material import Material
 from translume.bake.profiles import evaluate_profile, profile_params
 
 

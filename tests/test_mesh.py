@@ -11,8 +11,9 @@ import pytest
 
 from translume.bake import mesh as mesh_mod
 from translume.errors import MeshError
-from translume.bake.mesh import (Mesh, MeshWarning, boundary_edges, boundary_loops, load_mesh, mesh_from_arrays,
-                       mesh_identity, signed_volume, vertex_normals)
+from translume.bake.mesh import (Mesh, MeshWarning, load_mesh, mesh_from_arrays, mesh_identity, signed_volume,
+                                  vertex_normals)
+from translume.topology import boundary_edges, boundary_loops
 
 
 def octahedron() -> tuple[np.ndarray, np.ndarray]:

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy.integrate import quad
 
-from translume.bake.material import Material
+from translume.material import Material
 from translume.bake.profiles import (
     KIND_BETTER_DIPOLE, KIND_BURLEY, KIND_DIPOLE, ORIENTED_PROFILES, PACKED_COLUMNS, PROFILE_NAMES,
     ProfileParams, burley_scaling, diffuse_fresnel_reflectance, disk_reflectance,

@@ -16,7 +16,7 @@ import pytest
 
 from translume.bake.cubemap import box_downsample, texel_directions, texel_solid_angles
 from translume.bake.haar import coarse_to_fine_index, haar_cube
-from translume.bake.material import LUMINANCE, Material
+from translume.material import LUMINANCE, Material
 from translume.bake.phase import factor_phase, henyey_greenstein, reconstruction_errors
 from translume.bake.profiles import fresnel_transmittance
 from translume.bake.single import (depth_samples, evaluate_baseline, evaluate_single, refract,

@@ -7,7 +7,7 @@ must equal the profile's closed-form total diffuse reflectance (semi-infinite me
 import numpy as np
 import pytest
 
-from translume.bake.material import Material
+from translume.material import Material
 from translume.bake.pipeline import BakeParams, bake
 from translume.bake.profiles import profile_params, total_reflectance
 from translume.bake.transport import SparseVectors

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from translume.assets.materials import get_material
-from translume.bake.material import Material
+from translume.material import Material
 from translume.bake.profiles import (ORIENTED_PROFILES, SUBTRACTS_SINGLE, evaluate_oriented,
                            evaluate_profile, oriented_scalar, profile_params)
 from translume.bake.single import halfspace_single, transmitted_irradiance

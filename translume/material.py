@@ -1,4 +1,5 @@
-"""Homogeneous translucent material (per RGB channel coefficients in mm^-1)."""
+"""Homogeneous translucent material (per RGB channel coefficients in mm^-1): the vocabulary
+type that assets (presets), bake (physics), the cache (keys) and the app (settings) share."""
 
 from __future__ import annotations
 
