@@ -10,6 +10,7 @@ Read from the source with ``ast`` (imports inside functions count too).
 """
 
 import ast
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -124,15 +125,24 @@ def test_no_module_over_700_lines():
 def test_the_wheel_installs_one_top_level_package(tmp_path):
     """``pip install`` puts exactly one package, translume, into site-packages (built as a wheel,
     which is what pip installs; its shaders and bundled data come along)."""
+    src = tmp_path / "src"  # a copy: setuptools leaves a build/ folder in the tree it builds
+    src.mkdir()
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy2(ROOT / name, src / name)
+    for folder in (*FOLDERS, "translume"):
+        shutil.copytree(ROOT / folder, src / folder, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+    out = tmp_path / "wheel"
     subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation",
-                    "-w", str(tmp_path), str(ROOT)], check=True, capture_output=True, timeout=300)
-    wheel, = tmp_path.glob("translume-*.whl")
+                    "-w", str(out), str(src)], check=True, capture_output=True, timeout=300)
+    wheel, = out.glob("translume-*.whl")
     names = zipfile.ZipFile(wheel).namelist()
     top = {n.split("/")[0] for n in names if not n.split("/")[0].endswith(".dist-info")}
     assert top == {"translume"}
-    for want in ("translume/__init__.py", "translume/errors.py", "translume/app/cli.py", "translume/bake/pipeline.py",
-                 "translume/cache/store.py", "translume/shaders/display.glsl", "translume/assets/meshes.py"):
-        assert want in names, want
+    want = {("translume/" if folder != "translume" else "") + path.relative_to(ROOT).as_posix()
+            for folder, path in _modules()}
+    missing = sorted(want - set(names))
+    assert not missing, f"modules missing from the wheel (pyproject.toml's packages list?): {missing}"
+    assert "translume/shaders/display.glsl" in names
     assert any(n.startswith("translume/assets/data/") for n in names)
     entry = next(n for n in names if n.endswith(".dist-info/entry_points.txt"))
     assert "translume = translume.app.cli:main" in zipfile.ZipFile(wheel).read(entry).decode()
