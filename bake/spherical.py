@@ -1,0 +1,368 @@
+"""Sphere and cube-map maths, one implementation each, for every numba kernel (and numpy wrappers).
+
+The kernels of the bake (``bake.single_kernels``, ``bake.transport_kernels``,
+``bake.hierarchy``) and of the run time (``app.lighting``, ``app.relight``) inline
+these small ``@njit`` helpers; ``bake.cubemap`` and ``bake.haar`` wrap them for numpy
+callers.  Conventions (documented in ``bake.cubemap`` and ``bake.haar``):
+
+* cube faces in OpenGL order ``+X, -X, +Y, -Y, +Z, -Z`` with the OpenGL
+  ``(sc, tc, ma)`` face table (:data:`FACE_TABLE`); the major axis wins ties in the
+  order x, y, z; ``u = sc / |ma|``, ``v = tc / |ma|`` in ``[-1, 1]``; texel
+  ``(face, row, col)`` with ``col = floor((u + 1) R / 2)``, flat index
+  ``face R^2 + row R + col``; bilinear lookups between texel centres, clamped to
+  the centres of the border texels (no filtering across faces);
+* the orthonormal non-standard Haar pyramid of one face (``bake.haar``);
+* top-k: the k largest magnitudes, ties to the lower position, in ascending order;
+* Morton codes: 3 bits per level, x the most significant of each triple;
+* refraction into a medium of relative index ``eta`` (Snell, unpolarised);
+* the lat-long mapping of ``assets.envmaps``: +Y up,
+  ``d = (sin phi sin theta, cos theta, -cos phi sin theta)``.
+
+The helpers keep the floating-point type of their arguments (float32 in, float32
+arithmetic), so the float32 relight kernels and the float64 bake share them.  A kernel
+that inlines a helper is compiled with its own ``fastmath`` / ``error_model`` flags.
+This module is one of the kernel sources whose digest names numba's cache folder
+(``bake.kernel_cache_dir``): an edit here recompiles every kernel that inlines it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+
+#: For each face: (axis of ma, sign of ma, axis of sc, sign of sc, axis of tc, sign of tc),
+#: i.e. the OpenGL table  sc = sign_s * d[axis_s], tc = sign_t * d[axis_t], ma = d[axis_m].
+#: :func:`face_coords` and :func:`face_point` are this table written as branches.
+FACE_TABLE: tuple[tuple[int, int, int, int, int, int], ...] = (
+    (0, +1, 2, -1, 1, -1),  # +X: sc = -z, tc = -y
+    (0, -1, 2, +1, 1, -1),  # -X: sc = +z, tc = -y
+    (1, +1, 0, +1, 2, +1),  # +Y: sc = +x, tc = +z
+    (1, -1, 0, +1, 2, -1),  # -Y: sc = +x, tc = -z
+    (2, +1, 0, +1, 1, -1),  # +Z: sc = +x, tc = -y
+    (2, -1, 0, -1, 1, -1),  # -Z: sc = -x, tc = -y
+)
+
+
+# ----------------------------------------------------------------------------- cube faces
+
+@nb.njit(cache=True, inline="always")
+def major_face(x, y, z):
+    """Cube face (0..5) of direction (x, y, z): the major axis, ties to the lower axis."""
+    ax, ay, az = abs(x), abs(y), abs(z)
+    if ax >= ay and ax >= az:
+        return 1 if x < 0 else 0
+    if ay >= az:
+        return 3 if y < 0 else 2
+    return 5 if z < 0 else 4
+
+
+@nb.njit(cache=True, inline="always")
+def face_coords(face, x, y, z):
+    """(sc, tc, ma) of the vector (x, y, z) on ``face`` (:data:`FACE_TABLE`), same type as x."""
+    if face == 0:
+        return -z, -y, x
+    if face == 1:
+        return z, -y, -x
+    if face == 2:
+        return x, z, y
+    if face == 3:
+        return x, -z, -y
+    if face == 4:
+        return x, -y, z
+    return -x, -y, -z
+
+
+@nb.njit(cache=True, inline="always")
+def face_uv(x, y, z):
+    """(face, u, v, |ma|) of direction (x, y, z): u = sc / |ma|, v = tc / |ma| (as one
+    reciprocal times sc and tc); float32 in, float32 out."""
+    face = major_face(x, y, z)
+    sc, tc, ma = face_coords(face, x, y, z)
+    m = abs(ma)
+    inv = np.reciprocal(m)
+    return face, sc * inv, tc * inv, m
+
+
+@nb.njit(cache=True, inline="always")
+def face_point(face, u, v):
+    """The point (x, y, z) of face-plane coordinates (u, v) on the unit-distance plane of
+    ``face`` (not normalised): the inverse of :func:`face_uv` up to length."""
+    if face == 0:
+        return 1.0, -v, -u
+    if face == 1:
+        return -1.0, -v, u
+    if face == 2:
+        return u, 1.0, v
+    if face == 3:
+        return u, -1.0, -v
+    if face == 4:
+        return u, -v, 1.0
+    return -u, -v, -1.0
+
+
+@nb.njit(cache=True, inline="always")
+def texel_index(face, u, v, r):
+    """Flat index ``(face R + row) R + col`` of the texel holding (u, v) on an R x R face."""
+    col = min(max(int((u + 1.0) * 0.5 * r), 0), r - 1)
+    row = min(max(int((v + 1.0) * 0.5 * r), 0), r - 1)
+    return (face * r + row) * r + col
+
+
+@nb.njit(cache=True, inline="always")
+def bilinear_taps(size, u, v):
+    """Bilinear taps of (u, v) on a face of ``size`` (R as a float of the working type)
+    texels: ``(r0, c0, r1, c1, fx, fy)``.  Texel centres sit at integer coordinates,
+    which are clamped to ``[0, R - 1]`` (the border centres); ``fx``, ``fy`` in [0, 1]
+    are the weights of column c1 and row r1."""
+    one = size / size
+    half = one / (one + one)
+    zero = one - one
+    top = size - one
+    x = min(max((u + one) * half * size - half, zero), top)
+    y = min(max((v + one) * half * size - half, zero), top)
+    r = int(size)
+    c0 = int(x)  # x, y >= 0: truncation is floor
+    r0 = int(y)
+    return r0, c0, min(r0 + 1, r - 1), min(c0 + 1, r - 1), x - np.floor(x), y - np.floor(y)
+
+
+@nb.njit(cache=True, inline="always")
+def fine_index(j, r, fine):
+    """Flat index on a ``fine`` x ``fine`` cube of the texel (or Haar coefficient) with flat
+    index j on an R x R cube at the same (face, row, col): the coarse levels of the fine
+    Haar basis (``bake.haar.coarse_to_fine_index``)."""
+    f = j // (r * r)
+    rem = j - f * r * r
+    return (f * fine + rem // r) * fine + rem % r
+
+
+@nb.njit(cache=True, error_model="numpy")
+def cube_lookup(table, x, y, z, out):
+    """Bilinear within-face lookup of ``table (6, R, R, K)`` at direction (x, y, z) into
+    ``out (K,)`` (:func:`bilinear_taps`; the K axis last, so the four corner reads are
+    contiguous).  Weights ``(1 - fy)(1 - fx)``, ``(1 - fy) fx``, ``fy (1 - fx)``, ``fy fx``."""
+    face, u, v, _ = face_uv(x, y, z)
+    r0, c0, r1, c1, tx, ty = bilinear_taps(float(table.shape[2]), u, v)
+    w00 = (1.0 - ty) * (1.0 - tx)
+    w01 = (1.0 - ty) * tx
+    w10 = ty * (1.0 - tx)
+    w11 = ty * tx
+    for k in range(table.shape[3]):
+        out[k] = (w00 * table[face, r0, c0, k] + w01 * table[face, r0, c1, k]
+                  + w10 * table[face, r1, c0, k] + w11 * table[face, r1, c1, k])
+
+
+@nb.njit(cache=True, error_model="numpy")
+def directions_face_uv(d, face, u, v):
+    """:func:`face_uv` of directions ``d (M, 3)`` float64 into face (M,) int64, u, v (M,) float64."""
+    for i in range(d.shape[0]):
+        face[i], u[i], v[i], _ = face_uv(d[i, 0], d[i, 1], d[i, 2])
+
+
+@nb.njit(cache=True, error_model="numpy")
+def directions_index(d, r, out):
+    """:func:`texel_index` of directions ``d (M, 3)`` float64 on R x R faces into out (M,) int64."""
+    for i in range(d.shape[0]):
+        face, u, v, _ = face_uv(d[i, 0], d[i, 1], d[i, 2])
+        out[i] = texel_index(face, u, v, r)
+
+
+# ----------------------------------------------------------------------------- Haar
+
+@nb.njit(cache=True)
+def haar2d_inplace(face, tmp):
+    """Forward orthonormal non-standard Haar pyramid (``bake.haar`` layout) of one face
+    ``(R, R, C)`` float64 in place: axes 0 and 1 are the face, the C channels independent.
+    Every 2x2 block ``[[a, b], [c, d]]`` goes to ``(a + b + c + d) / 2`` (scaling),
+    ``(a - b + c - d) / 2``, ``(a + b - c - d) / 2``, ``(a - b - c + d) / 2``.
+    tmp: (R, R, C) scratch."""
+    nc = face.shape[2]
+    s = face.shape[0]
+    while s > 1:
+        h = s // 2
+        for i in range(h):
+            for j in range(h):
+                for ch in range(nc):
+                    a = face[2 * i, 2 * j, ch]
+                    b = face[2 * i, 2 * j + 1, ch]
+                    c = face[2 * i + 1, 2 * j, ch]
+                    d = face[2 * i + 1, 2 * j + 1, ch]
+                    tmp[i, j, ch] = (a + b + c + d) * 0.5
+                    tmp[i, h + j, ch] = (a - b + c - d) * 0.5
+                    tmp[h + i, j, ch] = (a + b - c - d) * 0.5
+                    tmp[h + i, h + j, ch] = (a - b - c + d) * 0.5
+        face[:s, :s, :] = tmp[:s, :s, :]
+        s = h
+
+
+@nb.njit(cache=True)
+def ihaar2d_inplace(face, tmp):
+    """Inverse of :func:`haar2d_inplace` on one face ``(R, R, C)`` in place; tmp (R, R, C) scratch."""
+    nc = face.shape[2]
+    r = face.shape[0]
+    s = 2
+    while s <= r:
+        h = s // 2
+        for i in range(h):
+            for j in range(h):
+                for ch in range(nc):
+                    lo = face[i, j, ch]
+                    hz = face[i, h + j, ch]
+                    vt = face[h + i, j, ch]
+                    dg = face[h + i, h + j, ch]
+                    tmp[2 * i, 2 * j, ch] = (lo + hz + vt + dg) * 0.5
+                    tmp[2 * i, 2 * j + 1, ch] = (lo - hz + vt - dg) * 0.5
+                    tmp[2 * i + 1, 2 * j, ch] = (lo + hz - vt - dg) * 0.5
+                    tmp[2 * i + 1, 2 * j + 1, ch] = (lo - hz - vt + dg) * 0.5
+        face[:s, :s, :] = tmp[:s, :s, :]
+        s *= 2
+
+
+@nb.njit(cache=True, parallel=True)
+def haar_faces(faces, inverse):
+    """:func:`haar2d_inplace` (or, with ``inverse``, :func:`ihaar2d_inplace`) of every face
+    of ``faces (m, R, R, C)`` float64 in place."""
+    for f in nb.prange(faces.shape[0]):
+        tmp = np.empty(faces.shape[1:])
+        if inverse:
+            ihaar2d_inplace(faces[f], tmp)
+        else:
+            haar2d_inplace(faces[f], tmp)
+
+
+# ----------------------------------------------------------------------------- top-k
+
+@nb.njit(cache=True, inline="always")
+def _worse(mag, a, b):
+    """Ranking of the top-k selection: larger magnitude first, then lower position."""
+    return mag[a] < mag[b] or (mag[a] == mag[b] and a > b)
+
+
+@nb.njit(cache=True)
+def top_k_select(mag, k, sel, positive_only=True):
+    """Positions of the ``k`` largest ``mag`` (1-D), ties to the lower position, into
+    ``sel[:m]`` in ascending order; returns m (= min(k, candidates)).
+
+    positive_only (default): entries with ``mag <= 0`` are never selected.  A binary min-heap on
+    the ranking (root: the worst kept entry): O(n log k), no copy of ``mag``.  The set
+    equals "every entry above the k-th largest value, then those equal to it in
+    position order".  sel: (>= min(k, n),) int64.
+    """
+    size = mag.shape[0]
+    k = min(k, size)
+    m = 0
+    for j in range(size):
+        if positive_only and mag[j] <= 0.0:
+            continue
+        if m < k:  # push j and sift up
+            pos = m
+            sel[pos] = j
+            m += 1
+            while pos > 0:
+                par = (pos - 1) >> 1
+                if not _worse(mag, sel[pos], sel[par]):
+                    break
+                sel[pos], sel[par] = sel[par], sel[pos]
+                pos = par
+        elif mag[j] > mag[sel[0]]:  # j is after every kept position: an equal value never wins
+            sel[0] = j
+            pos = 0
+            while True:
+                w = 2 * pos + 1
+                if w >= m:
+                    break
+                if w + 1 < m and _worse(mag, sel[w + 1], sel[w]):
+                    w += 1
+                if not _worse(mag, sel[w], sel[pos]):
+                    break
+                sel[pos], sel[w] = sel[w], sel[pos]
+                pos = w
+    sel[:m].sort()
+    return m
+
+
+@nb.njit(cache=True, parallel=True)
+def top_k_rows(mag, k, sel):
+    """:func:`top_k_select` of every row of ``mag (n, D)`` (all entries candidates) into
+    ``sel (n, min(k, D))`` int64."""
+    for i in nb.prange(mag.shape[0]):
+        top_k_select(mag[i], k, sel[i], False)
+
+
+def top_k_indices(mag: np.ndarray, k: int) -> np.ndarray:
+    """numpy front of :func:`top_k_select` (every entry a candidate): (n, D) -> (n, min(k, D))
+    int64 positions per row, ascending; ties to the lower position."""
+    m = np.ascontiguousarray(mag, dtype=np.float64)
+    flat = m.reshape(-1, m.shape[-1])
+    out = np.empty((flat.shape[0], max(min(int(k), flat.shape[1]), 0)), np.int64)
+    if out.size:
+        top_k_rows(flat, int(k), out)
+    return out.reshape(m.shape[:-1] + out.shape[-1:])
+
+
+# ----------------------------------------------------------------------------- Morton codes
+
+@nb.njit(cache=True, inline="always")
+def morton3(ix, iy, iz, bits):
+    """Morton code of integer cell coordinates (each < 2^bits): bit b of x, y, z at
+    3b + 2, 3b + 1, 3b (x the most significant of each triple)."""
+    code = 0
+    for b in range(bits - 1, -1, -1):
+        code = (code << 3) | (((ix >> b) & 1) << 2) | (((iy >> b) & 1) << 1) | ((iz >> b) & 1)
+    return code
+
+
+@nb.njit(cache=True)
+def morton_codes(p, lo, inv, bits):
+    """Morton codes (N,) int64 of points ``p (N, 3)``: cell ``int((p - lo) inv)`` per axis,
+    clamped to ``[0, 2^bits - 1]``; lo (3,), inv cells per unit length."""
+    n = p.shape[0]
+    out = np.empty(n, dtype=np.int64)
+    cells = (1 << bits) - 1
+    for i in range(n):
+        qx = min(max(int((p[i, 0] - lo[0]) * inv), 0), cells)
+        qy = min(max(int((p[i, 1] - lo[1]) * inv), 0), cells)
+        qz = min(max(int((p[i, 2] - lo[2]) * inv), 0), cells)
+        out[i] = morton3(qx, qy, qz, bits)
+    return out
+
+
+# ----------------------------------------------------------------------------- refraction
+
+@nb.njit(cache=True, inline="always")
+def refracted_cos(cos_i, inv_eta):
+    """cos of the refracted angle for incidence cosine ``cos_i`` into relative index
+    1 / ``inv_eta``: ``sqrt(max(0, 1 - (1 - cos_i^2) / eta^2))`` (0 past the critical angle)."""
+    return math.sqrt(max(0.0, 1.0 - (1.0 - cos_i * cos_i) * inv_eta * inv_eta))
+
+
+@nb.njit(cache=True, inline="always")
+def refract(dx, dy, dz, nx, ny, nz, cos_i, cos_t, inv_eta):
+    """Refracted direction of the outside direction d (unit, away from the surface, cosine
+    ``cos_i`` with the unit normal n): ``cos_t n + (d - cos_i n) / eta``, inside the medium
+    and continuing toward where d points (unit up to rounding; cos_t from :func:`refracted_cos`)."""
+    return (cos_t * nx + (dx - cos_i * nx) * inv_eta,
+            cos_t * ny + (dy - cos_i * ny) * inv_eta,
+            cos_t * nz + (dz - cos_i * nz) * inv_eta)
+
+
+# ----------------------------------------------------------------------------- lat-long
+
+def latlong_to_direction(theta: np.ndarray, phi: np.ndarray) -> np.ndarray:
+    """Unit directions ``(..., 3)`` float64 of polar angles ``theta`` (from +Y, rad) and
+    azimuths ``phi`` (rad; broadcast together): ``(sin phi sin theta, cos theta,
+    -cos phi sin theta)``."""
+    st, ct = np.sin(theta), np.cos(theta)
+    sp, cp = np.sin(phi), np.cos(phi)
+    return np.stack(np.broadcast_arrays(sp * st, ct, -cp * st), axis=-1)
+
+
+def direction_to_latlong(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(theta in [0, pi], phi in [0, 2 pi)) of unit directions ``(..., 3)``: the inverse of
+    :func:`latlong_to_direction`."""
+    d = np.asarray(d, dtype=np.float64)
+    theta = np.arccos(np.clip(d[..., 1], -1.0, 1.0))
+    phi = np.mod(np.arctan2(d[..., 0], -d[..., 2]), 2.0 * np.pi)
+    return theta, phi
