@@ -37,45 +37,13 @@ from numba import njit, prange
 
 from translume.assets.envmaps import Environment, load_environment
 from translume.bake import cubemap
+from translume.bake.spherical import face_coords, face_point, face_uv, latlong_to_direction, texel_index, top_k_select
 
-_FACE_TABLE = np.array(cubemap.FACE_TABLE, dtype=np.int64)
 _FACE_BASES = np.stack([cubemap.face_basis(f) for f in range(6)])
 #: Worst-case stretch of an angular footprint on a face plane (corner: sqrt(3 * 2)).
 _MAX_STRETCH = np.sqrt(6.0)
 #: Largest merged-pixel footprint (target texels) for interactive use / for reference results.
 FAST_FOOTPRINT, ACCURATE_FOOTPRINT = 1.0, 0.5
-
-
-@njit(cache=True, inline="always", error_model="numpy")
-def _face_uv(x, y, z, table):
-    """OpenGL major-axis face and (u, v, |ma|) with bake.cubemap's tie rule (lower axis wins)."""
-    ax, ay, az = abs(x), abs(y), abs(z)
-    axis = 0 if (ax >= ay and ax >= az) else (1 if ay >= az else 2)
-    d = (x, y, z)
-    ma = d[axis]
-    face = 2 * axis + (1 if ma < 0 else 0)
-    m = abs(ma)
-    inv = 1.0 / m  # same arithmetic as bake.cubemap.direction_to_face_uv, bit for bit
-    u = table[face, 3] * d[table[face, 2]] * inv
-    v = table[face, 5] * d[table[face, 4]] * inv
-    return face, u, v, m
-
-
-@njit(cache=True, inline="always", error_model="numpy")
-def _texel(face, u, v, res):
-    col = min(max(int((u + 1.0) * 0.5 * res), 0), res - 1)
-    row = min(max(int((v + 1.0) * 0.5 * res), 0), res - 1)
-    return (face * res + row) * res + col
-
-
-@njit(cache=True, error_model="numpy")
-def _direction_index(d, res, table):
-    """Flat texel index of directions (M, 3): same result as bake.cubemap.direction_to_index."""
-    out = np.empty(d.shape[0], np.int64)
-    for i in range(d.shape[0]):
-        face, u, v, _ = _face_uv(d[i, 0], d[i, 1], d[i, 2], table)
-        out[i] = _texel(face, u, v, res)
-    return out
 
 
 @njit(cache=True, inline="always", error_model="numpy")
@@ -97,29 +65,29 @@ def _mul(rot, a):
 
 
 @njit(cache=True, inline="always", error_model="numpy")
-def _extent2(t, face, u, v, m, table):
-    """Squared (du, dv) of a tangent vector t projected onto ``face`` at (u, v)."""
-    tm = t[table[face, 0]] * table[face, 1]
-    du = (table[face, 3] * t[table[face, 2]] - u * tm) / m
-    dv = (table[face, 5] * t[table[face, 4]] - v * tm) / m
+def _extent2(t, face, u, v, m):
+    """Squared (du, dv) of a tangent vector t projected onto ``face`` at (u, v), |ma| = m."""
+    ts, tt, tm = face_coords(face, t[0], t[1], t[2])
+    du = (ts - u * tm) / m
+    dv = (tt - v * tm) / m
     return du * du, dv * dv
 
 
 @njit(cache=True, error_model="numpy")
-def _bin(dirs, tan_a, tan_b, dw, power, rot, res, footprint, table, bases, acc):
+def _bin(dirs, tan_a, tan_b, dw, power, rot, res, footprint, acc):
     """Accumulate samples into acc (6 res^2, 8): S_rgb, W, Sb_rgb, Wb (see module docstring)."""
     half = 0.5 * res
     for i in range(dirs.shape[0]):
         x, y, z = _mul(rot, dirs[i])
-        face, u, v, m = _face_uv(x, y, z, table)
+        face, u, v, m = face_uv(x, y, z)
         if not footprint:
-            k = _texel(face, u, v, res)
+            k = texel_index(face, u, v, res)
             for c in range(3):
                 acc[k, c] += power[i, c]
             acc[k, 3] += dw[i]
             continue
-        ua, va = _extent2(_mul(rot, tan_a[i]), face, u, v, m, table)
-        ub, vb = _extent2(_mul(rot, tan_b[i]), face, u, v, m, table)
+        ua, va = _extent2(_mul(rot, tan_a[i]), face, u, v, m)
+        ub, vb = _extent2(_mul(rot, tan_b[i]), face, u, v, m)
         nx, x0, wx0, x1, wx1 = _split((u + 1.0) * half, min(np.sqrt(ua + ub) * half, 1.0))
         ny, y0, wy0, y1, wy1 = _split((v + 1.0) * half, min(np.sqrt(va + vb) * half, 1.0))
         boundary = nx * ny > 1
@@ -129,13 +97,11 @@ def _bin(dirs, tan_a, tan_b, dw, power, rot, res, footprint, table, bases, acc):
                 yy, wy = (y0, wy0) if jy == 0 else (y1, wy1)
                 uu, vv = xx / half - 1.0, yy / half - 1.0
                 if abs(uu) <= 1.0 and abs(vv) <= 1.0:
-                    k = _texel(face, uu, vv, res)
+                    k = texel_index(face, uu, vv, res)
                 else:  # this part lies across a face edge: re-bin its direction
-                    qx = uu * bases[face, 0, 0] + vv * bases[face, 1, 0] + bases[face, 2, 0]
-                    qy = uu * bases[face, 0, 1] + vv * bases[face, 1, 1] + bases[face, 2, 1]
-                    qz = uu * bases[face, 0, 2] + vv * bases[face, 1, 2] + bases[face, 2, 2]
-                    f2, u2, v2, _ = _face_uv(qx, qy, qz, table)
-                    k = _texel(f2, u2, v2, res)
+                    qx, qy, qz = face_point(face, uu, vv)
+                    f2, u2, v2, _ = face_uv(qx, qy, qz)
+                    k = texel_index(f2, u2, v2, res)
                 w = wx * wy
                 for c in range(3):
                     acc[k, c] += w * power[i, c]
@@ -174,21 +140,18 @@ def _texel_areas(res: int) -> np.ndarray:
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
-def _bin_parallel(dirs, tan_a, tan_b, dw, power, rot, res, footprint, table, bases, acc):
+def _bin_parallel(dirs, tan_a, tan_b, dw, power, rot, res, footprint, acc):
     """:func:`_bin` over ``acc.shape[0]`` slices of the samples at once, one accumulator each."""
     n = dirs.shape[0]
     parts = acc.shape[0]
     for p in prange(parts):
         lo = (n * p) // parts
         hi = (n * (p + 1)) // parts
-        _bin(dirs[lo:hi], tan_a[lo:hi], tan_b[lo:hi], dw[lo:hi], power[lo:hi], rot, res, footprint, table,
-             bases, acc[p])
+        _bin(dirs[lo:hi], tan_a[lo:hi], tan_b[lo:hi], dw[lo:hi], power[lo:hi], rot, res, footprint, acc[p])
 
 
-def direction_index(directions: np.ndarray, resolution: int) -> np.ndarray:
-    """Flat cube texel index of directions (..., 3); fast, equal to bake.cubemap.direction_to_index."""
-    d = np.ascontiguousarray(np.asarray(directions, dtype=np.float64).reshape(-1, 3))
-    return _direction_index(d, int(resolution), _FACE_TABLE).reshape(np.shape(directions)[:-1])
+#: Flat cube texel index of directions (..., 3) (bake.cubemap.direction_to_index, numba).
+direction_index = cubemap.direction_to_index
 
 
 def rotation_y(deg: float) -> np.ndarray:
@@ -243,7 +206,7 @@ def _equirect_samples(img: np.ndarray, resolution: int, max_footprint: float):
     def stack(*xyz):
         return np.stack(np.broadcast_arrays(*xyz), axis=-1).reshape(-1, 3)
 
-    dirs = stack(sp * st, ct, -cp * st)
+    dirs = latlong_to_direction(theta[:, None], phi[None, :]).reshape(-1, 3)
     tan_a = stack(sp * ct * dth, -st * dth, -cp * ct * dth)
     tan_b = stack(cp * st * dph, np.zeros((1, 1)), sp * st * dph)
     dw_row = dph * (np.cos(t_edges[:-1]) - np.cos(t_edges[1:]))
@@ -365,7 +328,7 @@ class LightingSource:
         parts = max(1, min(numba.get_num_threads() * 2, len(self.directions) // 4096))
         accs = np.zeros((parts, 6 * res * res, 8))
         _bin_parallel(self.directions, self.tangent_a, self.tangent_b, self.solid_angles, self.power, rot,
-                      res, bool(footprint), _FACE_TABLE, _FACE_BASES, accs)
+                      res, bool(footprint), accs)
         out = np.empty((6 * res * res, 3))
         empty = _finish_bins(accs, _texel_areas(res), out)
         if np.any(empty):
@@ -436,33 +399,17 @@ def top_terms(coeffs: np.ndarray, L: int, weights: np.ndarray | None = None) -> 
     return idx, c[idx]
 
 
-@njit(cache=True)
-def _top_ascending(imp, n):
-    thr = np.partition(imp, imp.shape[0] - n)[imp.shape[0] - n]
-    above = 0
-    for j in range(imp.shape[0]):
-        if imp[j] > thr:
-            above += 1
-    ties = n - above
-    out = np.empty(n, np.int64)
-    m = 0
-    for j in range(imp.shape[0]):
-        if imp[j] > thr or (imp[j] == thr and ties > 0):
-            if imp[j] == thr:
-                ties -= 1
-            out[m] = j
-            m += 1
-    return out
-
-
 def _top_set(imp: np.ndarray, L: int) -> np.ndarray:
-    """Ascending indices of the ``L`` largest ``imp``; at the threshold the lower indices."""
+    """Ascending indices of the ``L`` largest ``imp``; at the threshold the lower indices
+    (bake.spherical.top_k_select)."""
     n = min(max(int(L), 0), len(imp))
     if n == 0:
         return np.zeros(0, np.int64)
     if n == len(imp):
         return np.arange(n, dtype=np.int64)
-    return _top_ascending(imp, n)
+    out = np.empty(n, np.int64)
+    top_k_select(np.ascontiguousarray(imp, dtype=np.float64), n, out, False)
+    return out
 
 
 def top_terms_by_index(coeffs: np.ndarray, L: int, weights: np.ndarray | None = None) -> np.ndarray:

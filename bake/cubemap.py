@@ -24,18 +24,12 @@ from functools import lru_cache
 
 import numpy as np
 
-FACE_NAMES: tuple[str, ...] = ("+X", "-X", "+Y", "-Y", "+Z", "-Z")
+from .spherical import FACE_TABLE, directions_face_uv, directions_index
 
-#: For each face: (axis of ma, sign of ma, axis of sc, sign of sc, axis of tc, sign of tc),
-#: i.e. the OpenGL table  sc = sign_s * d[axis_s], tc = sign_t * d[axis_t], ma = d[axis_m].
-FACE_TABLE: tuple[tuple[int, int, int, int, int, int], ...] = (
-    (0, +1, 2, -1, 1, -1),  # +X: sc = -z, tc = -y
-    (0, -1, 2, +1, 1, -1),  # -X: sc = +z, tc = -y
-    (1, +1, 0, +1, 2, +1),  # +Y: sc = +x, tc = +z
-    (1, -1, 0, +1, 2, -1),  # -Y: sc = +x, tc = -z
-    (2, +1, 0, +1, 1, -1),  # +Z: sc = +x, tc = -y
-    (2, -1, 0, -1, 1, -1),  # -Z: sc = -x, tc = -y
-)
+FACE_NAMES: tuple[str, ...] = ("+X", "-X", "+Y", "-Y", "+Z", "-Z")
+__all__ = ["FACE_NAMES", "FACE_TABLE", "box_downsample", "direction_to_face_uv", "direction_to_index",
+           "direction_to_texel", "face_basis", "hemisphere_mask", "subtexel_directions", "texel_directions",
+           "texel_solid_angles", "uv_to_direction"]
 
 
 def face_basis(face: int) -> np.ndarray:
@@ -106,44 +100,42 @@ def texel_solid_angles(resolution: int) -> np.ndarray:
     return _texel_solid_angles(int(resolution))
 
 
+def _flat_directions(d: np.ndarray) -> tuple[np.ndarray, tuple[int, ...]]:
+    d = np.asarray(d, dtype=np.float64)
+    if d.shape[-1:] != (3,):
+        raise ValueError(f"directions must have shape (..., 3), got {d.shape}")
+    return np.ascontiguousarray(d.reshape(-1, 3)), d.shape[:-1]
+
+
 def direction_to_face_uv(d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Map directions ``(..., 3)`` to ``(face, u, v)`` with the OpenGL major-axis rule.
+    """Map directions ``(..., 3)`` to ``(face, u, v)`` with the OpenGL major-axis rule
+    (:func:`bake.spherical.face_uv`): face int64, u and v float64 in [-1, 1], each ``(...)``.
 
     Ties between axes go to the lower axis (x before y before z), as in the
     OpenGL specification's selection order.
     """
-    d = np.asarray(d, dtype=np.float64)
-    a = np.abs(d)
-    axis = np.where((a[..., 0] >= a[..., 1]) & (a[..., 0] >= a[..., 2]), 0,
-                    np.where(a[..., 1] >= a[..., 2], 1, 2))
-    ma = np.take_along_axis(d, axis[..., None], axis=-1)[..., 0]
-    face = 2 * axis + (ma < 0)
-    u = np.empty(d.shape[:-1])
-    v = np.empty(d.shape[:-1])
-    for f in range(6):
-        m = face == f
-        if not np.any(m):
-            continue
-        am, sm, asx, ss, at, st = FACE_TABLE[f]
-        dm = d[m]
-        inv = 1.0 / np.abs(dm[:, am])
-        u[m] = ss * dm[:, asx] * inv
-        v[m] = st * dm[:, at] * inv
-    return face.astype(np.int64), u, v
+    flat, lead = _flat_directions(d)
+    face = np.empty(len(flat), np.int64)
+    u = np.empty(len(flat))
+    v = np.empty(len(flat))
+    directions_face_uv(flat, face, u, v)
+    return face.reshape(lead), u.reshape(lead), v.reshape(lead)
 
 
 def direction_to_texel(d: np.ndarray, resolution: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Texel ``(face, row, col)`` containing each direction ``(..., 3)``."""
-    face, u, v = direction_to_face_uv(d)
-    col = np.clip(((u + 1.0) * 0.5 * resolution).astype(np.int64), 0, resolution - 1)
-    row = np.clip(((v + 1.0) * 0.5 * resolution).astype(np.int64), 0, resolution - 1)
-    return face, row, col
+    """Texel ``(face, row, col)`` containing each direction ``(..., 3)``, int64 each."""
+    idx = direction_to_index(d, resolution)
+    r = int(resolution)
+    return idx // (r * r), idx // r % r, idx % r
 
 
 def direction_to_index(d: np.ndarray, resolution: int) -> np.ndarray:
-    """Flat texel index ``face * R^2 + row * R + col`` for directions ``(..., 3)``."""
-    face, row, col = direction_to_texel(d, resolution)
-    return (face * resolution + row) * resolution + col
+    """Flat texel index ``face * R^2 + row * R + col`` (int64) for directions ``(..., 3)``
+    (:func:`bake.spherical.texel_index`)."""
+    flat, lead = _flat_directions(d)
+    out = np.empty(len(flat), np.int64)
+    directions_index(flat, int(resolution), out)
+    return out.reshape(lead)
 
 
 def box_downsample(cube: np.ndarray, factor: int = 2) -> np.ndarray:

@@ -18,11 +18,16 @@ Coarse levels: the first ``R/2 x R/2`` block of a face holds the transform of
 the 2x2-*summed* face divided by 2; so a transport vector ``T16`` tabulated at
 16x16 maps onto the 32x32 basis as ``haar2d(T16) / 2`` at indices
 ``face * 1024 + row * 32 + col`` (``row, col < 16``), and zero elsewhere.
+
+The transforms are the numba face kernels of :mod:`bake.spherical` (the one
+implementation the bake and relight kernels inline); this module is their numpy front.
 """
 
 from __future__ import annotations
 
 import numpy as np
+
+from .spherical import haar_faces
 
 
 def _check_square(a: np.ndarray) -> int:
@@ -32,50 +37,25 @@ def _check_square(a: np.ndarray) -> int:
     return r
 
 
+def _transform(x: np.ndarray, inverse: bool) -> np.ndarray:
+    out = np.array(x, dtype=np.float64, order="C", copy=True)
+    r = _check_square(out)
+    haar_faces(out.reshape(-1, r, r, 1), inverse)  # a view: the faces of ``out`` in place
+    return out
+
+
 def haar2d(x: np.ndarray) -> np.ndarray:
-    """Forward orthonormal non-standard Haar transform over the last two axes.
+    """Forward orthonormal non-standard Haar transform over the last two axes
+    (:func:`bake.spherical.haar2d_inplace` per face).
 
     x : (..., R, R) float; returns a new float64 array of the same shape.
     """
-    out = np.array(x, dtype=np.float64, copy=True)
-    s = _check_square(out)
-    while s > 1:
-        blk = out[..., :s, :s]
-        a = blk[..., 0::2, 0::2]
-        b = blk[..., 0::2, 1::2]
-        c = blk[..., 1::2, 0::2]
-        d = blk[..., 1::2, 1::2]
-        h = s // 2
-        new = np.empty_like(blk)
-        new[..., :h, :h] = (a + b + c + d) * 0.5
-        new[..., :h, h:] = (a - b + c - d) * 0.5
-        new[..., h:, :h] = (a + b - c - d) * 0.5
-        new[..., h:, h:] = (a - b - c + d) * 0.5
-        out[..., :s, :s] = new
-        s = h
-    return out
+    return _transform(x, False)
 
 
 def ihaar2d(c: np.ndarray) -> np.ndarray:
-    """Inverse of :func:`haar2d` over the last two axes."""
-    out = np.array(c, dtype=np.float64, copy=True)
-    r = _check_square(out)
-    s = 2
-    while s <= r:
-        h = s // 2
-        blk = out[..., :s, :s]
-        lo = blk[..., :h, :h]
-        hz = blk[..., :h, h:]
-        vt = blk[..., h:, :h]
-        dg = blk[..., h:, h:]
-        new = np.empty_like(blk)
-        new[..., 0::2, 0::2] = (lo + hz + vt + dg) * 0.5
-        new[..., 0::2, 1::2] = (lo - hz + vt - dg) * 0.5
-        new[..., 1::2, 0::2] = (lo + hz - vt - dg) * 0.5
-        new[..., 1::2, 1::2] = (lo - hz - vt + dg) * 0.5
-        out[..., :s, :s] = new
-        s *= 2
-    return out
+    """Inverse of :func:`haar2d` over the last two axes (:func:`bake.spherical.ihaar2d_inplace`)."""
+    return _transform(c, True)
 
 
 def haar_cube(cube: np.ndarray) -> np.ndarray:

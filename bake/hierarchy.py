@@ -26,8 +26,9 @@ import numba as nb
 import numpy as np
 
 from .profiles import oriented_scalar, slab_disk_scalar
+from .spherical import morton_codes, top_k_select
 
-MAX_LEVEL = 10  # Morton bits per axis
+MAX_LEVEL = 10  # Morton bits per axis (bake.spherical.morton_codes)
 TABLE_SIZE = 8192
 #: Oriented profiles: a cluster is used only if its mean normal is at least this long.
 ORIENTED_COHERENCE = 0.7
@@ -111,23 +112,6 @@ def profile_table(profile, r_max: float, size: int = TABLE_SIZE) -> np.ndarray:
 
 
 @nb.njit(cache=True)
-def _morton(p: np.ndarray, lo: np.ndarray, inv: float) -> np.ndarray:
-    n = p.shape[0]
-    out = np.empty(n, dtype=np.int64)
-    cells = (1 << MAX_LEVEL) - 1
-    for i in range(n):
-        code = 0
-        q = np.empty(3, dtype=np.int64)
-        for a in range(3):
-            c = int((p[i, a] - lo[a]) * inv)
-            q[a] = min(max(c, 0), cells)
-        for b in range(MAX_LEVEL - 1, -1, -1):
-            code = (code << 3) | (((q[0] >> b) & 1) << 2) | (((q[1] >> b) & 1) << 1) | ((q[2] >> b) & 1)
-        out[i] = code
-    return out
-
-
-@nb.njit(cache=True)
 def _build_topology(codes: np.ndarray, leaf_size: int):
     n = codes.shape[0]
     cap = (MAX_LEVEL + 1) * n + 1
@@ -167,33 +151,22 @@ def _build_topology(codes: np.ndarray, leaf_size: int):
 
 @nb.njit(cache=True)
 def _select(acc, touched, nt, k, out_idx, out_val, mags):
-    """Write the k largest (sum of squares over channels) touched entries, sorted by index."""
+    """Write the k largest (sum of squares over channels) touched entries, sorted by index
+    (ties to the earlier touched; :func:`bake.spherical.top_k_select`)."""
     nc = acc.shape[1]
     for j in range(nt):
         m = 0.0
         for c in range(nc):
             m += acc[touched[j], c] * acc[touched[j], c]
         mags[j] = m
-    if nt <= k:
-        sel = np.sort(touched[:nt])
-    else:
-        thr = np.partition(mags[:nt], nt - k)[nt - k]
-        tmp = np.empty(k, dtype=np.int64)
-        m = 0
-        for j in range(nt):
-            if mags[j] > thr and m < k:
-                tmp[m] = touched[j]
-                m += 1
-        for j in range(nt):
-            if mags[j] == thr and m < k:
-                tmp[m] = touched[j]
-                m += 1
-        sel = np.sort(tmp[:m])
-    for j in range(sel.shape[0]):
+    pos = np.empty(min(k, nt), dtype=np.int64)
+    n = top_k_select(mags[:nt], k, pos, False)
+    sel = np.sort(touched[pos[:n]])
+    for j in range(n):
         out_idx[j] = sel[j]
         for c in range(nc):
             out_val[j, c] = acc[sel[j], c]
-    return sel.shape[0]
+    return n
 
 
 @nb.njit(cache=True)
@@ -283,7 +256,7 @@ def build_octree(points: np.ndarray, areas: np.ndarray, offsets: np.ndarray, ind
     points = np.ascontiguousarray(points, dtype=np.float64)
     lo_c = points.min(axis=0)
     extent = float((points.max(axis=0) - lo_c).max()) or 1.0
-    codes = _morton(points, lo_c, (1 << MAX_LEVEL) / (extent * (1 + 1e-9)))
+    codes = morton_codes(points, lo_c, (1 << MAX_LEVEL) / (extent * (1 + 1e-9)), MAX_LEVEL)
     order = np.argsort(codes, kind="stable")
     lo, hi, child0, nchild = _build_topology(codes[order], leaf_size)
     nrm_s = (np.zeros_like(points) if normals is None
@@ -383,35 +356,17 @@ def _add_near(acc, near, near_rw, near_side, near_depth, nnear, areas, s_off, s_
 
 
 @nb.njit(cache=True)
-def _select_dense(acc, nc, k, out_idx, out_val, mags, cand):
-    """Top-k (sum of squares over channels) nonzero entries of a dense (size * nc) accumulator."""
+def _select_dense(acc, nc, k, out_idx, out_val, mags):
+    """Top-k (sum of squares over channels) nonzero entries of a dense (size * nc) accumulator
+    into out_idx[:n] (ascending) and out_val[:n]; returns n.  mags: (size,) scratch."""
     size = acc.shape[0] // nc
-    n = 0
     for j in range(size):
         m = 0.0
         for c in range(nc):
             a = acc[j * nc + c]
             m += a * a
-        if m > 0.0:
-            mags[n] = m
-            cand[n] = j
-            n += 1
-    if n > k:
-        thr = np.partition(mags[:n], n - k)[n - k]
-        m = 0
-        for j in range(n):  # strictly larger first, then ties, in index order
-            if mags[j] > thr:
-                out_idx[m] = cand[j]
-                m += 1
-        for j in range(n):
-            if mags[j] == thr and m < k:
-                out_idx[m] = cand[j]
-                m += 1
-        n = m
-        out_idx[:n].sort()
-    else:
-        for e in range(n):
-            out_idx[e] = cand[e]
+        mags[j] = m
+    n = top_k_select(mags, k, out_idx, True)
     for e in range(n):
         for c in range(nc):
             out_val[e, c] = acc[out_idx[e] * nc + c]
@@ -433,7 +388,6 @@ def _evaluate(x, xn, points, snrm, areas, s_off, s_idx, s_val, order, lo, hi, ch
     for ck in nb.prange(nchunks):
         acc = np.zeros(size * nc, dtype=np.float32)
         mags = np.empty(size)
-        cand = np.empty(size, dtype=np.int64)
         stack = np.empty(8 * (MAX_LEVEL + 2) + 64, dtype=np.int64)
         near = np.empty(NEAR_CAPACITY, dtype=np.int64)
         near_rw = np.empty((NEAR_CAPACITY, 3))
@@ -512,7 +466,7 @@ def _evaluate(x, xn, points, snrm, areas, s_off, s_idx, s_val, order, lo, hi, ch
                 _add_near(acc, near, near_rw, near_side, near_depth, nnear, areas, s_off, s_idx, s_val,
                           near_r2, near_w, packed, kind_code)
             visited[v] = nvis
-            out_n[v] = _select_dense(acc, nc, terms, out_idx[v], out_val[v], mags, cand)
+            out_n[v] = _select_dense(acc, nc, terms, out_idx[v], out_val[v], mags)
     return out_n, out_idx, out_val, visited
 
 

@@ -4,11 +4,10 @@
   upper-hemisphere texel masks into one Embree ray batch and the occlusion flags
   back into packed visibility bits (the numpy fancy-indexing version costs about as
   much as the ray casting itself at 10^8 rays).
-* :func:`cube_lookup`: bilinear within-face lookup of a ``(K, 6, R, R)`` table,
-  identical to :meth:`bake.phase.PhaseFactors.light_weights`.
 * :func:`single_kernel`: per vertex, the K x RGB single-scattering transport cubes
   and the colourless baseline cube at 6 x 16 x 16, their Haar transforms and the
-  shared top-k selection.
+  top-k selection (the cube lookup, Haar, top-k and refraction are
+  :mod:`bake.spherical`'s).
 
 Packed visibility: ``np.packbits`` of the row-major ``(6, R, R)`` bool cube, i.e.
 texel ``j = face R^2 + row R + col`` is bit ``7 - j % 8`` of byte ``j // 8``.
@@ -21,10 +20,12 @@ import math
 import numba as nb
 import numpy as np
 
-from .cubemap import FACE_TABLE
 from .profiles import fresnel_transmittance_scalar
+from .spherical import (FACE_TABLE, cube_lookup as _cube_lookup, fine_index, haar2d_inplace, refract, refracted_cos,
+                        top_k_select)
 
-#: FACE_TABLE as an int64 array (6, 6) for the kernels.
+#: FACE_TABLE as an int64 array (6, 6): the ``face_table`` argument of :func:`single_kernel`
+#: (unused there now: the face table is :mod:`bake.spherical`'s branches).
 FACE_TABLE_ARRAY = np.array(FACE_TABLE, dtype=np.int64)
 
 
@@ -67,140 +68,10 @@ def scatter_occlusions(mask, offsets, occluded, packed):
                 m += 1
 
 
-@nb.njit(cache=True, error_model="numpy")
 def cube_lookup(table, face_table, x, y, z, out):
-    """Bilinear within-face lookup of ``table (6, R, R, K)`` at direction (x, y, z) into ``out (K,)``.
-
-    (The K axis is last so that the four corner reads are contiguous.)
-
-    Same face rule (ties to the lower axis), texel-centre convention and border
-    clamping as :func:`bake.phase.cube_table_lookup`.
-    """
-    ax, ay, az = abs(x), abs(y), abs(z)
-    if ax >= ay and ax >= az:
-        axis = 0
-        ma = x
-    elif ay >= az:
-        axis = 1
-        ma = y
-    else:
-        axis = 2
-        ma = z
-    face = 2 * axis + (1 if ma < 0.0 else 0)
-    d0 = x
-    d1 = y
-    d2 = z
-    am = face_table[face, 0]
-    asx = face_table[face, 2]
-    ss = face_table[face, 3]
-    at = face_table[face, 4]
-    st = face_table[face, 5]
-    dm = d0 if am == 0 else (d1 if am == 1 else d2)
-    ds = d0 if asx == 0 else (d1 if asx == 1 else d2)
-    dt = d0 if at == 0 else (d1 if at == 1 else d2)
-    inv = 1.0 / abs(dm)
-    u = ss * ds * inv
-    v = st * dt * inv
-    r = table.shape[2]
-    fx = min(max((u + 1.0) * 0.5 * r - 0.5, 0.0), r - 1.0)
-    fy = min(max((v + 1.0) * 0.5 * r - 0.5, 0.0), r - 1.0)
-    c0 = min(int(math.floor(fx)), r - 1)
-    r0 = min(int(math.floor(fy)), r - 1)
-    c1 = min(c0 + 1, r - 1)
-    r1 = min(r0 + 1, r - 1)
-    tx = fx - c0
-    ty = fy - r0
-    w00 = (1.0 - ty) * (1.0 - tx)
-    w01 = (1.0 - ty) * tx
-    w10 = ty * (1.0 - tx)
-    w11 = ty * tx
-    for k in range(table.shape[3]):
-        out[k] = (w00 * table[face, r0, c0, k] + w01 * table[face, r0, c1, k]
-                  + w10 * table[face, r1, c0, k] + w11 * table[face, r1, c1, k])
-
-
-@nb.njit(cache=True)
-def _worse(mag, a, b):
-    """Ranking used by the top-k selection: larger magnitude first, then lower index."""
-    return mag[a] < mag[b] or (mag[a] == mag[b] and a > b)
-
-
-@nb.njit(cache=True)
-def top_k_select(mag, k, sel):
-    """Indices of the ``k`` largest ``mag`` into ``sel[:m]`` in ascending index order; returns m.
-
-    Ties go to the lower index; zero (or negative) magnitudes are never selected.  A
-    binary min-heap on the ranking, so O(size log k) and no copy of ``mag``.
-    """
-    size = mag.shape[0]
-    k = min(k, size)
-    m = 0
-    for j in range(size):
-        if mag[j] <= 0.0:
-            continue
-        if m < k:
-            # push j and sift up (root = worst kept entry)
-            pos = m
-            sel[pos] = j
-            m += 1
-            while pos > 0:
-                par = (pos - 1) >> 1
-                if _worse(mag, sel[pos], sel[par]):
-                    t = sel[pos]
-                    sel[pos] = sel[par]
-                    sel[par] = t
-                    pos = par
-                else:
-                    break
-        elif mag[j] > mag[sel[0]]:  # j > every kept index, so equal magnitude never wins
-            sel[0] = j
-            pos = 0
-            while True:
-                lc = 2 * pos + 1
-                if lc >= m:
-                    break
-                w = lc
-                rc = lc + 1
-                if rc < m and _worse(mag, sel[rc], sel[lc]):
-                    w = rc
-                if _worse(mag, sel[w], sel[pos]):
-                    t = sel[pos]
-                    sel[pos] = sel[w]
-                    sel[w] = t
-                    pos = w
-                else:
-                    break
-    sel[:m].sort()
-    return m
-
-
-@nb.njit(cache=True)
-def haar_face_vec(face, tmp):
-    """Orthonormal non-standard Haar (``bake.haar`` layout) of one face ``(R, R, C)``, in place.
-
-    The transform acts on axes 0 and 1; the last axis holds C independent channels.
-    tmp : (R, R, C) scratch.
-    """
-    nc = face.shape[2]
-    s = face.shape[0]
-    while s > 1:
-        h = s // 2
-        for i in range(h):
-            for j in range(h):
-                for c in range(nc):
-                    a = face[2 * i, 2 * j, c]
-                    b = face[2 * i, 2 * j + 1, c]
-                    cc = face[2 * i + 1, 2 * j, c]
-                    d = face[2 * i + 1, 2 * j + 1, c]
-                    tmp[i, j, c] = (a + b + cc + d) * 0.5
-                    tmp[i, h + j, c] = (a - b + cc - d) * 0.5
-                    tmp[h + i, j, c] = (a + b - cc - d) * 0.5
-                    tmp[h + i, h + j, c] = (a - b - cc + d) * 0.5
-        for i in range(s):
-            for j in range(s):
-                for c in range(nc):
-                    face[i, j, c] = tmp[i, j, c]
-        s = h
+    """:func:`bake.spherical.cube_lookup` (``face_table`` is ignored: kept for callers that pass
+    :data:`FACE_TABLE_ARRAY`)."""
+    _cube_lookup(table, x, y, z, out)
 
 
 #: Nodes of the per-vertex depth-integral table over cos_t (linear interpolation).
@@ -299,7 +170,7 @@ def single_kernel(vis_bits, normals, thickness, dirs, dw, face_table, light, eta
                     if cos_i <= 0.0:
                         continue
                     bface[row, col, 0] = cos_i * dw[f, row, col]
-                    cos_t = math.sqrt(max(0.0, 1.0 - (1.0 - cos_i * cos_i) * inv_eta * inv_eta))
+                    cos_t = refracted_cos(cos_i, inv_eta)
                     if cos_t <= 0.0:
                         continue
                     w0 = fresnel_transmittance_scalar(eta, cos_i) * dw[f, row, col]
@@ -317,15 +188,13 @@ def single_kernel(vis_bits, normals, thickness, dirs, dw, face_table, light, eta
                                 acc += a[c, i] * math.exp(-sigma_t[c] * s[i] * inv_t)
                             dep[c] = acc * sigma_s[c] * w0
                     # refracted light direction (inside, pointing back toward the light)
-                    rx = cos_t * nx + (dx - cos_i * nx) * inv_eta
-                    ry = cos_t * ny + (dy - cos_i * ny) * inv_eta
-                    rz = cos_t * nz + (dz - cos_i * nz) * inv_eta
-                    cube_lookup(light, face_table, rx, ry, rz, g)
+                    rx, ry, rz = refract(dx, dy, dz, nx, ny, nz, cos_i, cos_t, inv_eta)
+                    _cube_lookup(light, rx, ry, rz, g)
                     for k in range(nk):
                         for c in range(3):
                             face[row, col, k * 3 + c] = g[k] * dep[c]
-            haar_face_vec(face, tmp)
-            haar_face_vec(bface, btmp)
+            haar2d_inplace(face, tmp)
+            haar2d_inplace(bface, btmp)
             for row in range(r):
                 for col in range(r):
                     e = 0.0
@@ -340,9 +209,7 @@ def single_kernel(vis_bits, normals, thickness, dirs, dw, face_table, light, eta
         m = top_k_select(mag, kk, sel)
         for e in range(m):
             j = sel[e]
-            fc = j // (r * r)
-            rem = j - fc * r * r
-            out_idx[v, e] = (fc * fine_res + rem // r) * fine_res + rem % r
+            out_idx[v, e] = fine_index(j, r, fine_res)
             for col in range(kc):
                 out_val[v, e, col] = flat[j, col] * to_fine
         out_n[v] = m
@@ -352,9 +219,7 @@ def single_kernel(vis_bits, normals, thickness, dirs, dw, face_table, light, eta
         m = top_k_select(bmag, bk, bsel)
         for e in range(m):
             j = bsel[e]
-            fc = j // (r * r)
-            rem = j - fc * r * r
-            bl_idx[v, e] = (fc * fine_res + rem // r) * fine_res + rem % r
+            bl_idx[v, e] = fine_index(j, r, fine_res)
             bl_val[v, e] = blf[j] * to_fine
         bl_n[v] = m
     return out_n, out_idx, out_val, bl_n, bl_idx, bl_val

@@ -48,14 +48,17 @@ def park_fast(park):
     return lg.LightingSource.from_environment(park, 32)
 
 
-def test_direction_index_matches_bake():
+def test_direction_index_against_the_independent_gl_table():
     rng = np.random.default_rng(0)
-    d = rng.normal(size=(20000, 3))
+    d = rng.normal(size=(4000, 3))
     ties = np.array([[1, 1, 0], [1, 1, 1], [0, 1, 1], [-1, -1, 0], [1, 0, 0], [0, 0, -1], [-1, 1, -1]], float)
-    edges = cubemap.uv_to_direction(2, np.linspace(-1, 1, 33), np.full(33, 0.5))
-    d = np.concatenate([d, ties, edges])
+    d = np.concatenate([d, ties])  # (directions on texel edges round either way in gl_texel)
     for res in (1, 16, 32):
-        np.testing.assert_array_equal(lg.direction_index(d, res), cubemap.direction_to_index(d, res))
+        want = []
+        for x in d:
+            (face, row, col), _ = gl_texel(x, res)
+            want.append((face * res + min(row, res - 1)) * res + min(col, res - 1))
+        np.testing.assert_array_equal(lg.direction_index(d, res), want)
 
 
 @pytest.mark.parametrize("env", [em.make_white(4), em.make_white(16), em.make_white(64),
@@ -291,13 +294,15 @@ def test_benchmark_rotation_reports_timings():
     assert set(result) == {"fast", "accurate"} and all(v["median_ms"] > 0 for v in result.values())
 
 
-def test_top_terms_by_index_is_the_same_selection():
-    """The engine's fast selection (ascending indices) against top_terms, with ties and weights."""
+def test_top_terms_by_index_is_the_brute_force_selection():
+    """The engine's fast selection (ascending indices) against a stable argsort, with ties and weights."""
     rng = np.random.default_rng(0)
     for trial in range(60):
         c = rng.random((6144, 3)) if trial % 3 else np.round(rng.random((6144, 3)) * 4) / 4  # many ties
         w = rng.random(6144) if trial % 2 else None
         n = int(rng.integers(1, 6145))
-        idx, _ = lg.top_terms(c, n, w)
+        imp = (c * c).sum(1) * (1.0 if w is None else w)
+        want = np.sort(np.argsort(-imp, kind="stable")[:n])
         got = lg.top_terms_by_index(c, n, w)
-        assert len(got) == n and np.array_equal(np.sort(idx), got), trial
+        assert np.array_equal(got, want), trial
+        np.testing.assert_array_equal(np.sort(lg.top_terms(c, n, w)[0]), want)
