@@ -1,16 +1,7 @@
 """Irradiance transport vectors and their compression (wavelets, top-k, square-root quantisation).
 
-A *sparse vector set* is stored CSR-style (see ``docs/cache-format.md``):
-
-    offsets : (n + 1,) int64     row i owns entries offsets[i]:offsets[i+1]
-    index   : (nnz,) uint16      flat wavelet coefficient index (face * R^2 + row * R + col)
-    q       : (nnz,) or (nnz, C) int8   quantised values (square-root code)
-    scale   : (n,) or (n, C) float32    per-row (per-channel) scale; value = q * |q| * scale
-              or (n, 3C) for *colour-factored* vectors: column 3c + ch of an entry is
-              q[:, c] * |q[:, c]| * scale[row, 3c + ch] (one colourless code per column
-              c, the colour in the per-row scales; :func:`pack_colour_factored`)
-
-Indices within a row are sorted ascending.
+A *sparse vector set* (:class:`bake.sparse.SparseVectors`, re-exported here) is stored
+CSR-style; its layout is in :mod:`bake.sparse`.
 
 The quantiser (:func:`quantise`) is a square-root compander: ``q = round(sqrt(|v| /
 scale))`` with the sign of ``v`` and ``scale = peak / m^2`` (``m`` = 127 at 8 bits),
@@ -24,11 +15,17 @@ kernels, and per-row linear, so the scales are applied once per vertex.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 from .cubemap import texel_directions, texel_solid_angles
+from .sparse import SparseVectors, decode, qmax
+from .spherical import top_k_indices
+from .transport_kernels import colour_gram, colour_project, pack_sparse_parallel
+from .wavelet import transport_coefficients
+
+__all__ = ["SparseVectors", "allocate_terms", "compress_transport", "concat_sparse", "decode", "factor_colour",
+           "fresnel_transmittance", "irradiance_transport", "irradiance_weights", "pack_colour_factored",
+           "pack_factored", "pack_sparse", "qmax", "quantise", "top_k"]
 
 
 def fresnel_transmittance(eta: float, cos_i: np.ndarray) -> np.ndarray:
@@ -57,72 +54,6 @@ def irradiance_transport(visibility: np.ndarray, normals: np.ndarray, eta: float
     """
     r = visibility.shape[-1]
     return irradiance_weights(normals, r, eta) * visibility
-
-
-@dataclass(frozen=True)
-class SparseVectors:
-    """Quantised sparse vectors in the CSR layout described in the module docstring."""
-
-    offsets: np.ndarray
-    index: np.ndarray
-    q: np.ndarray
-    scale: np.ndarray
-    bits: int
-    size: int  # length of the dense vectors (6 R^2)
-
-    @property
-    def rows(self) -> int:
-        return len(self.offsets) - 1
-
-    @property
-    def nnz(self) -> int:
-        return int(self.offsets[-1])
-
-    @property
-    def factored(self) -> bool:
-        """Colour-factored: three scale columns per code column (module docstring)."""
-        return self.q.ndim == 2 and self.scale.ndim == 2 and self.scale.shape[1] == 3 * self.q.shape[1]
-
-    def values(self) -> np.ndarray:
-        """Dequantised values, (nnz,) or (nnz, C) float32 (C = scale columns)."""
-        row = np.repeat(np.arange(self.rows), np.diff(self.offsets))
-        code = decode(self.q)
-        if self.factored:
-            code = np.repeat(code, 3, axis=1)
-        return code * self.scale[row]
-
-    def dense(self, rows: slice | None = None) -> np.ndarray:
-        """Dense float64 copy, (n, size) or (n, size, C)."""
-        rows = rows or slice(0, self.rows)
-        lo, hi, _ = rows.indices(self.rows)
-        a, b = self.offsets[lo], self.offsets[hi]
-        vals = self.values()[a:b].astype(np.float64)
-        row = np.repeat(np.arange(hi - lo), np.diff(self.offsets[lo:hi + 1]))
-        out = np.zeros((hi - lo, self.size) + self.scale.shape[1:])
-        out[row, self.index[a:b].astype(np.int64)] = vals
-        return out
-
-    def arrays(self, prefix: str) -> dict[str, np.ndarray]:
-        return {f"{prefix}_offsets": self.offsets, f"{prefix}_index": self.index,
-                f"{prefix}_q": self.q, f"{prefix}_scale": self.scale}
-
-    @classmethod
-    def from_arrays(cls, arrays: dict[str, np.ndarray], prefix: str, bits: int, size: int) -> "SparseVectors":
-        return cls(arrays[f"{prefix}_offsets"], arrays[f"{prefix}_index"], arrays[f"{prefix}_q"],
-                   arrays[f"{prefix}_scale"], bits, size)
-
-
-def qmax(bits: int) -> int:
-    """Largest quantised magnitude for signed ``bits``-bit values (6 -> 31, 7 -> 63, 8 -> 127)."""
-    if bits not in (6, 7, 8):
-        raise ValueError(f"--bits must be 6, 7 or 8, got {bits}")
-    return (1 << (bits - 1)) - 1
-
-
-def decode(q: np.ndarray) -> np.ndarray:
-    """Square-root code -> value in units of the row scale: ``q |q|`` as float32."""
-    x = np.asarray(q, dtype=np.float32)
-    return x * np.abs(x)
 
 
 def quantise(values: np.ndarray, bits: int, rng: np.random.Generator | None) -> tuple[np.ndarray, np.ndarray]:
@@ -155,18 +86,14 @@ def quantise(values: np.ndarray, bits: int, rng: np.random.Generator | None) -> 
 
 
 def top_k(coeffs: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """Indices (sorted ascending) and values of the ``k`` largest-magnitude entries per row.
+    """Indices (sorted ascending) and values of the ``k`` largest-magnitude entries per row
+    (:func:`bake.spherical.top_k_select`: ties to the lower index).
 
     coeffs : (n, D) or (n, D, C); magnitude is the sum of squares over channels.
     Returns idx (n, k) int64 and vals (n, k) or (n, k, C).
     """
     mag = coeffs * coeffs if coeffs.ndim == 2 else (coeffs * coeffs).sum(axis=2)
-    k = min(k, mag.shape[1])
-    if k < mag.shape[1]:
-        idx = np.argpartition(-mag, k - 1, axis=1)[:, :k]
-    else:
-        idx = np.broadcast_to(np.arange(mag.shape[1]), mag.shape).copy()
-    idx.sort(axis=1)
+    idx = top_k_indices(mag, k)
     vals = np.take_along_axis(coeffs, idx if coeffs.ndim == 2 else idx[:, :, None], axis=1)
     return idx, vals
 
@@ -197,8 +124,6 @@ def factor_colour(vals: np.ndarray, groups: int, with_error: bool = False):
     n, k, cols = v.shape
     if cols != 3 * groups:
         raise ValueError(f"expected {3 * groups} columns (groups x RGB), got {cols}")
-    from .transport_kernels import colour_gram, colour_project
-
     gram = colour_gram(v, groups)             # (n, groups, 3, 3)
     lam, vec = np.linalg.eigh(gram)           # ascending eigenvalues
     c = vec[..., :, -1]                        # (n, groups, 3)
@@ -231,8 +156,6 @@ def pack_colour_factored(idx: np.ndarray, vals: np.ndarray, bits: int, size: int
 def pack_factored(idx: np.ndarray, a: np.ndarray, colour: np.ndarray, bits: int, size: int,
                   seed: int | None) -> SparseVectors:
     """Pack the factors of :func:`factor_colour`: codes of ``a`` (n, k, G), scales x ``colour``."""
-    from .transport_kernels import pack_sparse_parallel
-
     sv = pack_sparse_parallel(idx, a, bits, size, seed)
     scale = (sv.scale[:, :, None] * colour).reshape(len(colour), 3 * colour.shape[1]).astype(np.float32)
     return SparseVectors(sv.offsets, sv.index, sv.q, scale, bits, size)
@@ -253,14 +176,12 @@ def concat_sparse(parts: list[SparseVectors]) -> SparseVectors:
 
 
 def compress_transport(e: np.ndarray, terms: int, bits: int, rng: np.random.Generator | None,
-                       wavelet: str = "haar") -> SparseVectors:
+                       wavelet: str = "cdf53") -> SparseVectors:
     """Wavelet-transform per face (bake.wavelet), keep the ``terms`` largest coefficients,
     quantise, drop zeros.
 
     e : (n, 6, R, R) transport in the texel basis.  Returns a colourless SparseVectors.
     """
-    from .wavelet import transport_coefficients
-
     c = transport_coefficients(e, wavelet).reshape(len(e), -1)
     idx, vals = top_k(c, terms)
     return pack_sparse(idx, vals, bits, c.shape[1], rng)

@@ -1,12 +1,15 @@
 """Numba kernels for the per-sample irradiance compression (hot path of the bake).
 
 ``compress_visibility`` computes, for every sample, E = F_t V max(0, n.w) dw in the
-texel basis, its per-face wavelet transform (orthonormal Haar, :mod:`bake.haar`, or
+texel basis, its per-face wavelet transform (orthonormal Haar, :mod:`bake.spherical`, or
 the normalised LeGall 5/3 of :mod:`bake.wavelet`, same layout), keeps the ``terms`` largest
-coefficients and quantises them
+coefficients (:func:`bake.spherical.top_k_select`) and quantises them
 with the square-root code (optionally dithered), exactly like
 :func:`bake.transport.compress_transport` (which is the numpy reference used in the
 tests).  :func:`encode_sqrt` is the one scalar encoder of the code.
+
+Imports go one way: ``bake.transport`` -> this module -> ``bake.wavelet``,
+``bake.sparse``, ``bake.spherical``.
 """
 
 from __future__ import annotations
@@ -14,7 +17,11 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
+from .cubemap import texel_directions, texel_solid_angles
 from .profiles import fresnel_transmittance_scalar
+from .sparse import SparseVectors, qmax
+from .spherical import haar2d_inplace, top_k_select
+from .wavelet import basis_norms, cdf53_face_inplace, check_wavelet, dc_ratios, synthesis_norms
 
 
 @nb.njit(cache=True, inline="always")
@@ -37,144 +44,6 @@ def encode_sqrt(x: float, inv_scale: float, qm: float, u: float, dither: bool) -
     return -q if x < 0.0 else q
 
 
-@nb.njit(cache=True)
-def haar2d_inplace(face: np.ndarray, tmp: np.ndarray) -> None:
-    """Forward orthonormal non-standard Haar of one (R, R) float64 face, in place."""
-    s = face.shape[0]
-    while s > 1:
-        h = s // 2
-        for i in range(h):
-            for j in range(h):
-                a = face[2 * i, 2 * j]
-                b = face[2 * i, 2 * j + 1]
-                c = face[2 * i + 1, 2 * j]
-                d = face[2 * i + 1, 2 * j + 1]
-                tmp[i, j] = (a + b + c + d) * 0.5
-                tmp[i, h + j] = (a - b + c - d) * 0.5
-                tmp[h + i, j] = (a + b - c - d) * 0.5
-                tmp[h + i, h + j] = (a - b - c + d) * 0.5
-        for i in range(s):
-            for j in range(s):
-                face[i, j] = tmp[i, j]
-        s = h
-
-
-@nb.njit(cache=True, inline="always")
-def _lift53_line(x, n, buf):
-    """One forward 5/3 step (bake.wavelet) of x[:n] in place, buf (>= n) scratch."""
-    h = n // 2
-    for k in range(h):  # predict
-        right = x[2 * k + 2] if k + 1 < h else x[2 * k]
-        buf[h + k] = x[2 * k + 1] - 0.5 * (x[2 * k] + right)
-    for k in range(h):  # update
-        left = buf[h + k - 1] if k > 0 else buf[h]
-        buf[k] = x[2 * k] + 0.25 * (left + buf[h + k])
-    sq = np.sqrt(2.0)
-    for k in range(h):
-        x[k] = buf[k] * sq
-        x[h + k] = buf[h + k] / sq
-
-
-@nb.njit(cache=True, inline="always")
-def _dual_line(x, n, buf):
-    """x[:n] <- S^T x[:n] for one 1D 5/3 synthesis step (transposed lifting), buf scratch (>= n)."""
-    h = n // 2
-    for k in range(h):          # de-interleave: a = even, b = odd
-        buf[k] = x[2 * k]
-        buf[h + k] = x[2 * k + 1]
-    # a += P^T b with (P s)_k = (s_k + s_min(k+1, h-1)) / 2
-    prev = 0.0
-    for j in range(h):
-        bj = buf[h + j]
-        extra = bj if j == h - 1 else 0.0
-        buf[j] += 0.5 * (bj + prev + extra)
-        prev = bj
-    # b -= U^T a with (U d)_k = (d_max(k-1, 0) + d_k) / 4
-    for j in range(h):
-        nxt = buf[j + 1] if j + 1 < h else 0.0
-        extra = buf[0] if j == 0 else 0.0
-        buf[h + j] -= 0.25 * (buf[j] + nxt + extra)
-    sq = np.sqrt(2.0)
-    for k in range(h):
-        x[k] = buf[k] / sq
-        x[h + k] = buf[h + k] * sq
-
-
-@nb.njit(cache=True)
-def _pyramid53(face, line, buf, dual):
-    """The 5/3 pyramid of one (R, R) face in place: at every level a 1D step along the columns
-    of each row, then along the rows of each column, of the top-left s x s block; the forward
-    analysis (:func:`_lift53_line`) or, with ``dual``, the transposed synthesis
-    (:func:`_dual_line`, which gives the lighting side).  ``line``, ``buf``: (R,) scratch."""
-    s = face.shape[0]
-    while s > 1:
-        for i in range(s):
-            for j in range(s):
-                line[j] = face[i, j]
-            if dual:
-                _dual_line(line, s, buf)
-            else:
-                _lift53_line(line, s, buf)
-            for j in range(s):
-                face[i, j] = line[j]
-        for j in range(s):
-            for i in range(s):
-                line[i] = face[i, j]
-            if dual:
-                _dual_line(line, s, buf)
-            else:
-                _lift53_line(line, s, buf)
-            for i in range(s):
-                face[i, j] = line[i]
-        s //= 2
-
-
-@nb.njit(cache=True)
-def cdf53_face_inplace(face: np.ndarray, weights: np.ndarray, ratio: np.ndarray, norms: np.ndarray,
-                       line: np.ndarray, buf: np.ndarray) -> None:
-    """Forward 5/3 pyramid of one (R, R) float64 face in place, times the synthesis norms
-    ``weights`` (R, R); the scaling coefficient takes ``sum ratio * c`` of the others and
-    all are then scaled by ``norms`` (bake.wavelet.dc_ratios, basis_norms):
-    :func:`bake.wavelet.transport_coefficients` for one face.  ``line`` and ``buf`` are
-    (R,) scratch."""
-    r = face.shape[0]
-    _pyramid53(face, line, buf, False)
-    dc = 0.0
-    for i in range(r):
-        for j in range(r):
-            face[i, j] *= weights[i, j]
-            dc += ratio[i, j] * face[i, j]
-    face[0, 0] += dc
-    for i in range(r):
-        for j in range(r):
-            face[i, j] *= norms[i, j]
-
-
-@nb.njit(cache=True)
-def cdf53_lighting_faces(faces, weights, ratio, norms):
-    """In place over faces (m, R, R) of lighting: the transposed 5/3 synthesis, then / weights,
-    minus ``ratio`` times the scaling term, / norms, so face i holds <B_i, L> (bake.wavelet
-    module docstring; :func:`bake.wavelet.lighting_coefficients`)."""
-    m, r, _ = faces.shape
-    line = np.empty(r)
-    buf = np.empty(r)
-    for f in range(m):
-        face = faces[f]
-        _pyramid53(face, line, buf, True)
-        dc = face[0, 0] / weights[0, 0]
-        for i in range(r):
-            for j in range(r):
-                face[i, j] = (face[i, j] / weights[i, j] - ratio[i, j] * dc) / norms[i, j]
-
-
-@nb.njit(cache=True)
-def haar_faces(faces):
-    """:func:`haar2d_inplace` over faces (m, R, R) in place (the Haar lighting vector)."""
-    tmp = np.empty((faces.shape[1], faces.shape[2]))
-    for f in range(faces.shape[0]):
-        haar2d_inplace(faces[f], tmp)
-
-
 @nb.njit(parallel=True, cache=True)
 def _compress(vis, normals, dirs, dw, eta, use_fresnel, terms, qm, dither, dithered, cdf53, weights, ratio, norms):
     n = vis.shape[0]
@@ -186,7 +55,7 @@ def _compress(vis, normals, dirs, dw, eta, use_fresnel, terms, qm, dither, dithe
     out_n = np.zeros(n, dtype=np.int64)
     for s in nb.prange(n):
         cube = np.zeros((6, r, r))
-        tmp = np.empty((r, r))
+        tmp = np.empty((r, r, 1))
         line = np.empty(r)
         buf = np.empty(r)
         nx, ny, nz = normals[s, 0], normals[s, 1], normals[s, 2]
@@ -201,25 +70,11 @@ def _compress(vis, normals, dirs, dw, eta, use_fresnel, terms, qm, dither, dithe
             if cdf53:
                 cdf53_face_inplace(cube[f], weights, ratio, norms, line, buf)
             else:
-                haar2d_inplace(cube[f], tmp)
+                haar2d_inplace(cube[f].reshape(r, r, 1), tmp)
         flat = cube.reshape(size)
         mags = np.abs(flat)
-        k = min(terms, size)
-        if k < size:
-            thr = np.partition(mags, size - k)[size - k]
-        else:
-            thr = -1.0
-        sel = np.empty(k, dtype=np.int64)
-        m = 0
-        for j in range(size):
-            if mags[j] > thr and m < k:
-                sel[m] = j
-                m += 1
-        for j in range(size):
-            if mags[j] == thr and m < k:
-                sel[m] = j
-                m += 1
-        sel[:m].sort()
+        sel = np.empty(min(terms, size), dtype=np.int64)
+        m = top_k_select(mags, terms, sel, False)  # zeros too: the dither is indexed by position
         peak = 0.0
         for e in range(m):
             peak = max(peak, mags[sel[e]])
@@ -242,10 +97,6 @@ def compress_visibility(vis: np.ndarray, normals: np.ndarray, eta: float, terms:
                         rng: np.random.Generator | None, wavelet: str = "haar"):
     """Visibility (n, 6, R, R) bool + unit normals (n, 3) -> colourless SparseVectors of E
     in the ``wavelet`` basis (bake.wavelet)."""
-    from .cubemap import texel_directions, texel_solid_angles
-    from .transport import SparseVectors, qmax
-    from .wavelet import basis_norms, check_wavelet, dc_ratios, synthesis_norms
-
     r = vis.shape[-1]
     n = len(vis)
     size = 6 * r * r
@@ -306,8 +157,6 @@ def pack_sparse_parallel(idx: np.ndarray, vals: np.ndarray, bits: int, size: int
     ``seed`` and the entry position (``seed=None``: no dither, then the result equals
     ``pack_sparse(..., rng=None)`` exactly).
     """
-    from .transport import SparseVectors, qmax
-
     v = np.asarray(vals)
     flat = v.ndim == 2
     v3 = v[:, :, None] if flat else v

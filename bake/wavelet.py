@@ -32,7 +32,7 @@ the hierarchy, the cache and the relight kernels do not depend on the basis.
          Every ``B_i`` but ``B_0`` sums to zero, every ``|B_i| = 1``.  Coefficients:
          ``c = w * (A x)`` (``A`` the analysis), ``c_0 += sum_i rho_i c_i``, ``c *= n``.
          The lighting vector is ``l_i = <B_i, L>`` (a transposed lifting,
-         :func:`bake.transport_kernels.cdf53_lighting_faces`),
+         :func:`cdf53_lighting_faces`),
          so ``<c, l> = <x, L>`` exactly: radiance is still one sparse dot product; a
          constant sky is the six scaling terms, and any cut keeps each face's integral
          as long as its scaling term stays.  The basis is not orthogonal; ``|c_i|`` is the
@@ -40,15 +40,23 @@ the hierarchy, the cache and the relight kernels do not depend on the basis.
 
 A 16 x 16 table maps onto the coarse levels of the 32 x 32 basis only in Haar
 (:func:`bake.haar.coarse_to_fine_index`): single scattering and the baseline stay Haar.
+
+Both the numpy transforms (the references) and the numba face kernels of the 5/3
+(:func:`cdf53_face_inplace` for the bake's ``bake.transport_kernels``,
+:func:`cdf53_lighting_faces` for the lighting) live here; the Haar kernels are
+``bake.spherical``'s.  Imports go one way: ``bake.transport_kernels`` -> this module ->
+``bake.haar``, ``bake.spherical``.
 """
 
 from __future__ import annotations
 
 from functools import lru_cache
 
+import numba as nb
 import numpy as np
 
 from .haar import haar2d, ihaar2d
+from .spherical import haar_faces
 
 WAVELETS: tuple[str, ...] = ("haar", "cdf53")
 _SQRT2 = float(np.sqrt(2.0))
@@ -211,11 +219,9 @@ def lighting_coefficients(cube: np.ndarray, wavelet: str) -> np.ndarray:
     r, ch = cube.shape[1], cube.shape[3]
     if r & (r - 1):
         raise ValueError(f"cube faces must be a power of two, got {r}")
-    from .transport_kernels import cdf53_lighting_faces, haar_faces
-
     faces = np.array(np.moveaxis(cube, -1, 1), copy=True, order="C").reshape(6 * ch, r, r)  # (6 C, R, R), own copy
     if wavelet == "haar":  # orthonormal: the lighting vector is the same transform (bake.haar.haar2d)
-        haar_faces(faces)
+        haar_faces(faces.reshape(6 * ch, r, r, 1), False)
     else:
         cdf53_lighting_faces(faces, np.ascontiguousarray(synthesis_norms(r)), np.ascontiguousarray(dc_ratios(r)),
                              np.ascontiguousarray(basis_norms(r)))
@@ -230,3 +236,112 @@ def lighting_coefficients_dense(cube: np.ndarray) -> np.ndarray:
     op = cdf53_basis(r)
     return np.einsum("ij,fjc->fic", op, cube.reshape(6, r * r, ch)).reshape(6 * r * r, ch)
 
+
+# ----------------------------------------------------------------------------- numba kernels
+
+@nb.njit(cache=True, inline="always")
+def _lift53_line(x, n, buf):
+    """One forward 5/3 step (:func:`_lift53`) of x[:n] in place, buf (>= n) scratch."""
+    h = n // 2
+    for k in range(h):  # predict
+        right = x[2 * k + 2] if k + 1 < h else x[2 * k]
+        buf[h + k] = x[2 * k + 1] - 0.5 * (x[2 * k] + right)
+    for k in range(h):  # update
+        left = buf[h + k - 1] if k > 0 else buf[h]
+        buf[k] = x[2 * k] + 0.25 * (left + buf[h + k])
+    sq = np.sqrt(2.0)
+    for k in range(h):
+        x[k] = buf[k] * sq
+        x[h + k] = buf[h + k] / sq
+
+
+@nb.njit(cache=True, inline="always")
+def _dual_line(x, n, buf):
+    """x[:n] <- S^T x[:n] for one 1D 5/3 synthesis step (transposed lifting), buf scratch (>= n)."""
+    h = n // 2
+    for k in range(h):          # de-interleave: a = even, b = odd
+        buf[k] = x[2 * k]
+        buf[h + k] = x[2 * k + 1]
+    # a += P^T b with (P s)_k = (s_k + s_min(k+1, h-1)) / 2
+    prev = 0.0
+    for j in range(h):
+        bj = buf[h + j]
+        extra = bj if j == h - 1 else 0.0
+        buf[j] += 0.5 * (bj + prev + extra)
+        prev = bj
+    # b -= U^T a with (U d)_k = (d_max(k-1, 0) + d_k) / 4
+    for j in range(h):
+        nxt = buf[j + 1] if j + 1 < h else 0.0
+        extra = buf[0] if j == 0 else 0.0
+        buf[h + j] -= 0.25 * (buf[j] + nxt + extra)
+    sq = np.sqrt(2.0)
+    for k in range(h):
+        x[k] = buf[k] / sq
+        x[h + k] = buf[h + k] * sq
+
+
+@nb.njit(cache=True, inline="always")
+def _lines53(face, s, line, buf, dual):
+    """One 1D 5/3 step along the columns of each row of ``face[:s, :s]`` (a view: pass
+    ``face.T`` for the rows of each column): :func:`_lift53_line` or, with ``dual``,
+    :func:`_dual_line`."""
+    for i in range(s):
+        for j in range(s):
+            line[j] = face[i, j]
+        if dual:
+            _dual_line(line, s, buf)
+        else:
+            _lift53_line(line, s, buf)
+        for j in range(s):
+            face[i, j] = line[j]
+
+
+@nb.njit(cache=True)
+def _pyramid53(face, line, buf, dual):
+    """The 5/3 pyramid of one (R, R) face in place: at every level a 1D step along the columns
+    of each row, then along the rows of each column, of the top-left s x s block; the forward
+    analysis (:func:`_lift53_line`) or, with ``dual``, the transposed synthesis
+    (:func:`_dual_line`, which gives the lighting side).  ``line``, ``buf``: (R,) scratch."""
+    s = face.shape[0]
+    while s > 1:
+        _lines53(face, s, line, buf, dual)
+        _lines53(face.T, s, line, buf, dual)
+        s //= 2
+
+
+@nb.njit(cache=True)
+def cdf53_face_inplace(face: np.ndarray, weights: np.ndarray, ratio: np.ndarray, norms: np.ndarray,
+                       line: np.ndarray, buf: np.ndarray) -> None:
+    """Forward 5/3 pyramid of one (R, R) float64 face in place, times the synthesis norms
+    ``weights`` (R, R); the scaling coefficient takes ``sum ratio * c`` of the others and
+    all are then scaled by ``norms`` (:func:`dc_ratios`, :func:`basis_norms`):
+    :func:`transport_coefficients` for one face.  ``line`` and ``buf`` are
+    (R,) scratch."""
+    r = face.shape[0]
+    _pyramid53(face, line, buf, False)
+    dc = 0.0
+    for i in range(r):
+        for j in range(r):
+            face[i, j] *= weights[i, j]
+            dc += ratio[i, j] * face[i, j]
+    face[0, 0] += dc
+    for i in range(r):
+        for j in range(r):
+            face[i, j] *= norms[i, j]
+
+
+@nb.njit(cache=True)
+def cdf53_lighting_faces(faces, weights, ratio, norms):
+    """In place over faces (m, R, R) of lighting: the transposed 5/3 synthesis, then / weights,
+    minus ``ratio`` times the scaling term, / norms, so face i holds <B_i, L> (module
+    docstring; :func:`lighting_coefficients`)."""
+    m, r, _ = faces.shape
+    line = np.empty(r)
+    buf = np.empty(r)
+    for f in range(m):
+        face = faces[f]
+        _pyramid53(face, line, buf, True)
+        dc = face[0, 0] / weights[0, 0]
+        for i in range(r):
+            for j in range(r):
+                face[i, j] = (face[i, j] / weights[i, j] - ratio[i, j] * dc) / norms[i, j]

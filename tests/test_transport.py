@@ -84,6 +84,10 @@ def test_top_k_keeps_largest():
         assert set(idx[i]) == ref
         assert np.all(np.diff(idx[i]) > 0)
         assert np.allclose(vals[i], c[i, idx[i]])
+    ties = np.round(c * 2) / 2  # many equal magnitudes: the lower index wins
+    idx, _ = top_k(ties, 9)
+    want = np.sort(np.argsort(-(ties * ties), axis=1, kind="stable")[:, :9], axis=1)
+    np.testing.assert_array_equal(idx, want)
 
 
 def test_compress_roundtrip_and_zero_dropping():

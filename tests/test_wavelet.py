@@ -99,7 +99,7 @@ def test_basis_functions_are_unit_and_sum_to_zero_except_the_scaling_one():
 
 
 def test_numba_face_transform_matches_numpy():
-    from translume.bake.transport_kernels import cdf53_face_inplace
+    from translume.bake.wavelet import cdf53_face_inplace
 
     x = _random_cubes(1, 5)[0]
     want = transport_coefficients(x[None], "cdf53").reshape(6, R, R)
