@@ -40,3 +40,12 @@ def test_numba_uses_it_in_a_fresh_process(tmp_path):
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True,
                          check=True).stdout.split()
     assert out[0] == out[1] == str(tmp_path / "nb" / source_digest())
+
+
+def test_the_shared_sphere_maths_is_in_the_digest(tmp_path):
+    """Kernels all over bake/ and app/ inline bake.spherical's helpers: an edit there alone recompiles."""
+    _copy_sources(tmp_path)
+    before = source_digest(tmp_path)
+    path = tmp_path / "bake" / "spherical.py"
+    path.write_bytes(path.read_bytes() + b"\n# a change\n")
+    assert source_digest(tmp_path) != before
