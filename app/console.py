@@ -18,6 +18,7 @@ from __future__ import annotations
 import sys
 import time
 
+from translume.errors import one_line
 from translume.progress import NullProgress
 
 PROGRESS_MODES = ("auto", "bar", "lines", "none")
@@ -39,6 +40,18 @@ def resolve_mode(mode: str, stream=None) -> str:
 
 def _say(stream, text: str) -> None:
     print(f"translume: {text}", file=stream, flush=True)
+
+
+def warn(message, *, quiet: bool = False, stream=None) -> None:
+    """``translume: warning: ...`` on stderr (one line: :func:`translume.errors.one_line`
+    of a Warning), unless ``quiet``."""
+    if not quiet:
+        _say(stream or sys.stderr, f"warning: {one_line(message) if isinstance(message, Warning) else message}")
+
+
+def error(exc: BaseException, stream=None) -> None:
+    """The command line's report of a failure: ``translume: error: <one line>`` on stderr."""
+    _say(stream or sys.stderr, f"error: {one_line(exc)}")
 
 
 class TerminalProgress:
@@ -166,5 +179,5 @@ class LockWaitNotice:
                           f"{stage} cache entry (lock {path}); this one continues when it is done")
 
 
-__all__ = ["LineProgress", "LockWaitNotice", "PROGRESS_MODES", "SilentProgress", "TerminalProgress",
-           "make_progress", "resolve_mode"]
+__all__ = ["LineProgress", "LockWaitNotice", "PROGRESS_MODES", "SilentProgress", "TerminalProgress", "error",
+           "make_progress", "resolve_mode", "warn"]

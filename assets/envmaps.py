@@ -15,7 +15,7 @@ rows are used exactly as stored: file face ``k`` is cube face ``k`` and file
 row ``r`` (first row first) is ``t``-row ``r``; no flip, transpose or swap.
 Evidence (``tests/test_envmaps.py`` keeps the first two as tests):
 
-1. Seams: :func:`cube_seam_error` is ~0.6-1.0 for park, pillars and hall read
+1. Seams: :func:`translume.app.lighting.cube_seam_error` is ~0.6-1.0 for park, pillars and hall read
    this way (a jump across an edge no larger than one step inside a face).
    Searching all 8^6 per-face flips/transposes, with and without swapping
    +-X, +-Z or +-Y, every orientation that is not a symmetry of this one
@@ -45,17 +45,17 @@ note.
 from __future__ import annotations
 
 import importlib.util
-import re
 import struct
 import warnings
+from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 
-from translume.bake import cubemap
-from translume.errors import EnvMapError
+from translume.assets import imageio
+from translume.errors import EnvMapError, ImageError
 
 SYNTHETIC_NAMES: tuple[str, ...] = ("white", "sun", "markers")
 FILE_EXTENSIONS: tuple[str, ...] = (".ktx", ".exr", ".hdr", ".pic")
@@ -167,13 +167,20 @@ def _finish(kind: str, img: np.ndarray, name: str, source: str, notes: list[str]
     return Environment(kind, img, name, source, tuple(notes))
 
 
-def _read_bytes(path: str | Path) -> bytes:
+@contextmanager
+def _as_envmap_error():
+    """Image file errors (``assets.imageio``) re-raised as EnvMapError, their one-line text kept."""
     try:
-        return Path(path).read_bytes()
-    except FileNotFoundError:
-        raise EnvMapError(f"{path}: file not found") from None
-    except OSError as e:
-        raise EnvMapError(f"{path}: cannot read ({e.strerror or e})") from None
+        yield
+    except EnvMapError:
+        raise
+    except ImageError as exc:
+        raise EnvMapError(str(exc)) from None
+
+
+def _read_bytes(path: str | Path) -> bytes:
+    with _as_envmap_error():
+        return imageio.read_bytes(path)
 
 
 # ------------------------------------------------------------------------ KTX
@@ -262,220 +269,47 @@ def read_ktx(path: str | Path, name: str | None = None) -> Environment:
     return _finish("cube", img, name or Path(path).stem, str(path), [])
 
 
-def cube_seam_error(faces: np.ndarray) -> float:
-    """Seam discontinuity of a cube map (6, N, N, C) in bake.cubemap's layout.
-
-    Mean |log1p(Y_a) - log1p(Y_b)| (Y = channel mean) over all texel pairs
-    that touch across the 12 cube edges, divided by the same mean over
-    horizontally and vertically adjacent pairs inside faces.  About 1 for a
-    continuous map; a wrongly oriented face gives several times more.
-    """
-    f = np.asarray(faces, dtype=np.float64)
-    lum = np.log1p(np.maximum(f.mean(axis=-1), 0.0))
-    a, b = _seam_pairs(lum.shape[1])
-    seam = np.abs(lum.reshape(-1)[a] - lum.reshape(-1)[b]).mean()
-    inner = 0.5 * (np.abs(np.diff(lum, axis=1)).mean() + np.abs(np.diff(lum, axis=2)).mean())
-    return float(seam / max(inner, 1e-12))
-
-
-@lru_cache(maxsize=8)
-def _seam_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Flat texel indices (a, b) of pairs adjacent across cube edges (each pair once)."""
-    i = np.arange(n)
-    z, e = np.zeros(n, int), np.full(n, n - 1)
-    pa, pb = [], []
-    for face in range(6):
-        for r, c, dr, dc in ((z, i, -1, 0), (e, i, 1, 0), (i, z, 0, -1), (i, e, 0, 1)):
-            u = (c + 0.5 + dc) / n * 2.0 - 1.0  # one texel beyond the border
-            v = (r + 0.5 + dr) / n * 2.0 - 1.0
-            pa.append((face * n + r) * n + c)
-            pb.append(cubemap.direction_to_index(cubemap.uv_to_direction(face, u, v), n))
-    a, b = np.concatenate(pa), np.concatenate(pb)
-    keep = a < b
-    return a[keep], b[keep]
-
-
-# ------------------------------------------------------------------- OpenEXR
+# ------------------------------------------------------- OpenEXR and Radiance HDR
+# (the files are read and written by assets.imageio; here they become validated maps)
 
 def read_exr(path: str | Path, name: str | None = None) -> Environment:
     """Read an OpenEXR lat-long map (R, G, B half/float; alpha ignored; Y alone = grey)."""
-    raw = _read_bytes(path)[:4]
-    if raw != b"\x76\x2f\x31\x01":
-        raise EnvMapError(f"{path}: not an OpenEXR file (bad magic)")
-    try:
-        import OpenEXR
-    except ImportError:
-        raise EnvMapError("reading .exr needs the OpenEXR package (pip install OpenEXR)") from None
-    try:
-        f = OpenEXR.File(str(path), separate_channels=True)
-        header, chans = f.header(), {k: v.pixels for k, v in f.channels().items()}
-    except Exception as e:  # OpenEXR raises RuntimeError/ValueError for damaged files
-        raise EnvMapError(f"{path}: damaged or unreadable OpenEXR ({str(e).splitlines()[0]})") from None
-    if header.get("envmap") == OpenEXR.ENVMAP_CUBE:
-        raise EnvMapError(f"{path}: OpenEXR cube-map layout is not supported; use a lat-long map")
-    pick = [next((k for k in chans if k == c or k.endswith("." + c)), None) for c in "RGB"]
-    if None in pick:
-        grey = next((k for k in chans if k == "Y" or k.endswith(".Y")), None)
-        if grey is None:
-            raise EnvMapError(f"{path}: no R, G, B (or Y) channels; found {sorted(chans)}")
-        pick = [grey] * 3
-    planes = [chans[k] for k in pick]
-    if any(p.dtype.kind != "f" for p in planes):
-        raise EnvMapError(f"{path}: unsupported EXR pixel type {planes[0].dtype} (need half or float)")
+    with _as_envmap_error():
+        header, chans = imageio.open_exr(path)
+        import OpenEXR  # imported by open_exr already
+
+        if header.get("envmap") == OpenEXR.ENVMAP_CUBE:
+            raise EnvMapError(f"{path}: OpenEXR cube-map layout is not supported; use a lat-long map")
+        planes = imageio.exr_rgb_planes(chans, path)
     return _finish("equirect", np.stack(planes, axis=-1), name or Path(path).stem, str(path), [])
 
 
 def write_exr(path: str | Path, image: np.ndarray, *, half: bool = False) -> None:
-    """Write linear RGB (H, W, 3) as a ZIP-compressed scanline OpenEXR (float or half)."""
-    import OpenEXR
-
+    """Write a lat-long map (H, W, 3) as an OpenEXR file (float or half), through
+    :func:`translume.assets.imageio.write_exr`, after the checks every loaded map gets
+    (NaN/inf refused, negative values clamped)."""
     img, _ = _sanitize(image, str(path))
     if img.ndim != 3 or img.shape[2] != 3:
         raise EnvMapError(f"{path}: write_exr needs (H, W, 3), got {img.shape}")
-    arr = img.astype(np.float16 if half else np.float32)
-    chans = {c: np.ascontiguousarray(arr[..., k]) for k, c in enumerate("RGB")}
-    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
-    OpenEXR.File(header, chans).write(str(path))
-
-
-# ------------------------------------------------------------- Radiance RGBE
-
-_RES_RE = re.compile(rb"^([+-])([XY]) (\d+) ([+-])([XY]) (\d+)$")
+    with _as_envmap_error():
+        imageio.write_exr(path, img, half=half)
 
 
 def read_hdr(path: str | Path, name: str | None = None) -> Environment:
-    """Read a Radiance RGBE (.hdr/.pic) lat-long map, flat or new-style RLE scanlines.
-
-    Any of the eight resolution-line orientations; radiance is divided by the
-    cumulative EXPOSURE and COLORCORR of the header (the format's definition).
-    RGBE decodes as (m + 0.5) 2^(e - 136) like Radiance itself.
-    """
-    raw = _read_bytes(path)
-    if not raw.startswith(b"#?"):
-        raise EnvMapError(f"{path}: not a Radiance HDR file (bad magic)")
-    end = raw.find(b"\n\n")
-    eol = raw.find(b"\n", end + 2) if end >= 0 else -1
-    if eol < 0:
-        raise EnvMapError(f"{path}: truncated Radiance header")
-    scale = np.ones(3)
-    for line in raw[:end].split(b"\n")[1:]:
-        if line.startswith(b"FORMAT=") and line.strip() != b"FORMAT=32-bit_rle_rgbe":
-            raise EnvMapError(f"{path}: unsupported {line.decode(errors='replace')} (need 32-bit_rle_rgbe)")
-        try:
-            if line.startswith(b"EXPOSURE="):
-                scale *= float(line[9:])
-            elif line.startswith(b"COLORCORR="):
-                scale *= np.array([float(x) for x in line[10:].split()[:3]])
-        except ValueError:
-            raise EnvMapError(f"{path}: bad header line {line[:40]!r}") from None
-    m = _RES_RE.match(raw[end + 2:eol].strip())
-    if not m or m.group(2) == m.group(5):
-        raise EnvMapError(f"{path}: bad resolution line {raw[end + 2:eol][:40]!r}")
-    n_slow, n_fast = int(m.group(3)), int(m.group(6))
-    if n_slow == 0 or n_fast == 0:
-        raise EnvMapError(f"{path}: empty image (zero size)")
-    rgbe = _decode_scanlines(raw, eol + 1, n_slow, n_fast, str(path))
-    if m.group(1) == (b"+" if m.group(2) == b"Y" else b"-"):
-        rgbe = rgbe[::-1]  # slow axis runs bottom-to-top (Y) or right-to-left (X)
-    if m.group(4) == (b"+" if m.group(5) == b"Y" else b"-"):
-        rgbe = rgbe[:, ::-1]
-    if m.group(2) == b"X":
-        rgbe = rgbe.transpose(1, 0, 2)
-    img = rgbe_to_float(rgbe) / scale.astype(np.float32)
+    """Read a Radiance RGBE (.hdr/.pic) lat-long map (:func:`translume.assets.imageio.read_hdr`)."""
+    with _as_envmap_error():
+        img = imageio.read_hdr(path)
     return _finish("equirect", img, name or Path(path).stem, str(path), [])
 
 
-def _decode_scanlines(buf: bytes, pos: int, n: int, width: int, src: str) -> np.ndarray:
-    """Decode ``n`` scanlines of ``width`` RGBE pixels starting at ``pos`` -> (n, width, 4) uint8."""
-    out = np.empty((n, width, 4), np.uint8)
-    rle_ok = 8 <= width < 0x8000
-    try:
-        for y in range(n):
-            if rle_ok and buf[pos] == 2 and buf[pos + 1] == 2 and buf[pos + 2] < 128:
-                if (buf[pos + 2] << 8 | buf[pos + 3]) != width:
-                    raise EnvMapError(f"{src}: RLE scanline {y} has the wrong length")
-                pos += 4
-                for c in range(4):
-                    line, x = bytearray(), 0
-                    while x < width:
-                        count = buf[pos]
-                        if count > 128:
-                            line += bytes((buf[pos + 1],)) * (count - 128)
-                            x, pos = x + count - 128, pos + 2
-                        else:
-                            chunk = buf[pos + 1:pos + 1 + count]
-                            if count == 0 or len(chunk) != count:
-                                raise IndexError
-                            line += chunk
-                            x, pos = x + count, pos + 1 + count
-                    if x != width:
-                        raise EnvMapError(f"{src}: corrupt RLE data in scanline {y}")
-                    out[y, :, c] = np.frombuffer(bytes(line), np.uint8)
-            else:
-                if pos + 4 * width > len(buf):
-                    raise IndexError
-                out[y] = np.frombuffer(buf, np.uint8, 4 * width, pos).reshape(width, 4)
-                pos += 4 * width
-    except IndexError:
-        raise EnvMapError(f"{src}: truncated Radiance pixel data") from None
-    return out
-
-
-def rgbe_to_float(rgbe: np.ndarray) -> np.ndarray:
-    """(..., 4) uint8 RGBE -> (..., 3) float32 radiance ((m + 0.5) 2^(e-136); e = 0 is black)."""
-    e = rgbe[..., 3].astype(np.int32)
-    f = np.ldexp(np.float32(1.0), e - 136).astype(np.float32)
-    return np.where(e[..., None] > 0, (rgbe[..., :3].astype(np.float32) + 0.5) * f[..., None], 0.0).astype(np.float32)
-
-
-def float_to_rgbe(img: np.ndarray) -> np.ndarray:
-    """(..., 3) non-negative float -> (..., 4) uint8 RGBE (Radiance's truncating encoder)."""
-    img = np.asarray(img, dtype=np.float64)
-    mx = img.max(axis=-1)
-    mant, ex = np.frexp(mx)
-    ok = mx >= 1e-38
-    if np.any(ex[ok] > 127):
-        raise EnvMapError("value too large for RGBE (> 1.7e38)")
-    scale = np.where(ok, mant * 256.0 / np.where(ok, mx, 1.0), 0.0)
-    out = np.zeros(img.shape[:-1] + (4,), np.uint8)
-    out[..., :3] = np.clip(np.floor(img * scale[..., None]), 0, 255)
-    out[..., 3] = np.where(ok, np.clip(ex + 128, 0, 255), 0)
-    return out
-
-
-def _rle_channel(v: np.ndarray) -> bytes:
-    """New-style RLE of one channel of one scanline (runs of >= 4 equal bytes)."""
-    starts = np.flatnonzero(np.r_[True, v[1:] != v[:-1]])
-    lengths = np.diff(np.r_[starts, v.size])
-    out, pos = bytearray(), 0
-    for s, n in zip(starts[lengths >= 4].tolist(), lengths[lengths >= 4].tolist()):
-        for p in range(pos, s, 128):
-            k = min(128, s - p)
-            out += bytes((k,)) + v[p:p + k].tobytes()
-        for p in range(s, s + n, 127):
-            out += bytes((128 + min(127, s + n - p), int(v[s])))
-        pos = s + n
-    for p in range(pos, v.size, 128):
-        k = min(128, v.size - p)
-        out += bytes((k,)) + v[p:p + k].tobytes()
-    return bytes(out)
-
-
 def write_hdr(path: str | Path, image: np.ndarray, *, rle: bool = True) -> None:
-    """Write linear RGB (H, W, 3) as Radiance RGBE, ``-Y H +X W``; new-style RLE if ``rle``."""
+    """Write a lat-long map (H, W, 3) as Radiance RGBE (:func:`translume.assets.imageio.write_hdr`),
+    after the checks every loaded map gets."""
     img, _ = _sanitize(image, str(path))
     if img.ndim != 3 or img.shape[2] != 3:
         raise EnvMapError(f"{path}: write_hdr needs (H, W, 3), got {img.shape}")
-    h, w = img.shape[:2]
-    rgbe = float_to_rgbe(img)
-    parts = [b"#?RADIANCE\n# written by translume\nFORMAT=32-bit_rle_rgbe\n\n", f"-Y {h} +X {w}\n".encode()]
-    if rle and 8 <= w < 0x8000:
-        for y in range(h):
-            parts.append(bytes((2, 2, w >> 8, w & 0xFF)))
-            parts.extend(_rle_channel(rgbe[y, :, c]) for c in range(4))
-    else:
-        parts.append(rgbe.tobytes())
-    Path(path).write_bytes(b"".join(parts))
+    with _as_envmap_error():
+        imageio.write_hdr(path, img, rle=rle)
 
 
 # ----------------------------------------------------------- synthetic maps

@@ -6,8 +6,9 @@ import zlib
 import numpy as np
 import pytest
 
-from translume.app.imageio import (PNG_SIGNATURE, decode_png, encode_png, read_exr, read_png, save_image,
-                         srgb_oetf, tonemap, write_exr, write_png)
+from translume.app.imageio import save_image, srgb_oetf, tonemap
+from translume.assets.imageio import (PNG_SIGNATURE, decode_png, encode_png, read_exr, read_png, write_exr,
+                                      write_png)
 from translume.errors import TranslumeError
 
 
@@ -183,7 +184,7 @@ def test_auto_exposure_maps_the_percentile_to_the_target():
 
 
 def test_jpeg_and_tiff_outputs(tmp_path):
-    from translume.app.imageio import read_image
+    from translume.assets.imageio import read_image
 
     y, x = np.mgrid[0:16, 0:20] / 20.0
     img = np.stack([x, y, 0.5 * (x + y)], axis=-1).astype(np.float32) ** 2  # smooth, as JPEG likes
@@ -197,7 +198,7 @@ def test_jpeg_and_tiff_outputs(tmp_path):
 
 
 def test_alpha_in_every_format_that_has_one(tmp_path):
-    from translume.app.imageio import read_image
+    from translume.assets.imageio import read_image
 
     cov = np.array([[0.0, 0.5, 1.0, 1.0]], np.float32)
     colour = np.array([[[0.3, 0.3, 0.3]]], np.float32) * cov[..., None]  # premultiplied, as rendered
@@ -213,3 +214,24 @@ def test_alpha_in_every_format_that_has_one(tmp_path):
         assert rgb8[0, 1].tolist() == rgb8[0, 2].tolist() == tonemap(np.full((1, 1, 3), 0.3, np.float32))[0, 0].tolist()
     with pytest.raises(TranslumeError, match="alpha"):
         save_image(tmp_path / "a.jpg", colour, 0.0, alpha=cov)
+
+
+def test_one_image_module_one_error_type(tmp_path):
+    """EXR/HDR files go through assets.imageio for renders and environment maps alike; its
+    errors are ImageErrors, and an environment map's are EnvMapErrors (an ImageError too)."""
+    from translume.assets import envmaps, imageio
+    from translume.errors import EnvMapError, ImageError
+
+    assert issubclass(EnvMapError, ImageError) and issubclass(ImageError, TranslumeError)
+    img = (np.random.default_rng(2).random((4, 8, 3)) * 100.0).astype(np.float32)
+    envmaps.write_exr(tmp_path / "e.exr", img)
+    np.testing.assert_array_equal(read_exr(tmp_path / "e.exr"), envmaps.read_exr(tmp_path / "e.exr").data)
+    imageio.write_hdr(tmp_path / "e.hdr", img, rle=True)
+    np.testing.assert_array_equal(imageio.read_hdr(tmp_path / "e.hdr"), envmaps.read_hdr(tmp_path / "e.hdr").data)
+    bad = tmp_path / "bad.exr"
+    bad.write_bytes(b"\x76\x2f\x31\x01" + b"\0" * 40)
+    with pytest.raises(ImageError) as direct:
+        read_exr(bad)
+    with pytest.raises(EnvMapError) as as_map:
+        envmaps.load_environment(str(bad))
+    assert str(direct.value) == str(as_map.value) and "\n" not in str(direct.value)
