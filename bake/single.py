@@ -60,15 +60,13 @@ import math
 import numpy as np
 
 from .cubemap import hemisphere_mask, texel_directions, texel_solid_angles
-from .vis_embree import _scene
+from .vis_embree import RAY_BATCH, EmbreeScene
 from translume.material import LUMINANCE, Material
 
 #: Face resolution of the single-scattering and visibility tables.
 SINGLE_RESOLUTION = 16
 #: Face resolution of the lighting basis the stored indices refer to.
 BASIS_RESOLUTION = 32
-#: Rays per Embree call (bounds the (rays x 6) float32 buffer at 48 MB).
-RAY_BATCH = 1 << 21
 
 
 # ----------------------------------------------------------------------------- geometry
@@ -117,11 +115,11 @@ def vertex_thickness(vertices_mm: np.ndarray, triangles: np.ndarray, points: np.
     nrm = np.asarray(normals, dtype=np.float64)
     if len(p) == 0:
         return np.zeros(0, dtype=np.float32)
-    scene, o3d = _scene(vertices_mm, triangles, "single scattering")
+    scene = EmbreeScene(vertices_mm, triangles, "single scattering")
     rays = np.empty((len(p), 6), dtype=np.float32)
     rays[:, :3] = p - offset * nrm
     rays[:, 3:] = -nrm
-    t = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().astype(np.float64)
+    t = scene.hit_distance(rays).astype(np.float64)
     d = np.where(np.isfinite(t), t + offset, cap)
     return np.minimum(d, cap).astype(np.float32)
 
@@ -133,14 +131,12 @@ def vertex_visibility(vertices_mm: np.ndarray, triangles: np.ndarray, points: np
 
     Returns (packed (N, 192) uint8 = ``np.packbits`` of the row-major (N, 6, 16, 16) bool
     cube, number of rays traced).  Texels with ``n . w <= 0`` are False; with
-    ``shadows=False`` every upper-hemisphere texel is True (V = 1).  The Embree path
-    builds and scatters rays with numba (same rays, origins ``points + offset * normals``
-    and horizon test as :func:`bake.vis_embree.embree_visibility`); other backends go
+    ``shadows=False`` every upper-hemisphere texel is True (V = 1).  Embree traces through
+    :meth:`bake.vis_embree.EmbreeScene.hemisphere_visibility` (the path of
+    :func:`bake.vis_embree.embree_visibility`, rays from ``points + offset * normals``); other backends go
     through :func:`bake.visibility.compute_visibility`.  ``advance(k)`` (optional) is
     called after every batch of k points (progress reporting).
     """
-    from .single_kernels import build_hemisphere_rays, scatter_occlusions
-
     r = SINGLE_RESOLUTION
     t = 6 * r * r
     p = np.asarray(points, dtype=np.float64)
@@ -167,24 +163,8 @@ def vertex_visibility(vertices_mm: np.ndarray, triangles: np.ndarray, points: np
             if advance is not None:
                 advance(hi - lo)
         return packed, int(hemisphere_mask(nrm, r).sum())
-    scene, o3d = _scene(vertices_mm, triangles, "single scattering")
-    dirs = np.ascontiguousarray(texel_directions(r).reshape(t, 3))
-    start = p + offset * nrm
-    rays_total = 0
-    for lo in range(0, n, per):
-        hi = min(n, lo + per)
-        mask = np.ascontiguousarray(hemisphere_mask(nrm[lo:hi], r).reshape(hi - lo, t))
-        offsets = np.zeros(hi - lo + 1, dtype=np.int64)
-        np.cumsum(mask.sum(axis=1), out=offsets[1:])
-        rays = build_hemisphere_rays(np.ascontiguousarray(start[lo:hi]), dirs, mask, offsets)
-        occluded = scene.test_occlusions(o3d.core.Tensor(rays)).numpy()
-        block = np.empty((hi - lo, t // 8), dtype=np.uint8)
-        scatter_occlusions(mask, offsets, occluded, block)
-        packed[lo:hi] = block
-        rays_total += len(rays)
-        if advance is not None:
-            advance(hi - lo)
-    return packed, rays_total
+    scene = EmbreeScene(vertices_mm, triangles, "single scattering")
+    return scene.hemisphere_visibility(p + offset * nrm, nrm, r, packed=True, progress=advance)
 
 
 def unpack_visibility(packed: np.ndarray) -> np.ndarray:

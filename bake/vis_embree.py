@@ -1,34 +1,93 @@
-"""Visibility cube maps by ray casting with Embree (Open3D ``RaycastingScene``).
+"""Ray casting with Embree (Open3D ``RaycastingScene``): :class:`EmbreeScene`, the one Embree path.
 
-Same signature as :func:`bake.vis_gl.gl_visibility`; the two backends are
-checked against each other in ``tests/test_visibility_agree.py``.
+:func:`embree_visibility` has the signature of :func:`bake.vis_gl.gl_visibility` (the two
+backends are checked against each other in ``tests/test_visibility_agree.py``); single
+scattering's vertex visibility and thickness (``bake.single``), the render's ground plane
+and the viewer's ground shadow cast their rays through an :class:`EmbreeScene` too.
 """
 
 from __future__ import annotations
 
-import time
 from typing import Callable
 
 import numpy as np
 
-from .cubemap import _hemisphere_mask, subtexel_directions, texel_directions
+from .cubemap import hemisphere_mask, subtexel_directions, texel_directions
 from translume.errors import BackendError
 
 #: Rays per ``test_occlusions`` call; bounds the temporary (rays x 6 float32) buffer.
 RAY_BATCH = 1 << 21
 
 
-def _scene(vertices: np.ndarray, triangles: np.ndarray, purpose: str = "Embree backend"):
-    """An Open3D RaycastingScene of the mesh and the open3d module; ``purpose`` names the
-    feature in the one-line error when open3d cannot be imported."""
-    try:
-        import open3d as o3d
-    except Exception as exc:  # pragma: no cover - depends on system libraries
-        raise BackendError(f"{purpose} needs open3d ({exc}); install libusb-1.0-0") from exc
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(vertices, dtype=np.float32)),
-                        o3d.core.Tensor(np.ascontiguousarray(triangles, dtype=np.uint32)))
-    return scene, o3d
+class EmbreeScene:
+    """A triangle mesh in Embree (Open3D's ``RaycastingScene``): the one way the bake, the
+    render's ground plane and the viewer cast rays.
+
+    ``purpose`` names the feature in the one-line BackendError when open3d cannot be
+    imported. Rays are ``(M, 6)`` float32 rows ``(origin, direction)``.
+    """
+
+    def __init__(self, vertices: np.ndarray, triangles: np.ndarray, purpose: str = "Embree backend"):
+        try:
+            import open3d as o3d
+        except Exception as exc:  # pragma: no cover - depends on system libraries
+            raise BackendError(f"{purpose} needs open3d ({exc}); install libusb-1.0-0") from exc
+        self._o3d = o3d
+        self._scene = o3d.t.geometry.RaycastingScene()
+        self._scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(vertices, dtype=np.float32)),
+                                  o3d.core.Tensor(np.ascontiguousarray(triangles, dtype=np.uint32)))
+
+    def occluded(self, rays: np.ndarray) -> np.ndarray:
+        """(M,) bool: whether each ray hits the mesh at all."""
+        return self._scene.test_occlusions(self._o3d.core.Tensor(rays)).numpy()
+
+    def hit_distance(self, rays: np.ndarray) -> np.ndarray:
+        """(M,) float32 distance to the first hit along each ray (inf where none)."""
+        return self._scene.cast_rays(self._o3d.core.Tensor(rays))["t_hit"].numpy()
+
+    def hemisphere_visibility(self, starts: np.ndarray, normals: np.ndarray, resolution: int, *,
+                              packed: bool = False,
+                              progress: Callable[[int], None] | None = None) -> tuple[np.ndarray, int]:
+        """Visibility of every cube texel centre direction in the upper hemisphere of each point.
+
+        starts : (N, 3) ray origins; normals : (N, 3) unit normals (the horizon test is
+        :func:`bake.cubemap.hemisphere_mask`: texels with ``n . d <= 0`` are False, not
+        traced); resolution : R. Rays are built and their results scattered by numba
+        kernels, in batches of about :data:`RAY_BATCH` rays; ``progress(k)`` is called
+        after every batch of k points.
+
+        Returns (visible, rays traced): visible is (N, 6 R^2) bool, or with ``packed``
+        (N, ceil(6 R^2 / 8)) uint8 = ``np.packbits`` of it along the texels.
+        """
+        from .single_kernels import build_hemisphere_rays, scatter_occlusions
+
+        starts = np.ascontiguousarray(starts, dtype=np.float64)
+        normals = np.asarray(normals, dtype=np.float64)
+        r = int(resolution)
+        t = 6 * r * r
+        n = len(starts)
+        out = np.zeros((n, (t + 7) // 8 if packed else t), dtype=np.uint8 if packed else bool)
+        dirs = np.ascontiguousarray(texel_directions(r).reshape(t, 3))
+        per = max(1, RAY_BATCH // (t // 2))  # the traced upper hemispheres stay near RAY_BATCH rays
+        total = 0
+        for lo in range(0, n, per):
+            hi = min(n, lo + per)
+            mask = np.ascontiguousarray(hemisphere_mask(normals[lo:hi], r).reshape(hi - lo, t))
+            offsets = np.zeros(hi - lo + 1, dtype=np.int64)
+            np.cumsum(mask.sum(axis=1), out=offsets[1:])
+            rays = build_hemisphere_rays(starts[lo:hi], dirs, mask, offsets)
+            occluded = self.occluded(rays)
+            if packed:
+                block = np.empty((hi - lo, out.shape[1]), dtype=np.uint8)
+                scatter_occlusions(mask, offsets, occluded, block)
+            else:
+                block = np.zeros(mask.shape, dtype=bool)
+                block[mask] = ~occluded  # rays are in row-major order of the mask's True entries
+            out[lo:hi] = block
+            total += len(rays)
+            if progress is not None:
+                progress(hi - lo)
+        return out, total
 
 
 def embree_visibility(vertices: np.ndarray, triangles: np.ndarray, origins: np.ndarray,
@@ -48,28 +107,17 @@ def embree_visibility(vertices: np.ndarray, triangles: np.ndarray, origins: np.n
     normals = np.asarray(normals, dtype=np.float64)
     n = len(origins)
     r = int(resolution)
-    dirs = texel_directions(r).reshape(-1, 3)
-    out = np.zeros((n, 6 * r * r), dtype=bool)
     if n == 0:
-        return out.reshape(n, 6, r, r)
-    scene, o3d = _scene(vertices, triangles)
-    start = origins + offset * normals
-    # Points per batch so that the traced upper hemispheres stay near RAY_BATCH rays.
-    per = max(1, RAY_BATCH // (3 * r * r))
-    for lo in range(0, n, per):
-        hi = min(n, lo + per)
-        up = _hemisphere_mask(normals[lo:hi], texel_directions(r)).reshape(hi - lo, -1)  # (b, T)
-        pi, ti = np.nonzero(up)
-        rays = np.empty((len(pi), 6), dtype=np.float32)
-        rays[:, :3] = start[lo + pi]
-        rays[:, 3:] = dirs[ti]
-        occluded = scene.test_occlusions(o3d.core.Tensor(rays)).numpy()
-        block = np.zeros(up.shape, dtype=bool)
-        block[pi, ti] = ~occluded
-        out[lo:hi] = block
-        if progress is not None:
-            progress(hi - lo)
-    return out.reshape(n, 6, r, r)
+        return np.zeros((n, 6, r, r), dtype=bool)
+    scene = EmbreeScene(vertices, triangles)
+    vis, _ = scene.hemisphere_visibility(origins + offset * normals, normals, r, progress=progress)
+    return vis.reshape(n, 6, r, r)
+
+
+def _scene(vertices: np.ndarray, triangles: np.ndarray, purpose: str = "Embree backend"):
+    """Transitional: ``(EmbreeScene, None)`` for the callers of the old private pair
+    ``(RaycastingScene, open3d)``; new code builds an :class:`EmbreeScene`."""
+    return EmbreeScene(vertices, triangles, purpose), None
 
 
 def embree_available() -> tuple[bool, str]:
@@ -82,27 +130,8 @@ def embree_available() -> tuple[bool, str]:
     return True, "ok"
 
 
-def benchmark_embree(vertices: np.ndarray, triangles: np.ndarray, n_points: int = 256,
-                     resolution: int = 32, seed: int = 0) -> dict:
-    """Time :func:`embree_visibility` on random triangle centroids; rays/s and cube maps/s."""
-    rng = np.random.default_rng(seed)
-    tri = np.asarray(triangles)[rng.integers(0, len(triangles), n_points)]
-    v = np.asarray(vertices, dtype=np.float64)
-    p = v[tri].mean(axis=1)
-    nrm = np.cross(v[tri[:, 1]] - v[tri[:, 0]], v[tri[:, 2]] - v[tri[:, 0]])
-    nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-30)
-    diag = float(np.linalg.norm(v.max(0) - v.min(0)))
-    t0 = time.perf_counter()
-    vis = embree_visibility(v, triangles, p, nrm, resolution, 1e-3 * diag)
-    dt = time.perf_counter() - t0
-    rays = int((nrm @ texel_directions(resolution).reshape(-1, 3).T > 0).sum())
-    return {"backend": "embree", "points": n_points, "seconds": dt, "rays": rays,
-            "rays_per_s": rays / dt, "cubes_per_s": n_points / dt,
-            "visible_fraction": float(vis.mean())}
-
-
-def box_filtered_visibility(scene, o3d, points: np.ndarray, texels: np.ndarray, resolution: int,
-                            spacing: float) -> np.ndarray:
+def box_filtered_visibility(scene: EmbreeScene, points: np.ndarray, texels: np.ndarray, resolution: int,
+                            spacing: float, *legacy) -> np.ndarray:
     """(P, D) float32: the fraction of cube texels ``texels`` (flat indices at ``resolution``)
     that points of a horizontal grid with cell size ``spacing`` see past ``scene``.
 
@@ -110,8 +139,13 @@ def box_filtered_visibility(scene, o3d, points: np.ndarray, texels: np.ndarray, 
     ground): the texel's four sub-texel directions (:func:`bake.cubemap.subtexel_directions`),
     sub-direction m from quarter 3 - m of the point's x-z cell, so the value is a box filter
     over the cell and the texel's solid angle and a shadow edge is a ramp, not a staircase.
-    ``scene, o3d`` as returned by :func:`_scene`.
+
+    (Transitional: the old call ``(scene, o3d, points, texels, resolution, spacing)`` with
+    the pair of :func:`_scene` is still understood, for callers not yet moved to
+    :class:`EmbreeScene`.)
     """
+    if legacy:
+        points, texels, resolution, spacing = texels, resolution, spacing, legacy[0]
     pts = np.asarray(points, np.float64)
     sub = subtexel_directions(resolution)[np.asarray(texels)]
     shift = 0.25 * float(spacing) * np.array([[1.0, 1.0], [-1.0, 1.0], [1.0, -1.0], [-1.0, -1.0]])
@@ -120,5 +154,8 @@ def box_filtered_visibility(scene, o3d, points: np.ndarray, texels: np.ndarray, 
         rays = np.empty((len(pts) * len(sub), 6), np.float32)
         rays[:, :3] = np.repeat(pts + [shift[3 - m, 0], 0.0, shift[3 - m, 1]], len(sub), axis=0)
         rays[:, 3:] = np.tile(sub[:, m], (len(pts), 1))
-        seen += ~scene.test_occlusions(o3d.core.Tensor(rays)).numpy().reshape(len(pts), len(sub))
+        seen += ~scene.occluded(rays).reshape(len(pts), len(sub))
     return seen / 4.0
+
+
+__all__ = ["EmbreeScene", "RAY_BATCH", "box_filtered_visibility", "embree_available", "embree_visibility"]

@@ -32,7 +32,6 @@ from __future__ import annotations
 import contextlib
 import subprocess
 import sys
-import time
 from typing import Callable
 
 import numpy as np
@@ -394,80 +393,4 @@ def gl_visibility(vertices: np.ndarray, triangles: np.ndarray, origins: np.ndarr
     return out
 
 
-def random_surface_samples(vertices: np.ndarray, triangles: np.ndarray, n_points: int,
-                           seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """Seeded random triangle centroids with unit face normals: two ``(n_points, 3)`` arrays.
-
-    Degenerate (zero-area) triangles are never chosen.
-    """
-    v = np.asarray(vertices, dtype=np.float64)
-    t = np.asarray(triangles, dtype=np.int64)
-    p = v[t]  # (F, 3, 3)
-    cross = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
-    length = np.linalg.norm(cross, axis=1)
-    good = np.flatnonzero(length > 1e-12 * max(length.max(initial=0.0), 1e-300))
-    if len(good) == 0:
-        raise ValueError("mesh has no non-degenerate triangles")
-    pick = np.random.default_rng(seed).choice(good, size=n_points, replace=n_points > len(good))
-    return p[pick].mean(axis=1), cross[pick] / length[pick, None]
-
-
-def benchmark_gl(vertices: np.ndarray, triangles: np.ndarray, n_points: int,
-                 resolution: int) -> dict:
-    """Time ``gl_visibility`` on ``n_points`` random surface samples of a mesh.
-
-    Samples are seeded triangle centroids with face normals, offset ``1e-3`` of the
-    bounding-box diagonal.  Context creation and shader compilation are timed
-    separately (``setup_s``) after a small warm-up; ``seconds`` is the main call.
-
-    Returns:
-        dict with ``backend``, ``renderer``, ``n_points``, ``resolution``,
-        ``n_triangles``, ``setup_s``, ``seconds``, ``cube_maps_per_s``,
-        ``tiles`` (rendered (sample, face) pairs), ``triangle_instances_per_s``
-        (mesh triangles x tiles / s: the brute-force work covered per second),
-        ``drawn_triangle_instances_per_s`` (what was actually submitted after
-        cluster culling), ``cull_fraction_kept``, ``clusters``, ``indirect``,
-        ``rays_per_s`` (upper-hemisphere texels / s) and ``visible_fraction``
-        (of upper-hemisphere texels).
-    """
-    v = np.asarray(vertices, dtype=np.float64)
-    t = np.asarray(triangles)
-    origins, normals = random_surface_samples(v, t, n_points, seed=12345)
-    offset = 1e-3 * float(np.linalg.norm(v.max(axis=0) - v.min(axis=0)))
-    t0 = time.perf_counter()
-    ctx = create_gl_context()
-    try:
-        renderer = ctx.info.get("GL_RENDERER", "unknown")
-        warm = min(n_points, 16)
-        _render_visibility(v, t, origins[:warm], normals[:warm], resolution, offset, None, ctx)
-        setup = time.perf_counter() - t0
-        t1 = time.perf_counter()
-        vis, stats = _render_visibility(v, t, origins, normals, resolution, offset, None, ctx)
-        seconds = time.perf_counter() - t1
-    finally:
-        ctx.release()
-    mask = _hemisphere_mask(normals, texel_directions(resolution))
-    n_rays = int(mask.sum())
-    return {
-        "backend": "gl",
-        "renderer": renderer,
-        "n_points": int(n_points),
-        "resolution": int(resolution),
-        "n_triangles": int(len(t)),
-        "setup_s": setup,
-        "seconds": seconds,
-        "cube_maps_per_s": n_points / seconds,
-        "cubes_per_s": n_points / seconds,  # key used by bake.vis_embree.benchmark_embree
-        "tiles": int(stats["tiles"]),
-        "triangle_instances_per_s": stats["tiles"] * len(t) / seconds,
-        "drawn_triangle_instances_per_s": stats["drawn_triangle_instances"] / seconds,
-        "cull_fraction_kept": stats["drawn_triangle_instances"] / max(stats["tiles"] * len(t), 1),
-        "clusters": int(stats["clusters"]),
-        "indirect": bool(stats["indirect"]),
-        "rays_per_s": n_rays / seconds,
-        "visible_fraction": float(vis.sum() / max(n_rays, 1)),
-    }
-
-
-__all__ = ["gl_available", "create_gl_context", "gl_visibility", "benchmark_gl",
-           "hemisphere_mask", "random_surface_samples"]
+__all__ = ["gl_available", "create_gl_context", "gl_visibility", "hemisphere_mask"]
