@@ -73,7 +73,7 @@ def effective_spacing(area_mm2: float, spacing_mm: float, max_samples: int) -> t
 
 
 def poisson_samples(vertices_mm: np.ndarray, triangles: np.ndarray, spacing_mm: float,
-                    max_samples: int = 60000) -> SampleSet:
+                    max_samples: int = 40000) -> SampleSet:
     """Poisson-disk samples with minimum distance ``spacing_mm`` (coarsened to the cap).
 
     vertices_mm : (V, 3) float, mm; triangles : (F, 3) int.

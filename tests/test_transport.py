@@ -93,7 +93,7 @@ def test_top_k_keeps_largest():
 def test_compress_roundtrip_and_zero_dropping():
     rng = np.random.default_rng(7)
     e = rng.uniform(size=(5, 6, 8, 8)) * (rng.uniform(size=(5, 6, 8, 8)) > 0.5)
-    sv = compress_transport(e, terms=384, bits=8, rng=None)  # all terms kept
+    sv = compress_transport(e, terms=384, bits=8, rng=None, wavelet="haar")  # all terms kept
     dense = sv.dense()
     ref = haar2d(e).reshape(5, -1)
     step = (np.abs(ref).max(axis=1) / 127**2)[:, None]
