@@ -2,8 +2,8 @@
 Open3D window under Xvfb driven by a test script.
 
 The window tests start Xvfb on a free display (fixture), run
-``python -m app.cli view teapot-small ... --test-script`` once with a script that
-takes screenshots and logs what happened, and check the images:
+``python tests/gui_driver.py --script STEPS --log LOG view teapot-small ...`` once with a
+script that takes screenshots and logs what happened, and check the images:
 
 * object visible: with every shading component off the object is pure black, which
   gives its silhouette; lit, the same pixels are bright;
@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from translume.app.gui_settings import Settings, SettingsError, plan
+from translume.app.viewer.settings import Settings, SettingsError, plan
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -72,9 +72,23 @@ def test_settings_presets_and_validation():
         Settings(unit_mm=0.0)
 
 
+def test_settings_bake_defaults_are_the_bake_params_defaults():
+    """The viewer's bake fields start where `translume bake` does (BakeParams' own defaults)."""
+    from dataclasses import fields
+
+    from translume.bake.pipeline import BakeParams
+
+    assert Settings().bake_params() == BakeParams()
+    names = {"bake_single": "single"}
+    defaults = {f.name: f.default for f in fields(BakeParams)}
+    for f in fields(Settings):
+        if names.get(f.name, f.name) in defaults and f.name not in ("max_samples", "epsilon"):  # None = default
+            assert f.default == defaults[names.get(f.name, f.name)], f.name
+
+
 def test_view_arguments_build_settings():
     from translume.app.cli import build_parser
-    from translume.app.gui_settings import from_args
+    from translume.app.viewer.settings import from_args
 
     ns = build_parser().parse_args(["view", "teapot-small", "--material", "ketchup", "--env", "sun",
                                     "--env-rotate", "30", "--max-samples", "500", "--no-shadows"])
@@ -87,8 +101,8 @@ def test_view_arguments_build_settings():
 
 def test_view_passes_dither_and_seed_to_the_bake(tmp_path):
     from translume.app.cli import build_parser
-    from translume.app.gui import load_for_view
-    from translume.app.gui_settings import from_args
+    from translume.app.viewer.workers import load_for_view
+    from translume.app.viewer.settings import from_args
     from translume.cache.store import CacheStore
 
     ns = build_parser().parse_args(["view", "teapot-small", "--max-samples", "300", "--no-single",
@@ -101,7 +115,7 @@ def test_view_passes_dither_and_seed_to_the_bake(tmp_path):
 
 def test_view_passes_single_scattering_and_allocation_options_to_the_bake():
     from translume.app.cli import build_parser, params_from
-    from translume.app.gui_settings import from_args
+    from translume.app.viewer.settings import from_args
 
     argv = ["view", "teapot-small", "--no-single", "--phase-terms", "3", "--single-samples", "4",
             "--single-terms", "16", "--allocation", "fixed", "--wavelet", "haar"]
@@ -133,7 +147,7 @@ def test_no_display_is_one_line_and_exit_2():
 # ----------------------------------------------------------------------------- mouse and workers
 
 def test_env_drag_routing():
-    from translume.app.gui import EnvDrag
+    from translume.app.viewer.controls import EnvDrag
 
     d = EnvDrag(0.5)
     assert d.event("down", 10, False, True, False) == (False, 0.0)      # plain left: camera orbit
@@ -149,7 +163,7 @@ def test_env_drag_routing():
 
 
 def test_drawn_fps_counts_frames_in_the_wall_clock_window():
-    from translume.app.gui import drawn_fps
+    from translume.app.viewer.controls import drawn_fps
 
     draws = [10.0 + 0.1 * k for k in range(21)]            # 10 fps from t = 10 to t = 12
     assert drawn_fps(draws, 12.0, 2.0, start=10.0) == pytest.approx(10.0)  # (10, 12]: 20 frames
@@ -160,7 +174,7 @@ def test_drawn_fps_counts_frames_in_the_wall_clock_window():
 
 
 def test_latest_worker_drops_stale_requests():
-    from translume.app.gui_workers import LatestWorker
+    from translume.app.viewer.workers import LatestWorker
 
     gate = threading.Event()
     seen, results = [], []
@@ -186,7 +200,7 @@ def test_latest_worker_drops_stale_requests():
 
 
 def test_latest_worker_reports_errors_and_keeps_running():
-    from translume.app.gui_workers import LatestWorker
+    from translume.app.viewer.workers import LatestWorker
 
     errors, results = [], []
 
@@ -205,7 +219,7 @@ def test_latest_worker_reports_errors_and_keeps_running():
 
 
 def test_posting_progress():
-    from translume.app.gui_workers import PostingProgress
+    from translume.app.viewer.workers import PostingProgress
 
     msgs = []
     p = PostingProgress(msgs.append, interval=1e9)  # advance never posts on its own
@@ -226,7 +240,7 @@ def test_posting_progress():
 # ----------------------------------------------------------------------------- environment drawing
 
 def test_latlong_mapping_round_trip():
-    from translume.app.gui_env import direction_to_latlong, latlong_directions
+    from translume.app.viewer.sky import direction_to_latlong, latlong_directions
 
     d = latlong_directions(8, 16)
     assert np.allclose(np.linalg.norm(d, axis=-1), 1.0)
@@ -238,7 +252,7 @@ def test_latlong_mapping_round_trip():
 
 
 def test_bin_latlong_conserves_power_and_keeps_a_sun():
-    from translume.app.gui_env import bin_latlong, latlong_directions
+    from translume.app.viewer.sky import bin_latlong, latlong_directions
 
     rng = np.random.default_rng(1)
     d = rng.normal(size=(20000, 3))
@@ -260,7 +274,7 @@ def test_bin_latlong_conserves_power_and_keeps_a_sun():
 
 
 def test_sky_sphere_faces_inward_and_rotates_like_the_lighting():
-    from translume.app.gui_env import sky_sphere, transform
+    from translume.app.viewer.sky import sky_sphere, transform
     from translume.app.lighting import lighting_cube, rotation_y
     from translume.assets.envmaps import load_environment
     from translume.bake import cubemap
@@ -282,7 +296,7 @@ def test_sky_sphere_faces_inward_and_rotates_like_the_lighting():
 
 
 def test_display_colours_are_the_png_tonemap():
-    from translume.app.gui_env import display_colours
+    from translume.app.viewer.sky import display_colours
     from translume.app.imageio import tonemap
 
     r = np.random.default_rng(0).uniform(0, 3, size=(100, 3)).astype(np.float32)
@@ -291,7 +305,7 @@ def test_display_colours_are_the_png_tonemap():
 
 
 def test_ground_shading_uniform_sky_and_shadow():
-    from translume.app.gui_env import GroundShading, ground_grid
+    from translume.app.viewer.ground import GroundShading, ground_grid
 
     # An unoccluded plane under a uniform sky of radiance 1 has radiance albedo (cos integral = pi).
     v = np.array([[0, 0, 0], [1, 0, 0], [0, 0, 1]], np.float32)
@@ -321,9 +335,9 @@ def test_marble_factor_matches_the_display_shader():
     from conftest import require_gl
 
     require_gl()
-    from translume.app.camera import Camera, bounding_sphere
-    from translume.app.gui_env import marble_factor
-    from translume.app.render_gl import MARBLE_CELLS_PER_RADIUS, HeadlessRenderer
+    from translume.app.render.camera import Camera, bounding_sphere
+    from translume.app.render.gl import MARBLE_CELLS_PER_RADIUS, HeadlessRenderer
+    from translume.app.viewer.marble import marble_factor
 
     verts = np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], np.float32)
     tris = np.array([[0, 1, 2], [0, 2, 3]], np.int32)
@@ -432,9 +446,9 @@ def session(xvfb, tmp_path_factory):
     env = dict(os.environ, DISPLAY=xvfb)
     env.pop("WAYLAND_DISPLAY", None)
     env.setdefault("NUMBA_CACHE_DIR", str(ROOT / ".venv" / "numba-cache"))
-    cmd = [sys.executable, "-m", "translume.app.cli", "view", "teapot-small", "--max-samples", "2000", "--env", "sun",
-           "--env-rotate", "257", "--width", "960", "--height", "600", "--cache-dir", str(out / "cache"),
-           "--screenshot-dir", str(shots), "--test-script", str(script), "--test-log", str(log)]
+    cmd = [sys.executable, str(ROOT / "tests" / "gui_driver.py"), "--script", str(script), "--log", str(log),
+           "view", "teapot-small", "--max-samples", "2000", "--env", "sun", "--env-rotate", "257",
+           "--width", "960", "--height", "600", "--cache-dir", str(out / "cache"), "--screenshot-dir", str(shots)]
     p = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=240)
     assert p.returncode == 0, p.stderr[-2000:]
     data = json.loads(log.read_text())
@@ -578,7 +592,7 @@ def test_window_bad_environment_and_failed_bake_recover(session):
 def test_ground_shadow_visibility_is_fractional_at_the_edge():
     """Four rays per vertex and texel: a straight occluder edge gives a ramp of partial
     visibility, and the mean over the ground matches a dense boolean sampling."""
-    from translume.app.gui_env import GROUND_RES, GroundShading, ground_grid, ray_visibility
+    from translume.app.viewer.ground import GROUND_RES, GroundShading, ground_grid
     from translume.bake import cubemap
 
     v = np.array([[-1, 0, -1], [1, 0, -1], [1, 0, 1]], np.float32)
@@ -597,6 +611,19 @@ def test_ground_shadow_visibility_is_fractional_at_the_edge():
     acc = np.zeros(len(gpos))
     for dx in offs:
         for dz in offs:
-            acc += ray_visibility(gpos + np.array([dx, 0, dz], np.float32) * spacing, sub, sq, tri).mean(axis=1)
+            acc += _unoccluded(gpos + np.array([dx, 0, dz], np.float32) * spacing, sub, sq, tri).mean(axis=1)
     ref = acc / 64
     assert np.abs(up - ref).max() < 0.3 and abs(up.mean() - ref.mean()) < 0.02
+
+
+def _unoccluded(origins, directions, vertices, triangles):
+    """(P, D) bool: the ray origin_p + t d_d (t > 0) misses the mesh (Open3D / Embree), one ray each."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(vertices, np.float32)),
+                        o3d.core.Tensor(np.asarray(triangles, np.uint32)))
+    o = np.repeat(np.asarray(origins, np.float32), len(directions), axis=0)
+    d = np.tile(np.asarray(directions, np.float32), (len(origins), 1))
+    hit = scene.test_occlusions(o3d.core.Tensor(np.concatenate([o, d], axis=1))).numpy()
+    return ~hit.reshape(len(origins), len(directions))

@@ -15,12 +15,18 @@ and names the work needed, cheapest last:
 
 Units: sigma values mm^-1, ``unit_mm`` mm per mesh unit, ``env_rotation_deg``
 degrees about +Y (right-handed, as ``--env-rotate``), ``exposure_ev`` stops.
+
+The bake parameters start at the defaults of ``bake.pipeline.BakeParams`` (read from
+its dataclass fields, so ``view`` and ``bake`` cannot drift apart).  :func:`check_env`
+validates an environment choice before any work is posted.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
+from pathlib import Path
 
+from translume.bake.pipeline import BakeParams
 from translume.errors import TranslumeError
 
 Vec3 = tuple[float, float, float]
@@ -41,6 +47,10 @@ SCENE_FIELDS = ("ground", "show_help", "show_overlay", "preset")
 LIGHT_TERMS_RANGE = (8, 1024)
 #: Exposure slider range (stops).
 EXPOSURE_RANGE = (-8.0, 8.0)
+
+
+#: Field name -> default of bake.pipeline.BakeParams (the defaults of the Settings bake fields).
+BAKE_DEFAULTS = {f.name: f.default for f in fields(BakeParams)}
 
 
 class SettingsError(TranslumeError):
@@ -68,7 +78,8 @@ class Settings:
     eta, g        : relative index of refraction; Henyey-Greenstein mean cosine
     shadows       : shadowed (True) or unshadowed (V = 1) transport
     max_samples, terms, resolution, profile, spacing_mm, bits, epsilon : bake parameters
-                    (see bake.pipeline.BakeParams; None = its default)
+                    (see bake.pipeline.BakeParams, whose defaults they take; max_samples and
+                    epsilon None = its default)
     bake_single   : bake single scattering and the baseline (BakeParams.single; ``--no-single``
                     clears it; the ``single`` toggle below only shows/hides what was baked)
     phase_terms, single_samples, single_terms, allocation, wavelet : BakeParams fields of the same names
@@ -90,20 +101,20 @@ class Settings:
     sigma_a: Vec3 = (0.0021, 0.0041, 0.0071)
     eta: float = 1.3
     g: float = 0.0
-    shadows: bool = True
+    shadows: bool = BAKE_DEFAULTS["shadows"]
     max_samples: int | None = None
-    terms: int = 128
-    resolution: int = 32
-    profile: str = "dipole"
-    spacing_mm: float | None = None
-    bits: int = 8
+    terms: int = BAKE_DEFAULTS["terms"]
+    resolution: int = BAKE_DEFAULTS["resolution"]
+    profile: str = BAKE_DEFAULTS["profile"]
+    spacing_mm: float | None = BAKE_DEFAULTS["spacing_mm"]
+    bits: int = BAKE_DEFAULTS["bits"]
     epsilon: float | None = None
-    bake_single: bool = True
-    phase_terms: int = 9
-    single_samples: int = 8
-    single_terms: int = 32
-    allocation: str = "adaptive"
-    wavelet: str = "cdf53"
+    bake_single: bool = BAKE_DEFAULTS["single"]
+    phase_terms: int = BAKE_DEFAULTS["phase_terms"]
+    single_samples: int = BAKE_DEFAULTS["single_samples"]
+    single_terms: int = BAKE_DEFAULTS["single_terms"]
+    allocation: str = BAKE_DEFAULTS["allocation"]
+    wavelet: str = BAKE_DEFAULTS["wavelet"]
     env: str = "park"
     env_rotation_deg: float = 0.0
     exposure_ev: float = 0.0
@@ -135,7 +146,7 @@ class Settings:
 
     def material(self):
         """The bake.material.Material of these settings (SettingsError if invalid)."""
-        from translume.bake.material import Material
+        from translume.material import Material
 
         try:
             return Material(self.sigma_s, self.sigma_a, self.eta, self.g,
@@ -145,8 +156,6 @@ class Settings:
 
     def bake_params(self):
         """translume.bake.pipeline.BakeParams of these settings (SettingsError if invalid)."""
-        from translume.bake.pipeline import BakeParams
-
         kw = dict(resolution=self.resolution, terms=self.terms, bits=self.bits, profile=self.profile,
                   spacing_mm=self.spacing_mm, shadows=self.shadows, single=self.bake_single,
                   phase_terms=self.phase_terms, single_samples=self.single_samples,
@@ -214,11 +223,22 @@ def from_args(ns) -> Settings:
               resolution=ns.resolution, profile=ns.profile, spacing_mm=ns.spacing, bits=ns.bits,
               max_samples=ns.max_samples, epsilon=ns.epsilon, texture=ns.texture, bake_single=not ns.no_single,
               phase_terms=ns.phase_terms, single_samples=ns.single_samples, single_terms=ns.single_terms,
-              allocation=ns.allocation, wavelet=getattr(ns, "wavelet", "cdf53"))
+              allocation=ns.allocation, wavelet=getattr(ns, "wavelet", BAKE_DEFAULTS["wavelet"]))
     s = Settings(**kw)
     s.bake_params()
     return s
 
 
-__all__ = ["BAKE_FIELDS", "DISPLAY_FIELDS", "ENV_FIELDS", "PARAM_FIELDS", "RELIGHT_FIELDS", "SCENE_FIELDS", "Settings",
-           "SettingsError", "from_args", "plan"]
+def check_env(spec: str) -> None:
+    """TranslumeError (one line) unless ``spec`` is a bundled environment name or an existing file."""
+    from translume.assets.envmaps import list_environments
+
+    if spec in list_environments():
+        return
+    p = Path(spec)
+    if not p.is_file():
+        raise TranslumeError(f"environment {spec!r} is neither a bundled name nor an existing file")
+
+
+__all__ = ["BAKE_DEFAULTS", "BAKE_FIELDS", "DISPLAY_FIELDS", "ENV_FIELDS", "PARAM_FIELDS", "RELIGHT_FIELDS",
+           "SCENE_FIELDS", "Settings", "SettingsError", "check_env", "from_args", "plan"]

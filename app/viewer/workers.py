@@ -1,0 +1,356 @@
+"""Background work of the viewer: the UI thread only posts requests.
+
+:class:`LatestWorker` runs one function on one thread, always on the *latest*
+request: a request submitted while another waits replaces it (the older one is
+dropped and counted, never queued); the request being worked on finishes.
+Results and errors go to callbacks, which in the window post them back to the
+UI thread (``gui.Application.instance.post_to_main_thread``).
+
+:class:`PostingProgress` is a ``translume.progress.Progress`` that forwards stage
+progress (throttled) to a callback, for the progress bar in the window.
+
+What the window's two workers run, and the messages they exchange with it:
+
+* the bake worker: :func:`load_for_view` (``bake.pipeline.bake`` through the cache,
+  then the relight engine, marble factor and ground) -> :class:`Loaded`, for a
+  :class:`BakeRequest`;
+* the relight worker: :class:`RelightJob` (environment, ``RelightEngine.set_environment``
+  / ``shade``, tone mapping) -> :class:`RelightResult`, for a :class:`RelightRequest`.
+
+:func:`error_line` turns a worker's exception into the window's one status line.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+
+from translume.errors import TranslumeError
+
+
+class LatestWorker:
+    """One daemon thread applying ``fn`` to the newest submitted request.
+
+    fn(request) -> result; on_result(request, result) and on_error(request, exc)
+    are called on the worker thread.  ``submitted``, ``done`` and ``dropped``
+    count requests; ``busy`` is True while fn runs or a request waits.
+    """
+
+    def __init__(self, fn: Callable[[Any], Any], on_result: Callable[[Any, Any], None],
+                 on_error: Callable[[Any, BaseException], None] | None = None, name: str = "worker"):
+        self._fn = fn
+        self._on_result = on_result
+        self._on_error = on_error
+        self._cv = threading.Condition()
+        self._pending: Any = None
+        self._has_pending = False
+        self._running = False
+        self._stop = False
+        self.submitted = self.done = self.dropped = self.failed = 0
+        self._thread = threading.Thread(target=self._loop, name=name, daemon=True)
+        self._thread.start()
+
+    def submit(self, request: Any) -> None:
+        """Make ``request`` the next one to run (replacing a waiting one)."""
+        with self._cv:
+            if self._has_pending:
+                self.dropped += 1
+            self._pending, self._has_pending = request, True
+            self.submitted += 1
+            self._cv.notify()
+
+    @property
+    def busy(self) -> bool:
+        with self._cv:
+            return self._running or self._has_pending
+
+    def wait_idle(self, timeout: float | None = None) -> bool:
+        """Block until nothing runs or waits (for tests and shutdown); False on timeout."""
+        end = None if timeout is None else time.monotonic() + timeout
+        with self._cv:
+            while self._running or self._has_pending:
+                left = None if end is None else end - time.monotonic()
+                if left is not None and left <= 0:
+                    return False
+                self._cv.wait(left)
+        return True
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """Ask the thread to end after its current request (pending ones are dropped)."""
+        with self._cv:
+            self._stop = True
+            self._has_pending = False
+            self._pending = None
+            self._cv.notify_all()
+        self._thread.join(timeout)
+
+    def _loop(self) -> None:
+        while True:
+            with self._cv:
+                while not self._has_pending and not self._stop:
+                    self._cv.wait()
+                if self._stop:
+                    return
+                request, self._pending, self._has_pending = self._pending, None, False
+                self._running = True
+            try:
+                result = self._fn(request)
+            except BaseException as exc:  # reported to the window, never kills the thread
+                with self._cv:
+                    self.failed += 1
+                if self._on_error is not None:
+                    self._on_error(request, exc)
+            else:
+                if self._on_result is not None:
+                    self._on_result(request, result)
+            finally:
+                with self._cv:
+                    self._running = False
+                    self.done += 1
+                    self._cv.notify_all()
+
+
+class PostingProgress:
+    """translume.progress.Progress -> post(dict) with keys stage, done, total, fraction, text, final.
+
+    ``advance`` posts at most every ``interval`` seconds; start / finish / message always post.
+    ``fraction`` is done / total in [0, 1], or None for a stage of unknown length.
+    """
+
+    def __init__(self, post: Callable[[dict], None], interval: float = 0.05):
+        self._post = post
+        self.interval = float(interval)
+        self.stage = ""
+        self.total: int | None = None
+        self.count = 0
+        self._last = 0.0
+
+    def _emit(self, text: str = "", final: bool = False) -> None:
+        frac = None if not self.total else min(self.count / self.total, 1.0)
+        self._last = time.monotonic()
+        self._post({"stage": self.stage, "done": self.count, "total": self.total, "fraction": frac,
+                    "text": text, "final": final})
+
+    def start(self, stage: str, total: int | None) -> None:
+        self.stage, self.total, self.count = stage, total, 0
+        self._emit()
+
+    def advance(self, n: int) -> None:
+        self.count += int(n)
+        if time.monotonic() - self._last >= self.interval:
+            self._emit()
+
+    def finish(self, stage: str, seconds: float, reused: bool) -> None:
+        self.stage = stage
+        if self.total:
+            self.count = self.total
+        self._emit("reused from cache" if reused else f"{seconds:.2f} s", final=True)
+
+    def message(self, text: str) -> None:
+        self._emit(text)
+
+
+# ----------------------------------------------------------------------------- worker messages
+
+@dataclass
+class Loaded:
+    """What the bake worker hands to the UI thread."""
+
+    settings: Any
+    data: Any            # translume.app.relight.TransportData
+    engine: Any          # translume.app.relight.RelightEngine (used only on the relight worker)
+    marble: np.ndarray   # (V, 3) float32 marble factor
+    ground: Any          # viewer.ground.GroundShading
+    ground_mesh: tuple   # (positions, triangles, height, side)
+    cache_hit: bool
+    seconds: float
+    bake_report: dict = field(default_factory=dict)
+
+
+@dataclass
+class BakeRequest:
+    """One submitted bake: ``seq`` increases with every submission (the newest decides ``baking``)."""
+
+    seq: int
+    settings: Any
+
+
+@dataclass
+class RelightRequest:
+    seq: int
+    settings: Any
+    eye: np.ndarray
+    loaded: Loaded
+    env_choice: int = 0   # counts the user's environment choices: a new choice of a failed file retries it
+    auto_exposure: bool = False  # pick the exposure from this frame as `render` does (no --exposure given)
+
+
+@dataclass
+class RelightResult:
+    seq: int
+    loaded: Loaded
+    colours: np.ndarray          # (V, 3) float32 display colours of the object
+    radiance: np.ndarray         # (V, 3) float32 linear (texture applied)
+    sky: Any | None              # viewer.sky.SkySphere when the environment changed
+    sky_colours: np.ndarray | None
+    ground_colours: np.ndarray | None
+    ground_radiance: np.ndarray | None
+    relight_ms: float
+    shade_ms: float
+    total_ms: float
+    settings: Any = None
+    eye: np.ndarray | None = None
+    env: str | None = None         # the environment actually used (the old one if the new one failed)
+    env_error: str | None = None   # why settings.env could not be loaded (one line), else None
+    auto_ev: float | None = None   # the automatic exposure this frame was coloured with (auto_exposure requests)
+
+
+# ----------------------------------------------------------------------------- the two jobs
+
+class RelightJob:
+    """The relight worker's function and its caches (touched only on the worker thread).
+
+    An environment that fails to load does not replace the current one: the frame is
+    relit with the previous environment and the result carries ``env_error`` (the
+    window shows it and puts its settings back); a failed (spec, env_choice) is
+    remembered, so requests already queued with it fail at once instead of re-reading
+    the file, while choosing the file again (a new env_choice) retries it.
+    Without any previous environment the error is raised.
+    """
+
+    def __init__(self):
+        self.env_spec = None
+        self.source = None
+        self.sky = None
+        self.sky_ev = None
+        self.engine = None
+        self.light_key = None
+        self.cube_id = None
+        self.ground_key = None
+        self.failed_env: tuple[str, int, str] | None = None  # (spec, env_choice, error line) of the last failure
+
+    def __call__(self, req: RelightRequest) -> RelightResult:
+        from translume.app.lighting import LightingSource
+        from translume.app.viewer.sky import display_colours, sky_sphere
+        from translume.assets.envmaps import load_environment
+
+        t0 = time.perf_counter()
+        s, ld = req.settings, req.loaded
+        sky = sky_colours = None
+        env_error = None
+        if s.env != self.env_spec:
+            try:
+                if self.failed_env is not None and self.failed_env[:2] == (s.env, req.env_choice):
+                    raise TranslumeError(self.failed_env[2])
+                env = load_environment(s.env)
+                source = LightingSource.from_environment(env, 32)
+                new_sky = sky_sphere(env)
+            except Exception as exc:
+                env_error = error_line(exc)
+                if not env_error.startswith("environment") and s.env not in env_error:
+                    env_error = f"environment {s.env}: {env_error}"
+                self.failed_env = (s.env, req.env_choice, env_error)
+                if self.source is None:
+                    raise TranslumeError(env_error) from None
+            else:
+                self.source, self.sky = source, new_sky
+                sky = new_sky
+                self.env_spec, self.sky_ev = s.env, None
+                self.light_key = None
+                self.failed_env = None
+        eng = ld.engine
+        if eng is not self.engine:
+            self.engine, self.light_key = eng, None
+        relight_ms = 0.0
+        key = (self.env_spec, s.env_rotation_deg, s.light_terms)
+        if key != self.light_key:
+            ta = time.perf_counter()
+            if eng.light_terms != s.light_terms:
+                cube = eng.cube
+                # TODO(engine API): the light_terms setter relights at once when a cube is set; clearing
+                # the cube defeats that side effect (set_environment below relights once).
+                eng.cube = None
+                eng.light_terms = s.light_terms
+                eng.cube = cube
+            eng.set_environment(self.source, s.env_rotation_deg)
+            relight_ms = (time.perf_counter() - ta) * 1e3
+            self.light_key = key
+        comps = sorted(s.components() & set(ld.data.available()))
+        ta = time.perf_counter()
+        if comps:
+            radiance = eng.shade(req.eye, comps)
+        else:
+            radiance = np.zeros((len(ld.data.vertices), 3), np.float32)
+        shade_ms = (time.perf_counter() - ta) * 1e3
+        auto_ev = None
+        if req.auto_exposure and np.any(radiance > 0):  # the first lit frame is already well exposed
+            from translume.app.imageio import auto_exposure  # what `render` applies to the same shaded vertices
+
+            s = s.edited(exposure_ev=auto_exposure(radiance))
+            auto_ev = s.exposure_ev
+        if self.sky_ev != s.exposure_ev or sky is not None:
+            sky_colours = display_colours(self.sky.radiance, s.exposure_ev)
+            self.sky_ev = s.exposure_ev
+        if s.texture:
+            radiance = radiance * ld.marble
+        colours = display_colours(radiance, s.exposure_ev)
+        ground_colours = ground_radiance = None
+        gkey = (id(ld), self.light_key, s.exposure_ev)
+        if gkey != self.ground_key and ld.ground is not None:
+            ground_radiance = ld.ground.radiance(eng.cube)
+            ground_colours = display_colours(ground_radiance, s.exposure_ev)
+            self.ground_key = gkey
+        return RelightResult(req.seq, ld, colours, radiance, sky, sky_colours, ground_colours, ground_radiance,
+                             relight_ms, shade_ms, (time.perf_counter() - t0) * 1e3, s, req.eye,
+                             self.env_spec, env_error, auto_ev)
+
+
+def load_for_view(settings, store, progress=None, visibility: str = "auto", seed: int = 0,
+                  force: bool = False, dither: bool = False) -> Loaded:
+    """Bake (through the cache) and build everything the window needs for ``settings``.
+
+    ``store``: the cache (translume.cache.store.CacheStore); ``progress``: a
+    translume.progress.Progress (PostingProgress in the window) or None; ``visibility``,
+    ``seed``, ``dither`` and ``force`` as the bake's options of the same names.
+    """
+    from dataclasses import replace
+
+    from translume.app.relight import RelightEngine, load_transport
+    from translume.app.render.camera import bounding_sphere
+    from translume.app.render.gl import MARBLE_CELLS_PER_RADIUS
+    from translume.app.viewer.ground import GROUND_N, GroundShading, ground_grid
+    from translume.app.viewer.marble import marble_factor
+    from translume.bake.pipeline import bake
+
+    params = replace(settings.bake_params(), visibility=visibility, seed=seed, dither=dither)
+    t0 = time.perf_counter()
+    res = bake(settings.mesh, settings.material(), params, unit_mm=settings.unit_mm, store=store,
+               force=force, progress=progress)
+    data = load_transport(res)
+    engine = RelightEngine(data, light_terms=settings.light_terms)
+    centre, radius = bounding_sphere(data.vertices)
+    marble = marble_factor(data.vertices, centre, MARBLE_CELLS_PER_RADIUS / max(radius, 1e-9))
+    gpos, gtri, gh, gside = ground_grid(data.vertices)
+    ground = GroundShading(gpos, data.vertices, data.triangles, shadows=settings.shadows,
+                           spacing=gside / (GROUND_N - 1))
+    return Loaded(settings, data, engine, marble, ground, (gpos, gtri, gh, gside), bool(res.cache_hit),
+                  time.perf_counter() - t0, res.report())
+
+
+def error_line(exc: BaseException) -> str:
+    """One status line for a worker exception (traceback on stderr with TRANSLUME_DEBUG set)."""
+    if os.environ.get("TRANSLUME_DEBUG"):
+        import traceback
+
+        traceback.print_exception(exc)
+    text = str(exc) if isinstance(exc, TranslumeError) else f"{exc.__class__.__name__}: {exc}"
+    return text.strip().splitlines()[0] if text.strip() else exc.__class__.__name__
+
+
+__all__ = ["BakeRequest", "LatestWorker", "Loaded", "PostingProgress", "RelightJob", "RelightRequest",
+           "RelightResult", "error_line", "load_for_view"]
