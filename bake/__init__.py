@@ -10,17 +10,19 @@ from pathlib import Path as _Path
 # numba's default probes TBB first; the TBB shipped beside open3d is too old and warns.
 _os.environ.setdefault("NUMBA_THREADING_LAYER_PRIORITY", "omp workqueue tbb")
 
-#: The folders whose modules hold numba kernels (``cache=True``).
+#: The folders whose modules (subfolders included) hold numba kernels (``cache=True``).
 _KERNEL_PACKAGES = ("bake", "app")
 
 
 def source_digest(root: _Path | None = None) -> str:
-    """16 hex digits of every ``.py`` file of the kernel packages under ``root`` (this checkout)."""
+    """16 hex digits of every ``.py`` file of the kernel packages (and their subpackages,
+    e.g. ``app/relight/``) under ``root`` (this checkout)."""
     root = _Path(__file__).resolve().parent.parent if root is None else _Path(root)
     digest = _hashlib.sha1()
     for pkg in _KERNEL_PACKAGES:
-        for path in sorted((root / pkg).glob("*.py")):
-            digest.update(path.name.encode() + b"\0" + path.read_bytes() + b"\0")
+        for path in sorted((root / pkg).rglob("*.py")):
+            name = path.relative_to(root / pkg).as_posix()
+            digest.update(name.encode() + b"\0" + path.read_bytes() + b"\0")
     return digest.hexdigest()[:16]
 
 
