@@ -71,8 +71,8 @@ def add_parser(bsub) -> argparse.ArgumentParser:
 def _translume_image(scene: Scene, profile: str, camera, store):
     from translume.app.lighting import LightingSource, lighting_cube, rotation_y
     from translume.app.relight import RelightEngine, load_transport
-    from translume.app.render_gl import HeadlessRenderer
-    from translume.app.scene import render_frame
+    from translume.app.render.gl import HeadlessRenderer
+    from translume.app.render.frame import render_frame
     from translume.assets.envmaps import load_environment
     from translume.assets.materials import get_material
     from translume.bake.pipeline import BakeParams, bake
@@ -90,7 +90,7 @@ def _translume_image(scene: Scene, profile: str, camera, store):
 
 
 def run_scene(scene: Scene, profiles, size, spp: int, store, log=None) -> dict:
-    from translume.app.camera import frame_object
+    from translume.app.render.camera import frame_object
     from translume.app.compare import compare_images
     from translume.app.reference import render_reference
     from translume.assets.materials import get_material

@@ -116,10 +116,10 @@ def _mesh_edge(mesh) -> float:
 def quality_scenes(mesh_name: str, material, params, lights, components, light_terms: int, store,
                    log=None, plain: bool = False) -> list[dict]:
     """All lightings of one (mesh, material): a list of row dicts (one per lighting and component)."""
-    from translume.app.camera import frame_object
+    from translume.app.render.camera import frame_object
     from translume.app.exact import exact_baseline, exact_multiple, exact_single
     from translume.app.lighting import LightingSource, lighting_cube, rotation_y
-    from translume.app.relight import RelightEngine, _bake_inputs, load_transport
+    from translume.app.relight import RelightEngine, bake_inputs, load_transport
     from translume.assets.envmaps import load_environment
     from translume.bake.mesh import load_mesh
     from translume.bake.pipeline import bake
@@ -129,7 +129,7 @@ def quality_scenes(mesh_name: str, material, params, lights, components, light_t
     res = bake(mesh_name, material, params, store=store)
     bake_s = time.perf_counter() - t0
     data = load_transport(res)
-    m, irr, mat, bp = _bake_inputs(res, store)
+    m, irr, mat, bp = bake_inputs(res, store)
     mesh = load_mesh(m["mesh"], m.get("unit_mm"))
     cubes, names = [], []
     sources = {}

@@ -21,12 +21,12 @@ Reported (all wall clock on this machine, medians over ``--repeats``):
   mat-vec with the truncated RGB lighting vector gives every product of the group);
   ``speedup`` = scipy_ms / products_ms.
 * ``error_vs_exact``: relative L2 over vertices of the engine's scattering radiance
-  (multiple + single, no specular) against :func:`app.relight.exact_radiance` on the
+  (multiple + single, no specular) against :func:`translume.app.relight.exact_radiance` on the
   stored transport with all 6144 lighting terms in float64: the run-time's own error
   (measured with the key lights off, since they replace the stored single scattering of
   a sun by exact terms; ``bench quality`` judges the whole against exact references).
 * ``compression_error``: the multiple-scattering products against
-  :func:`app.relight.reference_untruncated` on ``--reference N`` random vertices
+  :func:`translume.app.relight.reference_untruncated` on ``--reference N`` random vertices
   (default 1000; the bake's own hierarchy with no per-vertex truncation or
   quantisation, all lighting terms): the whole compression at these settings.
 """
@@ -120,7 +120,7 @@ def scipy_matrices(data, groups=None) -> dict:
 def scipy_products(mats: dict, selection: dict) -> dict:
     """The products <T, L> of every group, (V, C) float32, with scipy.sparse mat-vecs;
     ``selection`` maps each lighting basis to (kept indices, (L, 3) values), as
-    ``RelightEngine._select`` returns it."""
+    ``RelightEngine.select_lighting`` returns it."""
     flat = {}
     for basis, (keep, lvals) in selection.items():
         L = np.zeros((6144, 3), np.float32)
@@ -184,8 +184,8 @@ def cmd_bench_relight(ns) -> int:
         view(k)
     view_ms = _median_ms(view, ns.repeats)
     bw = memory_bandwidth()
-    selection = engine._select(cube)
-    select_ms = _median_ms(lambda k: engine._select(cube), ns.repeats)
+    selection = engine.select_lighting(cube)
+    select_ms = _median_ms(lambda k: engine.select_lighting(cube), ns.repeats)
     kernel_ms = max(products_ms - select_ms, 1e-3)
     scipy_ms = scipy_baseline(data, selection, ns.repeats, engine.active)
 

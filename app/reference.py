@@ -452,7 +452,7 @@ def scene_dict(mi, ply_path: Path, material, unit_mm: float, env_bitmap: np.ndar
         },
     }
     if ground is not None:
-        from translume.app.scene import PLANE_ALBEDO
+        from translume.app.render.ground import PLANE_ALBEDO
 
         height, size, (cx, cz) = ground
         scene["ground"] = {
@@ -466,8 +466,8 @@ def scene_dict(mi, ply_path: Path, material, unit_mm: float, env_bitmap: np.ndar
 
 def _ground_geometry(vertices: np.ndarray) -> tuple[float, float, tuple[float, float]]:
     """Height, side and centre (x, z) of render's ground plane (app.scene.GroundPlane)."""
-    from translume.app.camera import bounding_sphere
-    from translume.app.scene import PLANE_SIZE
+    from translume.app.render.camera import bounding_sphere
+    from translume.app.render.ground import PLANE_SIZE
 
     centre, radius = bounding_sphere(vertices)
     return float(vertices[:, 1].min()) - 1e-4 * radius, PLANE_SIZE * radius, (float(centre[0]), float(centre[2]))
@@ -488,7 +488,7 @@ def object_mask(vertices: np.ndarray, triangles: np.ndarray, camera) -> np.ndarr
 
 
 def _camera_for(camera, vertices: np.ndarray, size) -> object:
-    from translume.app.camera import Camera, frame_object
+    from translume.app.render.camera import Camera, frame_object
 
     if camera is None:
         w, h = (640, 480) if size is None else size

@@ -99,7 +99,7 @@ def check_view_args(ns) -> None:
 
 def make_camera(ns, vertices):
     """Camera from --eye/--target/--up/--fov/--size; frames the object when none is given."""
-    from translume.app.camera import Camera, frame_object
+    from translume.app.render.camera import Camera, frame_object
 
     check_view_args(ns)
     w, h = ns.size
@@ -141,8 +141,8 @@ def cmd_render(ns: argparse.Namespace) -> int:
     from translume.app.imageio import auto_exposure, check_image_path, save_image
     from translume.app.lighting import LightingSource, lighting_cube, rotation_y
     from translume.app.relight import RelightEngine, load_transport
-    from translume.app.render_gl import HeadlessRenderer
-    from translume.app.scene import GroundPlane, render_frame
+    from translume.app.render.gl import HeadlessRenderer
+    from translume.app.render import GroundPlane, render_frame
     from translume.assets.envmaps import load_environment
     from translume.bake.pipeline import bake
 

@@ -15,9 +15,10 @@ ROOT = Path(__file__).resolve().parent.parent
 
 def _copy_sources(dst: Path) -> None:
     for pkg in ("bake", "app"):
-        (dst / pkg).mkdir(parents=True)
-        for f in (ROOT / pkg).glob("*.py"):
-            shutil.copy(f, dst / pkg / f.name)
+        for f in (ROOT / pkg).rglob("*.py"):
+            to = dst / pkg / f.relative_to(ROOT / pkg)
+            to.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy(f, to)
 
 
 def test_a_change_to_an_inlined_module_moves_the_cache(tmp_path):
@@ -31,6 +32,10 @@ def test_a_change_to_an_inlined_module_moves_the_cache(tmp_path):
     assert after.parent == before.parent and after != before
     # a base that already carries this digest (set by a parent process) is kept as it is
     assert kernel_cache_dir(tmp_path, base=str(after)) == after
+    # the kernels of a subpackage count too (app/relight/)
+    kern = tmp_path / "app" / "relight" / "kernels.py"
+    kern.write_bytes(kern.read_bytes() + b"\n# a change\n")
+    assert kernel_cache_dir(tmp_path, base=str(tmp_path / "nb")) not in (before, after)
 
 
 def test_numba_uses_it_in_a_fresh_process(tmp_path):

@@ -130,16 +130,16 @@ def test_single_scattering_under_a_sun_has_no_bands_with_g_one_half(paper_bake):
     Haar cut read at the sun's direction rings (bands, negative speckle); with key lights
     the engine follows the exact reference."""
     from translume.app.bench_quality import compare
-    from translume.app.camera import frame_object
+    from translume.app.render.camera import frame_object
     from translume.app.exact import exact_single
-    from translume.app.relight import RelightEngine, _bake_inputs, load_transport
+    from translume.app.relight import RelightEngine, bake_inputs, load_transport
     from translume.bake.mesh import load_mesh
     from translume.bake.single import vertex_thickness
 
     res, store = paper_bake
     data = load_transport(res)
     assert data.has_key_lights and data.g == 0.5
-    m, _, material, _ = _bake_inputs(res, store)
+    m, _, material, _ = bake_inputs(res, store)
     mesh = load_mesh(m["mesh"], m.get("unit_mm"))
     v, nrm = mesh.vertices_mm, mesh.vertex_normals
     eye = np.asarray(frame_object(data.vertices, 320, 240).eye, np.float64)

@@ -9,7 +9,7 @@ import sys
 import numpy as np
 import pytest
 
-from translume.app.camera import Camera
+from translume.app.render.camera import Camera
 from translume.bake.material import Material
 
 
@@ -209,8 +209,8 @@ def test_markers_in_the_background_land_where_render_draws_them(mi, deg):
     from translume.app.lighting import lighting_cube, rotation_y
     from translume.app.reference import reference_render
     from translume.app.relight import RelightEngine, TransportData
-    from translume.app.render_gl import HeadlessRenderer
-    from translume.app.scene import render_frame
+    from translume.app.render.gl import HeadlessRenderer
+    from translume.app.render.frame import render_frame
     from translume.assets.envmaps import MARKERS, make_markers
     from translume.bake.mesh import load_mesh
 

@@ -136,6 +136,37 @@ def test_uniform_environment_gives_fresnel_times_transport_sum():
     np.testing.assert_allclose(eng.shade(eye, ("multiple",)), want, rtol=1e-4)
 
 
+def test_light_terms_change_with_and_without_a_relight():
+    """set_light_terms(n) relights the current cube at once (as the light_terms setter does);
+    relight=False only takes effect at the next lighting change, which then gives the same
+    products; select_lighting is that change's truncation, without any product."""
+    data, *_ = _dense_data(50)
+    cube = _random_cube(5).astype(np.float32)
+    eng = RelightEngine(data, light_terms=200)
+    assert eng.set_light_terms(8, relight=False) == 0.0  # no cube yet: nothing to recompute
+    eng.set_lighting(cube)
+    sel = eng.select_lighting(cube)
+    assert set(sel) == set(data.bases) and all(len(k) == 8 and np.all(np.diff(k) > 0) for k, _ in sel.values())
+    assert all(v.shape == (8, 3) and v.dtype == np.float32 for _, v in sel.values())
+    assert all(np.array_equal(eng.kept[b], k) for b, (k, _) in sel.items())
+    first = {k: v.copy() for k, v in eng.products.items()}
+    assert eng.set_light_terms(64, relight=False) == 0.0
+    assert eng.light_terms == 64
+    for name, p in eng.products.items():  # unchanged until the next lighting change
+        np.testing.assert_array_equal(p, first[name])
+    eng.set_lighting(cube)
+    deferred = {k: v.copy() for k, v in eng.products.items()}
+    assert eng.stats["light_terms"] == 64
+    eng.set_light_terms(8)  # relights the current cube
+    for name, p in eng.products.items():
+        np.testing.assert_array_equal(p, first[name])
+    eng.light_terms = 64
+    for name, p in eng.products.items():
+        np.testing.assert_array_equal(p, deferred[name])
+    with pytest.raises(Exception, match="light-terms"):
+        eng.set_light_terms(0)
+
+
 def test_rotation_by_360_degrees_changes_nothing_in_the_engine():
     data, *_ = _dense_data(50)
     src = LightingSource.from_environment(load_environment("park"), 32)
@@ -351,7 +382,7 @@ def test_engine_products_equal_an_independent_scipy_sparse_product(small_bake):
     eng = RelightEngine(data, key_lights=False, nonnegative=False)  # the layout alone
     eng.set_environment(LightingSource.from_environment(load_environment("park"), 32), 40.0)
     eng.shade(np.array([0.0, 80.0, 150.0]), ("multiple", "single", "baseline"))
-    ref = scipy_products(scipy_matrices(data), eng._select(eng.cube))
+    ref = scipy_products(scipy_matrices(data), eng.select_lighting(eng.cube))
     for name, want in ref.items():
         got = eng.products[name]
         assert got.shape == want.shape, name
@@ -433,7 +464,7 @@ def test_engine_on_a_real_bake_matches_the_bake_side_reference_evaluations(small
 
 def test_float32_face_lookup_matches_the_cubemap_face_table():
     """The shade kernel's branch-coded float32 face lookup == bake.cubemap (ties: lower axis wins)."""
-    from translume.app.relight import _face_uv32
+    from translume.app.relight.kernels import _face_uv32
     from translume.bake.cubemap import direction_to_face_uv
 
     rng = np.random.default_rng(11)
@@ -453,7 +484,9 @@ def test_relight_kernel_grouped_dense_cells_equal_a_float64_sum(cols, out_cols):
     """Blocks with 0..19 dense cells (the 8-, 4- and 1-cell paths), a short last block and sparse
     entries: the products equal a float64 numpy sum over the kept coefficients.  out_cols ==
     3 cols is a colour-factored group (code column j // 3, the colour in the scales)."""
-    from translume.app.relight import BLOCK, SIZE, _group, _relight_kernel
+    from translume.app.relight import BLOCK, SIZE
+    from translume.app.relight.kernels import _relight_kernel
+    from translume.app.relight.layout import _group
 
     rng = np.random.default_rng(cols)
     nv = 2 * BLOCK + 37

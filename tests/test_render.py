@@ -12,7 +12,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from translume.app.camera import Camera, bounding_sphere, frame_object
+from translume.app.render.camera import Camera, bounding_sphere, frame_object
 from translume.bake.cubemap import direction_to_face_uv, direction_to_texel, texel_directions
 
 # ----------------------------------------------------------------------------- helpers
@@ -145,14 +145,14 @@ def renderer():
     from conftest import require_gl
 
     require_gl()
-    from translume.app.render_gl import HeadlessRenderer
+    from translume.app.render.gl import HeadlessRenderer
 
     with HeadlessRenderer() as r:
         yield r
 
 
 def test_each_shader_program_compiles(renderer):
-    from translume.app.render_gl import PROGRAMS
+    from translume.app.render.gl import PROGRAMS
     from translume.shaders import list_programs
 
     for name in PROGRAMS:
@@ -277,7 +277,7 @@ def test_marble_changes_the_image_but_keeps_it_sensible(renderer):
 
 
 def test_ground_plane_radiance_image_and_depth(renderer):
-    from translume.app.render_gl import PlaneSpec
+    from translume.app.render.gl import PlaneSpec
 
     grid = np.array([[[1, 0, 0], [0, 1, 0]], [[0, 0, 1], [1, 1, 1]]], np.float32)  # rows along +z
     plane = PlaneSpec(grid, height=-0.5, size=4.0, center=(0.0, 0.0))
@@ -372,10 +372,52 @@ def test_closed_renderer_refuses_work():
     from conftest import require_gl
 
     require_gl()
-    from translume.app.render_gl import HeadlessRenderer
+    from translume.app.render.gl import HeadlessRenderer
 
     r = HeadlessRenderer()
     r.close()
     r.close()
     with pytest.raises(RuntimeError, match="closed"):
         r.render(*unit_cube(), np.ones((8, 3), np.float32), frame_object(unit_cube()[0], 8, 8))
+
+
+def test_ground_mesh_is_the_plane_square_with_its_diffuse_base():
+    """The viewer's ground (app.render.ground.ground_mesh): the plane's square as a vertex grid
+    facing +Y, and per vertex the plane's own PLANE_ALBEDO / pi * E at the shadow grid's cells."""
+    from translume.app.lighting import lighting_cube
+    from translume.app.render.ground import PLANE_ALBEDO, PLANE_SHADOW_GRID, GroundPlane, ground_mesh
+    from translume.assets.envmaps import make_sun
+    from translume.bake.mesh import load_mesh
+
+    m = load_mesh("teapot-small")
+    cube = lighting_cube(make_sun(256), 32)
+    gm = ground_mesh(m.vertices, m.triangles, cube)
+    plane = gm.plane
+    g = PLANE_SHADOW_GRID
+    n = g + 2
+    assert gm.positions.shape == (n * n, 3) and gm.positions.dtype == np.float32
+    assert gm.triangles.dtype == np.int32 and gm.triangles.shape == (2 * (n - 1) ** 2, 3)
+    assert gm.triangles.min() == 0 and gm.triangles.max() == n * n - 1
+    np.testing.assert_allclose(gm.positions[:, 1], plane.height, rtol=1e-6)
+    lo = np.array(plane.center) - 0.5 * plane.size
+    np.testing.assert_allclose(gm.positions[:, [0, 2]].min(0), lo, atol=1e-5 * plane.size)
+    np.testing.assert_allclose(gm.positions[:, [0, 2]].max(0), lo + plane.size, atol=1e-5 * plane.size)
+    p = gm.positions[gm.triangles].astype(np.float64)
+    normal = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    assert np.all(normal[:, 1] > 0) and np.allclose(normal[:, [0, 2]], 0.0)
+    # the inner vertices are the grid's cell centres; their radiance the plane's diffuse base
+    inner = gm.positions.reshape(n, n, 3)[1:-1, 1:-1]
+    np.testing.assert_allclose(inner, plane.grid(g), rtol=1e-6, atol=1e-6 * plane.size)
+    base = PLANE_ALBEDO / np.pi * plane.irradiance(cube)
+    rad = gm.radiance.reshape(n, n, 3)
+    assert gm.radiance.dtype == np.float32
+    np.testing.assert_allclose(rad[1:-1, 1:-1], base, rtol=1e-6)
+    np.testing.assert_array_equal(rad[0, 1:-1], rad[1, 1:-1])  # the border ring repeats its cell
+    np.testing.assert_array_equal(rad[:, -1], rad[:, -2])
+    assert rad.sum(-1).min() < 0.5 * rad.sum(-1).max()  # the teapot's shadow is on it
+    # a plane from an earlier call is reused as it is (no new ray casting)
+    again = ground_mesh(m.vertices, m.triangles, cube, plane=plane)
+    assert again.plane is plane
+    np.testing.assert_array_equal(again.radiance, gm.radiance)
+    free = GroundPlane.for_mesh(m.vertices, m.triangles, shadows=False).vertex_radiance(cube)
+    np.testing.assert_allclose(free, np.broadcast_to(free[0], free.shape), rtol=1e-6)

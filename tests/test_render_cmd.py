@@ -76,11 +76,11 @@ def test_bad_flags_are_one_line_exit_2(tmp_path, cache_dir, capsys, args, msg):
 
 def test_marker_appears_where_design_puts_it_in_the_background():
     require_gl()
-    from translume.app.camera import Camera
+    from translume.app.render.camera import Camera
     from translume.app.lighting import lighting_cube, rotation_y
     from translume.app.relight import RelightEngine, TransportData
-    from translume.app.render_gl import HeadlessRenderer
-    from translume.app.scene import render_frame
+    from translume.app.render.gl import HeadlessRenderer
+    from translume.app.render.frame import render_frame
     from translume.assets.envmaps import MARKERS, make_markers
 
     env = make_markers(512)
@@ -106,7 +106,7 @@ def test_marker_appears_where_design_puts_it_in_the_background():
 
 def test_plane_shows_the_shadow_of_the_object():
     from translume.app.lighting import lighting_cube
-    from translume.app.scene import GroundPlane
+    from translume.app.render.ground import GroundPlane
     from translume.assets.envmaps import make_sun, SUN_DIRECTION
 
     # a box floating above the plane, the sun high up: the shadow lies along -sun from the box
@@ -132,7 +132,7 @@ def test_plane_shows_the_shadow_of_the_object():
 
 def test_plane_visibility_is_a_box_filter_over_cell_and_texel():
     """Fractional visibility (4 rays per cell and texel) agrees with a 16x denser boolean sampling."""
-    from translume.app.scene import PLANE_SHADOW_GRID, PLANE_SIZE, PLANE_VIS_RES, GroundPlane
+    from translume.app.render.ground import PLANE_SHADOW_GRID, PLANE_SIZE, PLANE_VIS_RES, GroundPlane
     from translume.assets.envmaps import SUN_DIRECTION
     from translume.bake.cubemap import direction_to_index, texel_directions
     from translume.bake.mesh import load_mesh

@@ -1,7 +1,62 @@
-"""translume.app.relight: the relight engine, for now one module (:mod:`.engine`); the next
-commit splits it by layer (kernels, layout, load, view, engine, reference)."""
+"""Run-time relighting: lighting vector x cached transport -> per-vertex radiance.
 
-from translume.app.relight.engine import *  # noqa: F401,F403
-from translume.app.relight.engine import (BLOCK, FRESNEL_TABLE_SIZE, SIZE, __all__, _bake_inputs,  # noqa: F401
-                                          _face_uv32, _group, _relight_kernel, fresnel_table, multiple_view_table,
-                                          reference_untruncated)
+Radiance model (DESIGN.md section 3; directions: ``w_o`` unit, from the vertex
+toward the eye, ``n`` the unit vertex normal, ``c = max(n . w_o, 0)``):
+
+* multiple  ``L_d = (1/pi) F_t(eta, c) <T_d[v, :, ch], L_ch>``
+* single    ``L_1 = F_t(eta, c) sum_k h_k(w_o') <T_k[v, :, ch], L_ch>`` with
+  ``w_o'`` the refracted view direction (:func:`refract_view`)
+* baseline  ``L_0 = albedo_ch / pi <B[v, :], L_ch>`` (shadowed diffuse PRT, no
+  scattering; the paper's Table 1 baseline)
+* specular  ``F_r(eta, c) S(r)``, ``r = 2 c n - w_o`` the mirror direction and
+  ``S`` the Phong-prefiltered environment (:data:`SPECULAR_EXPONENT`).
+
+``L`` is the lighting vector (6x32x32 = 6144 coefficients, bake.haar layout) of
+the cube of texel-average *radiance* in the basis of the group (``Group.basis``:
+the orthonormal Haar for single scattering and the baseline, the multiple
+scattering's bake basis, Haar or the LeGall 5/3 basis of bake.wavelet, whose lighting
+vector is l_i = <B_i, L>); transport
+vectors carry the solid angles, so ``<T, L>`` equals the texel-basis sum.  Each
+basis keeps its own ``light_terms`` largest lighting coefficients.
+
+Run-time layout (built once by :func:`load_transport`, DESIGN.md section 7;
+:mod:`.layout`).
+Every transport *group* (multiple: 3 columns, single: 3K columns ``k*3 + ch``,
+baseline: 1 column) keeps one index set per vertex shared by all its columns.
+Vertices are cut into blocks of :data:`BLOCK` consecutive vertices; inside a
+block the entries are sorted by basis coefficient (a CSC per block), so a
+lighting change touches, per block, only the entries of the ``L`` kept
+lighting coefficients, reading a 2-byte local vertex index and the int8 values
+(square-root code, decoded ``q |q|`` in the kernel); the per-vertex scales are
+applied once at the end.  Blocks are processed in
+parallel (numba ``prange``), each writing only its own vertices, so nothing
+races.  The view-dependent part (:meth:`RelightEngine.shade`) reads only the
+``K + 2`` per-vertex products.
+
+:func:`exact_radiance` is the reference: float64, all 6144 lighting
+coefficients, the stored (or dense, :meth:`TransportData.from_dense`)
+transport without the run-time layout, numpy only.
+
+Modules, by layer:
+
+* :mod:`.kernels`: the numba kernels (layout, lighting change, view change);
+* :mod:`.layout`: :class:`Group` and :class:`TransportData`, the blocked layout;
+* :mod:`.load`: :func:`load_transport`, a bake's cache entries -> TransportData;
+* :mod:`.view`: the Fresnel and multiple-scattering view tables, :func:`refract_view`;
+* :mod:`.engine`: :class:`RelightEngine`;
+* :mod:`.reference`: :func:`exact_radiance` and the bake re-runs
+  (:func:`reference_untruncated`, :func:`bake_inputs`).
+"""
+
+from translume.app.relight.layout import (BLOCK, COMPONENTS, DENSE_FRACTION, SIZE, Group, TransportData,
+                                          TransportError)
+from translume.app.relight.view import (FRESNEL_TABLE_SIZE, MULTIPLE_VIEW_SIZE, SPECULAR_EXPONENT,
+                                        SPECULAR_RESOLUTION, fresnel_table, multiple_view_table, refract_view)
+from translume.app.relight.load import load_transport
+from translume.app.relight.engine import KEYED_GROUPS, NONNEGATIVE_GROUPS, RelightEngine
+from translume.app.relight.reference import bake_inputs, exact_radiance, reference_untruncated
+
+__all__ = ["BLOCK", "COMPONENTS", "DENSE_FRACTION", "FRESNEL_TABLE_SIZE", "Group", "KEYED_GROUPS",
+           "MULTIPLE_VIEW_SIZE", "NONNEGATIVE_GROUPS", "RelightEngine", "SIZE", "SPECULAR_EXPONENT",
+           "SPECULAR_RESOLUTION", "TransportData", "TransportError", "bake_inputs", "exact_radiance",
+           "fresnel_table", "load_transport", "multiple_view_table", "reference_untruncated", "refract_view"]

@@ -5,9 +5,10 @@
 1. the background: a constant colour, or the environment cube map looked up per
    pixel along the world view direction (``shaders/background.glsl``);
 2. an optional ground plane whose radiance image the caller supplies (``PlaneSpec``,
-   ``shaders/plane.glsl``);
+   ``shaders/plane.glsl``; :mod:`translume.app.render.ground` computes ``render``'s);
 3. the mesh with per-vertex linear radiance, optionally times a procedural
-   marble factor (``shaders/display.glsl``), with the depth test on and no culling.
+   marble factor (``shaders/display.glsl``, :mod:`translume.app.render.marble`), with
+   the depth test on and no culling.
 
 It returns linear radiance ``(H, W, 3)`` float32 with row 0 at the top, unclipped
 and un-tone-mapped, ready for ``app.imageio.save_image``.
@@ -36,22 +37,17 @@ from typing import Any
 
 import numpy as np
 
-from translume.app.camera import Camera, bounding_sphere
-from translume.errors import BackendError
+from translume.app.render.camera import Camera, bounding_sphere
+from translume.app.render.marble import (MARBLE_CELLS_PER_RADIUS, MARBLE_STRIPES, MARBLE_TURBULENCE,
+                                         MARBLE_VEIN_COLOUR, TEXTURES)
 from translume.bake.vis_gl import create_gl_context
+from translume.errors import BackendError
 from translume.shaders import load_program_source
 
 #: Programs used here (``shaders/<name>.glsl``).
 PROGRAMS: tuple[str, ...] = ("display", "background", "plane")
 #: GL_TEXTURE_CUBE_MAP_SEAMLESS: filter across cube-face edges.
 _GL_TEXTURE_CUBE_MAP_SEAMLESS = 0x884F
-#: Marble pattern (object space normalised by the bounding sphere radius):
-#: lattice cells per radius, stripe frequency (rad per cell), turbulence phase (rad), vein factor.
-MARBLE_CELLS_PER_RADIUS = 2.0
-MARBLE_STRIPES = 4.0
-MARBLE_TURBULENCE = 3.0
-MARBLE_VEIN_COLOUR = (0.32, 0.30, 0.29)
-TEXTURES: tuple[str, ...] = ("marble",)
 
 
 @dataclass(frozen=True, eq=False)

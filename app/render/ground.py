@@ -1,9 +1,9 @@
-"""Compose a frame: relit mesh + environment background + optional glazed ground plane.
+"""The ground: the glazed plane under the object, for ``render`` and the viewer.
 
 The ground plane (the paper's "glazed plane") is a horizontal square just under
 the object (``y = min y`` of the mesh), :data:`PLANE_SIZE` bounding-sphere radii
 wide, centred under the bounding-sphere centre.  Its radiance image is computed on
-the CPU and drawn by :class:`app.render_gl.HeadlessRenderer` (``PlaneSpec``):
+the CPU and drawn by :class:`translume.app.render.gl.HeadlessRenderer` (``PlaneSpec``):
 
 * **diffuse base with the object's soft shadow**: on a ``PLANE_SHADOW_GRID``-square
   grid of cells, the visible fraction of every upper-hemisphere texel of a 6x16x16
@@ -19,6 +19,15 @@ the CPU and drawn by :class:`app.render_gl.HeadlessRenderer` (``PlaneSpec``):
   miss the environment along the ray; weighted by Schlick's Fresnel with
   ``F0 = PLANE_F0`` (glaze of index 1.5), the base by ``1 - F``.
 
+For a viewer that draws the ground as a mesh with per-vertex colours,
+:func:`ground_mesh` (or :meth:`GroundPlane.mesh` and
+:meth:`GroundPlane.vertex_radiance`) gives the same square and the same diffuse
+base: vertices at the shadow grid's cell centres, where ``E`` is computed, plus a
+border ring on the square's edges repeating the nearest cell; the triangles
+interpolate linearly between them (``render``'s image upsamples the same grid
+bilinearly, corner-aligned, so the two differ by a fraction of a cell in where the
+values sit).  The view-dependent glaze is left out.
+
 Not modelled (documented limits): the plane does not light or shadow the object
 (the bake knows only the object), and the shadow/reflection rays see the object
 only.  ``shadows=False`` drops the plane's visibility (V = 1).
@@ -30,9 +39,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from translume.app.camera import Camera, bounding_sphere
 from translume.app.lighting import sample_cube
-from translume.app.render_gl import PlaneSpec
+from translume.app.render.camera import Camera, bounding_sphere
+from translume.app.render.gl import PlaneSpec
 from translume.bake.cubemap import texel_directions, texel_solid_angles
 
 PLANE_SIZE = 6.0           # side of the plane in bounding-sphere radii
@@ -105,6 +114,37 @@ class GroundPlane:
             return np.broadcast_to(w.sum(0), (g, g, 3)).copy()
         return (self.visibility @ w.astype(np.float32)).reshape(g, g, 3).astype(np.float64)
 
+    def _mesh_axis(self, centre: float) -> np.ndarray:
+        """(G + 2,) vertex coordinates along one side: the square's edge, the G cell centres, the edge."""
+        g = PLANE_SHADOW_GRID
+        c = np.concatenate([[0.0], (np.arange(g) + 0.5) / g, [1.0]])
+        return centre + (c - 0.5) * self.size
+
+    def mesh(self) -> tuple[np.ndarray, np.ndarray]:
+        """The square as a vertex grid: (positions (N, 3) float32, triangles (T, 3) int32).
+
+        N = (G + 2)^2 with G = PLANE_SHADOW_GRID: the G x G cell centres of
+        :meth:`grid` (where :attr:`visibility` is) and a ring on the square's edges;
+        rows along +z, columns along +x (row-major, row 0 at the smallest z), at
+        y = height.  T = 2 (G + 1)^2 triangles, counter-clockwise seen from +Y.
+        """
+        n = PLANE_SHADOW_GRID + 2
+        z, x = np.meshgrid(self._mesh_axis(self.center[1]), self._mesh_axis(self.center[0]), indexing="ij")
+        pos = np.stack([x, np.full_like(x, self.height), z], axis=-1).reshape(-1, 3)
+        r, c = np.meshgrid(np.arange(n - 1), np.arange(n - 1), indexing="ij")
+        a = (r * n + c).reshape(-1)
+        tri = np.concatenate([np.stack([a, a + n, a + 1], -1), np.stack([a + 1, a + n, a + n + 1], -1)])
+        return pos.astype(np.float32), tri.astype(np.int32)
+
+    def vertex_radiance(self, cube: np.ndarray) -> np.ndarray:
+        """Diffuse base radiance (N, 3) float32 at the vertices of :meth:`mesh` under the
+        (rotated) lighting cube (6, 32, 32, 3): ``PLANE_ALBEDO / pi * E`` of the cell
+        centres, the border ring repeating its nearest cell (the clamp of ``PlaneSpec``)."""
+        base = PLANE_ALBEDO / np.pi * self.irradiance(cube)
+        g = PLANE_SHADOW_GRID
+        idx = np.clip(np.arange(g + 2) - 1, 0, g - 1)
+        return np.ascontiguousarray(base[idx][:, idx].reshape(-1, 3), np.float32)
+
     def radiance(self, cube: np.ndarray, camera: Camera, vertices: np.ndarray, triangles: np.ndarray,
                  vertex_radiance: np.ndarray, env_cube: np.ndarray) -> PlaneSpec:
         """The plane's radiance image for this lighting, view and object radiance."""
@@ -135,30 +175,36 @@ class GroundPlane:
         return PlaneSpec(img.reshape(n, n, 3).astype(np.float32), self.height, self.size, self.center)
 
 
-def render_frame(renderer, engine, camera: Camera, components, *, env_cube: np.ndarray | None = None,
-                 plane: GroundPlane | None = None, texture: str | None = None, samples: int = 4,
-                 alpha: bool = False):
-    """Shade the engine's mesh for ``camera`` and draw it (H, W, 3) float32 linear.
+@dataclass(frozen=True, eq=False)
+class GroundMesh:
+    """The ground as a mesh with per-vertex radiance (:func:`ground_mesh`).
 
-    components : subset of relight.COMPONENTS (``"plane"`` is handled by ``plane``);
-    env_cube : rotated environment (6, N, N, 3) for the background (None: black).
-    alpha : return ``(rgb, coverage)`` instead: the background is not drawn (the plane
-        still reflects ``env_cube``), so ``rgb`` is premultiplied by the (H, W) coverage
-        of the object and the plane.
+    positions (N, 3) float32 and triangles (T, 3) int32: :meth:`GroundPlane.mesh`;
+    radiance (N, 3) float32 linear: :meth:`GroundPlane.vertex_radiance` of the cube;
+    plane: the :class:`GroundPlane` (its visibility is traced once per mesh: call
+    ``plane.vertex_radiance(cube)`` again for a new lighting).
     """
-    d = engine.data
-    comps = [c for c in components if c != "plane"]
-    rad = engine.shade(camera.eye, comps) if comps else np.zeros_like(d.vertices)
-    spec = None
-    if plane is not None:
-        bg = env_cube if env_cube is not None else engine.cube
-        spec = plane.radiance(engine.cube, camera, d.vertices, d.triangles, rad, bg)
-    if alpha:
-        img = renderer.render(d.vertices, d.triangles, rad, camera, environment_cube=None, plane=spec,
-                              texture=texture, samples=samples, alpha=True)
-        return np.ascontiguousarray(img[:, :, :3]), np.ascontiguousarray(img[:, :, 3])
-    return renderer.render(d.vertices, d.triangles, rad, camera, environment_cube=env_cube, plane=spec,
-                           texture=texture, samples=samples)
+
+    positions: np.ndarray
+    triangles: np.ndarray
+    radiance: np.ndarray
+    plane: GroundPlane
 
 
-__all__ = ["GroundPlane", "render_frame"]
+def ground_mesh(vertices: np.ndarray, triangles: np.ndarray, cube: np.ndarray, *, shadows: bool = True,
+                plane: GroundPlane | None = None) -> GroundMesh:
+    """The ground of ``render`` under an object (mesh units) for a lighting cube.
+
+    vertices (V, 3), triangles (F, 3): the object; cube (6, 32, 32, 3): the rotated
+    lighting cube (texel-average radiance, ``app.lighting.lighting_cube``);
+    shadows: trace the object's shadow (False: V = 1).  ``plane``: a GroundPlane of
+    this object from an earlier call (skips the ray casting).
+    """
+    if plane is None:
+        plane = GroundPlane.for_mesh(vertices, triangles, shadows)
+    pos, tri = plane.mesh()
+    return GroundMesh(pos, tri, plane.vertex_radiance(cube), plane)
+
+
+__all__ = ["GroundMesh", "GroundPlane", "PLANE_ALBEDO", "PLANE_F0", "PLANE_IMAGE", "PLANE_SHADOW_GRID",
+           "PLANE_SIZE", "PLANE_VIS_RES", "ground_mesh"]

@@ -1,0 +1,400 @@
+"""The numba kernels of the relight engine (all ``cache=True``), in three groups.
+
+* **layout** (run once by :func:`translume.app.relight.layout.Group.build`):
+  :func:`_block_counts` and :func:`_fill_blocks` cut a group's stored CSR into the
+  blocked run-time layout; :func:`_energy_kernel` sums each coefficient's transport
+  energy (the transport-weighted lighting selection).
+* **lighting change**: :func:`_relight_kernel` (with the inlined dense / sparse cell
+  updates) computes one group's per-vertex products ``<T[v, :, j], L>`` over the kept
+  lighting coefficients, blocks in parallel.
+* **view change**: :func:`_shade_kernel` combines the products per vertex for an eye
+  point (Fresnel, refracted view lookup of the phase table, glossy specular), with
+  the float32 cube-map helpers :func:`_face_uv32`, :func:`_bilinear32` and
+  :func:`_tap_last`.
+
+Stored codes are the square-root code of ``bake.transport``: value ``q |q|`` times
+the per-vertex scale (:func:`_dec`).  The kernels run without bounds checks: the
+arrays come from :func:`translume.app.relight.load.load_transport`, which checks them
+first.  The formulas are in the package docstring (:mod:`translume.app.relight`).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+import translume.bake  # noqa: F401  (before the kernels: numba's cache folder, bake.kernel_cache_dir)
+from translume.bake.profiles import fresnel_reflectance_scalar
+
+
+# ----------------------------------------------------------------------------- layout
+
+@njit(cache=True, parallel=True)
+def _block_counts(offsets, index, block, size, counts, dups):
+    """counts[b, h] = vertices of block b with an entry on coefficient h; dups[b, h] the
+    further entries of a vertex repeating a coefficient (the stored CSR may hold some)."""
+    nv = offsets.shape[0] - 1
+    for b in prange(counts.shape[0]):
+        last = np.full(size, -1, np.int64)
+        for v in range(b * block, min(nv, (b + 1) * block)):
+            for e in range(offsets[v], offsets[v + 1]):
+                h = index[e]
+                if last[h] == v:
+                    dups[b, h] += 1
+                else:
+                    last[h] = v
+                    counts[b, h] += 1
+
+
+@njit(cache=True, parallel=True)
+def _fill_blocks(offsets, index, q, block, cell, col_ptr, local, sq, dq):
+    """Scatter the CSR entries into the dense cells and the per-block sparse columns.
+
+    cell (nb, size) int32 dense cell id or -1; col_ptr (nb, size + 1) global sparse
+    offsets; local (ns,) uint16; sq (ns, C); dq (nd, block * C) zero-initialised,
+    column-major in a cell (dq[d, j * block + r]).
+    Sparse entries of a column keep increasing vertex order; a repeated coefficient
+    of a vertex goes to the sparse part (so the products add every stored entry).
+    """
+    nv = offsets.shape[0] - 1
+    nb, size = cell.shape
+    C = q.shape[1]
+    for b in prange(nb):
+        v0 = b * block
+        v1 = min(nv, v0 + block)
+        fill = col_ptr[b, :size].copy()
+        last = np.full(size, -1, np.int64)
+        for v in range(v0, v1):
+            r = v - v0
+            for e in range(offsets[v], offsets[v + 1]):
+                h = index[e]
+                d = cell[b, h]
+                first = last[h] != v
+                last[h] = v
+                if d >= 0 and first:
+                    for j in range(C):
+                        dq[d, j * block + r] = q[e, j]
+                else:
+                    p = fill[h]
+                    fill[h] = p + 1
+                    local[p] = r
+                    for j in range(C):
+                        sq[p, j] = q[e, j]
+
+
+@njit(cache=True, inline="always", fastmath=True)
+def _dec(x):
+    """Stored code -> value in units of the row scale: q |q| (bake.transport's square-root code)."""
+    f = np.float32(x)
+    return f * abs(f)
+
+
+@njit(cache=True, parallel=True, fastmath=True)
+def _energy_kernel(offsets, index, q, scale, size, nparts):
+    """Per-coefficient sum over vertices and value columns of (q |q| scale)^2 (size,) float64.
+
+    Summed per output column, so a colourless group (the baseline) counts once per
+    channel, like the RGB groups.
+    """
+    nv = offsets.shape[0] - 1
+    fac = scale.shape[1] == 3 * q.shape[1]  # colour-factored: code column j // 3 (see Group)
+    parts = np.zeros((nparts, size), np.float64)
+    for p in prange(nparts):
+        for v in range(p * nv // nparts, (p + 1) * nv // nparts):
+            for e in range(offsets[v], offsets[v + 1]):
+                s = 0.0
+                for j in range(scale.shape[1]):
+                    x = np.float64(_dec(q[e, j // 3 if fac else j])) * np.float64(scale[v, j])
+                    s += x * x
+                parts[p, index[e]] += s
+    return parts.sum(axis=0)
+
+
+# ----------------------------------------------------------------------------- lighting change
+
+@njit(cache=True, inline="always", fastmath=True, boundscheck=False)
+def _dense_update(accd, x, w, block, co, div):
+    # column-major cell x: accd[j * block + i] += x[(j // div) * block + i] * w[j]; div = 1 for a
+    # full group (Cq = co), 3 for a colour-factored one (code column j // 3 feeds the three
+    # channels of output columns 3k..3k+2).  One output column per pass keeps the stores one
+    # contiguous, vectorised stream.
+    for j in range(co):
+        o = j * block
+        xs = (j // div) * block
+        wj = w[j]
+        for i in range(block):
+            accd[o + i] += _dec(x[xs + i]) * wj
+
+
+@njit(cache=True, inline="always", fastmath=True, boundscheck=False)
+def _dense_update4(accd, x0, x1, x2, x3, w, t, block, co, div):
+    # four cells at once (one accumulator pass for four cells):
+    # accd[j * block + i] += sum_m x_m[(j // div) * block + i] * w[t + m, j]
+    for j in range(co):
+        o = j * block
+        xs = (j // div) * block
+        w0, w1, w2, w3 = w[t, j], w[t + 1, j], w[t + 2, j], w[t + 3, j]
+        for i in range(block):
+            accd[o + i] += ((_dec(x0[xs + i]) * w0 + _dec(x1[xs + i]) * w1)
+                            + (_dec(x2[xs + i]) * w2 + _dec(x3[xs + i]) * w3))
+
+
+@njit(cache=True, inline="always", fastmath=True, boundscheck=False)
+def _dense_update8(accd, x0, x1, x2, x3, x4, x5, x6, x7, w, t, block, co, div):
+    # eight cells at once: accd[j * block + i] += sum_m x_m[(j // div) * block + i] * w[t + m, j]
+    for j in range(co):
+        o = j * block
+        xs = (j // div) * block
+        w0, w1, w2, w3 = w[t, j], w[t + 1, j], w[t + 2, j], w[t + 3, j]
+        w4, w5, w6, w7 = w[t + 4, j], w[t + 5, j], w[t + 6, j], w[t + 7, j]
+        for i in range(block):
+            accd[o + i] += (((_dec(x0[xs + i]) * w0 + _dec(x1[xs + i]) * w1)
+                             + (_dec(x2[xs + i]) * w2 + _dec(x3[xs + i]) * w3))
+                            + ((_dec(x4[xs + i]) * w4 + _dec(x5[xs + i]) * w5)
+                               + (_dec(x6[xs + i]) * w6 + _dec(x7[xs + i]) * w7)))
+
+
+@njit(cache=True, inline="always", fastmath=True, boundscheck=False)
+def _sparse_update(accs, local, sq, e0, e1, w, C):
+    for e in range(e0, e1):
+        base = np.int64(local[e]) * C
+        for j in range(C):
+            accs[base + j] += _dec(sq[e, j]) * w[j]
+
+
+@njit(cache=True, inline="always", fastmath=True, boundscheck=False)
+def _sparse_factored(accs, local, sq, e0, e1, w, nsrc):
+    # colour-factored group: code column k feeds output columns 3k, 3k + 1, 3k + 2
+    co = 3 * nsrc
+    for e in range(e0, e1):
+        base = np.int64(local[e]) * co
+        for k in range(nsrc):
+            x = _dec(sq[e, k])
+            b = base + 3 * k
+            accs[b] += x * w[3 * k]
+            accs[b + 1] += x * w[3 * k + 1]
+            accs[b + 2] += x * w[3 * k + 2]
+
+
+@njit(cache=True, parallel=True, fastmath=True, boundscheck=False)
+def _relight_kernel(cell, col_ptr, local, sq, dq, scale, keep, lvals, chan, block, out):
+    """out[v, j] = scale[v, j] * sum over kept h of dec(q[v, h, src(j)]) * lvals[t, chan[j]], dec(q) = q |q|.
+
+    Per block (in parallel): the dense cells of the kept coefficients are gathered
+    first and applied eight (then four, then one) at a time, each a contiguous,
+    vectorised multiply-add per column into a column-major accumulator (one
+    accumulator pass per eight cells: the block's accumulator, up to 147 KB for
+    18 columns, lives in L2); a sparse column a scatter into a
+    vertex-major one (accs[local * C + j]); both float32.  sq / dq int8 or float32;
+    out (V, Co) float32 and scale (V, Co) with Co == Cq (src(j) = j), or Co == 3 Cq
+    (colour-factored group: code column k times each lighting channel, src(j) = j // 3,
+    the colour in the scales; a colourless group is the case Cq = 1).
+    """
+    nv = out.shape[0]
+    co = out.shape[1]
+    nsrc = sq.shape[1]
+    fac = 3 * nsrc == co
+    nb = cell.shape[0]
+    nk = keep.shape[0]
+    for b in prange(nb):
+        v0 = b * block
+        v1 = min(nv, v0 + block)
+        accd = np.zeros(block * co, np.float32)
+        accs = np.zeros(block * co, np.float32)
+        ids = np.empty(nk, np.int64)      # this block's dense cells among the kept coefficients
+        wd = np.empty((nk, co), np.float32)
+        nd = 0
+        w = np.empty(co, np.float32)
+        for t in range(nk):
+            h = keep[t]
+            for j in range(co):
+                w[j] = lvals[t, chan[j]]
+            d = cell[b, h]
+            if d >= 0:
+                ids[nd] = d
+                wd[nd, :] = w
+                nd += 1
+            e0 = col_ptr[b, h]
+            e1 = col_ptr[b, h + 1]
+            if e1 > e0:
+                if fac:
+                    _sparse_factored(accs, local, sq, e0, e1, w, nsrc)
+                elif co == 18:
+                    _sparse_update(accs, local, sq, e0, e1, w, 18)
+                elif co == 3:
+                    _sparse_update(accs, local, sq, e0, e1, w, 3)
+                else:
+                    _sparse_update(accs, local, sq, e0, e1, w, co)
+        t = 0
+        div = 3 if fac else 1
+        while t + 8 <= nd:
+            _dense_update8(accd, dq[ids[t]], dq[ids[t + 1]], dq[ids[t + 2]], dq[ids[t + 3]], dq[ids[t + 4]],
+                           dq[ids[t + 5]], dq[ids[t + 6]], dq[ids[t + 7]], wd, t, block, co, div)
+            t += 8
+        while t + 4 <= nd:
+            _dense_update4(accd, dq[ids[t]], dq[ids[t + 1]], dq[ids[t + 2]], dq[ids[t + 3]], wd, t, block, co, div)
+            t += 4
+        while t < nd:
+            _dense_update(accd, dq[ids[t]], wd[t], block, co, div)
+            t += 1
+        for i in range(v1 - v0):
+            for j in range(co):
+                out[v0 + i, j] = (accd[j * block + i] + accs[i * co + j]) * scale[v0 + i, j]
+
+
+# ----------------------------------------------------------------------------- view
+
+_F1 = np.float32(1.0)
+_F0 = np.float32(0.0)
+_FH = np.float32(0.5)
+_F2 = np.float32(2.0)
+
+
+@njit(cache=True, inline="always", error_model="numpy", fastmath=True)
+def _face_uv32(x, y, z):
+    """float32 major-axis face and (u, v) of a direction (bake.cubemap face table and
+    tie rule, lower axis wins); the face table is written out as branches."""
+    ax, ay, az = abs(x), abs(y), abs(z)
+    if ax >= ay and ax >= az:
+        if x >= _F0:
+            inv = _F1 / ax
+            return 0, -z * inv, -y * inv
+        inv = _F1 / ax
+        return 1, z * inv, -y * inv
+    if ay >= az:
+        inv = _F1 / ay
+        if y >= _F0:
+            return 2, x * inv, z * inv
+        return 3, x * inv, -z * inv
+    inv = _F1 / az
+    if z >= _F0:
+        return 4, x * inv, -y * inv
+    return 5, -x * inv, -y * inv
+
+
+@njit(cache=True, inline="always", error_model="numpy", fastmath=True)
+def _bilinear32(r, u, v):
+    """float32 bilinear taps of a within-face lookup at (u, v) on an R x R face, clamped
+    to edge centres: (r0, c0, r1, c1, fx, fy), shared by every table entry looked up there."""
+    rf = np.float32(r)
+    top = rf - _F1
+    x = min(max((u + _F1) * _FH * rf - _FH, _F0), top)
+    y = min(max((v + _F1) * _FH * rf - _FH, _F0), top)
+    c0 = min(int(x), r - 1)  # x, y >= 0: truncation is floor
+    r0 = min(int(y), r - 1)
+    return r0, c0, min(r0 + 1, r - 1), min(c0 + 1, r - 1), x - np.float32(c0), y - np.float32(r0)
+
+
+@njit(cache=True, inline="always", error_model="numpy", fastmath=True)
+def _tap_last(table, face, r0, c0, r1, c1, fx, fy, k):
+    """Bilinear tap of a channel-last table (6, R, R, C) (the C values of a texel are
+    contiguous); float32 in, float32 out for float32 tables and weights."""
+    gx = _F1 - fx
+    return ((_F1 - fy) * (gx * table[face, r0, c0, k] + fx * table[face, r0, c1, k])
+            + fy * (gx * table[face, r1, c0, k] + fx * table[face, r1, c1, k]))
+
+
+@njit(cache=True, parallel=True, error_model="numpy", boundscheck=False, fastmath=True)
+def _shade_kernel(pos, nrm, eye, eta, ms, ss, view, bl, albedo, spec, spec_rot, flags, fresnel, msview, out):
+    """Per-vertex view-dependent combination (the package docstring's formulas), all float32.
+
+    pos, nrm (V, 3), eye (3,), albedo (3,), spec_rot (3, 3), fresnel: float32 arrays;
+    eta float32.  flags: [multiple, single, specular, baseline] as 0/1; view
+    (6, R, R, K) and spec (6, R, R, 3) float32 channel-last (one texel's values share
+    a cache line); spec_rot maps a world direction into the frame spec was filtered
+    in; fresnel (N + 1,) F_r(eta, c) at c = m / N (linear interpolation, see
+    :func:`translume.app.relight.view.fresnel_table`); empty: the exact formula per vertex
+    (float64, cast).
+    msview (M + 1, 3) per-channel factor of the multiple term at c = m / M (linear
+    interpolation; :func:`translume.app.relight.view.multiple_view_table`), one row of ones for none.
+    """
+    nv = pos.shape[0]
+    nm = msview.shape[0] - 1
+    nmf = np.float32(nm)
+    K = view.shape[3]
+    rv = view.shape[1]
+    rs = spec.shape[1]
+    inv_pi = np.float32(1.0 / math.pi)
+    inv_eta = _F1 / eta
+    inv_eta2 = inv_eta * inv_eta
+    nf = fresnel.shape[0] - 1
+    nff = np.float32(nf)
+    f_mul, f_sin, f_spec, f_base = flags[0] != 0, flags[1] != 0, flags[2] != 0, flags[3] != 0
+    a0, a1, a2 = albedo[0] * inv_pi, albedo[1] * inv_pi, albedo[2] * inv_pi
+    ex, ey, ez = eye[0], eye[1], eye[2]
+    for i in prange(nv):
+        wx = ex - pos[i, 0]
+        wy = ey - pos[i, 1]
+        wz = ez - pos[i, 2]
+        l2 = wx * wx + wy * wy + wz * wz
+        if l2 > _F0:
+            il = _F1 / np.sqrt(l2)
+            wx *= il
+            wy *= il
+            wz *= il
+        nx, ny, nz = nrm[i, 0], nrm[i, 1], nrm[i, 2]
+        c = min(max(nx * wx + ny * wy + nz * wz, _F0), _F1)
+        if nf > 0:
+            xf = c * nff
+            m = min(int(xf), nf - 1)
+            tf = xf - np.float32(m)
+            fr = fresnel[m] + tf * (fresnel[m + 1] - fresnel[m])
+        else:
+            fr = np.float32(fresnel_reflectance_scalar(np.float64(eta), np.float64(c)))
+        ft = _F1 - fr
+        r0 = _F0
+        r1 = _F0
+        r2 = _F0
+        if f_mul:
+            s = ft * inv_pi
+            if nm > 0:
+                xm = c * nmf
+                mm = min(int(xm), nm - 1)
+                tm = xm - np.float32(mm)
+                r0 += s * ms[i, 0] * (msview[mm, 0] + tm * (msview[mm + 1, 0] - msview[mm, 0]))
+                r1 += s * ms[i, 1] * (msview[mm, 1] + tm * (msview[mm + 1, 1] - msview[mm, 1]))
+                r2 += s * ms[i, 2] * (msview[mm, 2] + tm * (msview[mm + 1, 2] - msview[mm, 2]))
+            else:
+                r0 += s * ms[i, 0] * msview[0, 0]
+                r1 += s * ms[i, 1] * msview[0, 1]
+                r2 += s * ms[i, 2] * msview[0, 2]
+        if f_sin and ft > _F0:
+            # refracted view direction (toward the viewer, inside): t / eta + n sqrt(1 - |t|^2 / eta^2)
+            tx, ty, tz = wx - c * nx, wy - c * ny, wz - c * nz
+            st2 = (tx * tx + ty * ty + tz * tz) * inv_eta2
+            cn = np.sqrt(max(_F1 - st2, _F0))
+            face, u, v = _face_uv32(tx * inv_eta + cn * nx, ty * inv_eta + cn * ny, tz * inv_eta + cn * nz)
+            p0, q0, p1, q1, fx, fy = _bilinear32(rv, u, v)
+            s0 = _F0
+            s1 = _F0
+            s2 = _F0
+            for k in range(K):
+                h = _tap_last(view, face, p0, q0, p1, q1, fx, fy, k)
+                s0 += h * ss[i, 3 * k]
+                s1 += h * ss[i, 3 * k + 1]
+                s2 += h * ss[i, 3 * k + 2]
+            r0 += ft * s0
+            r1 += ft * s1
+            r2 += ft * s2
+        if f_base:
+            r0 += a0 * bl[i, 0]
+            r1 += a1 * bl[i, 1]
+            r2 += a2 * bl[i, 2]
+        if f_spec:
+            c2 = _F2 * c
+            mx = c2 * nx - wx
+            my = c2 * ny - wy
+            mz = c2 * nz - wz
+            qx = spec_rot[0, 0] * mx + spec_rot[0, 1] * my + spec_rot[0, 2] * mz
+            qy = spec_rot[1, 0] * mx + spec_rot[1, 1] * my + spec_rot[1, 2] * mz
+            qz = spec_rot[2, 0] * mx + spec_rot[2, 1] * my + spec_rot[2, 2] * mz
+            face, u, v = _face_uv32(qx, qy, qz)
+            p0, q0, p1, q1, fx, fy = _bilinear32(rs, u, v)
+            r0 += fr * _tap_last(spec, face, p0, q0, p1, q1, fx, fy, 0)
+            r1 += fr * _tap_last(spec, face, p0, q0, p1, q1, fx, fy, 1)
+            r2 += fr * _tap_last(spec, face, p0, q0, p1, q1, fx, fy, 2)
+        out[i, 0] = r0
+        out[i, 1] = r1
+        out[i, 2] = r2
