@@ -41,6 +41,12 @@ class EmbreeScene:
         """(M,) bool: whether each ray hits the mesh at all."""
         return self._scene.test_occlusions(self._o3d.core.Tensor(rays)).numpy()
 
+    def first_hits(self, rays: np.ndarray) -> dict[str, np.ndarray]:
+        """The first hit of each ray as numpy arrays: ``t_hit`` (M,) float32 (inf where none),
+        ``primitive_ids`` (M,) uint32 (``2**32 - 1`` where none), ``primitive_uvs`` (M, 2),
+        ``primitive_normals`` (M, 3), ``geometry_ids`` (M,)."""
+        return {k: v.numpy() for k, v in self._scene.cast_rays(self._o3d.core.Tensor(rays)).items()}
+
     def hit_distance(self, rays: np.ndarray) -> np.ndarray:
         """(M,) float32 distance to the first hit along each ray (inf where none)."""
         return self._scene.cast_rays(self._o3d.core.Tensor(rays))["t_hit"].numpy()
