@@ -1,4 +1,5 @@
-"""``translume bench``: benchmarks whose figures go into docs/BENCHMARKS.md."""
+"""``translume bench bake`` (the options: ``app.cli.bench``): a bake from an empty cache, timed
+stage by stage, for docs/BENCHMARKS.md; and :func:`machine_info` for every benchmark record."""
 
 from __future__ import annotations
 
@@ -26,7 +27,7 @@ def machine_info() -> dict:
 
 def bench_bake(ns, material, params) -> int:
     """Bake ``ns.mesh`` from an empty cache (a temporary one unless --cache-dir) and report."""
-    from translume.app.cli import progress_from
+    from translume.app.cli.common import progress_from
     from translume.bake.pipeline import bake
     from translume.cache.store import CacheStore
 

@@ -56,18 +56,6 @@ SCENES = (
 )
 
 
-def add_parser(bsub) -> argparse.ArgumentParser:
-    p = bsub.add_parser("accuracy", help="profiles against the Mitsuba path-traced reference (docs/ACCURACY.md)")
-    p.add_argument("--scenes", default=None, help="comma list of scene numbers (1-based, see docs/ACCURACY.md); default all")
-    p.add_argument("--profiles", default=",".join(PROFILES), help="comma list of profiles")
-    p.add_argument("--size", nargs=2, type=int, default=(128, 96), metavar=("W", "H"), help="image size")
-    p.add_argument("--spp", type=int, default=128, help="reference samples per pixel per seed (eta = 1)")
-    p.add_argument("--spp-dielectric", type=int, default=192, help="reference spp per seed where eta != 1")
-    p.add_argument("--cache-dir", default=None, help="transport cache")
-    p.add_argument("--json", action="store_true", help="one JSON object per scene on stdout")
-    return p
-
-
 def _translume_image(scene: Scene, profile: str, camera, store):
     from translume.app.lighting import LightingSource, lighting_cube, rotation_y
     from translume.app.relight import RelightEngine, load_transport
@@ -138,7 +126,7 @@ def markdown(rows: list[dict], profiles) -> str:
 
 
 def cmd_bench_accuracy(ns: argparse.Namespace) -> int:
-    from translume.app.cli import store_from
+    from translume.app.cli.common import store_from
     from translume.errors import TranslumeError
     from translume.bake.profiles import PROFILE_NAMES
 
@@ -172,4 +160,4 @@ def cmd_bench_accuracy(ns: argparse.Namespace) -> int:
     return 0
 
 
-__all__ = ["LIGHTS", "PROFILES", "SCENES", "Scene", "add_parser", "cmd_bench_accuracy", "markdown", "run_scene"]
+__all__ = ["LIGHTS", "PROFILES", "SCENES", "Scene", "cmd_bench_accuracy", "markdown", "run_scene"]

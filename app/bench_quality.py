@@ -42,23 +42,6 @@ COMPONENTS = ("multiple", "single", "baseline")
 LUM = np.array([0.2126, 0.7152, 0.0722])
 
 
-def add_parser(bsub) -> None:
-    """Register ``bench quality`` on the ``bench`` subparsers."""
-    from translume.app.cli import _add_bake_args
-
-    p = bsub.add_parser("quality", help="per-vertex error of every component against exact references")
-    p.add_argument("--meshes", default=",".join(DEFAULT_MESHES), help="comma-separated meshes")
-    p.add_argument("--materials", default=",".join(DEFAULT_MATERIALS), help="comma-separated material presets")
-    p.add_argument("--lights", default=",".join(DEFAULT_LIGHTS),
-                   help="comma-separated environments, ENV or ENV@DEGREES (rotation about +Y)")
-    p.add_argument("--components", default=",".join(COMPONENTS))
-    p.add_argument("--light-terms", type=int, default=256)
-    p.add_argument("--plain", action="store_true",
-                   help="engine without key lights and without the non-negative projection (the paper's path)")
-    _add_bake_args(p)
-    p.add_argument("--json", action="store_true")
-
-
 def _lights(spec: str) -> list[tuple[str, str, float]]:
     out = []
     for item in [s for s in spec.split(",") if s]:
@@ -203,7 +186,7 @@ def cmd_bench_quality(ns) -> int:
     import sys
 
     from translume.app.bench import machine_info
-    from translume.app.cli import params_from
+    from translume.app.cli.common import params_from
     from translume.assets.materials import material_from_args
     from translume.cache.store import CacheStore
 

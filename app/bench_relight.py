@@ -42,24 +42,6 @@ from numba import njit, prange
 from translume.errors import TranslumeError
 
 
-def add_parser(bsub) -> None:
-    """Register ``bench relight`` on the ``bench`` subparsers."""
-    from translume.app.cli import _add_bake_args, _add_material_args
-
-    p = bsub.add_parser("relight", help="time lighting and view changes of the relight engine")
-    p.add_argument("mesh")
-    _add_material_args(p)
-    _add_bake_args(p)
-    p.add_argument("--env", default="park", help="environment")
-    p.add_argument("--light-terms", type=int, default=256)
-    p.add_argument("--weighted", action="store_true")
-    p.add_argument("--repeats", type=int, default=20)
-    p.add_argument("--reference", type=int, default=1000, metavar="N",
-                   help="vertices for the compression error against the untruncated transport "
-                        "(0 skips it)")
-    p.add_argument("--json", action="store_true")
-
-
 @njit(parallel=True, cache=True, fastmath=True)
 def _parallel_sum(a):
     n = a.shape[0]
@@ -138,7 +120,7 @@ def scipy_baseline(data, selection: dict, repeats: int, groups=None) -> float:
 
 def cmd_bench_relight(ns) -> int:
     from translume.app.bench import machine_info
-    from translume.app.cli import material_from, params_from
+    from translume.app.cli.common import material_from, params_from
     from translume.app.lighting import LightingSource, lighting_cube
     from translume.app.console import TerminalProgress
     from translume.app.relight import RelightEngine, exact_radiance, load_transport, reference_untruncated

@@ -151,25 +151,8 @@ def difference_image(a, b, mask=None, *, blur: float = DEFAULT_BLUR, erode: int 
 
 # ----------------------------------------------------------------- command line
 
-def add_parser(sub) -> argparse.ArgumentParser:
-    """Register ``compare`` on the CLI's subparsers."""
-    p = sub.add_parser("compare", help="error of an image against a reference (mean, MAE, channel ratios)")
-    p.add_argument("a", metavar="A.exr", help="the image to judge (linear EXR, e.g. from translume render)")
-    p.add_argument("b", metavar="B.exr", help="the reference (linear EXR, e.g. from translume reference)")
-    p.add_argument("--mask", default=None, metavar="M", help="object mask (.png or .exr; none: the whole image)")
-    p.add_argument("--blur", type=float, default=DEFAULT_BLUR, metavar="PX",
-                   help="Gaussian blur (pixels) before the MAE, for Monte Carlo noise")
-    p.add_argument("--erode", type=int, default=DEFAULT_ERODE, metavar="PX",
-                   help="shrink the mask by this many pixels (silhouette pixels)")
-    p.add_argument("--png", default=None, metavar="FILE", help="write a false-colour difference image")
-    p.add_argument("--scale", type=float, default=DEFAULT_SCALE,
-                   help="relative difference at full colour in --png")
-    p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
-    return p
-
-
 def _read_linear(path: str, what: str) -> np.ndarray:
-    from translume.app.imageio import read_exr
+    from translume.assets.imageio import read_exr
 
     p = Path(path)
     if p.suffix.lower() != ".exr":
@@ -192,7 +175,7 @@ def cmd_compare(ns: argparse.Namespace) -> int:
     mask = read_mask(ns.mask) if ns.mask is not None else None
     res = compare_images(a, b, mask, blur=ns.blur, erode=ns.erode)
     if ns.png is not None:
-        from translume.app.imageio import write_png
+        from translume.assets.imageio import write_png
 
         write_png(ns.png, difference_image(a, b, mask, blur=ns.blur, erode=ns.erode, scale=ns.scale))
     if ns.json:
@@ -212,4 +195,4 @@ def cmd_compare(ns: argparse.Namespace) -> int:
     return 0
 
 
-__all__ = ["add_parser", "cmd_compare", "compare_images", "difference_image", "luminance"]
+__all__ = ["cmd_compare", "compare_images", "difference_image", "luminance"]

@@ -1,8 +1,10 @@
-"""``translume demo``: the README's main job.
+"""``translume demo``: the README's main job (the options: ``app.cli.demo``).
 
 Bakes the default scene through the cache (teapot in marble unless told otherwise),
 then opens the desktop viewer when a display is available, or renders an image
-headless (``out/<mesh>.png`` by default) and says where it went.
+headless (``out/<mesh>.png`` by default) and says where it went. It runs the library
+(``bake.pipeline.bake``) and the implementations of ``render`` and ``view`` on their
+default options, not the command line.
 """
 
 from __future__ import annotations
@@ -11,44 +13,33 @@ import argparse
 import os
 
 
-def add_parser(sub) -> None:
-    from translume.app.cli import add_progress_arg
-
-    d = sub.add_parser("demo", help="bake the default scene and show it (headless: render an image)")
-    d.add_argument("--mesh", default="teapot", help="bundled mesh name or mesh file")
-    d.add_argument("--material", default="marble", help="material preset")
-    d.add_argument("--env", default="park", help="environment map")
-    d.add_argument("--out", default=None, help="image written when headless (default: out/<mesh>.png)")
-    d.add_argument("--headless", action="store_true", help="render an image even if a display is available")
-    d.add_argument("--cache-dir", default=None,
-                   help="cache location (default: $TRANSLUME_CACHE_DIR, else the user cache directory)")
-    add_progress_arg(d)
-
-
 def has_display() -> bool:
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
 
 def run(ns: argparse.Namespace) -> int:
-    from translume.app.cli import main
+    from translume.app.cli import bake as bake_cmd, render, view
+    from translume.app.cli.common import command_defaults, material_from, params_from, progress_from, say, store_from
+    from translume.bake.pipeline import bake
 
-    common = ["--material", ns.material, "--env", ns.env]
-    if ns.cache_dir:
-        common += ["--cache-dir", ns.cache_dir]
-    output = (["-q"] if ns.quiet else []) + ["-v"] * int(ns.verbose or 0)
+    output = dict(quiet=bool(ns.quiet), verbose=int(ns.verbose or 0))
+    common = dict(material=ns.material, env=ns.env, cache_dir=ns.cache_dir, **output)
     # bake first, in its own step, so the progress shows before any window opens
-    bake_args = ["bake", ns.mesh, "--material", ns.material, "--progress", ns.progress, *output] \
-        + (["--cache-dir", ns.cache_dir] if ns.cache_dir else [])
-    rc = main(bake_args)
-    if rc != 0:
-        return rc
+    bake_ns = command_defaults(bake_cmd.register, "bake", mesh=ns.mesh, material=ns.material,
+                               progress=ns.progress, cache_dir=ns.cache_dir, **output)
+    material = material_from(bake_ns)
+    res = bake(ns.mesh, material, params_from(bake_ns), unit_mm=bake_ns.unit_mm, store=store_from(bake_ns),
+               progress=progress_from(bake_ns))
+    say(bake_ns, bake_cmd.summary(ns.mesh, material, res))
     if has_display() and not ns.headless:
-        return main(["view", ns.mesh, *common, *output])
+        return view.run(command_defaults(view.register, "view", mesh=ns.mesh, **common))
+    from translume.app.render_cmd import cmd_render
+
     stem = os.path.splitext(os.path.basename(ns.mesh))[0] or "translume"
     out = ns.out or os.path.join("out", f"{stem}.png")
     os.makedirs(os.path.dirname(out) or ".", exist_ok=True)
-    rc = main(["render", ns.mesh, *common, "--components", "multiple,single,specular,plane", "--out", out,
-               "--progress", ns.progress, *output])
+    rc = cmd_render(command_defaults(render.register, "render", mesh=ns.mesh, out=out, progress=ns.progress,
+                                     **common))
     if rc == 0 and not ns.quiet:
         print(f"no display: rendered {out} (open it with any image viewer; `translume view` needs a desktop)")
     return rc

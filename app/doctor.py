@@ -45,6 +45,8 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from translume.errors import one_line
+
 #: The interpreter the lock is made for (``scripts/lock.sh`` passes ``--python-version`` 3.11).
 LOCK_PYTHON = (3, 11)
 ROOT = Path(__file__).resolve().parents[1]
@@ -82,24 +84,10 @@ class Check:
             self.needed_by = NEEDS.get(self.name, ())
 
 
-def add_parser(sub) -> argparse.ArgumentParser:
-    """Register ``translume doctor`` on the CLI's subparsers."""
-    p = sub.add_parser("doctor", help="check the set-up (versions, EGL, Vulkan, display, Embree, numba, cache)")
-    p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
-    p.add_argument("--cache-dir", default=None, help="check this cache location (default: as `bake` would use)")
-    p.add_argument("--timeout", type=float, default=30.0, metavar="S",
-                   help="seconds each subprocess check may take")
-    return p
-
-
 # ----------------------------------------------------------------------------- helpers
 
 def _norm(name: str) -> str:
     return re.sub(r"[-_.]+", "-", name).lower()
-
-
-def _one_line(text: str) -> str:
-    return " ".join(str(text).split())
 
 
 def _fix_for_import_error(text: str, package: str) -> str:
@@ -303,7 +291,7 @@ def run_probe(source: str, timeout: float) -> tuple[dict | None, str]:
     try:
         return json.loads(out[-1]), ""
     except (IndexError, ValueError):
-        return None, f"unexpected output: {_one_line(proc.stdout)[:120]!r}"
+        return None, f"unexpected output: {one_line(proc.stdout)[:120]!r}"
 
 
 def probe_egl(timeout: float) -> tuple[bool, str]:
@@ -311,7 +299,7 @@ def probe_egl(timeout: float) -> tuple[bool, str]:
     try:
         from translume.bake.vis_gl import gl_available
     except Exception as exc:  # numpy missing, say
-        return False, f"cannot import the GL backend: {_one_line(exc)}"
+        return False, f"cannot import the GL backend: {one_line(exc)}"
     return gl_available(timeout)
 
 
@@ -429,7 +417,7 @@ def check_vulkan(result) -> Check:
     if info is None:
         return Check("vulkan", FAIL, f"Vulkan probe failed: {err}", fix, data=data)
     if not info.get("loader"):
-        return Check("vulkan", FAIL, f"no Vulkan loader (libvulkan.so.1): {_one_line(info.get('error', ''))}",
+        return Check("vulkan", FAIL, f"no Vulkan loader (libvulkan.so.1): {one_line(info.get('error', ''))}",
                      fix, data=data)
     devices = info.get("devices") or []
     data["devices"] = devices
@@ -451,13 +439,13 @@ def check_vulkan(result) -> Check:
 
 def check_display_env() -> Check:
     try:
-        from translume.app.gui import check_display
+        from translume.app.viewer import check_display
     except Exception as exc:
-        return Check("display", WARN, f"cannot check: {_one_line(exc)}")
+        return Check("display", WARN, f"cannot check: {one_line(exc)}")
     try:
         check_display()
     except Exception as exc:
-        return Check("display", WARN, _one_line(exc).split(";")[0] + " (render works without one)",
+        return Check("display", WARN, one_line(exc).split(";")[0] + " (render works without one)",
                      "for `view` set DISPLAY (or WAYLAND_DISPLAY), or run it under Xvfb: xvfb-run -a translume view")
     if os.environ.get("WAYLAND_DISPLAY"):
         return Check("display", OK, f"WAYLAND_DISPLAY={os.environ['WAYLAND_DISPLAY']}")
@@ -505,7 +493,7 @@ def check_cache(cache_dir: str | None) -> Check:
 
             root, source = default_root(), "platformdirs user cache"
         except Exception as exc:
-            return Check("cache", FAIL, f"cannot find the default cache folder: {_one_line(exc)}",
+            return Check("cache", FAIL, f"cannot find the default cache folder: {one_line(exc)}",
                          f"install platformdirs: {BOOTSTRAP}")
     ok, why, existing = _writable(root)
     data = {"path": str(root), "source": source, "writable": ok}
@@ -522,7 +510,7 @@ def check_cache(cache_dir: str | None) -> Check:
             infos = CacheStore(root, on_warning=lambda msg: None).list()
             entries, nbytes = len(infos), sum(i.nbytes for i in infos)
         except Exception as exc:
-            data["list_error"] = _one_line(exc)
+            data["list_error"] = one_line(exc)
     data.update(entries=entries, bytes=nbytes)
     text = f"{root} ({source}): {why}, {_gb(free)} free, {entries} entries ({nbytes / 1e6:.0f} MB)"
     if free < LOW_SPACE_BYTES:
@@ -598,4 +586,4 @@ def cmd_doctor(ns: argparse.Namespace) -> int:
     return code
 
 
-__all__ = ["Check", "add_parser", "cmd_doctor", "read_lock", "readiness", "run_checks"]
+__all__ = ["Check", "cmd_doctor", "read_lock", "readiness", "run_checks"]

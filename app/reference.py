@@ -59,7 +59,7 @@ from pathlib import Path
 
 import numpy as np
 
-from translume.errors import BackendError, TranslumeError
+from translume.errors import BackendError, TranslumeError, one_line
 
 #: One line telling how to get Mitsuba.
 INSTALL_HINT = "install the optional extra: pip install 'translume[reference]' (or: pip install mitsuba)"
@@ -131,7 +131,7 @@ def import_mitsuba():
         import mitsuba
     except ImportError as exc:
         raise BackendError(f"translume reference needs Mitsuba 3, which is not importable "
-                           f"({_one_line(exc)}); {INSTALL_HINT}") from None
+                           f"({one_line(exc)}); {INSTALL_HINT}") from None
     return mitsuba
 
 
@@ -182,7 +182,7 @@ def probe_variant(variant: str, timeout: float = PROBE_TIMEOUT_S) -> tuple[bool,
     except subprocess.TimeoutExpired:
         return False, f"did not finish within {timeout:.0f} s"
     except OSError as exc:
-        return False, f"could not start a probe: {_one_line(exc)}"
+        return False, f"could not start a probe: {one_line(exc)}"
     if proc.returncode == 0 and "translume-probe-ok" in proc.stdout:
         return True, "works"
     return False, _describe_failure(proc.returncode, proc.stderr)
@@ -513,7 +513,7 @@ def reference_render(mesh, material, env, env_rotate_deg: float = 0.0, camera=No
     """Path trace ``mesh`` in ``material`` under ``env`` (see the module docstring).
 
     mesh     : bundled name, mesh file path or a bake.mesh.Mesh
-    material : bake.material.Material (coefficients in mm^-1)
+    material : translume.material.Material (coefficients in mm^-1)
     env      : environment name/path or an assets.envmaps.Environment
     env_rotate_deg : turn of the environment about +Y (as ``render --env-rotate``)
     camera   : app.camera.Camera, or None to frame the object as ``render`` does (fov 35)
@@ -554,7 +554,7 @@ def reference_render(mesh, material, env, env_rotate_deg: float = 0.0, camera=No
             scene = mi.load_dict(scene_dict(mi, ply, material, m.unit_mm, bitmap, env_rotate_deg, cam, spp,
                                             max_depth, ground_geom))
         except Exception as exc:  # Mitsuba raises RuntimeError with its own multi-line text
-            raise TranslumeError(f"Mitsuba could not build the scene: {_one_line(exc)}") from None
+            raise TranslumeError(f"Mitsuba could not build the scene: {one_line(exc)}") from None
     setup = time.perf_counter() - t0
     t1 = time.perf_counter()
     passes = _passes(int(spp))
@@ -593,7 +593,7 @@ def render_reference(mesh_name_or_path, material, env, env_rotate_deg: float = 0
 
 def write_mask(path, mask: np.ndarray) -> None:
     """A mask as ``.png`` (white = object) or ``.exr`` (1 = object, all three channels)."""
-    from translume.app.imageio import write_exr, write_png
+    from translume.assets.imageio import write_exr, write_png
 
     p = Path(path)
     m = np.asarray(mask, bool)
@@ -607,7 +607,7 @@ def write_mask(path, mask: np.ndarray) -> None:
 
 def read_mask(path) -> np.ndarray:
     """(H, W) bool from a mask written by :func:`write_mask` (or any image: > half grey is object)."""
-    from translume.app.imageio import read_exr, read_png
+    from translume.assets.imageio import read_exr, read_png
 
     p = Path(path)
     if not p.is_file():
@@ -624,38 +624,7 @@ def read_mask(path) -> np.ndarray:
     return img > 0.5
 
 
-# ----------------------------------------------------------------- command line
-
-def add_parser(sub) -> argparse.ArgumentParser:
-    """Register ``reference`` on the CLI's subparsers."""
-    from translume.app.cli import _add_material_args
-    from translume.app.render_cmd import add_camera_args
-
-    p = sub.add_parser("reference", help="path trace the same scene with Mitsuba 3 (a reference for render)")
-    p.add_argument("mesh", help="bundled name (see `translume meshes`) or a mesh file")
-    _add_material_args(p)
-    g = p.add_argument_group("reference")
-    g.add_argument("--env", required=True, help="environment: bundled name (see `translume envs`) or .ktx/.exr/.hdr")
-    g.add_argument("--env-rotate", type=float, default=0.0, metavar="DEG", help="rotate the environment about +Y")
-    add_camera_args(g)
-    g.add_argument("--spp", type=int, required=True, help="samples per pixel")
-    g.add_argument("--seed", type=int, default=0, help="random seed")
-    g.add_argument("--max-depth", type=int, default=-1, metavar="D",
-                   help="path depth limit (-1: unlimited; 2: at most one scattering event)")
-    g.add_argument("--ground", action="store_true",
-                   help="add render's ground plane (off by default; here it also lights the object)")
-    g.add_argument("--variant", default="auto",
-                   help="Mitsuba variant (auto: LLVM/CUDA if they work here, else scalar_rgb)")
-    g.add_argument("--mask", default=None, metavar="FILE", help="also write the object mask (.png or .exr)")
-    g.add_argument("--out", required=True, help="output FILE.exr (linear float) or FILE.png (tone-mapped)")
-    g.add_argument("--exposure", type=float, default=None, metavar="EV", help="PNG exposure (automatic when not given)")
-    g.add_argument("--json", action="store_true", help="print one JSON object on stdout")
-    from translume.app import cli
-
-    if hasattr(cli, "add_progress_arg"):  # --progress bar|lines|none, where the CLI has it
-        cli.add_progress_arg(p)
-    return p
-
+# ----------------------------------------------------------------- command line (options: app.cli.reference)
 
 def _check_out(path: str, what: str, suffixes: tuple[str, ...]) -> Path:
     out = Path(path)
@@ -668,9 +637,8 @@ def _check_out(path: str, what: str, suffixes: tuple[str, ...]) -> Path:
 
 def cmd_reference(ns: argparse.Namespace) -> int:
     """``translume reference``: render, write the image (and mask), report."""
-    from translume.app.cli import material_from
+    from translume.app.cli.common import material_from, progress_from
     from translume.app.imageio import auto_exposure, save_image
-    from translume.app.console import make_progress
     from translume.app.render_cmd import check_view_args, make_camera
     from translume.assets.envmaps import load_environment
     from translume.bake.mesh import load_mesh
@@ -686,8 +654,7 @@ def cmd_reference(ns: argparse.Namespace) -> int:
     env = load_environment(ns.env)
     mesh = load_mesh(ns.mesh, ns.unit_mm)
     camera = make_camera(ns, mesh.vertices)
-    progress = make_progress(getattr(ns, "progress", None) or "auto", quiet=bool(getattr(ns, "quiet", False)),
-                             verbose=int(getattr(ns, "verbose", 0) or 0))
+    progress = progress_from(ns)
     res = reference_render(mesh, material, env, ns.env_rotate, camera, None, ns.spp, ns.seed,
                            max_depth=ns.max_depth, ground=ns.ground, variant=ns.variant, progress=progress)
     ev = ns.exposure
@@ -712,10 +679,6 @@ def cmd_reference(ns: argparse.Namespace) -> int:
     return 0
 
 
-def _one_line(exc: BaseException) -> str:
-    return " ".join(str(exc).split()) or type(exc).__name__
-
-
-__all__ = ["INSTALL_HINT", "ReferenceResult", "add_parser", "choose_variant", "cmd_reference",
+__all__ = ["INSTALL_HINT", "ReferenceResult", "choose_variant", "cmd_reference",
            "environment_bitmap", "import_mitsuba", "object_mask", "read_mask", "reference_render",
            "render_reference", "write_mask"]

@@ -1,4 +1,5 @@
-"""``translume render``: bake on demand (through the cache), relight, draw headless, write an image.
+"""``translume render``: bake on demand (through the cache), relight, draw headless, write an image
+(the options: ``app.cli.render``).
 
 Outputs: ``.exr`` linear float (RGBA with ``--alpha``, colour premultiplied), ``.png`` and
 ``.tif`` tone-mapped 8-bit sRGB (RGBA with ``--alpha``, straight alpha), ``.jpg``
@@ -11,7 +12,7 @@ object: ``out``, ``format``, ``mesh``, ``material``, ``env``, ``env_rotate``,
 Camera and environment conventions: DESIGN.md section 4 (look-at camera in mesh
 units, vertical fov in degrees, image row 0 at the top; ``--env-rotate`` turns
 the environment about +Y, right-handed).  Without camera options the object is
-framed (app.camera.frame_object).
+framed (app.render.camera.frame_object).
 """
 
 from __future__ import annotations
@@ -23,57 +24,6 @@ from translume.errors import TranslumeError
 
 RENDER_COMPONENTS = ("multiple", "single", "specular", "plane", "baseline")
 DEFAULT_COMPONENTS = ("multiple", "single", "specular", "plane")
-
-
-def add_parser(sub) -> argparse.ArgumentParser:
-    """Register ``render`` on the CLI's subparsers."""
-    from translume.app.cli import _add_bake_args, _add_material_args
-
-    from translume.app.cli import add_progress_arg
-    from translume.app.scene_file import add_scene_args
-
-    p = sub.add_parser("render", help="relight a mesh under an environment and write an image (EXR, PNG, TIFF, JPEG)")
-    p.add_argument("mesh", help="bundled name (teapot, teapot-small, bunny), a mesh file, or a scene file "
-                                "(.toml; flags override it)")
-    _add_material_args(p)
-    _add_bake_args(p)
-    add_progress_arg(p)
-    add_scene_args(p)
-    p.add_argument("--json", action="store_true", help="print one JSON object on stdout (keys: app.render_cmd)")
-    g = p.add_argument_group("render")
-    g.add_argument("--env", default=None,
-                   help="environment (required, here or in the scene file): bundled name (see `translume envs`) "
-                        "or .ktx/.exr/.hdr")
-    g.add_argument("--env-rotate", type=float, default=0.0, metavar="DEG", help="rotate the environment about +Y")
-    add_camera_args(g)
-    g.add_argument("--components", default=",".join(DEFAULT_COMPONENTS),
-                   help=f"comma list of {','.join(RENDER_COMPONENTS)} "
-                        "(single is skipped when the bake has none unless named)")
-    g.add_argument("--light-terms", type=int, default=256, metavar="L", help="lighting coefficients kept")
-    g.add_argument("--weighted", action="store_true", help="pick lighting terms weighted by transport energy")
-    g.add_argument("--paper-path", action="store_true",
-                   help="relight as the paper does: no exact key lights (sun) and no non-negative "
-                        "projection (for comparisons; see docs/BENCHMARKS.md)")
-    g.add_argument("--exposure", type=float, default=None, metavar="EV",
-                   help="exposure of the 8-bit formats in stops (default: automatic, the object's bright parts "
-                        "just below white)")
-    g.add_argument("--texture", choices=("marble",), default=None, help="procedural texture on the object")
-    g.add_argument("--samples", type=int, default=4, help="MSAA samples per pixel")
-    g.add_argument("--alpha", action="store_true",
-                   help="add an alpha channel from the object's coverage (the environment background is dropped; "
-                        "EXR, PNG, TIFF)")
-    g.add_argument("--out", required=True,
-                   help="output FILE.exr (linear float), FILE.png, FILE.tif or FILE.jpg (tone-mapped sRGB)")
-    return p
-
-
-def add_camera_args(g) -> None:
-    """The look-at camera options that ``render`` and ``reference`` share (read by :func:`make_camera`)."""
-    g.add_argument("--eye", nargs=3, type=float, metavar=("X", "Y", "Z"), help="camera position (mesh units)")
-    g.add_argument("--target", nargs=3, type=float, metavar=("X", "Y", "Z"), help="point looked at")
-    g.add_argument("--up", nargs=3, type=float, metavar=("X", "Y", "Z"), help="up direction (default: +Y)")
-    g.add_argument("--fov", type=float, default=None, metavar="DEG", help="vertical field of view (default: 35)")
-    g.add_argument("--size", nargs=2, type=int, default=(640, 480), metavar=("W", "H"), help="image size")
 
 
 def parse_components(text: str) -> tuple[str, ...]:
@@ -137,7 +87,7 @@ def cmd_render(ns: argparse.Namespace) -> int:
     """Bake (cached), relight and write ``ns.out``."""
     import numpy as np
 
-    from translume.app.cli import material_from, params_from, progress_from, say, store_from
+    from translume.app.cli.common import material_from, params_from, progress_from, say, store_from
     from translume.app.imageio import auto_exposure, check_image_path, save_image
     from translume.app.lighting import LightingSource, lighting_cube, rotation_y
     from translume.app.relight import RelightEngine, load_transport
@@ -209,4 +159,5 @@ def cmd_render(ns: argparse.Namespace) -> int:
     return 0
 
 
-__all__ = ["add_camera_args", "add_parser", "cmd_render", "make_camera", "parse_components"]
+__all__ = ["DEFAULT_COMPONENTS", "RENDER_COMPONENTS", "check_out_path", "check_view_args", "cmd_render",
+           "make_camera", "parse_components"]

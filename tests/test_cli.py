@@ -129,3 +129,100 @@ def test_listings(tmp_path):
     assert "park" in envs
     listing = translume("cache", "list", "--json", cache=tmp_path / "empty")
     assert json.loads(listing.stdout) in ([], {"entries": []}) or "entries" in listing.stdout
+
+
+# ----------------------------------------------------------------------------- layout (no subprocess)
+
+APP = Path(__file__).resolve().parents[1] / "app"
+
+
+def _imports_from(path: Path):
+    import ast
+
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.module:
+            yield node.module, [a.name for a in node.names]
+
+
+def test_nothing_imports_private_names_of_the_cli():
+    for path in APP.parent.glob("*/**/*.py"):
+        if ".venv" in path.parts or "build" in path.parts:
+            continue
+        for module, names in _imports_from(path):
+            if module.startswith("translume.app.cli"):
+                assert not [n for n in names if n.startswith("_")], (path, module, names)
+
+
+def test_one_cli_module_per_command_and_every_leaf_has_its_func():
+    import argparse
+
+    from translume.app.cli import COMMAND_MODULES, build_parser
+
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    assert set(sub.choices) == set(COMMAND_MODULES)
+    for name in COMMAND_MODULES:
+        assert (APP / "cli" / f"{name}.py").is_file(), name
+
+    def leaves(p):
+        subs = [a for a in p._actions if isinstance(a, argparse._SubParsersAction)]
+        if not subs:
+            yield p
+        for a in subs:
+            for child in a.choices.values():
+                yield from leaves(child)
+
+    for leaf in leaves(build_parser()):
+        assert callable(leaf._defaults.get("func")), leaf.prog
+
+
+def test_bake_defaults_are_the_bake_params_fields():
+    import dataclasses
+    import inspect
+
+    from translume.app.cli import build_parser, params_from
+    from translume.bake.pipeline import BakeParams
+    from translume.bake.sampling import poisson_samples
+    from translume.bake.transport import compress_transport
+
+    for argv in (["bake", "teapot-small"], ["render", "teapot-small", "--out", "x.png"], ["view"],
+                 ["bench", "quality"]):
+        ns = build_parser().parse_args(argv)
+        assert params_from(ns) == BakeParams(), argv
+    defaults = {f.name: f.default for f in dataclasses.fields(BakeParams)}
+    assert inspect.signature(poisson_samples).parameters["max_samples"].default == defaults["max_samples"]
+    assert inspect.signature(compress_transport).parameters["wavelet"].default == defaults["wavelet"]
+
+
+def test_one_error_formatter():
+    from translume.errors import TranslumeError, one_line
+
+    assert one_line(RuntimeError("first\nsecond")) == "first"
+    assert one_line(KeyError()) == "KeyError"
+    assert one_line(KeyError("k"), kind=True) == "KeyError: 'k'"
+    assert one_line(TranslumeError("mine"), kind=True) == "mine"
+    assert one_line("  text \n more") == "text" and one_line("") == ""
+    for path in APP.glob("*.py"):
+        text = path.read_text()
+        assert "def _one_line" not in text and "def _error_line" not in text or path.name.startswith("gui"), path
+
+
+def test_demo_runs_the_library_not_main(monkeypatch, tmp_path):
+    import argparse
+
+    from translume.app import cli, demo
+
+    monkeypatch.setattr(cli, "main", lambda *a, **k: pytest.fail("demo called cli.main"))
+    seen = {}
+
+    def fake_bake(mesh, material, params, **kw):
+        seen["bake"] = (mesh, material.name, params)
+        raise SystemExit(0)
+
+    monkeypatch.setattr("translume.bake.pipeline.bake", fake_bake)
+    ns = argparse.Namespace(mesh="teapot-small", material="skin1", env="sun", out=None, headless=True,
+                            cache_dir=str(tmp_path), progress="none", quiet=True, verbose=0)
+    with pytest.raises(SystemExit):
+        demo.run(ns)
+    from translume.bake.pipeline import BakeParams
+
+    assert seen["bake"] == ("teapot-small", "skin1", BakeParams())

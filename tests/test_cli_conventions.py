@@ -14,7 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from translume.app.cli import build_parser, describe_entry, main
+from translume.app.cli import build_parser, main
+from translume.app.cli.cache import describe_entry
 from tests.conftest import require_gl
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -240,7 +241,7 @@ def test_every_help_shows_its_defaults_once():
 
 def test_render_json_alpha_and_formats(tmp_path, capsys):
     require_gl()
-    from translume.app.imageio import read_exr, read_image
+    from translume.assets.imageio import read_exr, read_image
 
     base = ["render", "teapot-small", *TINY, "--env", "sun", "--size", "64", "48", "--samples", "4",
             "--components", "multiple,specular", "--cache-dir", str(tmp_path / "c"), "-q"]

@@ -60,11 +60,11 @@ def _line(out: str, name: str) -> tuple[str, str]:
 
 
 def test_doctor_is_registered_on_the_cli():
-    from translume.app.cli import COMMANDS, build_parser
+    from translume.app.cli import build_parser
 
     ns = build_parser().parse_args(["doctor", "--json", "--cache-dir", "x", "--timeout", "5"])
     assert (ns.command, ns.json, ns.cache_dir, ns.timeout) == ("doctor", True, "x", 5.0)
-    assert COMMANDS["doctor"] is doctor.cmd_doctor
+    assert ns.func is doctor.cmd_doctor
 
 
 def test_all_good_headless_is_ready_with_a_display_warning(canned, capsys):

@@ -1,0 +1,93 @@
+"""``translume bench``: the benchmarks whose figures go into docs/BENCHMARKS.md and
+docs/ACCURACY.md (``bench bake|relight|quality|accuracy``; the work: ``app.bench``,
+``app.bench_relight``, ``app.bench_quality``, ``app.bench_accuracy``)."""
+
+from __future__ import annotations
+
+from translume.app.cli.common import (add_command, bake_parent, json_flag, material_from, material_parent,
+                                      params_from, progress_parent)
+
+
+def register(sub) -> None:
+    be = sub.add_parser("bench", help="benchmarks (figures for docs/BENCHMARKS.md)")
+    bsub = be.add_subparsers(dest="bench", metavar="WHAT")
+    bsub.required = True
+    _bake(bsub)
+    _relight(bsub)
+    _quality(bsub)
+    _accuracy(bsub)
+
+
+def _bake(bsub) -> None:
+    p = add_command(bsub, "bake", _run_bake, help="time a bake from an empty cache, stage by stage",
+                    parents=[material_parent(), bake_parent(), progress_parent()])
+    p.add_argument("mesh")
+    json_flag(p)
+
+
+def _run_bake(ns) -> int:
+    from translume.app.bench import bench_bake
+
+    return bench_bake(ns, material_from(ns), params_from(ns))
+
+
+def _relight(bsub) -> None:
+    p = add_command(bsub, "relight", _run_relight, help="time lighting and view changes of the relight engine",
+                    parents=[material_parent(), bake_parent()])
+    p.add_argument("mesh")
+    p.add_argument("--env", default="park", help="environment")
+    p.add_argument("--light-terms", type=int, default=256)
+    p.add_argument("--weighted", action="store_true")
+    p.add_argument("--repeats", type=int, default=20)
+    p.add_argument("--reference", type=int, default=1000, metavar="N",
+                   help="vertices for the compression error against the untruncated transport (0 skips it)")
+    p.add_argument("--json", action="store_true")
+
+
+def _run_relight(ns) -> int:
+    from translume.app.bench_relight import cmd_bench_relight
+
+    return cmd_bench_relight(ns)
+
+
+def _quality(bsub) -> None:
+    from translume.app.bench_quality import COMPONENTS, DEFAULT_LIGHTS, DEFAULT_MATERIALS, DEFAULT_MESHES
+
+    p = add_command(bsub, "quality", _run_quality,
+                    help="per-vertex error of every component against exact references", parents=[bake_parent()])
+    p.add_argument("--meshes", default=",".join(DEFAULT_MESHES), help="comma-separated meshes")
+    p.add_argument("--materials", default=",".join(DEFAULT_MATERIALS), help="comma-separated material presets")
+    p.add_argument("--lights", default=",".join(DEFAULT_LIGHTS),
+                   help="comma-separated environments, ENV or ENV@DEGREES (rotation about +Y)")
+    p.add_argument("--components", default=",".join(COMPONENTS))
+    p.add_argument("--light-terms", type=int, default=256)
+    p.add_argument("--plain", action="store_true",
+                   help="engine without key lights and without the non-negative projection (the paper's path)")
+    p.add_argument("--json", action="store_true")
+
+
+def _run_quality(ns) -> int:
+    from translume.app.bench_quality import cmd_bench_quality
+
+    return cmd_bench_quality(ns)
+
+
+def _accuracy(bsub) -> None:
+    from translume.app.bench_accuracy import PROFILES
+
+    p = add_command(bsub, "accuracy", _run_accuracy,
+                    help="profiles against the Mitsuba path-traced reference (docs/ACCURACY.md)")
+    p.add_argument("--scenes", default=None,
+                   help="comma list of scene numbers (1-based, see docs/ACCURACY.md); default all")
+    p.add_argument("--profiles", default=",".join(PROFILES), help="comma list of profiles")
+    p.add_argument("--size", nargs=2, type=int, default=(128, 96), metavar=("W", "H"), help="image size")
+    p.add_argument("--spp", type=int, default=128, help="reference samples per pixel per seed (eta = 1)")
+    p.add_argument("--spp-dielectric", type=int, default=192, help="reference spp per seed where eta != 1")
+    p.add_argument("--cache-dir", default=None, help="transport cache")
+    p.add_argument("--json", action="store_true", help="one JSON object per scene on stdout")
+
+
+def _run_accuracy(ns) -> int:
+    from translume.app.bench_accuracy import cmd_bench_accuracy
+
+    return cmd_bench_accuracy(ns)
