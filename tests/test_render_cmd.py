@@ -152,7 +152,7 @@ def test_plane_visibility_is_a_box_filter_over_cell_and_texel():
     occ = []
     for d in sub:
         rays = np.concatenate([fine + [0.0, 1e-3 * radius, 0.0], np.broadcast_to(d, fine.shape)], 1).astype(np.float32)
-        occ.append(plane.scene.test_occlusions(plane.o3d.core.Tensor(rays)).numpy())
+        occ.append(plane.scene.occluded(rays))
     ref = 1.0 - np.mean(occ, axis=0).reshape(4 * g, 4 * g)
     ref_cells = ref.reshape(g, 4, g, 4).mean(axis=(1, 3)).reshape(-1)
     assert abs(v.mean() - ref_cells.mean()) < 0.01
