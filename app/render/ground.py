@@ -43,7 +43,6 @@ from translume.app.lighting import sample_cube
 from translume.app.render.camera import Camera, bounding_sphere
 from translume.app.render.gl import PlaneSpec
 from translume.bake.cubemap import texel_directions, texel_solid_angles
-from translume.errors import BackendError
 
 PLANE_SIZE = 6.0           # side of the plane in bounding-sphere radii
 PLANE_SHADOW_GRID = 64     # shadow (visibility) grid per side
@@ -51,19 +50,6 @@ PLANE_IMAGE = 128          # plane radiance image per side
 PLANE_ALBEDO = 0.6         # diffuse reflectance of the base
 PLANE_F0 = 0.04            # glaze Fresnel reflectance at normal incidence (eta 1.5)
 PLANE_VIS_RES = 16         # cube resolution of the plane visibility
-
-
-def _hit_scene(vertices: np.ndarray, triangles: np.ndarray):
-    """(Open3D RaycastingScene, open3d) of the object, for the glaze's first hits (primitive id
-    and barycentrics, which ``bake.vis_embree.EmbreeScene`` does not report)."""
-    try:
-        import open3d as o3d
-    except Exception as exc:  # pragma: no cover - depends on system libraries
-        raise BackendError(f"the ground plane needs open3d ({exc}); install libusb-1.0-0") from exc
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(vertices, dtype=np.float32)),
-                        o3d.core.Tensor(np.ascontiguousarray(triangles, dtype=np.uint32)))
-    return scene, o3d
 
 
 @dataclass
@@ -74,8 +60,7 @@ class GroundPlane:
     size: float
     center: tuple[float, float]
     visibility: np.ndarray | None   # (G*G, 6*16*16) float32 visible fraction, or None (unshadowed)
-    scene: object = None            # bake.vis_embree.EmbreeScene of the object (the shadow rays)
-    hits: object = None             # (RaycastingScene, open3d) of the object (the glaze's first hits)
+    scene: object = None            # bake.vis_embree.EmbreeScene of the object (shadow and glaze rays)
 
     @classmethod
     def for_mesh(cls, vertices: np.ndarray, triangles: np.ndarray, shadows: bool = True) -> "GroundPlane":
@@ -87,7 +72,6 @@ class GroundPlane:
         from translume.bake.vis_embree import EmbreeScene
 
         plane.scene = EmbreeScene(v, triangles, "the ground plane")
-        plane.hits = _hit_scene(v, triangles)
         if shadows:
             plane.visibility = plane._soft_visibility(radius)
         return plane
@@ -171,10 +155,9 @@ class GroundPlane:
         cos = np.clip(r[:, 1], 0.0, 1.0)
         fres = PLANE_F0 + (1.0 - PLANE_F0) * (1.0 - cos) ** 5
         rays = np.concatenate([pts + r * 1e-4 * self.size, r], axis=1).astype(np.float32)
-        hit_scene, o3d = self.hits
-        hit = hit_scene.cast_rays(o3d.core.Tensor(rays))
-        prim = hit["primitive_ids"].numpy().astype(np.int64)
-        uv = hit["primitive_uvs"].numpy().astype(np.float64)
+        hit = self.scene.first_hits(rays)
+        prim = hit["primitive_ids"].astype(np.int64)
+        uv = hit["primitive_uvs"].astype(np.float64)
         refl = sample_cube(env_cube, r).astype(np.float64)
         ok = prim != np.iinfo(np.uint32).max
         ok &= prim < len(triangles)
