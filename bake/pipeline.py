@@ -21,7 +21,7 @@ of its key:
   material changes reuse it.
 * ``single``: single-scattering vectors (K phase terms x RGB, one index set per
   vertex), the phase factor maps and the no-scattering baseline
-  (``bake.single``; array and meta names in :func:`build_single`).
+  (``bake.single``; array and meta names in :func:`bake.builders.build_single`).
 
 ``bake()`` is a cache hit only when every requested entry exists (transport, and
 single unless ``BakeParams.single`` is False); a missing single entry is built
@@ -113,58 +113,6 @@ def transport_key(mesh_id: bytes, unit_mm: float, material: Material, params: Ba
                     params.key_dict())
 
 
-def build_irradiance(mesh, material: Material, params: BakeParams, spacing_mm: float,
-                     clock: _Clock) -> tuple[dict, dict]:
-    """Samples + compressed irradiance transport (arrays, meta) for the cache."""
-    from .sampling import poisson_samples
-    from .transport import concat_sparse
-    from .transport_kernels import compress_visibility
-    from .visibility import choose_backend, compute_visibility
-
-    v_mm = mesh.vertices_mm
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message="sample spacing coarsened")  # issued by the caller already
-        samples = clock.run("sampling", None, poisson_samples, v_mm, mesh.triangles, spacing_mm,
-                            params.max_samples)
-    n = len(samples)
-    r = params.resolution
-    backend = choose_backend(params.visibility)
-    diag = float(np.linalg.norm(v_mm.max(0) - v_mm.min(0)))
-    offset = 2e-4 * diag
-    rng = np.random.default_rng(params.seed) if params.dither else None
-    parts = []
-    chunk = 2048
-    vis_t = 0.0
-    irr_t = 0.0
-    clock.progress.start("visibility", n)
-    for lo in range(0, n, chunk):
-        hi = min(n, lo + chunk)
-        t0 = time.perf_counter()
-        if params.shadows:
-            vis = compute_visibility(v_mm, mesh.triangles, samples.points[lo:hi], samples.normals[lo:hi],
-                                     r, offset, backend)
-        else:
-            vis = np.ones((hi - lo, 6, r, r), dtype=bool)
-        t1 = time.perf_counter()
-        parts.append(compress_visibility(vis, samples.normals[lo:hi], material.eta, params.terms,
-                                         params.bits, rng, params.wavelet))
-        t2 = time.perf_counter()
-        vis_t += t1 - t0
-        irr_t += t2 - t1
-        clock.progress.advance(hi - lo)
-    clock.stages["visibility"] = {"seconds": round(vis_t, 4), "reused": False, "backend": backend,
-                                  "rays": int(n * 3 * r * r) if params.shadows else 0}
-    clock.progress.finish("visibility", vis_t, False)
-    clock.stages["irradiance"] = {"seconds": round(irr_t, 4), "reused": False}
-    sv = concat_sparse(parts)
-    arrays = {"points": samples.points, "normals": samples.normals, "areas": samples.areas}
-    arrays.update(sv.arrays("e"))
-    meta = {"samples": n, "spacing_mm": samples.spacing_mm, "size": sv.size, "bits": sv.bits,
-            "backend": backend, "offset_mm": offset, "wavelet": params.wavelet,
-            "description": describe(mesh, None, None)}
-    return arrays, meta
-
-
 def vertex_visibility_key(mesh_id: bytes, unit_mm: float, params: BakeParams) -> str:
     """Content address of the per-vertex visibility/thickness stage (geometry only)."""
     from translume.cache.store import make_key
@@ -180,81 +128,6 @@ def single_key(mesh_id: bytes, unit_mm: float, material: Material, params: BakeP
 
     return make_key(SINGLE_STAGE, BAKE_VERSION, vertex_visibility_key(mesh_id, unit_mm, params),
                     material.to_dict() | {"name": ""}, params.single_key_dict())
-
-
-def build_vertex_visibility(mesh, params: BakeParams, clock: _Clock) -> tuple[dict, dict]:
-    """``vis16`` (V, 192) uint8 packed 6x16x16 visibility and ``thickness`` (V,) float32 mm."""
-    from .single import vertex_thickness, vertex_visibility
-    from .visibility import choose_backend
-
-    v_mm = mesh.vertices_mm
-    normals = mesh.vertex_normals
-    diag = float(np.linalg.norm(v_mm.max(0) - v_mm.min(0)))
-    offset = 2e-4 * diag
-    thick = clock.run("thickness", len(v_mm), vertex_thickness, v_mm, mesh.triangles, v_mm, normals,
-                      offset, diag)
-    backend = choose_backend(params.visibility)
-    vis16, rays = clock.run("vertex-visibility", len(v_mm), vertex_visibility, v_mm, mesh.triangles,
-                            v_mm, normals, offset, backend, params.shadows, advance=clock.progress.advance)
-    st = clock.stages["vertex-visibility"]
-    st.update({"backend": backend if params.shadows else "none", "rays": int(rays),
-               "rays_per_s": round(rays / st["seconds"]) if rays and st["seconds"] > 0 else None})
-    arrays = {"vis16": vis16, "thickness": thick}
-    meta = {"vertices": int(len(v_mm)), "resolution": 16, "shadows": params.shadows,
-            "offset_mm": offset, "backend": backend if params.shadows else "none", "rays": int(rays),
-            "thickness_cap_mm": diag, "description": describe(mesh, None, None)}
-    return arrays, meta
-
-
-def build_single(mesh, material: Material, params: BakeParams, vis, clock: _Clock) -> tuple[dict, dict]:
-    """Arrays and meta of the ``single`` stage from the ``vertex-visibility`` entry ``vis``.
-
-    Arrays: ``ss_offsets`` (V+1,) int64, ``ss_index`` (nnz,) uint16 (32x32-basis Haar
-    index), ``ss_q`` (nnz, K) int8 (one colourless code per k), ``ss_scale`` (V, 3K) float32
-    (column k*3 + c: value = q|q| scale, colour-factored, bake.transport);
-    ``phase_light``/``phase_view`` (K, 6, 16, 16) float32; ``vis16`` (V, 192) uint8 and
-    ``thickness`` (V,) float32 mm, copied from the vertex-visibility stage (the engine's
-    exact key-light terms, app.keylight); baseline ``bl_offsets``,
-    ``bl_index``, ``bl_q`` (nnz,) int8, ``bl_scale`` (V,) float32.
-    """
-    from .phase import factor_phase
-    from .profiles import profile_params, total_reflectance
-    from .single import SINGLE_RESOLUTION, single_transport
-
-    factors = clock.run("phase", None, factor_phase, material.g, params.phase_terms, SINGLE_RESOLUTION)
-    clock.stages["phase"].update({"terms": factors.terms, "error": round(factors.relative_error, 6)})
-    a = vis.arrays
-    bl_terms = min(params.terms, 6 * SINGLE_RESOLUTION ** 2)
-    ss, bl = clock.run("single", len(mesh.vertices), single_transport, a["vis16"], mesh.vertex_normals,
-                       a["thickness"], material, factors, params.single_samples, params.single_terms,
-                       bl_terms, params.bits, _offset_seed(params, 2),
-                       basis_resolution=params.resolution,
-                       advance=clock.progress.advance, report=(colour := {}))
-    clock.stages["single"].update({"terms": params.single_terms, "samples": params.single_samples,
-                                   "nnz": int(ss.nnz), **colour})
-    # the baseline comes out of the same per-vertex kernel pass (its time is in "single")
-    clock.stages["baseline"] = {"seconds": 0.0, "reused": False, "computed_in": "single",
-                                "terms": bl_terms, "nnz": int(bl.nnz)}
-    albedo = [float(x) for x in total_reflectance(profile_params(material, params.profile))]
-    arrays = {"phase_light": factors.light.astype(np.float32), "phase_view": factors.view.astype(np.float32),
-              # the relight engine evaluates key lights (a sun) exactly from these (app.keylight)
-              "vis16": np.ascontiguousarray(a["vis16"], np.uint8),
-              "thickness": np.ascontiguousarray(a["thickness"], np.float32)}
-    arrays.update(ss.arrays("ss"))
-    arrays.update(bl.arrays("bl"))
-    meta = {"phase_terms": int(factors.terms), "phase_error": float(factors.relative_error),
-            "phase_singular_values": [float(x) for x in factors.singular_values],
-            "phase_splits_group": bool(factors.splits_degenerate_group),
-            "g": material.g, "eta": material.eta, "single_samples": params.single_samples,
-            "single_terms": params.single_terms, "baseline_terms": bl_terms, "bits": params.bits,
-            "size": 6 * params.resolution ** 2, "albedo": albedo,
-            "sigma_s": [float(x) for x in material.sigma_s], "sigma_t": [float(x) for x in material.sigma_t],
-            "vertices": int(len(mesh.vertices)), "vertex_visibility_key": vis.key,
-            "colour_factored": bool(colour.get("colour_factored", False)),
-            "colour_fit_error": colour.get("colour_fit_error"),
-            "material": material.to_dict(), "params": params.single_key_dict(),
-            "description": describe(mesh, material, params)}
-    return arrays, meta
 
 
 def geometry_key(mesh_spec: str, unit_mm: float | None) -> str:
@@ -333,7 +206,8 @@ def check_scale(where: str, size_mm: float, unit_mm: float, material: Material,
 
 def bake(mesh_spec: str, material: Material, params: BakeParams = BakeParams(), *,
          unit_mm: float | None = None, store=None, force: bool = False,
-         progress: Progress | None = None) -> BakeResult:
+         progress: Progress | None = None, memory_limit: int | None = None,
+         dask: str | None = None, runner=None, chunk_plan=None) -> BakeResult:
     """Bake (or fetch from the cache) the transport of ``mesh_spec``.
 
     Multiple scattering always; single scattering and the baseline unless
@@ -343,6 +217,12 @@ def bake(mesh_spec: str, material: Material, params: BakeParams = BakeParams(), 
     The loader's remarks (open mesh, glTF units) go to ``progress.message`` as
     ``note: ...`` lines.  A cache folder that is not a folder, or (when anything is to be
     built) not writable, is a CacheError before any work.
+    memory_limit : bytes per process the chunks may use (default
+    ``bake.chunks.default_memory_limit()``, half the RAM); dask : run the chunk tasks on
+    a Dask cluster (``local[:N]`` or a scheduler address, ``bake.distributed``); runner :
+    an open ``bake.distributed`` runner instead (the caller closes it).  None of the
+    three is part of any key: the entries are the same bytes whatever they are
+    (``chunk_plan``, a ``bake.chunks.ChunkPlan``, sets the chunk sizes outright: tests).
     """
     from translume.cache.store import CacheStore
 
@@ -379,22 +259,56 @@ def bake(mesh_spec: str, material: Material, params: BakeParams = BakeParams(), 
     store.check_writable()  # before any work, not after it
     if mesh is None:
         mesh = clock.run("mesh", None, load_mesh, mesh_spec, unit_mm)
-    if entry is None:
-        entry = _bake_multiple(mesh, gid, unit, material, params, store, force, clock, tkey, mesh_spec)
-    else:
-        for name, st in entry.meta["stages"].items():
-            if name != "mesh":
+    run = _Run.open(store, mesh, params, memory_limit, dask, runner, chunk_plan)
+    try:
+        if entry is None:
+            entry = _bake_multiple(mesh, gid, unit, material, params, store, force, clock, tkey, mesh_spec, run)
+        else:
+            for name, st in entry.meta["stages"].items():
+                if name != "mesh":
+                    clock.stages[name] = dict(st, reused=True)
+        if skey is not None and sentry is None:
+            sentry = _bake_single(mesh, gid, unit, material, params, store, force, clock, skey, run)
+        elif sentry is not None:
+            for name, st in sentry.meta["stages"].items():
                 clock.stages[name] = dict(st, reused=True)
-    if skey is not None and sentry is None:
-        sentry = _bake_single(mesh, gid, unit, material, params, store, force, clock, skey)
-    elif sentry is not None:
-        for name, st in sentry.meta["stages"].items():
-            clock.stages[name] = dict(st, reused=True)
+    finally:
+        run.close()
     m = entry.meta
     return BakeResult(str(entry.path), False, time.perf_counter() - t_start, clock.stages,
                       m["vertices"], m["triangles"], m["samples"],
                       entry.nbytes + (sentry.nbytes if sentry is not None else 0), entry, single=sentry,
-                      size_mm=size, mesh_notes=remarks)
+                      size_mm=size, mesh_notes=remarks, extra={"chunks": run.report()})
+
+
+class _Run:
+    """Where a bake's chunk tasks run (bake.distributed) and the chunk sizes (bake.chunks)."""
+
+    def __init__(self, runner, plan, owned: bool) -> None:
+        self.runner, self.plan, self.owned = runner, plan, owned
+
+    @classmethod
+    def open(cls, store, mesh, params: BakeParams, memory_limit, dask, runner, plan=None) -> "_Run":
+        from .chunks import default_memory_limit, plan_chunks
+        from .distributed import LocalRunner, connect
+
+        limit = int(memory_limit or default_memory_limit())
+        owned = runner is None
+        if runner is None:
+            runner = connect(dask, limit) if dask else LocalRunner(store.base)
+        per = limit // runner.workers if dask and dask.startswith("local") else limit
+        cand = min(6 * params.resolution ** 2, 2 * params.terms) if params.allocation == "adaptive" \
+            else params.terms
+        return cls(runner, plan or plan_chunks(per, len(mesh.vertices), cand, runner.workers), owned)
+
+    def report(self) -> dict:
+        return {**self.plan.report(), "runner": self.runner.name}
+
+    def close(self) -> None:
+        if self.owned:
+            self.runner.close()
+        elif hasattr(self.runner, "close_spill"):
+            self.runner.close_spill()
 
 
 def _reuse_stages(clock: _Clock, entry, skip: tuple[str, ...] = ()) -> None:
@@ -405,14 +319,16 @@ def _reuse_stages(clock: _Clock, entry, skip: tuple[str, ...] = ()) -> None:
 
 
 def _bake_single(mesh, mesh_id: bytes, unit: float, material: Material, params: BakeParams, store,
-                 force: bool, clock: _Clock, skey: str):
+                 force: bool, clock: _Clock, skey: str, run: _Run):
     """Build (reusing the vertex-visibility entry when cached) and save the single stage,
     under the single key's lock (a concurrent identical bake waits and gets a hit)."""
     vkey = vertex_visibility_key(mesh_id, unit, params)
     mark = set(clock.stages)
 
+    from . import builders
+
     def build_vis():
-        return build_vertex_visibility(mesh, params, clock)
+        return builders.build_vertex_visibility(mesh, params, clock, store, vkey, run.runner, run.plan)
 
     def build():
         vis, hit = store.get_or_build(VERTEX_VIS_STAGE, vkey, build_vis, force=force)
@@ -426,7 +342,8 @@ def _bake_single(mesh, mesh_id: bytes, unit: float, material: Material, params: 
                                    f"({len(vis.arrays['thickness'])} vertices, the mesh {len(mesh.vertices)}); "
                                    "rebuilding it")
             vis, _ = store.get_or_build(VERTEX_VIS_STAGE, vkey, build_vis, force=True)
-        arrays, meta = build_single(mesh, material, params, vis, clock)
+        arrays, meta = builders.build_single(mesh, material, params, vis, clock, store, skey, run.runner,
+                                             run.plan)
         meta["stages"] = {k: v for k, v in clock.stages.items() if k not in mark}
         return arrays, meta
 
@@ -437,12 +354,13 @@ def _bake_single(mesh, mesh_id: bytes, unit: float, material: Material, params: 
 
 
 def _bake_multiple(mesh, mesh_id: bytes, unit: float, material: Material, params: BakeParams, store,
-                   force: bool, clock: _Clock, tkey: str, where: str | None = None):
+                   force: bool, clock: _Clock, tkey: str, where: str | None, run: _Run):
     """The multiple-scattering stages (irradiance, transport) under their keys' locks;
     returns the transport entry.  The irradiance key names its spacing exactly: an entry
     is a pure function of its key, whatever else the cache holds."""
     from translume.cache.store import make_key
 
+    from . import builders
     from .sampling import effective_spacing, surface_area
 
     progress = clock.progress
@@ -455,7 +373,8 @@ def _bake_multiple(mesh, mesh_id: bytes, unit: float, material: Material, params
     ikey = make_key(IRRADIANCE_STAGE, group, spacing)
 
     def build_irr():
-        arrays, meta = build_irradiance(mesh, material, params, spacing, clock)
+        arrays, meta = builders.build_irradiance(mesh, material, params, spacing, clock, store, ikey, run.runner,
+                                                 run.plan)
         meta["group"] = group
         return arrays, meta
 
@@ -471,7 +390,8 @@ def _bake_multiple(mesh, mesh_id: bytes, unit: float, material: Material, params
         if hit:
             for name in ("sampling", "visibility", "irradiance"):
                 clock.reused(name)
-        arrays, meta = _integrate(mesh, material, params, irr, clock)
+        arrays, meta = builders.build_transport(mesh, material, params, irr, clock, store, tkey, run.runner,
+                                                run.plan)
         meta.update({"stages": dict(clock.stages), "vertices": int(len(mesh.vertices)),
                      "triangles": int(len(mesh.triangles)), "samples": int(irr.meta["samples"]),
                      "irradiance_key": irr.key, "spacing_mm": irr.meta["spacing_mm"],
@@ -505,46 +425,3 @@ def integrator(mesh, material: Material, profile: str, node_terms: int, epsilon:
     return Integrator(a["points"], a["normals"], a["areas"], sv.offsets, sv.index, sv.values().astype(np.float64),
                       sv.size, node_terms, mesh.vertices_mm, mesh.vertex_normals, material, profile,
                       float(irr.meta["spacing_mm"]), epsilon)
-
-
-def _integrate(mesh, material: Material, params: BakeParams, irr, clock: _Clock) -> tuple[dict, dict]:
-    from .profiles import total_reflectance
-
-    integ = clock.run("octree", None, integrator, mesh, material, params.profile, params.node_terms,
-                      params.epsilon, irr)
-    tree, pp, v_mm, size = integ.tree, integ.params, integ.vertices, integ.size
-
-    adaptive = params.allocation == "adaptive"
-    candidates = min(size, 2 * params.terms) if adaptive else params.terms
-
-    def integrate(chunk: int = 16384):
-        parts = []
-        for lo in range(0, len(v_mm), chunk):  # chunks only for progress; the kernel is parallel inside
-            hi = min(len(v_mm), lo + chunk)
-            parts.append(integ.evaluate(slice(lo, hi), candidates))
-            clock.progress.advance(hi - lo)
-        return tuple(np.concatenate([p[i] for p in parts]) for i in range(4))
-
-    count, idx, val, visited = clock.run("integration", len(v_mm), integrate)
-    clock.stages["integration"]["nodes_per_vertex"] = round(float(visited.mean()), 2)
-
-    def compress():
-        from .transport import allocate_terms
-
-        if adaptive:
-            keep = allocate_terms(count, val, params.terms, params.terms // 4)
-        else:
-            keep = np.arange(idx.shape[1])[None, :] < count[:, None]
-        vals = np.where(keep[:, :, None], val, np.float32(0.0))
-        # entries beyond count are zero and quantise to zero, so the packer drops them
-        from .transport_kernels import pack_sparse_parallel
-
-        return pack_sparse_parallel(idx, vals, params.bits, size, _offset_seed(params, 1))
-
-    td = clock.run("compress", None, compress)
-    arrays = {"vertices": mesh.vertices.astype(np.float32), "normals": mesh.vertex_normals.astype(np.float32),
-              "triangles": mesh.triangles.astype(np.int32)}
-    arrays.update(td.arrays("td"))
-    meta = {"size": size, "bits": params.bits, "wavelet": params.wavelet, "octree_nodes": tree.nodes,
-            "total_reflectance": [float(x) for x in total_reflectance(pp)]}
-    return arrays, meta

@@ -454,7 +454,8 @@ class CacheStore:
                      ) -> tuple[Entry, bool]:
         """Load (stage, key) or build and save it, all under the key's lock.
 
-        ``build()`` returns ``(arrays, meta)``. Returns ``(entry, hit)``; ``hit`` is True
+        ``build()`` returns ``(arrays, meta)``; ``arrays`` may be a
+        ``cache.stream.StreamWriter`` of this key, which is then committed. Returns ``(entry, hit)``; ``hit`` is True
         when the entry came from disk. A damaged entry is reported, moved aside to
         ``<key>.tlc.damaged`` and rebuilt. ``force`` rebuilds regardless. Concurrent
         callers of the same key wait for the first one and then get a hit.
@@ -474,6 +475,8 @@ class CacheStore:
             if not (isinstance(result, tuple) and len(result) == 2):
                 raise TypeError("build() must return a tuple (arrays, meta)")
             arrays, meta = result
+            if hasattr(arrays, "commit"):  # a cache.stream.StreamWriter: the arrays are on disk already
+                return arrays.commit(meta), False
             return self.save(stage, key, arrays, meta, compress=compress), False
 
     # --- scanning ------------------------------------------------------------------

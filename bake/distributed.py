@@ -1,0 +1,204 @@
+"""Where the chunk tasks of ``bake.chunks`` run: in this process (:class:`LocalRunner`) or on
+a Dask cluster (:class:`DaskRunner`, ``translume bake --dask ADDRESS|local[:N]``).
+
+Both offer the same four calls, so the bake has one driver for both:
+
+* ``share(obj)``: the shared inputs of a stage (a job: mesh, samples, octree, per-sample
+  vectors); a cluster gets them once (``Client.scatter(broadcast=True)``), never per task;
+* ``keep(fn, shared, items)``: run ``fn(shared, item)`` per item and keep the results
+  where they are (a cluster's workers; this process spills them to a temporary file), as
+  handles for later tasks;
+* ``each(fn, shared, handles_or_items, *args)``: run ``fn(shared, x, *args)`` per item
+  and yield the results *in order*, fetching each as it is consumed (the client writes
+  them into the entry's spills in order, so the entry is the same bytes whatever the
+  completion order);
+* ``release(handles)``.
+
+A worker lost mid-bake costs only its tasks: Dask reruns them (the kept results from
+their lineage, the shared inputs are on every worker), and since a task's result
+depends on its inputs alone, the entry stays the same.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import tempfile
+from collections.abc import Iterable, Iterator
+
+from translume.errors import TranslumeError
+
+
+class DaskError(TranslumeError):
+    """A Dask cluster could not be started or reached, or dask is not installed."""
+
+
+class LocalRunner:
+    """Runs every task here, one after another; kept results go to a spill folder."""
+
+    name = "local"
+    workers = 1
+
+    def __init__(self, spill_dir: str | os.PathLike | None = None) -> None:
+        self._dir = None
+        self._spill_root = spill_dir
+        self._n = 0
+
+    def share(self, obj):
+        return obj
+
+    def _folder(self) -> str:
+        if self._dir is None:
+            if self._spill_root is not None:
+                os.makedirs(self._spill_root, exist_ok=True)
+            self._dir = tempfile.mkdtemp(prefix=".spill-", dir=self._spill_root)
+        return self._dir
+
+    def keep(self, fn, shared, items: Iterable) -> list:
+        out = []
+        for item in items:
+            value = fn(shared, item)
+            path = os.path.join(self._folder(), f"{self._n}.bin")
+            self._n += 1
+            with open(path, "wb") as f:  # not page-mapped: the spill does not count as this process's memory
+                pickle.dump(value, f, protocol=5)
+            out.append(_Spilled(path))
+        return out
+
+    def each(self, fn, shared, items: Iterable, *args) -> Iterator:
+        for item in items:
+            if isinstance(item, _Spilled):
+                item = item.load()
+            yield fn(shared, item, *args)
+
+    def each_with(self, fn, shared, items: Iterable, per_item: list) -> Iterator:
+        """``each`` with one extra argument per item."""
+        for item, extra in zip(items, per_item):
+            if isinstance(item, _Spilled):
+                item = item.load()
+            yield fn(shared, item, extra)
+
+    def release(self, handles) -> None:
+        for h in handles:
+            if isinstance(h, _Spilled):
+                h.remove()
+
+    def close(self) -> None:
+        if self._dir is not None:
+            import shutil
+
+            shutil.rmtree(self._dir, ignore_errors=True)
+            self._dir = None
+
+
+class _Spilled:
+    """A kept result in a spill file (only this process reads it: our own pickle)."""
+
+    def __init__(self, path: str) -> None:
+        self.path = path
+
+    def load(self):
+        with open(self.path, "rb") as f:
+            return pickle.load(f)
+
+    def remove(self) -> None:
+        try:
+            os.unlink(self.path)
+        except OSError:
+            pass
+
+
+class DaskRunner:
+    """Runs the tasks on a dask.distributed cluster through ``client``."""
+
+    name = "dask"
+
+    def __init__(self, client, cluster=None, threads: int | None = None) -> None:
+        self.client = client
+        self.cluster = cluster
+        self.threads = threads
+        self.workers = max(1, len(client.scheduler_info().get("workers", {})))
+
+    def share(self, obj):
+        return self.client.scatter(obj, broadcast=True, hash=False)
+
+    def _submit(self, fn, *args):
+        return self.client.submit(_call, fn, self.threads, *args, pure=False)
+
+    def keep(self, fn, shared, items: Iterable) -> list:
+        return [self._submit(fn, shared, item) for item in items]
+
+    def _ordered(self, futures: list) -> Iterator:
+        for i, fut in enumerate(futures):
+            value = fut.result()
+            futures[i] = None  # the client holds one result at a time
+            fut.release()
+            yield value
+
+    def each(self, fn, shared, items: Iterable, *args) -> Iterator:
+        return self._ordered([self._submit(fn, shared, item, *args) for item in items])
+
+    def each_with(self, fn, shared, items: Iterable, per_item: list) -> Iterator:
+        return self._ordered([self._submit(fn, shared, item, extra) for item, extra in zip(items, per_item)])
+
+    def release(self, handles) -> None:
+        for h in handles:
+            h.release()
+
+    def close(self) -> None:
+        self.client.close()
+        if self.cluster is not None:
+            self.cluster.close()
+
+
+def _call(fn, threads, *args):
+    """A task: ``fn(*args)`` with numba limited to ``threads`` (workers sharing a machine)."""
+    if threads:
+        import numba
+
+        numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
+    return fn(*args)
+
+
+def parse_dask(spec: str) -> tuple[str, int | None]:
+    """``local`` / ``local:N`` -> ("local", N or None); anything else is a scheduler address."""
+    s = spec.strip()
+    if s == "local":
+        return "local", None
+    if s.startswith("local:"):
+        try:
+            n = int(s[6:])
+        except ValueError:
+            n = 0
+        if n < 1:
+            raise DaskError(f"--dask local:N needs a positive number of workers, got {spec!r}")
+        return "local", n
+    if not s:
+        raise DaskError("--dask needs an address (tcp://host:8786) or local[:N]")
+    return s, None
+
+
+def connect(spec: str, memory_limit: int | None = None) -> DaskRunner:
+    """A DaskRunner for ``spec``: ``local[:N]`` starts a LocalCluster of N worker processes
+    (default: one per two cores, at least 2) with one thread each and numba's threads split
+    between them; an address connects to a running scheduler."""
+    try:
+        from dask.distributed import Client, LocalCluster
+    except ImportError:
+        raise DaskError("--dask needs dask.distributed: pip install 'translume[dask]'") from None
+    where, n = parse_dask(spec)
+    import logging
+
+    for name in ("distributed", "distributed.nanny", "distributed.worker", "distributed.scheduler"):
+        logging.getLogger(name).setLevel(logging.ERROR)
+    try:
+        if where == "local":
+            cores = os.cpu_count() or 1
+            n = n or max(2, cores // 2)
+            per = memory_limit // n if memory_limit else "auto"
+            cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                                   memory_limit=per, dashboard_address=None)
+            return DaskRunner(Client(cluster), cluster, threads=max(1, cores // n))
+        return DaskRunner(Client(where, timeout=30))
+    except (OSError, TimeoutError, ValueError) as exc:
+        raise DaskError(f"could not reach the Dask scheduler {spec!r}: {exc}") from None

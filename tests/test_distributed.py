@@ -1,0 +1,96 @@
+"""Distributed bakes (bake.distributed): a LocalCluster of two worker processes writes the
+entries of the plain bake, chunked differently, and still does when a worker is killed."""
+
+import json
+import os
+import signal
+import threading
+
+import pytest
+
+pytest.importorskip("dask.distributed")
+
+from translume.assets.materials import get_material  # noqa: E402
+from translume.bake.chunks import ChunkPlan  # noqa: E402
+from translume.bake.pipeline import BakeParams, bake  # noqa: E402
+from translume.cache.store import CacheStore  # noqa: E402
+from translume.progress import NullProgress  # noqa: E402
+
+PARAMS = BakeParams(max_samples=2000)
+#: Many small tasks (the plain bake runs each stage as one chunk).
+SMALL = ChunkPlan(0, 700, 8192, 512, 2)
+MESH = "teapot-small"
+
+
+def entry_content(path) -> tuple:
+    """Everything of an entry file but ``created`` and the stage timings: the meta without
+    ``stages``, the array table without offsets, and every stored byte of every array."""
+    raw = open(path, "rb").read()
+    n = int.from_bytes(raw[16:24], "little")
+    head = json.loads(raw[40:40 + n])
+    meta = {k: v for k, v in head["meta"].items() if k != "stages"}
+    rows = [{k: v for k, v in a.items() if k != "offset"} for a in head["arrays"]]
+    data = b"".join(raw[a["offset"]:a["offset"] + a["stored_nbytes"]] for a in head["arrays"])
+    return head["stage"], head["key"], json.dumps(meta, sort_keys=True), rows, data
+
+
+def all_entries(store) -> dict:
+    return {(i.stage, i.key): entry_content(i.path) for i in store.list()}
+
+
+@pytest.fixture(scope="module")
+def plain(tmp_path_factory):
+    store = CacheStore(tmp_path_factory.mktemp("plain"))
+    bake(MESH, get_material("skin1"), PARAMS, store=store)
+    return all_entries(store)
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    from dask.distributed import Client, LocalCluster
+
+    from translume.bake.distributed import DaskRunner
+
+    lc = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None)
+    client = Client(lc)
+    yield DaskRunner(client, lc, threads=1)
+    client.close()
+    lc.close()
+
+
+def _check_same(plain, store):
+    got = all_entries(store)
+    assert sorted(got) == sorted(plain)
+    for k in plain:
+        assert got[k] == plain[k], f"{k[0]} differs"
+
+
+@pytest.mark.slow
+def test_local_cluster_bake_is_byte_identical(plain, cluster, tmp_path):
+    store = CacheStore(tmp_path)
+    res = bake(MESH, get_material("skin1"), PARAMS, store=store, runner=cluster, chunk_plan=SMALL)
+    assert res.report()["chunks"]["runner"] == "dask"
+    _check_same(plain, store)
+
+
+class _KillAt(NullProgress):
+    """Kills one worker process (SIGKILL) when the bake starts ``stage``."""
+
+    def __init__(self, client, stage):
+        self.client, self.stage, self.killed = client, stage, []
+
+    def start(self, stage, total):
+        if stage == self.stage and not self.killed:
+            pids = self.client.run(os.getpid)
+            addr, pid = sorted(pids.items())[0]
+            self.killed.append(addr)
+            threading.Timer(0.2, os.kill, (pid, signal.SIGKILL)).start()
+
+
+@pytest.mark.slow
+def test_a_killed_worker_does_not_change_the_entry(plain, cluster, tmp_path):
+    store = CacheStore(tmp_path)
+    prog = _KillAt(cluster.client, "compress")  # the candidates kept on the workers are lost with it
+    bake(MESH, get_material("skin1"), PARAMS, store=store, runner=cluster, chunk_plan=SMALL, progress=prog)
+    assert prog.killed
+    _check_same(plain, store)

@@ -1,0 +1,145 @@
+"""Bounded-memory bakes: chunking never changes a number (bake.chunks), the streamed entry
+writer writes the bytes ``save`` writes (cache.stream), and the memory limit picks the chunks."""
+
+import json
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from translume.bake import chunks as ck
+from translume.bake.transport import allocate_terms
+from translume.cache.store import CacheStore
+from translume.cache.stream import StreamWriter
+
+
+def _entry_body(path):
+    """The header's meta and array table plus the data bytes: everything but ``created``,
+    ``key`` and the offsets (which move with the length of ``created``'s text)."""
+    raw = path.read_bytes()
+    n = int.from_bytes(raw[16:24], "little")
+    head = json.loads(raw[40:40 + n])
+    rows = [{k: v for k, v in a.items() if k != "offset"} for a in head["arrays"]]
+    data = b"".join(raw[a["offset"]:a["offset"] + a["stored_nbytes"]] for a in head["arrays"])
+    return head["meta"], rows, data
+
+
+def test_streamed_entry_equals_saved_entry(tmp_path):
+    store = CacheStore(tmp_path)
+    rng = np.random.default_rng(1)
+    arrays = {"a": rng.normal(size=(1000, 3)).astype(np.float32),
+              "idx": (rng.integers(0, 100, size=50000)).astype(np.uint16),
+              "noise": rng.integers(0, 255, size=777).astype(np.uint8),  # zlib would grow it: raw
+              "empty": np.zeros((0, 3), np.int8)}
+    saved = store.save("x", "ab" * 10, arrays, {"m": 1}, compress={"idx", "noise"})
+    with StreamWriter(store, "x", "cd" * 10, compress={"idx", "noise"}) as w:
+        for name, a in arrays.items():
+            w.declare(name, a.dtype, a.shape[1:])
+            for lo in range(0, len(a), 333):
+                w.append(name, a[lo:lo + 333])
+        streamed = w.commit({"m": 1})
+    assert _entry_body(saved.path) == _entry_body(streamed.path)
+    loaded = store.load("x", "cd" * 10)
+    for name, a in arrays.items():
+        np.testing.assert_array_equal(loaded.arrays[name], a)
+        np.testing.assert_array_equal(streamed.arrays[name], a)
+    leftovers = sorted(p.name for p in streamed.path.parent.iterdir())
+    assert leftovers == ["cdcdcdcdcdcdcdcdcdcd.lock", "cdcdcdcdcdcdcdcdcdcd.tlc"]
+
+
+def test_aborted_stream_leaves_nothing(tmp_path):
+    store = CacheStore(tmp_path)
+    with pytest.raises(RuntimeError):
+        with StreamWriter(store, "x", "ef" * 10) as w:
+            w.put("a", np.arange(10))
+            raise RuntimeError("stop")
+    assert store.load("x", "ef" * 10) is None
+    assert not any(p.suffix == ".tmp" for p in tmp_path.rglob("*"))
+
+
+@dataclass
+class _Integ:
+    size: int = 6144
+
+
+def _candidates(rng, n, k, ties):
+    count = rng.integers(0, k + 1, size=n)
+    val = rng.normal(size=(n, k, 3)).astype(np.float32)
+    if ties:  # few distinct values: many ties at any threshold
+        val = np.round(val * 2) / 2
+    val[np.arange(k)[None, :] >= count[:, None]] = 0
+    return count, val
+
+
+@pytest.mark.parametrize("ties", [False, True])
+@pytest.mark.parametrize("terms", [4, 16, 40])
+def test_chunked_allocation_is_exact(ties, terms):
+    rng = np.random.default_rng(terms + ties)
+    n, k = 3001, 32
+    count, val = _candidates(rng, n, k, ties)
+    want = allocate_terms(count, val, terms, terms // 4)
+    job = ck.TransportJob(_Integ(), k, True, terms, 8, None)
+    for chunk in (n, 1000, 257):
+        parts = [ck.Candidates(lo, count[lo:hi], np.zeros((hi - lo, k), np.int32), val[lo:hi], 0.0, 0.0)
+                 for lo, hi in ck.spans(n, chunk)]
+        stats = [ck.candidate_stats(job, c) for c in parts]
+        sels = ck.select_threshold(stats, lambda high: [ck.candidate_low_hist(job, c, high) for c in parts], terms)
+        got = np.concatenate([ck.keep_mask(job, c, s) for c, s in zip(parts, sels)])
+        np.testing.assert_array_equal(got, want, err_msg=f"chunk {chunk}")
+
+
+def test_chunked_packing_keeps_the_dither():
+    from translume.bake.transport_kernels import pack_sparse_parallel
+
+    rng = np.random.default_rng(5)
+    n, k = 900, 24
+    idx = np.tile(np.arange(k, dtype=np.int32), (n, 1))
+    val = rng.normal(size=(n, k, 3)).astype(np.float32)
+    whole = pack_sparse_parallel(idx, val, 8, 6144, 11)
+    parts = [pack_sparse_parallel(idx[lo:hi], val[lo:hi], 8, 6144, ck.shifted_seed(11, lo, val))
+             for lo, hi in ck.spans(n, 250)]
+    np.testing.assert_array_equal(np.concatenate([p.q for p in parts]), whole.q)
+    np.testing.assert_array_equal(np.concatenate([p.scale for p in parts]), whole.scale)
+
+
+@pytest.mark.parametrize("material", ["skin1", "ketchup"])
+def test_chunked_single_matches_the_whole_pass(material):
+    """Vertex chunks of whole parts give single_transport's vectors, dither and colour decision."""
+    from translume.assets.materials import get_material
+    from translume.bake.phase import factor_phase
+    from translume.bake.single import single_transport
+    from translume.bake.transport import concat_sparse
+
+    rng = np.random.default_rng(2)
+    n = 2 * ck.SINGLE_PART + 1500
+    vis16 = rng.integers(0, 256, size=(n, 192), dtype=np.uint8)
+    nrm = rng.normal(size=(n, 3))
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    thick = rng.uniform(0.1, 20, size=n).astype(np.float32)
+    mat = get_material(material)
+    factors = factor_phase(mat.g, 3, 16)
+    report = {}
+    ss, bl = single_transport(vis16, nrm, thick, mat, factors, 4, 16, 32, 8, 7, report=report)
+    job = ck.SingleJob(nrm, mat, factors, 4, 16, 32, 8, 7, 32)
+    spans = ck.spans(n, 2 * ck.SINGLE_PART)
+    res = [ck.single_chunk(job, vis16[lo:hi], thick[lo:hi], (lo, hi)) for lo, hi in spans]
+    factored, err = ck.colour_decision([f for r in res for f in r[1]])
+    assert factored == report["colour_factored"]
+    assert [round(float(e), 6) for e in err] == report["colour_fit_error"]
+    got_ss = concat_sparse([r[2] for r in res]) if factored else \
+        concat_sparse([ck.single_rgb_chunk(job, vis16[lo:hi], thick[lo:hi], (lo, hi)) for lo, hi in spans])
+    got_bl = concat_sparse([r[3] for r in res])
+    for a, b in ((got_ss, ss), (got_bl, bl)):
+        for name in ("offsets", "index", "q", "scale"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+
+
+def test_memory_limit_sets_the_chunks():
+    small = ck.plan_chunks(1 << 30, 1_200_000, 256)
+    big = ck.plan_chunks(8 << 30, 1_200_000, 256)
+    assert 1024 <= small.vertex_chunk < big.vertex_chunk
+    assert small.single_chunk % ck.SINGLE_PART == 0
+    assert ck.parse_memory("4G") == 4 << 30 and ck.parse_memory("512M") == 512 << 20
+    for bad in ("lots", "-1G", "1K"):
+        with pytest.raises(ValueError):
+            ck.parse_memory(bad)
