@@ -54,7 +54,7 @@ if [ ! -f "$stamp" ] || ! grep -qx -- "$want" "$stamp"; then
              "$(.venv/bin/python -c 'import platform; print(platform.python_version())');" \
              "installing the newest versions pyproject.toml allows" >&2
         .venv/bin/python -m pip install -q --upgrade pip >/dev/null
-        .venv/bin/python -m pip install -q -e ".[test,reference]"
+        .venv/bin/python -m pip install -q -e ".[test,reference,dask]"
     fi
     echo "$want" > "$stamp"
 fi

@@ -19,7 +19,7 @@ cd "$here"
 
 # Optional extras to lock (and install in .venv); add new [project.optional-dependencies]
 # groups here when the development environment should have them.
-EXTRAS="${EXTRAS:-test reference}"
+EXTRAS="${EXTRAS:-test reference dask}"
 
 upgrade="--upgrade"
 if [ "${1:-}" = "--keep" ]; then
