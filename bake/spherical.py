@@ -50,12 +50,7 @@ FACE_TABLE: tuple[tuple[int, int, int, int, int, int], ...] = (
 @nb.njit(cache=True, inline="always")
 def major_face(x, y, z):
     """Cube face (0..5) of direction (x, y, z): the major axis, ties to the lower axis."""
-    ax, ay, az = abs(x), abs(y), abs(z)
-    if ax >= ay and ax >= az:
-        return 1 if x < 0 else 0
-    if ay >= az:
-        return 3 if y < 0 else 2
-    return 5 if z < 0 else 4
+    return face_uv(x, y, z)[0]
 
 
 @nb.njit(cache=True, inline="always")
@@ -76,13 +71,25 @@ def face_coords(face, x, y, z):
 
 @nb.njit(cache=True, inline="always")
 def face_uv(x, y, z):
-    """(face, u, v, |ma|) of direction (x, y, z): u = sc / |ma|, v = tc / |ma| (as one
-    reciprocal times sc and tc); float32 in, float32 out."""
-    face = major_face(x, y, z)
-    sc, tc, ma = face_coords(face, x, y, z)
-    m = abs(ma)
-    inv = np.reciprocal(m)
-    return face, sc * inv, tc * inv, m
+    """(face, u, v, |ma|) of direction (x, y, z): the major axis (ties to the lower axis),
+    u = sc / |ma|, v = tc / |ma| as one reciprocal times sc and tc (:func:`face_coords`'s
+    table, written out per face so that fastmath kernels compile it as before); float32
+    in, float32 out."""
+    ax, ay, az = abs(x), abs(y), abs(z)
+    if ax >= ay and ax >= az:
+        inv = np.reciprocal(ax)
+        if x < 0:
+            return 1, z * inv, -y * inv, ax
+        return 0, -z * inv, -y * inv, ax
+    if ay >= az:
+        inv = np.reciprocal(ay)
+        if y < 0:
+            return 3, x * inv, -z * inv, ay
+        return 2, x * inv, z * inv, ay
+    inv = np.reciprocal(az)
+    if z < 0:
+        return 5, -x * inv, -y * inv, az
+    return 4, x * inv, -y * inv, az
 
 
 @nb.njit(cache=True, inline="always")
@@ -111,20 +118,21 @@ def texel_index(face, u, v, r):
 
 
 @nb.njit(cache=True, inline="always")
-def bilinear_taps(size, u, v):
-    """Bilinear taps of (u, v) on a face of ``size`` (R as a float of the working type)
-    texels: ``(r0, c0, r1, c1, fx, fy)``.  Texel centres sit at integer coordinates,
-    which are clamped to ``[0, R - 1]`` (the border centres); ``fx``, ``fy`` in [0, 1]
-    are the weights of column c1 and row r1."""
-    one = size / size
-    half = one / (one + one)
+def bilinear_taps(size, u, v, one, half):
+    """Bilinear taps of (u, v) on a face of ``size`` texels: ``(r0, c0, r1, c1, fx, fy)``.
+
+    Texel centres sit at integer coordinates, which are clamped to ``[0, R - 1]`` (the
+    border centres); ``fx``, ``fy`` in [0, 1] are the weights of column c1 and row r1.
+    size (R), one (1) and half (1/2) in the working float type, the last two as literal
+    constants (1.0 and 0.5, or float32 globals), so that fastmath kernels fold them.
+    """
     zero = one - one
     top = size - one
     x = min(max((u + one) * half * size - half, zero), top)
     y = min(max((v + one) * half * size - half, zero), top)
     r = int(size)
-    c0 = int(x)  # x, y >= 0: truncation is floor
-    r0 = int(y)
+    c0 = min(int(x), r - 1)  # x, y >= 0: truncation is floor
+    r0 = min(int(y), r - 1)
     return r0, c0, min(r0 + 1, r - 1), min(c0 + 1, r - 1), x - np.floor(x), y - np.floor(y)
 
 
@@ -144,7 +152,7 @@ def cube_lookup(table, x, y, z, out):
     ``out (K,)`` (:func:`bilinear_taps`; the K axis last, so the four corner reads are
     contiguous).  Weights ``(1 - fy)(1 - fx)``, ``(1 - fy) fx``, ``fy (1 - fx)``, ``fy fx``."""
     face, u, v, _ = face_uv(x, y, z)
-    r0, c0, r1, c1, tx, ty = bilinear_taps(float(table.shape[2]), u, v)
+    r0, c0, r1, c1, tx, ty = bilinear_taps(float(table.shape[2]), u, v, 1.0, 0.5)
     w00 = (1.0 - ty) * (1.0 - tx)
     w01 = (1.0 - ty) * tx
     w10 = ty * (1.0 - tx)

@@ -81,8 +81,9 @@ def test_bilinear_lookup_of_a_linear_function_is_exact():
 
 def test_bilinear_taps_stay_inside_the_face():
     for size in (1.0, 4.0, np.float32(16.0)):
+        one, half = (1.0, 0.5) if isinstance(size, float) else (np.float32(1), np.float32(0.5))
         for u, v in [(-1.0, -1.0), (1.0, 1.0), (0.0, 0.999), (-0.3, 1.0)]:
-            r0, c0, r1, c1, fx, fy = sp.bilinear_taps(size, u, v)
+            r0, c0, r1, c1, fx, fy = sp.bilinear_taps(size, u, v, one, half)
             assert 0 <= r0 <= r1 < size and 0 <= c0 <= c1 < size and 0 <= fx <= 1 and 0 <= fy <= 1
 
 

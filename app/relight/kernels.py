@@ -9,8 +9,8 @@
   lighting coefficients, blocks in parallel.
 * **view change**: :func:`_shade_kernel` combines the products per vertex for an eye
   point (Fresnel, refracted view lookup of the phase table, glossy specular), with
-  the float32 cube-map helpers :func:`_face_uv32`, :func:`_bilinear32` and
-  :func:`_tap_last`.
+  the float32 cube-map lookups of :mod:`translume.bake.spherical` (``face_uv``,
+  ``bilinear_taps``) and :func:`_tap_last`.
 
 Stored codes are the square-root code of ``bake.transport``: value ``q |q|`` times
 the per-vertex scale (:func:`_dec`).  The kernels run without bounds checks: the
@@ -27,6 +27,7 @@ from numba import njit, prange
 
 import translume.bake  # noqa: F401  (before the kernels: numba's cache folder, bake.kernel_cache_dir)
 from translume.bake.profiles import fresnel_reflectance_scalar
+from translume.bake.spherical import bilinear_taps, face_uv
 
 
 # ----------------------------------------------------------------------------- layout
@@ -254,37 +255,10 @@ _F2 = np.float32(2.0)
 
 @njit(cache=True, inline="always", error_model="numpy", fastmath=True)
 def _face_uv32(x, y, z):
-    """float32 major-axis face and (u, v) of a direction (bake.cubemap face table and
-    tie rule, lower axis wins); the face table is written out as branches."""
-    ax, ay, az = abs(x), abs(y), abs(z)
-    if ax >= ay and ax >= az:
-        if x >= _F0:
-            inv = _F1 / ax
-            return 0, -z * inv, -y * inv
-        inv = _F1 / ax
-        return 1, z * inv, -y * inv
-    if ay >= az:
-        inv = _F1 / ay
-        if y >= _F0:
-            return 2, x * inv, z * inv
-        return 3, x * inv, -z * inv
-    inv = _F1 / az
-    if z >= _F0:
-        return 4, x * inv, -y * inv
-    return 5, -x * inv, -y * inv
-
-
-@njit(cache=True, inline="always", error_model="numpy", fastmath=True)
-def _bilinear32(r, u, v):
-    """float32 bilinear taps of a within-face lookup at (u, v) on an R x R face, clamped
-    to edge centres: (r0, c0, r1, c1, fx, fy), shared by every table entry looked up there."""
-    rf = np.float32(r)
-    top = rf - _F1
-    x = min(max((u + _F1) * _FH * rf - _FH, _F0), top)
-    y = min(max((v + _F1) * _FH * rf - _FH, _F0), top)
-    c0 = min(int(x), r - 1)  # x, y >= 0: truncation is floor
-    r0 = min(int(y), r - 1)
-    return r0, c0, min(r0 + 1, r - 1), min(c0 + 1, r - 1), x - np.float32(c0), y - np.float32(r0)
+    """float32 major-axis face and (u, v) of a direction: :func:`translume.bake.spherical.face_uv`
+    (float32 in, float32 out) without |ma|."""
+    face, u, v, _ = face_uv(x, y, z)
+    return face, u, v
 
 
 @njit(cache=True, inline="always", error_model="numpy", fastmath=True)
@@ -314,8 +288,8 @@ def _shade_kernel(pos, nrm, eye, eta, ms, ss, view, bl, albedo, spec, spec_rot, 
     nm = msview.shape[0] - 1
     nmf = np.float32(nm)
     K = view.shape[3]
-    rv = view.shape[1]
-    rs = spec.shape[1]
+    rvf = np.float32(view.shape[1])  # face sizes in the kernel's float32 (bake.spherical.bilinear_taps)
+    rsf = np.float32(spec.shape[1])
     inv_pi = np.float32(1.0 / math.pi)
     inv_eta = _F1 / eta
     inv_eta2 = inv_eta * inv_eta
@@ -366,7 +340,7 @@ def _shade_kernel(pos, nrm, eye, eta, ms, ss, view, bl, albedo, spec, spec_rot, 
             st2 = (tx * tx + ty * ty + tz * tz) * inv_eta2
             cn = np.sqrt(max(_F1 - st2, _F0))
             face, u, v = _face_uv32(tx * inv_eta + cn * nx, ty * inv_eta + cn * ny, tz * inv_eta + cn * nz)
-            p0, q0, p1, q1, fx, fy = _bilinear32(rv, u, v)
+            p0, q0, p1, q1, fx, fy = bilinear_taps(rvf, u, v, _F1, _FH)
             s0 = _F0
             s1 = _F0
             s2 = _F0
@@ -391,7 +365,7 @@ def _shade_kernel(pos, nrm, eye, eta, ms, ss, view, bl, albedo, spec, spec_rot, 
             qy = spec_rot[1, 0] * mx + spec_rot[1, 1] * my + spec_rot[1, 2] * mz
             qz = spec_rot[2, 0] * mx + spec_rot[2, 1] * my + spec_rot[2, 2] * mz
             face, u, v = _face_uv32(qx, qy, qz)
-            p0, q0, p1, q1, fx, fy = _bilinear32(rs, u, v)
+            p0, q0, p1, q1, fx, fy = bilinear_taps(rsf, u, v, _F1, _FH)
             r0 += fr * _tap_last(spec, face, p0, q0, p1, q1, fx, fy, 0)
             r1 += fr * _tap_last(spec, face, p0, q0, p1, q1, fx, fy, 1)
             r2 += fr * _tap_last(spec, face, p0, q0, p1, q1, fx, fy, 2)
