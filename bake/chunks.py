@@ -38,8 +38,13 @@ SAMPLE_CHUNK = 2048
 #: Bytes per vertex of one integration/compression chunk, per candidate coefficient:
 #: index int32 + RGB float32 values, the zeroed copy, energies, masks, the codes.
 BYTES_PER_CANDIDATE = 44
-#: Bytes per vertex of a vertex-visibility / single chunk (rays, 6x16x16 tables, codes).
-BYTES_PER_VERTEX_SINGLE = 24 * 1024
+#: Bytes per vertex of a vertex-visibility / single chunk (the packed results; the kernels
+#: work on parts of SINGLE_PART vertices, the rays in batches of bake.vis_embree.RAY_BATCH).
+BYTES_PER_VERTEX_SINGLE = 4 * 1024
+#: Largest chunks: beyond them a chunk is no faster (the kernels are parallel inside far
+#: smaller blocks), only bigger.
+MAX_VERTEX_CHUNK = 65536
+MAX_SINGLE_CHUNK = 16 * 8192
 #: Bytes the process needs besides the chunks (interpreter, numba, Open3D, the samples).
 BASE_BYTES = 700 << 20
 #: Bytes per mesh vertex that stay whole (positions, normals, triangles, Embree's BVH).
@@ -98,11 +103,11 @@ def plan_chunks(memory_limit: int, vertices: int, candidates: int, workers: int 
     free = memory_limit - BASE_BYTES - BYTES_PER_MESH_VERTEX * vertices
     free = max(free, 64 << 20)
     per = BYTES_PER_CANDIDATE * max(1, candidates)
-    vchunk = int(max(1024, min(free // per, 1 << 20)))
+    vchunk = int(max(1024, min(free // per, MAX_VERTEX_CHUNK)))
     # several tasks per worker keep a cluster busy (and bound the work a lost worker costs)
     if workers > 1:
         vchunk = min(vchunk, max(1024, -(-vertices // (4 * workers))))
-    schunk = int(max(SINGLE_PART, free // BYTES_PER_VERTEX_SINGLE // SINGLE_PART * SINGLE_PART))
+    schunk = int(max(SINGLE_PART, min(free // BYTES_PER_VERTEX_SINGLE, MAX_SINGLE_CHUNK) // SINGLE_PART * SINGLE_PART))
     if workers > 1:
         schunk = min(schunk, max(SINGLE_PART, -(-vertices // (4 * workers * SINGLE_PART)) * SINGLE_PART))
     return ChunkPlan(int(memory_limit), vchunk, schunk, SAMPLE_CHUNK, workers)
@@ -142,7 +147,11 @@ def irradiance_chunk(job: IrradianceJob, span: tuple[int, int]):
     lo, hi = span
     r = job.resolution
     t0 = time.perf_counter()
-    if job.shadows:
+    if job.shadows and job.backend == "embree":  # embree_visibility's rays, on this process's one scene
+        o, n = job.points[lo:hi], job.normals[lo:hi]
+        vis = embree_scene(job.vertices_mm, job.triangles).hemisphere_visibility(
+            o + job.offset * n, n, r)[0].reshape(hi - lo, 6, r, r)
+    elif job.shadows:
         vis = compute_visibility(job.vertices_mm, job.triangles, job.points[lo:hi], job.normals[lo:hi],
                                  r, job.offset, job.backend)
     else:
@@ -327,15 +336,45 @@ def vertex_chunk(job: VertexJob, span: tuple[int, int]):
     """(thickness seconds, visibility seconds, thickness (n,) float32, vis16 (n, 192), rays)."""
     import time
 
-    from .single import vertex_thickness, vertex_visibility
+    from .single import vertex_visibility
+
+    from .single import SINGLE_RESOLUTION
 
     lo, hi = span
-    p, n = job.vertices_mm[lo:hi], job.normals[lo:hi]
+    p = np.asarray(job.vertices_mm[lo:hi], dtype=np.float64)
+    n = np.asarray(job.normals[lo:hi], dtype=np.float64)
     t0 = time.perf_counter()
-    thick = vertex_thickness(job.vertices_mm, job.triangles, p, n, job.offset, job.cap)
+    if len(p) == 0:
+        return 0.0, 0.0, np.zeros(0, np.float32), np.zeros((0, 192), np.uint8), 0
+    # vertex_thickness and vertex_visibility's Embree path, on this process's one scene
+    scene = embree_scene(job.vertices_mm, job.triangles)
+    rays = np.empty((len(p), 6), dtype=np.float32)
+    rays[:, :3] = p - job.offset * n
+    rays[:, 3:] = -n
+    t = scene.hit_distance(rays).astype(np.float64)
+    thick = np.minimum(np.where(np.isfinite(t), t + job.offset, job.cap), job.cap).astype(np.float32)
     t1 = time.perf_counter()
-    vis16, rays = vertex_visibility(job.vertices_mm, job.triangles, p, n, job.offset, job.backend, job.shadows)
-    return t1 - t0, time.perf_counter() - t1, thick, vis16, int(rays)
+    if job.shadows and job.backend == "embree":
+        vis16, nr = scene.hemisphere_visibility(p + job.offset * n, n, SINGLE_RESOLUTION, packed=True)
+    else:
+        vis16, nr = vertex_visibility(job.vertices_mm, job.triangles, p, n, job.offset, job.backend, job.shadows)
+    return t1 - t0, time.perf_counter() - t1, thick, vis16, int(nr)
+
+
+_SCENE: list = []  # [(vertices, triangles, EmbreeScene)]: the last mesh's scene in this process
+
+
+def embree_scene(vertices, triangles):
+    """The Embree scene of this mesh, built once per process (a 1.2M-vertex torus takes
+    seconds to build, and every chunk of every ray-casting stage needs it)."""
+    from .vis_embree import EmbreeScene
+
+    if _SCENE and _SCENE[0][0] is vertices and _SCENE[0][1] is triangles:
+        return _SCENE[0][2]
+    _SCENE.clear()
+    scene = EmbreeScene(vertices, triangles, "single scattering")
+    _SCENE.append((vertices, triangles, scene))
+    return scene
 
 
 @dataclass(frozen=True)
@@ -447,3 +486,8 @@ class SparseSink:
     @property
     def nnz(self) -> int:
         return self.base
+
+
+def clear_scenes() -> None:
+    """Drop this process's cached Embree scene (the end of a bake in this process)."""
+    _SCENE.clear()

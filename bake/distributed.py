@@ -84,6 +84,9 @@ class LocalRunner:
                 h.remove()
 
     def close(self) -> None:
+        from .chunks import clear_scenes
+
+        clear_scenes()
         if self._dir is not None:
             import shutil
 

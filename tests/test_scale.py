@@ -143,3 +143,41 @@ def test_memory_limit_sets_the_chunks():
     for bad in ("lots", "-1G", "1K"):
         with pytest.raises(ValueError):
             ck.parse_memory(bad)
+
+
+@pytest.mark.slow
+def test_bake_many_bakes_then_skips(tmp_path, capsys):
+    from translume.app.cli import main
+
+    scenes = tmp_path / "scenes"
+    scenes.mkdir()
+    for mat in ("skin1", "marble"):
+        (scenes / f"{mat}.toml").write_text(f'mesh = "teapot-small"\n[material]\npreset = "{mat}"\n'
+                                            "[bake]\nmax_samples = 300\nsingle = false\n")
+    cache = str(tmp_path / "cache")
+    assert main(["bake-many", str(scenes), "--cache-dir", cache, "--json"]) == 0
+    rows = [json.loads(x) for x in capsys.readouterr().out.splitlines()]
+    assert [r.get("cache_hit") for r in rows[:2]] == [False, False]
+    assert rows[2]["summary"] == {"scenes": 2, "baked": 2, "cached": 0, "failed": 0}
+    listing = tmp_path / "list.toml"
+    listing.write_text('scenes = ["scenes/marble.toml", "scenes/skin1.toml"]\n')
+    assert main(["bake-many", str(listing), "--cache-dir", cache, "--json"]) == 0
+    rows = [json.loads(x) for x in capsys.readouterr().out.splitlines()]
+    assert rows[2]["summary"]["cached"] == 2
+
+
+@pytest.mark.parametrize("text, message", [
+    ("scenes = []\n", "non-empty list"),
+    ('scenes = ["missing.toml"]\n', "does not exist"),
+    ('scenes = ["a.toml"]\nextra = 1\n', "unknown key"),
+    ("scenes = [\n", "not a readable TOML"),
+])
+def test_bake_many_bad_lists_are_one_line(tmp_path, capsys, text, message):
+    from translume.app.cli import main
+
+    (tmp_path / "a.toml").write_text('mesh = "teapot-small"\n')
+    bad = tmp_path / "list.toml"
+    bad.write_text(text)
+    assert main(["bake-many", str(bad)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0]

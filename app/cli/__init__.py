@@ -16,7 +16,7 @@ Every command takes ``-q/--quiet`` (only errors and the data asked for) and
 (``app.console``); ``bake``, ``render`` and ``view`` take a scene file in place of the
 mesh and ``--save-scene`` (``app.scene_file``). ``--help`` shows every default.
 
-Layout: one module per command (``bake``, ``render``, ``view``, ``demo``, ``reference``,
+Layout: one module per command (``bake``, ``bake_many``, ``render``, ``view``, ``demo``, ``reference``,
 ``compare``, ``materials``, ``envs``, ``meshes``, ``cache``, ``doctor``, ``bench``), each
 with ``register(sub)`` that adds its parser, built from the shared parent parsers of
 :mod:`.common`, and sets ``func`` (the command's implementation, ``func(ns) -> exit
@@ -37,8 +37,8 @@ from translume.app.cli.common import Parser, material_from, params_from, progres
 #: Exit status when stdout is closed early (as a process killed by SIGPIPE: 128 + 13).
 EXIT_BROKEN_PIPE = 141
 #: The command modules of this package, in the order ``--help`` lists them.
-COMMAND_MODULES = ("bake", "render", "view", "demo", "reference", "compare", "materials", "envs", "meshes",
-                   "cache", "doctor", "bench")
+COMMAND_MODULES = ("bake", "bake_many", "render", "view", "demo", "reference", "compare", "materials", "envs",
+                   "meshes", "cache", "doctor", "bench")
 
 
 def build_parser() -> argparse.ArgumentParser:

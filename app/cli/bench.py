@@ -1,6 +1,6 @@
 """``translume bench``: the benchmarks whose figures go into docs/BENCHMARKS.md and
-docs/ACCURACY.md (``bench bake|relight|quality|accuracy``; the work: ``app.bench``,
-``app.bench_relight``, ``app.bench_quality``, ``app.bench_accuracy``)."""
+docs/ACCURACY.md (``bench bake|relight|quality|accuracy|scale``; the work: ``app.bench``,
+``app.bench_relight``, ``app.bench_quality``, ``app.bench_accuracy``, ``app.bench_scale``)."""
 
 from __future__ import annotations
 
@@ -16,6 +16,7 @@ def register(sub) -> None:
     _relight(bsub)
     _quality(bsub)
     _accuracy(bsub)
+    _scale(bsub)
 
 
 def _bake(bsub) -> None:
@@ -91,3 +92,44 @@ def _run_accuracy(ns) -> int:
     from translume.app.bench_accuracy import cmd_bench_accuracy
 
     return cmd_bench_accuracy(ns)
+
+
+def _scale(bsub) -> None:
+    from translume.app.bench_scale import DEFAULT_SIZES
+
+    p = add_command(bsub, "scale", _run_scale,
+                    help="bake time and peak memory against the vertex count (generated tori), single process "
+                         "and on a local Dask cluster; growth exponents and a cost model for N machines")
+    p.add_argument("--sizes", default=",".join(str(n) for n in DEFAULT_SIZES), help="comma list of vertex counts")
+    p.add_argument("--material", default="skin1", help="material preset")
+    p.add_argument("--dask", default="local:2", help="the cluster to compare with ('none': single process only)")
+    p.add_argument("--memory-limit", default=None, metavar="SIZE", help="passed to every bake")
+    p.add_argument("--max-samples", type=int, default=40000, help="passed to every bake")
+    p.add_argument("--json", action="store_true", help="one JSON object on stdout")
+
+
+def _run_scale(ns) -> int:
+    import json
+
+    from translume.app.bench_scale import bench_scale
+
+    try:
+        sizes = [int(x) for x in ns.sizes.split(",") if x.strip()]
+    except ValueError:
+        raise ValueError(f"--sizes must be a comma list of vertex counts, got {ns.sizes!r}") from None
+    if not sizes or min(sizes) < 100:
+        raise ValueError("--sizes needs vertex counts of at least 100")
+    dask = None if ns.dask in ("", "none") else ns.dask
+    quiet = ns.json or getattr(ns, "quiet", False)
+    out = bench_scale(sizes, ns.material, dask, ns.memory_limit, ns.max_samples,
+                      log=(lambda s: None) if quiet else print)
+    if ns.json:
+        print(json.dumps(out))
+    else:
+        for k in ("time_exponent", "memory_exponent", "dask_over_single"):
+            if k in out:
+                print(f"{k}: {out[k]}")
+        for row in out.get("cost_model", {}).get("machines", []):
+            print(f"cost model: {row['machines']:>3} machines {row['seconds']:8.1f} s "
+                  f"(parallel {row['parallel_s']} s, serial {row['serial_s']} s, transfer {row['transfer_s']} s)")
+    return 0
