@@ -120,12 +120,6 @@ def embree_visibility(vertices: np.ndarray, triangles: np.ndarray, origins: np.n
     return vis.reshape(n, 6, r, r)
 
 
-def _scene(vertices: np.ndarray, triangles: np.ndarray, purpose: str = "Embree backend"):
-    """Transitional: ``(EmbreeScene, None)`` for the callers of the old private pair
-    ``(RaycastingScene, open3d)``; new code builds an :class:`EmbreeScene`."""
-    return EmbreeScene(vertices, triangles, purpose), None
-
-
 def embree_available() -> tuple[bool, str]:
     """Whether the Embree backend can be used here, and why not."""
     try:
@@ -137,21 +131,15 @@ def embree_available() -> tuple[bool, str]:
 
 
 def box_filtered_visibility(scene: EmbreeScene, points: np.ndarray, texels: np.ndarray, resolution: int,
-                            spacing: float, *legacy) -> np.ndarray:
+                            spacing: float) -> np.ndarray:
     """(P, D) float32: the fraction of cube texels ``texels`` (flat indices at ``resolution``)
     that points of a horizontal grid with cell size ``spacing`` see past ``scene``.
 
-    Four rays per point and texel (the ground plane of the renderer and the viewer's
-    ground): the texel's four sub-texel directions (:func:`bake.cubemap.subtexel_directions`),
+    Four rays per point and texel (the ground plane that ``render`` and ``view`` draw,
+    :class:`translume.app.render.ground.GroundPlane`): the texel's four sub-texel directions (:func:`bake.cubemap.subtexel_directions`),
     sub-direction m from quarter 3 - m of the point's x-z cell, so the value is a box filter
     over the cell and the texel's solid angle and a shadow edge is a ramp, not a staircase.
-
-    (Transitional: the old call ``(scene, o3d, points, texels, resolution, spacing)`` with
-    the pair of :func:`_scene` is still understood, for callers not yet moved to
-    :class:`EmbreeScene`.)
     """
-    if legacy:
-        points, texels, resolution, spacing = texels, resolution, spacing, legacy[0]
     pts = np.asarray(points, np.float64)
     sub = subtexel_directions(resolution)[np.asarray(texels)]
     shift = 0.25 * float(spacing) * np.array([[1.0, 1.0], [-1.0, 1.0], [1.0, -1.0], [-1.0, -1.0]])

@@ -304,31 +304,6 @@ def test_display_colours_are_the_png_tonemap():
         assert np.array_equal(np.rint(display_colours(r, ev) * 255).astype(np.uint8), tonemap(r[None], ev)[0])
 
 
-def test_ground_shading_uniform_sky_and_shadow():
-    from translume.app.viewer.ground import GroundShading, ground_grid
-
-    # An unoccluded plane under a uniform sky of radiance 1 has radiance albedo (cos integral = pi).
-    v = np.array([[0, 0, 0], [1, 0, 0], [0, 0, 1]], np.float32)
-    gpos, gtri, h, side = ground_grid(v, n=5)
-    assert np.allclose(gpos[:, 1], h) and side > 0 and gtri.max() == len(gpos) - 1
-    n = np.cross(gpos[gtri[:, 1]] - gpos[gtri[:, 0]], gpos[gtri[:, 2]] - gpos[gtri[:, 0]])
-    assert np.all(n[:, 1] > 0)
-    # A tiny occluder far outside the plane (the solver needs one triangle).
-    speck = np.array([[50, 50, 50], [50.001, 50, 50], [50, 50, 50.001]], np.float32)
-    gs = GroundShading(gpos, speck, np.array([[0, 1, 2]], np.int32), albedo=0.5)
-    white = np.ones((6, 32, 32, 3))
-    rad = gs.radiance(white)
-    assert np.allclose(rad, 0.5, rtol=0.02)
-    # A big occluder right above the centre darkens the centre vertices.
-    big = np.array([[-5, 0.5, -5], [5, 0.5, -5], [0, 0.5, 5]], np.float32)
-    gs2 = GroundShading(gpos, big, np.array([[0, 1, 2]], np.int32), albedo=0.5)
-    centre = np.linalg.norm(gpos[:, [0, 2]] - gpos[:, [0, 2]].mean(axis=0), axis=1) < 0.2 * side
-    assert centre.any() and np.all(gs2.radiance(white)[centre] < 0.5 * 0.7)
-    # Unshadowed (view --no-shadows / shadows off): the same occluder casts no shadow.
-    gs3 = GroundShading(gpos, big, np.array([[0, 1, 2]], np.int32), albedo=0.5, shadows=False)
-    assert np.allclose(gs3.radiance(white), 0.5, rtol=0.02)
-
-
 @pytest.mark.gl
 def test_marble_factor_matches_the_display_shader():
     """Per-vertex marble (numpy) against the GLSL shader of the headless renderer."""
@@ -587,43 +562,3 @@ def test_window_bad_environment_and_failed_bake_recover(session):
     assert len(errs) == 1 and "missing.obj" in errs[0]["text"]
     assert mesh["mesh"] == "teapot-small" and not mesh["baking"] and "missing.obj" in mesh["status"]
     assert not data["error"]  # the next edit cleared the error line
-
-
-def test_ground_shadow_visibility_is_fractional_at_the_edge():
-    """Four rays per vertex and texel: a straight occluder edge gives a ramp of partial
-    visibility, and the mean over the ground matches a dense boolean sampling."""
-    from translume.app.viewer.ground import GROUND_RES, GroundShading, ground_grid
-    from translume.bake import cubemap
-
-    v = np.array([[-1, 0, -1], [1, 0, -1], [1, 0, 1]], np.float32)
-    gpos, _, h, side = ground_grid(v, n=24)
-    # a large horizontal square at height 0.4 over x < 0.1: its edge casts a straight shadow line
-    sq = np.array([[-9, 0.4, -9], [0.1, 0.4, -9], [0.1, 0.4, 9], [-9, 0.4, 9]], np.float32)
-    tri = np.array([[0, 1, 2], [0, 2, 3]], np.int32)
-    spacing = side / 23
-    gs = GroundShading(gpos, sq, tri, spacing=spacing)
-    up = gs.visibility[:, np.argmax(gs.cos)]  # the zenith texel
-    assert ((up > 0) & (up < 1)).sum() >= 24  # a partial column along the edge
-    # dense reference for the zenith texel: 8x8 offsets per cell, the texel's 4 sub-directions
-    sub = cubemap.texel_directions(2 * GROUND_RES).reshape(6, GROUND_RES, 2, GROUND_RES, 2, 3)
-    sub = sub.transpose(0, 1, 3, 2, 4, 5).reshape(-1, 4, 3)[gs.upper[np.argmax(gs.cos)]]
-    offs = (np.arange(8) + 0.5) / 8 - 0.5
-    acc = np.zeros(len(gpos))
-    for dx in offs:
-        for dz in offs:
-            acc += _unoccluded(gpos + np.array([dx, 0, dz], np.float32) * spacing, sub, sq, tri).mean(axis=1)
-    ref = acc / 64
-    assert np.abs(up - ref).max() < 0.3 and abs(up.mean() - ref.mean()) < 0.02
-
-
-def _unoccluded(origins, directions, vertices, triangles):
-    """(P, D) bool: the ray origin_p + t d_d (t > 0) misses the mesh (Open3D / Embree), one ray each."""
-    import open3d as o3d
-
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.asarray(vertices, np.float32)),
-                        o3d.core.Tensor(np.asarray(triangles, np.uint32)))
-    o = np.repeat(np.asarray(origins, np.float32), len(directions), axis=0)
-    d = np.tile(np.asarray(directions, np.float32), (len(origins), 1))
-    hit = scene.test_occlusions(o3d.core.Tensor(np.concatenate([o, d], axis=1))).numpy()
-    return ~hit.reshape(len(origins), len(directions))

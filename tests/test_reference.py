@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from translume.app.render.camera import Camera
-from translume.bake.material import Material
+from translume.material import Material
 
 
 def require_mitsuba():

@@ -421,3 +421,63 @@ def test_ground_mesh_is_the_plane_square_with_its_diffuse_base():
     np.testing.assert_array_equal(again.radiance, gm.radiance)
     free = GroundPlane.for_mesh(m.vertices, m.triangles, shadows=False).vertex_radiance(cube)
     np.testing.assert_allclose(free, np.broadcast_to(free[0], free.shape), rtol=1e-6)
+
+
+def test_ground_under_a_uniform_sky_is_its_albedo_and_the_shadow_darkens_it():
+    """Unoccluded, a plane under a sky of radiance 1 has radiance PLANE_ALBEDO (the cosine
+    integral over the hemisphere is pi); a large object over it darkens it, a speck does not."""
+    from translume.app.render.ground import PLANE_ALBEDO, GroundPlane
+
+    cube = np.ones((6, 32, 32, 3))
+    low = [[50.0, 0.0, 50.0], [50.1, 0.0, 50.0], [50.0, 0.0, 50.1]]  # sets the plane's height, far away
+    speck = np.array([[0, 1, 0], [1e-3, 1, 0], [0, 1, 1e-3], *low], np.float32)
+    tri = np.array([[0, 1, 2], [3, 4, 5]], np.int32)
+    free = GroundPlane.for_mesh(speck, tri, shadows=False).vertex_radiance(cube)
+    np.testing.assert_allclose(free, PLANE_ALBEDO, rtol=2e-3)
+    shadowed = GroundPlane.for_mesh(speck, tri).vertex_radiance(cube)
+    np.testing.assert_allclose(shadowed, PLANE_ALBEDO, rtol=2e-3)  # a speck casts no shadow
+    big = np.array([[-30, 1, -30], [30, 1, -30], [30, 1, 30], [-30, 1, 30], *low], np.float32)
+    plane = GroundPlane.for_mesh(big, np.array([[0, 1, 2], [0, 2, 3], [4, 5, 6]], np.int32))
+    under = plane.irradiance(cube)
+    # the square covers the middle of the plane: there most of the sky is hidden
+    g = under.shape[0]
+    assert under[g // 2, g // 2].mean() < 0.2 * np.pi and under.max() <= np.pi * (1 + 2e-3)
+
+
+def test_ground_shadow_visibility_is_fractional_at_the_edge():
+    """Four rays per cell and texel (bake.vis_embree.box_filtered_visibility): a straight
+    occluder edge gives a ramp of partial visibility, and the zenith column matches a dense
+    boolean sampling of the cells and the texel."""
+    import open3d as o3d
+
+    from translume.app.render.ground import PLANE_SHADOW_GRID, PLANE_VIS_RES, GroundPlane
+
+    # a horizontal square at height 0.4 over x < 0.1 (its edge casts a straight shadow line),
+    # and a small triangle at y = 0 far away that puts the plane at y ~ 0
+    sq = np.array([[-9, 0.4, -9], [0.1, 0.4, -9], [0.1, 0.4, 9], [-9, 0.4, 9],
+                   [20, 0, 20], [20.1, 0, 20], [20, 0, 20.1]], np.float32)
+    tri = np.array([[0, 1, 2], [0, 2, 3], [4, 5, 6]], np.int32)
+    plane = GroundPlane.for_mesh(sq, tri)
+    dirs = texel_directions(PLANE_VIS_RES).reshape(-1, 3)
+    zen = int(np.argmax(dirs[:, 1]))
+    up = plane.visibility[:, zen]
+    assert ((up > 0) & (up < 1)).sum() >= 8  # a partial column along the edge
+    g = PLANE_SHADOW_GRID
+    cell = plane.size / g
+    centres = plane.grid(g).reshape(-1, 3).astype(np.float64)
+    radius = bounding_sphere(sq)[1]
+    centres[:, 1] += 1e-3 * radius
+    sub = texel_directions(2 * PLANE_VIS_RES).reshape(6, PLANE_VIS_RES, 2, PLANE_VIS_RES, 2, 3)
+    sub = sub.transpose(0, 1, 3, 2, 4, 5).reshape(-1, 4, 3)[zen]
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(sq), o3d.core.Tensor(tri.astype(np.uint32)))
+    offs = (np.arange(8) + 0.5) / 8 - 0.5
+    acc = np.zeros(len(centres))
+    for dx in offs:
+        for dz in offs:
+            o = np.repeat((centres + np.array([dx, 0.0, dz]) * cell).astype(np.float32), 4, axis=0)
+            d = np.tile(sub.astype(np.float32), (len(centres), 1))
+            hit = scene.test_occlusions(o3d.core.Tensor(np.concatenate([o, d], axis=1))).numpy()
+            acc += (~hit.reshape(len(centres), 4)).mean(axis=1)
+    ref = acc / 64
+    assert np.abs(up - ref).max() < 0.3 and abs(up.mean() - ref.mean()) < 0.02

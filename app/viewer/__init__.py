@@ -30,7 +30,6 @@ Modules, by layer (only :mod:`.launch` is imported with the package; it is cheap
 ``workers``     ``LatestWorker``, ``PostingProgress``, the bake job and the relight job
 ``sky``         the environment sphere: lat-long grid and binning, display colours
 ``marble``      the procedural marble pattern per vertex (as shaders/display.glsl)
-``ground``      the viewer's ground plane (grid and shading with the object's shadow)
 ``scene3d``     Open3D tensor meshes and in-place colour updates
 ``screenshot``  PNG (shown pixels) + EXR (linear radiance) screenshots
 

@@ -79,23 +79,22 @@ def write_screenshot(png: Path, rgb: np.ndarray, res, camera, settings) -> tuple
 def write_linear_exr(path: Path, res, camera, settings) -> None:
     """The linear radiance of a view (object, rotated environment, ground) as EXR, via the headless renderer.
 
-    ``res``: workers.RelightResult (object radiance (V, 3), ground radiance (n^2, 3) or None);
+    ``res``: workers.RelightResult (object radiance (V, 3); the ground is ``render``'s, drawn for this camera);
     ``settings``: the viewer's Settings (environment, rotation, ground on/off).
     """
     from translume.app.imageio import write_exr
     from translume.app.lighting import LightingSource, rotation_y
-    from translume.app.render.gl import HeadlessRenderer, PlaneSpec
+    from translume.app.render.gl import HeadlessRenderer
     from translume.assets.envmaps import load_environment
 
     src = LightingSource.from_environment(load_environment(settings.env), 64)
     env_cube = src.cube(64, rotation_y(settings.env_rotation_deg)).astype(np.float32)
     ld = res.loaded
     plane = None
-    if settings.ground and res.ground_radiance is not None:
-        gpos, _, h, side = ld.ground_mesh
-        n = int(round(np.sqrt(len(gpos))))
-        centre = (float(gpos[:, 0].mean()), float(gpos[:, 2].mean()))
-        plane = PlaneSpec(res.ground_radiance.reshape(n, n, 3), h, side, centre)
+    if settings.ground and ld.ground is not None and ld.engine.cube is not None:
+        # the ground of ``render`` (app.render.frame.render_frame), glaze included
+        plane = ld.ground.radiance(ld.engine.cube, camera, ld.data.vertices, ld.data.triangles, res.radiance,
+                                   env_cube)
     with HeadlessRenderer() as r:
         img = r.render(ld.data.vertices, ld.data.triangles, res.radiance, camera, environment_cube=env_cube,
                        plane=plane)

@@ -35,7 +35,7 @@ from translume.app.viewer.screenshot import camera_spec, next_screenshot_path, w
 from translume.app.viewer.settings import BAKE_FIELDS, PARAM_FIELDS, SettingsError, check_env, plan
 from translume.app.viewer.workers import (BakeRequest, LatestWorker, Loaded, PostingProgress, RelightJob,
                                           RelightRequest, RelightResult, error_line, load_for_view)
-from translume.errors import TranslumeError
+from translume.errors import TranslumeError, one_line
 
 
 class Driver(Protocol):
@@ -234,7 +234,7 @@ class Viewer:
         self.window.set_needs_layout()
 
     def _set_error(self, text: str) -> None:
-        self.error_text = text.strip().splitlines()[0] if text.strip() else ""
+        self.error_text = one_line(text)
         self._update_status()
 
     def _update_status(self) -> None:
@@ -403,7 +403,7 @@ class Viewer:
         mesh = tmesh(ld.data.vertices, ld.data.normals, ld.data.triangles, res.colours)
         sc.add_geometry(self.OBJECT, mesh, unlit(rendering))
         keep.append(mesh)
-        gpos, gtri, _, _ = ld.ground_mesh
+        gpos, gtri = ld.ground_mesh
         gcol = res.ground_colours if res.ground_colours is not None else np.zeros_like(gpos)
         gmesh = tmesh(gpos, np.tile(np.float32([[0, 1, 0]]), (len(gpos), 1)), gtri, gcol)
         sc.add_geometry(self.GROUND, gmesh, unlit(rendering))

@@ -30,7 +30,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from translume.errors import TranslumeError
+from translume.errors import TranslumeError, one_line
 
 
 class LatestWorker:
@@ -165,8 +165,8 @@ class Loaded:
     data: Any            # translume.app.relight.TransportData
     engine: Any          # translume.app.relight.RelightEngine (used only on the relight worker)
     marble: np.ndarray   # (V, 3) float32 marble factor
-    ground: Any          # viewer.ground.GroundShading
-    ground_mesh: tuple   # (positions, triangles, height, side)
+    ground: Any          # app.render.ground.GroundPlane (the ground of ``render``)
+    ground_mesh: tuple   # (positions (N, 3) float32, triangles (T, 3) int32) of GroundPlane.mesh()
     cache_hit: bool
     seconds: float
     bake_report: dict = field(default_factory=dict)
@@ -271,12 +271,7 @@ class RelightJob:
         if key != self.light_key:
             ta = time.perf_counter()
             if eng.light_terms != s.light_terms:
-                cube = eng.cube
-                # TODO(engine API): the light_terms setter relights at once when a cube is set; clearing
-                # the cube defeats that side effect (set_environment below relights once).
-                eng.cube = None
-                eng.light_terms = s.light_terms
-                eng.cube = cube
+                eng.set_light_terms(s.light_terms, relight=False)  # set_environment below relights once
             eng.set_environment(self.source, s.env_rotation_deg)
             relight_ms = (time.perf_counter() - ta) * 1e3
             self.light_key = key
@@ -302,7 +297,7 @@ class RelightJob:
         ground_colours = ground_radiance = None
         gkey = (id(ld), self.light_key, s.exposure_ev)
         if gkey != self.ground_key and ld.ground is not None:
-            ground_radiance = ld.ground.radiance(eng.cube)
+            ground_radiance = ld.ground.vertex_radiance(eng.cube)
             ground_colours = display_colours(ground_radiance, s.exposure_ev)
             self.ground_key = gkey
         return RelightResult(req.seq, ld, colours, radiance, sky, sky_colours, ground_colours, ground_radiance,
@@ -323,7 +318,7 @@ def load_for_view(settings, store, progress=None, visibility: str = "auto", seed
     from translume.app.relight import RelightEngine, load_transport
     from translume.app.render.camera import bounding_sphere
     from translume.app.render.gl import MARBLE_CELLS_PER_RADIUS
-    from translume.app.viewer.ground import GROUND_N, GroundShading, ground_grid
+    from translume.app.render.ground import GroundPlane
     from translume.app.viewer.marble import marble_factor
     from translume.bake.pipeline import bake
 
@@ -335,10 +330,8 @@ def load_for_view(settings, store, progress=None, visibility: str = "auto", seed
     engine = RelightEngine(data, light_terms=settings.light_terms)
     centre, radius = bounding_sphere(data.vertices)
     marble = marble_factor(data.vertices, centre, MARBLE_CELLS_PER_RADIUS / max(radius, 1e-9))
-    gpos, gtri, gh, gside = ground_grid(data.vertices)
-    ground = GroundShading(gpos, data.vertices, data.triangles, shadows=settings.shadows,
-                           spacing=gside / (GROUND_N - 1))
-    return Loaded(settings, data, engine, marble, ground, (gpos, gtri, gh, gside), bool(res.cache_hit),
+    ground = GroundPlane.for_mesh(data.vertices, data.triangles, settings.shadows)
+    return Loaded(settings, data, engine, marble, ground, ground.mesh(), bool(res.cache_hit),
                   time.perf_counter() - t0, res.report())
 
 
@@ -348,8 +341,7 @@ def error_line(exc: BaseException) -> str:
         import traceback
 
         traceback.print_exception(exc)
-    text = str(exc) if isinstance(exc, TranslumeError) else f"{exc.__class__.__name__}: {exc}"
-    return text.strip().splitlines()[0] if text.strip() else exc.__class__.__name__
+    return one_line(exc, kind=True)
 
 
 __all__ = ["BakeRequest", "LatestWorker", "Loaded", "PostingProgress", "RelightJob", "RelightRequest",
