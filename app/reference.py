@@ -465,7 +465,7 @@ def scene_dict(mi, ply_path: Path, material, unit_mm: float, env_bitmap: np.ndar
 
 
 def _ground_geometry(vertices: np.ndarray) -> tuple[float, float, tuple[float, float]]:
-    """Height, side and centre (x, z) of render's ground plane (app.scene.GroundPlane)."""
+    """Height, side and centre (x, z) of render's ground plane (app.render.ground.GroundPlane)."""
     from translume.app.render.camera import bounding_sphere
     from translume.app.render.ground import PLANE_SIZE
 
@@ -494,7 +494,7 @@ def _camera_for(camera, vertices: np.ndarray, size) -> object:
         w, h = (640, 480) if size is None else size
         return frame_object(vertices, int(w), int(h), 35.0)
     if not isinstance(camera, Camera):
-        raise TranslumeError(f"camera must be an app.camera.Camera or None, got {type(camera).__name__}")
+        raise TranslumeError(f"camera must be an app.render.camera.Camera or None, got {type(camera).__name__}")
     if size is not None and tuple(size) != (camera.width, camera.height):
         raise TranslumeError(f"size {tuple(size)} disagrees with the camera's {camera.width}x{camera.height}")
     return camera
@@ -516,7 +516,7 @@ def reference_render(mesh, material, env, env_rotate_deg: float = 0.0, camera=No
     material : translume.material.Material (coefficients in mm^-1)
     env      : environment name/path or an assets.envmaps.Environment
     env_rotate_deg : turn of the environment about +Y (as ``render --env-rotate``)
-    camera   : app.camera.Camera, or None to frame the object as ``render`` does (fov 35)
+    camera   : app.render.camera.Camera, or None to frame the object as ``render`` does (fov 35)
     size     : (W, H) when ``camera`` is None (default 640 x 480)
     spp, seed: samples per pixel and the seed (equal seeds give equal images with a variant)
     unit_mm  : mm per mesh unit (None: the mesh's own, 1 for files)

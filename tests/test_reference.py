@@ -200,7 +200,7 @@ def _centroids(img, channel_weights):
 @pytest.mark.gl
 @pytest.mark.parametrize("deg", [0.0, 90.0, 150.0])
 def test_markers_in_the_background_land_where_render_draws_them(mi, deg):
-    """The background of `reference` and of `render` (app.scene.render_frame with the rotated
+    """The background of `reference` and of `render` (app.render.frame.render_frame with the rotated
     256 cube that render_cmd passes), looking at each marker from beside the object: the same
     marker, at the same pixel (centroids within a third of a pixel)."""
     from tests.conftest import require_gl
