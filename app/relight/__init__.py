@@ -19,19 +19,10 @@ vector is l_i = <B_i, L>); transport
 vectors carry the solid angles, so ``<T, L>`` equals the texel-basis sum.  Each
 basis keeps its own ``light_terms`` largest lighting coefficients.
 
-Run-time layout (built once by :func:`load_transport`, DESIGN.md section 7;
-:mod:`.layout`).
-Every transport *group* (multiple: 3 columns, single: 3K columns ``k*3 + ch``,
-baseline: 1 column) keeps one index set per vertex shared by all its columns.
-Vertices are cut into blocks of :data:`BLOCK` consecutive vertices; inside a
-block the entries are sorted by basis coefficient (a CSC per block), so a
-lighting change touches, per block, only the entries of the ``L`` kept
-lighting coefficients, reading a 2-byte local vertex index and the int8 values
-(square-root code, decoded ``q |q|`` in the kernel); the per-vertex scales are
-applied once at the end.  Blocks are processed in
-parallel (numba ``prange``), each writing only its own vertices, so nothing
-races.  The view-dependent part (:meth:`RelightEngine.shade`) reads only the
-``K + 2`` per-vertex products.
+The run-time layout (one index set per group and vertex, blocks of :data:`BLOCK` vertices
+whose entries are sorted by basis coefficient, so a lighting change reads only the kept
+coefficients' entries) is described in :mod:`.layout`; the view-dependent part
+(:meth:`RelightEngine.shade`) reads only the ``K + 2`` per-vertex products.
 
 :func:`exact_radiance` is the reference: float64, all 6144 lighting
 coefficients, the stored (or dense, :meth:`TransportData.from_dense`)
