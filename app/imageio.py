@@ -1,7 +1,7 @@
 """Renders as images: the tone map, automatic exposure, and saving a render by its extension.
 
 Every image here is a numpy array ``(H, W, 3)`` with row 0 at the *top* of the
-picture (DESIGN.md section 4).  Linear images are radiance in the environment
+picture (docs/design.md section 4).  Linear images are radiance in the environment
 map's units (float32, unclipped, may exceed 1); 8-bit images are ``uint8`` sRGB.
 An optional alpha plane ``(H, W)`` in ``[0, 1]`` is the object's coverage.
 

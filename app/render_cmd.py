@@ -9,7 +9,7 @@ object: ``out``, ``format``, ``mesh``, ``material``, ``env``, ``env_rotate``,
 ``components``, ``size``, ``exposure``, ``alpha``, ``camera`` (eye, target, up, fov) and
 ``bake`` (the ``bake --json`` report).
 
-Camera and environment conventions: DESIGN.md section 4 (look-at camera in mesh
+Camera and environment conventions: docs/design.md section 4 (look-at camera in mesh
 units, vertical fov in degrees, image row 0 at the top; ``--env-rotate`` turns
 the environment about +Y, right-handed).  Without camera options the object is
 framed (app.render.camera.frame_object).

@@ -3,7 +3,7 @@
 Every map becomes an :class:`Environment` holding linear radiance (float32):
 
 * ``kind="equirect"``: ``(H, W, 3)``, the Mitsuba 3 ``envmap`` mapping of
-  DESIGN.md section 4: pixel ``(row, col)`` has centre ``u = (col+0.5)/W``,
+  docs/design.md section 4: pixel ``(row, col)`` has centre ``u = (col+0.5)/W``,
   ``v = (row+0.5)/H``, ``phi = 2 pi u``, ``theta = pi v`` and direction
   ``d = (sin phi sin theta, cos theta, -cos phi sin theta)``; +Y is up, row 0
   the zenith.
@@ -315,7 +315,7 @@ def write_hdr(path: str | Path, image: np.ndarray, *, rle: bool = True) -> None:
 # ----------------------------------------------------------- synthetic maps
 
 def equirect_directions(height: int, width: int) -> np.ndarray:
-    """Unit centre direction of every lat-long pixel (DESIGN.md mapping): (H, W, 3) float64."""
+    """Unit centre direction of every lat-long pixel (docs/design.md mapping): (H, W, 3) float64."""
     theta = np.pi * (np.arange(height) + 0.5) / height
     phi = 2.0 * np.pi * (np.arange(width) + 0.5) / width
     st, ct = np.sin(theta)[:, None], np.cos(theta)[:, None]

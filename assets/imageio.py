@@ -1,7 +1,7 @@
 """Image files, the one place that reads and writes them: OpenEXR, Radiance HDR, PNG, JPEG, TIFF.
 
 Every image here is a numpy array ``(H, W, 3)`` with row 0 at the *top* of the picture
-(DESIGN.md section 4). Linear images are float32 radiance (unclipped); 8-bit images are
+(docs/design.md section 4). Linear images are float32 radiance (unclipped); 8-bit images are
 ``uint8`` sRGB; an optional alpha plane is ``(H, W)``.
 
 * ``read_exr`` / ``write_exr``: OpenEXR 3.x Python API. Channels ``R, G, B`` (also

@@ -2,7 +2,7 @@
 
 Measured presets from Jensen, Marschner, Levoy and Hanrahan 2001, "A Practical Model
 for Subsurface Light Transport", Figure 5: reduced scattering sigma_s' and absorption
-sigma_a in mm^-1 (R, G, B) (values as in DESIGN.md section 5).  That table was
+sigma_a in mm^-1 (R, G, B) (values as in docs/design.md section 5).  That table was
 fitted with eta = 1.3, so every preset keeps eta = 1.3 (marble included; pass
 ``eta=1.5`` for the value often used in renderings).  The table has no phase-function
 mean cosine: single scattering needs one, and the presets use g = 0 (isotropic), which

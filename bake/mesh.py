@@ -1,7 +1,7 @@
 """Triangle meshes: loading, validation, repair and vertex normals.
 
 A :class:`Mesh` holds positions in *mesh units* plus ``unit_mm`` (mm per mesh unit,
-DESIGN.md section 4).  :func:`load_mesh` accepts a bundled asset name
+docs/design.md section 4).  :func:`load_mesh` accepts a bundled asset name
 (``assets.meshes.BUNDLED_MESHES``: ``teapot``, ``teapot-small``, ``bunny``) or a file
 path (OBJ, PLY, OFF, STL, glTF/GLB, read with Open3D).  Every problem is a
 :class:`~bake.errors.MeshError` whose message is one line naming the file.

@@ -1,6 +1,6 @@
 """Henyey-Greenstein phase function and its separable (Kautz-McCool) factorisation.
 
-Single scattering (DESIGN.md section 3, paper section 3.2-3.3) needs
+Single scattering (docs/design.md section 3, paper section 3.2-3.3) needs
 ``p(w_i, w_o) ~ sum_k g_k(w_i) h_k(w_o)`` so that the bake can fold the light
 side ``g_k`` into K transport vectors and the renderer multiplies by the view
 side ``h_k`` of the refracted view direction.

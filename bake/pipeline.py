@@ -1,6 +1,6 @@
 """The bake: mesh -> samples -> visibility -> irradiance transport -> octree -> per-vertex T_d.
 
-Cache stages (DESIGN.md section 6); every stage is built under its key's lock, so
+Cache stages (docs/design.md section 6); every stage is built under its key's lock, so
 concurrent identical bakes compute each stage once, and every entry is a pure function
 of its key:
 

@@ -7,7 +7,7 @@ Profiles (``PROFILE_NAMES``):
 
 * ``"dipole"``: classical dipole, Jensen, Marschner, Levoy, Hanrahan 2001, "A
   Practical Model for Subsurface Light Transport" (SIGGRAPH), eq. 3 of our paper;
-  exactly the form of DESIGN.md section 3.
+  exactly the form of docs/design.md section 3.
 * ``"better-dipole"``: E. d'Eon 2012, "A Better Dipole" (technical report,
   eugenedeon.com/pdfs/betterdipole.pdf): Grosjean's diffusion coefficient
   D = (2 sigma_a + sigma_s') / (3 sigma_t'^2), boundary from the Fresnel moments
@@ -248,7 +248,7 @@ class ProfileParams:
 
 
 def _jensen_dipole_constants(material: Material) -> dict[str, np.ndarray | float]:
-    """Classical dipole constants of DESIGN.md section 3 (all (3,) arrays, mm / mm^-1)."""
+    """Classical dipole constants of docs/design.md section 3 (all (3,) arrays, mm / mm^-1)."""
     f_dr = diffuse_fresnel_reflectance(material.eta)
     a = (1.0 + f_dr) / (1.0 - f_dr)
     if not (np.isfinite(a) and a > 0.0):

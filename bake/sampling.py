@@ -100,7 +100,7 @@ def poisson_samples(vertices_mm: np.ndarray, triangles: np.ndarray, spacing_mm: 
         pts, nrm = _meshlab_poisson(v, t, r)
     if len(pts) == 0:
         raise MeshError("Poisson-disk sampling produced no samples")
-    # pymeshlab's sample normals are not unit length (DESIGN.md section 5).
+    # pymeshlab's sample normals are not unit length (docs/design.md section 5).
     ln = np.linalg.norm(nrm, axis=1, keepdims=True)
     bad = ln[:, 0] < 1e-12
     nrm = np.where(bad[:, None], np.array([0.0, 1.0, 0.0]), nrm / np.maximum(ln, 1e-30))

@@ -1,6 +1,6 @@
 """Single scattering with a K-term separable phase function, and the no-scattering baseline.
 
-Physics (paper section 3.2 after Wang, Tran and Luebke 2005; DESIGN.md section 3).
+Physics (paper section 3.2 after Wang, Tran and Luebke 2005; docs/design.md section 3).
 Units: lengths in mm, coefficients in mm^-1, solid angles in sr, radiance in the
 lighting's units.  Directions are unit vectors; ``n`` is the outward vertex normal.
 

@@ -1,7 +1,7 @@
 """One interface over the visibility backends (``gl``: moderngl/EGL raster, ``embree``: ray casting).
 
 ``auto`` picks Embree on a software GL renderer (llvmpipe/softpipe, where Embree is
-~15x faster, DESIGN.md section 5) and the GL raster on a hardware GPU.
+~15x faster, docs/design.md section 5) and the GL raster on a hardware GPU.
 """
 
 from __future__ import annotations

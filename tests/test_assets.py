@@ -204,7 +204,7 @@ def test_registry():
         BUNDLED_MESHES["teapot"].unit_mm = 2.0  # type: ignore[misc]
 
 
-JENSEN_2001 = {  # DESIGN.md section 5: sigma_s' and sigma_a, mm^-1, RGB
+JENSEN_2001 = {  # docs/design.md section 5: sigma_s' and sigma_a, mm^-1, RGB
     "apple": ((2.29, 2.39, 1.97), (0.0030, 0.0034, 0.046)),
     "cream": ((7.38, 5.47, 3.15), (0.0002, 0.0028, 0.0163)),
     "ketchup": ((0.18, 0.07, 0.03), (0.061, 0.97, 1.45)),

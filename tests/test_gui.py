@@ -247,7 +247,7 @@ def test_latlong_mapping_round_trip():
     theta, phi = direction_to_latlong(d[1:-1, :-1])
     assert np.allclose(theta, np.pi * np.arange(1, 8)[:, None] / 8 + 0 * phi)
     assert np.allclose(phi, 2 * np.pi * np.arange(16)[None, :] / 16 + 0 * theta)
-    # DESIGN.md section 4: u = 0.25 (phi = pi/2) on the horizon is +X, v = 0 is +Y.
+    # docs/design.md section 4: u = 0.25 (phi = pi/2) on the horizon is +X, v = 0 is +Y.
     assert np.allclose(d[4, 4], [1.0, 0.0, 0.0]) and np.allclose(d[0, 3], [0.0, 1.0, 0.0])
 
 

@@ -18,7 +18,7 @@ from translume.bake.profiles import (
     fresnel_transmittance_scalar, profile_params, profile_scalar, total_reflectance,
 )
 
-# Jensen et al. 2001 (DESIGN.md section 5): sigma_s', sigma_a in mm^-1 (R, G, B)
+# Jensen et al. 2001 (docs/design.md section 5): sigma_s', sigma_a in mm^-1 (R, G, B)
 JENSEN = {
     "marble": ((2.19, 2.62, 3.00), (0.0021, 0.0041, 0.0071)),
     "skimmilk": ((0.70, 1.22, 1.90), (0.0014, 0.0025, 0.0142)),

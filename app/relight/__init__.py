@@ -1,6 +1,6 @@
 """Run-time relighting: lighting vector x cached transport -> per-vertex radiance.
 
-Radiance model (DESIGN.md section 3; directions: ``w_o`` unit, from the vertex
+Radiance model (docs/design.md section 3; directions: ``w_o`` unit, from the vertex
 toward the eye, ``n`` the unit vertex normal, ``c = max(n . w_o, 0)``):
 
 * multiple  ``L_d = (1/pi) F_t(eta, c) <T_d[v, :, ch], L_ch>``

@@ -1,6 +1,6 @@
 """The relight engine's data: transport groups in their run-time layout, and the bake's mesh.
 
-Run-time layout (built once at load, :meth:`Group.build`; DESIGN.md section 7).
+Run-time layout (built once at load, :meth:`Group.build`; docs/design.md section 7).
 Every transport *group* (multiple: 3 columns, single: 3K columns ``k*3 + ch``,
 baseline: 1 column) keeps one index set per vertex shared by all its columns.
 Vertices are cut into blocks of :data:`BLOCK` consecutive vertices; inside a

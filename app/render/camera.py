@@ -1,6 +1,6 @@
 """Look-at pinhole camera with OpenGL matrices and per-pixel world rays.
 
-Conventions (DESIGN.md section 4): world and camera coordinates are mesh units,
+Conventions (docs/design.md section 4): world and camera coordinates are mesh units,
 the camera looks from ``eye`` towards ``target`` with ``up`` roughly up, the
 field of view is *vertical* and in degrees, and image row 0 is the *top* row.
 

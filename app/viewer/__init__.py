@@ -13,7 +13,7 @@ Architecture (issue 5):
   queued; results come back through ``post_to_main_thread``;
 * the object is a ``t.geometry.TriangleMesh`` (positions, vertex normals, float32
   colours) whose colours are replaced in place each frame with
-  ``scene.update_geometry(name, PointCloud, UPDATE_COLORS_FLAG)`` (DESIGN.md section 5),
+  ``scene.update_geometry(name, PointCloud, UPDATE_COLORS_FLAG)`` (docs/design.md section 5),
   never re-added;
 * Open3D's post-processing is off and every material is unlit, so the colours on screen
   are exactly ``app.imageio.tonemap(radiance, exposure)`` (sRGB bytes);

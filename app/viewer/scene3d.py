@@ -1,7 +1,7 @@
 """Open3D scene objects of the viewer: tensor meshes, in-place colour updates, the unlit material.
 
 Every mesh in the window (object, ground, sky sphere) is a ``t.geometry.TriangleMesh``
-with positions, vertex normals and float32 colours only (DESIGN.md section 5), drawn
+with positions, vertex normals and float32 colours only (docs/design.md section 5), drawn
 with the unlit shader so its colours reach the screen unchanged; a new frame replaces
 the colours in place (:func:`update_colours`) instead of adding the mesh again.
 """

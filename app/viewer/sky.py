@@ -11,7 +11,7 @@
 * :func:`display_colours` - linear radiance -> float32 colours in [0, 1] that
   Open3D shows unchanged (post-processing off): ``app.imageio.tonemap / 255``.
 
-Directions follow DESIGN.md section 4: +Y up, lat-long
+Directions follow docs/design.md section 4: +Y up, lat-long
 ``d = (sin phi sin theta, cos theta, -cos phi sin theta)``, ``u = phi / 2 pi``,
 ``v = theta / pi``.
 """
