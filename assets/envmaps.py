@@ -315,7 +315,7 @@ def write_hdr(path: str | Path, image: np.ndarray, *, rle: bool = True) -> None:
 # ----------------------------------------------------------- synthetic maps
 
 def equirect_directions(height: int, width: int) -> np.ndarray:
-    """Unit centre direction of every lat-long pixel (docs/design.md mapping): (H, W, 3) float64."""
+    """Unit centre direction of every lat-long pixel (the mapping of docs/design.md section 4): (H, W, 3) float64."""
     theta = np.pi * (np.arange(height) + 0.5) / height
     phi = 2.0 * np.pi * (np.arange(width) + 0.5) / width
     st, ct = np.sin(theta)[:, None], np.cos(theta)[:, None]

@@ -5,7 +5,8 @@ Pass 1 (elsewhere) gives per-sample irradiance transport vectors ``E_i``.  Here:
 * an octree over the samples (Morton order, single-child chains collapsed),
   each node holding its area, area-weighted centroid, bounding box and the
   clustered vector ``sum_i A_i E_i`` truncated to its ``node_terms`` largest
-  Haar coefficients (colourless: only ``R_d`` carries colour);
+  coefficients in the bake's wavelet basis (``bake.wavelet``: LeGall 5/3 by default,
+  Haar with ``--wavelet haar``; colourless: only ``R_d`` carries colour);
 * per vertex, a traversal that uses a node's cluster when the node is
   farther than its own box and subtends a solid angle ``A_node / d^2 <
   epsilon``, recurses otherwise, and sums single samples at the leaves:
@@ -15,7 +16,11 @@ Pass 1 (elsewhere) gives per-sample irradiance transport vectors ``E_i``.  Here:
 ``epsilon = 0`` opens every node: the exact sum over all samples.
 
 ``R_d`` enters as a table over ``t = sqrt(r / r_max)`` (linear interpolation),
-so any profile can be used; ``profile_table`` builds it.
+so any radial profile can be used (:func:`profile_lookup` builds it); the oriented
+profiles (``thin-*``) are evaluated per pair from both points' geometry instead.
+Samples within a few spacings of the vertex follow the near-field disk rule
+(:func:`near_field`, docs/design.md section 8).  :class:`Integrator` ties it together
+for the bake.
 """
 
 from __future__ import annotations
