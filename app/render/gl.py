@@ -170,11 +170,6 @@ class HeadlessRenderer:
         return self._ctx
 
     @property
-    def renderer_name(self) -> str:
-        """The GL renderer string, e.g. ``llvmpipe (LLVM 15.0.6, 256 bits)``."""
-        return str(self.ctx.info["GL_RENDERER"])
-
-    @property
     def max_samples(self) -> int:
         """Largest MSAA sample count the driver offers for colour targets."""
         return int(self.ctx.max_samples)
