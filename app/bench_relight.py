@@ -25,6 +25,12 @@ Reported (all wall clock on this machine, medians over ``--repeats``):
   stored transport with all 6144 lighting terms in float64: the run-time's own error
   (measured with the key lights off, since they replace the stored single scattering of
   a sun by exact terms; ``bench quality`` judges the whole against exact references).
+* ``layout`` (``--layout``, default the engine's) and ``layouts``: per run-time layout the
+  entries read, transport bytes per entry (codes, indices, per-block headers) and all
+  bytes per change (``app.bench_relight_modes.layout_figures``);
+  ``--compare-layout``: both layouts timed alternately in this process, their
+  speed-ups and product difference (``compare_layouts``); ``--viewer-loop``: the
+  viewer's relight worker driven through a drag and a release (``viewer_loop``).
 * ``compression_error``: the multiple-scattering products against
   :func:`translume.app.relight.reference_untruncated` on ``--reference N`` random vertices
   (default 1000; the bake's own hierarchy with no per-vertex truncation or
@@ -123,7 +129,9 @@ def cmd_bench_relight(ns) -> int:
     from translume.app.cli.common import material_from, params_from
     from translume.app.lighting import LightingSource, lighting_cube
     from translume.app.console import TerminalProgress
+    from translume.app.bench_relight_modes import compare_layouts, layout_figures, viewer_loop
     from translume.app.relight import RelightEngine, exact_radiance, load_transport, reference_untruncated
+    from translume.app.relight.layout import DEFAULT_LAYOUT
     from translume.assets.envmaps import load_environment
     from translume.bake.pipeline import bake
     from translume.cache.store import CacheStore
@@ -145,7 +153,8 @@ def cmd_bench_relight(ns) -> int:
     load_s = time.perf_counter() - t0
     src = LightingSource.from_environment(env, 32)
     # the paper's frame: multiple + single scattering (+ specular); the baseline is a separate mode
-    engine = RelightEngine(data, ns.light_terms, ns.weighted, groups=("multiple", "single"))
+    layout = getattr(ns, "layout", None) or DEFAULT_LAYOUT
+    engine = RelightEngine(data, ns.light_terms, ns.weighted, groups=("multiple", "single"), layout=layout)
     engine.set_environment(src, 0.5)  # compile / warm up
     comps = tuple(c for c in ("multiple", "single") if c in data.groups) + ("specular",)
     view_comps = tuple(c for c in comps if c != "baseline")
@@ -176,7 +185,7 @@ def cmd_bench_relight(ns) -> int:
     # the layout and the lighting truncation against the stored transport: key lights off
     # (they replace part of the stored single scattering by exact terms, app.keylight)
     plain = RelightEngine(data, ns.light_terms, ns.weighted, groups=("multiple", "single"), key_lights=False,
-                           nonnegative=False)
+                           nonnegative=False, layout=layout)
     plain.set_lighting(cube)
     got = plain.shade(eye, scatter).astype(np.float64)
     ref = exact_radiance(data, cube, eye, scatter)
@@ -192,7 +201,13 @@ def cmd_bench_relight(ns) -> int:
            "achieved_gb_s": round(achieved, 3), **{k: round(v, 3) for k, v in bw.items()},
            "ratio": round(achieved / bw["numba_threads_gb_s"], 3), "scipy_ms": round(scipy_ms, 3),
            "speedup_vs_scipy": round(scipy_ms / products_ms, 2), "error_vs_exact": err,
-           "machine": machine_info()}
+           "layout": layout, "layouts": layout_figures(data, engine, cube), "machine": machine_info()}
+    out["bytes_per_entry"] = out["layouts"][engine.layouts.get("multiple", layout)]["bytes_per_entry"]
+    if getattr(ns, "compare_layout", False):
+        out["compare_layout"] = compare_layouts(data, src, cube, ns.light_terms, ns.weighted, ns.repeats,
+                                                bw["numba_threads_gb_s"])
+    if getattr(ns, "viewer_loop", False):
+        out["viewer_loop"] = viewer_loop(data, ns.env, ns.light_terms, layout, ns.viewer_steps, mesh=ns.mesh)
     if ns.reference and "multiple" in data.groups:
         engine.set_lighting(cube)
         rng = np.random.default_rng(0)
@@ -214,6 +229,24 @@ def cmd_bench_relight(ns) -> int:
           f" -> {achieved:.2f} GB/s; bandwidth numpy {bw['numpy_sum_gb_s']:.2f}, threads "
           f"{bw['numba_threads_gb_s']:.2f} GB/s (ratio {out['ratio']:.2f})")
     print(f"  scipy.sparse CSR {scipy_ms:.2f} ms ({out['speedup_vs_scipy']:.1f}x slower)")
+    for lay, f in out["layouts"].items():
+        print(f"  layout {lay}{' (used)' if lay == layout else ''}: {f['entries']} entries, {f['bytes_per_entry']:.2f}"
+              f" bytes/entry (codes, indices, headers), {f['bytes'] / 1e6:.1f} MB per change "
+              f"(+ scales, products), stored {f['stored_bytes'] / 1e6:.1f} MB")
+    if "compare_layout" in out:
+        c = out["compare_layout"]
+        for lay in ("blocks", "compact"):
+            f = c[lay]
+            print(f"  {lay:8s} alternating: lighting change {f['relight_ms']:.2f} ms, products {f['products_ms']:.2f} ms,"
+                  f" kernels {f['kernel_ms']:.2f} ms, {f['achieved_gb_s']:.2f} GB/s (ratio {f['ratio']:.2f})")
+        print(f"  compact over blocks: lighting change {c['speedup_relight']:.2f}x, products {c['speedup_products']:.2f}x,"
+              f" kernels {c['speedup_kernel']:.2f}x; products differ by <= "
+              f"{max(c['max_rel_product_difference'].values()):.1e} (relative to the largest)")
+    if "viewer_loop" in out:
+        v = out["viewer_loop"]
+        print(f"  viewer loop: drag {v['drag_fps']:.1f} fps ({v['drag_frame_ms']:.1f} ms a frame, {v['coarse_frames']} of "
+              f"{v['steps']} coarse with {v['coarse_terms']} terms), full frame {v['full_frame_ms']:.1f} ms, "
+              f"refined {v['refine_ms_after_release']} ms after release")
     print(f"  run-time error vs exact path {100 * err:.3f}% (multiple + single, all lighting terms)")
     if "compression_error" in out:
         print(f"  compression error, multiple scattering vs untruncated transport "

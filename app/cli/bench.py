@@ -42,6 +42,13 @@ def _relight(bsub) -> None:
     p.add_argument("--repeats", type=int, default=20)
     p.add_argument("--reference", type=int, default=1000, metavar="N",
                    help="vertices for the compression error against the untruncated transport (0 skips it)")
+    p.add_argument("--layout", choices=("compact", "blocks"), default=None,
+                   help="run-time layout of the transport (default: the engine's)")
+    p.add_argument("--compare-layout", action="store_true",
+                   help="time the compact and the previous (blocks) layout alternately in this run")
+    p.add_argument("--viewer-loop", action="store_true",
+                   help="drive the viewer's relight worker through a drag and a release (no window)")
+    p.add_argument("--viewer-steps", type=int, default=40, metavar="N", help="drag steps of --viewer-loop")
     p.add_argument("--json", action="store_true")
 
 

@@ -23,8 +23,9 @@ import numpy as np
 from translume.app.keylight import key_light_terms, key_single_shade, split_key_lights, visibility_taps
 from translume.app.lighting import lighting_cube, lighting_vector, prefiltered_cube, top_terms_by_index
 from translume.app.positivity import project_nonnegative, vertex_areas
+from translume.app.relight.compact import relight_compact
 from translume.app.relight.kernels import _relight_kernel, _shade_kernel
-from translume.app.relight.layout import BLOCK, SIZE, TransportData, _check_components
+from translume.app.relight.layout import BLOCK, DEFAULT_LAYOUT, SIZE, TransportData, _check_components
 from translume.app.relight.view import SPECULAR_EXPONENT, SPECULAR_RESOLUTION, fresnel_table
 from translume.errors import TranslumeError
 
@@ -40,11 +41,20 @@ class RelightEngine:
     light_terms : lighting coefficients kept per lighting change (largest by
         sum over RGB of coeff^2, times the transport energy when ``weighted``,
         Ng et al. 2003); >= 6144 keeps them all.
+    layout : run-time layout of the transport ("compact", the default, or "blocks", the
+        previous one; layout.LAYOUTS), built on first use; groups without int8 codes run in blocks.
     """
 
     def __init__(self, data: TransportData, light_terms: int = 256, weighted: bool = False,
-                 groups: tuple[str, ...] | None = None, key_lights: bool = True, nonnegative: bool = True):
+                 groups: tuple[str, ...] | None = None, key_lights: bool = True, nonnegative: bool = True,
+                 layout: str = DEFAULT_LAYOUT):
         self.data = data
+        #: per group, the layout its products run in
+        self.layouts = {name: g.ensure(layout) for name, g in data.groups.items()}
+        self.layout = layout
+        #: lighting terms of the next lighting changes when set (progressive refinement:
+        #: :meth:`set_environment` with ``light_terms``), else ``light_terms``
+        self._terms_now: int | None = None
         #: take a sun out of the wavelet path of single scattering and the baseline and
         #: evaluate it exactly (app.keylight); needs data.has_key_lights
         self.key_lights = bool(key_lights)
@@ -118,12 +128,20 @@ class RelightEngine:
         self._spec_rot = np.eye(3)
         return self._relight(cube)
 
-    def set_environment(self, source, rotation_deg: float = 0.0) -> float:
+    def set_environment(self, source, rotation_deg: float = 0.0, light_terms: int | None = None) -> float:
         """Bin ``source`` (app.lighting.LightingSource) rotated by ``rotation_deg`` about +Y and relight.
 
         The specular prefilter is computed once per source in the source frame and
-        looked up along the back-rotated mirror direction.  Returns ms (binning included).
+        looked up along the back-rotated mirror direction.  ``light_terms``: keep this
+        many lighting terms for this change only (a coarse frame while the user drags;
+        ``stats["light_terms"]`` says what was kept).  Returns ms (binning included).
         """
+        if light_terms is not None:
+            self._terms_now = max(1, int(light_terms))
+            try:
+                return self.set_environment(source, rotation_deg)
+            finally:
+                self._terms_now = None
         from translume.app.lighting import rotation_y
 
         t0 = time.perf_counter()
@@ -155,7 +173,8 @@ class RelightEngine:
             bases = {self.data.groups[n].basis for n in self.active}
         for basis in sorted(bases):
             coeffs = lighting_vector(cube, basis)
-            idx = top_terms_by_index(coeffs, min(self._light_terms, SIZE), self._weights.get(basis))
+            terms = self._light_terms if self._terms_now is None else self._terms_now
+            idx = top_terms_by_index(coeffs, min(terms, SIZE), self._weights.get(basis))
             out[basis] = (idx, coeffs[idx].astype(np.float32))
         return out
 
@@ -174,12 +193,15 @@ class RelightEngine:
         nbytes = 0
         todo = [(name, g, self.products[name]) for name, g in d.groups.items() if name in self.active]
         for name, g, out in todo:
-            n, b = g.touched((sel_rem if name in keyed else sel)[g.basis][0])
+            n, b = g.touched((sel_rem if name in keyed else sel)[g.basis][0], self.layouts[name])
             touched += n
             nbytes += b + out.nbytes
         for name, g, out in todo:
             keep, lvals = (sel_rem if name in keyed else sel)[g.basis]
-            _relight_kernel(g.cell, g.col_ptr, g.local, g.bq, g.dq, g.scale, keep, lvals, g.chan, BLOCK, out)
+            if self.layouts[name] == "compact":
+                relight_compact(g.compact, g.scale, keep, lvals, out)
+            else:
+                _relight_kernel(g.cell, g.col_ptr, g.local, g.bq, g.dq, g.scale, keep, lvals, g.chan, BLOCK, out)
         self._keys = None
         if split:
             self._key_terms(split[1:], keyed)

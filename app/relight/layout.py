@@ -10,7 +10,11 @@ lighting coefficients, reading a 2-byte local vertex index and the int8 values
 (square-root code, decoded ``q |q|`` in the kernel); the per-vertex scales are
 applied once at the end.  Blocks are processed in
 parallel (numba ``prange``, :func:`translume.app.relight.kernels._relight_kernel`),
-each writing only its own vertices, so nothing races.
+each writing only its own vertices, so nothing races.  This is ``layout="blocks"``; the
+compact layout (``layout="compact"``, :mod:`translume.app.relight.compact`: 256-vertex blocks,
+one-byte local indices interleaved with the codes, runs in popularity order) is built
+from the same CSR on first use (:meth:`Group.ensure`); :data:`DEFAULT_LAYOUT` says which
+one engines use.
 
 :class:`TransportData` holds the groups with the mesh and the view-side data of a
 bake (phase tables, albedo, key-light inputs); :meth:`TransportData.from_dense`
@@ -25,6 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from translume.app.relight.compact import Compact, build_compact
 from translume.app.relight.kernels import _block_counts, _energy_kernel, _fill_blocks
 from translume.bake.haar import coarse_to_fine_index
 from translume.bake.wavelet import WAVELETS
@@ -39,6 +44,13 @@ DENSE_FRACTION = 0.25
 SIZE = 6144
 #: What the engine can shade (the three transport groups and the glossy specular).
 COMPONENTS: tuple[str, ...] = ("multiple", "single", "specular", "baseline")
+#: Run-time layouts: "blocks" (BLOCK vertices, CSC cells with 2-byte local indices and
+#: dense cells from DENSE_FRACTION, the layout of bake versions <= 10) and "compact"
+#: (:mod:`translume.app.relight.compact`: 256-vertex blocks, 1-byte indices interleaved with
+#: the codes, runs in popularity order); a group with float32 codes (dense data) has only blocks.
+LAYOUTS: tuple[str, ...] = ("compact", "blocks")
+#: The layout engines use unless told otherwise.
+DEFAULT_LAYOUT = "blocks"
 
 
 class TransportError(TranslumeError):
@@ -84,6 +96,27 @@ class Group:
     _dense_per: np.ndarray = field(repr=False, default=None)   # (6144,) dense cells per coefficient
     _sparse_per: np.ndarray = field(repr=False, default=None)  # (6144,) sparse entries per coefficient
     _chan: np.ndarray = field(repr=False, default=None)
+    #: the compact layout (:meth:`ensure`), built on first use
+    compact: Compact | None = field(repr=False, default=None)
+
+    def supports(self, layout: str) -> bool:
+        """Whether this group can run in ``layout`` (compact needs int8 codes)."""
+        return layout == "blocks" or (layout == "compact" and self.q.dtype == np.int8 and self.q.shape[1] <= 16)
+
+    def layout_for(self, layout: str) -> str:
+        """``layout`` if supported, else "blocks"."""
+        if layout not in LAYOUTS:
+            raise TranslumeError(f"unknown relight layout {layout!r}; choose from {', '.join(LAYOUTS)}")
+        return layout if self.supports(layout) else "blocks"
+
+    def ensure(self, layout: str) -> str:
+        """Build ``layout`` (if this group supports it and it is not built yet); returns the
+        layout the group runs in."""
+        lay = self.layout_for(layout)
+        if lay == "compact" and self.compact is None:
+            self.compact = build_compact(self.offsets, self.index, self.q, self.col_count, self.out_cols,
+                                         _block_counts)
+        return lay
 
     @property
     def nnz(self) -> int:
@@ -145,14 +178,28 @@ class Group:
     def factored(self) -> bool:
         return self.scale.shape[1] == 3 * self.q.shape[1]
 
-    def touched(self, keep: np.ndarray) -> tuple[int, int]:
-        """(stored entries, bytes read) of a lighting change keeping coefficients ``keep``."""
+    def touched(self, keep: np.ndarray, layout: str = "blocks") -> tuple[int, int]:
+        """(stored entries, bytes read) of a lighting change keeping coefficients ``keep``:
+        transport (codes, indices, headers) and the per-vertex scales; the products written
+        are the caller's (engine)."""
         n = int(self.col_count[keep].sum())
+        if self.layout_for(layout) == "compact":
+            self.ensure("compact")
+            c = self.compact
+            return n, int(c.slot_bytes[keep].sum()) + c.header_bytes(keep) + self.scale.nbytes
         nd = int(self._dense_per[keep].sum())
         ns = int(self._sparse_per[keep].sum())
         item = self.bq.dtype.itemsize * self.bq.shape[1]
         nbytes = ns * (2 + item) + nd * BLOCK * item + self.cell.shape[0] * len(keep) * 20 + self.scale.nbytes
         return n, nbytes
+
+    def stored_bytes(self, layout: str = "blocks") -> int:
+        """Transport bytes of the run-time layout (codes, indices, headers; no scales)."""
+        if self.layout_for(layout) == "compact":
+            self.ensure("compact")
+            c = self.compact
+            return int(c.stream.nbytes + c.off.nbytes + c.kind.nbytes)
+        return int(self.local.nbytes + self.bq.nbytes + self.dq.nbytes + self.col_ptr.nbytes + self.cell.nbytes)
 
 
 def _group(name: str, offsets, index, q, scale, size: int, out_cols: int, basis: str = "haar") -> Group:

@@ -39,6 +39,11 @@ class LatestWorker:
     fn(request) -> result; on_result(request, result) and on_error(request, exc)
     are called on the worker thread.  ``submitted``, ``done`` and ``dropped``
     count requests; ``busy`` is True while fn runs or a request waits.
+
+    Progressive refinement: when ``fn`` has ``refinement()`` (a request or None) and
+    ``refine_after_s``, and a result was coarse, the thread waits that long for a newer
+    request and, when none comes, runs ``fn(fn.refinement())`` like a submitted request
+    (counted in ``refined``); ``busy`` stays True while such a refinement is due.
     """
 
     def __init__(self, fn: Callable[[Any], Any], on_result: Callable[[Any, Any], None],
@@ -51,7 +56,7 @@ class LatestWorker:
         self._has_pending = False
         self._running = False
         self._stop = False
-        self.submitted = self.done = self.dropped = self.failed = 0
+        self.submitted = self.done = self.dropped = self.failed = self.refined = 0
         self._thread = threading.Thread(target=self._loop, name=name, daemon=True)
         self._thread.start()
 
@@ -64,16 +69,20 @@ class LatestWorker:
             self.submitted += 1
             self._cv.notify()
 
+    def _refine_due(self) -> bool:
+        due = getattr(self._fn, "refinement_due", None)
+        return bool(due()) if due is not None and not self._stop else False
+
     @property
     def busy(self) -> bool:
         with self._cv:
-            return self._running or self._has_pending
+            return self._running or self._has_pending or self._refine_due()
 
     def wait_idle(self, timeout: float | None = None) -> bool:
         """Block until nothing runs or waits (for tests and shutdown); False on timeout."""
         end = None if timeout is None else time.monotonic() + timeout
         with self._cv:
-            while self._running or self._has_pending:
+            while self._running or self._has_pending or self._refine_due():
                 left = None if end is None else end - time.monotonic()
                 if left is not None and left <= 0:
                     return False
@@ -92,11 +101,21 @@ class LatestWorker:
     def _loop(self) -> None:
         while True:
             with self._cv:
+                request = None
                 while not self._has_pending and not self._stop:
-                    self._cv.wait()
+                    if self._refine_due():  # a coarse frame is showing: refine unless a request comes
+                        self._cv.wait(float(getattr(self._fn, "refine_after_s", 0.05)))
+                        if not self._has_pending and not self._stop and self._refine_due():
+                            request = self._fn.refinement()
+                            if request is not None:
+                                self.refined += 1
+                                break
+                    else:
+                        self._cv.wait()
                 if self._stop:
                     return
-                request, self._pending, self._has_pending = self._pending, None, False
+                if request is None:
+                    request, self._pending, self._has_pending = self._pending, None, False
                 self._running = True
             try:
                 result = self._fn(request)
@@ -208,6 +227,7 @@ class RelightResult:
     env: str | None = None         # the environment actually used (the old one if the new one failed)
     env_error: str | None = None   # why settings.env could not be loaded (one line), else None
     auto_ev: float | None = None   # the automatic exposure this frame was coloured with (auto_exposure requests)
+    coarse: bool = False           # relit with RelightJob.COARSE_DIVISOR times fewer lighting terms (dragging)
 
 
 # ----------------------------------------------------------------------------- the two jobs
@@ -221,10 +241,28 @@ class RelightJob:
     remembered, so requests already queued with it fail at once instead of re-reading
     the file, while choosing the file again (a new env_choice) retries it.
     Without any previous environment the error is raised.
+
+    Progressive refinement (meshes of at least :attr:`PROGRESSIVE_VERTICES` vertices):
+    a rotation of the environment that comes within :attr:`DRAG_GAP_S` of the previous
+    lighting change is taken as a drag and relit with ``light_terms // COARSE_DIVISOR``
+    terms (the result says ``coarse``); when no request follows for
+    :attr:`refine_after_s`, the worker (``LatestWorker``) runs :meth:`refinement`, the
+    same request with all the terms.
     """
+
+    #: vertex count from which drags are relit coarse
+    PROGRESSIVE_VERTICES = 200_000
+    #: a rotation this soon (s) after the previous lighting change is a drag
+    DRAG_GAP_S = 0.25
+    #: lighting terms while dragging: light_terms // COARSE_DIVISOR (the top L/4)
+    COARSE_DIVISOR = 4
+    #: idle time (s) after a coarse frame before it is refined
+    refine_after_s = 0.03
 
     def __init__(self):
         self.env_spec = None
+        self._last_change = -1e9       # perf_counter of the previous lighting change
+        self._coarse_req: RelightRequest | None = None  # the request of the coarse frame showing, if any
         self.source = None
         self.sky = None
         self.sky_ev = None
@@ -233,6 +271,18 @@ class RelightJob:
         self.cube_id = None
         self.ground_key = None
         self.failed_env: tuple[str, int, str] | None = None  # (spec, env_choice, error line) of the last failure
+
+    def refinement_due(self) -> bool:
+        """Whether a coarse frame is showing (its refinement not run yet)."""
+        return self._coarse_req is not None
+
+    def refinement(self) -> RelightRequest | None:
+        """The request of the coarse frame showing, to be relit with all its terms (or None)."""
+        req, self._coarse_req = self._coarse_req, None
+        if req is not None:
+            self.light_key = None  # relight: the key is the same, the terms are not
+            self._last_change = -1e9
+        return req
 
     def __call__(self, req: RelightRequest) -> RelightResult:
         from translume.app.lighting import LightingSource
@@ -267,14 +317,24 @@ class RelightJob:
         if eng is not self.engine:
             self.engine, self.light_key = eng, None
         relight_ms = 0.0
+        coarse = False
         key = (self.env_spec, s.env_rotation_deg, s.light_terms)
+        self._coarse_req = None
         if key != self.light_key:
             ta = time.perf_counter()
             if eng.light_terms != s.light_terms:
                 eng.set_light_terms(s.light_terms, relight=False)  # set_environment below relights once
-            eng.set_environment(self.source, s.env_rotation_deg)
+            drag = (self.light_key is not None and key[0] == self.light_key[0] and key[2] == self.light_key[2]
+                    and ta - self._last_change < self.DRAG_GAP_S and len(ld.data.vertices) >= self.PROGRESSIVE_VERTICES
+                    and s.light_terms >= self.COARSE_DIVISOR)
+            if drag:
+                eng.set_environment(self.source, s.env_rotation_deg, light_terms=s.light_terms // self.COARSE_DIVISOR)
+                coarse = True
+            else:
+                eng.set_environment(self.source, s.env_rotation_deg)
             relight_ms = (time.perf_counter() - ta) * 1e3
             self.light_key = key
+            self._last_change = ta
         comps = sorted(s.components() & set(ld.data.available()))
         ta = time.perf_counter()
         if comps:
@@ -300,9 +360,11 @@ class RelightJob:
             ground_radiance = ld.ground.vertex_radiance(eng.cube)
             ground_colours = display_colours(ground_radiance, s.exposure_ev)
             self.ground_key = gkey
+        if coarse:
+            self._coarse_req = req
         return RelightResult(req.seq, ld, colours, radiance, sky, sky_colours, ground_colours, ground_radiance,
                              relight_ms, shade_ms, (time.perf_counter() - t0) * 1e3, s, req.eye,
-                             self.env_spec, env_error, auto_ev)
+                             self.env_spec, env_error, auto_ev, coarse)
 
 
 def load_for_view(settings, store, progress=None, visibility: str = "auto", seed: int = 0,
