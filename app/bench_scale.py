@@ -129,11 +129,24 @@ def child() -> None:
     from translume.bake.pipeline import BakeParams, bake
     from translume.cache.store import CacheStore
 
+    from translume.progress import NullProgress
+
+    class PeakByStage(NullProgress):
+        """The process's peak RSS so far at the end of each stage (which stage raised it)."""
+
+        def __init__(self):
+            self.peaks = {}
+
+        def finish(self, stage, seconds, reused):
+            self.peaks[stage] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
     mesh, material, cache, dask, memory, max_samples = sys.argv[1:7]
+    prog = PeakByStage()
     res = bake(mesh, get_material(material), BakeParams(max_samples=int(max_samples)), store=CacheStore(cache),
-               dask=dask or None, memory_limit=parse_memory(memory) if memory else None)
+               dask=dask or None, memory_limit=parse_memory(memory) if memory else None, progress=prog)
     rep = res.report()
     rep["peak_rss_self"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    rep["peak_rss_by_stage"] = prog.peaks
     rep.pop("mesh_notes", None)
     print(json.dumps(rep))
 
@@ -184,7 +197,8 @@ def bench_scale(sizes=DEFAULT_SIZES, material: str = "skin1", dask: str | None =
                 row = {"vertices": nv, "mode": mode or "single", "seconds": rep["seconds"],
                        "peak_rss": rep["peak_rss"], "peak_rss_tree": rep["peak_rss_tree"], "bytes": rep["bytes"],
                        "samples": rep["samples"], "chunks": rep.get("chunks"),
-                       "stages": {k: v.get("seconds") for k, v in rep["stages"].items()}, "report": rep}
+                       "stages": {k: v.get("seconds") for k, v in rep["stages"].items()},
+                       "peak_rss_by_stage": rep.get("peak_rss_by_stage"), "report": rep}
                 rows.append(row)
                 log(f"{nv:>9} vertices  {row['mode']:>8}  {row['seconds']:8.1f} s  peak RSS "
                     f"{row['peak_rss'] / 2**30:5.2f} GiB (tree {row['peak_rss_tree'] / 2**30:5.2f} GiB)  "

@@ -127,9 +127,13 @@ def _run_scale(ns) -> int:
     if not sizes or min(sizes) < 100:
         raise ValueError("--sizes needs vertex counts of at least 100")
     dask = None if ns.dask in ("", "none") else ns.dask
-    quiet = ns.json or getattr(ns, "quiet", False)
-    out = bench_scale(sizes, ns.material, dask, ns.memory_limit, ns.max_samples,
-                      log=(lambda s: None) if quiet else print)
+    import sys
+
+    def log(line: str) -> None:  # progress lines: stdout, or stderr under --json
+        if not getattr(ns, "quiet", False):
+            print(line, file=sys.stderr if ns.json else sys.stdout, flush=True)
+
+    out = bench_scale(sizes, ns.material, dask, ns.memory_limit, ns.max_samples, log=log)
     if ns.json:
         print(json.dumps(out))
     else:
