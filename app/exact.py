@@ -121,13 +121,6 @@ def _fresnel_t(eta: float, cos: np.ndarray) -> np.ndarray:
     return fresnel_transmittance(eta, np.clip(cos, 0.0, 1.0))
 
 
-def _refract(w, n, eta):
-    c = np.clip(np.sum(w * n, axis=-1, keepdims=True), 0.0, 1.0)
-    cos_t = np.sqrt(np.maximum(0.0, 1.0 - (1.0 - c * c) / (eta * eta)))
-    out = cos_t * n + (w - c * n) / eta
-    return out / np.linalg.norm(out, axis=-1, keepdims=True), cos_t[..., 0]
-
-
 def _hg(cos_theta, g):
     return (1.0 - g * g) / (4.0 * math.pi * (1.0 + g * g - 2.0 * g * cos_theta) ** 1.5)
 
@@ -135,6 +128,8 @@ def _hg(cos_theta, g):
 def exact_single(mesh, normals, thickness, material, cubes, eye, offset: float, shadows: bool = True,
                  progress=None) -> np.ndarray:
     """(S, V, 3) exact single-scattering radiance toward ``eye`` (module docstring)."""
+    from translume.bake.spherical import refract_directions
+
     c, flat, dirs, dw = _texels(cubes)
     r = c.shape[2]
     v = mesh.vertices_mm
@@ -155,8 +150,8 @@ def exact_single(mesh, normals, thickness, material, cubes, eye, offset: float, 
             continue
         vis = _visibility(mesh, v[lo:hi], n, r, offset, shadows).reshape(hi - lo, -1)
         cos_i = n @ dirs.T                                           # (n, T)
-        wi_in, cos_t = _refract(np.broadcast_to(dirs, (hi - lo,) + dirs.shape), n[:, None, :], eta)
-        wo_in, _ = _refract(wo, n, eta)
+        wi_in, cos_t = refract_directions(dirs[None, :, :], n[:, None, :], eta)   # (n, T, 3), (n, T)
+        wo_in, _ = refract_directions(wo, n, eta)
         phase = _hg(-np.einsum("ntk,nk->nt", wi_in, wo_in), g)      # scattering cosine -w_i . w_o
         weight = np.where(vis & (cos_i > 0), _fresnel_t(eta, cos_i) * dw * phase, 0.0)
         a = s_t[None, None, :] * (1.0 + 1.0 / np.maximum(cos_t, 1e-9))[..., None]   # (n, T, 3)

@@ -11,9 +11,9 @@ An optional alpha plane ``(H, W)`` in ``[0, 1]`` is the object's coverage.
   ``.exr`` linear float, ``.png`` / ``.jpg`` / ``.tif`` tone-mapped 8-bit.
 
 The files themselves are read and written by ``translume.assets.imageio`` (the one
-image IO module: EXR, HDR, PNG, JPEG, TIFF); its readers and writers are re-exported
-here for the callers that import them from this module. Failures a user can cause
-raise ``translume.errors.ImageError`` (a ``TranslumeError``) with a one-line message.
+image IO module: EXR, HDR, PNG, JPEG, TIFF): import readers and writers from there.
+Failures a user can cause raise ``translume.errors.ImageError`` (a ``TranslumeError``) with a
+one-line message.
 """
 
 from __future__ import annotations
@@ -23,8 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from translume.assets.imageio import (PNG_SIGNATURE, check_rgb, decode_image, decode_png, encode_png, read_exr,
-                                      read_image, read_png, write_exr, write_jpeg, write_png, write_tiff)
+from translume.assets.imageio import check_rgb, write_exr, write_jpeg, write_png, write_tiff
 from translume.errors import ImageError
 
 #: Output extensions save_image accepts, and what each holds.
@@ -143,7 +142,5 @@ def save_image(path: PathLike, linear_rgb: np.ndarray, exposure_ev: float = 0.0,
         write_tiff(path, rgb8, a8)
 
 
-__all__ = ["ALPHA_SUFFIXES", "IMAGE_SUFFIXES", "PNG_SIGNATURE", "alpha_to_uint8", "auto_exposure",
-           "check_image_path", "decode_image", "decode_png", "encode_png", "read_exr", "read_image", "read_png",
-           "save_image", "srgb_oetf", "tonemap", "unpremultiply", "write_exr", "write_jpeg", "write_png",
-           "write_tiff"]
+__all__ = ["ALPHA_SUFFIXES", "IMAGE_SUFFIXES", "alpha_to_uint8", "auto_exposure", "check_image_path", "save_image",
+           "srgb_oetf", "tonemap", "unpremultiply"]

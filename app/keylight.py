@@ -41,6 +41,7 @@ import numpy as np
 from numba import njit, prange
 
 from translume.bake.profiles import fresnel_reflectance_scalar
+from translume.bake.spherical import refract, refracted_cos
 
 #: Most key texels taken out of one lighting cube.
 MAX_KEYS = 8
@@ -98,19 +99,14 @@ def split_key_lights(cube: np.ndarray):
 
 
 def visibility_taps(directions: np.ndarray, resolution: int = 16):
-    """Bilinear taps of each direction in the packed visibility: (M, 4) bit indices, (M, 4) weights."""
-    from translume.bake.cubemap import direction_to_face_uv
+    """Bilinear taps (:func:`translume.bake.cubemap.bilinear_taps`) of directions ``(M, 3)`` in
+    the packed 6 x R x R visibility: (M, 4) int64 flat bit indices ``face R^2 + row R + col``
+    of the corners (r0, c0), (r0, c1), (r1, c0), (r1, c1) and (M, 4) float64 weights."""
+    from translume.bake.cubemap import bilinear_taps
 
-    d = np.asarray(directions, np.float64).reshape(-1, 3)
-    face, u, v = direction_to_face_uv(d)
-    r = resolution
-    x = np.clip((np.asarray(u) + 1.0) * 0.5 * r - 0.5, 0.0, r - 1.0)
-    y = np.clip((np.asarray(v) + 1.0) * 0.5 * r - 0.5, 0.0, r - 1.0)
-    c0 = np.minimum(np.floor(x).astype(np.int64), r - 1)
-    r0 = np.minimum(np.floor(y).astype(np.int64), r - 1)
-    c1, r1 = np.minimum(c0 + 1, r - 1), np.minimum(r0 + 1, r - 1)
-    fx, fy = x - c0, y - r0
-    base = np.asarray(face, np.int64) * r * r
+    r = int(resolution)
+    face, r0, c0, r1, c1, fx, fy = bilinear_taps(np.asarray(directions, np.float64).reshape(-1, 3), r)
+    base = face * r * r
     idx = np.stack([base + r0 * r + c0, base + r0 * r + c1, base + r1 * r + c0, base + r1 * r + c1], 1)
     w = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], 1)
     return idx, w
@@ -160,10 +156,8 @@ def key_light_terms(nrm, vis, thickness, dirs, dw, excess, taps, tapw, eta, sigm
                 for ch in range(3):
                     base_out[i, ch] += s * excess[k, ch]
             if do_single:
-                st2 = (1.0 - c * c) * inv_eta * inv_eta
-                ct = math.sqrt(max(1.0 - st2, 0.0))
-                tx, ty, tz = (wx - c * nx) * inv_eta + ct * nx, (wy - c * ny) * inv_eta + ct * ny, \
-                    (wz - c * nz) * inv_eta + ct * nz
+                ct = refracted_cos(c, inv_eta, 1.0)
+                tx, ty, tz = refract(wx, wy, wz, nx, ny, nz, c, ct, inv_eta)
                 ln = math.sqrt(tx * tx + ty * ty + tz * tz)
                 key_w[i, k, 0] = tx / ln
                 key_w[i, k, 1] = ty / ln
@@ -200,10 +194,8 @@ def key_single_shade(pos, nrm, eye, eta, g, key_a, key_w, out):
             continue
         c = min(c, 1.0)
         ft = _fresnel_t(eta, c)
-        st2 = (1.0 - c * c) * inv_eta * inv_eta
-        ct = math.sqrt(max(1.0 - st2, 0.0))
-        ox, oy, oz = (wx - c * nx) * inv_eta + ct * nx, (wy - c * ny) * inv_eta + ct * ny, \
-            (wz - c * nz) * inv_eta + ct * nz
+        ct = refracted_cos(c, inv_eta, 1.0)
+        ox, oy, oz = refract(wx, wy, wz, nx, ny, nz, c, ct, inv_eta)
         ln = math.sqrt(ox * ox + oy * oy + oz * oz)
         s0 = 0.0
         s1 = 0.0

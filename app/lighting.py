@@ -35,9 +35,9 @@ import numpy as np
 import numba
 from numba import njit, prange
 
-from translume.assets.envmaps import Environment, load_environment
+from translume.assets.envmaps import Environment, latlong_to_direction, load_environment
 from translume.bake import cubemap
-from translume.bake.spherical import face_coords, face_point, face_uv, latlong_to_direction, texel_index, top_k_select
+from translume.bake.spherical import face_coords, face_point, face_uv, texel_index, top_k_select
 
 _FACE_BASES = np.stack([cubemap.face_basis(f) for f in range(6)])
 #: Worst-case stretch of an angular footprint on a face plane (corner: sqrt(3 * 2)).

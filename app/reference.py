@@ -230,11 +230,12 @@ def _source_lookup(env):
         flat = data.reshape(-1, 3)
         res = data.shape[1]
         return lambda d: flat[direction_index(d, res)]
+    from translume.assets.envmaps import direction_to_latlong
+
     h, w = data.shape[:2]
 
     def lookup(d):
-        theta = np.arccos(np.clip(d[:, 1], -1.0, 1.0))
-        phi = np.arctan2(d[:, 0], -d[:, 2]) % (2.0 * np.pi)
+        theta, phi = direction_to_latlong(d)
         row = np.clip((theta / np.pi * h).astype(np.int64), 0, h - 1)
         col = np.clip((phi / (2.0 * np.pi) * w).astype(np.int64), 0, w - 1)
         return data[row, col]
@@ -245,6 +246,8 @@ def _source_lookup(env):
 def _cell_average(lookup, k: np.ndarray, c: np.ndarray, rows: int, width: int, s: int) -> np.ndarray:
     """Mean source radiance (n, 3) over the cells (row k, column c) of the Mitsuba grid: an
     s x s grid of sub-samples per cell, the sub-rows weighted by their solid angle (sin theta)."""
+    from translume.assets.envmaps import latlong_to_direction
+
     off = (np.arange(s) + 0.5) / s - 0.5
     out = np.empty((len(k), 3), np.float64)
     step = max(1, 2_000_000 // (s * s))
@@ -252,9 +255,8 @@ def _cell_average(lookup, k: np.ndarray, c: np.ndarray, rows: int, width: int, s
         kk, cc = k[i0:i0 + step], c[i0:i0 + step]
         v = np.clip((kk[:, None] + off[None, :]) / (rows - 1), 0.0, 1.0)          # (n, s) sub-rows
         phi = 2.0 * np.pi * (cc[:, None] + 0.5 + off[None, :]) / width             # (n, s) sub-columns
-        st, ct = np.sin(np.pi * v), np.cos(np.pi * v)
-        d = np.stack(np.broadcast_arrays(st[:, :, None] * np.sin(phi)[:, None, :], ct[:, :, None],
-                                         -st[:, :, None] * np.cos(phi)[:, None, :]), axis=-1)
+        st = np.sin(np.pi * v)
+        d = latlong_to_direction(np.pi * v[:, :, None], phi[:, None, :])          # (n, s, s, 3)
         vals = lookup(d.reshape(-1, 3)).reshape(len(kk), s, s, 3).astype(np.float64)
         wgt = np.maximum(st, 1e-12)[:, :, None, None]
         out[i0:i0 + step] = (vals * wgt).sum(axis=(1, 2)) / (s * wgt.sum(axis=1)[:, :, 0])
@@ -263,19 +265,17 @@ def _cell_average(lookup, k: np.ndarray, c: np.ndarray, rows: int, width: int, s
 
 def _grid_average(lookup, rows: int, width: int, s: int) -> np.ndarray:
     """:func:`_cell_average` of every cell of the (rows, width) grid, a band of rows at a time."""
+    from translume.assets.envmaps import latlong_to_direction
+
     off = (np.arange(s) + 0.5) / s - 0.5
     phi = 2.0 * np.pi * ((np.arange(width)[:, None] + 0.5 + off[None, :]) / width).reshape(-1)
-    sp, cp = np.sin(phi), np.cos(phi)
     out = np.empty((rows, width, 3), np.float64)
     band = max(1, 2_000_000 // (width * s * s))
     for k0 in range(0, rows, band):
         k = np.arange(k0, min(rows, k0 + band))
         v = np.clip((k[:, None] + off[None, :]) / (rows - 1), 0.0, 1.0).reshape(-1)
-        st, ct = np.sin(np.pi * v), np.cos(np.pi * v)
-        d = np.empty((len(v), len(phi), 3))
-        d[..., 0] = st[:, None] * sp[None, :]
-        d[..., 1] = ct[:, None]
-        d[..., 2] = -st[:, None] * cp[None, :]
+        st = np.sin(np.pi * v)
+        d = latlong_to_direction(np.pi * v[:, None], phi[None, :])                  # (v, phi, 3)
         vals = lookup(d.reshape(-1, 3)).reshape(len(k), s, width, s, 3).astype(np.float64)
         wgt = np.maximum(st.reshape(len(k), s), 1e-12)
         out[k] = np.einsum("kiwjc,ki->kwc", vals, wgt) / (s * wgt.sum(axis=1))[:, None, None]

@@ -284,13 +284,20 @@ def read_exr(path: str | Path, name: str | None = None) -> Environment:
     return _finish("equirect", np.stack(planes, axis=-1), name or Path(path).stem, str(path), [])
 
 
+def _writable(image: np.ndarray, path: str | Path, what: str) -> np.ndarray:
+    """The lat-long map ``image`` as :func:`_sanitize` leaves it, float32 (H, W, 3) radiance;
+    EnvMapError (naming ``what``, the writer) for any other shape."""
+    img, _ = _sanitize(image, str(path))
+    if img.ndim != 3 or img.shape[2] != 3:
+        raise EnvMapError(f"{path}: {what} needs (H, W, 3), got {img.shape}")
+    return img
+
+
 def write_exr(path: str | Path, image: np.ndarray, *, half: bool = False) -> None:
     """Write a lat-long map (H, W, 3) as an OpenEXR file (float or half), through
     :func:`translume.assets.imageio.write_exr`, after the checks every loaded map gets
     (NaN/inf refused, negative values clamped)."""
-    img, _ = _sanitize(image, str(path))
-    if img.ndim != 3 or img.shape[2] != 3:
-        raise EnvMapError(f"{path}: write_exr needs (H, W, 3), got {img.shape}")
+    img = _writable(image, path, "write_exr")
     with _as_envmap_error():
         imageio.write_exr(path, img, half=half)
 
@@ -305,21 +312,42 @@ def read_hdr(path: str | Path, name: str | None = None) -> Environment:
 def write_hdr(path: str | Path, image: np.ndarray, *, rle: bool = True) -> None:
     """Write a lat-long map (H, W, 3) as Radiance RGBE (:func:`translume.assets.imageio.write_hdr`),
     after the checks every loaded map gets."""
-    img, _ = _sanitize(image, str(path))
-    if img.ndim != 3 or img.shape[2] != 3:
-        raise EnvMapError(f"{path}: write_hdr needs (H, W, 3), got {img.shape}")
+    img = _writable(image, path, "write_hdr")
     with _as_envmap_error():
         imageio.write_hdr(path, img, rle=rle)
 
 
-# ----------------------------------------------------------- synthetic maps
+# ----------------------------------------------------------- lat-long mapping
+# The one home of the mapping (docs/design.md section 4): bake.spherical's users, the
+# lighting, the reference renderer and the viewer's sky import it from here.
+
+def latlong_to_direction(theta: np.ndarray, phi: np.ndarray) -> np.ndarray:
+    """Unit directions ``(..., 3)`` float64 of polar angles ``theta`` (from +Y, rad) and
+    azimuths ``phi`` (rad; broadcast together): ``(sin phi sin theta, cos theta,
+    -cos phi sin theta)``, Mitsuba 3's ``envmap`` with ``phi = 2 pi u``, ``theta = pi v``."""
+    st, ct = np.sin(theta), np.cos(theta)
+    sp, cp = np.sin(phi), np.cos(phi)
+    return np.stack(np.broadcast_arrays(sp * st, ct, -cp * st), axis=-1)
+
+
+def direction_to_latlong(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(theta in [0, pi], phi in [0, 2 pi)) in rad, each ``(...)`` float64, of unit directions
+    ``d (..., 3)``: the inverse of :func:`latlong_to_direction`."""
+    d = np.asarray(d, dtype=np.float64)
+    theta = np.arccos(np.clip(d[..., 1], -1.0, 1.0))
+    phi = np.mod(np.arctan2(d[..., 0], -d[..., 2]), 2.0 * np.pi)
+    return theta, phi
+
 
 def equirect_directions(height: int, width: int) -> np.ndarray:
-    """Unit centre direction of every lat-long pixel (the mapping of docs/design.md section 4): (H, W, 3) float64."""
+    """Unit centre direction of every lat-long pixel, ``u = (col + 0.5) / W``,
+    ``v = (row + 0.5) / H`` (:func:`latlong_to_direction`): (H, W, 3) float64."""
     theta = np.pi * (np.arange(height) + 0.5) / height
     phi = 2.0 * np.pi * (np.arange(width) + 0.5) / width
-    st, ct = np.sin(theta)[:, None], np.cos(theta)[:, None]
-    return np.stack(np.broadcast_arrays(np.sin(phi) * st, ct, -np.cos(phi) * st), axis=-1)
+    return latlong_to_direction(theta[:, None], phi[None, :])
+
+
+# ----------------------------------------------------------- synthetic maps
 
 
 def _discs(height: int, items: list[tuple[tuple[float, ...], tuple[float, ...], float]]) -> np.ndarray:

@@ -24,10 +24,10 @@ from functools import lru_cache
 
 import numpy as np
 
-from .spherical import FACE_TABLE, directions_face_uv, directions_index
+from .spherical import FACE_TABLE, directions_face_uv, directions_index, directions_taps
 
 FACE_NAMES: tuple[str, ...] = ("+X", "-X", "+Y", "-Y", "+Z", "-Z")
-__all__ = ["FACE_NAMES", "FACE_TABLE", "box_downsample", "direction_to_face_uv", "direction_to_index",
+__all__ = ["FACE_NAMES", "FACE_TABLE", "bilinear_taps", "box_downsample", "direction_to_face_uv", "direction_to_index",
            "direction_to_texel", "face_basis", "hemisphere_mask", "subtexel_directions", "texel_directions",
            "texel_solid_angles", "uv_to_direction"]
 
@@ -136,6 +136,23 @@ def direction_to_index(d: np.ndarray, resolution: int) -> np.ndarray:
     out = np.empty(len(flat), np.int64)
     directions_index(flat, int(resolution), out)
     return out.reshape(lead)
+
+
+def bilinear_taps(d: np.ndarray, resolution: int):
+    """Bilinear within-face taps of directions ``d (..., 3)`` (non-zero, any length) on
+    R x R faces (:func:`bake.spherical.bilinear_taps`): ``(face, r0, c0, r1, c1, fx, fy)``,
+    each ``(...)``; face, rows and columns int64, ``fx``, ``fy`` float64 in [0, 1] the
+    weights of column c1 and row r1.  Texel centres are the integer coordinates, clamped
+    to the border centres (no filtering across faces): at a texel centre ``fx = fy = 0``."""
+    flat, lead = _flat_directions(d)
+    m = len(flat)
+    face = np.empty(m, np.int64)
+    rows = np.empty((m, 2), np.int64)
+    cols = np.empty((m, 2), np.int64)
+    frac = np.empty((m, 2))
+    directions_taps(flat, int(resolution), face, rows, cols, frac)
+    return tuple(a.reshape(lead) for a in (face, rows[:, 0], cols[:, 0], rows[:, 1], cols[:, 1],
+                                           frac[:, 0], frac[:, 1]))
 
 
 def box_downsample(cube: np.ndarray, factor: int = 2) -> np.ndarray:

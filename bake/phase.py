@@ -66,7 +66,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from translume.bake.cubemap import direction_to_face_uv, texel_directions, texel_solid_angles
+from translume.bake.cubemap import bilinear_taps, texel_directions, texel_solid_angles
 
 _INV_4PI = 1.0 / (4.0 * math.pi)
 
@@ -161,22 +161,14 @@ def _readonly(a: np.ndarray) -> np.ndarray:
 
 
 def cube_table_lookup(table: np.ndarray, directions: np.ndarray) -> np.ndarray:
-    """Bilinear within-face lookup of ``table (K, 6, R, R)`` at ``directions (..., 3)`` -> (..., K)."""
+    """Bilinear within-face lookup of ``table (K, 6, R, R)`` at ``directions (..., 3)`` -> (..., K)
+    (the taps of :func:`bake.cubemap.bilinear_taps`; float64)."""
     d = np.asarray(directions, dtype=np.float64)
     if d.shape[-1] != 3:
         raise ValueError(f"directions must have shape (..., 3), got {d.shape}")
     lead = d.shape[:-1]
-    face, u, v = direction_to_face_uv(d.reshape(-1, 3))
-    r = table.shape[-1]
-    # Continuous texel coordinates: centre of (row, col) sits at (row, col) exactly.
-    x = np.clip((u + 1.0) * 0.5 * r - 0.5, 0.0, r - 1.0)
-    y = np.clip((v + 1.0) * 0.5 * r - 0.5, 0.0, r - 1.0)
-    c0 = np.minimum(np.floor(x).astype(np.int64), r - 1)
-    r0 = np.minimum(np.floor(y).astype(np.int64), r - 1)
-    c1 = np.minimum(c0 + 1, r - 1)
-    r1 = np.minimum(r0 + 1, r - 1)
-    fx = (x - c0)[:, None]
-    fy = (y - r0)[:, None]
+    face, r0, c0, r1, c1, fx, fy = bilinear_taps(d.reshape(-1, 3), table.shape[-1])
+    fx, fy = fx[:, None], fy[:, None]
     t = np.moveaxis(table, 0, -1)  # (6, R, R, K)
     out = ((1.0 - fy) * ((1.0 - fx) * t[face, r0, c0] + fx * t[face, r0, c1])
            + fy * ((1.0 - fx) * t[face, r1, c0] + fx * t[face, r1, c1]))

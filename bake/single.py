@@ -43,7 +43,8 @@ and ``L_1 = 0`` for ``n . w_o <= 0``.  ``w_o'`` is the refracted view direction 
 the medium, pointing toward the viewer (the direction the scattered light travels):
 exactly the ``w_o`` of :mod:`bake.phase`, so ``h_k(w_o')`` is
 ``PhaseFactors.view_weights(w_o')`` (bilinear, from the stored ``phase_view`` maps).
-:func:`refract` computes both ``w_j'`` and ``w_o'``; :func:`evaluate_single` is the
+:func:`bake.spherical.refract` computes both ``w_j'`` and ``w_o'`` (in the kernels; its numpy
+front is :func:`bake.spherical.refract_directions`); :func:`evaluate_single` is the
 reference implementation.  For ``g = 0`` there is one term, ``g_0 = h_0 = 1/sqrt(4 pi)``,
 and single scattering is view independent apart from ``F_t``.
 
@@ -70,24 +71,6 @@ BASIS_RESOLUTION = 32
 
 
 # ----------------------------------------------------------------------------- geometry
-def refract(w: np.ndarray, n: np.ndarray, eta: float) -> np.ndarray:
-    """Refracted direction of outside directions ``w`` (..., 3) at normals ``n`` (..., 3).
-
-    Both point away from the surface (``n . w > 0``); the result is the unit direction
-    inside a medium of relative index ``eta`` that continues (after refraction) toward
-    where ``w`` points: ``cos_t n + (w - (n . w) n) / eta`` with
-    ``cos_t = sqrt(1 - (1 - (n . w)^2) / eta^2)``.  Used for the light side (``w`` toward
-    the light) and the view side (``w`` toward the viewer).  ``n . w <= 0`` is clamped to
-    the horizon.
-    """
-    w = np.asarray(w, dtype=np.float64)
-    n = np.asarray(n, dtype=np.float64)
-    c = np.clip(np.sum(w * n, axis=-1, keepdims=True), 0.0, 1.0)
-    cos_t = np.sqrt(np.maximum(0.0, 1.0 - (1.0 - c * c) / (eta * eta)))
-    out = cos_t * n + (w - c * n) / eta
-    return out / np.linalg.norm(out, axis=-1, keepdims=True)
-
-
 def depth_samples(thickness_mm: np.ndarray, sigma_lum: float, n: int) -> tuple[np.ndarray, np.ndarray]:
     """The paper's deterministic importance samples of the depth integral.
 
@@ -104,18 +87,22 @@ def depth_samples(thickness_mm: np.ndarray, sigma_lum: float, n: int) -> tuple[n
 
 
 def vertex_thickness(vertices_mm: np.ndarray, triangles: np.ndarray, points: np.ndarray,
-                     normals: np.ndarray, offset: float, cap: float) -> np.ndarray:
+                     normals: np.ndarray, offset: float, cap: float,
+                     scene: EmbreeScene | None = None) -> np.ndarray:
     """Thickness d_m (mm) along ``-n``: distance from each point to the first surface hit.
 
-    Rays start at ``points - offset * normals`` (inside) and run along ``-normals``;
-    the result is ``offset + t_hit``, capped at ``cap`` (also used where nothing is hit,
-    e.g. open meshes).  Returns (N,) float32.
+    points, normals : (N, 3) mm and unit; offset, cap : mm.  Rays start at
+    ``points - offset * normals`` (inside) and run along ``-normals``; the result is
+    ``offset + t_hit``, capped at ``cap`` (also used where nothing is hit, e.g. open
+    meshes).  Returns (N,) float32.  ``scene`` (optional): an EmbreeScene of this mesh
+    already built (one per process in ``bake.chunks``), else one is built here.
     """
     p = np.asarray(points, dtype=np.float64)
     nrm = np.asarray(normals, dtype=np.float64)
     if len(p) == 0:
         return np.zeros(0, dtype=np.float32)
-    scene = EmbreeScene(vertices_mm, triangles, "single scattering")
+    if scene is None:
+        scene = EmbreeScene(vertices_mm, triangles, "single scattering")
     rays = np.empty((len(p), 6), dtype=np.float32)
     rays[:, :3] = p - offset * nrm
     rays[:, 3:] = -nrm
@@ -269,6 +256,7 @@ def evaluate_single(ss, view: np.ndarray, normals: np.ndarray, w_o: np.ndarray, 
     """
     from .phase import cube_table_lookup
     from .profiles import fresnel_transmittance
+    from .spherical import refract_directions
 
     dense = ss if isinstance(ss, np.ndarray) else ss.dense()
     nv, size, kc = dense.shape
@@ -280,7 +268,7 @@ def evaluate_single(ss, view: np.ndarray, normals: np.ndarray, w_o: np.ndarray, 
     nrm = np.asarray(normals, dtype=np.float64)
     wo = np.broadcast_to(np.asarray(w_o, dtype=np.float64), nrm.shape)
     cos_o = np.sum(wo * nrm, axis=-1)
-    h = cube_table_lookup(np.asarray(view, dtype=np.float64), refract(wo, nrm, eta))  # (V, K)
+    h = cube_table_lookup(np.asarray(view, dtype=np.float64), refract_directions(wo, nrm, eta)[0])  # (V, K)
     ft = np.where(cos_o > 0.0, fresnel_transmittance(eta, cos_o), 0.0)
     return ft[:, None] * np.einsum("vk,vkc->vc", h, prod)
 

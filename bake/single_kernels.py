@@ -21,11 +21,11 @@ import numba as nb
 import numpy as np
 
 from .profiles import fresnel_transmittance_scalar
-from .spherical import (FACE_TABLE, cube_lookup as _cube_lookup, fine_index, haar2d_inplace, refract, refracted_cos,
-                        top_k_select)
+from .spherical import FACE_TABLE, cube_lookup, fine_index, haar2d_inplace, refract, refracted_cos, top_k_select
 
-#: FACE_TABLE as an int64 array (6, 6): the ``face_table`` argument of :func:`single_kernel`
-#: (unused there now: the face table is :mod:`bake.spherical`'s branches).
+#: FACE_TABLE as an int64 array (6, 6): the ``face_table`` argument of :func:`single_kernel`, unused
+#: there (the face table is :mod:`bake.spherical`'s branches); kept only while ``bake.chunks``
+#: passes it (both go in one change with that module).
 FACE_TABLE_ARRAY = np.array(FACE_TABLE, dtype=np.int64)
 
 
@@ -68,12 +68,6 @@ def scatter_occlusions(mask, offsets, occluded, packed):
                 m += 1
 
 
-def cube_lookup(table, face_table, x, y, z, out):
-    """:func:`bake.spherical.cube_lookup` (``face_table`` is ignored: kept for callers that pass
-    :data:`FACE_TABLE_ARRAY`)."""
-    _cube_lookup(table, x, y, z, out)
-
-
 #: Nodes of the per-vertex depth-integral table over cos_t (linear interpolation).
 DEPTH_TABLE_NODES = 128
 #: The table is used only when every refracted cos_t is at least this (eta >= 1.155);
@@ -88,6 +82,7 @@ def single_kernel(vis_bits, normals, thickness, dirs, dw, face_table, light, eta
 
     vis_bits : (n, 6 R^2 / 8) uint8 packed visibility; normals : (n, 3) unit;
     thickness : (n,) d_m in mm; dirs : (6, R, R, 3) texel centres; dw : (6, R, R) sr;
+    face_table : ignored (:data:`FACE_TABLE_ARRAY`);
     light : (6, R, R, K) phase light factors g_k (K axis last); eta : relative index;
     sigma_s, sigma_t : (3,) mm^-1; sigma_lum : |sigma_t| (luminance, mm^-1);
     xi : (N,) deterministic sample positions in (0, 1);
@@ -170,7 +165,7 @@ def single_kernel(vis_bits, normals, thickness, dirs, dw, face_table, light, eta
                     if cos_i <= 0.0:
                         continue
                     bface[row, col, 0] = cos_i * dw[f, row, col]
-                    cos_t = refracted_cos(cos_i, inv_eta)
+                    cos_t = refracted_cos(cos_i, inv_eta, 1.0)
                     if cos_t <= 0.0:
                         continue
                     w0 = fresnel_transmittance_scalar(eta, cos_i) * dw[f, row, col]
@@ -189,7 +184,7 @@ def single_kernel(vis_bits, normals, thickness, dirs, dw, face_table, light, eta
                             dep[c] = acc * sigma_s[c] * w0
                     # refracted light direction (inside, pointing back toward the light)
                     rx, ry, rz = refract(dx, dy, dz, nx, ny, nz, cos_i, cos_t, inv_eta)
-                    _cube_lookup(light, rx, ry, rz, g)
+                    cube_lookup(light, rx, ry, rz, g)
                     for k in range(nk):
                         for c in range(3):
                             face[row, col, k * 3 + c] = g[k] * dep[c]

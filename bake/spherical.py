@@ -14,9 +14,11 @@ callers.  Conventions (documented in ``bake.cubemap`` and ``bake.haar``):
 * the orthonormal non-standard Haar pyramid of one face (``bake.haar``);
 * top-k: the k largest magnitudes, ties to the lower position, in ascending order;
 * Morton codes: 3 bits per level, x the most significant of each triple;
-* refraction into a medium of relative index ``eta`` (Snell, unpolarised);
-* the lat-long mapping of ``assets.envmaps``: +Y up,
-  ``d = (sin phi sin theta, cos theta, -cos phi sin theta)``.
+* refraction into a medium of relative index ``eta`` (Snell, unpolarised).
+
+The lat-long mapping of the environments is not here: it lives in
+``translume.assets.envmaps`` (:func:`~translume.assets.envmaps.latlong_to_direction`),
+which ``assets`` itself needs and cannot import from ``bake``.
 
 The helpers keep the floating-point type of their arguments (float32 in, float32
 arithmetic), so the float32 relight kernels and the float64 bake share them.  A kernel
@@ -167,6 +169,21 @@ def directions_face_uv(d, face, u, v):
     """:func:`face_uv` of directions ``d (M, 3)`` float64 into face (M,) int64, u, v (M,) float64."""
     for i in range(d.shape[0]):
         face[i], u[i], v[i], _ = face_uv(d[i, 0], d[i, 1], d[i, 2])
+
+
+@nb.njit(cache=True, error_model="numpy")
+def directions_taps(d, r, face, rows, cols, frac):
+    """:func:`face_uv` and :func:`bilinear_taps` of directions ``d (M, 3)`` float64 on R x R
+    faces: face (M,) int64, rows (M, 2) and cols (M, 2) int64 (r0, r1 and c0, c1),
+    frac (M, 2) float64 (fx, fy: the weights of column c1 and row r1)."""
+    size = float(r)
+    for i in range(d.shape[0]):
+        f, u, v, _ = face_uv(d[i, 0], d[i, 1], d[i, 2])
+        r0, c0, r1, c1, fx, fy = bilinear_taps(size, u, v, 1.0, 0.5)
+        face[i] = f
+        rows[i, 0], rows[i, 1] = r0, r1
+        cols[i, 0], cols[i, 1] = c0, c1
+        frac[i, 0], frac[i, 1] = fx, fy
 
 
 @nb.njit(cache=True, error_model="numpy")
@@ -323,6 +340,16 @@ def morton3(ix, iy, iz, bits):
 
 
 @nb.njit(cache=True)
+def morton_cells(q, bits):
+    """:func:`morton3` of integer cells ``q (N, 3)`` (columns x, y, z, each < 2^bits; only
+    their low ``bits`` bits count) -> (N,) int64."""
+    out = np.empty(q.shape[0], dtype=np.int64)
+    for i in range(q.shape[0]):
+        out[i] = morton3(q[i, 0], q[i, 1], q[i, 2], bits)
+    return out
+
+
+@nb.njit(cache=True)
 def morton_codes(p, lo, inv, bits):
     """Morton codes (N,) int64 of points ``p (N, 3)``: cell ``int((p - lo) inv)`` per axis,
     clamped to ``[0, 2^bits - 1]``; lo (3,), inv cells per unit length."""
@@ -340,10 +367,12 @@ def morton_codes(p, lo, inv, bits):
 # ----------------------------------------------------------------------------- refraction
 
 @nb.njit(cache=True, inline="always")
-def refracted_cos(cos_i, inv_eta):
+def refracted_cos(cos_i, inv_eta, one):
     """cos of the refracted angle for incidence cosine ``cos_i`` into relative index
-    1 / ``inv_eta``: ``sqrt(max(0, 1 - (1 - cos_i^2) / eta^2))`` (0 past the critical angle)."""
-    return math.sqrt(max(0.0, 1.0 - (1.0 - cos_i * cos_i) * inv_eta * inv_eta))
+    1 / ``inv_eta``: ``sqrt(max(0, 1 - (1 - cos_i^2) / eta^2))`` (0 past the critical angle).
+    ``one`` (1) in the working float type, a literal constant (1.0, or a float32 global) so
+    that float32 kernels stay in float32 (as :func:`bilinear_taps`' constants)."""
+    return math.sqrt(max(one - one, one - (one - cos_i * cos_i) * inv_eta * inv_eta))
 
 
 @nb.njit(cache=True, inline="always")
@@ -356,21 +385,35 @@ def refract(dx, dy, dz, nx, ny, nz, cos_i, cos_t, inv_eta):
             cos_t * nz + (dz - cos_i * nz) * inv_eta)
 
 
-# ----------------------------------------------------------------------------- lat-long
+@nb.njit(cache=True, error_model="numpy")
+def _refract_rows(w, n, inv_eta, out, cos_t):
+    """:func:`refract` of rows ``w (M, 3)`` at normals ``n (M, 3)`` (float64), the incidence
+    cosine clamped to [0, 1], into out (M, 3) normalised and cos_t (M,)."""
+    for i in range(w.shape[0]):
+        c = min(max(w[i, 0] * n[i, 0] + w[i, 1] * n[i, 1] + w[i, 2] * n[i, 2], 0.0), 1.0)
+        ct = refracted_cos(c, inv_eta, 1.0)
+        x, y, z = refract(w[i, 0], w[i, 1], w[i, 2], n[i, 0], n[i, 1], n[i, 2], c, ct, inv_eta)
+        s = 1.0 / math.sqrt(x * x + y * y + z * z)
+        out[i, 0], out[i, 1], out[i, 2] = x * s, y * s, z * s
+        cos_t[i] = ct
 
-def latlong_to_direction(theta: np.ndarray, phi: np.ndarray) -> np.ndarray:
-    """Unit directions ``(..., 3)`` float64 of polar angles ``theta`` (from +Y, rad) and
-    azimuths ``phi`` (rad; broadcast together): ``(sin phi sin theta, cos theta,
-    -cos phi sin theta)``."""
-    st, ct = np.sin(theta), np.cos(theta)
-    sp, cp = np.sin(phi), np.cos(phi)
-    return np.stack(np.broadcast_arrays(sp * st, ct, -cp * st), axis=-1)
 
+def refract_directions(w: np.ndarray, n: np.ndarray, eta: float) -> tuple[np.ndarray, np.ndarray]:
+    """numpy front of :func:`refract`: outside directions ``w (..., 3)`` at unit normals
+    ``n (..., 3)`` (broadcast together; both away from the surface, ``n . w <= 0`` is clamped
+    to the horizon) into a medium of relative index ``eta``.
 
-def direction_to_latlong(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(theta in [0, pi], phi in [0, 2 pi)) of unit directions ``(..., 3)``: the inverse of
-    :func:`latlong_to_direction`."""
-    d = np.asarray(d, dtype=np.float64)
-    theta = np.arccos(np.clip(d[..., 1], -1.0, 1.0))
-    phi = np.mod(np.arctan2(d[..., 0], -d[..., 2]), 2.0 * np.pi)
-    return theta, phi
+    Returns (unit refracted directions (..., 3) float64, inside the medium and continuing
+    toward where ``w`` points; cos_t (...) = :func:`refracted_cos`, dimensionless).  Used
+    for the light side (``w`` toward the light) and the view side (``w`` toward the viewer).
+    """
+    w, n = np.broadcast_arrays(np.asarray(w, np.float64), np.asarray(n, np.float64))
+    if w.shape[-1:] != (3,):
+        raise ValueError(f"directions must have shape (..., 3), got {w.shape}")
+    lead = w.shape[:-1]
+    wf = np.ascontiguousarray(w.reshape(-1, 3))
+    nf = np.ascontiguousarray(n.reshape(-1, 3))
+    out = np.empty_like(wf)
+    cos_t = np.empty(len(wf))
+    _refract_rows(wf, nf, 1.0 / float(eta), out, cos_t)
+    return out.reshape(lead + (3,)), cos_t.reshape(lead)

@@ -94,9 +94,10 @@ def _compress(vis, normals, dirs, dw, eta, use_fresnel, terms, qm, dither, dithe
 
 
 def compress_visibility(vis: np.ndarray, normals: np.ndarray, eta: float, terms: int, bits: int,
-                        rng: np.random.Generator | None, wavelet: str = "haar"):
+                        rng: np.random.Generator | None, wavelet: str):
     """Visibility (n, 6, R, R) bool + unit normals (n, 3) -> colourless SparseVectors of E
-    in the ``wavelet`` basis (bake.wavelet)."""
+    in the ``wavelet`` basis (bake.wavelet: "haar" or "cdf53"; no default, the caller passes
+    ``BakeParams.wavelet``)."""
     r = vis.shape[-1]
     n = len(vis)
     size = 6 * r * r

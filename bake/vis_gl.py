@@ -37,6 +37,7 @@ from typing import Callable
 import numpy as np
 
 from translume.bake.cubemap import _hemisphere_mask, face_basis, hemisphere_mask, texel_directions
+from translume.bake.spherical import morton_cells
 from translume.errors import BackendError
 from translume.shaders import load_program_source
 
@@ -146,15 +147,6 @@ def _atlas_layout(n_tiles: int, resolution: int, max_side: int) -> tuple[int, in
     return cols, rows
 
 
-def _spread_bits(x: np.ndarray) -> np.ndarray:
-    """Insert two zero bits between the low 10 bits of ``x`` (uint64), for Morton codes."""
-    x = x & 0x3FF
-    x = (x | (x << 16)) & 0x30000FF
-    x = (x | (x << 8)) & 0x300F00F
-    x = (x | (x << 4)) & 0x30C30C3
-    return (x | (x << 2)) & 0x9249249
-
-
 def _cluster_triangles(v: np.ndarray, t: np.ndarray, size: int):
     """Sort triangles in Morton order of their centroids and cut runs of ``size``.
 
@@ -169,8 +161,8 @@ def _cluster_triangles(v: np.ndarray, t: np.ndarray, size: int):
     p = v[t]  # (F, 3, 3)
     cen = p.mean(axis=1)
     lo, hi = v.min(axis=0), v.max(axis=0)
-    q = ((cen - lo) / np.maximum(hi - lo, 1e-300) * 1023.0).astype(np.uint64)
-    code = _spread_bits(q[:, 0]) | (_spread_bits(q[:, 1]) << 1) | (_spread_bits(q[:, 2]) << 2)
+    q = ((cen - lo) / np.maximum(hi - lo, 1e-300) * 1023.0).astype(np.int64)  # 10-bit cells
+    code = morton_cells(np.ascontiguousarray(q[:, ::-1]), 10)  # z the most significant of each triple
     order = np.argsort(code, kind="stable")
     t_sorted, p = t[order], p[order]
     starts = np.arange(0, len(t) + size, size).clip(max=len(t))

@@ -110,7 +110,7 @@ def test_crafted_transport_entry_is_flagged_then_rebuilt_by_render(name, teapot_
     reports = [ln for ln in proc.stderr.splitlines() if "is unusable" in ln]
     assert len(reports) == 1 and f"invalid content: {name}" in reports[0], proc.stderr
     assert reports[0].startswith("translume: warning: cache entry transport/")
-    from translume.app.imageio import read_exr
+    from translume.assets.imageio import read_exr
 
     pixels = read_exr(image)
     assert pixels.shape == (32, 32, 3) and np.isfinite(pixels).all() and pixels.max() > 0

@@ -118,7 +118,7 @@ def test_difference_image_colours():
 
 def test_cli_json_png_and_mask(tmp_path, capsys):
     from translume.app.cli import main
-    from translume.app.imageio import read_png, write_exr
+    from translume.assets.imageio import read_png, write_exr
     from translume.app.reference import write_mask
 
     b = _image().astype(np.float32)
@@ -151,7 +151,7 @@ def test_cli_json_png_and_mask(tmp_path, capsys):
 ])
 def test_cli_bad_input_one_line_exit_2(tmp_path, capsys, monkeypatch, args, msg):
     from translume.app.cli import main
-    from translume.app.imageio import write_exr
+    from translume.assets.imageio import write_exr
 
     monkeypatch.chdir(tmp_path)
     write_exr("a.exr", _image().astype(np.float32))

@@ -76,3 +76,27 @@ def test_subtexel_directions_lie_in_their_parent_texel():
         c /= np.linalg.norm(c, axis=1, keepdims=True)
         assert np.abs(c - texel_directions(r).reshape(-1, 3)).max() < 5e-3  # gnomonic distortion only
         assert len(np.unique(sub.reshape(-1, 3).round(12), axis=0)) == 4 * 6 * r * r
+
+
+def test_bilinear_taps_at_centres_between_them_and_at_the_border():
+    from translume.bake.cubemap import bilinear_taps
+
+    r = 8
+    d = texel_directions(r)
+    face, r0, c0, r1, c1, fx, fy = bilinear_taps(d, r)
+    assert face.shape == (6, r, r)
+    rows, cols = np.meshgrid(np.arange(r), np.arange(r), indexing="ij")
+    np.testing.assert_array_equal(face, np.arange(6)[:, None, None] + 0 * rows)
+    np.testing.assert_array_equal(r0, np.broadcast_to(rows, (6, r, r)))
+    np.testing.assert_array_equal(c0, np.broadcast_to(cols, (6, r, r)))
+    np.testing.assert_array_equal(r1, np.minimum(r0 + 1, r - 1))
+    np.testing.assert_array_equal(c1, np.minimum(c0 + 1, r - 1))
+    np.testing.assert_allclose(fx, 0.0, atol=1e-12)  # exact centres (up to the rounding of u)
+    np.testing.assert_allclose(fy, 0.0, atol=1e-12)
+    # on +Z (sc = x, tc = -y) half-way between the centres of (row 2, col 3) and (row 3, col 4)
+    u, v = (4.0 / r) * 2 - 1, (3.0 / r) * 2 - 1
+    face, r0, c0, r1, c1, fx, fy = bilinear_taps(np.array([u, -v, 1.0]), r)
+    assert (int(face), int(r0), int(c0), int(r1), int(c1)) == (4, 2, 3, 3, 4)
+    assert float(fx) == pytest.approx(0.5) and float(fy) == pytest.approx(0.5)
+    face, r0, c0, r1, c1, fx, fy = bilinear_taps(np.array([[1.0, -0.999, 0.999]]), r)  # +X corner: clamped
+    assert (face[0], r0[0], c0[0], r1[0], c1[0]) == (0, r - 1, 0, r - 1, 1) and fy[0] == 0.0

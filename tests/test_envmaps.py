@@ -299,6 +299,19 @@ def test_registry_names_and_synthetic_maps():
     np.testing.assert_array_equal(np.unique(sun.data), np.float32([em.SUN_GROUND, em.SUN_SKY, em.SUN_RADIANCE]))
 
 
+def test_latlong_mapping():
+    np.testing.assert_allclose(em.latlong_to_direction(np.array([0.0, np.pi / 2, np.pi / 2]),
+                                                       np.array([0.0, 0.0, np.pi / 2])),
+                               [[0, 1, 0], [0, 0, -1], [1, 0, 0]], atol=1e-15)  # +Y up, phi = 0 at -Z
+    rng = np.random.default_rng(7)
+    theta, phi = rng.uniform(0.01, np.pi - 0.01, 100), rng.uniform(0, 2 * np.pi, 100)
+    d = em.latlong_to_direction(theta, phi)
+    np.testing.assert_allclose(np.linalg.norm(d, axis=-1), 1.0, atol=1e-15)
+    t2, p2 = em.direction_to_latlong(d)
+    np.testing.assert_allclose(t2, theta, atol=1e-12)
+    np.testing.assert_allclose(p2, phi, atol=1e-12)
+
+
 def test_equirect_directions_follow_the_mitsuba_formula():
     d = em.equirect_directions(4, 8)
     row, col = 1, 3

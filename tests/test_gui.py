@@ -240,7 +240,8 @@ def test_posting_progress():
 # ----------------------------------------------------------------------------- environment drawing
 
 def test_latlong_mapping_round_trip():
-    from translume.app.viewer.sky import direction_to_latlong, latlong_directions
+    from translume.app.viewer.sky import latlong_directions
+    from translume.assets.envmaps import direction_to_latlong
 
     d = latlong_directions(8, 16)
     assert np.allclose(np.linalg.norm(d, axis=-1), 1.0)
@@ -432,7 +433,7 @@ def session(xvfb, tmp_path_factory):
 
 
 def _img(path):
-    from translume.app.imageio import read_png
+    from translume.assets.imageio import read_png
 
     return read_png(path).astype(np.float64)
 

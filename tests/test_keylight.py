@@ -60,7 +60,8 @@ def test_key_terms_match_a_numpy_evaluation_of_the_same_formulas():
     """Baseline products and single-scattering light side from key_light_terms against numpy,
     on random normals, random visibility bits, random thickness."""
     from translume.bake.profiles import fresnel_transmittance
-    from translume.bake.single import refract, unpack_visibility
+    from translume.bake.single import unpack_visibility
+    from translume.bake.spherical import refract_directions
 
     rng = np.random.default_rng(5)
     nv = 200
@@ -86,7 +87,7 @@ def test_key_terms_match_a_numpy_evaluation_of_the_same_formulas():
     want_base = np.einsum("vm,mc->vc", np.where(lit, v * cos, 0.0) * dw, excess)
     np.testing.assert_allclose(base, want_base, rtol=1e-5, atol=1e-6)
     for m in range(3):  # (unlit vertices give junk below the horizon: masked out)
-        wi = refract(np.broadcast_to(dirs[m], n.shape), n, eta)
+        wi = refract_directions(dirs[m], n, eta)[0]
         cos_t = np.sum(wi * n, axis=1)
         a = s_t[None, :] * (1.0 + 1.0 / np.where(lit[:, m], cos_t, 1.0))[:, None]
         depth = -np.expm1(-a * thick[:, None]) / a

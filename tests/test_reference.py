@@ -254,7 +254,7 @@ def test_markers_light_the_object_from_the_same_side_in_render_and_reference(tmp
 
     require_gl()
     from translume.app.cli import main
-    from translume.app.imageio import read_exr
+    from translume.assets.imageio import read_exr
     from translume.app.reference import read_mask
 
     common = ["sphere", "--sigma-s", "1", "1", "1", "--sigma-a", "0.05", "0.05", "0.05", "--eta", "1.0", "--env", "markers",
@@ -344,7 +344,7 @@ def test_the_real_probe_of_scalar_rgb_works(mi):
 
 def test_cli_writes_image_mask_and_json(tmp_path, capsys, mi):
     from translume.app.cli import main
-    from translume.app.imageio import read_exr, read_png
+    from translume.assets.imageio import read_exr, read_png
     from translume.app.reference import read_mask
 
     out, mask = tmp_path / "ref.exr", tmp_path / "mask.png"

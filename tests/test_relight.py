@@ -6,12 +6,13 @@ import numpy as np
 import pytest
 
 from translume.app.lighting import LightingSource, lighting_cube, rotation_y
-from translume.app.relight import RelightEngine, TransportData, exact_radiance, load_transport, refract_view
+from translume.app.relight import RelightEngine, TransportData, exact_radiance, load_transport
 from translume.assets.envmaps import MARKERS, Environment, equirect_directions, load_environment, make_markers
 from translume.bake.cubemap import texel_directions, texel_solid_angles
 from translume.bake.haar import haar_cube
 from translume.bake.phase import factor_phase
 from translume.bake.profiles import fresnel_transmittance
+from translume.bake.spherical import refract_directions
 from translume.bake.transport import decode, pack_sparse, top_k
 from translume.bake.wavelet import transport_coefficients
 
@@ -72,7 +73,7 @@ def test_exact_path_equals_texel_basis_sum(wavelet):
     np.testing.assert_allclose(exact_radiance(data, cube, eye, ("baseline",)), want_bl, rtol=1e-10)
     K = data.K
     prod = np.einsum("vfijkc,fijc->vkc", ss_tex.reshape(len(w), 6, R, R, K, 3), cube)
-    h = factor_phase(0.5, K, 16).view_weights(refract_view(data.normals, w, 1.3))
+    h = factor_phase(0.5, K, 16).view_weights(refract_directions(w, data.normals, 1.3)[0])
     np.testing.assert_allclose(exact_radiance(data, cube, eye, ("single",)),
                                ft[:, None] * np.einsum("vk,vkc->vc", h, prod), rtol=1e-6, atol=1e-12)  # h_k stored as float32
 
@@ -464,8 +465,8 @@ def test_engine_on_a_real_bake_matches_the_bake_side_reference_evaluations(small
 
 def test_float32_face_lookup_matches_the_cubemap_face_table():
     """The shade kernel's branch-coded float32 face lookup == bake.cubemap (ties: lower axis wins)."""
-    from translume.app.relight.kernels import _face_uv32
     from translume.bake.cubemap import direction_to_face_uv
+    from translume.bake.spherical import face_uv
 
     rng = np.random.default_rng(11)
     d = rng.normal(size=(3000, 3))
@@ -473,7 +474,7 @@ def test_float32_face_lookup_matches_the_cubemap_face_table():
                      [0, -1, 0], [-2, 2, 1], [0.5, 0.2, -0.5]], np.float64)
     d = np.concatenate([d, ties, -ties]).astype(np.float32)
     face, u, v = direction_to_face_uv(d.astype(np.float64))
-    got = np.array([_face_uv32(*row) for row in d], np.float64)
+    got = np.array([face_uv(*row)[:3] for row in d], np.float64)
     np.testing.assert_array_equal(got[:, 0], face)
     np.testing.assert_allclose(got[:, 1], u, atol=1e-6)
     np.testing.assert_allclose(got[:, 2], v, atol=1e-6)

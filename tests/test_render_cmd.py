@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from translume.app.cli import main
-from translume.app.imageio import read_exr, read_png
+from translume.assets.imageio import read_exr, read_png
 from tests.conftest import require_gl
 
 FAST = ["--max-samples", "1500", "--size", "96", "72", "--samples", "1"]

@@ -144,7 +144,7 @@ def test_missing_scene_file_and_bad_save_target(tmp_path, capsys):
 
 def test_scene_file_renders_the_same_image_as_the_flags(tmp_path, capsys):
     require_gl()
-    from translume.app.imageio import read_exr
+    from translume.assets.imageio import read_exr
 
     cache = ["--cache-dir", str(tmp_path / "cache"), "-q"]
     a, b = tmp_path / "flags.exr", tmp_path / "scene.exr"

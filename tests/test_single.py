@@ -19,9 +19,10 @@ from translume.bake.haar import coarse_to_fine_index, haar_cube
 from translume.material import LUMINANCE, Material
 from translume.bake.phase import factor_phase, henyey_greenstein, reconstruction_errors
 from translume.bake.profiles import fresnel_transmittance
-from translume.bake.single import (depth_samples, evaluate_baseline, evaluate_single, refract,
-                         single_transport, unpack_visibility, vertex_thickness, vertex_visibility)
-from translume.bake.single_kernels import FACE_TABLE_ARRAY, cube_lookup, single_kernel, top_k_select
+from translume.bake.single import (depth_samples, evaluate_baseline, evaluate_single, single_transport,
+                                   unpack_visibility, vertex_thickness, vertex_visibility)
+from translume.bake.single_kernels import FACE_TABLE_ARRAY, single_kernel
+from translume.bake.spherical import cube_lookup, refract_directions, top_k_select
 from translume.bake.transport import SparseVectors
 from tests.meshgen import box_mesh
 
@@ -109,10 +110,10 @@ def test_refract_obeys_snell():
     w = random_unit(rng, 200)
     w = np.where((np.sum(w * n, 1) < 0)[:, None], -w, w)
     for eta in (1.0, 1.3, 1.5):
-        t = refract(w, n, eta)
+        t = refract_directions(w, n, eta)[0]
         np.testing.assert_allclose(np.linalg.norm(t, axis=1), 1, atol=1e-12)
         np.testing.assert_allclose(t, snell(w, n, eta), atol=1e-9)
-    np.testing.assert_allclose(refract(w, n, 1.0), w, atol=1e-12)
+    np.testing.assert_allclose(refract_directions(w, n, 1.0)[0], w, atol=1e-12)
 
 
 def test_depth_samples_exact_for_the_sampling_density():
@@ -186,7 +187,7 @@ def test_cube_lookup_matches_phase_lookup():
     d = np.concatenate([random_unit(rng, 300), texel_directions(R).reshape(-1, 3)[::7],
                         np.eye(3), -np.eye(3), [[1, 1, 0], [0, 1, 1], [1, 1, 1]]])
     out = np.empty(6)
-    got = np.array([(cube_lookup(table, FACE_TABLE_ARRAY, *x, out), out.copy())[1] for x in d])
+    got = np.array([(cube_lookup(table, *x, out), out.copy())[1] for x in d])
     np.testing.assert_allclose(got, f.light_weights(d), rtol=1e-12, atol=1e-15)
 
 

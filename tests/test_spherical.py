@@ -151,24 +151,29 @@ def test_refraction_obeys_snell():
         cos_i = float(n @ d)
         if cos_i <= 0:
             d, cos_i = -d, -cos_i
-        cos_t = sp.refracted_cos(cos_i, 1 / eta)
+        cos_t = sp.refracted_cos(cos_i, 1 / eta, 1.0)
         t = np.array(sp.refract(*d, *n, cos_i, cos_t, 1 / eta))
         assert np.linalg.norm(t) == pytest.approx(1.0, abs=1e-12)
         assert t @ n == pytest.approx(cos_t, abs=1e-12)
         sin_i = np.linalg.norm(np.cross(d, n))
         assert np.linalg.norm(np.cross(t, n)) == pytest.approx(sin_i / eta, abs=1e-12)  # Snell
         assert np.dot(np.cross(n, d), t) == pytest.approx(0.0, abs=1e-12)  # in the plane of incidence
-    assert sp.refracted_cos(0.0, 1.0 / 0.8) == 0.0  # past the critical angle (eta < 1)
+    assert sp.refracted_cos(0.0, 1.0 / 0.8, 1.0) == 0.0  # past the critical angle (eta < 1)
 
 
-def test_latlong_mapping():
-    np.testing.assert_allclose(sp.latlong_to_direction(np.array([0.0, np.pi / 2, np.pi / 2]),
-                                                       np.array([0.0, 0.0, np.pi / 2])),
-                               [[0, 1, 0], [0, 0, -1], [1, 0, 0]], atol=1e-15)  # +Y up, phi = 0 at -Z
-    rng = np.random.default_rng(7)
-    theta, phi = rng.uniform(0.01, np.pi - 0.01, 100), rng.uniform(0, 2 * np.pi, 100)
-    d = sp.latlong_to_direction(theta, phi)
-    np.testing.assert_allclose(np.linalg.norm(d, axis=-1), 1.0, atol=1e-15)
-    t2, p2 = sp.direction_to_latlong(d)
-    np.testing.assert_allclose(t2, theta, atol=1e-12)
-    np.testing.assert_allclose(p2, phi, atol=1e-12)
+def test_refract_directions_is_the_kernel_refraction():
+    rng = np.random.default_rng(8)
+    n, w = random_unit(rng, 300).reshape(2, 150, 3)
+    w = np.where((np.sum(w * n, 1) < 0)[:, None], -w, w)
+    for eta in (1.0, 1.3, 0.8):
+        t, cos_t = sp.refract_directions(w, n, eta)
+        for i in range(0, 150, 7):
+            c = float(w[i] @ n[i])
+            ct = sp.refracted_cos(c, 1 / eta, 1.0)
+            want = np.array(sp.refract(*w[i], *n[i], c, ct, 1 / eta))
+            np.testing.assert_allclose(t[i], want / np.linalg.norm(want), atol=1e-15)
+            assert cos_t[i] == pytest.approx(ct, abs=1e-15)
+        np.testing.assert_allclose(np.linalg.norm(t, axis=-1), 1.0, atol=1e-15)
+    t, cos_t = sp.refract_directions(w[:3], n[0], 1.3)  # broadcast: one normal
+    assert t.shape == (3, 3) and cos_t.shape == (3,)
+    np.testing.assert_allclose(sp.refract_directions(w, n, 1.0)[0], w, atol=1e-12)

@@ -5,7 +5,7 @@ toward the eye, ``n`` the unit vertex normal, ``c = max(n . w_o, 0)``):
 
 * multiple  ``L_d = (1/pi) F_t(eta, c) <T_d[v, :, ch], L_ch>``
 * single    ``L_1 = F_t(eta, c) sum_k h_k(w_o') <T_k[v, :, ch], L_ch>`` with
-  ``w_o'`` the refracted view direction (:func:`refract_view`)
+  ``w_o'`` the refracted view direction (:func:`translume.bake.spherical.refract`)
 * baseline  ``L_0 = albedo_ch / pi <B[v, :], L_ch>`` (shadowed diffuse PRT, no
   scattering; the paper's Table 1 baseline)
 * specular  ``F_r(eta, c) S(r)``, ``r = 2 c n - w_o`` the mirror direction and
@@ -33,7 +33,7 @@ Modules, by layer:
 * :mod:`.kernels`: the numba kernels (layout, lighting change, view change);
 * :mod:`.layout`: :class:`Group` and :class:`TransportData`, the blocked layout;
 * :mod:`.load`: :func:`load_transport`, a bake's cache entries -> TransportData;
-* :mod:`.view`: the Fresnel and multiple-scattering view tables, :func:`refract_view`;
+* :mod:`.view`: the Fresnel and multiple-scattering view tables;
 * :mod:`.engine`: :class:`RelightEngine`;
 * :mod:`.reference`: :func:`exact_radiance` and the bake re-runs
   (:func:`reference_untruncated`, :func:`bake_inputs`).
@@ -42,7 +42,7 @@ Modules, by layer:
 from translume.app.relight.layout import (BLOCK, COMPONENTS, DENSE_FRACTION, SIZE, Group, TransportData,
                                           TransportError)
 from translume.app.relight.view import (FRESNEL_TABLE_SIZE, MULTIPLE_VIEW_SIZE, SPECULAR_EXPONENT,
-                                        SPECULAR_RESOLUTION, fresnel_table, multiple_view_table, refract_view)
+                                        SPECULAR_RESOLUTION, fresnel_table, multiple_view_table)
 from translume.app.relight.load import load_transport
 from translume.app.relight.engine import KEYED_GROUPS, NONNEGATIVE_GROUPS, RelightEngine
 from translume.app.relight.reference import bake_inputs, exact_radiance, reference_untruncated
@@ -50,4 +50,4 @@ from translume.app.relight.reference import bake_inputs, exact_radiance, referen
 __all__ = ["BLOCK", "COMPONENTS", "DENSE_FRACTION", "FRESNEL_TABLE_SIZE", "Group", "KEYED_GROUPS",
            "MULTIPLE_VIEW_SIZE", "NONNEGATIVE_GROUPS", "RelightEngine", "SIZE", "SPECULAR_EXPONENT",
            "SPECULAR_RESOLUTION", "TransportData", "TransportError", "bake_inputs", "exact_radiance",
-           "fresnel_table", "load_transport", "multiple_view_table", "reference_untruncated", "refract_view"]
+           "fresnel_table", "load_transport", "multiple_view_table", "reference_untruncated"]

@@ -27,7 +27,7 @@ from numba import njit, prange
 
 import translume.bake  # noqa: F401  (before the kernels: numba's cache folder, bake.kernel_cache_dir)
 from translume.bake.profiles import fresnel_reflectance_scalar
-from translume.bake.spherical import bilinear_taps, face_uv
+from translume.bake.spherical import bilinear_taps, face_uv, refract, refracted_cos
 
 
 # ----------------------------------------------------------------------------- layout
@@ -254,14 +254,6 @@ _F2 = np.float32(2.0)
 
 
 @njit(cache=True, inline="always", error_model="numpy", fastmath=True)
-def _face_uv32(x, y, z):
-    """float32 major-axis face and (u, v) of a direction: :func:`translume.bake.spherical.face_uv`
-    (float32 in, float32 out) without |ma|."""
-    face, u, v, _ = face_uv(x, y, z)
-    return face, u, v
-
-
-@njit(cache=True, inline="always", error_model="numpy", fastmath=True)
 def _tap_last(table, face, r0, c0, r1, c1, fx, fy, k):
     """Bilinear tap of a channel-last table (6, R, R, C) (the C values of a texel are
     contiguous); float32 in, float32 out for float32 tables and weights."""
@@ -292,7 +284,6 @@ def _shade_kernel(pos, nrm, eye, eta, ms, ss, view, bl, albedo, spec, spec_rot, 
     rsf = np.float32(spec.shape[1])
     inv_pi = np.float32(1.0 / math.pi)
     inv_eta = _F1 / eta
-    inv_eta2 = inv_eta * inv_eta
     nf = fresnel.shape[0] - 1
     nff = np.float32(nf)
     f_mul, f_sin, f_spec, f_base = flags[0] != 0, flags[1] != 0, flags[2] != 0, flags[3] != 0
@@ -335,11 +326,10 @@ def _shade_kernel(pos, nrm, eye, eta, ms, ss, view, bl, albedo, spec, spec_rot, 
                 r1 += s * ms[i, 1] * msview[0, 1]
                 r2 += s * ms[i, 2] * msview[0, 2]
         if f_sin and ft > _F0:
-            # refracted view direction (toward the viewer, inside): t / eta + n sqrt(1 - |t|^2 / eta^2)
-            tx, ty, tz = wx - c * nx, wy - c * ny, wz - c * nz
-            st2 = (tx * tx + ty * ty + tz * tz) * inv_eta2
-            cn = np.sqrt(max(_F1 - st2, _F0))
-            face, u, v = _face_uv32(tx * inv_eta + cn * nx, ty * inv_eta + cn * ny, tz * inv_eta + cn * nz)
+            # refracted view direction (toward the viewer, inside): cos_t n + (w_o - c n) / eta
+            cn = refracted_cos(c, inv_eta, _F1)
+            ox, oy, oz = refract(wx, wy, wz, nx, ny, nz, c, cn, inv_eta)
+            face, u, v, _ = face_uv(ox, oy, oz)
             p0, q0, p1, q1, fx, fy = bilinear_taps(rvf, u, v, _F1, _FH)
             s0 = _F0
             s1 = _F0
@@ -364,7 +354,7 @@ def _shade_kernel(pos, nrm, eye, eta, ms, ss, view, bl, albedo, spec, spec_rot, 
             qx = spec_rot[0, 0] * mx + spec_rot[0, 1] * my + spec_rot[0, 2] * mz
             qy = spec_rot[1, 0] * mx + spec_rot[1, 1] * my + spec_rot[1, 2] * mz
             qz = spec_rot[2, 0] * mx + spec_rot[2, 1] * my + spec_rot[2, 2] * mz
-            face, u, v = _face_uv32(qx, qy, qz)
+            face, u, v, _ = face_uv(qx, qy, qz)
             p0, q0, p1, q1, fx, fy = bilinear_taps(rsf, u, v, _F1, _FH)
             r0 += fr * _tap_last(spec, face, p0, q0, p1, q1, fx, fy, 0)
             r1 += fr * _tap_last(spec, face, p0, q0, p1, q1, fx, fy, 1)

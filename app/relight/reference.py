@@ -18,7 +18,8 @@ import numpy as np
 
 from translume.app.lighting import lighting_vector, prefiltered_cube
 from translume.app.relight.layout import TransportData, TransportError, _check_components
-from translume.app.relight.view import SPECULAR_EXPONENT, SPECULAR_RESOLUTION, refract_view
+from translume.app.relight.view import SPECULAR_EXPONENT, SPECULAR_RESOLUTION
+from translume.bake.spherical import refract_directions
 from translume.bake.profiles import fresnel_reflectance
 
 
@@ -66,7 +67,7 @@ def exact_radiance(data: TransportData, cube: np.ndarray, eye, components=("mult
         out += ft[:, None] / np.pi * _exact_products(data, "multiple", cube64)
     if "single" in comps:
         prod = _exact_products(data, "single", cube64).reshape(len(p), data.K, 3)
-        h = _lookup(data.phase_view, refract_view(n, w, data.eta))  # (V, K)
+        h = _lookup(data.phase_view, refract_directions(w, n, data.eta)[0])  # (V, K)
         out += ft[:, None] * np.einsum("vk,vkc->vc", h, prod)
     if "baseline" in comps:
         albedo = data.albedo if data.albedo is not None else np.ones(3)

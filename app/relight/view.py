@@ -5,8 +5,6 @@
 * :func:`multiple_view_table`: the per-channel factor of the multiple-scattering
   term that takes its first order out (the "thin-*" profiles add single scattering
   without counting it twice);
-* :func:`refract_view`: the refracted view direction inside the medium (single
-  scattering's phase lookup);
 * the glossy specular's prefilter constants (:data:`SPECULAR_EXPONENT`,
   :data:`SPECULAR_RESOLUTION`).
 """
@@ -66,18 +64,3 @@ def fresnel_table(eta: float, size: int = FRESNEL_TABLE_SIZE) -> np.ndarray:
     if eta < 1.0:
         return np.zeros(0, np.float64)
     return np.ascontiguousarray(fresnel_reflectance(float(eta), np.arange(size + 1) / size), np.float64)
-
-
-def refract_view(normals: np.ndarray, w_o: np.ndarray, eta: float) -> np.ndarray:
-    """Refracted view direction inside the medium, pointing toward the viewer (phase.py convention).
-
-    normals, w_o : (..., 3) unit (w_o from the surface toward the eye).  With
-    ``c = max(n . w_o, 0)`` and tangential part ``t = w_o - c n``:
-    ``w_o' = t / eta + n sqrt(1 - |t|^2 / eta^2)`` (Snell; unit length).
-    """
-    n = np.asarray(normals, np.float64)
-    w = np.asarray(w_o, np.float64)
-    c = np.maximum(np.sum(n * w, axis=-1, keepdims=True), 0.0)
-    t = w - c * n
-    st2 = np.sum(t * t, axis=-1, keepdims=True) / (eta * eta)
-    return t / eta + n * np.sqrt(np.maximum(1.0 - st2, 0.0))

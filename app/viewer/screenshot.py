@@ -56,7 +56,7 @@ def write_screenshot(png: Path, rgb: np.ndarray, res, camera, settings) -> tuple
     Returns (png or None, exr or None, errors): a file is None where writing it failed, and
     every failure is one line in ``errors`` (never a traceback).
     """
-    from translume.app.imageio import write_png
+    from translume.assets.imageio import write_png
 
     errors = []
     written = png
@@ -82,7 +82,7 @@ def write_linear_exr(path: Path, res, camera, settings) -> None:
     ``res``: workers.RelightResult (object radiance (V, 3); the ground is ``render``'s, drawn for this camera);
     ``settings``: the viewer's Settings (environment, rotation, ground on/off).
     """
-    from translume.app.imageio import write_exr
+    from translume.assets.imageio import write_exr
     from translume.app.lighting import LightingSource, rotation_y
     from translume.app.render.gl import HeadlessRenderer
     from translume.assets.envmaps import load_environment

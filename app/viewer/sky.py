@@ -5,9 +5,9 @@
   window rotates this mesh with the same matrix as the lighting
   (``app.lighting.rotation_y``: light from ``d`` comes from ``R @ d``; the vertex
   of direction ``d`` is moved to ``R @ d``), with :func:`transform`.
-* :func:`latlong_directions`, :func:`direction_to_latlong`, :func:`bin_latlong`,
-  :func:`grid_triangles` - the lat-long grid, its inverse mapping, power-conserving
-  binning of environment samples onto it, and its triangles.
+* :func:`latlong_directions`, :func:`bin_latlong`, :func:`grid_triangles` - the
+  lat-long grid, power-conserving binning of environment samples onto it, and its
+  triangles (the mapping and its inverse are :mod:`translume.assets.envmaps`').
 * :func:`display_colours` - linear radiance -> float32 colours in [0, 1] that
   Open3D shows unchanged (post-processing off): ``app.imageio.tonemap / 255``.
 
@@ -22,25 +22,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from translume.assets.envmaps import direction_to_latlong, latlong_to_direction
+
 #: Lat-long rows / columns of the background sphere (vertex grid (rows+1) x (cols+1)).
 SKY_ROWS, SKY_COLS = 96, 192
 
 
 def latlong_directions(rows: int, cols: int) -> np.ndarray:
-    """Unit directions (rows+1, cols+1, 3) of the grid theta = pi i/rows, phi = 2 pi j/cols."""
+    """Unit directions (rows+1, cols+1, 3) float64 of the vertex grid theta = pi i/rows,
+    phi = 2 pi j/cols (:func:`translume.assets.envmaps.latlong_to_direction`)."""
     theta = np.pi * np.arange(rows + 1) / rows
     phi = 2.0 * np.pi * np.arange(cols + 1) / cols
-    st, ct = np.sin(theta)[:, None], np.cos(theta)[:, None]
-    sp, cp = np.sin(phi)[None, :], np.cos(phi)[None, :]
-    return np.stack(np.broadcast_arrays(sp * st, ct, -cp * st), axis=-1)
-
-
-def direction_to_latlong(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(theta, phi) in [0, pi] x [0, 2 pi) of unit directions (..., 3) (inverse of the mapping)."""
-    d = np.asarray(d, dtype=np.float64)
-    theta = np.arccos(np.clip(d[..., 1], -1.0, 1.0))
-    phi = np.mod(np.arctan2(d[..., 0], -d[..., 2]), 2.0 * np.pi)
-    return theta, phi
+    return latlong_to_direction(theta[:, None], phi[None, :])
 
 
 def bin_latlong(directions: np.ndarray, solid_angles: np.ndarray, radiance: np.ndarray,
@@ -144,5 +137,5 @@ def transform(rotation: np.ndarray, translation=(0.0, 0.0, 0.0), scale: float = 
     return m
 
 
-__all__ = ["SKY_COLS", "SKY_ROWS", "SkySphere", "bin_latlong", "direction_to_latlong", "display_colours",
+__all__ = ["SKY_COLS", "SKY_ROWS", "SkySphere", "bin_latlong", "display_colours",
            "grid_triangles", "latlong_directions", "sky_sphere", "transform"]
