@@ -159,7 +159,7 @@ def test_one_cli_module_per_command_and_every_leaf_has_its_func():
     from translume.app.cli import COMMAND_MODULES, build_parser
 
     sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
-    assert set(sub.choices) == set(COMMAND_MODULES)
+    assert {name.replace("-", "_") for name in sub.choices} == set(COMMAND_MODULES)  # bake-many: bake_many.py
     for name in COMMAND_MODULES:
         assert (APP / "cli" / f"{name}.py").is_file(), name
 

@@ -133,7 +133,7 @@ def test_hierarchy_selection_keeps_the_largest_unique_coefficients():
     acc[100 * nc:100 * nc + nc] = acc[101 * nc:101 * nc + nc] = 5.0  # an exact tie
     out_idx = np.zeros(k, np.int32)
     out_val = np.zeros((k, nc), np.float32)
-    n = _select_dense(acc, nc, k, out_idx, out_val, np.zeros(size), np.zeros(size, np.int64))
+    n = _select_dense(acc, nc, k, out_idx, out_val, np.zeros(size))
     mags = (acc.reshape(size, nc) ** 2).sum(1)
     want = np.sort(np.argsort(-mags, kind="stable")[:k])
     assert n == k
