@@ -336,7 +336,7 @@ def vertex_chunk(job: VertexJob, span: tuple[int, int]):
     """(thickness seconds, visibility seconds, thickness (n,) float32, vis16 (n, 192), rays)."""
     import time
 
-    from .single import vertex_visibility
+    from .single import vertex_thickness, vertex_visibility
 
     from .single import SINGLE_RESOLUTION
 
@@ -348,11 +348,7 @@ def vertex_chunk(job: VertexJob, span: tuple[int, int]):
         return 0.0, 0.0, np.zeros(0, np.float32), np.zeros((0, 192), np.uint8), 0
     # vertex_thickness and vertex_visibility's Embree path, on this process's one scene
     scene = embree_scene(job.vertices_mm, job.triangles)
-    rays = np.empty((len(p), 6), dtype=np.float32)
-    rays[:, :3] = p - job.offset * n
-    rays[:, 3:] = -n
-    t = scene.hit_distance(rays).astype(np.float64)
-    thick = np.minimum(np.where(np.isfinite(t), t + job.offset, job.cap), job.cap).astype(np.float32)
+    thick = vertex_thickness(job.vertices_mm, job.triangles, p, n, job.offset, job.cap, scene=scene)
     t1 = time.perf_counter()
     if job.shadows and job.backend == "embree":
         vis16, nr = scene.hemisphere_visibility(p + job.offset * n, n, SINGLE_RESOLUTION, packed=True)
@@ -393,7 +389,7 @@ class SingleJob:
 def _single_parts(job: SingleJob, vis16: np.ndarray, thickness: np.ndarray, lo: int, hi: int):
     """single_kernel over the SINGLE_PART parts of vertices lo:hi (lo a multiple of the part)."""
     from .single import SINGLE_RESOLUTION, single_coefficients, texel_directions, texel_solid_angles
-    from .single_kernels import DEPTH_TABLE_NODES, FACE_TABLE_ARRAY, single_kernel
+    from .single_kernels import DEPTH_TABLE_NODES, single_kernel
 
     r = SINGLE_RESOLUTION
     m = job.material
@@ -406,7 +402,7 @@ def _single_parts(job: SingleJob, vis16: np.ndarray, thickness: np.ndarray, lo: 
         b = min(hi - lo, a + SINGLE_PART)
         part = (lo + a) // SINGLE_PART
         out = single_kernel(np.ascontiguousarray(vis16[a:b]), nrm[a:b], dmm[a:b], texel_directions(r),
-                            texel_solid_angles(r), FACE_TABLE_ARRAY, light, float(m.eta), sigma_s, sigma_t,
+                            texel_solid_angles(r), light, float(m.eta), sigma_s, sigma_t,
                             sigma_lum, xi, int(job.terms), int(job.bl_terms), int(job.basis_resolution),
                             DEPTH_TABLE_NODES)
         yield (None if job.seed is None else int(job.seed) * 7919 + 2 * part), out

@@ -197,7 +197,7 @@ def single_transport(vis16: np.ndarray, normals: np.ndarray, thickness: np.ndarr
     ``bake.single_kernels.DEPTH_TABLE_NODES``; 0 evaluates the N-sample sum at every texel).
     ``advance(k)`` (optional) is called after every chunk of k vertices.
     """
-    from .single_kernels import DEPTH_TABLE_NODES, FACE_TABLE_ARRAY, single_kernel
+    from .single_kernels import DEPTH_TABLE_NODES, single_kernel
     from .transport import concat_sparse, factor_colour, pack_factored
     from .transport_kernels import pack_sparse_parallel
 
@@ -220,7 +220,7 @@ def single_transport(vis16: np.ndarray, normals: np.ndarray, thickness: np.ndarr
             hi = min(n, lo + chunk)
             out = single_kernel(
                 np.ascontiguousarray(vis16[lo:hi]), nrm[lo:hi], dmm[lo:hi], texel_directions(r),
-                texel_solid_angles(r), FACE_TABLE_ARRAY, light, float(material.eta), sigma_s, sigma_t,
+                texel_solid_angles(r), light, float(material.eta), sigma_s, sigma_t,
                 sigma_lum, xi, int(terms), int(bl_terms), fine,
                 DEPTH_TABLE_NODES if table_nodes is None else int(table_nodes))
             yield hi - lo, (None if seed is None else int(seed) * 7919 + 2 * part), out

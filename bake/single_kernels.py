@@ -21,12 +21,7 @@ import numba as nb
 import numpy as np
 
 from .profiles import fresnel_transmittance_scalar
-from .spherical import FACE_TABLE, cube_lookup, fine_index, haar2d_inplace, refract, refracted_cos, top_k_select
-
-#: FACE_TABLE as an int64 array (6, 6): the ``face_table`` argument of :func:`single_kernel`, unused
-#: there (the face table is :mod:`bake.spherical`'s branches); kept only while ``bake.chunks``
-#: passes it (both go in one change with that module).
-FACE_TABLE_ARRAY = np.array(FACE_TABLE, dtype=np.int64)
+from .spherical import cube_lookup, fine_index, haar2d_inplace, refract, refracted_cos, top_k_select
 
 
 @nb.njit(parallel=True, cache=True)
@@ -76,13 +71,12 @@ TABLE_MIN_COS = 0.5
 
 
 @nb.njit(parallel=True, cache=True, error_model="numpy")
-def single_kernel(vis_bits, normals, thickness, dirs, dw, face_table, light, eta, sigma_s, sigma_t,
+def single_kernel(vis_bits, normals, thickness, dirs, dw, light, eta, sigma_s, sigma_t,
                   sigma_lum, xi, terms, bl_terms, fine_res, table_nodes):
     """Single-scattering transport and baseline vectors of n vertices.
 
     vis_bits : (n, 6 R^2 / 8) uint8 packed visibility; normals : (n, 3) unit;
     thickness : (n,) d_m in mm; dirs : (6, R, R, 3) texel centres; dw : (6, R, R) sr;
-    face_table : ignored (:data:`FACE_TABLE_ARRAY`);
     light : (6, R, R, K) phase light factors g_k (K axis last); eta : relative index;
     sigma_s, sigma_t : (3,) mm^-1; sigma_lum : |sigma_t| (luminance, mm^-1);
     xi : (N,) deterministic sample positions in (0, 1);

@@ -21,7 +21,7 @@ from translume.bake.phase import factor_phase, henyey_greenstein, reconstruction
 from translume.bake.profiles import fresnel_transmittance
 from translume.bake.single import (depth_samples, evaluate_baseline, evaluate_single, single_transport,
                                    unpack_visibility, vertex_thickness, vertex_visibility)
-from translume.bake.single_kernels import FACE_TABLE_ARRAY, single_kernel
+from translume.bake.single_kernels import single_kernel
 from translume.bake.spherical import cube_lookup, refract_directions, top_k_select
 from translume.bake.transport import SparseVectors
 from tests.meshgen import box_mesh
@@ -85,7 +85,7 @@ def run_kernel(vis, normals, thick, mat, factors, N, terms=1536, bl_terms=1536, 
     light = np.ascontiguousarray(np.moveaxis(factors.light, 0, -1))
     cnt, idx, val, bcnt, bidx, bval = single_kernel(
         packed, np.ascontiguousarray(normals, float), np.asarray(thick, float), texel_directions(R),
-        texel_solid_angles(R), FACE_TABLE_ARRAY, light, mat.eta, sig_s, sig_t, float(LUMINANCE @ sig_t),
+        texel_solid_angles(R), light, mat.eta, sig_s, sig_t, float(LUMINANCE @ sig_t),
         xi, terms, bl_terms, 32, table_nodes)
     dense = np.zeros((len(normals), 6144, val.shape[2]))
     bdense = np.zeros((len(normals), 6144))
