@@ -19,9 +19,10 @@ is ``stream[off[b, s]:off[b, s + 1]]``) and ``kind`` (nb, 6144) uint8 (1 dense).
 A lighting change reads, per block, the runs of the kept slots in increasing slot
 order (a forward stream with skips) and accumulates into two block accumulators that
 stay in L1: the sparse one vertex-major with rows padded to 4 or 8 lanes (the record is
-read as a whole 4- or 8-byte vector, the lanes past the codes land in padding), the
-dense one column-major (one contiguous multiply-add per code plane, decoded once
-for the three channels of a colour-factored group).  Values and scales as in
+read as a whole 4-, 8- or 16-byte vector, the lanes past the codes land in padding), the
+dense one column-major, the dense runs of a block gathered and applied eight (four,
+one) at a time with the blocked layout's dense updates (one accumulator pass per eight
+runs).  Values and scales as in
 :class:`translume.app.relight.layout.Group`: value ``dec(q) * scale[v, j]``,
 ``dec(q) = q |q|``.
 """
@@ -34,6 +35,7 @@ import numpy as np
 from numba import njit, prange
 
 import translume.bake  # noqa: F401  (numba's cache folder, bake.kernel_cache_dir)
+from translume.app.relight.kernels import _dense_update, _dense_update4, _dense_update8
 
 #: Vertices per block of the compact layout (a local index fits one byte).
 CBLOCK = 256
@@ -224,6 +226,7 @@ def _compact_kernel(off, kind, stream, scale, slots, w, cq, mode, block, out):
     lanes = 8 if mode == 2 else 16
     rw = 4 if mode <= 1 else (3 * lanes if mode != 3 else co)
     step = cq + 1
+    div = 3 if fac else 1
     sidx = np.empty(co, np.int64)  # output column j -> its lane in a sparse accumulator row
     for j in range(co):
         sidx[j] = (j % 3) * lanes + j // 3 if (mode == 2 or mode == 4) else j
@@ -231,9 +234,12 @@ def _compact_kernel(off, kind, stream, scale, slots, w, cq, mode, block, out):
     for c in prange(nch):
         accs = np.empty(block * rw, np.float32)
         accd = np.empty(block * co, np.float32)
+        ids = np.empty(nk, np.int64)       # this block's dense runs among the kept slots (stream offsets)
+        wx = np.empty((nk, co), np.float32)  # and their lighting values per output column
         for b in range(c * nb // nch, (c + 1) * nb // nch):
             accs[:] = 0.0
             accd[:] = 0.0
+            nd = 0
             for t in range(nk):
                 s = slots[t]
                 a = off[b, s]
@@ -242,22 +248,10 @@ def _compact_kernel(off, kind, stream, scale, slots, w, cq, mode, block, out):
                     continue
                 w0, w1, w2 = w[t, 0], w[t, 1], w[t, 2]
                 if kind[b, s]:
-                    if fac:
-                        for k in range(cq):
-                            xs = a + k * block
-                            o = 3 * k * block
-                            for i in range(block):
-                                x = _d(stream[xs + i])
-                                accd[o + i] += x * w0
-                                accd[o + block + i] += x * w1
-                                accd[o + 2 * block + i] += x * w2
-                    else:
-                        for j in range(co):
-                            xs = a + j * block
-                            o = j * block
-                            wj = w[t, j % 3]
-                            for i in range(block):
-                                accd[o + i] += _d(stream[xs + i]) * wj
+                    ids[nd] = a
+                    for j in range(co):
+                        wx[nd, j] = w[t, j % 3]
+                    nd += 1
                 elif mode == 0:
                     _rec4(accs, stream, a, e, step, w0, w1, w2)
                 elif mode == 2:
@@ -272,6 +266,19 @@ def _compact_kernel(off, kind, stream, scale, slots, w, cq, mode, block, out):
                         for j in range(co):
                             src = j // 3 if fac else j
                             accs[base + j] += _d(stream[p + src]) * w[t, j % 3]
+            t = 0
+            while t + 8 <= nd:
+                _dense_update8(accd, stream[ids[t]:], stream[ids[t + 1]:], stream[ids[t + 2]:], stream[ids[t + 3]:],
+                               stream[ids[t + 4]:], stream[ids[t + 5]:], stream[ids[t + 6]:], stream[ids[t + 7]:],
+                               wx, t, block, co, div)
+                t += 8
+            while t + 4 <= nd:
+                _dense_update4(accd, stream[ids[t]:], stream[ids[t + 1]:], stream[ids[t + 2]:], stream[ids[t + 3]:],
+                               wx, t, block, co, div)
+                t += 4
+            while t < nd:
+                _dense_update(accd, stream[ids[t]:], wx[t], block, co, div)
+                t += 1
             v0 = b * block
             for i in range(min(block, nv - v0)):
                 for j in range(co):
