@@ -158,11 +158,12 @@ def viewer_loop(data, env: str, light_terms: int, layout: str, steps: int = 40, 
             times.append(dt)
             coarse += bool(res.coarse)
         t_release = got[-1][0]
+        last_coarse = bool(got[-1][1].coarse)
         n = len(got)
         worker.wait_idle(10.0)
         refined = [(t, r) for t, r in got[n:] if not isinstance(r, BaseException)]
-        refine_ms = (refined[-1][0] - t_release) * 1e3 if refined else None
-        final = refined[-1][1] if refined else None
+        refine_ms = (refined[-1][0] - t_release) * 1e3 if refined else (0.0 if not last_coarse else None)
+        final = refined[-1][1] if refined else got[n - 1][1]
     finally:
         worker.stop(2.0)
     drag = np.array(times[2:] if len(times) > 4 else times)  # the first drag frames are full ones

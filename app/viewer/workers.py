@@ -243,8 +243,8 @@ class RelightJob:
     Without any previous environment the error is raised.
 
     Progressive refinement (meshes of at least :attr:`PROGRESSIVE_VERTICES` vertices):
-    a rotation of the environment that comes within :attr:`DRAG_GAP_S` of the previous
-    lighting change is taken as a drag and relit with ``light_terms // COARSE_DIVISOR``
+    a rotation of the environment that comes within :attr:`DRAG_GAP_S` of the end of the
+    previous lighting change's frame is taken as a drag and relit with ``light_terms // COARSE_DIVISOR``
     terms (the result says ``coarse``); when no request follows for
     :attr:`refine_after_s`, the worker (``LatestWorker``) runs :meth:`refinement`, the
     same request with all the terms.
@@ -252,7 +252,7 @@ class RelightJob:
 
     #: vertex count from which drags are relit coarse
     PROGRESSIVE_VERTICES = 200_000
-    #: a rotation this soon (s) after the previous lighting change is a drag
+    #: a rotation this soon (s) after the previous lighting change's frame is a drag
     DRAG_GAP_S = 0.25
     #: lighting terms while dragging: light_terms // COARSE_DIVISOR (the top L/4)
     COARSE_DIVISOR = 4
@@ -261,7 +261,7 @@ class RelightJob:
 
     def __init__(self):
         self.env_spec = None
-        self._last_change = -1e9       # perf_counter of the previous lighting change
+        self._last_change = -1e9       # perf_counter at the end of the previous lighting change's frame
         self._coarse_req: RelightRequest | None = None  # the request of the coarse frame showing, if any
         self.source = None
         self.sky = None
@@ -325,7 +325,8 @@ class RelightJob:
             if eng.light_terms != s.light_terms:
                 eng.set_light_terms(s.light_terms, relight=False)  # set_environment below relights once
             drag = (self.light_key is not None and key[0] == self.light_key[0] and key[2] == self.light_key[2]
-                    and ta - self._last_change < self.DRAG_GAP_S and len(ld.data.vertices) >= self.PROGRESSIVE_VERTICES
+                    and self._last_change is not None and ta - self._last_change < self.DRAG_GAP_S
+                    and len(ld.data.vertices) >= self.PROGRESSIVE_VERTICES
                     and s.light_terms >= self.COARSE_DIVISOR)
             if drag:
                 eng.set_environment(self.source, s.env_rotation_deg, light_terms=s.light_terms // self.COARSE_DIVISOR)
@@ -334,7 +335,7 @@ class RelightJob:
                 eng.set_environment(self.source, s.env_rotation_deg)
             relight_ms = (time.perf_counter() - ta) * 1e3
             self.light_key = key
-            self._last_change = ta
+            self._last_change = None  # set when this frame is done
         comps = sorted(s.components() & set(ld.data.available()))
         ta = time.perf_counter()
         if comps:
@@ -362,6 +363,8 @@ class RelightJob:
             self.ground_key = gkey
         if coarse:
             self._coarse_req = req
+        if self._last_change is None:
+            self._last_change = time.perf_counter()
         return RelightResult(req.seq, ld, colours, radiance, sky, sky_colours, ground_colours, ground_radiance,
                              relight_ms, shade_ms, (time.perf_counter() - t0) * 1e3, s, req.eye,
                              self.env_spec, env_error, auto_ev, coarse)
