@@ -79,22 +79,26 @@ def write_screenshot(png: Path, rgb: np.ndarray, res, camera, settings) -> tuple
 def write_linear_exr(path: Path, res, camera, settings) -> None:
     """The linear radiance of a view (object, rotated environment, ground) as EXR, via the headless renderer.
 
-    ``res``: workers.RelightResult (object radiance (V, 3); the ground is ``render``'s, drawn for this camera);
+    ``res``: workers.RelightResult (object radiance (V, 3), ground radiance at GroundPlane.mesh()'s vertices or None);
     ``settings``: the viewer's Settings (environment, rotation, ground on/off).
     """
     from translume.assets.imageio import write_exr
     from translume.app.lighting import LightingSource, rotation_y
-    from translume.app.render.gl import HeadlessRenderer
+    from translume.app.render.gl import HeadlessRenderer, PlaneSpec
+    from translume.app.render.ground import PLANE_SHADOW_GRID
     from translume.assets.envmaps import load_environment
 
     src = LightingSource.from_environment(load_environment(settings.env), 64)
     env_cube = src.cube(64, rotation_y(settings.env_rotation_deg)).astype(np.float32)
     ld = res.loaded
     plane = None
-    if settings.ground and ld.ground is not None and ld.engine.cube is not None:
-        # the ground of ``render`` (app.render.frame.render_frame), glaze included
-        plane = ld.ground.radiance(ld.engine.cube, camera, ld.data.vertices, ld.data.triangles, res.radiance,
-                                   env_cube)
+    if settings.ground and ld.ground is not None and res.ground_radiance is not None:
+        # the viewer's ground as drawn: render's GroundPlane, its diffuse base at the cell centres
+        # (the inner vertices of GroundPlane.mesh(); no ray casting on this thread)
+        g = PLANE_SHADOW_GRID
+        base = res.ground_radiance.reshape(g + 2, g + 2, 3)[1:-1, 1:-1]
+        gp = ld.ground
+        plane = PlaneSpec(np.ascontiguousarray(base), gp.height, gp.size, gp.center)
     with HeadlessRenderer() as r:
         img = r.render(ld.data.vertices, ld.data.triangles, res.radiance, camera, environment_cube=env_cube,
                        plane=plane)
