@@ -30,7 +30,7 @@ import time
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 import platformdirs
@@ -402,22 +402,29 @@ class CacheStore:
                 if m and m["key"] == key:  # left by a writer that died holding this lock
                     _unlink(folder / name)
             tmp = folder / f".{key}.{os.getpid()}-{secrets.token_hex(4)}{TEMP_SUFFIX}"
-            try:
-                fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o644)
-                with os.fdopen(fd, "wb") as f:
-                    write_entry(f, start, blobs)
-                    f.flush()
-                    os.fsync(f.fileno())
-                self._quarantine_known(path)
-                os.replace(tmp, path)
-            except BaseException as exc:
-                _unlink(tmp)
-                if isinstance(exc, OSError):
-                    raise CacheError(f"could not write cache entry {path}: {exc}") from exc
-                raise
-            _fsync_dir(folder)
+            self._replace(path, tmp, lambda f: write_entry(f, start, blobs))
         return Entry(stage=stage, key=key, path=path, meta=meta_rt, arrays=normalised,
                      nbytes=file_size, created=created)
+
+    def _replace(self, path: Path, tmp: Path, write: Callable[[BinaryIO], None]) -> None:
+        """The atomic step of every writer (caller holds the key's lock): ``write(f)`` into
+        the new file ``tmp``, fsync, move a known-damaged ``path`` aside, ``os.replace`` and
+        fsync the folder.  ``tmp`` is removed on any failure; an OSError is a CacheError and
+        the old entry remains."""
+        try:
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o644)
+            with os.fdopen(fd, "wb") as f:
+                write(f)
+                f.flush()
+                os.fsync(f.fileno())
+            self._quarantine_known(path)
+            os.replace(tmp, path)
+        except BaseException as exc:
+            _unlink(tmp)
+            if isinstance(exc, OSError):
+                raise CacheError(f"could not write cache entry {path}: {exc}") from exc
+            raise
+        _fsync_dir(path.parent)
 
     def _quarantine(self, path: Path) -> None:
         """Move a damaged entry aside (caller holds its lock); keeps the latest one."""

@@ -178,7 +178,7 @@ class StreamWriter:
     def commit(self, meta: Mapping[str, Any]):
         """Assemble the staged entry from the spills and rename it into place (under the
         key's lock, moving a known damaged entry aside first, as ``save`` does)."""
-        from .store import _TEMP_RE, Entry, _fsync_dir, _listdir, _unlink
+        from .store import _TEMP_RE, Entry, _listdir, _unlink
 
         unknown = self.compress - set(self._arrays)
         if unknown:
@@ -194,20 +194,7 @@ class StreamWriter:
                     if m and m["key"] == self.key and name not in mine:  # left by a dead writer
                         _unlink(self.folder / name)
                 tmp = self.folder / f"{self.stem}.tmp"
-                try:
-                    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o644)
-                    with os.fdopen(fd, "wb") as f:
-                        _write_streamed(f, start, blobs)
-                        f.flush()
-                        os.fsync(f.fileno())
-                    self.store._quarantine_known(self.path)
-                    os.replace(tmp, self.path)
-                except BaseException as exc:
-                    _unlink(tmp)
-                    if isinstance(exc, OSError):
-                        raise CacheError(f"could not write cache entry {self.path}: {exc}") from exc
-                    raise
-                _fsync_dir(self.folder)
+                self.store._replace(self.path, tmp, lambda f: _write_streamed(f, start, blobs))
         finally:
             self.abort()
         entry = Entry(stage=self.stage, key=self.key, path=self.path, meta=meta_rt,
