@@ -44,6 +44,8 @@ BYTES_PER_VERTEX_SINGLE = 4 * 1024
 #: Largest chunks: beyond them a chunk is no faster (the kernels are parallel inside far
 #: smaller blocks), only bigger.
 MAX_VERTEX_CHUNK = 65536
+#: A vertex stage runs in at least this many chunks (of at least 1024 vertices): progress steps.
+PROGRESS_STEPS = 8
 MAX_SINGLE_CHUNK = 16 * 8192
 #: Bytes the process needs besides the chunks (interpreter, numba, Open3D, the samples).
 BASE_BYTES = 700 << 20
@@ -104,7 +106,9 @@ def plan_chunks(memory_limit: int, vertices: int, candidates: int, workers: int 
     free = max(free, 64 << 20)
     per = BYTES_PER_CANDIDATE * max(1, candidates)
     vchunk = int(max(1024, min(free // per, MAX_VERTEX_CHUNK)))
-    # several tasks per worker keep a cluster busy (and bound the work a lost worker costs)
+    # several tasks per worker keep a cluster busy (and bound the work a lost worker costs);
+    # in one process, at least PROGRESS_STEPS chunks let the progress move within the stage
+    vchunk = min(vchunk, max(1024, -(-vertices // PROGRESS_STEPS)))
     if workers > 1:
         vchunk = min(vchunk, max(1024, -(-vertices // (4 * workers))))
     schunk = int(max(SINGLE_PART, min(free // BYTES_PER_VERTEX_SINGLE, MAX_SINGLE_CHUNK) // SINGLE_PART * SINGLE_PART))
