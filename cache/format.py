@@ -237,15 +237,21 @@ def write_all(f: BinaryIO, data: Any) -> None:
     f.write(data)
 
 
-def write_entry(f: BinaryIO, start: bytes, blobs: list[Blob]) -> None:
-    """Write a complete entry: the bytes from ``encode_header`` then every blob."""
+def write_entry(f: BinaryIO, start: bytes, blobs: list, put=None) -> None:
+    """Write a complete entry: the bytes from ``encode_header`` then every blob at its offset.
+
+    ``put(f, blob)`` writes one blob's stored bytes (default: ``blob.data``, the bytes in
+    memory; the streaming writer copies them from its spill files)."""
     write_all(f, start)
     offsets, _ = _layout(blobs, len(start) - PREAMBLE.size)
     pos = len(start)
     for blob, off in zip(blobs, offsets):
         if off > pos:
             write_all(f, bytes(off - pos))
-        write_all(f, blob.data)
+        if put is None:
+            write_all(f, blob.data)
+        else:
+            put(f, blob)
         pos = off + blob.stored_nbytes
 
 

@@ -32,7 +32,7 @@ import numpy as np
 
 from translume.errors import CacheError
 
-from .format import CHECKSUM_BYTES, ZLIB_LEVEL, Blob, encode_header, read_arrays, storable_dtype, write_all
+from .format import CHECKSUM_BYTES, ZLIB_LEVEL, Blob, encode_header, read_arrays, storable_dtype
 
 #: Bytes copied per block when the spills are assembled into the entry.
 COPY_BLOCK = 8 << 20
@@ -205,17 +205,13 @@ class StreamWriter:
 
 def _write_streamed(f, start: bytes, blobs: list[_SpillBlob]) -> None:
     """``format.write_entry`` for blobs whose bytes are in spill files."""
-    from .format import PREAMBLE, _layout
+    from .format import write_entry
 
-    write_all(f, start)
-    offsets, _ = _layout(blobs, len(start) - PREAMBLE.size)
-    pos = len(start)
-    for blob, off in zip(blobs, offsets):
-        if off > pos:
-            write_all(f, bytes(off - pos))
+    def copy(out, blob: _SpillBlob) -> None:
         with open(blob.data, "rb") as src:
-            shutil.copyfileobj(src, f, COPY_BLOCK)
-        pos = off + blob.stored_nbytes
+            shutil.copyfileobj(src, out, COPY_BLOCK)
+
+    write_entry(f, start, blobs, copy)
 
 
 class _suppress:

@@ -222,17 +222,6 @@ def _jsonable(d: dict) -> dict:
     return out
 
 
-def _jsonable(d: dict) -> dict:
-    out = {}
-    for k, val in d.items():
-        if isinstance(val, (np.floating, np.integer)):
-            val = val.item()
-        elif isinstance(val, tuple):
-            val = list(val)
-        out[k] = val
-    return out
-
-
 def main(argv: list[str] | None = None) -> int:
     """Run ``translume view`` (arguments after the driver's own) with a ScriptRunner attached."""
     ap = argparse.ArgumentParser(prog="gui_driver.py", description=__doc__.splitlines()[0])
