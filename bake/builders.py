@@ -11,9 +11,21 @@ order and the meta are those of the whole-mesh builders they replaced (bake vers
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from . import chunks as ck
+
+
+def _wall_split(wall: float, *task_seconds: float):
+    """The wall time of a loop of tasks shared out over its parts in proportion to their task
+    seconds (a cluster runs tasks side by side, so the task seconds add up to more than the
+    wall time; in one process they add up to the wall time less the client's writes)."""
+    total = sum(task_seconds)
+    if total <= 0:
+        return tuple(wall / len(task_seconds) for _ in task_seconds), wall
+    return tuple(wall * t / total for t in task_seconds), wall
 
 
 def _writer(store, stage: str, key: str, compress):
@@ -50,6 +62,7 @@ def build_irradiance(mesh, material, params, spacing_mm: float, clock, store, ke
         sink = ck.SparseSink(w, "e")
         vis_t = irr_t = 0.0
         clock.progress.start("visibility", n)
+        t_wall = time.perf_counter()
         shared = runner.share(job)
         for (lo, hi), (tv, ti, sv) in zip(ck.spans(n, plan.sample_chunk),
                                            runner.each(ck.irradiance_chunk, shared, ck.spans(n, plan.sample_chunk))):
@@ -57,13 +70,14 @@ def build_irradiance(mesh, material, params, spacing_mm: float, clock, store, ke
             vis_t += tv
             irr_t += ti
             clock.progress.advance(hi - lo)
+        (vis_w, irr_w), t_wall = _wall_split(time.perf_counter() - t_wall, vis_t, irr_t)
     except BaseException:
         w.abort()
         raise
-    clock.stages["visibility"] = {"seconds": round(vis_t, 4), "reused": False, "backend": backend,
-                                  "rays": int(n * 3 * r * r) if params.shadows else 0}
-    clock.progress.finish("visibility", vis_t, False)
-    clock.stages["irradiance"] = {"seconds": round(irr_t, 4), "reused": False}
+    clock.stages["visibility"] = {"seconds": round(vis_w, 4), "task_seconds": round(vis_t, 4), "reused": False,
+                                  "backend": backend, "rays": int(n * 3 * r * r) if params.shadows else 0}
+    clock.progress.finish("visibility", vis_w, False)
+    clock.stages["irradiance"] = {"seconds": round(irr_w, 4), "task_seconds": round(irr_t, 4), "reused": False}
     meta = {"samples": n, "spacing_mm": samples.spacing_mm, "size": sink.size, "bits": sink.bits,
             "backend": backend, "offset_mm": offset, "wavelet": params.wavelet,
             "description": describe(mesh, None, None)}
@@ -73,7 +87,6 @@ def build_irradiance(mesh, material, params, spacing_mm: float, clock, store, ke
 def build_transport(mesh, material, params, irr, clock, store, key: str, runner, plan):
     """The per-vertex multiple-scattering vectors (the ``transport`` entry's arrays) and the
     stage's meta (without the keys the caller adds)."""
-    import time
 
     from .pipeline import _offset_seed, integrator
     from .profiles import total_reflectance
@@ -147,6 +160,7 @@ def build_vertex_visibility(mesh, params, clock, store, key: str, runner, plan):
         w.declare("vis16", np.uint8, (192,))
         w.declare("thickness", np.float32)
         clock.progress.start("vertex-visibility", nv)
+        t_wall = time.perf_counter()
         shared = runner.share(job)
         for (lo, hi), (tt, tv, thick, vis16, nr) in zip(parts, runner.each(ck.vertex_chunk, shared, parts)):
             w.append("vis16", vis16)
@@ -155,14 +169,16 @@ def build_vertex_visibility(mesh, params, clock, store, key: str, runner, plan):
             t_vis += tv
             rays += nr
             clock.progress.advance(hi - lo)
+        (th_w, vis_w), _ = _wall_split(time.perf_counter() - t_wall, t_th, t_vis)
     except BaseException:
         w.abort()
         raise
-    clock.stages["thickness"] = {"seconds": round(t_th, 4), "reused": False}
-    clock.stages["vertex-visibility"] = {"seconds": round(t_vis, 4), "reused": False,
-                                         "backend": backend if params.shadows else "none", "rays": int(rays),
+    clock.stages["thickness"] = {"seconds": round(th_w, 4), "task_seconds": round(t_th, 4), "reused": False}
+    clock.stages["vertex-visibility"] = {"seconds": round(vis_w, 4), "task_seconds": round(t_vis, 4),
+                                         "reused": False, "backend": backend if params.shadows else "none",
+                                         "rays": int(rays),
                                          "rays_per_s": round(rays / t_vis) if rays and t_vis > 0 else None}
-    clock.progress.finish("vertex-visibility", t_vis, False)
+    clock.progress.finish("vertex-visibility", vis_w, False)
     meta = {"vertices": int(nv), "resolution": 16, "shadows": params.shadows,
             "offset_mm": offset, "backend": backend if params.shadows else "none", "rays": int(rays),
             "thickness_cap_mm": diag, "description": describe(mesh, None, None)}
@@ -187,7 +203,6 @@ def build_single(mesh, material, params, vis, clock, store, key: str, runner, pl
                        _offset_seed(params, 2), params.resolution)
     parts = ck.spans(nv, plan.single_chunk)
     w = _writer(store, "single", key, {"ss_index", "bl_index"})
-    import time
 
     try:
         w.put("phase_light", factors.light.astype(np.float32))
