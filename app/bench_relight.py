@@ -245,7 +245,7 @@ def cmd_bench_relight(ns) -> int:
     if "viewer_loop" in out:
         v = out["viewer_loop"]
         print(f"  viewer loop: drag {v['drag_fps']:.1f} fps ({v['drag_frame_ms']:.1f} ms a frame, {v['coarse_frames']} of "
-              f"{v['steps']} coarse with {v['coarse_terms']} terms), full frame {v['full_frame_ms']:.1f} ms, "
+              f"{v['steps']} relit on a subset of {v['drag_vertices']} vertices), full frame {v['full_frame_ms']:.1f} ms, "
               f"refined {v['refine_ms_after_release']} ms after release")
     print(f"  run-time error vs exact path {100 * err:.3f}% (multiple + single, all lighting terms)")
     if "compression_error" in out:

@@ -168,7 +168,7 @@ def viewer_loop(data, env: str, light_terms: int, layout: str, steps: int = 40, 
         worker.stop(2.0)
     drag = np.array(times[2:] if len(times) > 4 else times)  # the first drag frames are full ones
     return {"mesh": mesh, "vertices": len(data.vertices), "layout": layout, "light_terms": light_terms,
-            "coarse_terms": light_terms // RelightJob.COARSE_DIVISOR,
+            "drag_vertices": job.subset.vertices if job.subset is not None else len(data.vertices),
             "progressive": len(data.vertices) >= RelightJob.PROGRESSIVE_VERTICES, "steps": steps,
             "coarse_frames": coarse, "drag_frame_ms": round(float(np.median(drag)) * 1e3, 2),
             "drag_fps": round(1.0 / float(np.median(drag)), 1), "drag_fps_mean": round(len(drag) / float(drag.sum()), 1),

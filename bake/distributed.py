@@ -181,10 +181,14 @@ def parse_dask(spec: str) -> tuple[str, int | None]:
     return s, None
 
 
-def connect(spec: str, memory_limit: int | None = None) -> DaskRunner:
+def connect(spec: str, memory_limit: int | None = None, background: bool = False):
     """A DaskRunner for ``spec``: ``local[:N]`` starts a LocalCluster of N worker processes
     (default: one per two cores, at least 2) with one thread each and numba's threads split
-    between them; an address connects to a running scheduler."""
+    between them; an address connects to a running scheduler.
+
+    background : start a local cluster in a thread and return a :class:`Starting` runner
+        at once, so the cluster's start (a few seconds: N processes importing numba and
+        Embree) overlaps the client's own first stages (mesh, sampling)."""
     try:
         from dask.distributed import Client, LocalCluster
     except ImportError:
@@ -194,14 +198,68 @@ def connect(spec: str, memory_limit: int | None = None) -> DaskRunner:
 
     for name in ("distributed", "distributed.nanny", "distributed.worker", "distributed.scheduler"):
         logging.getLogger(name).setLevel(logging.ERROR)
-    try:
-        if where == "local":
-            cores = os.cpu_count() or 1
-            n = n or max(2, cores // 2)
-            per = memory_limit // n if memory_limit else "auto"
-            cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                                   memory_limit=per, dashboard_address=None)
-            return DaskRunner(Client(cluster), cluster, threads=max(1, cores // n))
-        return DaskRunner(Client(where, timeout=30))
-    except (OSError, TimeoutError, ValueError) as exc:
-        raise DaskError(f"could not reach the Dask scheduler {spec!r}: {exc}") from None
+    cores = os.cpu_count() or 1
+    if where == "local":
+        n = n or max(2, cores // 2)
+
+    def start() -> DaskRunner:
+        try:
+            if where == "local":
+                per = memory_limit // n if memory_limit else "auto"
+                cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                                       memory_limit=per, dashboard_address=None)
+                runner = DaskRunner(Client(cluster), cluster, threads=max(1, cores // n))
+                runner.client.run(_warm)  # the imports of the first tasks, while the client samples
+                return runner
+            return DaskRunner(Client(where, timeout=30))
+        except (OSError, TimeoutError, ValueError) as exc:
+            raise DaskError(f"could not reach the Dask scheduler {spec!r}: {exc}") from None
+
+    if background and where == "local":
+        return Starting(start, n)
+    return start()
+
+
+def _warm() -> None:
+    """Import what the chunk tasks use (numba, Embree, the kernels' modules) on a worker."""
+    from . import chunks, hierarchy, single, transport_kernels, visibility  # noqa: F401
+
+
+class Starting:
+    """A runner being started in a background thread; its calls wait for it.
+
+    ``name`` and ``workers`` are known before it is up (they set the chunk plan); an
+    error of the start is raised by the first call that needs the runner.
+    """
+
+    def __init__(self, start, workers: int, name: str = "dask") -> None:
+        import threading
+
+        self.name, self.workers = name, workers
+        self._box: dict = {}
+        self._thread = threading.Thread(target=self._run, args=(start,), name="translume-dask-start", daemon=True)
+        self._thread.start()
+
+    def _run(self, start) -> None:
+        try:
+            self._box["runner"] = start()
+        except BaseException as exc:  # raised again in the caller's thread by ready()
+            self._box["error"] = exc
+
+    def ready(self):
+        """The started runner (waits for the start; raises its error)."""
+        self._thread.join()
+        if "error" in self._box:
+            raise self._box["error"]
+        return self._box["runner"]
+
+    def __getattr__(self, attr):  # share, keep, each, each_with, release, client, ...
+        if attr.startswith("_"):
+            raise AttributeError(attr)
+        return getattr(self.ready(), attr)
+
+    def close(self) -> None:
+        self._thread.join()
+        runner = self._box.get("runner")
+        if runner is not None:
+            runner.close()

@@ -295,7 +295,7 @@ class _Run:
         limit = int(memory_limit or default_memory_limit())
         owned = runner is None
         if runner is None:
-            runner = connect(dask, limit) if dask else LocalRunner(store.base)
+            runner = connect(dask, limit, background=True) if dask else LocalRunner(store.base)
         per = limit // runner.workers if dask and dask.startswith("local") else limit
         cand = min(6 * params.resolution ** 2, 2 * params.terms) if params.allocation == "adaptive" \
             else params.terms

@@ -94,3 +94,54 @@ def test_a_killed_worker_does_not_change_the_entry(plain, cluster, tmp_path):
     bake(MESH, get_material("skin1"), PARAMS, store=store, runner=cluster, chunk_plan=SMALL, progress=prog)
     assert prog.killed
     _check_same(plain, store)
+
+
+@pytest.fixture()
+def remote(tmp_path):
+    """A scheduler and a worker started as the README says (``dask scheduler``, ``dask
+    worker``), as separate processes on this machine; yields the scheduler's address."""
+    import subprocess
+    import sys
+    import time
+
+    bindir = os.path.dirname(sys.executable)
+    dask_cli = os.path.join(bindir, "dask")
+    if not os.path.exists(dask_cli):
+        pytest.skip("the dask command line is not installed beside this Python")
+    sched_file = tmp_path / "scheduler.json"
+    env = dict(os.environ, DASK_DISTRIBUTED__LOGGING__DISTRIBUTED="error")
+    procs = [subprocess.Popen([dask_cli, "scheduler", "--port", "0", "--no-dashboard", "--scheduler-file",
+                               str(sched_file)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)]
+    try:
+        deadline = time.monotonic() + 60
+        while not sched_file.exists() and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert sched_file.exists(), "dask scheduler did not start"
+        time.sleep(0.2)
+        address = json.loads(sched_file.read_text())["address"]
+        procs.append(subprocess.Popen([dask_cli, "worker", address, "--nworkers", "2", "--nthreads", "1",
+                                       "--memory-limit", "2GB", "--no-dashboard"],
+                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env))
+        from dask.distributed import Client
+
+        with Client(address, timeout=30) as c:
+            c.wait_for_workers(2, timeout=60)
+        yield address
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+
+
+@pytest.mark.slow
+def test_a_bake_on_a_scheduler_address_is_byte_identical(plain, remote, tmp_path):
+    """``--dask tcp://HOST:PORT``: the README's commands, a scheduler and a worker of their own."""
+    store = CacheStore(tmp_path)
+    res = bake(MESH, get_material("skin1"), PARAMS, store=store, dask=remote)
+    rep = res.report()["chunks"]
+    assert rep["runner"] == "dask" and rep["workers"] == 2
+    _check_same(plain, store)

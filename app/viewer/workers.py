@@ -227,7 +227,7 @@ class RelightResult:
     env: str | None = None         # the environment actually used (the old one if the new one failed)
     env_error: str | None = None   # why settings.env could not be loaded (one line), else None
     auto_ev: float | None = None   # the automatic exposure this frame was coloured with (auto_exposure requests)
-    coarse: bool = False           # relit with RelightJob.COARSE_DIVISOR times fewer lighting terms (dragging)
+    coarse: bool = False           # relit on a vertex subset while dragging (app.relight.subset)
 
 
 # ----------------------------------------------------------------------------- the two jobs
@@ -244,18 +244,21 @@ class RelightJob:
 
     Progressive refinement (meshes of at least :attr:`PROGRESSIVE_VERTICES` vertices):
     a rotation of the environment that comes within :attr:`DRAG_GAP_S` of the end of the
-    previous lighting change's frame is taken as a drag and relit with ``light_terms // COARSE_DIVISOR``
-    terms (the result says ``coarse``); when no request follows for
+    previous lighting change's frame is taken as a drag and relit on a vertex subset of
+    about ``app.relight.subset.DRAG_VERTICES`` vertices, every other vertex taking its cell's value
+    (``app.relight.subset``; the result says ``coarse``); when no request follows for
     :attr:`refine_after_s`, the worker (``LatestWorker``) runs :meth:`refinement`, the
-    same request with all the terms.
+    same request on every vertex.  Any other request after a drag frame (a view change,
+    an exposure) relights every vertex first, so the full engine's products are never
+    older than the frame showing.
     """
 
-    #: vertex count from which drags are relit coarse
+    #: vertex count from which drags are relit on a vertex subset
     PROGRESSIVE_VERTICES = 200_000
     #: a rotation this soon (s) after the previous lighting change's frame is a drag
     DRAG_GAP_S = 0.25
-    #: lighting terms while dragging: light_terms // COARSE_DIVISOR (the top L/4)
-    COARSE_DIVISOR = 4
+    #: vertices a drag frame relights (None: app.relight.subset.DRAG_VERTICES)
+    DRAG_VERTICES: int | None = None
     #: idle time (s) after a coarse frame before it is refined
     refine_after_s = 0.03
 
@@ -268,6 +271,8 @@ class RelightJob:
         self.sky_ev = None
         self.engine = None
         self.light_key = None
+        self.full_key = None             # the lighting key of the full engine's products
+        self.subset = None               # app.relight.subset.SubsetRelight of self.engine (drag frames)
         self.cube_id = None
         self.ground_key = None
         self.failed_env: tuple[str, int, str] | None = None  # (spec, env_choice, error line) of the last failure
@@ -283,6 +288,12 @@ class RelightJob:
             self.light_key = None  # relight: the key is the same, the terms are not
             self._last_change = -1e9
         return req
+
+    def _relight_full(self, eng, s) -> None:
+        if eng.light_terms != s.light_terms:
+            eng.set_light_terms(s.light_terms, relight=False)  # set_environment below relights once
+        eng.set_environment(self.source, s.env_rotation_deg)
+        self.full_key = (self.env_spec, s.env_rotation_deg, s.light_terms)
 
     def __call__(self, req: RelightRequest) -> RelightResult:
         from translume.app.lighting import LightingSource
@@ -315,34 +326,47 @@ class RelightJob:
                 self.failed_env = None
         eng = ld.engine
         if eng is not self.engine:
-            self.engine, self.light_key = eng, None
-        relight_ms = 0.0
+            self.engine, self.light_key, self.full_key, self.subset = eng, None, None, None
+        relight_ms = shade_ms = 0.0
         coarse = False
         key = (self.env_spec, s.env_rotation_deg, s.light_terms)
+        comps = sorted(s.components() & set(ld.data.available()))
         self._coarse_req = None
+        sub_radiance = None
+        cube_eng = eng
         if key != self.light_key:
             ta = time.perf_counter()
-            if eng.light_terms != s.light_terms:
-                eng.set_light_terms(s.light_terms, relight=False)  # set_environment below relights once
             drag = (self.light_key is not None and key[0] == self.light_key[0] and key[2] == self.light_key[2]
                     and self._last_change is not None and ta - self._last_change < self.DRAG_GAP_S
-                    and len(ld.data.vertices) >= self.PROGRESSIVE_VERTICES
-                    and s.light_terms >= self.COARSE_DIVISOR)
+                    and len(ld.data.vertices) >= self.PROGRESSIVE_VERTICES)
             if drag:
-                eng.set_environment(self.source, s.env_rotation_deg, light_terms=s.light_terms // self.COARSE_DIVISOR)
+                if self.subset is None:
+                    from translume.app.relight.subset import SubsetRelight
+
+                    self.subset = SubsetRelight(eng, self.DRAG_VERTICES)
+                sub_radiance = self.subset.relight(self.source, s.env_rotation_deg, s.light_terms, req.eye, comps)
+                cube_eng = self.subset.engine
+                relight_ms = cube_eng.stats["relight_ms"]
+                shade_ms = cube_eng.stats["view_ms"] if comps else 0.0
                 coarse = True
             else:
-                eng.set_environment(self.source, s.env_rotation_deg)
-            relight_ms = (time.perf_counter() - ta) * 1e3
+                self._relight_full(eng, s)
+                relight_ms = (time.perf_counter() - ta) * 1e3
             self.light_key = key
             self._last_change = None  # set when this frame is done
-        comps = sorted(s.components() & set(ld.data.available()))
-        ta = time.perf_counter()
-        if comps:
-            radiance = eng.shade(req.eye, comps)
+        elif self.full_key != key:  # the frame showing is a drag frame: the full products are older
+            ta = time.perf_counter()
+            self._relight_full(eng, s)
+            relight_ms = (time.perf_counter() - ta) * 1e3
+        if sub_radiance is None:
+            ta = time.perf_counter()
+            if comps:
+                radiance = eng.shade(req.eye, comps)
+            else:
+                radiance = np.zeros((len(ld.data.vertices), 3), np.float32)
+            shade_ms = (time.perf_counter() - ta) * 1e3
         else:
-            radiance = np.zeros((len(ld.data.vertices), 3), np.float32)
-        shade_ms = (time.perf_counter() - ta) * 1e3
+            radiance = self.subset.fill(sub_radiance)
         auto_ev = None
         if req.auto_exposure and np.any(radiance > 0):  # the first lit frame is already well exposed
             from translume.app.imageio import auto_exposure  # what `render` applies to the same shaded vertices
@@ -354,11 +378,15 @@ class RelightJob:
             self.sky_ev = s.exposure_ev
         if s.texture:
             radiance = radiance * ld.marble
-        colours = display_colours(radiance, s.exposure_ev)
+            colours = display_colours(radiance, s.exposure_ev)
+        elif sub_radiance is not None:  # tone-map the subset, then spread it (the same numbers, fewer of them)
+            colours = self.subset.fill(display_colours(sub_radiance, s.exposure_ev))
+        else:
+            colours = display_colours(radiance, s.exposure_ev)
         ground_colours = ground_radiance = None
         gkey = (id(ld), self.light_key, s.exposure_ev)
         if gkey != self.ground_key and ld.ground is not None:
-            ground_radiance = ld.ground.vertex_radiance(eng.cube)
+            ground_radiance = ld.ground.vertex_radiance(cube_eng.cube)
             ground_colours = display_colours(ground_radiance, s.exposure_ev)
             self.ground_key = gkey
         if coarse:
