@@ -163,6 +163,14 @@ def _call(fn, threads, *args):
     return fn(*args)
 
 
+#: Memory thresholds of the workers of ``--dask local`` (fractions of each worker's share
+#: of ``--memory-limit``): kept results (the integration's candidates, one chunk's worth
+#: each) go to the worker's disk beyond 30% of it, as :class:`LocalRunner` spills them,
+#: so a worker's memory is set by the limit and the chunks, not by the mesh; Dask's
+#: defaults (60% / 70%) would hold every chunk's candidates of a 1.2M-vertex mesh.
+LOCAL_WORKER_MEMORY = {"distributed.worker.memory.target": 0.3, "distributed.worker.memory.spill": 0.4}
+
+
 def parse_dask(spec: str) -> tuple[str, int | None]:
     """``local`` / ``local:N`` -> ("local", N or None); anything else is a scheduler address."""
     s = spec.strip()
@@ -205,9 +213,12 @@ def connect(spec: str, memory_limit: int | None = None, background: bool = False
     def start() -> DaskRunner:
         try:
             if where == "local":
+                import dask
+
                 per = memory_limit // n if memory_limit else "auto"
-                cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                                       memory_limit=per, dashboard_address=None)
+                with dask.config.set(LOCAL_WORKER_MEMORY):  # the nannies pass it on to their workers
+                    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                                           memory_limit=per, dashboard_address=None)
                 runner = DaskRunner(Client(cluster), cluster, threads=max(1, cores // n))
                 runner.client.run(_warm)  # the imports of the first tasks, while the client samples
                 return runner

@@ -145,3 +145,41 @@ def test_a_bake_on_a_scheduler_address_is_byte_identical(plain, remote, tmp_path
     rep = res.report()["chunks"]
     assert rep["runner"] == "dask" and rep["workers"] == 2
     _check_same(plain, store)
+
+
+@pytest.mark.slow
+def test_dask_local_starts_a_cluster_that_spills_and_writes_the_same_entries(plain, tmp_path):
+    """``--dask local:2``: the cluster starts in the background (a Starting runner) while the
+    client samples; its workers spill kept results early (LOCAL_WORKER_MEMORY)."""
+    import dask
+
+    from translume.bake.distributed import LOCAL_WORKER_MEMORY, Starting, connect
+
+    runner = connect("local:2", 2 * 2**30, background=True)
+    try:
+        assert isinstance(runner, Starting) and runner.workers == 2
+        store = CacheStore(tmp_path)
+        res = bake(MESH, get_material("skin1"), PARAMS, store=store, runner=runner)
+        assert res.report()["chunks"]["runner"] == "dask"
+        _check_same(plain, store)
+        got = runner.client.run(lambda: {k: dask.config.get(k) for k in LOCAL_WORKER_MEMORY})
+        assert len(got) == 2 and all(v == LOCAL_WORKER_MEMORY for v in got.values())
+    finally:
+        runner.close()
+
+
+def test_a_starting_runner_waits_for_its_start_and_raises_its_error():
+    from translume.bake.distributed import DaskError, LocalRunner, Starting
+
+    ok = Starting(LocalRunner, 1, "local")
+    assert list(ok.each(lambda shared, x: x * shared, 3, [1, 2])) == [3, 6]
+    ok.close()
+
+    def fail():
+        raise DaskError("could not reach the Dask scheduler 'tcp://nowhere:1'")
+
+    bad = Starting(fail, 2)
+    assert bad.workers == 2
+    with pytest.raises(DaskError, match="nowhere"):
+        bad.share(1)
+    bad.close()  # nothing started: nothing to close
