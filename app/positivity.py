@@ -44,7 +44,9 @@ def project_nonnegative(x, area):
     """
     nv, nc = x.shape
     count = 0
-    for c in range(nc):
+    scale = np.ones(nc)
+    touch = np.zeros(nc, np.bool_)
+    for c in range(nc):  # the sums in vertex order, one column at a time (the same numbers on any thread count)
         tot = 0.0
         pos = 0.0
         neg = 0
@@ -55,10 +57,14 @@ def project_nonnegative(x, area):
                 pos += a
             elif x[v, c] < 0:
                 neg += 1
-        if neg == 0:
-            continue
-        count += neg
-        s = tot / pos if tot > 0 and pos > 0 else 0.0
-        for v in prange(nv):
-            x[v, c] = x[v, c] * s if x[v, c] > 0 else 0.0
+        if neg:
+            count += neg
+            touch[c] = True
+            scale[c] = tot / pos if tot > 0 and pos > 0 else 0.0
+    if count == 0:
+        return 0
+    for v in prange(nv):  # one parallel region for every projected column
+        for c in range(nc):
+            if touch[c]:
+                x[v, c] = x[v, c] * scale[c] if x[v, c] > 0 else 0.0
     return count

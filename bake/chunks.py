@@ -193,6 +193,9 @@ class Candidates:
     visited: float  # sum of visited nodes
     seconds: float
 
+    def __sizeof__(self) -> int:  # a Dask worker's memory manager counts (and spills) kept results by this
+        return object.__sizeof__(self) + self.count.nbytes + self.idx.nbytes + self.val.nbytes
+
 
 def integrate_chunk(job: TransportJob, span: tuple[int, int]) -> Candidates:
     import time

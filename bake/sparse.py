@@ -36,6 +36,9 @@ class SparseVectors:
     bits: int
     size: int  # length of the dense vectors (6 R^2)
 
+    def __sizeof__(self) -> int:  # what a Dask worker counts against its memory limit
+        return object.__sizeof__(self) + sum(a.nbytes for a in (self.offsets, self.index, self.q, self.scale))
+
     @property
     def rows(self) -> int:
         return len(self.offsets) - 1

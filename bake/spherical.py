@@ -246,15 +246,39 @@ def ihaar2d_inplace(face, tmp):
 
 
 @nb.njit(cache=True, parallel=True)
-def haar_faces(faces, inverse):
-    """:func:`haar2d_inplace` (or, with ``inverse``, :func:`ihaar2d_inplace`) of every face
-    of ``faces (m, R, R, C)`` float64 in place."""
+def _haar_faces_parallel(faces, inverse):
     for f in nb.prange(faces.shape[0]):
         tmp = np.empty(faces.shape[1:])
         if inverse:
             ihaar2d_inplace(faces[f], tmp)
         else:
             haar2d_inplace(faces[f], tmp)
+
+
+@nb.njit(cache=True)
+def _haar_faces_serial(faces, inverse):
+    tmp = np.empty(faces.shape[1:])
+    for f in range(faces.shape[0]):
+        if inverse:
+            ihaar2d_inplace(faces[f], tmp)
+        else:
+            haar2d_inplace(faces[f], tmp)
+
+
+#: Values below which :func:`haar_faces` runs on one thread: one lighting cube (6 x 32 x 32
+#: x 3, 18k values) takes 0.04 ms, less than waking the thread pool after an idle gap
+#: (up to several ms on the development VM, docs/design.md section 5).
+SERIAL_VALUES = 1 << 17
+
+
+def haar_faces(faces, inverse):
+    """:func:`haar2d_inplace` (or, with ``inverse``, :func:`ihaar2d_inplace`) of every face
+    of ``faces (m, R, R, C)`` float64 in place (in parallel over faces from
+    :data:`SERIAL_VALUES` values on; the same numbers either way)."""
+    if faces.size < SERIAL_VALUES:
+        _haar_faces_serial(faces, inverse)
+    else:
+        _haar_faces_parallel(faces, inverse)
 
 
 # ----------------------------------------------------------------------------- top-k
