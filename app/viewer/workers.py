@@ -259,6 +259,10 @@ class RelightJob:
     DRAG_GAP_S = 0.25
     #: vertices a drag frame relights (None: app.relight.subset.DRAG_VERTICES)
     DRAG_VERTICES: int | None = None
+    #: numba threads of a drag frame (None: all): its dozen parallel regions each do little
+    #: work on the subset, and waking the second thread cost more than it gave (on the
+    #: 2-core machine a 524k-vertex torus drag frame took 44 ms on two threads, 28 on one)
+    DRAG_THREADS: int | None = 1
     #: idle time (s) after a coarse frame before it is refined
     refine_after_s = 0.03
 
@@ -296,6 +300,16 @@ class RelightJob:
         self.full_key = (self.env_spec, s.env_rotation_deg, s.light_terms)
 
     def __call__(self, req: RelightRequest) -> RelightResult:
+        import numba
+
+        threads = numba.get_num_threads()  # this thread's (numba's thread count is per calling thread)
+        try:
+            return self._frame(req)
+        finally:
+            if numba.get_num_threads() != threads:
+                numba.set_num_threads(threads)
+
+    def _frame(self, req: RelightRequest) -> RelightResult:
         from translume.app.lighting import LightingSource
         from translume.app.viewer.sky import display_colours, sky_sphere
         from translume.assets.envmaps import load_environment
@@ -340,6 +354,10 @@ class RelightJob:
                     and self._last_change is not None and ta - self._last_change < self.DRAG_GAP_S
                     and len(ld.data.vertices) >= self.PROGRESSIVE_VERTICES)
             if drag:
+                if self.DRAG_THREADS:
+                    import numba
+
+                    numba.set_num_threads(min(self.DRAG_THREADS, numba.get_num_threads()))
                 if self.subset is None:
                     from translume.app.relight.subset import SubsetRelight
 
