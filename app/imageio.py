@@ -22,7 +22,9 @@ import os
 from pathlib import Path
 
 import numpy as np
+from numba import njit, prange
 
+import translume.bake  # noqa: F401  (before the kernels: numba's cache folder, bake.kernel_cache_dir)
 from translume.assets.imageio import check_rgb, write_exr, write_jpeg, write_png, write_tiff
 from translume.errors import ImageError
 
@@ -44,11 +46,74 @@ def srgb_oetf(linear: np.ndarray) -> np.ndarray:
     return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(np.maximum(x, 0.0031308), 1.0 / 2.4) - 0.055)
 
 
+def tonemap_formula(rgb: np.ndarray, exposure_ev: float = 0.0) -> np.ndarray:
+    """:func:`tonemap` evaluated by its formula in float64 numpy (the definition; slow)."""
+    a = check_rgb(rgb, "rgb").astype(np.float64)
+    scaled = np.nan_to_num(a * (2.0 ** float(exposure_ev)), nan=0.0, posinf=1.0, neginf=0.0)
+    encoded = srgb_oetf(np.clip(scaled, 0.0, 1.0))
+    return np.clip(np.rint(encoded * 255.0), 0, 255).astype(np.uint8)
+
+
+_THRESHOLDS: list = []  # [thresholds, bucket starts], computed once
+
+
+def byte_thresholds() -> np.ndarray:
+    """(255,) float64: entry ``k - 1`` is the smallest scaled value ``s`` in ``[0, 1]`` whose
+    byte ``round(255 * oetf(s))`` is at least ``k``, found by bisection over the float64
+    values themselves (their bit patterns order like the values), so the byte of ``s`` is
+    exactly the number of thresholds ``<= s``."""
+    if _THRESHOLDS:
+        return _THRESHOLDS[0]
+
+    def byte(bits):
+        x = bits.view(np.float64)
+        return np.clip(np.rint(srgb_oetf(x) * 255.0), 0, 255)
+
+    k = np.arange(1, 256, dtype=np.float64)
+    lo = np.zeros(255, np.int64)                        # bits of 0.0: byte 0 < k
+    hi = np.full(255, np.float64(1.0).view(np.int64))   # bits of 1.0: byte 255 >= k
+    while np.any(hi - lo > 1):
+        mid = lo + (hi - lo) // 2
+        up = byte(mid) >= k
+        hi = np.where(up, mid, hi)
+        lo = np.where(up, lo, mid)
+    t = hi.view(np.float64)
+    _THRESHOLDS.extend((t, _bucket_starts(t)))
+    return t
+
+
+#: Buckets of the tone map's start table over [0, 1] (a power of two: s * BUCKETS is exact).
+BUCKETS = 4096
+
+
+def _bucket_starts(thresholds: np.ndarray) -> np.ndarray:
+    """(BUCKETS + 1,) int64: the byte at the start ``b / BUCKETS`` of each bucket (the
+    number of thresholds at or below it)."""
+    return np.searchsorted(thresholds, np.arange(BUCKETS + 1) / BUCKETS, side="right").astype(np.int64)
+
+
+@njit(cache=True, parallel=True, error_model="numpy")
+def _tonemap_kernel(flat, mult, thresholds, starts, out):
+    nb = starts.shape[0] - 1
+    for i in prange(flat.shape[0]):
+        s = np.float64(flat[i]) * mult
+        if not s > 0.0:  # NaN (also 0 * inf), zero and below
+            out[i] = 0
+            continue
+        k = starts[nb] if s >= 1.0 else starts[int(s * nb)]  # the byte at the bucket's start <= the byte of s
+        while k < 255 and thresholds[k] <= s:              # then the thresholds up to s (a few at most)
+            k += 1
+        out[i] = k
+
+
 def tonemap(rgb: np.ndarray, exposure_ev: float = 0.0) -> np.ndarray:
     """Linear radiance to display sRGB bytes: ``round(255 * oetf(clip(rgb * 2**EV, 0, 1)))``.
 
     Monotone non-decreasing in every input value and in ``exposure_ev``.  NaN
-    maps to 0 and +inf to 255.
+    maps to 0 and +inf to 255.  Evaluated by counting the byte thresholds at or below
+    each scaled value (:func:`byte_thresholds`; a numba kernel starts from the byte at
+    the value's bucket of :data:`BUCKETS`): the same bytes as the formula
+    (:func:`tonemap_formula`, checked by the tests), several times faster.
 
     Args:
         rgb: ``(H, W, 3)`` linear image (any float dtype).
@@ -57,10 +122,14 @@ def tonemap(rgb: np.ndarray, exposure_ev: float = 0.0) -> np.ndarray:
     Returns:
         ``(H, W, 3)`` uint8 image.
     """
-    a = check_rgb(rgb, "rgb").astype(np.float64)
-    scaled = np.nan_to_num(a * (2.0 ** float(exposure_ev)), nan=0.0, posinf=1.0, neginf=0.0)
-    encoded = srgb_oetf(np.clip(scaled, 0.0, 1.0))
-    return np.clip(np.rint(encoded * 255.0), 0, 255).astype(np.uint8)
+    a = check_rgb(rgb, "rgb")
+    if a.dtype not in (np.float32, np.float64):
+        a = a.astype(np.float64)
+    flat = np.ascontiguousarray(a).reshape(-1)
+    out = np.empty(flat.shape[0], np.uint8)
+    t = byte_thresholds()
+    _tonemap_kernel(flat, np.float64(2.0 ** float(exposure_ev)), t, _THRESHOLDS[1], out)
+    return out.reshape(a.shape)
 
 
 def alpha_to_uint8(alpha: np.ndarray) -> np.ndarray:

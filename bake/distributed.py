@@ -225,6 +225,9 @@ def connect(spec: str, memory_limit: int | None = None, background: bool = False
             return DaskRunner(Client(where, timeout=30))
         except (OSError, TimeoutError, ValueError) as exc:
             raise DaskError(f"could not reach the Dask scheduler {spec!r}: {exc}") from None
+        except RuntimeError as exc:  # a nanny whose worker process died while starting
+            cause = exc.__cause__ or exc
+            raise DaskError(f"could not start the Dask cluster {spec!r}: {cause}") from None
 
     if background and where == "local":
         return Starting(start, n)

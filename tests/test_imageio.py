@@ -76,6 +76,30 @@ def test_tonemap_reference_values():
     assert tonemap(np.full((1, 1, 3), 0.25, np.float32), exposure_ev=1.0)[0, 0, 0] == out[2]
 
 
+def test_tonemap_equals_its_formula_everywhere():
+    """The threshold-counting kernel against the float64 formula: wide random values in both
+    dtypes, every byte threshold and its neighbouring floats, non-finite values, exposures."""
+    from translume.app.imageio import byte_thresholds, tonemap_formula
+
+    t = byte_thresholds()
+    assert t.shape == (255,) and np.all(np.diff(t) > 0) and 0 < t[0] and t[-1] <= 1.0
+    rng = np.random.default_rng(5)
+    edges = np.concatenate([t, np.nextafter(t, 0), np.nextafter(t, 2), [0.0, 1.0, np.nextafter(1.0, 2)]])
+    wide = np.concatenate([rng.uniform(-0.1, 1.2, 40000), 10 ** rng.uniform(-8, 3, 40000),
+                           [np.nan, np.inf, -np.inf, -0.0, 5e-324, 1e308]])
+    for values, evs in ((edges, (0.0,)), (wide, (0.0, -3.25, 1.0, 7.5, -40.0, 40.0, 1000.0))):
+        img = values.reshape(1, -1, 1).repeat(3, axis=2)
+        for dtype in (np.float64, np.float32):
+            with np.errstate(over="ignore", invalid="ignore"):
+                x = img.astype(dtype)
+                for ev in evs:
+                    np.testing.assert_array_equal(tonemap(x, ev), tonemap_formula(x, ev), err_msg=f"{dtype} {ev}")
+    ints = rng.integers(0, 3, (4, 5, 3))  # integer images go through float64
+    np.testing.assert_array_equal(tonemap(ints), tonemap_formula(ints))
+    strided = rng.uniform(0, 1, (6, 8, 3))[::2, ::3]
+    np.testing.assert_array_equal(tonemap(strided, 0.5), tonemap_formula(strided, 0.5))
+
+
 def test_srgb_oetf_is_continuous_at_the_knee():
     knee = 0.0031308
     lo, hi = srgb_oetf(np.array([knee * (1 - 1e-9), knee * (1 + 1e-9)]))
