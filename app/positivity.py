@@ -44,8 +44,11 @@ def project_nonnegative(x, area):
     """
     nv, nc = x.shape
     count = 0
-    scale = np.ones(nc)
-    touch = np.zeros(nc, np.bool_)
+    scale = np.empty(nc)  # filled by plain loops: np.ones / np.zeros would be parallel regions here
+    touch = np.empty(nc, np.bool_)
+    for c in range(nc):
+        scale[c] = 1.0
+        touch[c] = False
     for c in range(nc):  # the sums in vertex order, one column at a time (the same numbers on any thread count)
         tot = 0.0
         pos = 0.0

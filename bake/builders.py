@@ -61,9 +61,9 @@ def build_irradiance(mesh, material, params, spacing_mm: float, clock, store, ke
             w.put(name, getattr(samples, name))
         sink = ck.SparseSink(w, "e")
         vis_t = irr_t = 0.0
+        shared = runner.share(job)  # waits for a cluster still starting: not the stage's time
         clock.progress.start("visibility", n)
         t_wall = time.perf_counter()
-        shared = runner.share(job)
         for (lo, hi), (tv, ti, sv) in zip(ck.spans(n, plan.sample_chunk),
                                            runner.each(ck.irradiance_chunk, shared, ck.spans(n, plan.sample_chunk))):
             sink.add(sv)
@@ -159,9 +159,9 @@ def build_vertex_visibility(mesh, params, clock, store, key: str, runner, plan):
     try:
         w.declare("vis16", np.uint8, (192,))
         w.declare("thickness", np.float32)
+        shared = runner.share(job)  # waits for a cluster still starting: not the stage's time
         clock.progress.start("vertex-visibility", nv)
         t_wall = time.perf_counter()
-        shared = runner.share(job)
         for (lo, hi), (tt, tv, thick, vis16, nr) in zip(parts, runner.each(ck.vertex_chunk, shared, parts)):
             w.append("vis16", vis16)
             w.append("thickness", thick)

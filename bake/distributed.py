@@ -26,7 +26,7 @@ import pickle
 import tempfile
 from collections.abc import Iterable, Iterator
 
-from translume.errors import TranslumeError
+from translume.errors import TranslumeError, one_line
 
 
 class DaskError(TranslumeError):
@@ -219,15 +219,25 @@ def connect(spec: str, memory_limit: int | None = None, background: bool = False
                 with dask.config.set(LOCAL_WORKER_MEMORY):  # the nannies pass it on to their workers
                     cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                                            memory_limit=per, dashboard_address=None)
-                runner = DaskRunner(Client(cluster), cluster, threads=max(1, cores // n))
-                runner.client.run(_warm)  # the imports of the first tasks, while the client samples
-                return runner
+                client = None
+                try:
+                    client = Client(cluster)
+                    runner = DaskRunner(client, cluster, threads=max(1, cores // n))
+                    runner.client.run(_warm)  # the imports of the first tasks, while the client samples
+                    return runner
+                except BaseException:  # never leave the worker processes behind
+                    if client is not None:
+                        client.close()
+                    cluster.close()
+                    raise
             return DaskRunner(Client(where, timeout=30))
         except (OSError, TimeoutError, ValueError) as exc:
-            raise DaskError(f"could not reach the Dask scheduler {spec!r}: {exc}") from None
+            raise DaskError(f"could not reach the Dask scheduler {spec!r}: {one_line(exc)}") from None
         except RuntimeError as exc:  # a nanny whose worker process died while starting
             cause = exc.__cause__ or exc
-            raise DaskError(f"could not start the Dask cluster {spec!r}: {cause}") from None
+            raise DaskError(f"could not start the Dask cluster {spec!r}: {one_line(cause)}") from None
+        except Exception as exc:  # anything else a cluster's start raises: one line, not a traceback
+            raise DaskError(f"the Dask cluster {spec!r} failed to start: {one_line(exc)}") from None
 
     if background and where == "local":
         return Starting(start, n)

@@ -11,7 +11,8 @@ lighting terms barely help.  A drag frame is therefore relit on a **vertex subse
   kept vertex of its cell;
 * :func:`subset_data` is the :class:`TransportData` of the kept vertices: their rows of
   every transport group (the same stored codes and scales, so a kept vertex's products are
-  exactly the full engine's), their visibility and thickness;
+  the full engine's before the non-negative projection, whose per-channel factor comes
+  from the subset's own sums), their visibility and thickness;
 * :class:`SubsetRelight` runs an engine with the full engine's settings on it, with the
   projection's area weights summed over each cell (so the projection keeps the same
   surface means), and fills every vertex from its parent.
@@ -52,8 +53,11 @@ def cluster_vertices(vertices: np.ndarray, normals: np.ndarray, triangles: np.nd
     for _ in range(6):  # the occupied cells grow as 1/h^2 on a surface: a few corrections of h
         cell = np.floor((v - lo) / h).astype(np.int64)
         dims = cell.max(axis=0) + 1
-        key = ((cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]) * 8 + octant
-        uniq, inverse = np.unique(key, return_inverse=True)
+        if float(dims[0]) * float(dims[1]) * float(dims[2]) * 8 < 2.0 ** 62:
+            key = ((cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]) * 8 + octant
+            uniq, inverse = np.unique(key, return_inverse=True)
+        else:  # too many cells for one int64 key (a tiny surface in a huge box): unique rows
+            uniq, inverse = np.unique(np.column_stack([cell, octant]), axis=0, return_inverse=True)
         if best is None or abs(len(uniq) - target) < abs(len(best[0]) - target):
             best = (uniq, inverse.reshape(-1))
         ratio = len(uniq) / target
