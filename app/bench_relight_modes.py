@@ -108,13 +108,13 @@ def viewer_loop(data, env: str, light_terms: int, layout: str, steps: int = 40, 
     from translume.app.render.camera import bounding_sphere
     from translume.app.render.ground import GroundPlane
     from translume.app.viewer.settings import Settings
-    from translume.app.viewer.workers import LatestWorker, Loaded, RelightJob, RelightRequest
+    from translume.app.viewer.workers import LatestWorker, Loaded, RelightJob, RelightRequest, drag_subset
 
     settings = Settings(env=env, light_terms=light_terms)
     engine = RelightEngine(data, light_terms=light_terms, layout=layout)
     ground = GroundPlane.for_mesh(data.vertices, data.triangles, True)
     loaded = Loaded(settings, data, engine, np.ones((len(data.vertices), 3), np.float32), ground, ground.mesh(),
-                    True, 0.0)
+                    True, 0.0, subset=drag_subset(engine))  # as the viewer's load_for_view builds it
     centre, radius = bounding_sphere(data.vertices)
     eye = np.asarray(centre, np.float64) + np.array([0.0, 0.8, 3.0]) * radius
     got = []

@@ -126,8 +126,9 @@ def key_light_terms(nrm, vis, thickness, dirs, dw, excess, taps, tapw, eta, sigm
     nrm (V, 3); vis (V, 192) uint8 packed 6x16x16 bits (np.packbits, big-endian);
     thickness (V,) mm; dirs (M, 3), dw (M,), excess (M, 3); taps/tapw (M, 4) bit
     indices and bilinear weights; sigma_s, sigma_t (3,) mm^-1.  Adds the baseline
-    products into ``base_out`` (V, 3) when it has V rows; writes ``key_a`` (V, M, 3)
-    and ``key_w`` (V, M, 3) (refracted light directions) when they have V rows.
+    products into ``base_out`` (V, 3) when it has V rows; writes every entry of ``key_a``
+    (V, M, 3) and ``key_w`` (V, M, 3) (refracted light directions, zero where a light
+    does not reach the vertex) when they have V rows.
     """
     nv = nrm.shape[0]
     m = dirs.shape[0]
@@ -139,9 +140,10 @@ def key_light_terms(nrm, vis, thickness, dirs, dw, excess, taps, tapw, eta, sigm
         for k in range(m):
             wx, wy, wz = dirs[k, 0], dirs[k, 1], dirs[k, 2]
             c = nx * wx + ny * wy + nz * wz
-            if do_single:
+            if do_single:  # every entry is written (the caller's arrays may be uninitialised)
                 for ch in range(3):
                     key_a[i, k, ch] = 0.0
+                    key_w[i, k, ch] = 0.0
             if c <= 0.0:
                 continue
             v = 0.0

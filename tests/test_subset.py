@@ -143,3 +143,22 @@ def test_viewer_drag_frames_relight_a_subset_and_refine_to_the_full_result(data,
     np.testing.assert_allclose(view.radiance, exact(14.0, other), rtol=0, atol=1e-6 * float(view.radiance.max()))
     job.DRAG_GAP_S = 0.0
     assert not job(req(5, 20.0)).coarse  # a rotation long after the previous frame is not a drag
+
+
+def test_a_subset_built_at_load_serves_the_drag_frames_of_its_engine(data):
+    from translume.app.viewer.settings import Settings
+    from translume.app.viewer.workers import Loaded, RelightJob, RelightRequest
+
+    settings = Settings(env="park", light_terms=64, texture=False)
+    eng = RelightEngine(data, 64)
+    eye = data.vertices.mean(0).astype(np.float64) + np.array([0.0, 40.0, 150.0])
+    for owner, expect_same in ((eng, True), (RelightEngine(data, 64), False)):
+        prebuilt = SubsetRelight(owner, target=250)
+        loaded = Loaded(settings, data, eng, np.ones((len(data.vertices), 3), np.float32), None, None, True, 0.0,
+                        subset=prebuilt)
+        job = RelightJob()
+        job.PROGRESSIVE_VERTICES, job.DRAG_VERTICES, job.DRAG_GAP_S = 0, 400, 600.0
+        job(RelightRequest(0, settings, eye, loaded))
+        assert job(RelightRequest(1, settings.edited(env_rotation_deg=12.0), eye, loaded)).coarse
+        assert (job.subset is prebuilt) == expect_same  # another engine's subset is never used
+        assert job.subset.full is eng

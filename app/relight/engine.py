@@ -226,8 +226,8 @@ class RelightEngine:
         nv, m = len(d.vertices), len(kd)
         base = self.products["baseline"] if "baseline" in keyed else np.zeros((0, 3), np.float32)
         rows = nv if "single" in keyed else 0
-        ka = np.zeros((rows, m, 3), np.float32)
-        kwo = np.zeros((rows, m, 3), np.float32)
+        ka = np.empty((rows, m, 3), np.float32)   # key_light_terms writes every entry
+        kwo = np.empty((rows, m, 3), np.float32)
         key_light_terms(d.normals, d.vis16, d.thickness, kd, kw, kl, taps, tapw, float(d.eta), d.sigma_s,
                         d.sigma_t, base, ka, kwo)
         if rows:

@@ -115,6 +115,8 @@ class SubsetRelight:
         from translume.app.relight.engine import RelightEngine
 
         d = engine.data
+        #: the full engine this subset stands in for
+        self.full = engine
         self.rows, self.parent = cluster_vertices(d.vertices, d.normals, d.triangles, target or DRAG_VERTICES)
         self.data = subset_data(d, self.rows)
         self.engine = RelightEngine(self.data, light_terms=engine.light_terms, weighted=engine.weighted,

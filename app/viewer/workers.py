@@ -189,6 +189,7 @@ class Loaded:
     cache_hit: bool
     seconds: float
     bake_report: dict = field(default_factory=dict)
+    subset: Any = None   # app.relight.subset.SubsetRelight of ``engine`` for drag frames (big meshes), or None
 
 
 @dataclass
@@ -340,7 +341,8 @@ class RelightJob:
                 self.failed_env = None
         eng = ld.engine
         if eng is not self.engine:
-            self.engine, self.light_key, self.full_key, self.subset = eng, None, None, None
+            self.engine, self.light_key, self.full_key = eng, None, None
+            self.subset = ld.subset if ld.subset is not None and ld.subset.full is eng else None
         relight_ms = shade_ms = 0.0
         coarse = False
         key = (self.env_spec, s.env_rotation_deg, s.light_terms)
@@ -443,7 +445,17 @@ def load_for_view(settings, store, progress=None, visibility: str = "auto", seed
     marble = marble_factor(data.vertices, centre, MARBLE_CELLS_PER_RADIUS / max(radius, 1e-9))
     ground = GroundPlane.for_mesh(data.vertices, data.triangles, settings.shadows)
     return Loaded(settings, data, engine, marble, ground, ground.mesh(), bool(res.cache_hit),
-                  time.perf_counter() - t0, res.report())
+                  time.perf_counter() - t0, res.report(), drag_subset(engine))
+
+
+def drag_subset(engine):
+    """The vertex subset of ``engine`` for :class:`RelightJob`'s drag frames when its mesh is
+    big enough to need one (else None); built at load, not inside the first drag frame."""
+    if len(engine.data.vertices) < RelightJob.PROGRESSIVE_VERTICES:
+        return None
+    from translume.app.relight.subset import SubsetRelight
+
+    return SubsetRelight(engine, RelightJob.DRAG_VERTICES)
 
 
 def error_line(exc: BaseException) -> str:
