@@ -122,8 +122,18 @@ class DaskRunner:
         self.threads = threads
         self.workers = max(1, len(client.scheduler_info().get("workers", {})))
 
-    def share(self, obj):
-        return self.client.scatter(obj, broadcast=True, hash=False)
+    def share(self, obj, attempts: int = 6):
+        """Scatter ``obj`` to every worker; a worker lost (or restarting) while the inputs go
+        out fails the broadcast, so it is tried again on the workers there are then."""
+        import time
+
+        for k in range(attempts):
+            try:
+                return self.client.scatter(obj, broadcast=True, hash=False)
+            except OSError as exc:  # distributed's CommClosedError is an OSError
+                last = exc
+                time.sleep(0.5 * (k + 1))
+        raise DaskError(f"could not send the shared inputs to the Dask workers: {one_line(last)}")
 
     def _submit(self, fn, *args):
         return self.client.submit(_call, fn, self.threads, *args, pure=False)

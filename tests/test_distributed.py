@@ -96,6 +96,18 @@ def test_a_killed_worker_does_not_change_the_entry(plain, cluster, tmp_path):
     _check_same(plain, store)
 
 
+@pytest.mark.slow
+def test_shared_inputs_reach_the_workers_while_one_restarts(cluster):
+    """A broadcast to a worker that has just died fails; share() tries again on the workers
+    there are (the fresh-clone CI once lost a bake to this race)."""
+    import numpy as np
+
+    pids = cluster.client.run(os.getpid)
+    os.kill(sorted(pids.items())[0][1], signal.SIGKILL)
+    fut = cluster.share(np.arange(10))
+    assert cluster.client.submit(lambda x: int(x.sum()), fut, pure=False).result(timeout=60) == 45
+
+
 @pytest.fixture()
 def remote(tmp_path):
     """A scheduler and a worker started as the README says (``dask scheduler``, ``dask
