@@ -18,14 +18,14 @@ import numpy as np
 from . import chunks as ck
 
 
-def _wall_split(wall: float, *task_seconds: float):
+def _wall_split(wall: float, *task_seconds: float) -> tuple[float, ...]:
     """The wall time of a loop of tasks shared out over its parts in proportion to their task
     seconds (a cluster runs tasks side by side, so the task seconds add up to more than the
     wall time; in one process they add up to the wall time less the client's writes)."""
     total = sum(task_seconds)
     if total <= 0:
-        return tuple(wall / len(task_seconds) for _ in task_seconds), wall
-    return tuple(wall * t / total for t in task_seconds), wall
+        return tuple(wall / len(task_seconds) for _ in task_seconds)
+    return tuple(wall * t / total for t in task_seconds)
 
 
 def _writer(store, stage: str, key: str, compress):
@@ -70,7 +70,7 @@ def build_irradiance(mesh, material, params, spacing_mm: float, clock, store, ke
             vis_t += tv
             irr_t += ti
             clock.progress.advance(hi - lo)
-        (vis_w, irr_w), t_wall = _wall_split(time.perf_counter() - t_wall, vis_t, irr_t)
+        vis_w, irr_w = _wall_split(time.perf_counter() - t_wall, vis_t, irr_t)
     except BaseException:
         w.abort()
         raise
@@ -169,7 +169,7 @@ def build_vertex_visibility(mesh, params, clock, store, key: str, runner, plan):
             t_vis += tv
             rays += nr
             clock.progress.advance(hi - lo)
-        (th_w, vis_w), _ = _wall_split(time.perf_counter() - t_wall, t_th, t_vis)
+        th_w, vis_w = _wall_split(time.perf_counter() - t_wall, t_th, t_vis)
     except BaseException:
         w.abort()
         raise

@@ -52,9 +52,6 @@ class RelightEngine:
         #: per group, the layout its products run in
         self.layouts = {name: g.ensure(layout) for name, g in data.groups.items()}
         self.layout = layout
-        #: lighting terms of the next lighting changes when set (progressive refinement:
-        #: :meth:`set_environment` with ``light_terms``), else ``light_terms``
-        self._terms_now: int | None = None
         #: take a sun out of the wavelet path of single scattering and the baseline and
         #: evaluate it exactly (app.keylight); needs data.has_key_lights
         self.key_lights = bool(key_lights)
@@ -128,20 +125,12 @@ class RelightEngine:
         self._spec_rot = np.eye(3)
         return self._relight(cube)
 
-    def set_environment(self, source, rotation_deg: float = 0.0, light_terms: int | None = None) -> float:
+    def set_environment(self, source, rotation_deg: float = 0.0) -> float:
         """Bin ``source`` (app.lighting.LightingSource) rotated by ``rotation_deg`` about +Y and relight.
 
         The specular prefilter is computed once per source in the source frame and
-        looked up along the back-rotated mirror direction.  ``light_terms``: keep this
-        many lighting terms for this change only (a coarse frame while the user drags;
-        ``stats["light_terms"]`` says what was kept).  Returns ms (binning included).
+        looked up along the back-rotated mirror direction.  Returns ms (binning included).
         """
-        if light_terms is not None:
-            self._terms_now = max(1, int(light_terms))
-            try:
-                return self.set_environment(source, rotation_deg)
-            finally:
-                self._terms_now = None
         from translume.app.lighting import rotation_y
 
         t0 = time.perf_counter()
@@ -173,8 +162,7 @@ class RelightEngine:
             bases = {self.data.groups[n].basis for n in self.active}
         for basis in sorted(bases):
             coeffs = lighting_vector(cube, basis)
-            terms = self._light_terms if self._terms_now is None else self._terms_now
-            idx = top_terms_by_index(coeffs, min(terms, SIZE), self._weights.get(basis))
+            idx = top_terms_by_index(coeffs, min(self._light_terms, SIZE), self._weights.get(basis))
             out[basis] = (idx, coeffs[idx].astype(np.float32))
         return out
 
