@@ -225,8 +225,8 @@ def test_far_face_rule_removes_the_mottling_of_a_backlit_thin_slab():
     x = np.concatenate([rng.uniform(-4 * spacing, 4 * spacing, (120, 2)), np.zeros((120, 1))], axis=1)
     xn = np.tile([0.0, 0.0, 1.0], (len(x), 1))
     table, r_max = profile_lookup(x, pts, pp)
-    h = spacing / 8
-    f = (np.arange(-25 * 8 - 4, 25 * 8 + 4) + 0.5) * h
+    h = spacing / 4   # the transmission kernel is about 2 mm wide: h = spacing / 8 agrees to 1e-8
+    f = (np.arange(-25 * 4 - 2, 25 * 4 + 2) + 0.5) * h
     fx, fy = np.meshgrid(f, f)
     fine = np.stack([fx.ravel(), fy.ravel(), np.full(fx.size, -thick)], axis=1)
     want = np.array([(evaluate_oriented(pp, p, [0, 0, 1.0], fine, [0, 0, -1.0]) * h * h).sum(0) for p in x])
