@@ -24,9 +24,12 @@ notation as :mod:`bake.single` and :mod:`app.exact`):
   engine's ``<B, L>``);
 * single scattering, light side: ``a_j,c = V F_t(eta, cos_i) dw_j sigma_s,c
   (1 - exp(-a d_m)) / a`` with ``a = sigma_t,c (1 + 1/cos_t)`` (the depth integral in
-  closed form) and ``w_j'`` the refracted light direction; at a view change
-  (:func:`key_single_shade`) ``L_1 += F_t(eta, n . w_o) sum_j p(-w_j' . w_o') a_j``
-  with the exact Henyey-Greenstein phase function.
+  closed form, read from a table of ``(1 - exp(-x)) / x``: :data:`DEPTH_TABLE`) and
+  ``w_j'`` the refracted light direction; at a view change
+  ``L_1 += F_t(eta, n . w_o) sum_j p(-w_j' . w_o') a_j`` with the exact
+  Henyey-Greenstein phase function, evaluated inside the engine's shade kernel
+  (``app.relight.kernels._shade_kernel``, float32); :func:`key_single_shade` is the
+  same sum as a separate float64 pass, the reference the tests hold the kernel to.
 
 ``V(x, w_j)`` is the bilinear interpolation of the stored 6x16x16 visibility bits
 (``vis16``) at ``w_j`` within its face: a soft fraction at shadow edges, like the
@@ -112,6 +115,37 @@ def visibility_taps(directions: np.ndarray, resolution: int = 16):
     return idx, w
 
 
+#: Step and range of the depth-integral table (:data:`DEPTH_TABLE`).
+DEPTH_STEP = 1.0 / 128.0
+DEPTH_MAX = 64.0
+
+
+def _depth_table() -> np.ndarray:
+    """f(x) = (1 - exp(-x)) / x at x = m DEPTH_STEP, m = 0..DEPTH_MAX / DEPTH_STEP (f(0) = 1)."""
+    x = np.arange(int(DEPTH_MAX / DEPTH_STEP) + 1) * DEPTH_STEP
+    f = np.ones_like(x)
+    f[1:] = -np.expm1(-x[1:]) / x[1:]
+    return f
+
+
+#: The single-scattering depth integral of :func:`key_light_terms`, d f(a d): linear
+#: interpolation of f, |f''| <= 1/3, so the relative error is below DEPTH_STEP^2 / 24 = 2.5e-6;
+#: past DEPTH_MAX, f(x) = 1 / x to float64 rounding (exp(-64) = 1.6e-28).  It replaces three
+#: expm1 per vertex and key light, about 40% of the kernel's time.
+DEPTH_TABLE = _depth_table()
+
+
+@njit(cache=True, inline="always")
+def _depth(table, x):
+    """(1 - exp(-x)) / x for x >= 0 from ``table`` (:data:`DEPTH_TABLE`)."""
+    if x >= DEPTH_MAX:
+        return 1.0 / x
+    y = x * (1.0 / DEPTH_STEP)
+    m = int(y)
+    t = y - m
+    return table[m] + t * (table[m + 1] - table[m])
+
+
 @njit(cache=True, inline="always")
 def _fresnel_t(eta, c):
     """Fresnel transmittance from outside at cosine c: 1 - bake.profiles' reflectance."""
@@ -160,21 +194,24 @@ def key_light_terms(nrm, vis, thickness, dirs, dw, excess, taps, tapw, eta, sigm
             if do_single:
                 ct = refracted_cos(c, inv_eta, 1.0)
                 tx, ty, tz = refract(wx, wy, wz, nx, ny, nz, c, ct, inv_eta)
-                ln = math.sqrt(tx * tx + ty * ty + tz * tz)
-                key_w[i, k, 0] = tx / ln
-                key_w[i, k, 1] = ty / ln
-                key_w[i, k, 2] = tz / ln
-                s = v * _fresnel_t(eta, c) * dw[k]
-                path = 1.0 + 1.0 / max(ct, 1e-6)
+                il = 1.0 / math.sqrt(tx * tx + ty * ty + tz * tz)
+                key_w[i, k, 0] = tx * il
+                key_w[i, k, 1] = ty * il
+                key_w[i, k, 2] = tz * il
+                d = thickness[i]
+                s = v * _fresnel_t(eta, c) * dw[k] * d
+                path = d * (1.0 + 1.0 / max(ct, 1e-6))
                 for ch in range(3):
-                    a = sigma_t[ch] * path
-                    depth = -math.expm1(-a * thickness[i]) / a
-                    key_a[i, k, ch] = s * sigma_s[ch] * depth * excess[k, ch]
+                    # depth integral (1 - exp(-a d)) / a = d f(a d), a = sigma_t (1 + 1 / cos_t)
+                    key_a[i, k, ch] = s * sigma_s[ch] * _depth(DEPTH_TABLE, sigma_t[ch] * path) * excess[k, ch]
 
 
 @njit(cache=True, parallel=True, error_model="numpy", fastmath=True)
 def key_single_shade(pos, nrm, eye, eta, g, key_a, key_w, out):
-    """Add the key lights' single scattering toward ``eye`` to ``out`` (V, 3) float32."""
+    """Add the key lights' single scattering toward ``eye`` to ``out`` (V, 3) float32.
+
+    The float64 reference of the key-light sum that the engine's shade kernel evaluates
+    in float32 (module docstring); the engine does not call it."""
     nv = pos.shape[0]
     m = key_a.shape[1]
     inv_eta = 1.0 / eta
@@ -206,7 +243,8 @@ def key_single_shade(pos, nrm, eye, eta, g, key_a, key_w, out):
             if key_a[i, k, 0] == 0.0 and key_a[i, k, 1] == 0.0 and key_a[i, k, 2] == 0.0:
                 continue
             mu = -(key_w[i, k, 0] * ox + key_w[i, k, 1] * oy + key_w[i, k, 2] * oz) / ln
-            p = norm / (1.0 + g2 - 2.0 * g * mu) ** 1.5
+            x = 1.0 + g2 - 2.0 * g * mu
+            p = norm / (x * math.sqrt(x))  # x^1.5 (pow was most of this kernel's time)
             s0 += p * key_a[i, k, 0]
             s1 += p * key_a[i, k, 1]
             s2 += p * key_a[i, k, 2]

@@ -179,3 +179,26 @@ def test_engine_products_are_never_negative_and_keep_the_mean(paper_bake):
         got = eng.products[name].astype(np.float64)
         assert got.min() >= 0.0, name
         np.testing.assert_allclose(area @ got, area @ plain.products[name].astype(np.float64), rtol=1e-4)
+
+
+def test_shade_kernel_key_lights_equal_the_float64_formula(paper_bake):
+    """The view change shades the key lights inside the shade kernel, in float32; the float64
+    key_single_shade (a separate pass with the exact Fresnel) gives the same radiance."""
+    from translume.app.keylight import key_single_shade
+    from translume.app.relight import RelightEngine, load_transport
+
+    res, _ = paper_bake
+    data = load_transport(res)
+    cube, _ = sun_cube(direction=(-0.4, 0.3, 0.9))
+    eng = RelightEngine(data)
+    eng.set_lighting(cube.astype(np.float32))
+    assert eng._keys is not None and eng._keys[0].shape[1] == 1
+    eye = data.vertices.mean(0) + np.array([-40.0, 30.0, 90.0])
+    got = eng.shade(eye, ("single",)).astype(np.float64)
+    keys, eng._keys = eng._keys, None
+    want = eng.shade(eye, ("single",))               # the wavelet path alone
+    key_single_shade(data.vertices, data.normals, eye, float(data.eta), float(data.g), keys[0], keys[1], want)
+    lit = want.max(1) > 1e-3 * want.max()
+    keyed = np.abs(got - eng.shade(eye, ("single",))).max(1) > 1e-3 * want.max()
+    assert keyed.sum() > 100  # the key light changes the image
+    np.testing.assert_allclose(got[lit], want[lit], rtol=2e-4, atol=1e-6 * want.max())

@@ -20,7 +20,7 @@ import time
 
 import numpy as np
 
-from translume.app.keylight import key_light_terms, key_single_shade, split_key_lights, visibility_taps
+from translume.app.keylight import key_light_terms, split_key_lights, visibility_taps
 from translume.app.lighting import lighting_cube, lighting_vector, prefiltered_cube, top_terms_by_index
 from translume.app.positivity import project_nonnegative, vertex_areas
 from translume.app.relight.compact import relight_compact
@@ -82,6 +82,7 @@ class RelightEngine:
                         else np.ascontiguousarray(data.multiple_view, np.float32))
         self._empty = np.zeros((1, 3), np.float32)
         self._no_spec = np.zeros((6, 1, 1, 3), np.float32)
+        self._no_keys = np.zeros((0, 1, 3), np.float32)
         self._view_last = None                       # (6, R, R, K) channel-last phase_view
         self._spec_last = None                       # (spec table, its (6, R, R, 3) copy)
 
@@ -263,11 +264,9 @@ class RelightEngine:
         else:
             spec = self._no_spec
         out = np.empty((len(d.vertices), 3), np.float32)
+        ka, kw = self._keys if (flags[1] and self._keys is not None) else (self._no_keys, self._no_keys)
         _shade_kernel(d.vertices, d.normals, np.asarray(eye, np.float32).reshape(3), np.float32(d.eta), ms, ss,
                       view, bl, np.asarray(albedo, np.float32), spec, np.ascontiguousarray(self._spec_rot, np.float32),
-                      flags, self._fresnel, self._msview, out)
-        if flags[1] and self._keys is not None:
-            key_single_shade(d.vertices, d.normals, np.asarray(eye, np.float64).reshape(3), float(d.eta), float(d.g),
-                             self._keys[0], self._keys[1], out)
+                      flags, self._fresnel, self._msview, np.float32(d.g), ka, kw, out)
         self.stats["view_ms"] = (time.perf_counter() - t0) * 1e3
         return out

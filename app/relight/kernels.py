@@ -29,6 +29,9 @@ import translume.bake  # noqa: F401  (before the kernels: numba's cache folder, 
 from translume.bake.profiles import fresnel_reflectance_scalar
 from translume.bake.spherical import bilinear_taps, face_uv, refract, refracted_cos
 
+#: Work units of the blocked kernel's parallel loop (each reuses its scratch over its blocks).
+CHUNKS = 64
+
 
 # ----------------------------------------------------------------------------- layout
 
@@ -183,12 +186,16 @@ def _sparse_factored(accs, local, sq, e0, e1, w, nsrc):
 def _relight_kernel(cell, col_ptr, local, sq, dq, scale, keep, lvals, chan, block, out):
     """out[v, j] = scale[v, j] * sum over kept h of dec(q[v, h, src(j)]) * lvals[t, chan[j]], dec(q) = q |q|.
 
-    Per block (in parallel): the dense cells of the kept coefficients are gathered
-    first and applied eight (then four, then one) at a time, each a contiguous,
-    vectorised multiply-add per column into a column-major accumulator (one
-    accumulator pass per eight cells: the block's accumulator, up to 147 KB for
-    18 columns, lives in L2); a sparse column a scatter into a
-    vertex-major one (accs[local * C + j]); both float32.  sq / dq int8 or float32;
+    Blocks in parallel, in :data:`CHUNKS` runs that reuse their scratch.  Per block:
+    the dense cells of the kept coefficients are gathered first and applied eight
+    (then four, then one) at a time, each a contiguous, vectorised multiply-add per
+    column into a column-major accumulator (one accumulator pass per eight cells: the
+    block's accumulator, up to 221 KB for 27 columns, lives in L2); a sparse column a
+    scatter into a vertex-major one (accs[local * C + j]); both float32.  The
+    column-major sums are added into the vertex-major ones 16 vertices at a time (read
+    vertex by vertex, a vertex's columns lie a block apart: one cache line and page each,
+    about half the single-scattering kernel's time before), then scaled into ``out``.
+    sq / dq int8 or float32;
     out (V, Co) float32 and scale (V, Co) with Co == Cq (src(j) = j), or Co == 3 Cq
     (colour-factored group: code column k times each lighting channel, src(j) = j // 3,
     the colour in the scales; a colourless group is the case Cq = 1).
@@ -199,50 +206,61 @@ def _relight_kernel(cell, col_ptr, local, sq, dq, scale, keep, lvals, chan, bloc
     fac = 3 * nsrc == co
     nb = cell.shape[0]
     nk = keep.shape[0]
-    for b in prange(nb):
-        v0 = b * block
-        v1 = min(nv, v0 + block)
-        accd = np.zeros(block * co, np.float32)
-        accs = np.zeros(block * co, np.float32)
-        ids = np.empty(nk, np.int64)      # this block's dense cells among the kept coefficients
+    nch = min(nb, CHUNKS)
+    for c in prange(nch):
+        # per-chunk scratch, reused by its blocks
+        accd = np.empty(block * co, np.float32)
+        accs = np.empty(block * co, np.float32)
+        ids = np.empty(nk, np.int64)      # a block's dense cells among the kept coefficients
         wd = np.empty((nk, co), np.float32)
-        nd = 0
         w = np.empty(co, np.float32)
-        for t in range(nk):
-            h = keep[t]
-            for j in range(co):
-                w[j] = lvals[t, chan[j]]
-            d = cell[b, h]
-            if d >= 0:
-                ids[nd] = d
-                wd[nd, :] = w
-                nd += 1
-            e0 = col_ptr[b, h]
-            e1 = col_ptr[b, h + 1]
-            if e1 > e0:
-                if fac:
-                    _sparse_factored(accs, local, sq, e0, e1, w, nsrc)
-                elif co == 18:
-                    _sparse_update(accs, local, sq, e0, e1, w, 18)
-                elif co == 3:
-                    _sparse_update(accs, local, sq, e0, e1, w, 3)
-                else:
-                    _sparse_update(accs, local, sq, e0, e1, w, co)
-        t = 0
-        div = 3 if fac else 1
-        while t + 8 <= nd:
-            _dense_update8(accd, dq[ids[t]], dq[ids[t + 1]], dq[ids[t + 2]], dq[ids[t + 3]], dq[ids[t + 4]],
-                           dq[ids[t + 5]], dq[ids[t + 6]], dq[ids[t + 7]], wd, t, block, co, div)
-            t += 8
-        while t + 4 <= nd:
-            _dense_update4(accd, dq[ids[t]], dq[ids[t + 1]], dq[ids[t + 2]], dq[ids[t + 3]], wd, t, block, co, div)
-            t += 4
-        while t < nd:
-            _dense_update(accd, dq[ids[t]], wd[t], block, co, div)
-            t += 1
-        for i in range(v1 - v0):
-            for j in range(co):
-                out[v0 + i, j] = (accd[j * block + i] + accs[i * co + j]) * scale[v0 + i, j]
+        for b in range(c * nb // nch, (c + 1) * nb // nch):
+            v0 = b * block
+            n = min(nv, v0 + block) - v0
+            accd[:] = 0.0
+            accs[:] = 0.0
+            nd = 0
+            for t in range(nk):
+                h = keep[t]
+                for j in range(co):
+                    w[j] = lvals[t, chan[j]]
+                d = cell[b, h]
+                if d >= 0:
+                    ids[nd] = d
+                    wd[nd, :] = w
+                    nd += 1
+                e0 = col_ptr[b, h]
+                e1 = col_ptr[b, h + 1]
+                if e1 > e0:
+                    if fac:
+                        _sparse_factored(accs, local, sq, e0, e1, w, nsrc)
+                    elif co == 18:
+                        _sparse_update(accs, local, sq, e0, e1, w, 18)
+                    elif co == 3:
+                        _sparse_update(accs, local, sq, e0, e1, w, 3)
+                    else:
+                        _sparse_update(accs, local, sq, e0, e1, w, co)
+            t = 0
+            div = 3 if fac else 1
+            while t + 8 <= nd:
+                _dense_update8(accd, dq[ids[t]], dq[ids[t + 1]], dq[ids[t + 2]], dq[ids[t + 3]], dq[ids[t + 4]],
+                               dq[ids[t + 5]], dq[ids[t + 6]], dq[ids[t + 7]], wd, t, block, co, div)
+                t += 8
+            while t + 4 <= nd:
+                _dense_update4(accd, dq[ids[t]], dq[ids[t + 1]], dq[ids[t + 2]], dq[ids[t + 3]], wd, t, block, co, div)
+                t += 4
+            while t < nd:
+                _dense_update(accd, dq[ids[t]], wd[t], block, co, div)
+                t += 1
+            # the column-major dense sums into the vertex-major sparse ones, 16 vertices at a time
+            # (a vertex's co columns lie a block apart in accd: read them a tile at a time)
+            for i0 in range(0, n, 16):
+                for j in range(co):
+                    for i in range(i0, min(n, i0 + 16)):
+                        accs[i * co + j] += accd[j * block + i]
+            for i in range(n):
+                for j in range(co):
+                    out[v0 + i, j] = accs[i * co + j] * scale[v0 + i, j]
 
 
 # ----------------------------------------------------------------------------- view
@@ -263,7 +281,8 @@ def _tap_last(table, face, r0, c0, r1, c1, fx, fy, k):
 
 
 @njit(cache=True, parallel=True, error_model="numpy", boundscheck=False, fastmath=True)
-def _shade_kernel(pos, nrm, eye, eta, ms, ss, view, bl, albedo, spec, spec_rot, flags, fresnel, msview, out):
+def _shade_kernel(pos, nrm, eye, eta, ms, ss, view, bl, albedo, spec, spec_rot, flags, fresnel, msview,
+                  g, key_a, key_w, out):
     """Per-vertex view-dependent combination (the package docstring's formulas), all float32.
 
     pos, nrm (V, 3), eye (3,), albedo (3,), spec_rot (3, 3), fresnel: float32 arrays;
@@ -275,6 +294,10 @@ def _shade_kernel(pos, nrm, eye, eta, ms, ss, view, bl, albedo, spec, spec_rot, 
     (float64, cast).
     msview (M + 1, 3) per-channel factor of the multiple term at c = m / M (linear
     interpolation; :func:`translume.app.relight.view.multiple_view_table`), one row of ones for none.
+    g float32 phase asymmetry; key_a, key_w (V, J, 3) float32 the key lights' single-scattering
+    light side (:func:`translume.app.keylight.key_light_terms`), shaded here with the exact
+    Henyey-Greenstein phase function along the refracted view direction (the float32 twin
+    of :func:`translume.app.keylight.key_single_shade`); (0, J, 3) for none.
     """
     nv = pos.shape[0]
     nm = msview.shape[0] - 1
@@ -288,6 +311,11 @@ def _shade_kernel(pos, nrm, eye, eta, ms, ss, view, bl, albedo, spec, spec_rot, 
     nff = np.float32(nf)
     f_mul, f_sin, f_spec, f_base = flags[0] != 0, flags[1] != 0, flags[2] != 0, flags[3] != 0
     a0, a1, a2 = albedo[0] * inv_pi, albedo[1] * inv_pi, albedo[2] * inv_pi
+    nkey = key_a.shape[1] if key_a.shape[0] == nv else 0
+    g2 = g * g
+    hg1 = _F1 + g2
+    hg2 = _F2 * g
+    hgn = (_F1 - g2) * np.float32(0.25 / math.pi)
     ex, ey, ez = eye[0], eye[1], eye[2]
     for i in prange(nv):
         wx = ex - pos[i, 0]
@@ -339,6 +367,18 @@ def _shade_kernel(pos, nrm, eye, eta, ms, ss, view, bl, albedo, spec, spec_rot, 
                 s0 += h * ss[i, 3 * k]
                 s1 += h * ss[i, 3 * k + 1]
                 s2 += h * ss[i, 3 * k + 2]
+            if nkey > 0:
+                io = _F1 / np.sqrt(ox * ox + oy * oy + oz * oz)
+                for k in range(nkey):
+                    ka0, ka1, ka2 = key_a[i, k, 0], key_a[i, k, 1], key_a[i, k, 2]
+                    if ka0 == _F0 and ka1 == _F0 and ka2 == _F0:
+                        continue
+                    mu = -(key_w[i, k, 0] * ox + key_w[i, k, 1] * oy + key_w[i, k, 2] * oz) * io
+                    x = max(hg1 - hg2 * mu, np.float32(1e-12))
+                    p = hgn / (x * np.sqrt(x))
+                    s0 += p * ka0
+                    s1 += p * ka1
+                    s2 += p * ka2
             r0 += ft * s0
             r1 += ft * s1
             r2 += ft * s2
