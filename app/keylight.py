@@ -192,14 +192,18 @@ def key_light_terms(nrm, vis, thickness, dirs, dw, excess, taps, tapw, eta, sigm
                 for ch in range(3):
                     base_out[i, ch] += s * excess[k, ch]
             if do_single:
-                ct = refracted_cos(c, inv_eta, 1.0)
-                tx, ty, tz = refract(wx, wy, wz, nx, ny, nz, c, ct, inv_eta)
-                il = 1.0 / math.sqrt(tx * tx + ty * ty + tz * tz)
-                key_w[i, k, 0] = tx * il
-                key_w[i, k, 1] = ty * il
-                key_w[i, k, 2] = tz * il
+                cc = min(c, 1.0)
+                ct = refracted_cos(cc, inv_eta, 1.0)
+                tx, ty, tz = refract(wx, wy, wz, nx, ny, nz, cc, ct, inv_eta)
+                key_w[i, k, 0] = tx  # unit to the normal's float32 rounding (|n| = 1 +- 1e-7)
+                key_w[i, k, 1] = ty
+                key_w[i, k, 2] = tz
+                # F_t from the same cos_t (bake.profiles.fresnel_reflectance_scalar's formula:
+                # cos_t = 0 past the critical angle gives F_r = 1, eta = 1 gives 0)
+                rs = (cc - eta * ct) / (cc + eta * ct)
+                rp = (eta * cc - ct) / (eta * cc + ct)
                 d = thickness[i]
-                s = v * _fresnel_t(eta, c) * dw[k] * d
+                s = v * (1.0 - 0.5 * (rs * rs + rp * rp)) * dw[k] * d
                 path = d * (1.0 + 1.0 / max(ct, 1e-6))
                 for ch in range(3):
                     # depth integral (1 - exp(-a d)) / a = d f(a d), a = sigma_t (1 + 1 / cos_t)

@@ -56,6 +56,7 @@ class RelightEngine:
         #: evaluate it exactly (app.keylight); needs data.has_key_lights
         self.key_lights = bool(key_lights)
         self._keys = None
+        self._key_buf = None                         # (key_a, key_w) buffers, reused (_key_terms)
         #: project the multiple-scattering and baseline products to non-negative values,
         #: keeping each channel's surface mean (app.positivity)
         self.nonnegative = bool(nonnegative)
@@ -215,8 +216,11 @@ class RelightEngine:
         nv, m = len(d.vertices), len(kd)
         base = self.products["baseline"] if "baseline" in keyed else np.zeros((0, 3), np.float32)
         rows = nv if "single" in keyed else 0
-        ka = np.empty((rows, m, 3), np.float32)   # key_light_terms writes every entry
-        kwo = np.empty((rows, m, 3), np.float32)
+        # key_light_terms writes every entry; the buffers are kept from one lighting change to
+        # the next (on a 524k-vertex mesh fresh ones cost up to 20 ms of first-touch page faults)
+        if self._key_buf is None or self._key_buf[0].shape != (rows, m, 3):
+            self._key_buf = (np.empty((rows, m, 3), np.float32), np.empty((rows, m, 3), np.float32))
+        ka, kwo = self._key_buf
         key_light_terms(d.normals, d.vis16, d.thickness, kd, kw, kl, taps, tapw, float(d.eta), d.sigma_s,
                         d.sigma_t, base, ka, kwo)
         if rows:
