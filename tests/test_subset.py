@@ -162,3 +162,30 @@ def test_a_subset_built_at_load_serves_the_drag_frames_of_its_engine(data):
         assert job(RelightRequest(1, settings.edited(env_rotation_deg=12.0), eye, loaded)).coarse
         assert (job.subset is prebuilt) == expect_same  # another engine's subset is never used
         assert job.subset.full is eng
+
+
+def test_the_viewer_computes_only_the_groups_it_shows(data, source):
+    """A frame without the baseline computes no baseline products (nothing it shows needs
+    them); switching the baseline on at the same lighting gives the fresh engine's image."""
+    from translume.app.viewer.settings import Settings
+    from translume.app.viewer.workers import Loaded, RelightJob, RelightRequest
+
+    settings = Settings(env="park", light_terms=128, texture=False)
+    assert not settings.baseline and "baseline" in data.groups
+    eng = RelightEngine(data, 128)
+    loaded = Loaded(settings, data, eng, np.ones((len(data.vertices), 3), np.float32), None, None, True, 0.0)
+    eye = data.vertices.mean(0).astype(np.float64) + np.array([0.0, 40.0, 150.0])
+    job = RelightJob()
+    job(RelightRequest(0, settings.edited(env_rotation_deg=30.0), eye, loaded))
+    assert "baseline" not in eng.active
+    assert not eng.products["baseline"].any()  # never computed
+    on = settings.edited(env_rotation_deg=30.0, baseline=True, multiple=False, single=False, specular=False)
+    got = job(RelightRequest(1, on, eye, loaded)).radiance
+    ref = RelightEngine(data, 128)
+    ref.set_environment(job.source, 30.0)
+    want = ref.shade(eye, ("baseline",))
+    assert want.max() > 0
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-6 * float(want.max()))
+    # and back: the groups it no longer shows are dropped from the next lighting change
+    job(RelightRequest(2, settings.edited(env_rotation_deg=40.0), eye, loaded))
+    assert eng.active == {"multiple", "single"}

@@ -64,6 +64,7 @@ class RelightEngine:
         #: groups whose products a lighting change computes (default all); a shade that
         #: needs another one computes it then and adds it here.
         self.active = set(data.groups if groups is None else groups) & set(data.groups)
+        self._fresh: set[str] = set()                # groups whose products the last lighting change computed
         self._light_terms = int(light_terms)
         if self._light_terms < 1:
             raise TranslumeError(f"--light-terms must be >= 1, got {light_terms}")
@@ -86,6 +87,16 @@ class RelightEngine:
         self._no_keys = np.zeros((0, 1, 3), np.float32)
         self._view_last = None                       # (6, R, R, K) channel-last phase_view
         self._spec_last = None                       # (spec table, its (6, R, R, 3) copy)
+
+    def compute_only(self, components) -> bool:
+        """Compute, from the next lighting change on, only the groups that ``components``
+        (shade's names) need; True when one of them has no current products (:meth:`shade`
+        computes what it misses).  The viewer calls it per frame, so a group it does not show
+        (the baseline, by default) costs no lighting change."""
+        want = set(components) & set(self.data.groups)
+        added = bool(want - self._fresh)
+        self.active = want
+        return added
 
     # -- lighting
     @property
@@ -205,6 +216,7 @@ class RelightEngine:
                           light_terms=max((len(k) for k, _ in sel.values()), default=0))
         #: kept lighting coefficients per basis of the last lighting change
         self.kept = {b: k for b, (k, _) in sel.items()}
+        self._fresh = set(self.active)
         return ms
 
     def _key_terms(self, keys, keyed) -> None:
@@ -245,7 +257,7 @@ class RelightEngine:
         if self.cube is None:
             raise TranslumeError("set the lighting before shading")
         comps = _check_components(components, self.data)
-        missing = [c for c in comps if c in self.data.groups and c not in self.active]
+        missing = [c for c in comps if c in self.data.groups and c not in self._fresh]
         if missing:
             self.active.update(missing)
             self._relight(self.cube)

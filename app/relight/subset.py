@@ -135,6 +135,7 @@ class SubsetRelight:
     def relight(self, source, rotation_deg: float, light_terms: int, eye, components) -> np.ndarray:
         """(S, 3) float32 radiance of the kept vertices under ``source`` rotated by ``rotation_deg``."""
         eng = self.engine
+        eng.compute_only(components)
         if eng.light_terms != light_terms:
             eng.set_light_terms(light_terms, relight=False)
         eng.set_environment(source, rotation_deg)

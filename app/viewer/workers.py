@@ -347,6 +347,7 @@ class RelightJob:
         coarse = False
         key = (self.env_spec, s.env_rotation_deg, s.light_terms)
         comps = sorted(s.components() & set(ld.data.available()))
+        eng.compute_only(comps)  # a group the frame does not show costs no lighting change
         self._coarse_req = None
         sub_radiance = None
         cube_eng = eng
