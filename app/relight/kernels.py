@@ -161,6 +161,26 @@ def _dense_update8(accd, x0, x1, x2, x3, x4, x5, x6, x7, w, t, block, co, div):
 
 
 @njit(cache=True, inline="always", fastmath=True, boundscheck=False)
+def _factored_update8(a0, a1, a2, x0, x1, x2, x3, x4, x5, x6, x7, w, t, c, block):
+    # a colour-factored group's eight cells, one code plane: each code decoded once and applied
+    # to the three channel rows a0, a1, a2 (output columns c, c + 1, c + 2):
+    # a_ch[i] += sum_m dec(x_m[i]) * w[t + m, c + ch]; about a quarter faster than three
+    # _dense_update8 columns that decode every code three times
+    p0, p1, p2, p3 = w[t, c], w[t + 1, c], w[t + 2, c], w[t + 3, c]
+    p4, p5, p6, p7 = w[t + 4, c], w[t + 5, c], w[t + 6, c], w[t + 7, c]
+    q0, q1, q2, q3 = w[t, c + 1], w[t + 1, c + 1], w[t + 2, c + 1], w[t + 3, c + 1]
+    q4, q5, q6, q7 = w[t + 4, c + 1], w[t + 5, c + 1], w[t + 6, c + 1], w[t + 7, c + 1]
+    r0, r1, r2, r3 = w[t, c + 2], w[t + 1, c + 2], w[t + 2, c + 2], w[t + 3, c + 2]
+    r4, r5, r6, r7 = w[t + 4, c + 2], w[t + 5, c + 2], w[t + 6, c + 2], w[t + 7, c + 2]
+    for i in range(block):
+        y0, y1, y2, y3 = _dec(x0[i]), _dec(x1[i]), _dec(x2[i]), _dec(x3[i])
+        y4, y5, y6, y7 = _dec(x4[i]), _dec(x5[i]), _dec(x6[i]), _dec(x7[i])
+        a0[i] += ((y0 * p0 + y1 * p1) + (y2 * p2 + y3 * p3)) + ((y4 * p4 + y5 * p5) + (y6 * p6 + y7 * p7))
+        a1[i] += ((y0 * q0 + y1 * q1) + (y2 * q2 + y3 * q3)) + ((y4 * q4 + y5 * q5) + (y6 * q6 + y7 * q7))
+        a2[i] += ((y0 * r0 + y1 * r1) + (y2 * r2 + y3 * r3)) + ((y4 * r4 + y5 * r5) + (y6 * r6 + y7 * r7))
+
+
+@njit(cache=True, inline="always", fastmath=True, boundscheck=False)
 def _sparse_update(accs, local, sq, e0, e1, w, C):
     for e in range(e0, e1):
         base = np.int64(local[e]) * C
@@ -242,6 +262,21 @@ def _relight_kernel(cell, col_ptr, local, sq, dq, scale, keep, lvals, chan, bloc
                         _sparse_update(accs, local, sq, e0, e1, w, co)
             t = 0
             div = 3 if fac else 1
+            while fac and nsrc == 1 and t + 8 <= nd:  # one code (K = 1, the baseline): whole cells
+                _factored_update8(accd[0:block], accd[block:2 * block], accd[2 * block:3 * block], dq[ids[t]],
+                                  dq[ids[t + 1]], dq[ids[t + 2]], dq[ids[t + 3]], dq[ids[t + 4]], dq[ids[t + 5]],
+                                  dq[ids[t + 6]], dq[ids[t + 7]], wd, t, 0, block)
+                t += 8
+            while fac and t + 8 <= nd:  # K codes: plane by plane
+                for k in range(nsrc):
+                    o = 3 * k * block
+                    xs = k * block
+                    xe = xs + block
+                    _factored_update8(accd[o:o + block], accd[o + block:o + 2 * block], accd[o + 2 * block:o + 3 * block],
+                                      dq[ids[t]][xs:xe], dq[ids[t + 1]][xs:xe], dq[ids[t + 2]][xs:xe],
+                                      dq[ids[t + 3]][xs:xe], dq[ids[t + 4]][xs:xe], dq[ids[t + 5]][xs:xe],
+                                      dq[ids[t + 6]][xs:xe], dq[ids[t + 7]][xs:xe], wd, t, 3 * k, block)
+                t += 8
             while t + 8 <= nd:
                 _dense_update8(accd, dq[ids[t]], dq[ids[t + 1]], dq[ids[t + 2]], dq[ids[t + 3]], dq[ids[t + 4]],
                                dq[ids[t + 5]], dq[ids[t + 6]], dq[ids[t + 7]], wd, t, block, co, div)
