@@ -7,7 +7,10 @@ Reported (all wall clock on this machine, medians over ``--repeats``):
   ``products_ms`` the transport products alone (``set_lighting`` of a ready cube);
   ``fps`` = 1000 / (relight_ms + view_ms).
 * ``view_ms``: one camera change (``shade``: F_t, h_k(w_o'), specular per vertex), median
-  over a steady camera orbit (after five warm-up moves).
+  over a camera orbit of at least 30 moves (after five warm-up moves); ``view_p90_ms`` its
+  90th percentile.  On the 2-core VM the first 5-15 view changes after a burst of
+  lighting changes ran up to 2x slower than the rest (old and new kernels alike), so the
+  orbit is long enough for its median to be the steady state.
 * ``coefficients`` / ``bytes``: stored entries and bytes read per lighting change;
   ``achieved_gb_s`` = bytes / products time.
 * memory bandwidth measured in the same run: numpy ``sum`` over a 256 MB float32
@@ -173,7 +176,12 @@ def cmd_bench_relight(ns) -> int:
 
     for k in range(5):  # a camera orbit in steady state: the first calls after relights pay cache refills
         view(k)
-    view_ms = _median_ms(view, ns.repeats)
+    vt = []
+    for k in range(max(ns.repeats, 30)):
+        t = time.perf_counter()
+        view(k)
+        vt.append(time.perf_counter() - t)
+    view_ms, view_p90 = (float(x) * 1e3 for x in np.percentile(vt, [50, 90]))
     bw = memory_bandwidth()
     selection = engine.select_lighting(cube)
     select_ms = _median_ms(lambda k: engine.select_lighting(cube), ns.repeats)
@@ -195,7 +203,7 @@ def cmd_bench_relight(ns) -> int:
            "components": list(comps), "K": data.K, "light_terms": ns.light_terms, "weighted": ns.weighted,
            "load_s": round(load_s, 3), "relight_ms": round(relight_ms, 3), "products_ms": round(products_ms, 3),
            "kernel_ms": round(kernel_ms, 3),
-           "view_ms": round(view_ms, 3), "fps": round(1000.0 / (relight_ms + view_ms), 1),
+           "view_ms": round(view_ms, 3), "view_p90_ms": round(view_p90, 3), "fps": round(1000.0 / (relight_ms + view_ms), 1),
            "coefficients": stats["coefficients"], "bytes": stats["bytes"],
            "stored_entries": int(sum(data.groups[n].nnz for n in engine.active)),
            "achieved_gb_s": round(achieved, 3), **{k: round(v, 3) for k, v in bw.items()},
