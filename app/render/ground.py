@@ -38,7 +38,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit, prange
 
+import translume.bake  # noqa: F401  (numba's cache folder, bake.kernel_cache_dir)
 from translume.app.lighting import sample_cube
 from translume.app.render.camera import Camera, bounding_sphere
 from translume.app.render.gl import PlaneSpec
@@ -107,7 +109,9 @@ class GroundPlane:
         g = PLANE_SHADOW_GRID
         if self.visibility is None:
             return np.broadcast_to(w.sum(0), (g, g, 3)).copy()
-        return (self.visibility @ w.astype(np.float32)).reshape(g, g, 3).astype(np.float64)
+        out = np.empty((g * g, 3), np.float64)
+        _apply_visibility(self.visibility, np.ascontiguousarray(w.T, np.float32), out)
+        return out.reshape(g, g, 3)
 
     def _mesh_axis(self, centre: float) -> np.ndarray:
         """(G + 2,) vertex coordinates along one side: the square's edge, the G cell centres, the edge."""
@@ -203,3 +207,27 @@ def ground_mesh(vertices: np.ndarray, triangles: np.ndarray, cube: np.ndarray, *
 
 __all__ = ["GroundMesh", "GroundPlane", "PLANE_ALBEDO", "PLANE_F0", "PLANE_IMAGE", "PLANE_SHADOW_GRID",
            "PLANE_SIZE", "PLANE_VIS_RES", "ground_mesh"]
+
+
+@njit(cache=True, parallel=True, fastmath=True)
+def _apply_visibility(vis, wt, out):
+    """out[i, c] = sum_j vis[i, j] wt[c, j]: vis (N, D) float32, wt (3, D) float32, out (N, 3) float64.
+
+    The ground's irradiance per lighting change.  As ``vis @ w`` it was an OpenBLAS sgemm,
+    whose threads keep spinning after the call and took a core from the next frame's
+    numba kernels for about 0.1 s (docs/design.md section 5); here it is a numba kernel
+    like the rest of a frame.
+    """
+    n, d = vis.shape
+    for i in prange(n):
+        s0 = np.float32(0.0)
+        s1 = np.float32(0.0)
+        s2 = np.float32(0.0)
+        for j in range(d):
+            x = vis[i, j]
+            s0 += x * wt[0, j]
+            s1 += x * wt[1, j]
+            s2 += x * wt[2, j]
+        out[i, 0] = s0
+        out[i, 1] = s1
+        out[i, 2] = s2
