@@ -79,13 +79,18 @@ def memory_bandwidth(mbytes: int = 256, repeats: int = 5) -> dict:
     return out
 
 
-def _median_ms(fn, repeats: int) -> float:
+def _times_ms(fn, repeats: int) -> np.ndarray:
+    """Wall ms of ``fn(k)`` for k = 0..repeats - 1."""
     ts = []
     for k in range(repeats):
         t = time.perf_counter()
         fn(k)
         ts.append(time.perf_counter() - t)
-    return float(np.median(ts) * 1e3)
+    return np.array(ts) * 1e3
+
+
+def _median_ms(fn, repeats: int) -> float:
+    return float(np.median(_times_ms(fn, repeats)))
 
 
 def scipy_matrices(data, groups=None) -> dict:
@@ -176,12 +181,7 @@ def cmd_bench_relight(ns) -> int:
 
     for k in range(5):  # a camera orbit in steady state: the first calls after relights pay cache refills
         view(k)
-    vt = []
-    for k in range(max(ns.repeats, 30)):
-        t = time.perf_counter()
-        view(k)
-        vt.append(time.perf_counter() - t)
-    view_ms, view_p90 = (float(x) * 1e3 for x in np.percentile(vt, [50, 90]))
+    view_ms, view_p90 = (float(x) for x in np.percentile(_times_ms(view, max(ns.repeats, 30)), [50, 90]))
     bw = memory_bandwidth()
     selection = engine.select_lighting(cube)
     select_ms = _median_ms(lambda k: engine.select_lighting(cube), ns.repeats)

@@ -43,7 +43,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from translume.bake.profiles import fresnel_reflectance_scalar
+from translume.bake.profiles import fresnel_reflectance_cos, fresnel_reflectance_scalar
 from translume.bake.spherical import refract, refracted_cos
 
 #: Most key texels taken out of one lighting cube.
@@ -198,12 +198,8 @@ def key_light_terms(nrm, vis, thickness, dirs, dw, excess, taps, tapw, eta, sigm
                 key_w[i, k, 0] = tx  # unit to the normal's float32 rounding (|n| = 1 +- 1e-7)
                 key_w[i, k, 1] = ty
                 key_w[i, k, 2] = tz
-                # F_t from the same cos_t (bake.profiles.fresnel_reflectance_scalar's formula:
-                # cos_t = 0 past the critical angle gives F_r = 1, eta = 1 gives 0)
-                rs = (cc - eta * ct) / (cc + eta * ct)
-                rp = (eta * cc - ct) / (eta * cc + ct)
                 d = thickness[i]
-                s = v * (1.0 - 0.5 * (rs * rs + rp * rp)) * dw[k] * d
+                s = v * (1.0 - fresnel_reflectance_cos(eta, cc, ct)) * dw[k] * d  # F_t from the same cos_t
                 path = d * (1.0 + 1.0 / max(ct, 1e-6))
                 for ch in range(3):
                     # depth integral (1 - exp(-a d)) / a = d f(a d), a = sigma_t (1 + 1 / cos_t)

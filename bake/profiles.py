@@ -112,7 +112,14 @@ def fresnel_reflectance_scalar(eta: float, cos_i: float) -> float:
     sin2_t = (1.0 - c * c) / (eta * eta)
     if sin2_t >= 1.0:
         return 1.0
-    cos_t = math.sqrt(1.0 - sin2_t)
+    return fresnel_reflectance_cos(eta, c, math.sqrt(1.0 - sin2_t))
+
+
+@numba.njit(cache=True, inline="always")
+def fresnel_reflectance_cos(eta: float, c: float, cos_t: float) -> float:
+    """F_r from the incidence cosine ``c`` in (0, 1] and the refracted cosine ``cos_t``
+    (:func:`fresnel_reflectance_scalar`'s formula, for a kernel that has cos_t already;
+    cos_t = 0 past the critical angle gives 1, eta = 1 with cos_t = c gives 0)."""
     r_s = (c - eta * cos_t) / (c + eta * cos_t)
     r_p = (eta * c - cos_t) / (eta * c + cos_t)
     return 0.5 * (r_s * r_s + r_p * r_p)

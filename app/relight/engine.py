@@ -88,15 +88,12 @@ class RelightEngine:
         self._view_last = None                       # (6, R, R, K) channel-last phase_view
         self._spec_last = None                       # (spec table, its (6, R, R, 3) copy)
 
-    def compute_only(self, components) -> bool:
+    def compute_only(self, components) -> None:
         """Compute, from the next lighting change on, only the groups that ``components``
-        (shade's names) need; True when one of them has no current products (:meth:`shade`
-        computes what it misses).  The viewer calls it per frame, so a group it does not show
-        (the baseline, by default) costs no lighting change."""
-        want = set(components) & set(self.data.groups)
-        added = bool(want - self._fresh)
-        self.active = want
-        return added
+        (shade's names) need (:meth:`shade` computes one whose products are not current).
+        The viewer calls it per frame, so a group it does not show (the baseline, by
+        default) costs no lighting change."""
+        self.active = set(components) & set(self.data.groups)
 
     # -- lighting
     @property
@@ -228,8 +225,8 @@ class RelightEngine:
         nv, m = len(d.vertices), len(kd)
         base = self.products["baseline"] if "baseline" in keyed else np.zeros((0, 3), np.float32)
         rows = nv if "single" in keyed else 0
-        # key_light_terms writes every entry; the buffers are kept from one lighting change to
-        # the next (on a 524k-vertex mesh fresh ones cost up to 20 ms of first-touch page faults)
+        # key_light_terms writes every entry; the buffers (V, M, 3) are kept from one lighting
+        # change to the next instead of allocated per change
         if self._key_buf is None or self._key_buf[0].shape != (rows, m, 3):
             self._key_buf = (np.empty((rows, m, 3), np.float32), np.empty((rows, m, 3), np.float32))
         ka, kwo = self._key_buf

@@ -262,7 +262,8 @@ def _relight_kernel(cell, col_ptr, local, sq, dq, scale, keep, lvals, chan, bloc
                         _sparse_update(accs, local, sq, e0, e1, w, co)
             t = 0
             div = 3 if fac else 1
-            while fac and nsrc == 1 and t + 8 <= nd:  # one code (K = 1, the baseline): whole cells
+            # one code (K = 1, the baseline): whole cells (the plane slices below cost ~10% there)
+            while fac and nsrc == 1 and t + 8 <= nd:
                 _factored_update8(accd[0:block], accd[block:2 * block], accd[2 * block:3 * block], dq[ids[t]],
                                   dq[ids[t + 1]], dq[ids[t + 2]], dq[ids[t + 3]], dq[ids[t + 4]], dq[ids[t + 5]],
                                   dq[ids[t + 6]], dq[ids[t + 7]], wd, t, 0, block)
