@@ -208,7 +208,7 @@ def connect(spec: str, memory_limit: int | None = None, background: bool = False
         at once, so the cluster's start (a few seconds: N processes importing numba and
         Embree) overlaps the client's own first stages (mesh, sampling)."""
     try:
-        from dask.distributed import Client, LocalCluster
+        from dask.distributed import Client
     except ImportError:
         raise DaskError("--dask needs dask.distributed: pip install 'translume[dask]'") from None
     where, n = parse_dask(spec)
@@ -221,37 +221,62 @@ def connect(spec: str, memory_limit: int | None = None, background: bool = False
         n = n or max(2, cores // 2)
 
     def start() -> DaskRunner:
+        if where == "local":
+            return start_local(n, memory_limit, threads=max(1, cores // n), label=spec)
         try:
-            if where == "local":
-                import dask
-
-                per = memory_limit // n if memory_limit else "auto"
-                with dask.config.set(LOCAL_WORKER_MEMORY):  # the nannies pass it on to their workers
-                    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                                           memory_limit=per, dashboard_address=None)
-                client = None
-                try:
-                    client = Client(cluster)
-                    runner = DaskRunner(client, cluster, threads=max(1, cores // n))
-                    runner.client.run(_warm)  # the imports of the first tasks, while the client samples
-                    return runner
-                except BaseException:  # never leave the worker processes behind
-                    if client is not None:
-                        client.close()
-                    cluster.close()
-                    raise
             return DaskRunner(Client(where, timeout=30))
         except (OSError, TimeoutError, ValueError) as exc:
             raise DaskError(f"could not reach the Dask scheduler {spec!r}: {one_line(exc)}") from None
-        except RuntimeError as exc:  # a nanny whose worker process died while starting
-            cause = exc.__cause__ or exc
-            raise DaskError(f"could not start the Dask cluster {spec!r}: {one_line(cause)}") from None
-        except Exception as exc:  # anything else a cluster's start raises: one line, not a traceback
-            raise DaskError(f"the Dask cluster {spec!r} failed to start: {one_line(exc)}") from None
+        except Exception as exc:  # anything else a client's start raises: one line, not a traceback
+            raise DaskError(f"could not connect to the Dask scheduler {spec!r}: {one_line(exc)}") from None
 
     if background and where == "local":
         return Starting(start, n)
     return start()
+
+
+#: Seconds a local worker process may take to start and register (its nanny gives up
+#: then, and the start is tried again). Without a bound a lost start-up message leaves
+#: the cluster's start waiting for ever: the fresh-clone CI once stalled there, two
+#: started workers idle and the client still waiting for them.
+LOCAL_START_TIMEOUT = 120.0
+#: Starts of a local cluster tried before giving up.
+LOCAL_START_ATTEMPTS = 2
+
+
+def start_local(n: int, memory_limit: int | None = None, threads: int = 1, label: str = "local",
+                timeout: float = LOCAL_START_TIMEOUT, attempts: int = LOCAL_START_ATTEMPTS) -> "DaskRunner":
+    """A DaskRunner on a new LocalCluster of ``n`` worker processes of one thread each
+    (numba runs ``threads`` threads in each), every worker holding at most
+    ``memory_limit / n`` bytes. A start that fails or takes longer than ``timeout`` is
+    torn down and tried again, ``attempts`` times in all; then it is a DaskError."""
+    import dask
+    from dask.distributed import Client, LocalCluster
+
+    per = memory_limit // n if memory_limit else "auto"
+    last = None
+    for _ in range(max(1, attempts)):
+        cluster = client = None
+        try:
+            with dask.config.set(LOCAL_WORKER_MEMORY):  # the nannies pass it on to their workers
+                cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, memory_limit=per,
+                                       dashboard_address=None, death_timeout=timeout)
+            client = Client(cluster, timeout=timeout)
+            runner = DaskRunner(client, cluster, threads=threads)
+            runner.client.wait_for_workers(n, timeout=timeout)
+            runner.client.run(_warm)  # the imports of the first tasks, while the client samples
+            return runner
+        except BaseException as exc:  # a worker that died or hung while starting: start afresh
+            for part in (client, cluster):  # never leave the worker processes behind
+                if part is not None:
+                    try:
+                        part.close()
+                    except Exception:  # already broken; the next attempt starts new processes
+                        pass
+            if not isinstance(exc, Exception):
+                raise
+            last = (exc.__cause__ or exc) if isinstance(exc, RuntimeError) else exc
+    raise DaskError(f"could not start the Dask cluster {label!r}: {one_line(last)}")
 
 
 def _warm() -> None:

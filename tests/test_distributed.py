@@ -47,15 +47,13 @@ def plain(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def cluster():
-    from dask.distributed import Client, LocalCluster
+    """Two worker processes of one thread, started as ``--dask local:2`` starts them (a
+    start that hangs is torn down and tried again)."""
+    from translume.bake.distributed import start_local
 
-    from translume.bake.distributed import DaskRunner
-
-    lc = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None)
-    client = Client(lc)
-    yield DaskRunner(client, lc, threads=1)
-    client.close()
-    lc.close()
+    runner = start_local(2, threads=1)
+    yield runner
+    runner.close()
 
 
 def _check_same(plain, store):
@@ -195,3 +193,82 @@ def test_a_starting_runner_waits_for_its_start_and_raises_its_error():
     with pytest.raises(DaskError, match="nowhere"):
         bad.share(1)
     bad.close()  # nothing started: nothing to close
+
+
+class _FlakyCluster:
+    """Stands in for LocalCluster: the first start hangs past its timeout, later ones work."""
+
+    made: list = []
+
+    def __init__(self, **kw):
+        _FlakyCluster.made.append(self)
+        self.kw, self.closed = kw, False
+        if len(_FlakyCluster.made) == 1:
+            raise TimeoutError("Nanny failed to start in 0.5 seconds")
+
+    def close(self):
+        self.closed = True
+
+
+def test_a_local_start_that_hangs_is_torn_down_and_tried_again(monkeypatch):
+    import dask.distributed
+
+    from translume.bake import distributed as dist
+
+    clients = []
+
+    class FakeClient:
+        def __init__(self, cluster, timeout):
+            clients.append(self)
+            self.cluster, self.closed = cluster, False
+
+        def scheduler_info(self):
+            return {"workers": {"a": {}, "b": {}}}
+
+        def wait_for_workers(self, n, timeout):
+            assert n == 2 and timeout == 0.5
+
+        def run(self, fn):
+            return {}
+
+        def close(self):
+            self.closed = True
+
+    _FlakyCluster.made = []
+    monkeypatch.setattr(dask.distributed, "LocalCluster", _FlakyCluster)
+    monkeypatch.setattr(dask.distributed, "Client", FakeClient)
+    runner = dist.start_local(2, 2**30, threads=1, timeout=0.5)
+    first, second = _FlakyCluster.made
+    assert first.kw["death_timeout"] == 0.5 and first.kw["memory_limit"] == 2**29
+    assert runner.cluster is second and runner.workers == 2 and len(clients) == 1
+    runner.close()
+    assert second.closed and clients[0].closed
+
+    _FlakyCluster.made = []
+    monkeypatch.setattr(_FlakyCluster, "__init__", lambda self, **kw: (_ for _ in ()).throw(TimeoutError()))
+    with pytest.raises(dist.DaskError, match=r"could not start the Dask cluster 'local:2': TimeoutError"):
+        dist.start_local(2, threads=1, timeout=0.5, label="local:2")
+
+
+@pytest.mark.slow
+def test_a_start_past_its_timeout_is_one_error_and_leaves_no_process():
+    """A real LocalCluster whose workers cannot register in time: both tries give up, the
+    error is one line, and no worker process outlives them."""
+    import time
+
+    import psutil
+
+    from translume.bake.distributed import DaskError, start_local
+
+    me = psutil.Process()
+    before = {p.pid for p in me.children(recursive=True)}
+    with pytest.raises(DaskError, match="could not start the Dask cluster"):
+        start_local(2, threads=1, timeout=0.05)
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        left = [p for p in me.children(recursive=True) if p.pid not in before and p.is_running()
+                and p.status() != psutil.STATUS_ZOMBIE]
+        if not left:
+            break
+        time.sleep(0.2)
+    assert not left, f"worker processes left behind: {[p.cmdline() for p in left]}"
