@@ -254,7 +254,8 @@ def cmd_bench_relight(ns) -> int:
         v = out["viewer_loop"]
         print(f"  viewer loop: drag {v['drag_fps']:.1f} fps ({v['drag_frame_ms']:.1f} ms a frame, {v['coarse_frames']} of "
               f"{v['steps']} relit on a subset of {v['drag_vertices']} vertices), full frame {v['full_frame_ms']:.1f} ms, "
-              f"refined {v['refine_ms_after_release']} ms after release")
+              f"refined {v['refine_ms_after_release']} ms after release, {v['refine_ms_after_pause']} ms after the "
+              f"mouse stops ({1e3 * v['refine_after_s']:.0f} ms idle wait)")
     print(f"  run-time error vs exact path {100 * err:.3f}% (multiple + single, all lighting terms)")
     if "compression_error" in out:
         print(f"  compression error, multiple scattering vs untruncated transport "

@@ -12,8 +12,10 @@
 * :func:`viewer_loop`: the viewer's relight worker (``app.viewer.workers.LatestWorker``
   running a ``RelightJob``) driven without a window: a settle frame, ``steps``
   environment rotations of ``step_deg`` submitted one per finished frame (a drag at
-  the worker's own pace), then a release; reports the drag's frame rate, its coarse
-  frames, and the time from the last drag frame to the refined (full) frame.
+  the worker's own pace), then a release (``LatestWorker.refine_now``, the window's
+  mouse-up); then a second drag that ends with the mouse held still (the refinement
+  waits ``RelightJob.refine_after_s``); reports the first drag's frame rate, its coarse
+  frames, and for each drag the time from its last frame to the refined (full) frame.
 """
 
 from __future__ import annotations
@@ -152,18 +154,29 @@ def viewer_loop(data, env: str, light_terms: int, layout: str, steps: int = 40, 
         frame(1, 180.0)          # a full frame on its own (no drag yet), for the record
         full_ms = got[-1][1].total_ms
         worker.wait_idle(10.0)
-        times, coarse = [], 0
-        for k in range(steps):   # the drag: a rotation per finished frame
-            dt, res = frame(2 + k, 180.0 + step_deg * (k + 1))
-            times.append(dt)
-            coarse += bool(res.coarse)
-        t_release = got[-1][0]
-        last_coarse = bool(got[-1][1].coarse)
-        n = len(got)
-        worker.wait_idle(10.0)
-        refined = [(t, r) for t, r in got[n:] if not isinstance(r, BaseException)]
-        refine_ms = (refined[-1][0] - t_release) * 1e3 if refined else (0.0 if not last_coarse else None)
-        final = refined[-1][1] if refined else got[n - 1][1]
+
+        def run_drag(seq: int, rot: float, release: bool) -> tuple[list, int, float | None, object]:
+            """``steps`` rotations, one per finished frame, then the end of the drag: the
+            button released (``refine_now``, as the window does on a mouse-up) or the
+            mouse held still (the refinement waits ``refine_after_s`` for a request)."""
+            times, coarse = [], 0
+            for k in range(steps):
+                dt, res = frame(seq + k, rot + step_deg * (k + 1))
+                times.append(dt)
+                coarse += bool(res.coarse)
+            t_end = got[-1][0]
+            last_coarse = bool(got[-1][1].coarse)
+            n = len(got)
+            if release:
+                worker.refine_now()
+            worker.wait_idle(10.0)
+            refined = [(t, r) for t, r in got[n:] if not isinstance(r, BaseException)]
+            ms = (refined[-1][0] - t_end) * 1e3 if refined else (0.0 if not last_coarse else None)
+            return times, coarse, ms, refined[-1][1] if refined else got[n - 1][1]
+
+        times, coarse, refine_ms, final = run_drag(2, 180.0, release=True)
+        time.sleep(1.5 * RelightJob.DRAG_GAP_S)
+        _, _, pause_ms, pause_final = run_drag(2 + steps, 180.0 + step_deg * steps, release=False)
     finally:
         worker.stop(2.0)
     drag = np.array(times[2:] if len(times) > 4 else times)  # the first drag frames are full ones
@@ -174,4 +187,8 @@ def viewer_loop(data, env: str, light_terms: int, layout: str, steps: int = 40, 
             "drag_fps": round(1.0 / float(np.median(drag)), 1), "drag_fps_mean": round(len(drag) / float(drag.sum()), 1),
             "full_frame_ms": round(float(full_ms), 2),
             "refine_ms_after_release": None if refine_ms is None else round(refine_ms, 1),
-            "refined_full": bool(final is not None and not final.coarse), "refinements": worker.refined}
+            "refine_ms_after_pause": None if pause_ms is None else round(pause_ms, 1),
+            "refine_after_s": RelightJob.refine_after_s,
+            "refined_full": bool(final is not None and not final.coarse
+                                 and pause_final is not None and not pause_final.coarse),
+            "refinements": worker.refined}

@@ -218,6 +218,53 @@ def test_latest_worker_reports_errors_and_keeps_running():
     w.stop()
 
 
+class _Coarse:
+    """A job whose requests give coarse frames and whose refinement is the full one."""
+
+    refine_after_s = 60.0  # far longer than any test waits: only refine_now refines
+
+    def __init__(self):
+        self.coarse, self.ran = None, []
+
+    def refinement_due(self):
+        return self.coarse is not None
+
+    def refinement(self):
+        req, self.coarse = self.coarse, None
+        return ("full", req)
+
+    def __call__(self, req):
+        self.ran.append(req)
+        if not isinstance(req, tuple):
+            self.coarse = req
+        return req
+
+
+def test_a_release_refines_the_coarse_frame_at_once_and_a_stale_one_does_nothing():
+    from translume.app.viewer.workers import LatestWorker
+
+    job, results = _Coarse(), []
+    w = LatestWorker(job, lambda q, r: results.append(r))
+    w.refine_now()  # nothing coarse showing or on its way: forgotten, not kept for a later drag
+    time.sleep(0.2)
+    w.submit(1)
+    t0 = time.monotonic()
+    while not results and time.monotonic() - t0 < 5:
+        time.sleep(0.001)
+    time.sleep(0.2)
+    assert results == [1] and w.busy and w.refined == 0  # coarse, waiting its 60 s for a request
+    t1 = time.monotonic()
+    w.refine_now()  # the mouse button released
+    while len(results) < 2 and time.monotonic() - t1 < 5:
+        time.sleep(0.001)
+    assert results == [1, ("full", 1)] and w.refined == 1
+    assert w.wait_idle(5) and not w.busy
+    w.submit(2)  # the last drag frame still on its way when the button is released:
+    w.refine_now()  # it is refined as soon as it is made
+    assert w.wait_idle(5) and results[2:] == [2, ("full", 2)] and w.refined == 2
+    w.stop()
+
+
 def test_posting_progress():
     from translume.app.viewer.workers import PostingProgress
 

@@ -532,6 +532,8 @@ class Viewer:
         consumed, deg = self._drag.event(kind, x, right, left, shift)
         if deg:
             self.edit(env_rotation_deg=self.settings.env_rotation_deg + deg)
+        elif consumed and kind == "up":  # the drag is over: its coarse frame is refined at once
+            self.relight_worker.refine_now()
         return consumed, deg
 
     def _on_key(self, event):

@@ -44,6 +44,7 @@ class LatestWorker:
     ``refine_after_s``, and a result was coarse, the thread waits that long for a newer
     request and, when none comes, runs ``fn(fn.refinement())`` like a submitted request
     (counted in ``refined``); ``busy`` stays True while such a refinement is due.
+    :meth:`refine_now` (the mouse button released: the drag is over) skips that wait.
     """
 
     def __init__(self, fn: Callable[[Any], Any], on_result: Callable[[Any, Any], None],
@@ -56,6 +57,7 @@ class LatestWorker:
         self._has_pending = False
         self._running = False
         self._stop = False
+        self._refine_now = False
         self.submitted = self.done = self.dropped = self.failed = self.refined = 0
         self._thread = threading.Thread(target=self._loop, name=name, daemon=True)
         self._thread.start()
@@ -67,6 +69,15 @@ class LatestWorker:
                 self.dropped += 1
             self._pending, self._has_pending = request, True
             self.submitted += 1
+            self._cv.notify()
+
+    def refine_now(self) -> None:
+        """The drag is over: refine the coarse frame showing (or the one being made) at
+        once, without waiting ``refine_after_s`` for a request that will not come. A
+        request submitted before it (the drag's last frame) still runs first and is then
+        refined at once; with nothing coarse showing or on its way it is forgotten."""
+        with self._cv:
+            self._refine_now = True
             self._cv.notify()
 
     def _refine_due(self) -> bool:
@@ -104,13 +115,16 @@ class LatestWorker:
                 request = None
                 while not self._has_pending and not self._stop:
                     if self._refine_due():  # a coarse frame is showing: refine unless a request comes
-                        self._cv.wait(float(getattr(self._fn, "refine_after_s", 0.05)))
+                        if not self._refine_now:
+                            self._cv.wait(float(getattr(self._fn, "refine_after_s", 0.05)))
                         if not self._has_pending and not self._stop and self._refine_due():
+                            self._refine_now = False
                             request = self._fn.refinement()
                             if request is not None:
                                 self.refined += 1
                                 break
                     else:
+                        self._refine_now = False  # nothing coarse to refine
                         self._cv.wait()
                 if self._stop:
                     return
