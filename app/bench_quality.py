@@ -19,7 +19,11 @@ texel).  Reported per scene and component:
   bias does not count; spatial structure at the scale of a few sample spacings does.
 
 The engine's multiple scattering is compared as the products ``<T_d, L>`` (the
-radiance is ``F_t / pi`` times them, the same factor on both sides).
+radiance is ``F_t / pi`` times them, the same factor on both sides).  The engine's key
+lights take their shadows from a ray per vertex (``--key-visibility traced``, as
+``translume render`` does) or from the bake's 16x16 table (``table``, as the viewer
+does); each row says which (``key_visibility``; None for multiple scattering, which has
+no key lights).
 """
 
 from __future__ import annotations
@@ -97,7 +101,7 @@ def _mesh_edge(mesh) -> float:
 
 
 def quality_scenes(mesh_name: str, material, params, lights, components, light_terms: int, store,
-                   log=None, plain: bool = False) -> list[dict]:
+                   log=None, plain: bool = False, key_visibility: str = "traced") -> list[dict]:
     """All lightings of one (mesh, material): a list of row dicts (one per lighting and component)."""
     from translume.app.render.camera import frame_object
     from translume.app.exact import exact_baseline, exact_multiple, exact_single
@@ -147,7 +151,8 @@ def quality_scenes(mesh_name: str, material, params, lights, components, light_t
     if log:
         log(f"{mesh_name} / {material.name}: {len(v)} vertices, {int(irr.meta.get('samples', len(a['points'])))} "
             f"samples, bake {bake_s:.1f} s, exact references {exact_s:.1f} s")
-    engine = RelightEngine(data, light_terms, key_lights=not plain, nonnegative=not plain)
+    engine = RelightEngine(data, light_terms, key_lights=not plain, nonnegative=not plain,
+                           key_visibility=key_visibility)
     w = eye[None, :] - v
     facing = np.sum(w * nrm, axis=1) > 0
     rows = []
@@ -163,7 +168,8 @@ def quality_scenes(mesh_name: str, material, params, lights, components, light_t
                 got = engine.shade(eye, (comp,)).astype(np.float64)
                 considered = facing
             row = {"mesh": mesh_name, "material": material.name, "light": label, "component": comp,
-                   "vertices": int(len(v)), "spacing_mm": round(spacing, 4)}
+                   "vertices": int(len(v)), "spacing_mm": round(spacing, 4),
+                   "key_visibility": None if plain or comp == "multiple" else key_visibility}
             row.update(compare(got, exact[comp][s], considered, v if smooth else None, sigma))
             rows.append(row)
     return rows
@@ -208,7 +214,8 @@ def cmd_bench_quality(ns) -> int:
     for mesh in meshes:
         for name in mats:
             material = material_from_args(name, None, None, None, None)
-            for r in quality_scenes(mesh, material, params, lights, comps, ns.light_terms, store, log, ns.plain):
+            for r in quality_scenes(mesh, material, params, lights, comps, ns.light_terms, store, log, ns.plain,
+                                    getattr(ns, "key_visibility", "traced")):
                 rows.append(r)
                 if not ns.json:
                     print(format_row(r), flush=True)

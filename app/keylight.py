@@ -31,9 +31,18 @@ notation as :mod:`bake.single` and :mod:`app.exact`):
   (``app.relight.kernels._shade_kernel``, float32); :func:`key_single_shade` is the
   same sum as a separate float64 pass, the reference the tests hold the kernel to.
 
-``V(x, w_j)`` is the bilinear interpolation of the stored 6x16x16 visibility bits
-(``vis16``) at ``w_j`` within its face: a soft fraction at shadow edges, like the
-texel-average visibility of a sun that covers part of a texel.
+``V(x, w_j)`` comes from one of two sources:
+
+* ``"table"`` (the viewer's default: nothing to trace per lighting change): the bilinear
+  interpolation of the stored 6x16x16 visibility bits (``vis16``) at ``w_j`` within its
+  face. The four texels' directions are up to one 16x16 texel (5.6 degrees) from
+  ``w_j``, so a shadow edge becomes four shifted copies of the occluder's shadow,
+  a staircase of a few millimetres on the teapot's body.
+* ``"traced"`` (:func:`traced_key_visibility`; ``translume render`` and ``bench
+  quality``): one Embree ray per vertex and key light along ``w_j`` itself, from the
+  bake's ray origin (the vertex moved ``2e-4`` of the mesh diagonal along its normal,
+  ``bake.builders``). This is the visibility the exact references of :mod:`app.exact`
+  give the key texel, so the shadow edge is the sharp edge of a directional light.
 """
 
 from __future__ import annotations
@@ -152,14 +161,51 @@ def _fresnel_t(eta, c):
     return 1.0 - fresnel_reflectance_scalar(eta, c)
 
 
+#: Key-light visibility sources (module docstring).
+KEY_VISIBILITY = ("table", "traced")
+#: Ray origins of the traced visibility: the vertex moved this fraction of the mesh's
+#: bounding-box diagonal along its normal (the bake's vertex-visibility offset).
+RAY_OFFSET = 2e-4
+
+
+def ray_offset(vertices: np.ndarray) -> float:
+    """The bake's ray-origin offset for ``vertices`` (in their units)."""
+    v = np.asarray(vertices, np.float64)
+    return RAY_OFFSET * float(np.linalg.norm(v.max(0) - v.min(0))) if len(v) else 0.0
+
+
+def traced_key_visibility(scene, vertices: np.ndarray, normals: np.ndarray, dirs: np.ndarray,
+                          offset: float) -> np.ndarray:
+    """(V, M) float64 0/1 visibility of each key direction ``dirs (M, 3)`` from each vertex:
+    an occlusion ray of ``scene`` (``bake.vis_embree.EmbreeScene`` of the mesh, in the
+    units of ``vertices``) from ``vertex + offset * normal`` along the direction; 0 without
+    a ray where the direction is below the vertex's horizon (``n . w <= 0``)."""
+    v = np.asarray(vertices, np.float64)
+    n = np.asarray(normals, np.float64)
+    d = np.asarray(dirs, np.float64).reshape(-1, 3)
+    out = np.zeros((len(v), len(d)))
+    if not len(v) or not len(d):
+        return out
+    start = v + offset * n
+    up = n @ d.T > 0.0                                   # (V, M)
+    rows, keys = np.nonzero(up)
+    rays = np.empty((len(rows), 6), np.float32)
+    rays[:, :3] = start[rows]
+    rays[:, 3:] = d[keys]
+    if len(rays):
+        out[rows, keys] = ~scene.occluded(rays)
+    return out
+
+
 @njit(cache=True, parallel=True, error_model="numpy")
-def key_light_terms(nrm, vis, thickness, dirs, dw, excess, taps, tapw, eta, sigma_s, sigma_t,
+def key_light_terms(nrm, vis, thickness, dirs, dw, excess, taps, tapw, kvis, eta, sigma_s, sigma_t,
                     base_out, key_a, key_w):
     """Per-vertex exact key-light terms (module docstring).
 
     nrm (V, 3); vis (V, 192) uint8 packed 6x16x16 bits (np.packbits, big-endian);
     thickness (V,) mm; dirs (M, 3), dw (M,), excess (M, 3); taps/tapw (M, 4) bit
-    indices and bilinear weights; sigma_s, sigma_t (3,) mm^-1.  Adds the baseline
+    indices and bilinear weights; kvis (V, M) traced visibility, used instead of the
+    bits and taps when it has V rows ((0, M): the table); sigma_s, sigma_t (3,) mm^-1.  Adds the baseline
     products into ``base_out`` (V, 3) when it has V rows; writes every entry of ``key_a``
     (V, M, 3) and ``key_w`` (V, M, 3) (refracted light directions, zero where a light
     does not reach the vertex) when they have V rows.
@@ -168,6 +214,7 @@ def key_light_terms(nrm, vis, thickness, dirs, dw, excess, taps, tapw, eta, sigm
     m = dirs.shape[0]
     do_base = base_out.shape[0] == nv
     do_single = key_a.shape[0] == nv
+    traced = kvis.shape[0] == nv
     inv_eta = 1.0 / eta
     for i in prange(nv):
         nx, ny, nz = nrm[i, 0], nrm[i, 1], nrm[i, 2]
@@ -181,10 +228,13 @@ def key_light_terms(nrm, vis, thickness, dirs, dw, excess, taps, tapw, eta, sigm
             if c <= 0.0:
                 continue
             v = 0.0
-            for t in range(4):
-                b = taps[k, t]
-                if (vis[i, b >> 3] >> (7 - (b & 7))) & 1:
-                    v += tapw[k, t]
+            if traced:
+                v = kvis[i, k]
+            else:
+                for t in range(4):
+                    b = taps[k, t]
+                    if (vis[i, b >> 3] >> (7 - (b & 7))) & 1:
+                        v += tapw[k, t]
             if v <= 0.0:
                 continue
             if do_base:

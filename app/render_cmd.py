@@ -126,7 +126,7 @@ def cmd_render(ns: argparse.Namespace) -> int:
     if not explicit:
         comps = tuple(c for c in comps if c in ("plane", "specular") or c in data.groups)
     engine = RelightEngine(data, ns.light_terms, ns.weighted, key_lights=not ns.paper_path,
-                           nonnegative=not ns.paper_path)
+                           nonnegative=not ns.paper_path, key_visibility=getattr(ns, "key_visibility", "traced"))
     src = LightingSource.from_environment(env, 32)
     engine.set_environment(src, ns.env_rotate)
     camera = make_camera(ns, data.vertices)

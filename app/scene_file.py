@@ -43,6 +43,7 @@ for, e.g. ``bake`` ignores ``[camera]``)::
     texture = "marble"
     weighted = false
     paper_path = false
+    key_visibility = "traced"
     alpha = false
 
 Unknown keys and wrong types are errors (one line naming the file and the key), so a
@@ -119,6 +120,7 @@ FIELDS: tuple[Field, ...] = (
     Field("render", "texture", "texture", "texture"),
     Field("render", "weighted", "weighted", "bool"),
     Field("render", "paper_path", "paper_path", "bool"),
+    Field("render", "key_visibility", "key_visibility", "str"),
     Field("render", "alpha", "alpha", "bool"),
 )
 SECTIONS = ("material", "bake", "environment", "camera", "render")

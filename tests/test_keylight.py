@@ -58,10 +58,9 @@ def test_a_dim_spot_is_not_a_key_light():
 
 def test_key_terms_match_a_numpy_evaluation_of_the_same_formulas():
     """Baseline products and single-scattering light side from key_light_terms against numpy,
-    on random normals, random visibility bits, random thickness."""
-    from translume.bake.profiles import fresnel_transmittance
+    on random normals, random visibility bits, random thickness; the visibility from the
+    bits (the table) and from a traced (V, M) array."""
     from translume.bake.single import unpack_visibility
-    from translume.bake.spherical import refract_directions
 
     rng = np.random.default_rng(5)
     nv = 200
@@ -75,13 +74,23 @@ def test_key_terms_match_a_numpy_evaluation_of_the_same_formulas():
     excess = rng.uniform(1.0, 100.0, (3, 3))
     eta, s_s, s_t = 1.3, np.array([1.4, 1.6, 2.0]), np.array([1.5, 2.0, 2.1])
     taps, tapw = visibility_taps(dirs)
+    bits = unpack_visibility(vis).reshape(nv, -1).astype(np.float64)
+    table = np.einsum("vmt,mt->vm", bits[:, taps], tapw)                 # bilinear visibility
+    traced = rng.integers(0, 2, (nv, 3)).astype(np.float64)              # a traced one (0/1 per key)
+    for kvis, v in ((np.zeros((0, 3)), table), (traced, traced)):
+        _check_key_light_terms(n, vis, thick, dirs, dw, excess, eta, s_s, s_t, taps, tapw, kvis, v)
+
+
+def _check_key_light_terms(n, vis, thick, dirs, dw, excess, eta, s_s, s_t, taps, tapw, kvis, v):
+    from translume.bake.profiles import fresnel_transmittance
+    from translume.bake.spherical import refract_directions
+
+    nv = len(n)
     base = np.zeros((nv, 3), np.float32)
     ka = np.zeros((nv, 3, 3), np.float32)
     kw = np.zeros((nv, 3, 3), np.float32)
-    key_light_terms(n.astype(np.float32), vis, thick, dirs, dw, excess, taps, tapw, eta, s_s, s_t, base, ka, kw)
-
-    bits = unpack_visibility(vis).reshape(nv, -1).astype(np.float64)
-    v = np.einsum("vmt,mt->vm", bits[:, taps], tapw)                     # bilinear visibility
+    key_light_terms(n.astype(np.float32), vis, thick, dirs, dw, excess, taps, tapw, kvis, eta, s_s, s_t,
+                    base, ka, kw)
     cos = n @ dirs.T
     lit = cos > 0
     want_base = np.einsum("vm,mc->vc", np.where(lit, v * cos, 0.0) * dw, excess)
@@ -202,3 +211,42 @@ def test_shade_kernel_key_lights_equal_the_float64_formula(paper_bake):
     keyed = np.abs(got - eng.shade(eye, ("single",))).max(1) > 1e-3 * want.max()
     assert keyed.sum() > 100  # the key light changes the image
     np.testing.assert_allclose(got[lit], want[lit], rtol=2e-4, atol=1e-6 * want.max())
+
+
+def test_traced_key_visibility_gives_the_sun_shadows_of_the_exact_reference(paper_bake):
+    """A low sun that makes the spout and handle cast shadows on the body: the 16x16 table
+    spreads each shadow edge over four texel directions up to 5.6 degrees apart (shifted
+    copies of the shadow, a staircase); a ray along the sun gives the exact reference's
+    edge, so the baseline's tail at the shadow edges goes."""
+    from translume.app.bench_quality import compare
+    from translume.app.exact import exact_baseline
+    from translume.app.keylight import ray_offset, traced_key_visibility
+    from translume.app.relight import RelightEngine, bake_inputs, load_transport
+    from translume.bake.mesh import load_mesh
+    from translume.bake.vis_embree import EmbreeScene
+
+    res, store = paper_bake
+    data = load_transport(res)
+    m, _, _, _ = bake_inputs(res, store)
+    mesh = load_mesh(m["mesh"], m.get("unit_mm"))
+    v, nrm = mesh.vertices_mm, mesh.vertex_normals
+    cube, _ = sun_cube(direction=(-0.9, 0.35, 0.25))
+    exact = exact_baseline(mesh, nrm, data.albedo, cube, 2e-4 * float(np.linalg.norm(v.max(0) - v.min(0))))[0]
+    everywhere = np.ones(len(v), bool)
+    stats = {}
+    for kv in ("table", "traced"):
+        eng = RelightEngine(data, key_visibility=kv)
+        eng.set_lighting(cube.astype(np.float32))
+        eye = v.mean(0)  # the baseline is view independent
+        stats[kv] = compare(eng.shade(eye, ("baseline",)).astype(np.float64), exact, everywhere)
+    # the traced rays are the reference's own rays toward the key texel (mesh units here,
+    # millimetres there: the same rays scaled)
+    _, kd, _, _ = split_key_lights(cube.astype(np.float32))
+    traced = traced_key_visibility(EmbreeScene(data.vertices, data.triangles), data.vertices, data.normals, kd,
+                                   ray_offset(data.vertices))
+    assert traced.shape == (len(v), 1) and 0.05 < traced.mean() < 0.6
+    assert stats["table"]["p99"] > 0.15 and stats["table"]["max"] > 1.0, stats  # the staircase at the edges
+    assert stats["traced"]["p99"] < 0.05 and stats["traced"]["max"] < 0.1, stats  # about 2% and 4% here
+    assert stats["traced"]["mean"] < stats["table"]["mean"], stats
+    with pytest.raises(Exception, match="key_visibility"):
+        RelightEngine(data, key_visibility="rays")

@@ -71,6 +71,9 @@ def _quality(bsub) -> None:
     p.add_argument("--light-terms", type=int, default=256)
     p.add_argument("--plain", action="store_true",
                    help="engine without key lights and without the non-negative projection (the paper's path)")
+    p.add_argument("--key-visibility", choices=("traced", "table"), default="traced",
+                   help="the key lights' shadows: a ray per vertex (traced, as translume render) or the bake's "
+                        "16x16 table (table, as the viewer)")
     p.add_argument("--json", action="store_true")
 
 

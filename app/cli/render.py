@@ -28,6 +28,9 @@ def register(sub) -> None:
     g.add_argument("--paper-path", action="store_true",
                    help="relight as the paper does: no exact key lights (sun) and no non-negative "
                         "projection (for comparisons; see docs/BENCHMARKS.md)")
+    g.add_argument("--key-visibility", choices=("traced", "table"), default="traced",
+                   help="shadows of the key lights (a sun): an Embree ray per vertex along the sun (traced, sharp "
+                        "edges) or the bake's 16x16 visibility table (table, the viewer's: staircase edges)")
     g.add_argument("--exposure", type=float, default=None, metavar="EV",
                    help="exposure of the 8-bit formats in stops (default: automatic, the object's bright parts "
                         "just below white)")

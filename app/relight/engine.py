@@ -20,7 +20,8 @@ import time
 
 import numpy as np
 
-from translume.app.keylight import key_light_terms, split_key_lights, visibility_taps
+from translume.app.keylight import (KEY_VISIBILITY, key_light_terms, ray_offset, split_key_lights,
+                                    traced_key_visibility, visibility_taps)
 from translume.app.lighting import lighting_cube, lighting_vector, prefiltered_cube, top_terms_by_index
 from translume.app.positivity import project_nonnegative, vertex_areas
 from translume.app.relight.compact import relight_compact
@@ -47,8 +48,15 @@ class RelightEngine:
 
     def __init__(self, data: TransportData, light_terms: int = 256, weighted: bool = False,
                  groups: tuple[str, ...] | None = None, key_lights: bool = True, nonnegative: bool = True,
-                 layout: str = DEFAULT_LAYOUT):
+                 layout: str = DEFAULT_LAYOUT, key_visibility: str = "table"):
         self.data = data
+        if key_visibility not in KEY_VISIBILITY:
+            raise TranslumeError(f"key_visibility must be one of {', '.join(KEY_VISIBILITY)}, got {key_visibility!r}")
+        #: where the key lights' visibility comes from (app.keylight): the stored 16x16
+        #: table, or an Embree ray per vertex and key light (sharp sun shadows; costs a ray
+        #: cast per lighting change)
+        self.key_visibility = key_visibility
+        self._scene = None
         #: per group, the layout its products run in
         self.layouts = {name: g.ensure(layout) for name, g in data.groups.items()}
         self.layout = layout
@@ -230,7 +238,15 @@ class RelightEngine:
         if self._key_buf is None or self._key_buf[0].shape != (rows, m, 3):
             self._key_buf = (np.empty((rows, m, 3), np.float32), np.empty((rows, m, 3), np.float32))
         ka, kwo = self._key_buf
-        key_light_terms(d.normals, d.vis16, d.thickness, kd, kw, kl, taps, tapw, float(d.eta), d.sigma_s,
+        if self.key_visibility == "traced":
+            if self._scene is None:
+                from translume.bake.vis_embree import EmbreeScene
+
+                self._scene = EmbreeScene(d.vertices, d.triangles, "traced key-light visibility")
+            kvis = traced_key_visibility(self._scene, d.vertices, d.normals, kd, ray_offset(d.vertices))
+        else:
+            kvis = np.zeros((0, m))
+        key_light_terms(d.normals, d.vis16, d.thickness, kd, kw, kl, taps, tapw, kvis, float(d.eta), d.sigma_s,
                         d.sigma_t, base, ka, kwo)
         if rows:
             self._keys = (ka, kwo)
