@@ -14,7 +14,7 @@
   environment rotations of ``step_deg`` submitted one per finished frame (a drag at
   the worker's own pace), then a release (``LatestWorker.refine_now``, the window's
   mouse-up); then a second drag that ends with the mouse held still (the refinement
-  waits ``RelightJob.refine_after_s``); reports the first drag's frame rate, its coarse
+  waits ``RelightJob.REFINE_AFTER_S``); reports the first drag's frame rate, its coarse
   frames, and for each drag the time from its last frame to the refined (full) frame.
 """
 
@@ -170,9 +170,10 @@ def viewer_loop(data, env: str, light_terms: int, layout: str, steps: int = 40, 
             if release:
                 worker.refine_now()
             worker.wait_idle(10.0)
-            refined = [(t, r) for t, r in got[n:] if not isinstance(r, BaseException)]
-            ms = (refined[-1][0] - t_end) * 1e3 if refined else (0.0 if not last_coarse else None)
-            return times, coarse, ms, refined[-1][1] if refined else got[n - 1][1]
+            # the first full frame (a sharpening of the sun's shadows may follow it later)
+            full = [(t, r) for t, r in got[n:] if not isinstance(r, BaseException) and not r.coarse]
+            ms = (full[0][0] - t_end) * 1e3 if full else (0.0 if not last_coarse else None)
+            return times, coarse, ms, full[0][1] if full else got[n - 1][1]
 
         times, coarse, refine_ms, final = run_drag(2, 180.0, release=True)
         time.sleep(1.5 * RelightJob.DRAG_GAP_S)
@@ -188,7 +189,7 @@ def viewer_loop(data, env: str, light_terms: int, layout: str, steps: int = 40, 
             "full_frame_ms": round(float(full_ms), 2),
             "refine_ms_after_release": None if refine_ms is None else round(refine_ms, 1),
             "refine_ms_after_pause": None if pause_ms is None else round(pause_ms, 1),
-            "refine_after_s": RelightJob.refine_after_s,
+            "refine_after_s": RelightJob.REFINE_AFTER_S,
             "refined_full": bool(final is not None and not final.coarse
                                  and pause_final is not None and not pause_final.coarse),
             "refinements": worker.refined}

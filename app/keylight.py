@@ -43,6 +43,10 @@ notation as :mod:`bake.single` and :mod:`app.exact`):
   bake's ray origin (the vertex moved ``2e-4`` of the mesh diagonal along its normal,
   ``bake.builders``). This is the visibility the exact references of :mod:`app.exact`
   give the key texel, so the shadow edge is the sharp edge of a directional light.
+* ``"edges"`` (:func:`edge_key_visibility`): the table where its four bits agree and a
+  ray where they do not (the shadow edges), so the edge is traced for a fraction of
+  the rays; an occluder thin enough to pass between four bits that all see the sky
+  is missed, as the table misses it.
 """
 
 from __future__ import annotations
@@ -162,7 +166,7 @@ def _fresnel_t(eta, c):
 
 
 #: Key-light visibility sources (module docstring).
-KEY_VISIBILITY = ("table", "traced")
+KEY_VISIBILITY = ("table", "edges", "traced")
 #: Ray origins of the traced visibility: the vertex moved this fraction of the mesh's
 #: bounding-box diagonal along its normal (the bake's vertex-visibility offset).
 RAY_OFFSET = 2e-4
@@ -180,21 +184,52 @@ def traced_key_visibility(scene, vertices: np.ndarray, normals: np.ndarray, dirs
     an occlusion ray of ``scene`` (``bake.vis_embree.EmbreeScene`` of the mesh, in the
     units of ``vertices``) from ``vertex + offset * normal`` along the direction; 0 without
     a ray where the direction is below the vertex's horizon (``n . w <= 0``)."""
-    v = np.asarray(vertices, np.float64)
     n = np.asarray(normals, np.float64)
     d = np.asarray(dirs, np.float64).reshape(-1, 3)
-    out = np.zeros((len(v), len(d)))
-    if not len(v) or not len(d):
-        return out
-    start = v + offset * n
-    up = n @ d.T > 0.0                                   # (V, M)
-    rows, keys = np.nonzero(up)
-    rays = np.empty((len(rows), 6), np.float32)
-    rays[:, :3] = start[rows]
-    rays[:, 3:] = d[keys]
-    if len(rays):
-        out[rows, keys] = ~scene.occluded(rays)
+    out = np.zeros((len(n), len(d)))
+    if len(n) and len(d):
+        rows, keys = np.nonzero(n @ d.T > 0.0)           # above the horizon
+        out[rows, keys] = trace_key_rays(scene, vertices, normals, d, offset, rows, keys)
     return out
+
+
+def trace_key_rays(scene, vertices, normals, dirs, offset: float, rows: np.ndarray, keys: np.ndarray) -> np.ndarray:
+    """(len(rows),) bool: whether key direction ``dirs[keys[t]]`` is visible from vertex
+    ``rows[t]`` (a ray from ``vertex + offset * normal``, :func:`traced_key_visibility`)."""
+    if not len(rows):
+        return np.zeros(0, bool)
+    rays = np.empty((len(rows), 6), np.float32)
+    rays[:, :3] = np.asarray(vertices, np.float64)[rows] + offset * np.asarray(normals, np.float64)[rows]
+    rays[:, 3:] = np.asarray(dirs, np.float64)[keys]
+    return ~scene.occluded(rays)
+
+
+@njit(cache=True, parallel=True, error_model="numpy")
+def table_key_visibility(nrm, vis, dirs, taps, tapw, out):
+    """``out (V, M)``: the table's visibility of each key direction (the bilinear
+    weights of its four 16x16 bits, as :func:`key_light_terms` reads them), 0 below
+    the horizon."""
+    for i in prange(nrm.shape[0]):
+        for k in range(dirs.shape[0]):
+            v = 0.0
+            if nrm[i, 0] * dirs[k, 0] + nrm[i, 1] * dirs[k, 1] + nrm[i, 2] * dirs[k, 2] > 0.0:
+                for t in range(4):
+                    b = taps[k, t]
+                    if (vis[i, b >> 3] >> (7 - (b & 7))) & 1:
+                        v += tapw[k, t]
+            out[i, k] = v
+
+
+def edge_key_visibility(scene, vertices, normals, vis, dirs, taps, tapw, offset: float) -> tuple[np.ndarray, int]:
+    """(V, M) key visibility from the table where its four bits agree (all visible or all
+    occluded: inside a lit or a shadowed region) and from a ray (:func:`trace_key_rays`)
+    where they do not, the shadow edges; and the number of rays. The ``"edges"`` source:
+    the traced edge for a few percent of the rays."""
+    out = np.empty((len(normals), len(dirs)))
+    table_key_visibility(normals, vis, np.asarray(dirs, np.float64), taps, tapw, out)
+    rows, keys = np.nonzero((out > 0.0) & (out < 1.0 - 1e-9))
+    out[rows, keys] = trace_key_rays(scene, vertices, normals, dirs, offset, rows, keys)
+    return out, len(rows)
 
 
 @njit(cache=True, parallel=True, error_model="numpy")

@@ -118,8 +118,8 @@ def test_viewer_drag_frames_relight_a_subset_and_refine_to_the_full_result(data,
     def req(seq, rot, at=eye):
         return RelightRequest(seq, settings.edited(env_rotation_deg=rot), np.asarray(at, np.float64), loaded)
 
-    def exact(rot, at=eye):
-        ref = RelightEngine(data, 128)
+    def exact(rot, at=eye, key_visibility="table"):
+        ref = RelightEngine(data, 128, key_visibility=key_visibility)
         ref.set_environment(job.source, rot)
         return ref.shade(np.asarray(at, np.float64), comps)
 
@@ -133,8 +133,15 @@ def test_viewer_drag_frames_relight_a_subset_and_refine_to_the_full_result(data,
     np.testing.assert_array_equal(drag.colours, drag.colours[sub.rows][sub.parent])
     assert not np.array_equal(drag.radiance, first.radiance)
     refined = job(job.refinement())
-    assert not refined.coarse and not job.refinement_due()
+    assert not refined.coarse and job.sharpening_due()  # the sun's shadows are still the table's
+    assert job.refine_after_s == job.SHARPEN_AFTER_S
     np.testing.assert_allclose(refined.radiance, exact(10.0), rtol=0, atol=1e-6 * float(refined.radiance.max()))
+    sharp = job(job.refinement())  # the same frame with traced shadow edges
+    assert not sharp.coarse and not job.refinement_due()
+    want = exact(10.0, key_visibility="edges")
+    np.testing.assert_allclose(sharp.radiance, want, rtol=0, atol=1e-6 * float(want.max()))
+    assert not np.allclose(sharp.radiance, refined.radiance, rtol=0, atol=1e-3 * float(want.max()))
+    assert eng.key_visibility == "table"  # the next lighting change reads the table again
     job(req(2, 10.0))
     assert job(req(3, 14.0)).coarse  # a drag again ...
     other = eye + np.array([30.0, 0.0, 0.0])

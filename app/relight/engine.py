@@ -20,8 +20,8 @@ import time
 
 import numpy as np
 
-from translume.app.keylight import (KEY_VISIBILITY, key_light_terms, ray_offset, split_key_lights,
-                                    traced_key_visibility, visibility_taps)
+from translume.app.keylight import (KEY_VISIBILITY, edge_key_visibility, key_light_terms, ray_offset,
+                                    split_key_lights, traced_key_visibility, visibility_taps)
 from translume.app.lighting import lighting_cube, lighting_vector, prefiltered_cube, top_terms_by_index
 from translume.app.positivity import project_nonnegative, vertex_areas
 from translume.app.relight.compact import relight_compact
@@ -53,8 +53,9 @@ class RelightEngine:
         if key_visibility not in KEY_VISIBILITY:
             raise TranslumeError(f"key_visibility must be one of {', '.join(KEY_VISIBILITY)}, got {key_visibility!r}")
         #: where the key lights' visibility comes from (app.keylight): the stored 16x16
-        #: table, or an Embree ray per vertex and key light (sharp sun shadows; costs a ray
-        #: cast per lighting change)
+        #: table, an Embree ray per vertex and key light ("traced": sharp sun shadows, a
+        #: ray cast per lighting change), or rays only where the table's bits disagree
+        #: ("edges": the traced edge for a few percent of the rays)
         self.key_visibility = key_visibility
         self._scene = None
         #: per group, the layout its products run in
@@ -209,6 +210,7 @@ class RelightEngine:
             else:
                 _relight_kernel(g.cell, g.col_ptr, g.local, g.bq, g.dq, g.scale, keep, lvals, g.chan, BLOCK, out)
         self._keys = None
+        self.stats["key_lights"] = self.stats["key_rays"] = 0
         if split:
             self._key_terms(split[1:], keyed)
         if self.nonnegative:
@@ -238,14 +240,21 @@ class RelightEngine:
         if self._key_buf is None or self._key_buf[0].shape != (rows, m, 3):
             self._key_buf = (np.empty((rows, m, 3), np.float32), np.empty((rows, m, 3), np.float32))
         ka, kwo = self._key_buf
-        if self.key_visibility == "traced":
+        rays = 0
+        if self.key_visibility != "table":
             if self._scene is None:
                 from translume.bake.vis_embree import EmbreeScene
 
                 self._scene = EmbreeScene(d.vertices, d.triangles, "traced key-light visibility")
-            kvis = traced_key_visibility(self._scene, d.vertices, d.normals, kd, ray_offset(d.vertices))
+            if self.key_visibility == "traced":
+                kvis = traced_key_visibility(self._scene, d.vertices, d.normals, kd, ray_offset(d.vertices))
+                rays = int(np.count_nonzero(d.normals @ kd.T > 0))
+            else:
+                kvis, rays = edge_key_visibility(self._scene, d.vertices, d.normals, d.vis16, kd, taps, tapw,
+                                                 ray_offset(d.vertices))
         else:
             kvis = np.zeros((0, m))
+        self.stats["key_rays"] = rays
         key_light_terms(d.normals, d.vis16, d.thickness, kd, kw, kl, taps, tapw, kvis, float(d.eta), d.sigma_s,
                         d.sigma_t, base, ka, kwo)
         if rows:

@@ -262,10 +262,17 @@ class RelightJob:
     previous lighting change's frame is taken as a drag and relit on a vertex subset of
     about ``app.relight.subset.DRAG_VERTICES`` vertices, every other vertex taking its cell's value
     (``app.relight.subset``; the result says ``coarse``); when no request follows for
-    :attr:`refine_after_s`, the worker (``LatestWorker``) runs :meth:`refinement`, the
+    :attr:`REFINE_AFTER_S`, the worker (``LatestWorker``) runs :meth:`refinement`, the
     same request on every vertex.  Any other request after a drag frame (a view change,
     an exposure) relights every vertex first, so the full engine's products are never
     older than the frame showing.
+
+    Sharp sun shadows (every mesh): a lighting change reads the key lights' visibility
+    from the bake's 16x16 table, which is free but makes a staircase of every sun shadow
+    edge (``app.keylight``).  A full frame that shows single scattering or the baseline
+    under a key light is sharpened when no request follows for :attr:`SHARPEN_AFTER_S`:
+    :meth:`refinement` relights it with ``key_visibility`` :attr:`SHARP_KEYS` (a ray per
+    shadow-edge vertex); a view change after it keeps the sharp products.
     """
 
     #: vertex count from which drags are relit on a vertex subset
@@ -279,12 +286,20 @@ class RelightJob:
     #: 2-core machine a 524k-vertex torus drag frame took 44 ms on two threads, 28 on one)
     DRAG_THREADS: int | None = 1
     #: idle time (s) after a coarse frame before it is refined
-    refine_after_s = 0.03
+    REFINE_AFTER_S = 0.03
+    #: idle time (s) after a full frame whose sun shadows came from the 16x16 table before
+    #: they are sharpened (relit with ``key_visibility="edges"``: a ray per shadow-edge vertex)
+    SHARPEN_AFTER_S = 0.25
+    #: the key-light visibility of the sharpened frames (app.keylight); None: no sharpening
+    SHARP_KEYS: str | None = "edges"
 
     def __init__(self):
         self.env_spec = None
         self._last_change = -1e9       # perf_counter at the end of the previous lighting change's frame
         self._coarse_req: RelightRequest | None = None  # the request of the coarse frame showing, if any
+        self._sharp_req: RelightRequest | None = None   # the request of a frame whose sun shadows are the table's
+        self._sharp_key = None                          # the lighting key the full products are sharp for
+        self._sharpen = False                           # the frame being made is a sharpening
         self.source = None
         self.sky = None
         self.sky_ev = None
@@ -297,22 +312,47 @@ class RelightJob:
         self.failed_env: tuple[str, int, str] | None = None  # (spec, env_choice, error line) of the last failure
 
     def refinement_due(self) -> bool:
-        """Whether a coarse frame is showing (its refinement not run yet)."""
-        return self._coarse_req is not None
+        """Whether the frame showing is to be refined: a coarse (drag) frame, or a full
+        frame whose sun shadows are the table's staircase (to be sharpened)."""
+        return self._coarse_req is not None or self._sharp_req is not None
+
+    def sharpening_due(self) -> bool:
+        """Whether the frame showing is full but its sun shadows are still the table's."""
+        return self._coarse_req is None and self._sharp_req is not None
+
+    @property
+    def refine_after_s(self) -> float:
+        """Idle time before the refinement due (LatestWorker waits this long for a request)."""
+        return self.REFINE_AFTER_S if self._coarse_req is not None else self.SHARPEN_AFTER_S
 
     def refinement(self) -> RelightRequest | None:
-        """The request of the coarse frame showing, to be relit with all its terms (or None)."""
+        """The request of the frame showing, to be relit in full: a coarse frame with all
+        its vertices and terms first, else a full frame with traced shadow edges (or None)."""
         req, self._coarse_req = self._coarse_req, None
-        if req is not None:
-            self.light_key = None  # relight: the key is the same, the terms are not
-            self._last_change = -1e9
+        if req is None:
+            req, self._sharp_req = self._sharp_req, None
+            if req is None:
+                return None
+            self._sharpen = True
+        self.light_key = None  # relight: the key is the same, the terms or the shadows are not
+        self._last_change = -1e9
         return req
 
     def _relight_full(self, eng, s) -> None:
         if eng.light_terms != s.light_terms:
             eng.set_light_terms(s.light_terms, relight=False)  # set_environment below relights once
-        eng.set_environment(self.source, s.env_rotation_deg)
-        self.full_key = (self.env_spec, s.env_rotation_deg, s.light_terms)
+        key = (self.env_spec, s.env_rotation_deg, s.light_terms)
+        if self._sharpen and self.SHARP_KEYS:
+            table, eng.key_visibility = eng.key_visibility, self.SHARP_KEYS
+            try:
+                eng.set_environment(self.source, s.env_rotation_deg)
+            finally:
+                eng.key_visibility = table
+            self._sharp_key = key
+        else:
+            eng.set_environment(self.source, s.env_rotation_deg)
+            self._sharp_key = key if eng.key_visibility != "table" else None
+        self.full_key = key
 
     def __call__(self, req: RelightRequest) -> RelightResult:
         import numba
@@ -321,11 +361,13 @@ class RelightJob:
         try:
             return self._frame(req)
         finally:
+            self._sharpen = False
             if numba.get_num_threads() != threads:
                 numba.set_num_threads(threads)
 
     def _frame(self, req: RelightRequest) -> RelightResult:
         from translume.app.lighting import LightingSource
+        from translume.app.relight.engine import KEYED_GROUPS
         from translume.app.viewer.sky import display_colours, sky_sphere
         from translume.assets.envmaps import load_environment
 
@@ -363,6 +405,8 @@ class RelightJob:
         comps = sorted(s.components() & set(ld.data.available()))
         eng.compute_only(comps)  # a group the frame does not show costs no lighting change
         self._coarse_req = None
+        self._sharp_req = None
+        sharpen = self._sharpen  # reset by __call__ when the frame is done
         sub_radiance = None
         cube_eng = eng
         if key != self.light_key:
@@ -426,6 +470,9 @@ class RelightJob:
             self.ground_key = gkey
         if coarse:
             self._coarse_req = req
+        elif (self.SHARP_KEYS and not sharpen and self._sharp_key != self.full_key
+              and eng.stats.get("key_lights", 0) and any(c in KEYED_GROUPS for c in comps)):
+            self._sharp_req = req  # the sun's shadows are the table's: sharpen them when idle
         if self._last_change is None:
             self._last_change = time.perf_counter()
         return RelightResult(req.seq, ld, colours, radiance, sky, sky_colours, ground_colours, ground_radiance,
