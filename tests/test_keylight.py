@@ -234,7 +234,7 @@ def test_traced_key_visibility_gives_the_sun_shadows_of_the_exact_reference(pape
     exact = exact_baseline(mesh, nrm, data.albedo, cube, 2e-4 * float(np.linalg.norm(v.max(0) - v.min(0))))[0]
     everywhere = np.ones(len(v), bool)
     stats = {}
-    for kv in ("table", "traced"):
+    for kv in ("table", "edges", "traced"):
         eng = RelightEngine(data, key_visibility=kv)
         eng.set_lighting(cube.astype(np.float32))
         eye = v.mean(0)  # the baseline is view independent
@@ -248,5 +248,8 @@ def test_traced_key_visibility_gives_the_sun_shadows_of_the_exact_reference(pape
     assert stats["table"]["p99"] > 0.15 and stats["table"]["max"] > 1.0, stats  # the staircase at the edges
     assert stats["traced"]["p99"] < 0.05 and stats["traced"]["max"] < 0.1, stats  # about 2% and 4% here
     assert stats["traced"]["mean"] < stats["table"]["mean"], stats
+    # rays only where the table's bits disagree: the same edges (the viewer's sharpening)
+    assert stats["edges"]["p99"] < 0.05 and stats["edges"]["max"] < 0.1, stats
     with pytest.raises(Exception, match="key_visibility"):
         RelightEngine(data, key_visibility="rays")
+    print({k: {f: round(v[f], 4) for f in ("mean", "p99", "max")} for k, v in stats.items()})
