@@ -9,7 +9,10 @@ sum) is unchanged:
 
     x'_v = max(x_v, 0) * s,   s = sum_v A_v x_v / sum_v A_v max(x_v, 0)
 
-(``x' = 0`` everywhere when the integral itself is not positive).  The mean of the
+(``x' = 0`` everywhere when the integral itself is not positive).  The engine projects
+the multiple-scattering and baseline products (view independent) at each lighting
+change, and the single-scattering radiance toward the eye (view dependent: its
+products, read through the K-term phase table, can sum below zero) at each view change.  The mean of the
 component over the surface is kept exactly; the values of vertices that were
 positive change by the factor ``s``, which is 1 - (negative mass / positive mass)
 and, with the few small negatives the engine produces, within a fraction of a

@@ -253,3 +253,34 @@ def test_traced_key_visibility_gives_the_sun_shadows_of_the_exact_reference(pape
     with pytest.raises(Exception, match="key_visibility"):
         RelightEngine(data, key_visibility="rays")
     print({k: {f: round(v[f], 4) for f in ("mean", "p99", "max")} for k, v in stats.items()})
+
+
+def test_shaded_single_scattering_is_projected_to_non_negative_keeping_its_mean(paper_bake):
+    """The sun in front (park at 0 degrees): the smooth remainder read through the 32-term
+    cut and the K-term phase table shades a few vertices' single scattering below zero; the
+    engine sets them to zero and scales the rest by one factor per channel, so the
+    surface integral of the single scattering toward the eye is unchanged."""
+    from translume.app.lighting import LightingSource
+    from translume.app.positivity import vertex_areas
+    from translume.app.relight import RelightEngine, load_transport
+    from translume.app.render.camera import frame_object
+    from translume.assets.envmaps import load_environment
+
+    res, _ = paper_bake
+    data = load_transport(res)
+    src = LightingSource.from_environment(load_environment("park"), 32)
+    eye = np.asarray(frame_object(data.vertices, 320, 240).eye, np.float64)
+    got = {}
+    for proj in (False, True):
+        eng = RelightEngine(data, nonnegative=proj)
+        eng.set_environment(src, 0.0)
+        got[proj] = eng.shade(eye, ("single",)).astype(np.float64)
+    area = vertex_areas(data.vertices, data.triangles)
+    plain, projected = got[False], got[True]
+    assert (plain < 0).any(axis=1).sum() >= 3, "no negative single scattering to project here"
+    assert not (projected < 0).any()
+    np.testing.assert_allclose(area @ projected, area @ plain, rtol=1e-5)
+    for c in range(3):  # one factor per channel, within a fraction of a percent of 1
+        pos = plain[:, c] > 0
+        r = projected[pos, c] / plain[pos, c]
+        assert np.ptp(r) < 1e-4 and abs(r.mean() - 1) < 5e-3

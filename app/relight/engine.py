@@ -67,7 +67,8 @@ class RelightEngine:
         self._keys = None
         self._key_buf = None                         # (key_a, key_w) buffers, reused (_key_terms)
         #: project the multiple-scattering and baseline products to non-negative values,
-        #: keeping each channel's surface mean (app.positivity)
+        #: keeping each channel's surface mean (app.positivity), and the shaded single
+        #: scattering the same way at each view change (it is view dependent)
         self.nonnegative = bool(nonnegative)
         self._areas = None
         #: groups whose products a lighting change computes (default all); a shade that
@@ -94,6 +95,8 @@ class RelightEngine:
         self._empty = np.zeros((1, 3), np.float32)
         self._no_spec = np.zeros((6, 1, 1, 3), np.float32)
         self._no_keys = np.zeros((0, 1, 3), np.float32)
+        self._no_single = np.zeros((0, 3), np.float32)
+        self._single_buf = None                      # (V, 3) the single term of a shade, projected apart
         self._view_last = None                       # (6, R, R, K) channel-last phase_view
         self._spec_last = None                       # (spec table, its (6, R, R, 3) copy)
 
@@ -303,8 +306,18 @@ class RelightEngine:
             spec = self._no_spec
         out = np.empty((len(d.vertices), 3), np.float32)
         ka, kw = self._keys if (flags[1] and self._keys is not None) else (self._no_keys, self._no_keys)
+        split = bool(flags[1]) and self.nonnegative and "single" in self.products
+        if split:  # the single term apart, projected to non-negative values, then added
+            if self._single_buf is None or len(self._single_buf) != len(d.vertices):
+                self._single_buf = np.empty((len(d.vertices), 3), np.float32)
+            if self._areas is None:
+                self._areas = vertex_areas(d.vertices, d.triangles)
+        sout = self._single_buf if split else self._no_single
         _shade_kernel(d.vertices, d.normals, np.asarray(eye, np.float32).reshape(3), np.float32(d.eta), ms, ss,
                       view, bl, np.asarray(albedo, np.float32), spec, np.ascontiguousarray(self._spec_rot, np.float32),
-                      flags, self._fresnel, self._msview, np.float32(d.g), ka, kw, out)
+                      flags, self._fresnel, self._msview, np.float32(d.g), ka, kw, out, sout)
+        if split:
+            self.stats["single_projected"] = project_nonnegative(sout, self._areas)
+            out += sout
         self.stats["view_ms"] = (time.perf_counter() - t0) * 1e3
         return out

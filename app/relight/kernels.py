@@ -318,7 +318,7 @@ def _tap_last(table, face, r0, c0, r1, c1, fx, fy, k):
 
 @njit(cache=True, parallel=True, error_model="numpy", boundscheck=False, fastmath=True)
 def _shade_kernel(pos, nrm, eye, eta, ms, ss, view, bl, albedo, spec, spec_rot, flags, fresnel, msview,
-                  g, key_a, key_w, out):
+                  g, key_a, key_w, out, sout):
     """Per-vertex view-dependent combination (the package docstring's formulas), all float32.
 
     pos, nrm (V, 3), eye (3,), albedo (3,), spec_rot (3, 3), fresnel: float32 arrays;
@@ -334,6 +334,8 @@ def _shade_kernel(pos, nrm, eye, eta, ms, ss, view, bl, albedo, spec, spec_rot, 
     light side (:func:`translume.app.keylight.key_light_terms`), shaded here with the exact
     Henyey-Greenstein phase function along the refracted view direction (the float32 twin
     of :func:`translume.app.keylight.key_single_shade`); (0, J, 3) for none.
+    sout (V, 3): when it has V rows, the single-scattering term goes there instead of into
+    ``out`` (the engine projects it to non-negative values first); (0, 3) otherwise.
     """
     nv = pos.shape[0]
     nm = msview.shape[0] - 1
@@ -348,6 +350,7 @@ def _shade_kernel(pos, nrm, eye, eta, ms, ss, view, bl, albedo, spec, spec_rot, 
     f_mul, f_sin, f_spec, f_base = flags[0] != 0, flags[1] != 0, flags[2] != 0, flags[3] != 0
     a0, a1, a2 = albedo[0] * inv_pi, albedo[1] * inv_pi, albedo[2] * inv_pi
     nkey = key_a.shape[1] if key_a.shape[0] == nv else 0
+    split = sout.shape[0] == nv
     g2 = g * g
     hg1 = _F1 + g2
     hg2 = _F2 * g
@@ -415,9 +418,18 @@ def _shade_kernel(pos, nrm, eye, eta, ms, ss, view, bl, albedo, spec, spec_rot, 
                     s0 += p * ka0
                     s1 += p * ka1
                     s2 += p * ka2
-            r0 += ft * s0
-            r1 += ft * s1
-            r2 += ft * s2
+            if split:
+                sout[i, 0] = ft * s0
+                sout[i, 1] = ft * s1
+                sout[i, 2] = ft * s2
+            else:
+                r0 += ft * s0
+                r1 += ft * s1
+                r2 += ft * s2
+        elif split:
+            sout[i, 0] = _F0
+            sout[i, 1] = _F0
+            sout[i, 2] = _F0
         if f_base:
             r0 += a0 * bl[i, 0]
             r1 += a1 * bl[i, 1]
