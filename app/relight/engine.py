@@ -25,7 +25,7 @@ from translume.app.keylight import (KEY_VISIBILITY, edge_key_visibility, key_lig
 from translume.app.lighting import lighting_cube, lighting_vector, prefiltered_cube, top_terms_by_index
 from translume.app.positivity import project_nonnegative, vertex_areas
 from translume.app.relight.compact import relight_compact
-from translume.app.relight.kernels import _relight_kernel, _shade_kernel
+from translume.app.relight.kernels import SHADE_CHUNKS, _add_scaled, _relight_kernel, _shade_kernel
 from translume.app.relight.layout import BLOCK, DEFAULT_LAYOUT, SIZE, TransportData, _check_components
 from translume.app.relight.view import SPECULAR_EXPONENT, SPECULAR_RESOLUTION, fresnel_table
 from translume.errors import TranslumeError
@@ -96,6 +96,8 @@ class RelightEngine:
         self._no_spec = np.zeros((6, 1, 1, 3), np.float32)
         self._no_keys = np.zeros((0, 1, 3), np.float32)
         self._no_single = np.zeros((0, 3), np.float32)
+        self._shade_sums = np.zeros((SHADE_CHUNKS, 7))
+        self._no_area = np.zeros(0)  # per-chunk single-scattering sums of the shade kernel
         self._single_buf = None                      # (V, 3) the single term of a shade, projected apart
         self._view_last = None                       # (6, R, R, K) channel-last phase_view
         self._spec_last = None                       # (spec table, its (6, R, R, 3) copy)
@@ -264,6 +266,9 @@ class RelightEngine:
             self._keys = (ka, kwo)
         self.stats["key_lights"] = m
 
+    def _areas_or_none(self) -> np.ndarray:
+        return self._areas if self._areas is not None else self._no_area
+
     def _specular_table(self) -> np.ndarray:
         if self._spec is None:
             if self._spec_source is not None and self._spec_source[0] == "env":
@@ -307,7 +312,7 @@ class RelightEngine:
         out = np.empty((len(d.vertices), 3), np.float32)
         ka, kw = self._keys if (flags[1] and self._keys is not None) else (self._no_keys, self._no_keys)
         split = bool(flags[1]) and self.nonnegative and "single" in self.products
-        if split:  # the single term apart, projected to non-negative values, then added
+        if split:  # the kernel adds the clamped single term and sums it (signed and clamped) per chunk
             if self._single_buf is None or len(self._single_buf) != len(d.vertices):
                 self._single_buf = np.empty((len(d.vertices), 3), np.float32)
             if self._areas is None:
@@ -315,9 +320,16 @@ class RelightEngine:
         sout = self._single_buf if split else self._no_single
         _shade_kernel(d.vertices, d.normals, np.asarray(eye, np.float32).reshape(3), np.float32(d.eta), ms, ss,
                       view, bl, np.asarray(albedo, np.float32), spec, np.ascontiguousarray(self._spec_rot, np.float32),
-                      flags, self._fresnel, self._msview, np.float32(d.g), ka, kw, out, sout)
-        if split:
-            self.stats["single_projected"] = project_nonnegative(sout, self._areas)
-            out += sout
+                      flags, self._fresnel, self._msview, np.float32(d.g), ka, kw, out, sout, self._areas_or_none(),
+                      self._shade_sums)
+        self.stats["single_projected"] = 0
+        if split:  # the clamped single term, scaled to keep its signed surface integral (app.positivity)
+            sums = self._shade_sums
+            neg = int(sums[:, 6].sum())
+            if neg:
+                pos, tot = sums[:, 0:3].sum(0), sums[:, 3:6].sum(0)
+                factor = np.where((tot > 0) & (pos > 0), tot / np.where(pos > 0, pos, 1.0), 0.0)
+                _add_scaled(out, sout, (factor - 1.0).astype(np.float32))
+                self.stats["single_projected"] = neg
         self.stats["view_ms"] = (time.perf_counter() - t0) * 1e3
         return out

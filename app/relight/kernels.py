@@ -301,6 +301,9 @@ def _relight_kernel(cell, col_ptr, local, sq, dq, scale, keep, lvals, chan, bloc
 
 # ----------------------------------------------------------------------------- view
 
+#: Fixed vertex chunks of the shade kernel (its single-scattering sums are per chunk).
+SHADE_CHUNKS = 64
+
 _F1 = np.float32(1.0)
 _F0 = np.float32(0.0)
 _FH = np.float32(0.5)
@@ -318,7 +321,7 @@ def _tap_last(table, face, r0, c0, r1, c1, fx, fy, k):
 
 @njit(cache=True, parallel=True, error_model="numpy", boundscheck=False, fastmath=True)
 def _shade_kernel(pos, nrm, eye, eta, ms, ss, view, bl, albedo, spec, spec_rot, flags, fresnel, msview,
-                  g, key_a, key_w, out, sout):
+                  g, key_a, key_w, out, sout, area, sums):
     """Per-vertex view-dependent combination (the package docstring's formulas), all float32.
 
     pos, nrm (V, 3), eye (3,), albedo (3,), spec_rot (3, 3), fresnel: float32 arrays;
@@ -334,8 +337,13 @@ def _shade_kernel(pos, nrm, eye, eta, ms, ss, view, bl, albedo, spec, spec_rot, 
     light side (:func:`translume.app.keylight.key_light_terms`), shaded here with the exact
     Henyey-Greenstein phase function along the refracted view direction (the float32 twin
     of :func:`translume.app.keylight.key_single_shade`); (0, J, 3) for none.
-    sout (V, 3): when it has V rows, the single-scattering term goes there instead of into
-    ``out`` (the engine projects it to non-negative values first); (0, 3) otherwise.
+    sout (V, 3), area (V,) float64: when sout has V rows, the single-scattering term
+    is added to ``out`` as ``max(x, 0)``, written to ``sout`` as that, and summed per
+    chunk of vertices into ``sums (C, 7)`` float64: the area-weighted sums of
+    ``max(x, 0)`` and of ``x`` per channel and the count of vertices with a negative
+    channel (the engine then scales the clamped term so that its surface integral is
+    the signed one: app.positivity's projection); (0, 3) otherwise.  The vertices run in
+    ``C = sums.shape[0]`` fixed chunks, so the sums are the same on any thread count.
     """
     nv = pos.shape[0]
     nm = msview.shape[0] - 1
@@ -356,97 +364,132 @@ def _shade_kernel(pos, nrm, eye, eta, ms, ss, view, bl, albedo, spec, spec_rot, 
     hg2 = _F2 * g
     hgn = (_F1 - g2) * np.float32(0.25 / math.pi)
     ex, ey, ez = eye[0], eye[1], eye[2]
-    for i in prange(nv):
-        wx = ex - pos[i, 0]
-        wy = ey - pos[i, 1]
-        wz = ez - pos[i, 2]
-        l2 = wx * wx + wy * wy + wz * wz
-        if l2 > _F0:
-            il = _F1 / np.sqrt(l2)
-            wx *= il
-            wy *= il
-            wz *= il
-        nx, ny, nz = nrm[i, 0], nrm[i, 1], nrm[i, 2]
-        c = min(max(nx * wx + ny * wy + nz * wz, _F0), _F1)
-        if nf > 0:
-            xf = c * nff
-            m = min(int(xf), nf - 1)
-            tf = xf - np.float32(m)
-            fr = fresnel[m] + tf * (fresnel[m + 1] - fresnel[m])
-        else:
-            fr = np.float32(fresnel_reflectance_scalar(np.float64(eta), np.float64(c)))
-        ft = _F1 - fr
-        r0 = _F0
-        r1 = _F0
-        r2 = _F0
-        if f_mul:
-            s = ft * inv_pi
-            if nm > 0:
-                xm = c * nmf
-                mm = min(int(xm), nm - 1)
-                tm = xm - np.float32(mm)
-                r0 += s * ms[i, 0] * (msview[mm, 0] + tm * (msview[mm + 1, 0] - msview[mm, 0]))
-                r1 += s * ms[i, 1] * (msview[mm, 1] + tm * (msview[mm + 1, 1] - msview[mm, 1]))
-                r2 += s * ms[i, 2] * (msview[mm, 2] + tm * (msview[mm + 1, 2] - msview[mm, 2]))
+    nch = sums.shape[0]
+    per = (nv + nch - 1) // nch
+    for ch in prange(nch):
+        tot0 = tot1 = tot2 = pos0 = pos1 = pos2 = 0.0  # (p0, p1 are tap rows below)
+        neg = 0
+        for i in range(ch * per, min(nv, (ch + 1) * per)):
+            wx = ex - pos[i, 0]
+            wy = ey - pos[i, 1]
+            wz = ez - pos[i, 2]
+            l2 = wx * wx + wy * wy + wz * wz
+            if l2 > _F0:
+                il = _F1 / np.sqrt(l2)
+                wx *= il
+                wy *= il
+                wz *= il
+            nx, ny, nz = nrm[i, 0], nrm[i, 1], nrm[i, 2]
+            c = min(max(nx * wx + ny * wy + nz * wz, _F0), _F1)
+            if nf > 0:
+                xf = c * nff
+                m = min(int(xf), nf - 1)
+                tf = xf - np.float32(m)
+                fr = fresnel[m] + tf * (fresnel[m + 1] - fresnel[m])
             else:
-                r0 += s * ms[i, 0] * msview[0, 0]
-                r1 += s * ms[i, 1] * msview[0, 1]
-                r2 += s * ms[i, 2] * msview[0, 2]
-        if f_sin and ft > _F0:
-            # refracted view direction (toward the viewer, inside): cos_t n + (w_o - c n) / eta
-            cn = refracted_cos(c, inv_eta, _F1)
-            ox, oy, oz = refract(wx, wy, wz, nx, ny, nz, c, cn, inv_eta)
-            face, u, v, _ = face_uv(ox, oy, oz)
-            p0, q0, p1, q1, fx, fy = bilinear_taps(rvf, u, v, _F1, _FH)
-            s0 = _F0
-            s1 = _F0
-            s2 = _F0
-            for k in range(K):
-                h = _tap_last(view, face, p0, q0, p1, q1, fx, fy, k)
-                s0 += h * ss[i, 3 * k]
-                s1 += h * ss[i, 3 * k + 1]
-                s2 += h * ss[i, 3 * k + 2]
-            if nkey > 0:
-                io = _F1 / np.sqrt(ox * ox + oy * oy + oz * oz)
-                for k in range(nkey):
-                    ka0, ka1, ka2 = key_a[i, k, 0], key_a[i, k, 1], key_a[i, k, 2]
-                    if ka0 == _F0 and ka1 == _F0 and ka2 == _F0:
-                        continue
-                    mu = -(key_w[i, k, 0] * ox + key_w[i, k, 1] * oy + key_w[i, k, 2] * oz) * io
-                    x = max(hg1 - hg2 * mu, np.float32(1e-12))
-                    p = hgn / (x * np.sqrt(x))
-                    s0 += p * ka0
-                    s1 += p * ka1
-                    s2 += p * ka2
-            if split:
-                sout[i, 0] = ft * s0
-                sout[i, 1] = ft * s1
-                sout[i, 2] = ft * s2
-            else:
-                r0 += ft * s0
-                r1 += ft * s1
-                r2 += ft * s2
-        elif split:
-            sout[i, 0] = _F0
-            sout[i, 1] = _F0
-            sout[i, 2] = _F0
-        if f_base:
-            r0 += a0 * bl[i, 0]
-            r1 += a1 * bl[i, 1]
-            r2 += a2 * bl[i, 2]
-        if f_spec:
-            c2 = _F2 * c
-            mx = c2 * nx - wx
-            my = c2 * ny - wy
-            mz = c2 * nz - wz
-            qx = spec_rot[0, 0] * mx + spec_rot[0, 1] * my + spec_rot[0, 2] * mz
-            qy = spec_rot[1, 0] * mx + spec_rot[1, 1] * my + spec_rot[1, 2] * mz
-            qz = spec_rot[2, 0] * mx + spec_rot[2, 1] * my + spec_rot[2, 2] * mz
-            face, u, v, _ = face_uv(qx, qy, qz)
-            p0, q0, p1, q1, fx, fy = bilinear_taps(rsf, u, v, _F1, _FH)
-            r0 += fr * _tap_last(spec, face, p0, q0, p1, q1, fx, fy, 0)
-            r1 += fr * _tap_last(spec, face, p0, q0, p1, q1, fx, fy, 1)
-            r2 += fr * _tap_last(spec, face, p0, q0, p1, q1, fx, fy, 2)
-        out[i, 0] = r0
-        out[i, 1] = r1
-        out[i, 2] = r2
+                fr = np.float32(fresnel_reflectance_scalar(np.float64(eta), np.float64(c)))
+            ft = _F1 - fr
+            r0 = _F0
+            r1 = _F0
+            r2 = _F0
+            if f_mul:
+                s = ft * inv_pi
+                if nm > 0:
+                    xm = c * nmf
+                    mm = min(int(xm), nm - 1)
+                    tm = xm - np.float32(mm)
+                    r0 += s * ms[i, 0] * (msview[mm, 0] + tm * (msview[mm + 1, 0] - msview[mm, 0]))
+                    r1 += s * ms[i, 1] * (msview[mm, 1] + tm * (msview[mm + 1, 1] - msview[mm, 1]))
+                    r2 += s * ms[i, 2] * (msview[mm, 2] + tm * (msview[mm + 1, 2] - msview[mm, 2]))
+                else:
+                    r0 += s * ms[i, 0] * msview[0, 0]
+                    r1 += s * ms[i, 1] * msview[0, 1]
+                    r2 += s * ms[i, 2] * msview[0, 2]
+            if f_sin and ft > _F0:
+                # refracted view direction (toward the viewer, inside): cos_t n + (w_o - c n) / eta
+                cn = refracted_cos(c, inv_eta, _F1)
+                ox, oy, oz = refract(wx, wy, wz, nx, ny, nz, c, cn, inv_eta)
+                face, u, v, _ = face_uv(ox, oy, oz)
+                p0, q0, p1, q1, fx, fy = bilinear_taps(rvf, u, v, _F1, _FH)
+                s0 = _F0
+                s1 = _F0
+                s2 = _F0
+                for k in range(K):
+                    h = _tap_last(view, face, p0, q0, p1, q1, fx, fy, k)
+                    s0 += h * ss[i, 3 * k]
+                    s1 += h * ss[i, 3 * k + 1]
+                    s2 += h * ss[i, 3 * k + 2]
+                if nkey > 0:
+                    io = _F1 / np.sqrt(ox * ox + oy * oy + oz * oz)
+                    for k in range(nkey):
+                        ka0, ka1, ka2 = key_a[i, k, 0], key_a[i, k, 1], key_a[i, k, 2]
+                        if ka0 == _F0 and ka1 == _F0 and ka2 == _F0:
+                            continue
+                        mu = -(key_w[i, k, 0] * ox + key_w[i, k, 1] * oy + key_w[i, k, 2] * oz) * io
+                        x = max(hg1 - hg2 * mu, np.float32(1e-12))
+                        p = hgn / (x * np.sqrt(x))
+                        s0 += p * ka0
+                        s1 += p * ka1
+                        s2 += p * ka2
+                if split:
+                    x0, x1, x2 = ft * s0, ft * s1, ft * s2
+                    a = area[i]
+                    tot0 += a * x0
+                    tot1 += a * x1
+                    tot2 += a * x2
+                    if x0 < _F0 or x1 < _F0 or x2 < _F0:
+                        neg += 1
+                    x0, x1, x2 = max(x0, _F0), max(x1, _F0), max(x2, _F0)
+                    pos0 += a * x0
+                    pos1 += a * x1
+                    pos2 += a * x2
+                    sout[i, 0] = x0
+                    sout[i, 1] = x1
+                    sout[i, 2] = x2
+                    r0 += x0
+                    r1 += x1
+                    r2 += x2
+                else:
+                    r0 += ft * s0
+                    r1 += ft * s1
+                    r2 += ft * s2
+            elif split:
+                sout[i, 0] = _F0
+                sout[i, 1] = _F0
+                sout[i, 2] = _F0
+            if f_base:
+                r0 += a0 * bl[i, 0]
+                r1 += a1 * bl[i, 1]
+                r2 += a2 * bl[i, 2]
+            if f_spec:
+                c2 = _F2 * c
+                mx = c2 * nx - wx
+                my = c2 * ny - wy
+                mz = c2 * nz - wz
+                qx = spec_rot[0, 0] * mx + spec_rot[0, 1] * my + spec_rot[0, 2] * mz
+                qy = spec_rot[1, 0] * mx + spec_rot[1, 1] * my + spec_rot[1, 2] * mz
+                qz = spec_rot[2, 0] * mx + spec_rot[2, 1] * my + spec_rot[2, 2] * mz
+                face, u, v, _ = face_uv(qx, qy, qz)
+                p0, q0, p1, q1, fx, fy = bilinear_taps(rsf, u, v, _F1, _FH)
+                r0 += fr * _tap_last(spec, face, p0, q0, p1, q1, fx, fy, 0)
+                r1 += fr * _tap_last(spec, face, p0, q0, p1, q1, fx, fy, 1)
+                r2 += fr * _tap_last(spec, face, p0, q0, p1, q1, fx, fy, 2)
+            out[i, 0] = r0
+            out[i, 1] = r1
+            out[i, 2] = r2
+        if split:
+            sums[ch, 0] = pos0
+            sums[ch, 1] = pos1
+            sums[ch, 2] = pos2
+            sums[ch, 3] = tot0
+            sums[ch, 4] = tot1
+            sums[ch, 5] = tot2
+            sums[ch, 6] = neg
+
+
+@njit(cache=True, parallel=True, error_model="numpy", boundscheck=False, fastmath=True)
+def _add_scaled(out, x, factor):
+    """out[i, c] += factor[c] x[i, c] (float32)."""
+    for i in prange(out.shape[0]):
+        for c in range(3):
+            out[i, c] += factor[c] * x[i, c]
