@@ -196,3 +196,27 @@ def test_the_viewer_computes_only_the_groups_it_shows(data, source):
     # and back: the groups it no longer shows are dropped from the next lighting change
     job(RelightRequest(2, settings.edited(env_rotation_deg=40.0), eye, loaded))
     assert eng.active == {"multiple", "single"}
+
+
+def test_sharpening_without_a_ray_caster_keeps_the_table_shadows(data, monkeypatch):
+    """No open3d to cast rays: the idle frame's sharpening relights with the table's
+    shadows instead of failing the frame, and stops asking for sharpening."""
+    import translume.bake.vis_embree as vis_embree
+    from translume.app.viewer.settings import Settings
+    from translume.app.viewer.workers import Loaded, RelightJob, RelightRequest
+    from translume.errors import BackendError
+
+    def no_embree(*args, **kwargs):
+        raise BackendError("traced key-light visibility needs open3d")
+
+    monkeypatch.setattr(vis_embree, "EmbreeScene", no_embree)
+    settings = Settings(env="park", light_terms=64, texture=False)
+    eng = RelightEngine(data, 64)
+    loaded = Loaded(settings, data, eng, np.ones((len(data.vertices), 3), np.float32), None, None, True, 0.0)
+    eye = data.vertices.mean(0).astype(np.float64) + np.array([0.0, 40.0, 150.0])
+    job = RelightJob()
+    first = job(RelightRequest(0, settings.edited(env_rotation_deg=150.0), eye, loaded))
+    assert job.sharpening_due()
+    again = job(job.refinement())
+    assert job.SHARP_KEYS is None and not job.refinement_due() and eng.key_visibility == "table"
+    np.testing.assert_allclose(again.radiance, first.radiance, rtol=0, atol=1e-6 * float(first.radiance.max()))

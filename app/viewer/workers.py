@@ -343,8 +343,14 @@ class RelightJob:
             eng.set_light_terms(s.light_terms, relight=False)  # set_environment below relights once
         key = (self.env_spec, s.env_rotation_deg, s.light_terms)
         if self._sharpen and self.SHARP_KEYS:
+            from translume.errors import BackendError
+
             table, eng.key_visibility = eng.key_visibility, self.SHARP_KEYS
             try:
+                eng.set_environment(self.source, s.env_rotation_deg)
+            except BackendError:  # no ray caster here (open3d): the table's shadows stay
+                self.SHARP_KEYS = None
+                eng.key_visibility = table
                 eng.set_environment(self.source, s.env_rotation_deg)
             finally:
                 eng.key_visibility = table
