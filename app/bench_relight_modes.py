@@ -172,7 +172,10 @@ def viewer_loop(data, env: str, light_terms: int, layout: str, steps: int = 40, 
             worker.wait_idle(10.0)
             # the first full frame (a sharpening of the sun's shadows may follow it later)
             full = [(t, r) for t, r in got[n:] if not isinstance(r, BaseException) and not r.coarse]
-            ms = (full[0][0] - t_end) * 1e3 if full else (0.0 if not last_coarse else None)
+            if not last_coarse:  # the drag's frames were full already (a small mesh): nothing to refine
+                ms = 0.0
+            else:
+                ms = (full[0][0] - t_end) * 1e3 if full else None
             return times, coarse, ms, full[0][1] if full else got[n - 1][1]
 
         times, coarse, refine_ms, final = run_drag(2, 180.0, release=True)

@@ -262,6 +262,14 @@ def test_a_release_refines_the_coarse_frame_at_once_and_a_stale_one_does_nothing
     w.submit(2)  # the last drag frame still on its way when the button is released:
     w.refine_now()  # it is refined as soon as it is made
     assert w.wait_idle(5) and results[2:] == [2, ("full", 2)] and w.refined == 2
+    w.submit(3)
+    w.refine_now()
+    w.submit(4)  # a new drag after the release: the release is over, frame 4 waits its 60 s
+    t2 = time.monotonic()
+    while len(results) < 6 and time.monotonic() - t2 < 5:
+        time.sleep(0.001)
+    time.sleep(0.3)
+    assert results[4:] in ([3, 4], [4]) and w.refined == 2 and w.busy, results
     w.stop()
 
 

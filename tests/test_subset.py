@@ -142,6 +142,9 @@ def test_viewer_drag_frames_relight_a_subset_and_refine_to_the_full_result(data,
     np.testing.assert_allclose(sharp.radiance, want, rtol=0, atol=1e-6 * float(want.max()))
     assert not np.allclose(sharp.radiance, refined.radiance, rtol=0, atol=1e-3 * float(want.max()))
     assert eng.key_visibility == "table"  # the next lighting change reads the table again
+    more = settings.edited(env_rotation_deg=10.0, baseline=True)  # a group that is not current:
+    job(RelightRequest(20, more, eye, loaded))  # shade relights it, with the table's shadows ...
+    assert eng.last_key_visibility == "table" and job.sharpening_due()  # ... so they are sharpened again
     job(req(2, 10.0))
     assert job(req(3, 14.0)).coarse  # a drag again ...
     other = eye + np.array([30.0, 0.0, 0.0])

@@ -57,6 +57,8 @@ class RelightEngine:
         #: ray cast per lighting change), or rays only where the table's bits disagree
         #: ("edges": the traced edge for a few percent of the rays)
         self.key_visibility = key_visibility
+        #: the key visibility the products of the last lighting change used (None: no key lights)
+        self.last_key_visibility: str | None = None
         self._scene = None
         #: per group, the layout its products run in
         self.layouts = {name: g.ensure(layout) for name, g in data.groups.items()}
@@ -216,8 +218,10 @@ class RelightEngine:
                 _relight_kernel(g.cell, g.col_ptr, g.local, g.bq, g.dq, g.scale, keep, lvals, g.chan, BLOCK, out)
         self._keys = None
         self.stats["key_lights"] = self.stats["key_rays"] = 0
+        self.last_key_visibility = None
         if split:
             self._key_terms(split[1:], keyed)
+            self.last_key_visibility = self.key_visibility
         if self.nonnegative:
             if self._areas is None:
                 self._areas = vertex_areas(d.vertices, d.triangles)
@@ -250,10 +254,11 @@ class RelightEngine:
             if self._scene is None:
                 from translume.bake.vis_embree import EmbreeScene
 
-                self._scene = EmbreeScene(d.vertices, d.triangles, "traced key-light visibility")
+                self._scene = EmbreeScene(d.vertices, d.triangles,
+                                          "traced key-light visibility (--key-visibility table does without)")
             if self.key_visibility == "traced":
                 kvis = traced_key_visibility(self._scene, d.vertices, d.normals, kd, ray_offset(d.vertices))
-                rays = int(np.count_nonzero(d.normals @ kd.T > 0))
+                rays = int(np.count_nonzero(np.asarray(d.normals, np.float64) @ np.asarray(kd, np.float64).T > 0))
             else:
                 kvis, rays = edge_key_visibility(self._scene, d.vertices, d.normals, d.vis16, kd, taps, tapw,
                                                  ray_offset(d.vertices))

@@ -68,17 +68,19 @@ class LatestWorker:
             if self._has_pending:
                 self.dropped += 1
             self._pending, self._has_pending = request, True
+            self._refine_now = False  # a new request: whatever was released is over
             self.submitted += 1
-            self._cv.notify()
+            self._cv.notify_all()  # wait_idle callers wait on the same condition
 
     def refine_now(self) -> None:
-        """The drag is over: refine the coarse frame showing (or the one being made) at
-        once, without waiting ``refine_after_s`` for a request that will not come. A
-        request submitted before it (the drag's last frame) still runs first and is then
-        refined at once; with nothing coarse showing or on its way it is forgotten."""
+        """The drag is over: run the refinement due for the frame showing (or the one
+        being made) at once, without waiting ``refine_after_s`` for a request that will
+        not come (a coarse frame's, else a sharpening's). A request submitted before it
+        (the drag's last frame) still runs first and is then refined at once; a request
+        submitted after it cancels it; with nothing to refine it is forgotten."""
         with self._cv:
             self._refine_now = True
-            self._cv.notify()
+            self._cv.notify_all()
 
     def _refine_due(self) -> bool:
         due = getattr(self._fn, "refinement_due", None)
@@ -298,7 +300,6 @@ class RelightJob:
         self._last_change = -1e9       # perf_counter at the end of the previous lighting change's frame
         self._coarse_req: RelightRequest | None = None  # the request of the coarse frame showing, if any
         self._sharp_req: RelightRequest | None = None   # the request of a frame whose sun shadows are the table's
-        self._sharp_key = None                          # the lighting key the full products are sharp for
         self._sharpen = False                           # the frame being made is a sharpening
         self.source = None
         self.sky = None
@@ -354,10 +355,8 @@ class RelightJob:
                 eng.set_environment(self.source, s.env_rotation_deg)
             finally:
                 eng.key_visibility = table
-            self._sharp_key = key
         else:
             eng.set_environment(self.source, s.env_rotation_deg)
-            self._sharp_key = key if eng.key_visibility != "table" else None
         self.full_key = key
 
     def __call__(self, req: RelightRequest) -> RelightResult:
@@ -476,8 +475,8 @@ class RelightJob:
             self.ground_key = gkey
         if coarse:
             self._coarse_req = req
-        elif (self.SHARP_KEYS and not sharpen and self._sharp_key != self.full_key
-              and eng.stats.get("key_lights", 0) and any(c in KEYED_GROUPS for c in comps)):
+        elif (self.SHARP_KEYS and not sharpen and eng.last_key_visibility == "table"
+              and any(c in KEYED_GROUPS for c in comps)):
             self._sharp_req = req  # the sun's shadows are the table's: sharpen them when idle
         if self._last_change is None:
             self._last_change = time.perf_counter()
