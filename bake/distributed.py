@@ -122,15 +122,26 @@ class DaskRunner:
         self.threads = threads
         self.workers = max(1, len(client.scheduler_info().get("workers", {})))
 
-    def share(self, obj, attempts: int = 6):
+    #: Seconds one broadcast of the shared inputs may take before it is given up and tried
+    #: again. Dask bounds only the wait for workers: the sends and the replication to
+    #: every worker are unbounded, and a broadcast that reached a worker just killed once
+    #: never returned (the fresh-clone CI stalled there, both workers idle).
+    share_timeout = 120.0
+
+    def share(self, obj, attempts: int = 4):
         """Scatter ``obj`` to every worker; a worker lost (or restarting) while the inputs go
-        out fails the broadcast, so it is tried again on the workers there are then."""
+        out fails the broadcast (or leaves it waiting past :attr:`share_timeout`: Dask's
+        replication to every worker can wait for ever on a worker that has just died), so
+        it is tried again on the workers there are then. The last try sends it to one worker
+        only (no replication; the others fetch it from there when a task needs it)."""
         import time
 
         for k in range(attempts):
             try:
-                return self.client.scatter(obj, broadcast=True, hash=False)
-            except OSError as exc:  # distributed's CommClosedError is an OSError
+                # Client.scatter's own call, with a bound on the whole of it (callback_timeout)
+                return self.client.sync(self.client._scatter, obj, broadcast=k < attempts - 1 or attempts == 1,
+                                        hash=False, callback_timeout=self.share_timeout)
+            except (OSError, TimeoutError) as exc:  # CommClosedError is an OSError
                 last = exc
                 time.sleep(0.5 * (k + 1))
         raise DaskError(f"could not send the shared inputs to the Dask workers: {one_line(last)}")

@@ -52,6 +52,7 @@ def cluster():
     from translume.bake.distributed import start_local
 
     runner = start_local(2, threads=1)
+    runner.share_timeout = 15.0  # a broadcast that hangs after a kill is tried again within the test's time
     yield runner
     runner.close()
 
@@ -272,3 +273,42 @@ def test_a_start_past_its_timeout_is_one_error_and_leaves_no_process():
             break
         time.sleep(0.2)
     assert not left, f"worker processes left behind: {[p.cmdline() for p in left]}"
+
+
+def test_a_broadcast_that_hangs_is_given_up_and_tried_again():
+    """share() bounds each broadcast by share_timeout and tries again: a client whose first
+    scatter never returns still gets the inputs out; when every broadcast hangs the last
+    try scatters to one worker; a client whose every scatter hangs gives a one-line
+    DaskError."""
+    import asyncio
+
+    from translume.bake.distributed import DaskError, DaskRunner
+
+    class Client:
+        def __init__(self, hang):
+            self.hang, self.calls = hang, 0
+
+        def scheduler_info(self):
+            return {"workers": {"a": {}}}
+
+        async def _scatter(self, obj, broadcast, hash):
+            self.calls += 1
+            self.broadcasts = getattr(self, "broadcasts", []) + [broadcast]
+            if self.calls <= self.hang:
+                await asyncio.sleep(3600)
+            return ("future", obj)
+
+        def sync(self, fn, *args, callback_timeout=None, **kw):
+            return asyncio.run(asyncio.wait_for(fn(*args, **kw), callback_timeout))
+
+    runner = DaskRunner(Client(hang=1))
+    runner.share_timeout = 0.05
+    assert runner.share(7) == ("future", 7) and runner.client.calls == 2
+    assert runner.client.broadcasts == [True, True]
+    last = DaskRunner(Client(hang=3))  # every broadcast hangs: the last try sends to one worker
+    last.share_timeout = 0.05
+    assert last.share(8) == ("future", 8) and last.client.broadcasts == [True, True, True, False]
+    stuck = DaskRunner(Client(hang=99))
+    stuck.share_timeout = 0.05
+    with pytest.raises(DaskError, match="could not send the shared inputs"):
+        stuck.share(7, attempts=2)
