@@ -179,18 +179,20 @@ def ray_offset(vertices: np.ndarray) -> float:
 
 
 def traced_key_visibility(scene, vertices: np.ndarray, normals: np.ndarray, dirs: np.ndarray,
-                          offset: float) -> np.ndarray:
-    """(V, M) float64 0/1 visibility of each key direction ``dirs (M, 3)`` from each vertex:
-    an occlusion ray of ``scene`` (``bake.vis_embree.EmbreeScene`` of the mesh, in the
-    units of ``vertices``) from ``vertex + offset * normal`` along the direction; 0 without
-    a ray where the direction is below the vertex's horizon (``n . w <= 0``)."""
+                          offset: float) -> tuple[np.ndarray, int]:
+    """(V, M) float64 0/1 visibility of each key direction ``dirs (M, 3)`` from each vertex,
+    and the number of rays: an occlusion ray of ``scene`` (``bake.vis_embree.EmbreeScene``
+    of the mesh, in the units of ``vertices``) from ``vertex + offset * normal`` along the
+    direction; 0 without a ray where the direction is below the vertex's horizon
+    (``n . w <= 0``)."""
     n = np.asarray(normals, np.float64)
     d = np.asarray(dirs, np.float64).reshape(-1, 3)
     out = np.zeros((len(n), len(d)))
-    if len(n) and len(d):
-        rows, keys = np.nonzero(n @ d.T > 0.0)           # above the horizon
-        out[rows, keys] = trace_key_rays(scene, vertices, normals, d, offset, rows, keys)
-    return out
+    if not (len(n) and len(d)):
+        return out, 0
+    rows, keys = np.nonzero(n @ d.T > 0.0)               # above the horizon
+    out[rows, keys] = trace_key_rays(scene, vertices, normals, d, offset, rows, keys)
+    return out, len(rows)
 
 
 def trace_key_rays(scene, vertices, normals, dirs, offset: float, rows: np.ndarray, keys: np.ndarray) -> np.ndarray:
@@ -204,6 +206,17 @@ def trace_key_rays(scene, vertices, normals, dirs, offset: float, rows: np.ndarr
     return ~scene.occluded(rays)
 
 
+@njit(cache=True, inline="always")
+def _table_visibility(vis, i, taps, tapw, k):
+    """Vertex i's table visibility of key k: the bilinear weights of its set bits."""
+    v = 0.0
+    for t in range(4):
+        b = taps[k, t]
+        if (vis[i, b >> 3] >> (7 - (b & 7))) & 1:
+            v += tapw[k, t]
+    return v
+
+
 @njit(cache=True, parallel=True, error_model="numpy")
 def table_key_visibility(nrm, vis, dirs, taps, tapw, out):
     """``out (V, M)``: the table's visibility of each key direction (the bilinear
@@ -211,13 +224,8 @@ def table_key_visibility(nrm, vis, dirs, taps, tapw, out):
     the horizon."""
     for i in prange(nrm.shape[0]):
         for k in range(dirs.shape[0]):
-            v = 0.0
-            if nrm[i, 0] * dirs[k, 0] + nrm[i, 1] * dirs[k, 1] + nrm[i, 2] * dirs[k, 2] > 0.0:
-                for t in range(4):
-                    b = taps[k, t]
-                    if (vis[i, b >> 3] >> (7 - (b & 7))) & 1:
-                        v += tapw[k, t]
-            out[i, k] = v
+            up = nrm[i, 0] * dirs[k, 0] + nrm[i, 1] * dirs[k, 1] + nrm[i, 2] * dirs[k, 2] > 0.0
+            out[i, k] = _table_visibility(vis, i, taps, tapw, k) if up else 0.0
 
 
 def edge_key_visibility(scene, vertices, normals, vis, dirs, taps, tapw, offset: float) -> tuple[np.ndarray, int]:
@@ -262,14 +270,7 @@ def key_light_terms(nrm, vis, thickness, dirs, dw, excess, taps, tapw, kvis, eta
                     key_w[i, k, ch] = 0.0
             if c <= 0.0:
                 continue
-            v = 0.0
-            if traced:
-                v = kvis[i, k]
-            else:
-                for t in range(4):
-                    b = taps[k, t]
-                    if (vis[i, b >> 3] >> (7 - (b & 7))) & 1:
-                        v += tapw[k, t]
+            v = kvis[i, k] if traced else _table_visibility(vis, i, taps, tapw, k)
             if v <= 0.0:
                 continue
             if do_base:

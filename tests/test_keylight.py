@@ -242,9 +242,10 @@ def test_traced_key_visibility_gives_the_sun_shadows_of_the_exact_reference(pape
     # the traced rays are the reference's own rays toward the key texel (mesh units here,
     # millimetres there: the same rays scaled)
     _, kd, _, _ = split_key_lights(cube.astype(np.float32))
-    traced = traced_key_visibility(EmbreeScene(data.vertices, data.triangles), data.vertices, data.normals, kd,
-                                   ray_offset(data.vertices))
+    traced, rays = traced_key_visibility(EmbreeScene(data.vertices, data.triangles), data.vertices, data.normals,
+                                         kd, ray_offset(data.vertices))
     assert traced.shape == (len(v), 1) and 0.05 < traced.mean() < 0.6
+    assert rays == int(np.count_nonzero(data.normals.astype(np.float64) @ kd.T > 0))  # one per lit vertex
     assert stats["table"]["p99"] > 0.15 and stats["table"]["max"] > 1.0, stats  # the staircase at the edges
     assert stats["traced"]["p99"] < 0.05 and stats["traced"]["max"] < 0.1, stats  # about 2% and 4% here
     assert stats["traced"]["mean"] < stats["table"]["mean"], stats

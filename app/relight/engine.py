@@ -98,9 +98,9 @@ class RelightEngine:
         self._no_spec = np.zeros((6, 1, 1, 3), np.float32)
         self._no_keys = np.zeros((0, 1, 3), np.float32)
         self._no_single = np.zeros((0, 3), np.float32)
-        self._shade_sums = np.zeros((SHADE_CHUNKS, 7))
-        self._no_area = np.zeros(0)  # per-chunk single-scattering sums of the shade kernel
-        self._single_buf = None                      # (V, 3) the single term of a shade, projected apart
+        self._shade_sums = np.zeros((SHADE_CHUNKS, 7))  # per-chunk single-scattering sums of the shade kernel
+        self._no_area = np.zeros(0)
+        self._single_buf = None                      # (V, 3) the clamped single term of a shade
         self._view_last = None                       # (6, R, R, K) channel-last phase_view
         self._spec_last = None                       # (spec table, its (6, R, R, 3) copy)
 
@@ -223,9 +223,7 @@ class RelightEngine:
             self._key_terms(split[1:], keyed)
             self.last_key_visibility = self.key_visibility
         if self.nonnegative:
-            if self._areas is None:
-                self._areas = vertex_areas(d.vertices, d.triangles)
-            self.stats["projected"] = sum(project_nonnegative(self.products[n], self._areas)
+            self.stats["projected"] = sum(project_nonnegative(self.products[n], self._vertex_areas())
                                           for n in NONNEGATIVE_GROUPS if n in self.active)
         ms = (time.perf_counter() - t0) * 1e3
         self.stats.update(relight_ms=ms, coefficients=touched, bytes=nbytes,
@@ -257,8 +255,7 @@ class RelightEngine:
                 self._scene = EmbreeScene(d.vertices, d.triangles,
                                           "traced key-light visibility (--key-visibility table does without)")
             if self.key_visibility == "traced":
-                kvis = traced_key_visibility(self._scene, d.vertices, d.normals, kd, ray_offset(d.vertices))
-                rays = int(np.count_nonzero(np.asarray(d.normals, np.float64) @ np.asarray(kd, np.float64).T > 0))
+                kvis, rays = traced_key_visibility(self._scene, d.vertices, d.normals, kd, ray_offset(d.vertices))
             else:
                 kvis, rays = edge_key_visibility(self._scene, d.vertices, d.normals, d.vis16, kd, taps, tapw,
                                                  ray_offset(d.vertices))
@@ -271,8 +268,11 @@ class RelightEngine:
             self._keys = (ka, kwo)
         self.stats["key_lights"] = m
 
-    def _areas_or_none(self) -> np.ndarray:
-        return self._areas if self._areas is not None else self._no_area
+    def _vertex_areas(self) -> np.ndarray:
+        """The vertex areas of the mean-preserving projections (computed once)."""
+        if self._areas is None:
+            self._areas = vertex_areas(self.data.vertices, self.data.triangles)
+        return self._areas
 
     def _specular_table(self) -> np.ndarray:
         if self._spec is None:
@@ -320,13 +320,10 @@ class RelightEngine:
         if split:  # the kernel adds the clamped single term and sums it (signed and clamped) per chunk
             if self._single_buf is None or len(self._single_buf) != len(d.vertices):
                 self._single_buf = np.empty((len(d.vertices), 3), np.float32)
-            if self._areas is None:
-                self._areas = vertex_areas(d.vertices, d.triangles)
-        sout = self._single_buf if split else self._no_single
+        sout, area = (self._single_buf, self._vertex_areas()) if split else (self._no_single, self._no_area)
         _shade_kernel(d.vertices, d.normals, np.asarray(eye, np.float32).reshape(3), np.float32(d.eta), ms, ss,
                       view, bl, np.asarray(albedo, np.float32), spec, np.ascontiguousarray(self._spec_rot, np.float32),
-                      flags, self._fresnel, self._msview, np.float32(d.g), ka, kw, out, sout, self._areas_or_none(),
-                      self._shade_sums)
+                      flags, self._fresnel, self._msview, np.float32(d.g), ka, kw, out, sout, area, self._shade_sums)
         self.stats["single_projected"] = 0
         if split:  # the clamped single term, scaled to keep its signed surface integral (app.positivity)
             sums = self._shade_sums

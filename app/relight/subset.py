@@ -111,7 +111,6 @@ class SubsetRelight:
     """A drag-frame engine on a vertex subset of ``engine``'s data (see the module docstring)."""
 
     def __init__(self, engine, target: int | None = None) -> None:
-        from translume.app.positivity import vertex_areas
         from translume.app.relight.engine import RelightEngine
 
         d = engine.data
@@ -124,8 +123,7 @@ class SubsetRelight:
                                     nonnegative=engine.nonnegative, layout=engine.layout)
         if engine.weighted:  # select by the whole mesh's transport energy, as the full engine does
             self.engine._weights = engine._weights
-        full = engine._areas if engine._areas is not None else vertex_areas(d.vertices, d.triangles)
-        engine._areas = full
+        full = engine._vertex_areas()
         self.engine._areas = np.bincount(self.parent, weights=full, minlength=len(self.rows))
 
     @property
