@@ -68,7 +68,10 @@ def _translume_image(scene: Scene, profile: str, camera, store):
     env_name, deg = LIGHTS[scene.light]
     mat = get_material(scene.material).with_overrides(eta=scene.eta)
     res = bake(scene.mesh, mat, BakeParams(profile=profile), store=store)
-    engine = RelightEngine(load_transport(res))
+    from translume.app.keylight import KeyMultiple
+
+    engine = RelightEngine(load_transport(res), key_visibility="traced",
+                           key_multiple=KeyMultiple.for_engine(res, store))  # what translume render does
     env = load_environment(env_name)
     engine.set_environment(LightingSource.from_environment(env, 32), deg)
     comps = ("multiple", "single") + (("specular",) if scene.eta != 1.0 else ())

@@ -21,9 +21,11 @@ texel).  Reported per scene and component:
 The engine's multiple scattering is compared as the products ``<T_d, L>`` (the
 radiance is ``F_t / pi`` times them, the same factor on both sides).  The engine's key
 lights take their shadows from a ray per vertex (``--key-visibility traced``, as
-``translume render`` does) or from the bake's 16x16 table (``table``, as the viewer
-does); each row says which (``key_visibility``; None for multiple scattering, which has
-no key lights).
+``translume render`` does; the key lights' multiple scattering is then integrated
+exactly from a ray per sample, ``app.keylight.KeyMultiple``) or from the bake's 16x16
+table (``table``, as the viewer's drags do; multiple scattering then reads the sun
+through the wavelets); each row says which (``key_visibility``; None for multiple
+scattering on the wavelet path).
 """
 
 from __future__ import annotations
@@ -151,8 +153,11 @@ def quality_scenes(mesh_name: str, material, params, lights, components, light_t
     if log:
         log(f"{mesh_name} / {material.name}: {len(v)} vertices, {int(irr.meta.get('samples', len(a['points'])))} "
             f"samples, bake {bake_s:.1f} s, exact references {exact_s:.1f} s")
+    from translume.app.keylight import KeyMultiple
+
+    km = KeyMultiple.for_engine(res, store, log) if key_visibility != "table" and not plain else None
     engine = RelightEngine(data, light_terms, key_lights=not plain, nonnegative=not plain,
-                           key_visibility=key_visibility)
+                           key_visibility=key_visibility, key_multiple=km)
     w = eye[None, :] - v
     facing = np.sum(w * nrm, axis=1) > 0
     rows = []
@@ -169,7 +174,7 @@ def quality_scenes(mesh_name: str, material, params, lights, components, light_t
                 considered = facing
             row = {"mesh": mesh_name, "material": material.name, "light": label, "component": comp,
                    "vertices": int(len(v)), "spacing_mm": round(spacing, 4),
-                   "key_visibility": None if plain or comp == "multiple" else key_visibility}
+                   "key_visibility": None if plain or (comp == "multiple" and km is None) else key_visibility}
             row.update(compare(got, exact[comp][s], considered, v if smooth else None, sigma))
             rows.append(row)
     return rows

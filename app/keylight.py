@@ -337,3 +337,119 @@ def key_single_shade(pos, nrm, eye, eta, g, key_a, key_w, out):
         out[i, 0] += ft * s0
         out[i, 1] += ft * s1
         out[i, 2] += ft * s2
+
+
+class KeyMultiple:
+    """The key lights' multiple scattering, exactly: ``sum_i R_d(x_v, x_i) A_i E_i,j``.
+
+    Why.  A directional light reads the multiple-scattering transport at one direction,
+    and the 128-term per-vertex cut (and the per-sample and per-node cuts under it) ring
+    there: 22-77% p99 under any sun in ``bench quality``, with nothing in shadow.  Unlike
+    single scattering there is no closed form per vertex, since every sample within the
+    diffusion radius contributes; but the bake's own hierarchy integrates a *scalar*
+    per sample and key light as cheaply as it integrates a wavelet vector, without any
+    truncation.
+
+    Per lighting change (:meth:`products`): the colourless irradiance of every sample
+    from each key direction, ``E_i,j = F_t(eta, n_i . w_j) V(x_i, w_j) max(0, n_i . w_j)
+    dw_j`` (the bake's irradiance transport at that one direction; ``V`` an Embree ray
+    from the bake's ray origin ``x_i + offset n_i``, as ``app.exact`` traces it), then
+    the bake's octree integration (``bake.hierarchy.Integrator.with_values``: same tree,
+    epsilon, profile and near-field rule) of those M values per sample, weighted by each
+    key's excess radiance ``dL_j``.  The result is added to the products of the
+    remainder cube, which go through the wavelets as before.
+    """
+
+    #: vertices per chunk of the integration (between two calls of ``interrupt``)
+    CHUNK = 16384
+
+    def __init__(self, integ, triangles: np.ndarray, offset_mm: float, eta: float, shadows: bool = True):
+        self.integ = integ
+        self.triangles = np.asarray(triangles, np.int32)
+        self.offset = float(offset_mm)
+        self.eta = float(eta)
+        self.shadows = bool(shadows)
+        self._scene = None
+        #: rays cast by the last :meth:`products`
+        self.rays = 0
+
+    @classmethod
+    def from_bake(cls, result, store=None) -> "KeyMultiple":
+        """From a bake (``bake.pipeline.BakeResult`` or transport ``Entry``) and its cached
+        irradiance stage (the samples); the vertices are the transport entry's."""
+        from translume.app.relight.reference import bake_inputs
+        from translume.bake.hierarchy import Integrator
+
+        m, irr, material, params = bake_inputs(result, store)
+        entry = getattr(result, "entry", result)
+        a, ia = entry.arrays, irr.arrays
+        unit = float(m.get("unit_mm") or 1.0)
+        nrm = np.asarray(a["normals"], np.float64)
+        nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-30)
+        integ = Integrator(ia["points"], ia["normals"], ia["areas"], None, None, None, 0, 0,
+                           np.asarray(a["vertices"], np.float64) * unit, nrm, material,
+                           str(params.get("profile", "dipole")), float(irr.meta["spacing_mm"]),
+                           float(params["epsilon"]))
+        return cls(integ, a["triangles"], float(irr.meta["offset_mm"]), material.eta,
+                   bool(params.get("shadows", True)))
+
+    @classmethod
+    def for_engine(cls, result, store=None, warn=None):
+        """:meth:`from_bake`, or None when the bake's samples are not at hand (its irradiance
+        stage is gone from the cache, an unreadable record): ``warn`` gets one line, and the
+        sun's multiple scattering then goes through the wavelets as the viewer's drags do."""
+        from translume.errors import TranslumeError
+
+        try:
+            return cls.from_bake(result, store)
+        except (TranslumeError, KeyError, ValueError) as exc:
+            if warn is not None:
+                warn(f"note: the sun's multiple scattering goes through the wavelets ({exc})")
+            return None
+
+    def sample_irradiance(self, dirs: np.ndarray, dw: np.ndarray) -> np.ndarray:
+        """(S, M) colourless irradiance ``E_i,j`` of every sample from key directions ``dirs``
+        (M, 3) of solid angles ``dw`` (M,) (class docstring); counts its rays in ``rays``."""
+        from translume.bake.profiles import fresnel_transmittance
+
+        g = self.integ
+        d = np.asarray(dirs, np.float64).reshape(-1, 3)
+        cos = g.normals @ d.T
+        rows, keys = np.nonzero(cos > 0.0)
+        c = cos[rows, keys]
+        e = np.zeros(cos.shape)
+        lit = np.ones(len(rows), bool)
+        if self.shadows and len(rows):
+            if self._scene is None:
+                from translume.bake.vis_embree import EmbreeScene
+
+                self._scene = EmbreeScene(g.vertices, self.triangles, "the key lights' multiple scattering")
+            rays = np.empty((len(rows), 6), np.float32)
+            rays[:, :3] = g.points[rows] + self.offset * g.normals[rows]
+            rays[:, 3:] = d[keys]
+            lit = ~self._scene.occluded(rays)
+        self.rays = len(rows) if self.shadows else 0
+        e[rows, keys] = np.where(lit, fresnel_transmittance(self.eta, np.clip(c, 0.0, 1.0)) * c, 0.0) \
+            * np.asarray(dw, np.float64).reshape(-1)[keys]
+        return e
+
+    def products(self, dirs: np.ndarray, dw: np.ndarray, excess: np.ndarray, interrupt=None):
+        """(V, 3) float32 multiple-scattering products of key lights (M, 3) directions, (M,)
+        solid angles and (M, 3) excess radiances, to add to the remainder's; None when
+        ``interrupt()`` turned True between two chunks of vertices."""
+        e = self.sample_irradiance(dirs, dw)
+        s, m = e.shape
+        nv = len(self.integ.vertices)
+        out = np.zeros((nv, 3), np.float32)
+        if m == 0 or not e.any():
+            return out
+        g = self.integ.with_values(np.arange(s + 1, dtype=np.int64) * m, np.tile(np.arange(m, dtype=np.int32), s),
+                                   e.ravel(), m, m)
+        kl = np.asarray(excess, np.float64).reshape(m, 3)
+        for lo in range(0, nv, self.CHUNK):
+            if interrupt is not None and interrupt():
+                return None
+            hi = min(nv, lo + self.CHUNK)
+            _, idx, val, _ = g.evaluate(slice(lo, hi), m)
+            out[lo:hi] = np.einsum("vec,vec->vc", val, kl[idx])
+        return out

@@ -125,8 +125,16 @@ def cmd_render(ns: argparse.Namespace) -> int:
     data = load_transport(result)
     if not explicit:
         comps = tuple(c for c in comps if c in ("plane", "specular") or c in data.groups)
+    key_vis = getattr(ns, "key_visibility", "traced")
+    key_multiple = None
+    if key_vis != "table" and not ns.paper_path:
+        import sys
+
+        from translume.app.keylight import KeyMultiple
+
+        key_multiple = KeyMultiple.for_engine(result, store_from(ns), lambda s: print(s, file=sys.stderr))
     engine = RelightEngine(data, ns.light_terms, ns.weighted, key_lights=not ns.paper_path,
-                           nonnegative=not ns.paper_path, key_visibility=getattr(ns, "key_visibility", "traced"))
+                           nonnegative=not ns.paper_path, key_visibility=key_vis, key_multiple=key_multiple)
     src = LightingSource.from_environment(env, 32)
     engine.set_environment(src, ns.env_rotate)
     camera = make_camera(ns, data.vertices)

@@ -25,6 +25,7 @@ for the bake.
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 
 import numba as nb
@@ -249,15 +250,11 @@ def _node_vectors(s_off, s_idx, s_val, areas, order, lo, hi, child0, nchild, siz
     return vcount, vidx, vval
 
 
-def build_octree(points: np.ndarray, areas: np.ndarray, offsets: np.ndarray, index: np.ndarray,
-                 values: np.ndarray, size: int, node_terms: int = 128, leaf_size: int = 8,
-                 normals: np.ndarray | None = None) -> Octree:
-    """Build the octree and its clustered, truncated node vectors.
-
-    points (S, 3) mm, areas (S,) mm^2, sample vectors in CSR form
-    (offsets (S+1,), index (nnz,), values (nnz,) float) of dense length ``size``;
-    normals (S, 3) unit sample normals for oriented profiles (None: zeros).
-    """
+def build_tree(points: np.ndarray, areas: np.ndarray, leaf_size: int = 8,
+               normals: np.ndarray | None = None) -> Octree:
+    """The octree's topology and node geometry, without node vectors (``vcount`` zero,
+    ``vidx``/``vval`` of width 0): :func:`with_vectors` clusters a set of sample vectors
+    on it, so that several sets (the bake's irradiance, a key light's) share one tree."""
     points = np.ascontiguousarray(points, dtype=np.float64)
     lo_c = points.min(axis=0)
     extent = float((points.max(axis=0) - lo_c).max()) or 1.0
@@ -268,10 +265,35 @@ def build_octree(points: np.ndarray, areas: np.ndarray, offsets: np.ndarray, ind
              else np.ascontiguousarray(normals, dtype=np.float64).reshape(points.shape))
     area, cen, bmin, bmax, nrm = _node_geometry(points, nrm_s, np.asarray(areas, np.float64), order, lo, hi,
                                                 child0, nchild)
+    nn = len(lo)
+    return Octree(order, lo, hi, child0, nchild, area, cen, bmin, bmax, np.zeros(nn, np.int64),
+                  np.zeros((nn, 0), np.int32), np.zeros((nn, 0), np.float32), nrm)
+
+
+def with_vectors(tree: Octree, areas: np.ndarray, offsets: np.ndarray, index: np.ndarray, values: np.ndarray,
+                 size: int, node_terms: int) -> Octree:
+    """``tree`` with the clustered node vectors of the sample vectors (CSR ``offsets``,
+    ``index``, ``values`` of dense length ``size``, area weighted), each node keeping its
+    ``node_terms`` largest coefficients; the topology arrays are shared, not copied."""
     vcount, vidx, vval = _node_vectors(np.asarray(offsets, np.int64), np.asarray(index, np.int64),
                                        np.asarray(values, np.float64), np.asarray(areas, np.float64),
-                                       order, lo, hi, child0, nchild, int(size), int(node_terms))
-    return Octree(order, lo, hi, child0, nchild, area, cen, bmin, bmax, vcount, vidx, vval, nrm)
+                                       tree.order, tree.lo, tree.hi, tree.child0, tree.nchild, int(size),
+                                       int(node_terms))
+    return Octree(tree.order, tree.lo, tree.hi, tree.child0, tree.nchild, tree.area, tree.centroid, tree.bmin,
+                  tree.bmax, vcount, vidx, vval, tree.normal)
+
+
+def build_octree(points: np.ndarray, areas: np.ndarray, offsets: np.ndarray, index: np.ndarray,
+                 values: np.ndarray, size: int, node_terms: int = 128, leaf_size: int = 8,
+                 normals: np.ndarray | None = None) -> Octree:
+    """Build the octree and its clustered, truncated node vectors.
+
+    points (S, 3) mm, areas (S,) mm^2, sample vectors in CSR form
+    (offsets (S+1,), index (nnz,), values (nnz,) float) of dense length ``size``;
+    normals (S, 3) unit sample normals for oriented profiles (None: zeros).
+    """
+    tree = build_tree(points, areas, leaf_size, normals)
+    return with_vectors(tree, areas, offsets, index, values, size, node_terms)
 
 
 @nb.njit(cache=True, inline="always")
@@ -569,12 +591,14 @@ class Integrator:
     """Everything the per-vertex hierarchical integration of one bake needs, built once.
 
     points, normals, areas: the samples (mm, unit, mm^2); offsets, index, values, size:
-    their transport vectors in CSR form; vertices_mm, vertex_normals (V, 3); material
+    their transport vectors in CSR form (``offsets`` None: the tree only, for
+    :meth:`with_values`); vertices_mm, vertex_normals (V, 3); material
     and profile name; spacing_mm the sample spacing (the near-field disk and the
     octree's margin); epsilon the solid-angle criterion.  ``evaluate(rows, terms)`` runs
     :func:`evaluate_hierarchy` on a slice or index array of vertices.  The bake
-    (bake.pipeline) and the untruncated reference (app.relight) share it, so both
-    integrate with the same tree, profile table, orientation and near field.
+    (bake.pipeline), the untruncated reference (app.relight) and the key lights'
+    multiple scattering (app.keylight.KeyMultiple) share it, so all integrate with the
+    same tree, profile table, orientation and near field.
     """
 
     def __init__(self, points, normals, areas, offsets, index, values, size: int, node_terms: int,
@@ -585,19 +609,34 @@ class Integrator:
         self.points = np.ascontiguousarray(points, np.float64)
         self.normals = np.ascontiguousarray(normals, np.float64)
         self.areas = np.asarray(areas, np.float64)
-        self.offsets, self.index, self.values, self.size = offsets, index, values, int(size)
         self.vertices = np.ascontiguousarray(vertices_mm, np.float64)
         self.vertex_normals = np.ascontiguousarray(vertex_normals, np.float64)
-        self.tree = build_octree(self.points, self.areas, offsets, index, values, self.size, node_terms,
-                                 normals=self.normals if self.params.oriented else None)
+        self.tree = build_tree(self.points, self.areas, normals=self.normals if self.params.oriented else None)
         self.table, self.r_max = profile_lookup(self.vertices, self.points, self.params)
         self.near = near_field(self.params, spacing_mm)
         # every node within the near disk is opened, so that its samples join the disk's rule
         self.margin = max(float(spacing_mm), self.near[0])
         self.epsilon = float(epsilon)
+        self.offsets = self.index = self.values = None
+        self.size = 0
+        if offsets is not None:
+            self._set_values(offsets, index, values, size, node_terms)
+
+    def _set_values(self, offsets, index, values, size: int, node_terms: int) -> None:
+        self.offsets, self.index, self.values, self.size = offsets, index, values, int(size)
+        self.tree = with_vectors(self.tree, self.areas, offsets, index, values, self.size, node_terms)
+
+    def with_values(self, offsets, index, values, size: int, node_terms: int) -> "Integrator":
+        """A shallow copy integrating other sample vectors (CSR, dense length ``size``) on the
+        same tree, profile table and near field (only the node vectors are new)."""
+        other = copy.copy(self)
+        other._set_values(offsets, index, values, size, node_terms)
+        return other
 
     def evaluate(self, rows, terms: int):
         """``evaluate_hierarchy`` for ``self.vertices[rows]`` keeping ``terms`` coefficients."""
+        if self.offsets is None:
+            raise ValueError("Integrator.evaluate: no sample vectors (with_values first)")
         xn = self.vertex_normals[rows]
         oriented = (self.params, xn, self.normals) if self.params.oriented else None
         return evaluate_hierarchy(self.tree, self.vertices[rows], self.points, self.areas, self.offsets,

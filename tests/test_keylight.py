@@ -285,3 +285,75 @@ def test_shaded_single_scattering_is_projected_to_non_negative_keeping_its_mean(
         pos = plain[:, c] > 0
         r = projected[pos, c] / plain[pos, c]
         assert np.ptp(r) < 1e-4 and abs(r.mean() - 1) < 5e-3
+
+
+# ----------------------------------------------------------------------------- the sun's multiple scattering
+
+def _exact_multiple(res, store, cube):
+    from translume.app.exact import exact_multiple
+    from translume.app.relight import bake_inputs
+    from translume.bake.mesh import load_mesh
+
+    m, irr, material, params = bake_inputs(res, store)
+    mesh = load_mesh(m["mesh"], m.get("unit_mm"))
+    a = irr.arrays
+    return exact_multiple(mesh, a["points"], a["normals"], a["areas"], material, params.get("profile", "dipole"),
+                          np.asarray(cube, np.float64)[None], float(irr.meta["offset_mm"]),
+                          spacing_mm=float(irr.meta["spacing_mm"]))[0]
+
+
+def test_key_multiple_without_clustering_is_the_brute_force_sum(paper_bake):
+    """epsilon = 0 opens every octree node: the hierarchy's sum over the samples of a ray
+    per sample along the key light must be app.exact's brute force over the key texel
+    alone (numpy, its own visibility, Fresnel and near-field rule), to float32 rounding."""
+    from translume.app.keylight import KeyMultiple
+
+    res, store = paper_bake
+    cube, _ = sun_cube(direction=(-0.9, 0.35, 0.25))  # low: the spout and handle shadow the body
+    rem, kd, kw, kl = split_key_lights(cube.astype(np.float32))
+    km = KeyMultiple.from_bake(res, store)
+    km.integ.epsilon = 0.0
+    got = km.products(kd, kw, kl).astype(np.float64)
+    want = _exact_multiple(res, store, cube - rem)
+    assert km.rays == int(np.count_nonzero(km.integ.normals @ kd.T > 0))  # a ray per sample facing the sun
+    assert 0.05 < np.mean(km.sample_irradiance(kd, kw) > 0) < 0.6  # some samples in shadow
+    np.testing.assert_allclose(got, want, rtol=2e-4, atol=1e-6 * want.max())
+    assert km.products(kd, kw, kl, interrupt=lambda: True) is None
+
+
+def test_multiple_scattering_under_a_sun_follows_the_exact_reference(paper_bake):
+    """The sun read through the 128-term per-vertex wavelet cut rings (p99 of 20-70% in
+    bench quality, even on a sphere); with the key light's multiple scattering integrated
+    from a ray per sample, the engine meets the issue's bar (mean <= 1.5%, p99 <= 5%)."""
+    from translume.app.bench_quality import compare
+    from translume.app.keylight import KeyMultiple
+    from translume.app.relight import RelightEngine, load_transport
+    from translume.app.relight.engine import RelightInterrupted
+
+    res, store = paper_bake
+    data = load_transport(res)
+    cube, _ = sun_cube(direction=(-0.4, 0.3, 0.9))
+    exact = _exact_multiple(res, store, cube)
+    everywhere = np.ones(len(exact), bool)
+    km = KeyMultiple.from_bake(res, store)
+    stats = {}
+    for kv in ("table", "traced", "edges"):
+        eng = RelightEngine(data, key_visibility=kv, key_multiple=km)
+        eng.set_lighting(cube.astype(np.float32))
+        stats[kv] = compare(eng.products["multiple"].astype(np.float64), exact, everywhere)
+        assert (eng.stats["key_sample_rays"] > 0) == (kv != "table")
+    assert stats["table"]["p99"] > 0.1, stats      # the wavelets' ringing at the sun
+    for kv in ("traced", "edges"):
+        assert stats[kv]["p99"] < 0.05 and stats[kv]["mean"] < 0.015, stats
+    assert RelightEngine(data, key_multiple=km).sharp_groups() == ("multiple", "single", "baseline")
+    # given up between chunks: RelightInterrupted, and the next shade relights in full
+    eng = RelightEngine(data, key_visibility="traced", key_multiple=km)
+    eng.interrupt = lambda: True
+    with pytest.raises(RelightInterrupted):
+        eng.set_lighting(cube.astype(np.float32))
+    eng.interrupt = None
+    eye = data.vertices.mean(0) + np.array([-40.0, 30.0, 90.0])
+    assert "multiple" not in eng._fresh  # stale after the interruption ...
+    eng.shade(eye, ("multiple",))           # ... so the shade relights, keys and all
+    assert compare(eng.products["multiple"].astype(np.float64), exact, everywhere)["p99"] < 0.05
+    print({k: {f: round(v[f], 4) for f in ("mean", "p99", "max")} for k, v in stats.items()})

@@ -17,14 +17,18 @@ from translume.app.relight.subset import SubsetRelight, cluster_vertices, subset
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory):
+def baked(tmp_path_factory):
     from translume.assets.materials import get_material
     from translume.bake.pipeline import BakeParams, bake
     from translume.cache.store import CacheStore
 
     store = CacheStore(tmp_path_factory.mktemp("cache"))
-    res = bake("teapot-small", get_material("marble"), BakeParams(max_samples=2000), store=store)
-    return load_transport(res)
+    return bake("teapot-small", get_material("marble"), BakeParams(max_samples=2000), store=store), store
+
+
+@pytest.fixture(scope="module")
+def data(baked):
+    return load_transport(baked[0])
 
 
 @pytest.fixture(scope="module")
@@ -223,3 +227,66 @@ def test_sharpening_without_a_ray_caster_keeps_the_table_shadows(data, monkeypat
     again = job(job.refinement())
     assert job.SHARP_KEYS is None and not job.refinement_due() and eng.key_visibility == "table"
     np.testing.assert_allclose(again.radiance, first.radiance, rtol=0, atol=1e-6 * float(first.radiance.max()))
+
+
+def test_a_sharpening_integrates_the_suns_multiple_scattering_and_gives_up_for_a_newer_request(baked, data):
+    """With the bake's samples attached, the idle frame's sharpening also integrates the
+    sun's multiple scattering (app.keylight.KeyMultiple, about a second on 150k vertices);
+    a request that arrives meanwhile makes it give up between chunks (Superseded: nothing
+    shown, nothing reported), and the next frame relights in full."""
+    import threading
+
+    from translume.app.keylight import KeyMultiple
+    from translume.app.viewer.settings import Settings
+    from translume.app.viewer.workers import LatestWorker, Loaded, RelightJob, RelightRequest, Superseded
+
+    res, store = baked
+    km = KeyMultiple.from_bake(res, store)
+    settings = Settings(env="park", light_terms=64, texture=False, single=False, specular=False)
+    eng = RelightEngine(data, 64, key_multiple=km)
+    loaded = Loaded(settings, data, eng, np.ones((len(data.vertices), 3), np.float32), None, None, True, 0.0)
+    eye = data.vertices.mean(0).astype(np.float64) + np.array([0.0, 40.0, 150.0])
+    comps = sorted(settings.components() & set(data.available()))
+    assert comps == ["multiple"]
+    job = RelightJob()
+    first = job(RelightRequest(0, settings.edited(env_rotation_deg=150.0), eye, loaded))
+    assert job.sharpening_due()  # multiple scattering alone is sharpened too
+    job.superseded = lambda: True
+    with pytest.raises(Superseded):
+        job(job.refinement())
+    assert eng.key_visibility == "table" and eng.interrupt is None and job.light_key is None
+    job.superseded = lambda: False
+    again = job(RelightRequest(1, settings.edited(env_rotation_deg=150.0), eye, loaded))
+    np.testing.assert_allclose(again.radiance, first.radiance, rtol=0, atol=1e-6 * float(first.radiance.max()))
+    sharp = job(job.refinement())
+    want = RelightEngine(data, 64, key_visibility="edges", key_multiple=km)
+    want.set_environment(job.source, 150.0)
+    want = want.shade(eye, comps)
+    np.testing.assert_allclose(sharp.radiance, want, rtol=0, atol=1e-6 * float(want.max()))
+    assert not np.allclose(sharp.radiance, first.radiance, rtol=0, atol=1e-3 * float(want.max()))
+    # the worker hands the job its has_pending, and a Superseded request is neither an error nor a result
+    errors, results = [], []
+    gate, started = threading.Event(), threading.Event()
+
+    class Slow:
+        superseded = None
+
+        def __call__(self, r):
+            started.set()
+            gate.wait(5)
+            if self.superseded():
+                raise Superseded()
+            return r
+
+    fn = Slow()
+    w = LatestWorker(fn, lambda r, x: results.append(x), lambda r, e: errors.append(e))
+    try:
+        assert fn.superseded == w.has_pending
+        w.submit(1)
+        assert started.wait(5)
+        w.submit(2)  # waits while 1 runs: 1 gives up
+        gate.set()
+        assert w.wait_idle(10)
+    finally:
+        w.stop()
+    assert results == [2] and not errors and w.superseded == 1 and w.failed == 0

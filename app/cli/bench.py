@@ -72,8 +72,9 @@ def _quality(bsub) -> None:
     p.add_argument("--plain", action="store_true",
                    help="engine without key lights and without the non-negative projection (the paper's path)")
     p.add_argument("--key-visibility", choices=("traced", "table"), default="traced",
-                   help="the key lights' shadows: a ray per vertex (traced, as translume render) or the bake's "
-                        "16x16 table (table, as the viewer)")
+                   help="the key lights: traced (a ray per vertex and sample, the sun's multiple scattering "
+                        "exact, as translume render) or table (the bake's 16x16 table and the wavelets, as the "
+                        "viewer's drags)")
     p.add_argument("--json", action="store_true")
 
 

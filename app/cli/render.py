@@ -29,8 +29,9 @@ def register(sub) -> None:
                    help="relight as the paper does: no exact key lights (sun) and no non-negative "
                         "projection (for comparisons; see docs/BENCHMARKS.md)")
     g.add_argument("--key-visibility", choices=("traced", "table"), default="traced",
-                   help="shadows of the key lights (a sun): an Embree ray per vertex along the sun (traced, sharp "
-                        "edges) or the bake's 16x16 visibility table (table, the viewer's: staircase edges)")
+                   help="key lights (a sun): traced (an Embree ray per vertex and per sample along the sun: sharp "
+                        "shadow edges, and the sun's multiple scattering integrated exactly) or table (the bake's "
+                        "16x16 visibility table and the wavelets, as the viewer's drags: staircase edges)")
     g.add_argument("--exposure", type=float, default=None, metavar="EV",
                    help="exposure of the 8-bit formats in stops (default: automatic, the object's bright parts "
                         "just below white)")

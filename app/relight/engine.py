@@ -32,6 +32,15 @@ from translume.errors import TranslumeError
 
 #: Groups whose key lights (a sun) the engine evaluates exactly (app.keylight).
 KEYED_GROUPS = ("single", "baseline")
+#: ... and with the bake's samples attached (``key_multiple``), in the traced key
+#: visibilities, multiple scattering too (app.keylight.KeyMultiple).
+SHARP_GROUPS = ("multiple", "single", "baseline")
+
+
+class RelightInterrupted(Exception):
+    """A lighting change given up between two chunks of the key lights' multiple
+    scattering because ``RelightEngine.interrupt()`` turned True; the products are stale
+    (the next shade relights)."""
 #: Groups whose products are projected to non-negative values, mean kept (app.positivity).
 NONNEGATIVE_GROUPS = ("multiple", "baseline")
 
@@ -48,8 +57,15 @@ class RelightEngine:
 
     def __init__(self, data: TransportData, light_terms: int = 256, weighted: bool = False,
                  groups: tuple[str, ...] | None = None, key_lights: bool = True, nonnegative: bool = True,
-                 layout: str = DEFAULT_LAYOUT, key_visibility: str = "table"):
+                 layout: str = DEFAULT_LAYOUT, key_visibility: str = "table", key_multiple=None):
         self.data = data
+        #: the key lights' exact multiple scattering (app.keylight.KeyMultiple, from the
+        #: bake's samples), used when ``key_visibility`` is not "table"; None: the sun's
+        #: multiple scattering goes through the wavelets with the rest of the cube
+        self.key_multiple = key_multiple
+        #: None, or a callable polled between chunks of that integration: True gives the
+        #: lighting change up (RelightInterrupted), for a viewer whose user moved on
+        self.interrupt = None
         if key_visibility not in KEY_VISIBILITY:
             raise TranslumeError(f"key_visibility must be one of {', '.join(KEY_VISIBILITY)}, got {key_visibility!r}")
         #: where the key lights' visibility comes from (app.keylight): the stored 16x16
@@ -197,8 +213,13 @@ class RelightEngine:
         self.cube = cube
         d = self.data
         keyed = {n for n in KEYED_GROUPS if n in self.active} if self.key_lights and d.has_key_lights else set()
+        # with the samples attached, a sun is looked for even when only multiple scattering is
+        # shown, so that a table-mode change says so (last_key_visibility: a viewer sharpens it)
+        sharp_multiple = self.key_multiple is not None and self.key_lights and "multiple" in self.active
+        if sharp_multiple and self.key_visibility != "table":
+            keyed.add("multiple")
         split = None
-        if keyed:
+        if keyed or sharp_multiple:
             rem, kd, kw, kl = split_key_lights(cube)
             split = (rem, kd, kw, kl) if len(kd) else None
         sel = self.select_lighting(cube)
@@ -217,10 +238,14 @@ class RelightEngine:
             else:
                 _relight_kernel(g.cell, g.col_ptr, g.local, g.bq, g.dq, g.scale, keep, lvals, g.chan, BLOCK, out)
         self._keys = None
-        self.stats["key_lights"] = self.stats["key_rays"] = 0
+        self.stats["key_lights"] = self.stats["key_rays"] = self.stats["key_sample_rays"] = 0
+        self.stats["key_multiple_ms"] = 0.0
         self.last_key_visibility = None
         if split:
-            self._key_terms(split[1:], keyed)
+            if keyed - {"multiple"}:
+                self._key_terms(split[1:], keyed)
+            if "multiple" in keyed:
+                self._key_multiple_terms(split[1:])
             self.last_key_visibility = self.key_visibility
         if self.nonnegative:
             self.stats["projected"] = sum(project_nonnegative(self.products[n], self._vertex_areas())
@@ -232,6 +257,23 @@ class RelightEngine:
         self.kept = {b: k for b, (k, _) in sel.items()}
         self._fresh = set(self.active)
         return ms
+
+    def sharp_groups(self) -> tuple[str, ...]:
+        """The groups whose key lights a non-table ``key_visibility`` evaluates more exactly
+        than the table does (what a viewer's sharpening changes)."""
+        return SHARP_GROUPS if self.key_multiple is not None else KEYED_GROUPS
+
+    def _key_multiple_terms(self, keys) -> None:
+        """The key lights' multiple scattering (app.keylight.KeyMultiple), added to the
+        remainder's products; RelightInterrupted when ``interrupt`` turns True."""
+        t0 = time.perf_counter()
+        got = self.key_multiple.products(*keys, interrupt=self.interrupt)
+        if got is None:
+            self._fresh = set()
+            raise RelightInterrupted("lighting change superseded")
+        self.products["multiple"] += got
+        self.stats["key_sample_rays"] = self.key_multiple.rays
+        self.stats["key_multiple_ms"] = (time.perf_counter() - t0) * 1e3
 
     def _key_terms(self, keys, keyed) -> None:
         """Exact key-light terms (app.keylight): baseline products added in place, the

@@ -33,6 +33,11 @@ import numpy as np
 from translume.errors import TranslumeError, one_line
 
 
+class Superseded(Exception):
+    """Raised by a worker's ``fn`` that gave its request up because a newer one waits
+    (``fn.superseded()``): not an error, nothing is reported, the newer request runs."""
+
+
 class LatestWorker:
     """One daemon thread applying ``fn`` to the newest submitted request.
 
@@ -45,6 +50,9 @@ class LatestWorker:
     request and, when none comes, runs ``fn(fn.refinement())`` like a submitted request
     (counted in ``refined``); ``busy`` stays True while such a refinement is due.
     :meth:`refine_now` (the mouse button released: the drag is over) skips that wait.
+
+    Giving up: when ``fn`` has a ``superseded`` attribute, the worker sets it to
+    :meth:`has_pending`, so that long work can poll it and raise :class:`Superseded`.
     """
 
     def __init__(self, fn: Callable[[Any], Any], on_result: Callable[[Any, Any], None],
@@ -58,7 +66,9 @@ class LatestWorker:
         self._running = False
         self._stop = False
         self._refine_now = False
-        self.submitted = self.done = self.dropped = self.failed = self.refined = 0
+        self.submitted = self.done = self.dropped = self.failed = self.refined = self.superseded = 0
+        if hasattr(fn, "superseded"):
+            fn.superseded = self.has_pending
         self._thread = threading.Thread(target=self._loop, name=name, daemon=True)
         self._thread.start()
 
@@ -71,6 +81,11 @@ class LatestWorker:
             self._refine_now = False  # a new request: whatever was released is over
             self.submitted += 1
             self._cv.notify_all()  # wait_idle callers wait on the same condition
+
+    def has_pending(self) -> bool:
+        """Whether a request waits (the one running is then out of date)."""
+        with self._cv:
+            return self._has_pending or self._stop
 
     def refine_now(self) -> None:
         """The drag is over: run the refinement due for the frame showing (or the one
@@ -135,6 +150,9 @@ class LatestWorker:
                 self._running = True
             try:
                 result = self._fn(request)
+            except Superseded:  # given up for the newer request: nothing to show or report
+                with self._cv:
+                    self.superseded += 1
             except BaseException as exc:  # reported to the window, never kills the thread
                 with self._cv:
                     self.failed += 1
@@ -294,6 +312,8 @@ class RelightJob:
     SHARPEN_AFTER_S = 0.25
     #: the key-light visibility of the sharpened frames (app.keylight); None: no sharpening
     SHARP_KEYS: str | None = "edges"
+    #: set by LatestWorker: whether a newer request waits (a sharpening then gives up)
+    superseded = None
 
     def __init__(self):
         self.env_spec = None
@@ -346,15 +366,23 @@ class RelightJob:
         if self._sharpen and self.SHARP_KEYS:
             from translume.errors import BackendError
 
+            from translume.app.relight.engine import RelightInterrupted
+
             table, eng.key_visibility = eng.key_visibility, self.SHARP_KEYS
+            eng.interrupt = self.superseded  # the sun's multiple scattering takes ~1 s on 150k vertices
             try:
                 eng.set_environment(self.source, s.env_rotation_deg)
             except BackendError:  # no ray caster here (open3d): the table's shadows stay
                 self.SHARP_KEYS = None
                 eng.key_visibility = table
+                eng.interrupt = None
                 eng.set_environment(self.source, s.env_rotation_deg)
+            except RelightInterrupted:  # the user moved on: the next request relights
+                self.light_key = self.full_key = None
+                raise Superseded() from None
             finally:
                 eng.key_visibility = table
+                eng.interrupt = None
         else:
             eng.set_environment(self.source, s.env_rotation_deg)
         self.full_key = key
@@ -372,7 +400,6 @@ class RelightJob:
 
     def _frame(self, req: RelightRequest) -> RelightResult:
         from translume.app.lighting import LightingSource
-        from translume.app.relight.engine import KEYED_GROUPS
         from translume.app.viewer.sky import display_colours, sky_sphere
         from translume.assets.envmaps import load_environment
 
@@ -476,7 +503,7 @@ class RelightJob:
         if coarse:
             self._coarse_req = req
         elif (self.SHARP_KEYS and not sharpen and eng.last_key_visibility == "table"
-              and any(c in KEYED_GROUPS for c in comps)):
+              and any(c in eng.sharp_groups() for c in comps)):
             self._sharp_req = req  # the sun's shadows are the table's: sharpen them when idle
         if self._last_change is None:
             self._last_change = time.perf_counter()
@@ -507,7 +534,10 @@ def load_for_view(settings, store, progress=None, visibility: str = "auto", seed
     res = bake(settings.mesh, settings.material(), params, unit_mm=settings.unit_mm, store=store,
                force=force, progress=progress)
     data = load_transport(res)
-    engine = RelightEngine(data, light_terms=settings.light_terms)
+    from translume.app.keylight import KeyMultiple
+
+    # the sharpened frames integrate the sun's multiple scattering from the bake's samples
+    engine = RelightEngine(data, light_terms=settings.light_terms, key_multiple=KeyMultiple.for_engine(res, store))
     centre, radius = bounding_sphere(data.vertices)
     marble = marble_factor(data.vertices, centre, MARBLE_CELLS_PER_RADIUS / max(radius, 1e-9))
     ground = GroundPlane.for_mesh(data.vertices, data.triangles, settings.shadows)
