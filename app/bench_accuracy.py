@@ -7,8 +7,9 @@ the specular reflection where eta != 1; no ground plane on either side) once per
 profile, and compares them over the object (``app.compare.compare_images``: signed
 mean luminance error and relative MAE after a 1-pixel blur).  The table is
 docs/ACCURACY.md.  Lighting: ``park`` rotated so that its sun lights the object from
-the camera's side (front, 330 degrees), from the side (240) or from behind (150),
-and ``hall`` (no sun: the only lighting under which eta = 1.3 references converge in
+the camera's side (front, 50 degrees: the sun 11 degrees from the view direction), from
+the side (150: 91 degrees) or from behind (240: 145 degrees, as far behind as the sun's
+12-degree elevation and the camera's 23 allow; :func:`sun_angle`), and ``hall`` (no sun: the only lighting under which eta = 1.3 references converge in
 minutes; a smooth dielectric hides a point-like sun from the path tracer).
 """
 
@@ -22,7 +23,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-LIGHTS = {"front": ("park", 330.0), "side": ("park", 240.0), "back": ("park", 150.0), "hall": ("hall", 0.0)}
+#: label -> (environment, rotation in degrees); the angles between the sun and the
+#: direction toward render's default camera are checked by tests/test_reference.py.
+#: (Until 2026-12-23 the labels were front 330, side 240, back 150: 80, 145 and 91 degrees
+#: from the view direction, so "front" and "back" were both side light and "side" was
+#: backlit.)
+LIGHTS = {"front": ("park", 50.0), "side": ("park", 150.0), "back": ("park", 240.0), "hall": ("hall", 0.0)}
 PROFILES = ("dipole", "better-dipole", "thin-dipole", "thin-better-dipole")
 
 
@@ -163,4 +169,24 @@ def cmd_bench_accuracy(ns: argparse.Namespace) -> int:
     return 0
 
 
-__all__ = ["LIGHTS", "PROFILES", "SCENES", "Scene", "cmd_bench_accuracy", "markdown", "run_scene"]
+def sun_angle(env_name: str, rotation_deg: float) -> float:
+    """Degrees between the brightest key light of ``env_name`` rotated by ``rotation_deg``
+    and the direction from the object toward render's default camera (0: lit from the
+    camera, 180: from straight behind); NaN without a key light."""
+    from translume.app.keylight import split_key_lights
+    from translume.app.lighting import LightingSource, lighting_cube, rotation_y
+    from translume.app.render.camera import DEFAULT_DIRECTION
+    from translume.assets.envmaps import load_environment
+
+    cube = lighting_cube(LightingSource.from_environment(load_environment(env_name), 32), 32,
+                         rotation_y(rotation_deg))
+    _, dirs, dw, excess = split_key_lights(cube)
+    if not len(dirs):
+        return float("nan")
+    sun = dirs[int(np.argmax((excess @ np.array([0.2126, 0.7152, 0.0722])) * dw))]
+    view = np.asarray(DEFAULT_DIRECTION, np.float64)
+    view /= np.linalg.norm(view)
+    return float(np.degrees(np.arccos(np.clip(sun @ view, -1.0, 1.0))))
+
+
+__all__ = ["LIGHTS", "PROFILES", "SCENES", "Scene", "cmd_bench_accuracy", "markdown", "run_scene", "sun_angle"]

@@ -406,3 +406,15 @@ def test_without_mitsuba_one_line_says_how_to_install(tmp_path, capsys, monkeypa
     assert rc == 3
     assert len(err.splitlines()) == 1 and "translume[reference]" in err and "pip install" in err
     assert not (tmp_path / "x.exr").exists()
+
+
+def test_the_accuracy_tables_lightings_light_from_where_their_labels_say():
+    """front: the sun near the view direction; side: about 90 degrees from it; back: as far
+    behind as the sun's elevation allows (the labels were once off by 70-90 degrees)."""
+    from translume.app.bench_accuracy import LIGHTS, SCENES, sun_angle
+
+    angle = {label: sun_angle(env, deg) for label, (env, deg) in LIGHTS.items() if env == "park"}
+    assert angle["front"] < 20.0, angle
+    assert 75.0 < angle["side"] < 105.0, angle
+    assert angle["back"] > 135.0, angle
+    assert {s.light for s in SCENES} <= set(LIGHTS)
