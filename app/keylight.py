@@ -395,17 +395,23 @@ class KeyMultiple:
 
     @classmethod
     def for_engine(cls, result, store=None, warn=None):
-        """:meth:`from_bake`, or None when the bake's samples are not at hand (its irradiance
-        stage is gone from the cache, an unreadable record): ``warn`` gets one line, and the
-        sun's multiple scattering then goes through the wavelets as the viewer's drags do."""
+        """A factory for ``RelightEngine(key_multiple=...)``: the engine calls it on its first
+        traced lighting change (a render without multiple scattering, or a viewer that never
+        sharpens, never reads the samples).  It returns :meth:`from_bake`, or None when the
+        bake's samples are not at hand (its irradiance stage is gone from the cache, an
+        unreadable record): ``warn`` gets one line, and the sun's multiple scattering then
+        goes through the wavelets as the viewer's drags do."""
         from translume.errors import TranslumeError
 
-        try:
-            return cls.from_bake(result, store)
-        except (TranslumeError, KeyError, ValueError) as exc:
-            if warn is not None:
-                warn(f"note: the sun's multiple scattering goes through the wavelets ({exc})")
-            return None
+        def build():
+            try:
+                return cls.from_bake(result, store)
+            except (TranslumeError, KeyError, ValueError) as exc:
+                if warn is not None:
+                    warn(f"note: the sun's multiple scattering goes through the wavelets ({exc})")
+                return None
+
+        return build
 
     def sample_irradiance(self, dirs: np.ndarray, dw: np.ndarray) -> np.ndarray:
         """(S, M) colourless irradiance ``E_i,j`` of every sample from key directions ``dirs``
@@ -423,7 +429,8 @@ class KeyMultiple:
             if self._scene is None:
                 from translume.bake.vis_embree import EmbreeScene
 
-                self._scene = EmbreeScene(g.vertices, self.triangles, "the key lights' multiple scattering")
+                self._scene = EmbreeScene(g.vertices, self.triangles, "traced key-light multiple scattering "
+                                          "(--key-visibility table does without)")
             rays = np.empty((len(rows), 6), np.float32)
             rays[:, :3] = g.points[rows] + self.offset * g.normals[rows]
             rays[:, 3:] = d[keys]

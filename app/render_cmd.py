@@ -160,6 +160,8 @@ def cmd_render(ns: argparse.Namespace) -> int:
                           "exposure": None if suffix == ".exr" else round(float(ev), 4), "alpha": bool(ns.alpha),
                           "camera": {"eye": [float(x) for x in camera.eye], "target": [float(x) for x in camera.target],
                                      "up": [float(x) for x in camera.up], "fov": float(camera.fov_deg)},
+                          "key_visibility": engine.last_key_visibility,
+                          "sun_multiple_exact": bool(engine.stats.get("key_multiple", False)),
                           "bake": result.report()}))
         return 0
     note = f", exposure {ev:+.2f} EV" if suffix != ".exr" else ""

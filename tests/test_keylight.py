@@ -302,13 +302,23 @@ def _exact_multiple(res, store, cube):
                           spacing_mm=float(irr.meta["spacing_mm"]))[0]
 
 
-def test_key_multiple_without_clustering_is_the_brute_force_sum(paper_bake):
+@pytest.mark.parametrize("unit_mm", [None, 0.5])
+def test_key_multiple_without_clustering_is_the_brute_force_sum(paper_bake, unit_mm):
     """epsilon = 0 opens every octree node: the hierarchy's sum over the samples of a ray
     per sample along the key light must be app.exact's brute force over the key texel
-    alone (numpy, its own visibility, Fresnel and near-field rule), to float32 rounding."""
+    alone (numpy, its own visibility, Fresnel and near-field rule), to float32 rounding;
+    also for a mesh whose unit is not the millimetre (the samples are in mm, the
+    transport's vertices in mesh units)."""
     from translume.app.keylight import KeyMultiple
 
     res, store = paper_bake
+    if unit_mm is not None:
+        from translume.assets.materials import get_material
+        from translume.bake.pipeline import BakeParams, bake
+
+        res = bake("teapot-small", get_material("paper-teapot"), BakeParams(max_samples=800), unit_mm=unit_mm,
+                   store=store)
+        assert res.entry.meta["unit_mm"] == unit_mm
     cube, _ = sun_cube(direction=(-0.9, 0.35, 0.25))  # low: the spout and handle shadow the body
     rem, kd, kw, kl = split_key_lights(cube.astype(np.float32))
     km = KeyMultiple.from_bake(res, store)
@@ -321,7 +331,7 @@ def test_key_multiple_without_clustering_is_the_brute_force_sum(paper_bake):
     assert km.products(kd, kw, kl, interrupt=lambda: True) is None
 
 
-def test_multiple_scattering_under_a_sun_follows_the_exact_reference(paper_bake):
+def test_multiple_scattering_under_a_sun_follows_the_exact_reference(paper_bake, tmp_path):
     """The sun read through the 128-term per-vertex wavelet cut rings (p99 of 20-70% in
     bench quality, even on a sphere); with the key light's multiple scattering integrated
     from a ray per sample, the engine meets the issue's bar (mean <= 1.5%, p99 <= 5%)."""
@@ -329,6 +339,7 @@ def test_multiple_scattering_under_a_sun_follows_the_exact_reference(paper_bake)
     from translume.app.keylight import KeyMultiple
     from translume.app.relight import RelightEngine, load_transport
     from translume.app.relight.engine import RelightInterrupted
+    from translume.cache.store import CacheStore
 
     res, store = paper_bake
     data = load_transport(res)
@@ -341,19 +352,28 @@ def test_multiple_scattering_under_a_sun_follows_the_exact_reference(paper_bake)
         eng = RelightEngine(data, key_visibility=kv, key_multiple=km)
         eng.set_lighting(cube.astype(np.float32))
         stats[kv] = compare(eng.products["multiple"].astype(np.float64), exact, everywhere)
-        assert (eng.stats["key_sample_rays"] > 0) == (kv != "table")
+        assert (eng.stats["key_sample_rays"] > 0) == (kv != "table") == eng.stats["key_multiple"]
+        if kv == "table":
+            table_products = eng.products["multiple"].copy()
     assert stats["table"]["p99"] > 0.1, stats      # the wavelets' ringing at the sun
     for kv in ("traced", "edges"):
         assert stats[kv]["p99"] < 0.05 and stats[kv]["mean"] < 0.015, stats
     assert RelightEngine(data, key_multiple=km).sharp_groups() == ("multiple", "single", "baseline")
-    # given up between chunks: RelightInterrupted, and the next shade relights in full
-    eng = RelightEngine(data, key_visibility="traced", key_multiple=km)
+    # given up between chunks: RelightInterrupted, before anything changed
+    eng = RelightEngine(data, key_visibility="traced", key_multiple=KeyMultiple.for_engine(res, store))
     eng.interrupt = lambda: True
     with pytest.raises(RelightInterrupted):
         eng.set_lighting(cube.astype(np.float32))
+    assert eng.cube is None and not eng.products["multiple"].any()
     eng.interrupt = None
-    eye = data.vertices.mean(0) + np.array([-40.0, 30.0, 90.0])
-    assert "multiple" not in eng._fresh  # stale after the interruption ...
-    eng.shade(eye, ("multiple",))           # ... so the shade relights, keys and all
+    eng.set_lighting(cube.astype(np.float32))  # the factory's KeyMultiple, built on first use
+    assert eng.stats["key_multiple"] and eng.stats["key_lights"] == 1
     assert compare(eng.products["multiple"].astype(np.float64), exact, everywhere)["p99"] < 0.05
+    # a factory without samples: the wavelets, said once
+    said = []
+    eng = RelightEngine(data, key_visibility="traced",
+                        key_multiple=KeyMultiple.for_engine(res.entry, CacheStore(tmp_path), said.append))
+    eng.set_lighting(cube.astype(np.float32))
+    assert not eng.stats["key_multiple"] and eng.key_multiple is False and len(said) == 1
+    np.testing.assert_allclose(eng.products["multiple"], table_products, rtol=0, atol=0)
     print({k: {f: round(v[f], 4) for f in ("mean", "p99", "max")} for k, v in stats.items()})

@@ -252,12 +252,17 @@ def test_a_sharpening_integrates_the_suns_multiple_scattering_and_gives_up_for_a
     first = job(RelightRequest(0, settings.edited(env_rotation_deg=150.0), eye, loaded))
     assert job.sharpening_due()  # multiple scattering alone is sharpened too
     job.superseded = lambda: True
+    before = {k: v.copy() for k, v in eng.products.items()}
     with pytest.raises(Superseded):
         job(job.refinement())
-    assert eng.key_visibility == "table" and eng.interrupt is None and job.light_key is None
+    assert eng.key_visibility == "table" and eng.interrupt is None
+    for k, v in before.items():  # given up before anything changed: the table products stand ...
+        np.testing.assert_array_equal(eng.products[k], v)
     job.superseded = lambda: False
     again = job(RelightRequest(1, settings.edited(env_rotation_deg=150.0), eye, loaded))
+    assert again.relight_ms == 0.0  # ... so the same lighting is only shaded
     np.testing.assert_allclose(again.radiance, first.radiance, rtol=0, atol=1e-6 * float(first.radiance.max()))
+    assert job.sharpening_due()  # and still to be sharpened
     sharp = job(job.refinement())
     want = RelightEngine(data, 64, key_visibility="edges", key_multiple=km)
     want.set_environment(job.source, 150.0)

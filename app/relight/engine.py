@@ -60,8 +60,9 @@ class RelightEngine:
                  layout: str = DEFAULT_LAYOUT, key_visibility: str = "table", key_multiple=None):
         self.data = data
         #: the key lights' exact multiple scattering (app.keylight.KeyMultiple, from the
-        #: bake's samples), used when ``key_visibility`` is not "table"; None: the sun's
-        #: multiple scattering goes through the wavelets with the rest of the cube
+        #: bake's samples, or a callable that builds one on first use), used when
+        #: ``key_visibility`` is not "table"; None: the sun's multiple scattering goes
+        #: through the wavelets with the rest of the cube
         self.key_multiple = key_multiple
         #: None, or a callable polled between chunks of that integration: True gives the
         #: lighting change up (RelightInterrupted), for a viewer whose user moved on
@@ -210,18 +211,26 @@ class RelightEngine:
 
     def _relight(self, cube: np.ndarray) -> float:
         t0 = time.perf_counter()
-        self.cube = cube
         d = self.data
         keyed = {n for n in KEYED_GROUPS if n in self.active} if self.key_lights and d.has_key_lights else set()
         # with the samples attached, a sun is looked for even when only multiple scattering is
         # shown, so that a table-mode change says so (last_key_visibility: a viewer sharpens it)
-        sharp_multiple = self.key_multiple is not None and self.key_lights and "multiple" in self.active
+        sharp_multiple = (self.key_multiple is not None and self.key_multiple is not False and self.key_lights
+                          and "multiple" in self.active)
         if sharp_multiple and self.key_visibility != "table":
             keyed.add("multiple")
         split = None
         if keyed or sharp_multiple:
             rem, kd, kw, kl = split_key_lights(cube)
             split = (rem, kd, kw, kl) if len(kd) else None
+        key_multiple = None
+        self.stats["key_sample_rays"] = 0
+        self.stats["key_multiple_ms"] = 0.0
+        if split and "multiple" in keyed:  # first, so that giving it up leaves nothing changed
+            key_multiple = self._key_multiple_products(split[1:])
+            if key_multiple is None:
+                keyed.discard("multiple")  # no samples at hand: the wavelets, as in a table change
+        self.cube = cube
         sel = self.select_lighting(cube)
         sel_rem = self.select_lighting(split[0], {d.groups[n].basis for n in keyed}) if split else sel
         touched = 0
@@ -238,14 +247,16 @@ class RelightEngine:
             else:
                 _relight_kernel(g.cell, g.col_ptr, g.local, g.bq, g.dq, g.scale, keep, lvals, g.chan, BLOCK, out)
         self._keys = None
-        self.stats["key_lights"] = self.stats["key_rays"] = self.stats["key_sample_rays"] = 0
-        self.stats["key_multiple_ms"] = 0.0
+        self.stats["key_lights"] = self.stats["key_rays"] = 0
+        #: whether this change integrated the key lights' multiple scattering exactly
+        self.stats["key_multiple"] = key_multiple is not None
         self.last_key_visibility = None
         if split:
             if keyed - {"multiple"}:
                 self._key_terms(split[1:], keyed)
-            if "multiple" in keyed:
-                self._key_multiple_terms(split[1:])
+            if key_multiple is not None:
+                self.products["multiple"] += key_multiple
+                self.stats["key_lights"] = len(split[1])
             self.last_key_visibility = self.key_visibility
         if self.nonnegative:
             self.stats["projected"] = sum(project_nonnegative(self.products[n], self._vertex_areas())
@@ -261,19 +272,34 @@ class RelightEngine:
     def sharp_groups(self) -> tuple[str, ...]:
         """The groups whose key lights a non-table ``key_visibility`` evaluates more exactly
         than the table does (what a viewer's sharpening changes)."""
-        return SHARP_GROUPS if self.key_multiple is not None else KEYED_GROUPS
+        return SHARP_GROUPS if self.key_multiple is not None and self.key_multiple is not False else KEYED_GROUPS
 
-    def _key_multiple_terms(self, keys) -> None:
-        """The key lights' multiple scattering (app.keylight.KeyMultiple), added to the
-        remainder's products; RelightInterrupted when ``interrupt`` turns True."""
+    def _key_multiple_source(self):
+        """The KeyMultiple, built on first use when ``key_multiple`` was given as a factory
+        (a callable returning one or None); its vertices must be the data's."""
+        km = self.key_multiple
+        if km is not None and not hasattr(km, "products"):
+            km = km()
+            if km is not None and len(km.integ.vertices) != len(self.data.vertices):
+                raise TranslumeError(f"the key lights' samples belong to a mesh of {len(km.integ.vertices)} "
+                                     f"vertices, the transport to one of {len(self.data.vertices)}")
+            self.key_multiple = km if km is not None else False  # False: tried, no samples
+        return km or None
+
+    def _key_multiple_products(self, keys):
+        """(V, 3) key lights' multiple scattering (app.keylight.KeyMultiple) to add to the
+        remainder's products, or None without samples; RelightInterrupted (nothing changed)
+        when ``interrupt`` turns True."""
+        km = self._key_multiple_source()
+        if km is None:
+            return None
         t0 = time.perf_counter()
-        got = self.key_multiple.products(*keys, interrupt=self.interrupt)
+        got = km.products(*keys, interrupt=self.interrupt)
         if got is None:
-            self._fresh = set()
             raise RelightInterrupted("lighting change superseded")
-        self.products["multiple"] += got
-        self.stats["key_sample_rays"] = self.key_multiple.rays
+        self.stats["key_sample_rays"] = km.rays
         self.stats["key_multiple_ms"] = (time.perf_counter() - t0) * 1e3
+        return got
 
     def _key_terms(self, keys, keyed) -> None:
         """Exact key-light terms (app.keylight): baseline products added in place, the

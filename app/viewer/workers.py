@@ -377,8 +377,8 @@ class RelightJob:
                 eng.key_visibility = table
                 eng.interrupt = None
                 eng.set_environment(self.source, s.env_rotation_deg)
-            except RelightInterrupted:  # the user moved on: the next request relights
-                self.light_key = self.full_key = None
+            except RelightInterrupted:  # the user moved on; the engine still holds this lighting's
+                self.light_key = self.full_key = key  # table products, so a view change just shades
                 raise Superseded() from None
             finally:
                 eng.key_visibility = table
