@@ -30,6 +30,7 @@ without rebuilding the transport, and vice versa.
 
 from __future__ import annotations
 
+import math
 import time
 import warnings
 
@@ -88,6 +89,25 @@ def describe(mesh, material: Material | None, params: BakeParams | None) -> dict
 def _offset_seed(params: BakeParams, offset: int) -> int | None:
     """The dither seed of one quantisation pass (None without dither)."""
     return None if params.dither_seed is None else params.dither_seed + offset
+
+
+#: What a coarsened spacing costs (``translume bench quality``'s blotch measure: the RMS of
+#: the high-pass of the multiple scattering's error, over its mean), measured against the
+#: exact multiple scattering of the default spacing's samples on the sphere and the torus
+#: of the quality matrix, in paper-teapot and skin1, under the synthetic sun and park at 150
+#: degrees (docs/BENCHMARKS.md, "Coarse sampling"): rows (span, lowest %, highest %), the
+#: span being the narrowest diffusion radius 1/sigma_tr in sample spacings.
+COARSE_BLOTCH = ((1.0, 0.07, 0.22), (0.72, 0.8, 6.4), (0.51, 1.2, 13.6), (0.36, 2.2, 22.8), (0.25, 4.1, 31.2))
+
+
+def coarse_blotch(span: float) -> tuple[float, float]:
+    """(lowest, highest) blotch % measured at ``span`` (:data:`COARSE_BLOTCH`, interpolated in
+    log span, held at its ends)."""
+    spans = np.log([r[0] for r in COARSE_BLOTCH][::-1])
+    x = math.log(min(max(span, COARSE_BLOTCH[-1][0]), COARSE_BLOTCH[0][0]))
+    lo = float(np.interp(x, spans, [r[1] for r in COARSE_BLOTCH][::-1]))
+    hi = float(np.interp(x, spans, [r[2] for r in COARSE_BLOTCH][::-1]))
+    return lo, hi
 
 
 def default_spacing(material: Material) -> float:
@@ -381,11 +401,15 @@ def _bake_multiple(mesh, mesh_id: bytes, unit: float, material: Material, params
     def build():
         if coarsened:
             radius = float(1.0 / np.max(material.sigma_tr))  # narrowest channel's diffusion radius
+            lo, hi = coarse_blotch(radius / spacing)
+            more = "at least " if radius / spacing < COARSE_BLOTCH[-1][0] else ""
             progress.message(f"sample spacing coarsened from {requested:.4g} mm to {spacing:.4g} mm "
                              f"to stay within {params.max_samples} samples (raise --max-samples); quality drops: "
                              f"the narrowest diffusion radius 1/sigma_tr = {radius:.3g} mm now spans "
                              f"{radius / spacing:.2g} sample spacings instead of {radius / requested:.2g}, and the "
-                             "multiple scattering turns blotchy (see 'Coarse sampling' in docs/BENCHMARKS.md)")
+                             f"multiple scattering turns blotchy: {more}{lo:.1g}-{hi:.2g}% high-pass error at that "
+                             "span on a sphere and a torus, against 0.1-0.2% at one span (bench quality's blotch; "
+                             "'Coarse sampling' in docs/BENCHMARKS.md)")
         irr, hit = store.get_or_build(IRRADIANCE_STAGE, ikey, build_irr, compress={"e_index"}, force=force)
         if hit:
             for name in ("sampling", "visibility", "irradiance"):

@@ -164,3 +164,38 @@ def test_foreign_vertex_visibility_entry_is_rebuilt_not_used(tmp_path):
     assert any("does not match" in m for m in messages)
     fixed = store.load(VERTEX_VIS_STAGE, vkey)
     assert fixed.arrays["vis16"].shape == (res.vertices, 192)
+
+
+def test_the_coarsening_warning_says_what_the_span_costs(tmp_path):
+    """The cap coarsens the spacing: the warning gives the spans before and after and the
+    blotch measured at that span (bake.pipeline.COARSE_BLOTCH), which grows as the span
+    shrinks."""
+    import re
+
+    from translume.bake.pipeline import COARSE_BLOTCH, coarse_blotch
+    from translume.cache.store import CacheStore
+
+    spans = [r[0] for r in COARSE_BLOTCH]
+    assert spans == sorted(spans, reverse=True)
+    for span, lo, hi in COARSE_BLOTCH:
+        assert coarse_blotch(span) == pytest.approx((lo, hi))
+    assert coarse_blotch(0.9)[1] < coarse_blotch(0.6)[1] < coarse_blotch(0.3)[1]
+    messages = []
+
+    class Record:
+        def start(self, *a): pass
+        def advance(self, n): pass
+        def finish(self, *a): pass
+        def message(self, text): messages.append(text)
+
+    material = get_material("skin1")
+    bake("teapot-small", material, BakeParams(max_samples=300, single=False), store=CacheStore(tmp_path / "c"),
+         progress=Record())
+    line = next(m for m in messages if "coarsened" in m)
+    m = re.search(r"now spans ([\d.]+) sample spacings instead of ([\d.]+).*blotchy: (?:at least )?([\d.]+)-([\d.]+)%",
+                  line)
+    assert m, line
+    after, before = float(m[1]), float(m[2])
+    assert after < before
+    lo, hi = coarse_blotch(after)
+    assert float(m[3]) == pytest.approx(lo, rel=0.1) and float(m[4]) == pytest.approx(hi, rel=0.1)
