@@ -49,7 +49,7 @@ class BakeParams:
     bits: int = 8
     epsilon: float = 0.2
     node_terms: int = 128
-    profile: str = "dipole"
+    profile: str = "thin-dipole"
     spacing_mm: float | None = None
     max_samples: int = 40000
     shadows: bool = True

@@ -60,7 +60,7 @@ SUBTRACTS_SINGLE: frozenset[str] = frozenset(ORIENTED_PROFILES)
 IMAGE_POWER = 2.0
 
 #: The profile a bake uses unless told otherwise (chosen by docs/ACCURACY.md).
-DEFAULT_PROFILE = "dipole"
+DEFAULT_PROFILE = "thin-dipole"
 
 #: ``kind_code`` values for the numba kernels (index into ``PROFILE_NAMES``).
 KIND_DIPOLE = 0

@@ -242,3 +242,12 @@ def test_far_face_rule_removes_the_mottling_of_a_backlit_thin_slab():
     ref = np.einsum("vsc,s->vc", apply_near_field(rd, near_field(pp, spacing), x, xn, pts, nrm, areas, pp),
                     areas * values)
     np.testing.assert_allclose(got["near"], ref, rtol=2e-4)
+
+
+def test_the_default_profile_is_the_accuracy_tables_choice():
+    """docs/ACCURACY.md chooses the default by the lowest mean error over its table."""
+    from translume.bake.params import BakeParams
+    from translume.bake.profiles import DEFAULT_PROFILE, SUBTRACTS_SINGLE
+
+    assert BakeParams().profile == DEFAULT_PROFILE == "thin-dipole"
+    assert DEFAULT_PROFILE in SUBTRACTS_SINGLE  # the first order counted once (the furnace)

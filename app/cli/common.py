@@ -120,9 +120,9 @@ def bake_parent() -> argparse.ArgumentParser:
     g.add_argument("--bits", type=int, default=d("bits"), choices=(6, 7, 8), help="quantisation bits")
     g.add_argument("--epsilon", type=float, default=d("epsilon"), help="hierarchy solid-angle criterion (sr)")
     g.add_argument("--profile", default=d("profile"),
-                   help="diffusion profile: dipole (the paper's), better-dipole, burley, thin-dipole, "
-                        "thin-better-dipole (two-plane transport through thin parts, first order counted once; "
-                        "docs/ACCURACY.md compares them with path tracing)")
+                   help="diffusion profile: thin-dipole (the default: two-plane transport through thin parts, "
+                        "first order counted once), dipole (the paper's), better-dipole, burley, thin-better-dipole; "
+                        "docs/ACCURACY.md compares them with path tracing")
     g.add_argument("--resolution", type=int, default=d("resolution"), help="cube face resolution")
     g.add_argument("--spacing", type=float, default=d("spacing_mm"),
                    help="sample spacing in mm (default: smallest mean free path)")
