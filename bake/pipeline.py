@@ -407,8 +407,8 @@ def _bake_multiple(mesh, mesh_id: bytes, unit: float, material: Material, params
                              f"to stay within {params.max_samples} samples (raise --max-samples); quality drops: "
                              f"the narrowest diffusion radius 1/sigma_tr = {radius:.3g} mm now spans "
                              f"{radius / spacing:.2g} sample spacings instead of {radius / requested:.2g}, and the "
-                             f"multiple scattering turns blotchy: {more}{lo:.1g}-{hi:.2g}% high-pass error at that "
-                             "span on a sphere and a torus, against 0.1-0.2% at one span (bench quality's blotch; "
+                             f"multiple scattering turns blotchy: a blotch of {more}{lo:.1g}-{hi:.2g}% at that "
+                             "span on a sphere and a torus, against 0.1-0.2% at one span (bench quality's measure; "
                              "'Coarse sampling' in docs/BENCHMARKS.md)")
         irr, hit = store.get_or_build(IRRADIANCE_STAGE, ikey, build_irr, compress={"e_index"}, force=force)
         if hit:

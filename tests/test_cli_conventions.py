@@ -173,11 +173,11 @@ def test_cache_list_describes_each_entry(baked, cache):
     header, *rows = proc.stdout.splitlines()
     assert header.split()[:7] == ["stage", "key", "mesh", "material", "profile", "vertices", "date"]
     transport = next(r for r in rows if r.startswith("transport"))
-    assert "teapot-small" in transport and "marble" in transport and "dipole" in transport
+    assert "teapot-small" in transport and "marble" in transport and "thin-dipole" in transport
     assert "3241" in transport and re.search(r"\d{4}-\d\d-\d\d \d\d:\d\d", transport)
     entries = json.loads(run("cache", "list", "--json", cache=cache).stdout)
     t = next(e for e in entries if e["stage"] == "transport")
-    assert (t["mesh"], t["material"], t["profile"], t["vertices"]) == ("teapot-small", "marble", "dipole", 3241)
+    assert (t["mesh"], t["material"], t["profile"], t["vertices"]) == ("teapot-small", "marble", "thin-dipole", 3241)
     assert t["created"] and Path(t["path"]).exists()
 
 

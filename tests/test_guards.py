@@ -21,7 +21,8 @@ from translume.bake.pipeline import BakeParams, bake, single_key, transport_key
 
 FINGERPRINT = Path(__file__).parent / "data" / "products-teapot-small.npz"
 
-# transport_key, single_key of teapot-small (unit 1 mm) at the default BakeParams
+# transport_key, single_key of teapot-small (unit 1 mm) at the default BakeParams but the paper's
+# dipole (the keys and products were pinned before thin-dipole became the default)
 PINNED = {
     "marble": ("c2700fa38bc72548a34c2c50374b535ed407276d", "34e3fdc0bb4e1c54a793fb47308f855f62ffbd71"),
     "paper-teapot": ("313a97234fc43e6e8babfb6809bb92b57fff54fd", "241d11dcdb39b787dedaeed99dda24e40b51c06e"),
@@ -32,7 +33,8 @@ PINNED = {
 def test_cache_keys_are_pinned(material):
     gid = geometry_id(load_mesh("teapot-small"))
     mat = get_material(material)
-    assert (transport_key(gid, 1.0, mat, BakeParams()), single_key(gid, 1.0, mat, BakeParams())) == PINNED[material]
+    params = BakeParams(profile="dipole")
+    assert (transport_key(gid, 1.0, mat, params), single_key(gid, 1.0, mat, params)) == PINNED[material]
 
 
 def products(cache_dir) -> dict[str, np.ndarray]:
@@ -42,7 +44,8 @@ def products(cache_dir) -> dict[str, np.ndarray]:
     from translume.assets.envmaps import load_environment
     from translume.cache.store import CacheStore
 
-    res = bake("teapot-small", get_material("skin1"), BakeParams(max_samples=1500), store=CacheStore(cache_dir))
+    res = bake("teapot-small", get_material("skin1"), BakeParams(max_samples=1500, profile="dipole"),
+               store=CacheStore(cache_dir))
     eng = RelightEngine(load_transport(res))
     eng.set_environment(load_environment("park"), 150.0)
     eye = np.array([0.0, 80.0, 150.0])

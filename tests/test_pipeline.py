@@ -27,7 +27,7 @@ def teapot_bake(tmp_path_factory):
 
     store = CacheStore(tmp_path_factory.mktemp("cache"))
     mat = get_material("marble")
-    params = BakeParams(**SMALL)
+    params = BakeParams(**SMALL, profile="dipole")  # the brute force below is the radial profile's
     res = bake("teapot-small", mat, params, store=store)
     irr = store.load(IRRADIANCE_STAGE, res.entry.meta["irradiance_key"])
     return store, mat, params, res, irr
@@ -192,7 +192,7 @@ def test_the_coarsening_warning_says_what_the_span_costs(tmp_path):
     bake("teapot-small", material, BakeParams(max_samples=300, single=False), store=CacheStore(tmp_path / "c"),
          progress=Record())
     line = next(m for m in messages if "coarsened" in m)
-    m = re.search(r"now spans ([\d.]+) sample spacings instead of ([\d.]+).*blotchy: (?:at least )?([\d.]+)-([\d.]+)%",
+    m = re.search(r"now spans ([\d.]+) sample spacings instead of ([\d.]+).*blotchy: a blotch of (?:at least )?([\d.]+)-([\d.]+)%",
                   line)
     assert m, line
     after, before = float(m[1]), float(m[2])

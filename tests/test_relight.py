@@ -282,12 +282,14 @@ def test_uniform_environment_on_a_bake(small_bake):
     # default 256 lighting terms: a constant sky is the six scaling terms in both bases
     eng = RelightEngine(data)
     eng.set_lighting(np.ones((6, R, R, 3), np.float32))
-    eye = np.array([0.0, 80.0, 150.0])
-    w = eye - data.vertices
-    w /= np.linalg.norm(w, axis=1, keepdims=True)
-    ft = fresnel_transmittance(data.eta, np.maximum(np.sum(w * data.normals, axis=1), 0.0))
-    np.testing.assert_allclose(eng.shade(eye, ("multiple",)), ft[:, None] / np.pi * want, rtol=1e-4,
-                               atol=1e-6 * want.max())
+    np.testing.assert_allclose(eng.products["multiple"], want, rtol=1e-4, atol=1e-6 * want.max())
+    if data.multiple_view is None:  # the paper's sum: the radiance is F_t / pi times the products
+        eye = np.array([0.0, 80.0, 150.0])
+        w = eye - data.vertices
+        w /= np.linalg.norm(w, axis=1, keepdims=True)
+        ft = fresnel_transmittance(data.eta, np.maximum(np.sum(w * data.normals, axis=1), 0.0))
+        np.testing.assert_allclose(eng.shade(eye, ("multiple",)), ft[:, None] / np.pi * want, rtol=1e-4,
+                                   atol=1e-6 * want.max())
 
 
 def test_compression_error_on_teapot_small_under_park(small_bake):

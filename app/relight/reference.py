@@ -64,7 +64,17 @@ def exact_radiance(data: TransportData, cube: np.ndarray, eye, components=("mult
     ft = 1.0 - fr
     out = np.zeros((len(p), 3))
     if "multiple" in comps:
-        out += ft[:, None] / np.pi * _exact_products(data, "multiple", cube64)
+        k = np.ones((len(p), 3))
+        if data.multiple_view is not None:  # thin profiles: the diffusion term without its first order
+            tab = np.asarray(data.multiple_view, np.float64)
+            m = len(tab) - 1
+            if m > 0:
+                x = np.clip(c, 0.0, 1.0) * m
+                i = np.minimum(x.astype(np.int64), m - 1)
+                k = tab[i] + (x - i)[:, None] * (tab[i + 1] - tab[i])
+            else:
+                k = np.broadcast_to(tab[0], (len(p), 3))
+        out += ft[:, None] / np.pi * k * _exact_products(data, "multiple", cube64)
     if "single" in comps:
         prod = _exact_products(data, "single", cube64).reshape(len(p), data.K, 3)
         h = _lookup(data.phase_view, refract_directions(w, n, data.eta)[0])  # (V, K)
