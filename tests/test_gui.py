@@ -476,6 +476,7 @@ def session(xvfb, tmp_path_factory):
     log = out / "log.json"
     env = dict(os.environ, DISPLAY=xvfb)
     env.pop("WAYLAND_DISPLAY", None)
+    env["PYTHONFAULTHANDLER"] = "1"  # a crash of the window prints every thread's stack into the message below
     env.setdefault("NUMBA_CACHE_DIR", str(ROOT / ".venv" / "numba-cache"))
     cmd = [sys.executable, str(ROOT / "tests" / "gui_driver.py"), "--script", str(script), "--log", str(log),
            "view", "teapot-small", "--max-samples", "2000", "--env", "sun", "--env-rotate", "257",
