@@ -173,7 +173,7 @@ def sun_angle(env_name: str, rotation_deg: float) -> float:
     """Degrees between the brightest key light of ``env_name`` rotated by ``rotation_deg``
     and the direction from the object toward render's default camera (0: lit from the
     camera, 180: from straight behind); NaN without a key light."""
-    from translume.app.keylight import split_key_lights
+    from translume.app.keylight import _LUM, split_key_lights
     from translume.app.lighting import LightingSource, lighting_cube, rotation_y
     from translume.app.render.camera import DEFAULT_DIRECTION
     from translume.assets.envmaps import load_environment
@@ -183,7 +183,7 @@ def sun_angle(env_name: str, rotation_deg: float) -> float:
     _, dirs, dw, excess = split_key_lights(cube)
     if not len(dirs):
         return float("nan")
-    sun = dirs[int(np.argmax((excess @ np.array([0.2126, 0.7152, 0.0722])) * dw))]
+    sun = dirs[int(np.argmax((excess @ _LUM) * dw))]
     view = np.asarray(DEFAULT_DIRECTION, np.float64)
     view /= np.linalg.norm(view)
     return float(np.degrees(np.arccos(np.clip(sun @ view, -1.0, 1.0))))

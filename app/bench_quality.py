@@ -174,7 +174,8 @@ def quality_scenes(mesh_name: str, material, params, lights, components, light_t
                 considered = facing
             row = {"mesh": mesh_name, "material": material.name, "light": label, "component": comp,
                    "vertices": int(len(v)), "spacing_mm": round(spacing, 4),
-                   "key_visibility": None if plain or (comp == "multiple" and km is None) else key_visibility}
+                   "key_visibility": (None if plain or (comp == "multiple" and not engine.stats["key_multiple"])
+                                      else key_visibility)}
             row.update(compare(got, exact[comp][s], considered, v if smooth else None, sigma))
             rows.append(row)
     return rows

@@ -431,10 +431,7 @@ class KeyMultiple:
 
                 self._scene = EmbreeScene(g.vertices, self.triangles, "traced key-light multiple scattering "
                                           "(--key-visibility table does without)")
-            rays = np.empty((len(rows), 6), np.float32)
-            rays[:, :3] = g.points[rows] + self.offset * g.normals[rows]
-            rays[:, 3:] = d[keys]
-            lit = ~self._scene.occluded(rays)
+            lit = trace_key_rays(self._scene, g.points, g.normals, d, self.offset, rows, keys)
         self.rays = len(rows) if self.shadows else 0
         e[rows, keys] = np.where(lit, fresnel_transmittance(self.eta, np.clip(c, 0.0, 1.0)) * c, 0.0) \
             * np.asarray(dw, np.float64).reshape(-1)[keys]

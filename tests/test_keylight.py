@@ -374,6 +374,8 @@ def test_multiple_scattering_under_a_sun_follows_the_exact_reference(paper_bake,
     eng = RelightEngine(data, key_visibility="traced",
                         key_multiple=KeyMultiple.for_engine(res.entry, CacheStore(tmp_path), said.append))
     eng.set_lighting(cube.astype(np.float32))
-    assert not eng.stats["key_multiple"] and eng.key_multiple is False and len(said) == 1
+    assert not eng.stats["key_multiple"] and eng.key_multiple is None and len(said) == 1
+    eng.set_lighting(cube.astype(np.float32))
+    assert len(said) == 1  # not tried again
     np.testing.assert_allclose(eng.products["multiple"], table_products, rtol=0, atol=0)
     print({k: {f: round(v[f], 4) for f in ("mean", "p99", "max")} for k, v in stats.items()})

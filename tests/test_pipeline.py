@@ -21,6 +21,17 @@ from translume.bake.transport import SparseVectors
 SMALL = dict(max_samples=3000)
 
 
+def _recorder(messages: list):
+    """A progress class whose instances keep the bake's message lines in ``messages``."""
+    class Record:
+        def start(self, *a): pass
+        def advance(self, n): pass
+        def finish(self, *a): pass
+        def message(self, text): messages.append(text)
+
+    return Record
+
+
 @pytest.fixture(scope="module")
 def teapot_bake(tmp_path_factory):
     from translume.cache.store import CacheStore
@@ -152,12 +163,7 @@ def test_foreign_vertex_visibility_entry_is_rebuilt_not_used(tmp_path):
     store.save(VERTEX_VIS_STAGE, vkey, {"vis16": np.zeros((7, 192), np.uint8),
                                         "thickness": np.ones(7, np.float32)}, {"vertices": 7})
     messages = []
-
-    class Record:
-        def start(self, *a): pass
-        def advance(self, n): pass
-        def finish(self, *a): pass
-        def message(self, text): messages.append(text)
+    Record = _recorder(messages)
 
     res = bake("teapot-small", get_material("skin1"), params, store=store, progress=Record())
     assert res.single is not None and len(res.single.arrays["ss_scale"]) == res.vertices
@@ -181,12 +187,7 @@ def test_the_coarsening_warning_says_what_the_span_costs(tmp_path):
         assert coarse_blotch(span) == pytest.approx((lo, hi))
     assert coarse_blotch(0.9)[1] < coarse_blotch(0.6)[1] < coarse_blotch(0.3)[1]
     messages = []
-
-    class Record:
-        def start(self, *a): pass
-        def advance(self, n): pass
-        def finish(self, *a): pass
-        def message(self, text): messages.append(text)
+    Record = _recorder(messages)
 
     material = get_material("skin1")
     bake("teapot-small", material, BakeParams(max_samples=300, single=False), store=CacheStore(tmp_path / "c"),

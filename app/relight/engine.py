@@ -35,14 +35,14 @@ KEYED_GROUPS = ("single", "baseline")
 #: ... and with the bake's samples attached (``key_multiple``), in the traced key
 #: visibilities, multiple scattering too (app.keylight.KeyMultiple).
 SHARP_GROUPS = ("multiple", "single", "baseline")
+#: Groups whose products are projected to non-negative values, mean kept (app.positivity).
+NONNEGATIVE_GROUPS = ("multiple", "baseline")
 
 
 class RelightInterrupted(Exception):
     """A lighting change given up between two chunks of the key lights' multiple
-    scattering because ``RelightEngine.interrupt()`` turned True; the products are stale
-    (the next shade relights)."""
-#: Groups whose products are projected to non-negative values, mean kept (app.positivity).
-NONNEGATIVE_GROUPS = ("multiple", "baseline")
+    scattering because ``RelightEngine.interrupt()`` turned True.  It is computed before
+    anything else of the change, so the engine is left as it was."""
 
 
 class RelightEngine:
@@ -61,8 +61,8 @@ class RelightEngine:
         self.data = data
         #: the key lights' exact multiple scattering (app.keylight.KeyMultiple, from the
         #: bake's samples, or a callable that builds one on first use), used when
-        #: ``key_visibility`` is not "table"; None: the sun's multiple scattering goes
-        #: through the wavelets with the rest of the cube
+        #: ``key_visibility`` is not "table"; None (also after a factory found no samples):
+        #: the sun's multiple scattering goes through the wavelets with the rest of the cube
         self.key_multiple = key_multiple
         #: None, or a callable polled between chunks of that integration: True gives the
         #: lighting change up (RelightInterrupted), for a viewer whose user moved on
@@ -215,8 +215,7 @@ class RelightEngine:
         keyed = {n for n in KEYED_GROUPS if n in self.active} if self.key_lights and d.has_key_lights else set()
         # with the samples attached, a sun is looked for even when only multiple scattering is
         # shown, so that a table-mode change says so (last_key_visibility: a viewer sharpens it)
-        sharp_multiple = (self.key_multiple is not None and self.key_multiple is not False and self.key_lights
-                          and "multiple" in self.active)
+        sharp_multiple = self.key_multiple is not None and self.key_lights and "multiple" in self.active
         if sharp_multiple and self.key_visibility != "table":
             keyed.add("multiple")
         split = None
@@ -272,7 +271,7 @@ class RelightEngine:
     def sharp_groups(self) -> tuple[str, ...]:
         """The groups whose key lights a non-table ``key_visibility`` evaluates more exactly
         than the table does (what a viewer's sharpening changes)."""
-        return SHARP_GROUPS if self.key_multiple is not None and self.key_multiple is not False else KEYED_GROUPS
+        return SHARP_GROUPS if self.key_multiple is not None else KEYED_GROUPS
 
     def _key_multiple_source(self):
         """The KeyMultiple, built on first use when ``key_multiple`` was given as a factory
@@ -283,8 +282,8 @@ class RelightEngine:
             if km is not None and len(km.integ.vertices) != len(self.data.vertices):
                 raise TranslumeError(f"the key lights' samples belong to a mesh of {len(km.integ.vertices)} "
                                      f"vertices, the transport to one of {len(self.data.vertices)}")
-            self.key_multiple = km if km is not None else False  # False: tried, no samples
-        return km or None
+            self.key_multiple = km  # None: tried, no samples (not tried again)
+        return km
 
     def _key_multiple_products(self, keys):
         """(V, 3) key lights' multiple scattering (app.keylight.KeyMultiple) to add to the

@@ -65,15 +65,10 @@ def exact_radiance(data: TransportData, cube: np.ndarray, eye, components=("mult
     out = np.zeros((len(p), 3))
     if "multiple" in comps:
         k = np.ones((len(p), 3))
-        if data.multiple_view is not None:  # thin profiles: the diffusion term without its first order
-            tab = np.asarray(data.multiple_view, np.float64)
-            m = len(tab) - 1
-            if m > 0:
-                x = np.clip(c, 0.0, 1.0) * m
-                i = np.minimum(x.astype(np.int64), m - 1)
-                k = tab[i] + (x - i)[:, None] * (tab[i + 1] - tab[i])
-            else:
-                k = np.broadcast_to(tab[0], (len(p), 3))
+        if data.multiple_view is not None:  # thin profiles: the diffusion term without its first order,
+            tab = np.asarray(data.multiple_view, np.float64)  # linear in c at c = m / M as in the kernel
+            at = np.linspace(0.0, 1.0, len(tab))
+            k = np.stack([np.interp(np.clip(c, 0.0, 1.0), at, tab[:, ch]) for ch in range(3)], 1)
         out += ft[:, None] / np.pi * k * _exact_products(data, "multiple", cube64)
     if "single" in comps:
         prod = _exact_products(data, "single", cube64).reshape(len(p), data.K, 3)
