@@ -193,7 +193,7 @@ def build_single(mesh, material, params, vis, clock, store, key: str, runner, pl
     from .profiles import profile_params, total_reflectance
     from .single import SINGLE_RESOLUTION
 
-    factors = clock.run("phase", None, factor_phase, material.g, params.phase_terms, SINGLE_RESOLUTION)
+    factors = clock.run("phase", None, factor_phase, material.g, params.phase_terms, material.eta)
     clock.stages["phase"].update({"terms": factors.terms, "error": round(factors.relative_error, 6)})
     nv = len(mesh.vertices)
     a = vis.arrays
@@ -207,6 +207,7 @@ def build_single(mesh, material, params, vis, clock, store, key: str, runner, pl
     try:
         w.put("phase_light", factors.light.astype(np.float32))
         w.put("phase_view", factors.view.astype(np.float32))
+        w.put("phase_modes", factors.modes.astype(np.int32))
         vis16 = np.ascontiguousarray(a["vis16"], np.uint8)
         thick = np.ascontiguousarray(a["thickness"], np.float32)
         w.put("vis16", vis16)
@@ -244,7 +245,7 @@ def build_single(mesh, material, params, vis, clock, store, key: str, runner, pl
     albedo = [float(x) for x in total_reflectance(profile_params(material, params.profile))]
     meta = {"phase_terms": int(factors.terms), "phase_error": float(factors.relative_error),
             "phase_singular_values": [float(x) for x in factors.singular_values],
-            "phase_splits_group": bool(factors.splits_degenerate_group),
+            "phase_rho_max": float(factors.rho_max),
             "g": material.g, "eta": material.eta, "single_samples": params.single_samples,
             "single_terms": params.single_terms, "baseline_terms": bl_terms, "bits": params.bits,
             "size": 6 * params.resolution ** 2, "albedo": albedo,

@@ -155,6 +155,22 @@ def bilinear_taps(d: np.ndarray, resolution: int):
                                            frac[:, 0], frac[:, 1]))
 
 
+def cube_table_lookup(table: np.ndarray, directions: np.ndarray) -> np.ndarray:
+    """Bilinear within-face lookup of ``table (K, 6, R, R)`` at ``directions (..., 3)`` -> (..., K)
+    (the taps of :func:`bilinear_taps`; float64): the numpy twin of the relight kernels'
+    lookups of the prefiltered specular cube."""
+    d = np.asarray(directions, dtype=np.float64)
+    if d.shape[-1] != 3:
+        raise ValueError(f"directions must have shape (..., 3), got {d.shape}")
+    lead = d.shape[:-1]
+    face, r0, c0, r1, c1, fx, fy = bilinear_taps(d.reshape(-1, 3), table.shape[-1])
+    fx, fy = fx[:, None], fy[:, None]
+    t = np.moveaxis(np.asarray(table, np.float64), 0, -1)  # (6, R, R, K)
+    out = ((1.0 - fy) * ((1.0 - fx) * t[face, r0, c0] + fx * t[face, r0, c1])
+           + fy * ((1.0 - fx) * t[face, r1, c0] + fx * t[face, r1, c1]))
+    return out.reshape(*lead, table.shape[0])
+
+
 def box_downsample(cube: np.ndarray, factor: int = 2) -> np.ndarray:
     """Average ``factor x factor`` blocks of texels: ``(..., 6, R, R) -> (..., 6, R/f, R/f)``.
 

@@ -132,19 +132,42 @@ class DaskRunner:
         """Scatter ``obj`` to every worker; a worker lost (or restarting) while the inputs go
         out fails the broadcast (or leaves it waiting past :attr:`share_timeout`: Dask's
         replication to every worker can wait for ever on a worker that has just died), so
-        it is tried again on the workers there are then. The last try sends it to one worker
-        only (no replication; the others fetch it from there when a task needs it)."""
+        it is tried again on the workers there are then. A broadcast can also return with the
+        inputs on fewer workers than it was sent to (the scheduler's replication skips a
+        worker that dies during it, and its first copy may have gone to that very worker:
+        the data is then lost with it, and every task that needs it is cancelled for "lost
+        dependencies", since scattered data has no lineage to recompute it from); a copy
+        that is not on every worker is therefore sent again too. The last try sends it to one
+        worker only (no replication; the others fetch it from there when a task needs it)."""
         import time
 
+        last = None
         for k in range(attempts):
+            broadcast = k < attempts - 1 or attempts == 1
             try:
                 # Client.scatter's own call, with a bound on the whole of it (callback_timeout)
-                return self.client.sync(self.client._scatter, obj, broadcast=k < attempts - 1 or attempts == 1,
-                                        hash=False, callback_timeout=self.share_timeout)
+                fut = self.client.sync(self.client._scatter, obj, broadcast=broadcast,
+                                       hash=False, callback_timeout=self.share_timeout)
+                if not broadcast or k == attempts - 1 or self._everywhere(fut):
+                    return fut
+                last = f"the copy reached {self._holders(fut)} of {self._alive()} workers"
+                fut.release()
             except (OSError, TimeoutError) as exc:  # CommClosedError is an OSError
-                last = exc
-                time.sleep(0.5 * (k + 1))
-        raise DaskError(f"could not send the shared inputs to the Dask workers: {one_line(last)}")
+                last = one_line(exc)
+            time.sleep(0.5 * (k + 1))
+        raise DaskError(f"could not send the shared inputs to the Dask workers: {last}")
+
+    def _alive(self) -> int:
+        return len(self.client.scheduler_info().get("workers", {}))
+
+    def _holders(self, fut) -> int:
+        return len(self.client.who_has([fut]).get(fut.key, ()))
+
+    def _everywhere(self, fut) -> bool:
+        """Whether every worker the scheduler knows now holds ``fut``'s data."""
+        workers = set(self.client.scheduler_info().get("workers", {}))
+        have = set(self.client.who_has([fut]).get(fut.key, ()))
+        return bool(have) and workers <= have
 
     def _submit(self, fn, *args):
         return self.client.submit(_call, fn, self.threads, *args, pure=False)

@@ -1,4 +1,4 @@
-"""Henyey-Greenstein phase function and its separable (Kautz-McCool) factorisation.
+"""Henyey-Greenstein phase function and its separable factorisation in the local frame.
 
 Single scattering (docs/design.md section 3, paper section 3.2-3.3) needs
 ``p(w_i, w_o) ~ sum_k g_k(w_i) h_k(w_o)`` so that the bake can fold the light
@@ -17,44 +17,37 @@ Direction convention (used by every function here):
   forward-scattering medium (``g > 0``) is brightest for ``w_o = -w_i``, i.e. it
   sends light that enters from behind the object on toward the viewer.
 
-Factorisation.  Both arguments are tabulated at the texel centres of one
-``6 x R x R`` cube (``bake.cubemap`` layout, flat index ``face R^2 + row R + col``),
-giving ``P[i, o] = p(-w_i . w_o)`` (sr^-1).  With texel solid angles ``dw`` (sr)
-the symmetrically weighted ``M = diag(sqrt dw) P diag(sqrt dw)`` is the Nystrom
-discretisation of the integral operator ``(K f)(w_i) = int p f(w_o) dw_o``, so its
-SVD is the SVD in the L2(sphere) sense and its singular values approximate the
-operator's: for HG, ``|g|^l`` with multiplicity ``2 l + 1`` (see
-:func:`legendre_spectrum`; with our sign convention the eigenvalue of degree ``l``
-is ``(-g)^l`` because ``Y_l(-w) = (-1)^l Y_l(w)``).
+Where the factorisation must hold.  Both arguments are refracted directions at the
+same vertex, so both lie in the cone ``theta <= theta_c = asin(1 / eta)`` about the
+vertex normal (the whole upper hemisphere for ``eta <= 1``).  The factorisation is
+therefore made on that cone in the vertex's own frame (:func:`bake.spherical.tangent_frame`),
+not on the whole sphere.  On the sphere the optimal K terms are the spherical harmonics of
+degree <= l (K = 9: l <= 2), and with g = 0.5 their truncation puts the back-scattering
+that single scattering reads (scattering cosines in ``[-1, -cos 2 theta_c]``) 2-3x too
+bright: single scattering of a half-space under a white sky came out 53% too bright at
+normal view and 12% too dark at grazing view.  On the cone, K = 9 is within 0.7% of HG at
+every pair of directions (g = 0.5, eta = 1.3; 1.6% at g = 0.9).
 
-``M`` is exactly symmetric (``p`` depends only on the dot product and both sides
-use the same cube and weights), so its SVD is computed from the symmetric
-eigendecomposition ``M = Q diag(lam) Q^T`` (about 8x faster than a general SVD at
-1536 x 1536): ``U = Q``, ``s = |lam|``, ``V = Q sign(lam)``, sorted by ``s``
-descending.  The singular value is split evenly:
+Factorisation.  With ``rho = sin theta`` and azimuth phi in the frame, the kernel is
+``p = sum_m a_m(rho_i, rho_o) cos(m (phi_i - phi_o))`` (``a_m``: the azimuthal Fourier
+coefficients, by the trapezoid rule over :data:`AZIMUTH_NODES`), and
+``cos(m (phi_i - phi_o)) = cos m phi_i cos m phi_o + sin m phi_i sin m phi_o``.  Each
+``a_m`` is a symmetric kernel in rho; its eigenpairs ``(lam, f)`` under the cone's solid
+angle (Gauss-Legendre in rho, weight ``rho / sqrt(1 - rho^2) d rho``, times the azimuth's
+``2 pi`` for m = 0 and ``pi`` otherwise: the operator's eigenvalues in L2(cone)) give the
+terms.  Terms are taken by ``|lam|`` descending; m > 0 gives two terms (cos and sin) with
+the same ``|lam|``, always kept together, so the truncated kernel still depends on
+``phi_i - phi_o`` alone and does not depend on the choice of tangent.  With ``az`` the
+azimuth factor:
 
-    g_k(w_i) = sqrt(s_k) U[i, k] / sqrt(dw_i),   h_k(w_o) = sqrt(s_k) V[o, k] / sqrt(dw_o),
+    g_k(w) = sqrt(|lam| / az) f(rho) trig_k(m phi),   h_k(w) = sign(lam) g_k(w),
 
-so ``P[i, o] ~ sum_k g_k(w_i) h_k(w_o)`` pointwise at texel centres, and
-``h_k = sign(lam_k) g_k``.  Sign rule (deterministic): the first flat texel at
-which the weighted vector ``|U[:, k]|`` reaches half its maximum has ``g_k > 0``.
-
-Degenerate groups.  Within a group of equal singular values the individual
-``g_k`` are not unique (any rotation of the group is equally optimal); only full
-groups give a rotation-invariant truncation.  The cube splits degree 2 into a
-3-fold (T2g) and a 2-fold (Eg) group whose order depends on g (T2g first at
-g = 0.5, Eg first at g = 0.9).  At g = 0.5 the paper's K = 6 (= 1 + 3 + 2) thus keeps
-two of three exactly equal values: the kept pair depends on LAPACK rounding and
-the reconstruction is anisotropic (tied to the cube axes).  A renderer must use
-the view maps stored with the bake, never re-derived ones, and
-:attr:`PhaseFactors.splits_degenerate_group` flags such truncations.  K = 1, 4,
-9, 16, 25 keep complete degrees and split no group while the degrees' values stay
-apart (true for the g we test, |g| <= 0.9).
-
-Lookups (:meth:`PhaseFactors.view_weights`, :meth:`PhaseFactors.light_weights`)
-are bilinear between texel centres *within a face*, clamped to the outermost
-centres at the face border (like ``GL_CLAMP_TO_EDGE`` without seamless cube
-filtering); at texel centres they return the table exactly.
+``trig`` cos (``modes[k] = m >= 0``) or sin (``modes[k] = -m``).  The radial functions
+``f`` are extended from the quadrature nodes by the Nystrom formula onto
+:data:`TABLE_NODES` nodes uniform in ``rho`` from 0 to ``rho_max`` (``1 / eta``, or 1),
+interpolated linearly (:func:`bake.spherical.cone_taps`, :func:`bake.spherical.cone_weight`).
+Sign rule (deterministic): the first node at which ``|f|`` reaches half its maximum has
+``f > 0``.
 """
 
 from __future__ import annotations
@@ -62,11 +55,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import NamedTuple
-
 import numpy as np
 
-from translume.bake.cubemap import bilinear_taps, texel_directions, texel_solid_angles
+from translume.bake.spherical import tangent_frames
 
 _INV_4PI = 1.0 / (4.0 * math.pi)
 
@@ -74,8 +65,14 @@ _INV_4PI = 1.0 / (4.0 * math.pi)
 #: factorisation keeps fewer terms than requested (g = 0 keeps exactly one).
 COLLAPSE_RTOL = 1e-9
 
-#: Relative gap below which two singular values count as one degenerate group.
-DEGENERACY_RTOL = 1e-6
+#: Nodes of the radial tables, uniform in rho = sin(theta) from 0 to the cone's edge.
+TABLE_NODES = 129
+#: Gauss-Legendre nodes in rho of the factorisation.
+RADIAL_NODES = 64
+#: Trapezoid nodes in azimuth of the factorisation (spectrally accurate: periodic).
+AZIMUTH_NODES = 256
+#: Highest azimuthal order considered.
+MAX_MODE = 24
 
 
 def _check_g(g: float) -> float:
@@ -108,217 +105,213 @@ def phase_cosine(w_i: np.ndarray, w_o: np.ndarray) -> np.ndarray:
     return -np.sum(np.asarray(w_i, dtype=np.float64) * np.asarray(w_o, dtype=np.float64), axis=-1)
 
 
-def tabulate_phase(g: float, resolution: int = 16) -> np.ndarray:
-    """Pointwise HG table ``P[i, o] = p(-w_i . w_o)`` (sr^-1) at texel centres.
-
-    Rows are light-side texels ``w_i``, columns view-side texels ``w_o``, both in
-    flat cube order.  Returns (6 R^2, 6 R^2) float64.
-    """
-    d = texel_directions(resolution).reshape(-1, 3)
-    cos = np.clip(-(d @ d.T), -1.0, 1.0)
-    return henyey_greenstein(cos, g)
-
-
-class LegendreSpectrum(NamedTuple):
-    """Analytic spectrum of the HG kernel up to degree ``lmax``.
-
-    coefficients : (lmax+1,) ``g^l`` = 2 pi int p(t) P_l(t) dt (HG Legendre moments).
-    eigenvalues : ((lmax+1)^2,) signed operator eigenvalues ``(-g)^l`` under the
-        ``-dot(w_i, w_o)`` convention, each repeated ``2 l + 1`` times.
-    singular_values : ((lmax+1)^2,) ``|g|^l`` repeated ``2 l + 1`` times (descending).
-    degrees : ((lmax+1)^2,) int, the degree ``l`` of each entry.
-    """
-
-    coefficients: np.ndarray
-    eigenvalues: np.ndarray
-    singular_values: np.ndarray
-    degrees: np.ndarray
-
-
-def legendre_spectrum(g: float, lmax: int) -> LegendreSpectrum:
-    """Legendre moments of HG and the expected singular values of its factorisation.
-
-    ``p(t) = sum_l (2l+1)/(4 pi) g^l P_l(t)``, so by Funk-Hecke the operator with
-    kernel ``p(w . w')`` has eigenvalue ``g^l`` on every degree-``l`` spherical
-    harmonic (multiplicity ``2 l + 1``); with the antipodal argument
-    ``p(-w_i . w_o)`` it is ``(-g)^l``.
-    """
-    g = _check_g(g)
-    if lmax < 0:
-        raise ValueError(f"lmax must be >= 0, got {lmax}")
-    ell = np.arange(lmax + 1)
-    coeff = g ** ell.astype(np.float64)
-    degrees = np.repeat(ell, 2 * ell + 1)
-    return LegendreSpectrum(coefficients=coeff, eigenvalues=(-g) ** degrees.astype(np.float64),
-                            singular_values=np.abs(g) ** degrees.astype(np.float64),
-                            degrees=degrees)
-
-
 def _readonly(a: np.ndarray) -> np.ndarray:
     a = np.ascontiguousarray(a)
     a.setflags(write=False)
     return a
 
 
-def cube_table_lookup(table: np.ndarray, directions: np.ndarray) -> np.ndarray:
-    """Bilinear within-face lookup of ``table (K, 6, R, R)`` at ``directions (..., 3)`` -> (..., K)
-    (the taps of :func:`bake.cubemap.bilinear_taps`; float64)."""
-    d = np.asarray(directions, dtype=np.float64)
-    if d.shape[-1] != 3:
+def cone_radius(eta: float) -> float:
+    """``rho_max = sin(theta_c)``: ``1 / eta`` for eta > 1, else 1 (the whole hemisphere)."""
+    eta = float(eta)
+    if not eta > 0.0:
+        raise ValueError(f"eta must be > 0, got {eta}")
+    return 1.0 / eta if eta > 1.0 else 1.0
+
+
+def cone_lookup(table: np.ndarray, modes: np.ndarray, rho_max: float, directions: np.ndarray,
+                normals: np.ndarray) -> np.ndarray:
+    """The terms of a cone factorisation at refracted unit ``directions (..., 3)`` about unit
+    ``normals (..., 3)`` (broadcast) -> (..., K) float64.
+
+    table : (K, TABLE_NODES) radial values on rho uniform in ``[0, rho_max]``;
+    modes : (K,) int, m (cos m phi) or -m (sin m phi).  The numpy twin of the kernels'
+    :func:`bake.spherical.cone_taps` / :func:`bake.spherical.cone_weight`.
+    """
+    d, n = np.broadcast_arrays(np.asarray(directions, np.float64), np.asarray(normals, np.float64))
+    if d.shape[-1:] != (3,):
         raise ValueError(f"directions must have shape (..., 3), got {d.shape}")
-    lead = d.shape[:-1]
-    face, r0, c0, r1, c1, fx, fy = bilinear_taps(d.reshape(-1, 3), table.shape[-1])
-    fx, fy = fx[:, None], fy[:, None]
-    t = np.moveaxis(table, 0, -1)  # (6, R, R, K)
-    out = ((1.0 - fy) * ((1.0 - fx) * t[face, r0, c0] + fx * t[face, r0, c1])
-           + fy * ((1.0 - fx) * t[face, r1, c0] + fx * t[face, r1, c1]))
-    return out.reshape(*lead, table.shape[0])
+    t, b = tangent_frames(n)
+    x = np.sum(d * t, axis=-1)
+    y = np.sum(d * b, axis=-1)
+    table = np.asarray(table, np.float64)
+    nodes = table.shape[1]
+    f = np.hypot(x, y) * ((nodes - 1) / rho_max)
+    j = np.minimum(f.astype(np.int64), nodes - 2)
+    fr = np.minimum(f - j, 1.0)
+    radial = table[:, j] + fr * (table[:, j + 1] - table[:, j])          # (K, ...)
+    phi = np.arctan2(y, x)
+    m = np.abs(np.asarray(modes)).reshape((-1,) + (1,) * phi.ndim)
+    trig = np.where((np.asarray(modes) >= 0).reshape(m.shape), np.cos(m * phi), np.sin(m * phi))
+    return np.moveaxis(radial * trig, 0, -1)
+
+
+@dataclass(frozen=True, eq=False)
+class PhaseView:
+    """The view side of a factorisation as a bake stores it (``phase_view``, ``phase_modes``,
+    meta ``phase_rho_max``): what a renderer needs for ``h_k``.
+
+    table : (K, TABLE_NODES) float32 radial part of ``h_k``; modes : (K,) int32;
+    rho_max : the cone's edge.
+    """
+
+    table: np.ndarray
+    modes: np.ndarray
+    rho_max: float
+
+    def __post_init__(self) -> None:
+        t = np.asarray(self.table)
+        if t.ndim != 2 or t.shape[1] < 2 or np.shape(self.modes) != (t.shape[0],):
+            raise ValueError(f"a phase view needs (K, nodes >= 2) tables and K modes, got {t.shape} "
+                             f"and {np.shape(self.modes)}")
+        if not 0.0 < float(self.rho_max) <= 1.0:
+            raise ValueError(f"the cone's edge rho_max must lie in (0, 1], got {self.rho_max}")
+
+    @property
+    def terms(self) -> int:
+        return int(np.shape(self.table)[0])
+
+    @property
+    def inv_step(self) -> float:
+        return (np.shape(self.table)[1] - 1) / float(self.rho_max)
+
+    def view_weights(self, directions: np.ndarray, normals: np.ndarray) -> np.ndarray:
+        """``h_k`` at refracted view directions ``(..., 3)`` about ``normals`` -> (..., K)."""
+        return cone_lookup(self.table, self.modes, float(self.rho_max), directions, normals)
 
 
 @dataclass(frozen=True, eq=False)
 class PhaseFactors:
-    """K-term separable HG factorisation ``p(w_i, w_o) ~ sum_k g_k(w_i) h_k(w_o)``.
+    """K-term separable HG factorisation on the refraction cone (module docstring).
 
-    g : HG mean cosine.
-    resolution : cube face resolution R of both tables.
-    light : (K, 6, R, R) float64, ``g_k`` at texel centres (sr^-1/2 units: the
-        product ``g_k h_k`` is in sr^-1); multiply by ``dw`` for transport vectors.
-    view : (K, 6, R, R) float64, ``h_k`` at texel centres; ``h_k = +-g_k``.
-    singular_values : (K,) kept singular values of the weighted kernel (descending).
-    all_singular_values : (6 R^2,) every singular value of the weighted kernel.
-    relative_error : relative Frobenius error of the K-term reconstruction of the
-        *weighted* kernel ``M`` (= L2(sphere x sphere) relative error).
-    terms : K actually kept (fewer than requested where the spectrum collapses).
+    g : HG mean cosine; eta : relative index of the medium (sets the cone).
+    rho_max : the cone's edge, ``sin(theta_c)`` (:func:`cone_radius`).
+    light : (K, TABLE_NODES) float64 radial part of ``g_k`` (sr^-1/2: the product
+        ``g_k h_k`` is in sr^-1); multiply by ``dw`` for transport vectors.
+    view : (K, TABLE_NODES) float64 radial part of ``h_k`` (``= +-light``).
+    modes : (K,) int32 azimuthal order of each term: m for ``cos(m phi)``, -m for ``sin(m phi)``.
+    singular_values : (K,) the kept ``|lam|`` (descending; a pair for each m > 0).
+    all_singular_values : every ``|lam|`` computed, with the multiplicity of the terms.
+    relative_error : relative L2(cone x cone) error of the K-term kernel.
+    terms : K actually kept (fewer than requested where the spectrum collapses, or where
+        one slot is left and the next term is a (cos, sin) pair).
     """
 
     g: float
-    resolution: int
+    eta: float
+    rho_max: float
     light: np.ndarray
     view: np.ndarray
+    modes: np.ndarray
     singular_values: np.ndarray
     all_singular_values: np.ndarray
     relative_error: float
     terms: int
 
     def __post_init__(self) -> None:
-        shape = (self.terms, 6, self.resolution, self.resolution)
+        shape = (self.terms, TABLE_NODES)
         if self.light.shape != shape or self.view.shape != shape:
             raise ValueError(f"light/view must be {shape}, got {self.light.shape}, {self.view.shape}")
-        if self.singular_values.shape != (self.terms,):
-            raise ValueError("singular_values must have one entry per term")
+        if self.modes.shape != (self.terms,) or self.singular_values.shape != (self.terms,):
+            raise ValueError("modes and singular_values must have one entry per term")
 
     @property
-    def splits_degenerate_group(self) -> bool:
-        """True when the K-th and (K+1)-th singular values are equal (non-unique truncation)."""
-        s = self.all_singular_values
-        if self.terms >= s.size or s[self.terms - 1] <= COLLAPSE_RTOL * s[0]:
-            return False
-        gap = (s[self.terms - 1] - s[self.terms]) / s[self.terms - 1]
-        return bool(gap < DEGENERACY_RTOL)
+    def inv_step(self) -> float:
+        """``1 /`` the spacing of the radial tables' nodes in rho."""
+        return (TABLE_NODES - 1) / self.rho_max
 
-    def view_weights(self, directions: np.ndarray) -> np.ndarray:
-        """``h_k`` at view directions ``(..., 3)`` (toward the viewer, refracted) -> (..., K).
+    def view_weights(self, directions: np.ndarray, normals: np.ndarray) -> np.ndarray:
+        """``h_k`` at refracted view directions ``(..., 3)`` (unit, toward the viewer) about
+        unit ``normals`` -> (..., K)."""
+        return cone_lookup(self.view, self.modes, self.rho_max, directions, normals)
 
-        Bilinear between texel centres within a face, clamped at face borders;
-        exact at texel centres.  Directions need not be normalised (non-zero).
-        """
-        return cube_table_lookup(self.view, directions)
+    def view_side(self) -> PhaseView:
+        """The view side as a bake stores it (float32 tables)."""
+        return PhaseView(self.view.astype(np.float32), self.modes, self.rho_max)
 
-    def light_weights(self, directions: np.ndarray) -> np.ndarray:
-        """``g_k`` at light directions ``(..., 3)`` (toward the light) -> (..., K); same filter."""
-        return cube_table_lookup(self.light, directions)
+    def light_weights(self, directions: np.ndarray, normals: np.ndarray) -> np.ndarray:
+        """``g_k`` at refracted light directions ``(..., 3)`` (unit, toward the light) -> (..., K)."""
+        return cone_lookup(self.light, self.modes, self.rho_max, directions, normals)
 
-    def evaluate(self, w_i: np.ndarray, w_o: np.ndarray) -> np.ndarray:
-        """Separable approximation of ``p`` (sr^-1) for directions ``(..., 3)`` (broadcast)."""
-        return np.sum(self.light_weights(w_i) * self.view_weights(w_o), axis=-1)
-
-    def reconstruct(self) -> np.ndarray:
-        """Pointwise (unweighted) K-term table ``sum_k g_k(w_i) h_k(w_o)``: (6 R^2, 6 R^2).
-
-        Rows are ``w_i`` texels, columns ``w_o`` texels, flat cube order; compare
-        with :func:`tabulate_phase`.
-        """
-        n = 6 * self.resolution * self.resolution
-        return self.light.reshape(self.terms, n).T @ self.view.reshape(self.terms, n)
+    def evaluate(self, w_i: np.ndarray, w_o: np.ndarray, normals: np.ndarray) -> np.ndarray:
+        """Separable approximation of ``p`` (sr^-1) for refracted directions ``(..., 3)`` at
+        ``normals`` (broadcast)."""
+        return np.sum(self.light_weights(w_i, normals) * self.view_weights(w_o, normals), axis=-1)
 
 
-@lru_cache(maxsize=4)
-def _weighted_spectrum(g: float, resolution: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Eigenpairs of the weighted kernel sorted by ``|lam|`` descending, sign-fixed.
-
-    Returns (lam (N,), Q (N, N), sqrt_dw (N,)), read-only.
-    """
-    sqrt_dw = np.sqrt(texel_solid_angles(resolution).reshape(-1))
-    m = sqrt_dw[:, None] * tabulate_phase(g, resolution) * sqrt_dw[None, :]
-    m = 0.5 * (m + m.T)
-    lam, q = np.linalg.eigh(m)
-    order = np.argsort(-np.abs(lam), kind="stable")
-    lam, q = lam[order], q[:, order]
-    mag = np.abs(q)
-    first = np.argmax(mag >= 0.5 * mag.max(axis=0, keepdims=True), axis=0)
-    q = q * np.where(q[first, np.arange(q.shape[1])] < 0.0, -1.0, 1.0)
-    return _readonly(lam), _readonly(q), _readonly(sqrt_dw)
-
-
-def _tail_errors(s: np.ndarray) -> np.ndarray:
-    """Relative Frobenius error after keeping K = 0..N terms of singular values ``s``: (N+1,)."""
-    sq = s * s
-    tail = np.concatenate([np.cumsum(sq[::-1])[::-1], [0.0]])
-    return np.sqrt(tail / tail[0])
+def _azimuthal_modes(g: float, rho_a: np.ndarray, rho_b: np.ndarray, mmax: int) -> np.ndarray:
+    """``a_m(rho_a, rho_b)`` for m = 0..mmax: (mmax + 1, len(rho_a), len(rho_b)) float64."""
+    dphi = 2.0 * math.pi * np.arange(AZIMUTH_NODES) / AZIMUTH_NODES
+    ua, ub = np.sqrt(1.0 - rho_a * rho_a), np.sqrt(1.0 - rho_b * rho_b)
+    dot = ua[:, None, None] * ub[None, :, None] + rho_a[:, None, None] * rho_b[None, :, None] * np.cos(dphi)
+    p = henyey_greenstein(np.clip(-dot, -1.0, 1.0), g)
+    m = np.arange(mmax + 1)
+    a = np.einsum("abp,mp->mab", p, np.cos(m[:, None] * dphi[None, :])) / AZIMUTH_NODES
+    a[1:] *= 2.0
+    return a
 
 
 @lru_cache(maxsize=32)
-def _factor_cached(g: float, terms: int, resolution: int) -> PhaseFactors:
-    lam, q, sqrt_dw = _weighted_spectrum(g, resolution)
-    s = np.abs(lam)
-    kept = int(min(terms, np.count_nonzero(s > COLLAPSE_RTOL * s[0])))
-    kept = max(kept, 1)
-    root = np.sqrt(s[:kept])
-    light = (q[:, :kept] * root / sqrt_dw[:, None]).T
-    view = light * np.sign(lam[:kept])[:, None]
-    shape = (kept, 6, resolution, resolution)
-    return PhaseFactors(
-        g=g,
-        resolution=resolution,
-        light=_readonly(light.reshape(shape)),
-        view=_readonly(view.reshape(shape)),
-        singular_values=_readonly(s[:kept].copy()),
-        all_singular_values=_readonly(s.copy()),
-        relative_error=float(_tail_errors(s)[kept]),
-        terms=kept,
-    )
+def _factor_cached(g: float, terms: int, eta: float) -> PhaseFactors:
+    rho_max = cone_radius(eta)
+    x, w = np.polynomial.legendre.leggauss(RADIAL_NODES)
+    rho = 0.5 * rho_max * (x + 1.0)
+    wt = 0.5 * rho_max * w * rho / np.sqrt(1.0 - rho * rho)     # solid angle per unit azimuth
+    sw = np.sqrt(wt)
+    a_nodes = _azimuthal_modes(g, rho, rho, MAX_MODE)
+    cands = []  # (|lam|, m, radial rank, lam, f at the nodes)
+    for m in range(MAX_MODE + 1):
+        az = 2.0 * math.pi if m == 0 else math.pi
+        sym = sw[:, None] * a_nodes[m] * sw[None, :] * az
+        lam, q = np.linalg.eigh(0.5 * (sym + sym.T))
+        for r in np.argsort(-np.abs(lam), kind="stable"):
+            cands.append((abs(lam[r]), m, len(cands), lam[r], q[:, r] / sw))
+    cands.sort(key=lambda c: (-c[0], c[1], c[2]))
+    s0 = cands[0][0]
+    every = np.array([c[0] for c in cands for _ in range(1 if c[1] == 0 else 2)])
+    chosen, used, dropped = [], 0, 0.0
+    for c in cands:
+        need = 1 if c[1] == 0 else 2
+        if c[0] > COLLAPSE_RTOL * s0 and used + need <= terms:
+            chosen.append(c)
+            used += need
+        else:
+            dropped += need * c[0] ** 2
+    grid = np.linspace(0.0, rho_max, TABLE_NODES)
+    a_grid = _azimuthal_modes(g, grid, rho, max(c[1] for c in chosen))
+    light, modes, svals, signs = [], [], [], []
+    for mag, m, _, lam, f in chosen:
+        az = 2.0 * math.pi if m == 0 else math.pi
+        ext = a_grid[m] @ (wt * f) * (az / lam)                   # Nystrom extension onto the grid
+        big = np.abs(ext)
+        if ext[np.argmax(big >= 0.5 * big.max())] < 0.0:
+            ext = -ext
+        radial = math.sqrt(mag / az) * ext
+        for mode in ((0,) if m == 0 else (m, -m)):
+            light.append(radial)
+            modes.append(mode)
+            svals.append(mag)
+            signs.append(1.0 if lam > 0.0 else -1.0)
+    light = np.array(light)
+    view = light * np.array(signs)[:, None]
+    return PhaseFactors(g=g, eta=eta, rho_max=rho_max, light=_readonly(light), view=_readonly(view),
+                        modes=_readonly(np.array(modes, dtype=np.int32)),
+                        singular_values=_readonly(np.array(svals)), all_singular_values=_readonly(every),
+                        relative_error=float(math.sqrt(dropped / float(np.sum(every ** 2)))), terms=len(modes))
 
 
-def factor_phase(g: float, terms: int = 6, resolution: int = 16) -> PhaseFactors:
-    """K-term separable factorisation of HG on a ``6 x R x R`` cube (cached, read-only).
+def factor_phase(g: float, terms: int = 9, eta: float = 1.3) -> PhaseFactors:
+    """K-term separable factorisation of HG on the refraction cone of ``eta`` (cached, read-only).
 
-    g : HG mean cosine in (-1, 1).
-    terms : requested K >= 1; the result keeps fewer (``PhaseFactors.terms``) when
-        singular values beyond them vanish (below ``COLLAPSE_RTOL`` relative), so
-        ``g = 0`` (constant kernel ``1/(4 pi)``) always gives exactly one term.
-    resolution : face resolution R (16 -> 1536 x 1536 kernel, ~0.5 s).
-    The cache key is ``(round(g, 9), terms, resolution)``.
+    g : HG mean cosine in (-1, 1); eta : relative index (> 0; the cone is the hemisphere
+    for eta <= 1).  terms : requested K >= 1; the result keeps fewer
+    (``PhaseFactors.terms``) where singular values beyond them vanish (below
+    ``COLLAPSE_RTOL`` relative: g = 0, a constant kernel, gives exactly one term) or where
+    the one slot left would split a (cos, sin) pair.  The cache key is
+    ``(round(g, 9), terms, round(eta, 9))``.
     """
     if int(terms) < 1:
         raise ValueError(f"terms must be >= 1, got {terms}")
-    if int(resolution) < 1:
-        raise ValueError(f"resolution must be >= 1, got {resolution}")
     g = round(_check_g(g), 9) + 0.0  # + 0.0 folds -0.0 into 0.0
-    return _factor_cached(g, int(terms), int(resolution))
-
-
-def reconstruction_errors(g: float, max_terms: int, resolution: int = 16) -> np.ndarray:
-    """Relative Frobenius error of the weighted kernel for K = 1..max_terms: (max_terms,).
-
-    Entry ``K - 1`` equals ``factor_phase(g, K, resolution).relative_error`` (K not
-    collapsed); values past the rank are 0.
-    """
-    if int(max_terms) < 1:
-        raise ValueError(f"max_terms must be >= 1, got {max_terms}")
-    g = round(_check_g(g), 9) + 0.0
-    lam, _, _ = _weighted_spectrum(g, int(resolution))
-    err = _tail_errors(np.abs(lam))[1:]
-    out = np.zeros(int(max_terms))
-    n = min(out.size, err.size)
-    out[:n] = err[:n]
-    return out
+    cone_radius(eta)
+    return _factor_cached(g, int(terms), round(float(eta), 9))

@@ -46,7 +46,9 @@ from .params import BakeParams, BakeResult
 #: no reuse of finer samplings.  9: the near-field disk rule of the integration
 #: (bake.hierarchy.near_field), for every profile.  10: its far-face part for the
 #: oriented profiles (the transmission through thin parts, bake.profiles.slab_disk_scalar).
-BAKE_VERSION = 10
+#: 11: the phase function factorised on the refraction cone in each vertex's tangent frame
+#: (bake.phase), not on the whole sphere.
+BAKE_VERSION = 11
 GEOMETRY_STAGE = "geometry"
 IRRADIANCE_STAGE = "irradiance"
 TRANSPORT_STAGE = "transport"

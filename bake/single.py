@@ -42,7 +42,9 @@ and unit view direction ``w_o`` pointing from the surface **toward the viewer**:
 and ``L_1 = 0`` for ``n . w_o <= 0``.  ``w_o'`` is the refracted view direction inside
 the medium, pointing toward the viewer (the direction the scattered light travels):
 exactly the ``w_o`` of :mod:`bake.phase`, so ``h_k(w_o')`` is
-``PhaseFactors.view_weights(w_o')`` (bilinear, from the stored ``phase_view`` maps).
+``PhaseFactors.view_weights(w_o', n)``: the stored ``phase_view`` radial tables in the
+vertex's tangent frame (:func:`bake.spherical.tangent_frame` of the stored float32 normal),
+like ``g_k(w_j')`` in the bake.
 :func:`bake.spherical.refract` computes both ``w_j'`` and ``w_o'`` (in the kernels; its numpy
 front is :func:`bake.spherical.refract_directions`); :func:`evaluate_single` is the
 reference implementation.  For ``g = 0`` there is one term, ``g_0 = h_0 = 1/sqrt(4 pi)``,
@@ -181,7 +183,7 @@ def single_transport(vis16: np.ndarray, normals: np.ndarray, thickness: np.ndarr
     """Compressed single-scattering and baseline transport of every vertex.
 
     vis16 : (V, 192) packed visibility; normals : (V, 3) unit; thickness : (V,) mm;
-    factors : bake.phase.PhaseFactors at resolution 16 (K = factors.terms).
+    factors : bake.phase.PhaseFactors of the material's g and eta (K = factors.terms).
     Returns (ss, bl): SparseVectors in the ``basis_resolution`` Haar basis (default 32 x 32,
     size 6144; any power of two >= 16); ``ss`` has
     3K value columns (column k*3 + c) sharing one index set per vertex, chosen by the energy
@@ -202,16 +204,18 @@ def single_transport(vis16: np.ndarray, normals: np.ndarray, thickness: np.ndarr
     from .transport_kernels import pack_sparse_parallel
 
     r = SINGLE_RESOLUTION
-    if factors.resolution != r:
-        raise ValueError(f"phase factors must be tabulated at {r}x{r}, got {factors.resolution}")
+    if abs(factors.eta - float(material.eta)) > 1e-9:
+        raise ValueError(f"phase factors were made for eta {factors.eta}, the material has {material.eta}")
     sigma_s, sigma_t, sigma_lum = single_coefficients(material)
     xi = (np.arange(1, samples + 1) - 0.5) / samples
     fine = int(basis_resolution)
     if fine < r or fine & (fine - 1):
         raise ValueError(f"basis resolution must be a power of two >= {r}, got {fine}")
     size = 6 * fine ** 2
-    light = np.ascontiguousarray(np.moveaxis(np.asarray(factors.light, dtype=np.float64), 0, -1))
-    nrm = np.ascontiguousarray(normals, dtype=np.float64)
+    light = np.ascontiguousarray(np.asarray(factors.light, dtype=np.float64).T)
+    modes = np.ascontiguousarray(factors.modes, dtype=np.int64)
+    # the normals as stored (float32): the run time rebuilds each vertex's tangent frame from them
+    nrm = np.ascontiguousarray(np.asarray(normals, dtype=np.float32), dtype=np.float64)
     dmm = np.ascontiguousarray(thickness, dtype=np.float64)
     n = len(nrm)
 
@@ -220,7 +224,7 @@ def single_transport(vis16: np.ndarray, normals: np.ndarray, thickness: np.ndarr
             hi = min(n, lo + chunk)
             out = single_kernel(
                 np.ascontiguousarray(vis16[lo:hi]), nrm[lo:hi], dmm[lo:hi], texel_directions(r),
-                texel_solid_angles(r), light, float(material.eta), sigma_s, sigma_t,
+                texel_solid_angles(r), light, modes, float(factors.inv_step), float(material.eta), sigma_s, sigma_t,
                 sigma_lum, xi, int(terms), int(bl_terms), fine,
                 DEPTH_TABLE_NODES if table_nodes is None else int(table_nodes))
             yield hi - lo, (None if seed is None else int(seed) * 7919 + 2 * part), out
@@ -244,17 +248,17 @@ def single_transport(vis16: np.ndarray, normals: np.ndarray, thickness: np.ndarr
     return concat_sparse(ss_parts), concat_sparse(bl_parts)
 
 
-def evaluate_single(ss, view: np.ndarray, normals: np.ndarray, w_o: np.ndarray, eta: float,
+def evaluate_single(ss, factors, normals: np.ndarray, w_o: np.ndarray, eta: float,
                     lighting: np.ndarray) -> np.ndarray:
     """Reference run-time evaluation of L_1 (module docstring) for every vertex.
 
     ss : SparseVectors with 3K columns (or dense (V, 6144, 3K) float array);
-    view : (K, 6, 16, 16) h_k maps (``phase_view``); normals : (V, 3) unit;
+    factors : the bake's PhaseFactors (or any object with ``view_weights(w, n)``: the
+    stored ``phase_view`` tables); normals : (V, 3) unit;
     w_o : (V, 3) or (3,) unit directions toward the viewer; lighting : (6144,) or
     (6144, 3) Haar lighting vector(s) (radiance).  Returns (V, 3) radiance.
     Dense reference (V x 6144 x 3K floats): meant for tests and a few vertices.
     """
-    from .phase import cube_table_lookup
     from .profiles import fresnel_transmittance
     from .spherical import refract_directions
 
@@ -268,7 +272,7 @@ def evaluate_single(ss, view: np.ndarray, normals: np.ndarray, w_o: np.ndarray, 
     nrm = np.asarray(normals, dtype=np.float64)
     wo = np.broadcast_to(np.asarray(w_o, dtype=np.float64), nrm.shape)
     cos_o = np.sum(wo * nrm, axis=-1)
-    h = cube_table_lookup(np.asarray(view, dtype=np.float64), refract_directions(wo, nrm, eta)[0])  # (V, K)
+    h = factors.view_weights(refract_directions(wo, nrm, eta)[0], nrm)  # (V, K)
     ft = np.where(cos_o > 0.0, fresnel_transmittance(eta, cos_o), 0.0)
     return ft[:, None] * np.einsum("vk,vkc->vc", h, prod)
 

@@ -6,7 +6,7 @@
   much as the ray casting itself at 10^8 rays).
 * :func:`single_kernel`: per vertex, the K x RGB single-scattering transport cubes
   and the colourless baseline cube at 6 x 16 x 16, their Haar transforms and the
-  top-k selection (the cube lookup, Haar, top-k and refraction are
+  top-k selection (the local frame, the phase lookup, Haar, top-k and refraction are
   :mod:`bake.spherical`'s).
 
 Packed visibility: ``np.packbits`` of the row-major ``(6, R, R)`` bool cube, i.e.
@@ -21,7 +21,7 @@ import numba as nb
 import numpy as np
 
 from .profiles import fresnel_transmittance_scalar
-from .spherical import cube_lookup, fine_index, haar2d_inplace, refract, refracted_cos, top_k_select
+from .spherical import cone_taps, cone_weight, fine_index, haar2d_inplace, refracted_cos, tangent_frame, top_k_select
 
 
 @nb.njit(parallel=True, cache=True)
@@ -71,13 +71,16 @@ TABLE_MIN_COS = 0.5
 
 
 @nb.njit(parallel=True, cache=True, error_model="numpy")
-def single_kernel(vis_bits, normals, thickness, dirs, dw, light, eta, sigma_s, sigma_t,
+def single_kernel(vis_bits, normals, thickness, dirs, dw, light, modes, inv_step, eta, sigma_s, sigma_t,
                   sigma_lum, xi, terms, bl_terms, fine_res, table_nodes):
     """Single-scattering transport and baseline vectors of n vertices.
 
     vis_bits : (n, 6 R^2 / 8) uint8 packed visibility; normals : (n, 3) unit;
     thickness : (n,) d_m in mm; dirs : (6, R, R, 3) texel centres; dw : (6, R, R) sr;
-    light : (6, R, R, K) phase light factors g_k (K axis last); eta : relative index;
+    light : (M, K) radial tables of the phase light factors g_k (K axis last), modes (K,)
+    their azimuthal orders and inv_step the tables' inverse spacing in rho
+    (:class:`bake.phase.PhaseFactors`, looked up in the frame of
+    :func:`bake.spherical.tangent_frame` of each normal); eta : relative index;
     sigma_s, sigma_t : (3,) mm^-1; sigma_lum : |sigma_t| (luminance, mm^-1);
     xi : (N,) deterministic sample positions in (0, 1);
     terms / bl_terms : coefficients kept per vertex; fine_res : face size of the basis
@@ -97,7 +100,8 @@ def single_kernel(vis_bits, normals, thickness, dirs, dw, light, eta, sigma_s, s
     n = normals.shape[0]
     r = dirs.shape[1]
     size = 6 * r * r
-    nk = light.shape[3]
+    nk = light.shape[1]
+    nodes = light.shape[0]
     kc = nk * 3
     ns = xi.shape[0]
     kk = min(terms, size)
@@ -123,12 +127,12 @@ def single_kernel(vis_bits, normals, thickness, dirs, dw, light, eta, sigma_s, s
         tmp = np.empty((r, r, kc))
         btmp = np.empty((r, r, 1))
         mag = np.empty(size)
-        g = np.empty(nk)
         s = np.empty(ns)
         a = np.empty((3, ns))
         dep = np.empty(3)
         table = np.zeros((nt, 3))
         nx, ny, nz = normals[v, 0], normals[v, 1], normals[v, 2]
+        tx, ty, tz, ux, uy, uz = tangent_frame(nx, ny, nz, 1.0)
         lam = -math.expm1(-sigma_lum * thickness[v])
         for i in range(ns):
             s[i] = -math.log1p(-lam * xi[i]) / sigma_lum
@@ -176,12 +180,13 @@ def single_kernel(vis_bits, normals, thickness, dirs, dw, light, eta, sigma_s, s
                             for i in range(ns):
                                 acc += a[c, i] * math.exp(-sigma_t[c] * s[i] * inv_t)
                             dep[c] = acc * sigma_s[c] * w0
-                    # refracted light direction (inside, pointing back toward the light)
-                    rx, ry, rz = refract(dx, dy, dz, nx, ny, nz, cos_i, cos_t, inv_eta)
-                    cube_lookup(light, rx, ry, rz, g)
+                    # the refracted light direction's tangential part is (d - cos_i n) / eta
+                    j0, fr0, c1, s1 = cone_taps((tx * dx + ty * dy + tz * dz) * inv_eta,
+                                                (ux * dx + uy * dy + uz * dz) * inv_eta, inv_step, nodes, 1.0)
                     for k in range(nk):
+                        gk = cone_weight(light, modes, k, j0, fr0, c1, s1, 1.0)
                         for c in range(3):
-                            face[row, col, k * 3 + c] = g[k] * dep[c]
+                            face[row, col, k * 3 + c] = gk * dep[c]
             haar2d_inplace(face, tmp)
             haar2d_inplace(bface, btmp)
             for row in range(r):

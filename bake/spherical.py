@@ -149,22 +149,6 @@ def fine_index(j, r, fine):
 
 
 @nb.njit(cache=True, error_model="numpy")
-def cube_lookup(table, x, y, z, out):
-    """Bilinear within-face lookup of ``table (6, R, R, K)`` at direction (x, y, z) into
-    ``out (K,)`` (:func:`bilinear_taps`; the K axis last, so the four corner reads are
-    contiguous).  Weights ``(1 - fy)(1 - fx)``, ``(1 - fy) fx``, ``fy (1 - fx)``, ``fy fx``."""
-    face, u, v, _ = face_uv(x, y, z)
-    r0, c0, r1, c1, tx, ty = bilinear_taps(float(table.shape[2]), u, v, 1.0, 0.5)
-    w00 = (1.0 - ty) * (1.0 - tx)
-    w01 = (1.0 - ty) * tx
-    w10 = ty * (1.0 - tx)
-    w11 = ty * tx
-    for k in range(table.shape[3]):
-        out[k] = (w00 * table[face, r0, c0, k] + w01 * table[face, r0, c1, k]
-                  + w10 * table[face, r1, c0, k] + w11 * table[face, r1, c1, k])
-
-
-@nb.njit(cache=True, error_model="numpy")
 def directions_face_uv(d, face, u, v):
     """:func:`face_uv` of directions ``d (M, 3)`` float64 into face (M,) int64, u, v (M,) float64."""
     for i in range(d.shape[0]):
@@ -441,3 +425,63 @@ def refract_directions(w: np.ndarray, n: np.ndarray, eta: float) -> tuple[np.nda
     cos_t = np.empty(len(wf))
     _refract_rows(wf, nf, 1.0 / float(eta), out, cos_t)
     return out.reshape(lead + (3,)), cos_t.reshape(lead)
+
+
+# ----------------------------------------------------------------------------- local frames
+
+@nb.njit(cache=True, inline="always")
+def tangent_frame(nx, ny, nz, one):
+    """A tangent and bitangent ``(tx, ty, tz, bx, by, bz)`` completing the unit normal n to
+    an orthonormal frame (Duff et al. 2017, "Building an orthonormal basis, revisited"),
+    a fixed function of n: the bake and the run time rebuild the same frame from the same
+    stored (float32) normal.  ``one``: 1 in the working float type (see :func:`refracted_cos`)."""
+    sign = one if nz >= one - one else -one
+    a = -one / (sign + nz)
+    b = nx * ny * a
+    return (one + sign * nx * nx * a, sign * b, -sign * nx,
+            b, sign + ny * ny * a, -ny)
+
+
+@nb.njit(cache=True, inline="always")
+def cone_taps(x, y, inv_step, nodes, one):
+    """Linear taps of a radial table for a direction whose tangential coordinates in the
+    frame of :func:`tangent_frame` are ``(x, y)``: returns (node j, fraction t, cos phi,
+    sin phi) with ``rho = |(x, y)|`` between nodes ``j`` and ``j + 1`` of a table of
+    ``nodes`` entries spaced ``1 / inv_step`` from rho = 0 (clamped to the last interval),
+    and phi the azimuth (cos 1, sin 0 at rho = 0)."""
+    rho = math.sqrt(x * x + y * y)
+    f = rho * inv_step
+    j = min(int(f), nodes - 2)
+    t = min(f - j, one)
+    if rho > one - one:
+        return j, t, x / rho, y / rho
+    return j, t, one, one - one
+
+
+@nb.njit(cache=True, inline="always")
+def cone_weight(table, modes, k, j, t, c1, s1, one):
+    """Term ``k`` of a cone factorisation (:mod:`bake.phase`) at the taps of
+    :func:`cone_taps`: the radial table ``table (nodes, K)`` (channel-last) interpolated at
+    rho, times ``cos(m phi)`` for ``modes[k] = m >= 0`` or ``sin(m phi)`` for
+    ``modes[k] = -m < 0`` (by the angle-addition recurrence from cos phi, sin phi)."""
+    m = modes[k]
+    am = m if m >= 0 else -m
+    c = one
+    s = one - one
+    for _ in range(am):
+        c, s = c * c1 - s * s1, s * c1 + c * s1
+    r = table[j, k] + t * (table[j + 1, k] - table[j, k])
+    return r * (c if m >= 0 else s)
+
+
+def tangent_frames(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """numpy twin of :func:`tangent_frame`: unit normals ``(..., 3)`` -> (tangents, bitangents),
+    each ``(..., 3)`` float64."""
+    n = np.asarray(n, dtype=np.float64)
+    nx, ny, nz = n[..., 0], n[..., 1], n[..., 2]
+    sign = np.where(nz >= 0.0, 1.0, -1.0)
+    a = -1.0 / (sign + nz)
+    b = nx * ny * a
+    t = np.stack([1.0 + sign * nx * nx * a, sign * b, -sign * nx], axis=-1)
+    bt = np.stack([b, sign + ny * ny * a, -ny], axis=-1)
+    return t, bt

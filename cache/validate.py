@@ -53,6 +53,10 @@ MAX_COORD = 1e12
 MAX_SCALE = 1e3
 #: Largest magnitude of a tabulated function (phase factors h_k, g_k).
 MAX_TABLE = 1e6
+#: Nodes of the phase factors' radial tables and their largest azimuthal order
+#: (``bake.phase.TABLE_NODES`` and ``bake.phase.MAX_MODE``; a test checks they agree).
+PHASE_NODES = 129
+MAX_PHASE_MODE = 24
 #: Relative index of refraction, as ``translume.material.Material`` accepts it.
 ETA_RANGE = (0.5, 3.0)
 #: Per-channel total diffuse reflectance (physically at most 1).
@@ -99,14 +103,14 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "minimum": {"V": 1, "F": 1},
     },
     "single": {
-        "arrays": [("phase_light", "<f4", ("K", 6, 16, 16)), ("phase_view", "<f4", ("K", 6, 16, 16)),
-                   *_sparse("ss", "V", ("K|3K",), ("3K",)), *_sparse("bl", "V"),
+        "arrays": [("phase_light", "<f4", ("K", PHASE_NODES)), ("phase_view", "<f4", ("K", PHASE_NODES)),
+                   ("phase_modes", "<i4", ("K",)), *_sparse("ss", "V", ("K|3K",), ("3K",)), *_sparse("bl", "V"),
                    ("vis16?", "|u1", ("V", 192)), ("thickness?", "<f4", ("V",))],
         "sparse": ("ss", "bl"),
         "values": {"phase_light": (-MAX_TABLE, MAX_TABLE), "phase_view": (-MAX_TABLE, MAX_TABLE),
-                   "thickness?": (0.0, MAX_COORD)},
+                   "phase_modes": (-MAX_PHASE_MODE, MAX_PHASE_MODE), "thickness?": (0.0, MAX_COORD)},
         "meta": {"phase_terms": "count=K", "size": "size", "bits": "bits", "vertices": "count=V",
-                 "stages": "stages", "phase_error": "number", "eta?": "eta", "albedo?": "albedo",
+                 "stages": "stages", "phase_error": "number", "phase_rho_max": "radius", "eta?": "eta", "albedo?": "albedo",
                  "g?": "g", "sigma_s?": "coefficients", "sigma_t?": "coefficients",
                  "colour_factored?": "bool", "vertex_visibility_key?": "str"},
         "minimum": {"V": 1, "K": 1},
@@ -149,6 +153,8 @@ def _meta_ok(kind: str, v: Any) -> bool:
         return _is_number(v)
     if kind == "positive":
         return _is_number(v) and v > 0
+    if kind == "radius":  # sin of the refraction cone's half-angle
+        return _is_number(v) and 0 < v <= 1
     if kind == "eta":
         return _is_number(v) and ETA_RANGE[0] <= v <= ETA_RANGE[1]
     if kind == "albedo":

@@ -284,6 +284,12 @@ def test_a_broadcast_that_hangs_is_given_up_and_tried_again():
 
     from translume.bake.distributed import DaskError, DaskRunner
 
+    class Future(tuple):
+        key = property(lambda self: id(self))
+
+        def release(self):
+            pass
+
     class Client:
         def __init__(self, hang):
             self.hang, self.calls = hang, 0
@@ -291,12 +297,15 @@ def test_a_broadcast_that_hangs_is_given_up_and_tried_again():
         def scheduler_info(self):
             return {"workers": {"a": {}}}
 
+        def who_has(self, futures):
+            return {f.key: ["a"] for f in futures}
+
         async def _scatter(self, obj, broadcast, hash):
             self.calls += 1
             self.broadcasts = getattr(self, "broadcasts", []) + [broadcast]
             if self.calls <= self.hang:
                 await asyncio.sleep(3600)
-            return ("future", obj)
+            return Future(("future", obj))
 
         def sync(self, fn, *args, callback_timeout=None, **kw):
             return asyncio.run(asyncio.wait_for(fn(*args, **kw), callback_timeout))
@@ -312,3 +321,42 @@ def test_a_broadcast_that_hangs_is_given_up_and_tried_again():
     stuck.share_timeout = 0.05
     with pytest.raises(DaskError, match="could not send the shared inputs"):
         stuck.share(7, attempts=2)
+
+
+def test_a_broadcast_that_reached_only_some_workers_is_sent_again():
+    """The scheduler's replication skips a worker that dies during it, and a broadcast then
+    returns with the inputs on fewer workers (in one fresh-clone CI run, only on the worker
+    just killed: its tasks were cancelled for "lost dependencies"). share() sends such a
+    copy again and releases the partial one."""
+    import asyncio
+
+    from translume.bake.distributed import DaskRunner
+
+    class Future:
+        def __init__(self, key):
+            self.key, self.released = key, False
+
+        def release(self):
+            self.released = True
+
+    class Client:
+        def __init__(self):
+            self.sent = []
+
+        def scheduler_info(self):
+            return {"workers": {"a": {}, "b": {}}}
+
+        def who_has(self, futures):  # the first copy reached worker a only
+            return {f.key: ["a"] if f.key == 0 else ["a", "b"] for f in futures}
+
+        async def _scatter(self, obj, broadcast, hash):
+            self.sent.append(Future(len(self.sent)))
+            return self.sent[-1]
+
+        def sync(self, fn, *args, callback_timeout=None, **kw):
+            return asyncio.run(fn(*args, **kw))
+
+    runner = DaskRunner(Client())
+    fut = runner.share(7)
+    assert fut.key == 1 and len(runner.client.sent) == 2
+    assert runner.client.sent[0].released and not fut.released

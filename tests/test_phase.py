@@ -1,39 +1,36 @@
-"""HG phase function and its separable (SVD) factorisation on the 6x16x16 cube."""
+"""HG phase function and its separable factorisation on the refraction cone (bake.phase)."""
 
 import math
 
+import numba as nb
 import numpy as np
 import pytest
 from scipy import integrate
 from scipy.special import eval_legendre
 
-from translume.bake.cubemap import texel_directions, texel_solid_angles, uv_to_direction
-from translume.bake.phase import (factor_phase, henyey_greenstein, legendre_spectrum, phase_cosine,
-                        reconstruction_errors, tabulate_phase)
+from translume.bake.cubemap import texel_directions, texel_solid_angles
+from translume.bake.phase import (MAX_MODE, TABLE_NODES, PhaseView, cone_lookup, cone_radius, factor_phase,
+                                  henyey_greenstein, phase_cosine)
+from translume.bake.profiles import fresnel_transmittance
+from translume.bake.spherical import cone_taps, cone_weight, tangent_frame, tangent_frames
 
-R = 16
-N = 6 * R * R
 INV_4PI = 1.0 / (4.0 * math.pi)
+ETA = 1.3
 
 
-@pytest.fixture(scope="module")
-def f05():
-    return factor_phase(0.5, 6, R)
+def unit(v):
+    v = np.asarray(v, np.float64)
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
 
 
-@pytest.fixture(scope="module")
-def table05():
-    return tabulate_phase(0.5, R)
-
-
-def _weighted(p: np.ndarray) -> np.ndarray:
-    w = np.sqrt(texel_solid_angles(R).reshape(-1))
-    return w[:, None] * p * w[None, :]
-
-
-def _antipode_index() -> np.ndarray:
-    d = texel_directions(R).reshape(-1, 3)
-    return np.argmax(-(d @ d.T), axis=1)
+def cone_directions(rng, normals, rho_max, fraction=0.999):
+    """Random unit directions inside the refraction cone about each normal (uniform in the disk)."""
+    t, b = tangent_frames(normals)
+    n = len(normals)
+    rho = np.sqrt(rng.uniform(0.0, 1.0, n)) * rho_max * fraction
+    phi = rng.uniform(0.0, 2.0 * math.pi, n)
+    return (np.sqrt(1.0 - rho ** 2)[:, None] * normals + (rho * np.cos(phi))[:, None] * t
+            + (rho * np.sin(phi))[:, None] * b)
 
 
 # --- the phase function itself ------------------------------------------------------------
@@ -43,8 +40,7 @@ def _antipode_index() -> np.ndarray:
 def test_hg_normalised_over_sphere(g):
     # Cube quadrature with exact texel solid angles about an arbitrary axis ...
     rng = np.random.default_rng(7)
-    axis = rng.normal(size=3)
-    axis /= np.linalg.norm(axis)
+    axis = unit(rng.normal(size=3))
     d = texel_directions(128)
     total = np.sum(henyey_greenstein(d @ axis, g) * texel_solid_angles(128))
     assert total == pytest.approx(1.0, rel=2e-4)
@@ -56,14 +52,10 @@ def test_hg_normalised_over_sphere(g):
 
 @pytest.mark.parametrize("g", [0.5, -0.3, 0.9])
 def test_legendre_moments_are_powers_of_g(g):
-    spec = legendre_spectrum(g, 6)
     for ell in range(7):
         val, _ = integrate.quad(lambda t: 2 * math.pi * henyey_greenstein(t, g) * eval_legendre(ell, t),
                                 -1, 1, epsabs=1e-13, epsrel=1e-11, limit=400)
-        assert val == pytest.approx(spec.coefficients[ell], abs=1e-9)
-    assert spec.degrees.tolist() == [l for l in range(7) for _ in range(2 * l + 1)]
-    np.testing.assert_allclose(spec.eigenvalues, (-g) ** spec.degrees)
-    np.testing.assert_allclose(spec.singular_values, abs(g) ** spec.degrees)
+        assert val == pytest.approx(g ** ell, abs=1e-9)
 
 
 def test_phase_cosine_convention():
@@ -79,154 +71,169 @@ def test_invalid_arguments():
     with pytest.raises(ValueError):
         factor_phase(0.5, 0)
     with pytest.raises(ValueError):
-        reconstruction_errors(0.5, 0)
+        factor_phase(0.5, 9, eta=0.0)
+    with pytest.raises(ValueError):
+        PhaseView(np.zeros((2, 5), np.float32), np.zeros(3, np.int32), 0.7)
+    with pytest.raises(ValueError):
+        PhaseView(np.zeros((2, 5), np.float32), np.zeros(2, np.int32), 1.5)
 
 
-# --- spectrum -----------------------------------------------------------------------------
+# --- the local frame ----------------------------------------------------------------------
 
 
-def test_singular_values_are_hg_multiplets(f05):
-    s = f05.all_singular_values
+@nb.njit
+def _frame(n):
+    out = np.empty((n.shape[0], 6))
+    for i in range(n.shape[0]):
+        out[i, 0], out[i, 1], out[i, 2], out[i, 3], out[i, 4], out[i, 5] = tangent_frame(n[i, 0], n[i, 1],
+                                                                                         n[i, 2], 1.0)
+    return out
+
+
+def test_tangent_frames_are_orthonormal_and_the_kernels_agree():
+    rng = np.random.default_rng(2)
+    n = np.concatenate([unit(rng.normal(size=(500, 3))),
+                        [[0, 0, 1.0], [0, 0, -1.0], [1.0, 0, 0], [0, 1.0, 0], [0.6, 0.8, -0.0]]])
+    t, b = tangent_frames(n)
+    for x, y in ((t, t), (b, b), (n, n)):
+        np.testing.assert_allclose(np.sum(x * y, -1), 1.0, atol=1e-12)
+    for x, y in ((t, b), (t, n), (b, n)):
+        np.testing.assert_allclose(np.sum(x * y, -1), 0.0, atol=1e-12)
+    k = _frame(n)
+    np.testing.assert_allclose(k[:, :3], t, atol=1e-15)
+    np.testing.assert_allclose(k[:, 3:], b, atol=1e-15)
+
+
+# --- the factorisation --------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("g, worst", [(0.5, 0.015), (0.9, 0.03), (0.3, 0.005)])
+def test_nine_terms_hold_at_every_pair_of_cone_directions(g, worst):
+    """Against HG itself at random pairs of refracted directions about random normals.
+    (The nine spherical harmonics of degree <= 2, the sphere's optimum, are off by a
+    factor 2-3 in the back-scattering that these pairs span at g = 0.5.)"""
+    f = factor_phase(g, 9, ETA)
+    assert f.terms == 9 and f.rho_max == pytest.approx(1 / ETA)
+    rng = np.random.default_rng(5)
+    n = unit(rng.normal(size=(20000, 3)))
+    wi, wo = cone_directions(rng, n, f.rho_max), cone_directions(rng, n, f.rho_max)
+    exact = henyey_greenstein(phase_cosine(wi, wo), g)
+    err = np.abs(f.evaluate(wi, wo, n) / exact - 1.0)
+    assert err.max() < worst
+    assert f.relative_error < 0.25 * worst
+
+
+def test_half_space_single_scattering_under_a_white_sky_keeps_its_phase_function():
+    """The first-order scattering of a half-space under uniform light (the integrand of
+    bake.single.halfspace_single: Fresnel in, refraction, the depth integral) through the
+    nine terms and through HG: within 0.1% at every view angle (the sphere's nine terms:
+    +53% at normal view, -12% at grazing)."""
     g = 0.5
-    start = 0
-    means = []
-    for ell in range(4):
-        group = s[start:start + 2 * ell + 1]
-        start += 2 * ell + 1
-        # absolute values: the weighting makes each group exactly g^l in the limit
-        np.testing.assert_allclose(group, g ** ell, rtol=0.02)
-        # near-equal within the group, clearly separated from the next group
-        assert group.max() / group.min() < 1.01
-        assert s[start] < 0.8 * group.min()
-        means.append(group.mean())
-    # ratio pattern between consecutive degrees
-    np.testing.assert_allclose(np.array(means[1:]) / np.array(means[:-1]), g, rtol=0.02)
-    np.testing.assert_allclose(s[:16], legendre_spectrum(g, 3).singular_values, rtol=0.02)
-    assert s[0] == pytest.approx(1.0, rel=1e-3)  # degree 0 = normalisation of p
+    f = factor_phase(g, 9, ETA)
+    normal = np.array([0.0, 0.0, 1.0])
+    x, wq = np.polynomial.legendre.leggauss(64)
+    mu, w_mu = 0.5 * (x + 1.0), 0.5 * wq
+    phi = (np.arange(128) + 0.5) * (math.pi / 64)
+    sin_t = np.sqrt(1.0 - mu * mu) / ETA
+    cos_t = np.sqrt(1.0 - sin_t ** 2)
+    wi = np.stack([sin_t[:, None] * np.cos(phi), sin_t[:, None] * np.sin(phi),
+                   np.broadcast_to(cos_t[:, None], (64, 128))], -1)
+    weight = (fresnel_transmittance(ETA, mu) * w_mu / (1.0 + 1.0 / cos_t))[:, None] * (math.pi / 64)
+    for cos_o in (1.0, 0.8, 0.5, 0.2, 0.05):
+        s_o = math.sqrt(1.0 - cos_o ** 2) / ETA
+        wo = np.array([0.6 * s_o, 0.8 * s_o, math.sqrt(1.0 - s_o ** 2)])
+        exact = np.sum(weight * henyey_greenstein(phase_cosine(wi, wo), g))
+        got = np.sum(weight * f.evaluate(wi, np.broadcast_to(wo, wi.shape), normal))
+        assert got == pytest.approx(exact, rel=1e-3)
 
 
-def test_singular_values_agree_with_general_svd(table05, f05):
-    s = np.linalg.svd(_weighted(table05), compute_uv=False)
-    np.testing.assert_allclose(f05.all_singular_values, s, rtol=1e-9, atol=1e-12)
+@pytest.mark.parametrize("terms", [4, 8, 9, 12])
+def test_pairs_are_kept_whole_so_the_tangent_does_not_matter(terms):
+    """Every m > 0 comes with its cos and sin term, so the kernel depends on the azimuth
+    difference alone: rotating both directions about the normal changes nothing."""
+    f = factor_phase(0.5, terms, ETA)
+    assert f.terms <= terms
+    for m in f.modes[f.modes > 0]:
+        assert -m in f.modes
+    assert 0 < np.count_nonzero(f.modes == 0)
+    rng = np.random.default_rng(8)
+    n = unit(rng.normal(size=(300, 3)))
+    wi, wo = cone_directions(rng, n, f.rho_max), cone_directions(rng, n, f.rho_max)
+    a = rng.uniform(0, 2 * math.pi, (300, 1))
+
+    def turn(w):  # Rodrigues about each normal
+        return (w * np.cos(a) + np.cross(n, w) * np.sin(a) + n * np.sum(n * w, -1, keepdims=True) * (1 - np.cos(a)))
+
+    np.testing.assert_allclose(f.evaluate(turn(wi), turn(wo), n), f.evaluate(wi, wo, n), rtol=1e-9)
 
 
-def test_eigen_signs_follow_antipodal_convention():
-    # p(-w_i . w_o): degree-l eigenvalue (-g)^l, so h_k = (-1)^l g_k for g > 0 ...
-    f = factor_phase(0.5, 16, R)
-    expected = legendre_spectrum(0.5, 3).eigenvalues
-    for k in range(16):
-        np.testing.assert_allclose(f.view[k], np.sign(expected[k]) * f.light[k], atol=1e-15)
-    # ... and all positive for g < 0 (singular values |g|^l, loosely).
-    fn = factor_phase(-0.3, 9, R)
-    np.testing.assert_allclose(fn.view, fn.light, atol=1e-15)
-    np.testing.assert_allclose(fn.singular_values, legendre_spectrum(-0.3, 2).singular_values, rtol=0.05)
-
-
-def test_splits_degenerate_group_flag():
-    assert factor_phase(0.5, 6, R).splits_degenerate_group  # 1 + 3 + 2 of a 3-fold T2g group
-    assert not factor_phase(0.5, 4, R).splits_degenerate_group
-    assert not factor_phase(0.5, 9, R).splits_degenerate_group
-
-
-# --- reconstruction error -----------------------------------------------------------------
-
-
-def test_errors_fall_monotonically_and_match_attribute():
-    errs = reconstruction_errors(0.5, 16, R)
-    assert errs.shape == (16,)
-    assert np.all(np.diff(errs) < 0)
-    assert 0 < errs[-1] < errs[0] < 1
-    for k in range(1, 17):
-        f = factor_phase(0.5, k, R)
-        assert f.terms == k
-        assert f.relative_error == pytest.approx(errs[k - 1], rel=1e-12)
-
-
-def test_pointwise_reconstruction(f05, table05):
-    pk = f05.reconstruct()
-    assert pk.shape == (N, N)
-    weighted = np.linalg.norm(_weighted(table05 - pk)) / np.linalg.norm(_weighted(table05))
-    assert weighted == pytest.approx(f05.relative_error, rel=1e-8)
-    # unweighted pointwise error: same order (texel solid angles vary ~5x)
-    pointwise = np.linalg.norm(table05 - pk) / np.linalg.norm(table05)
-    assert 0.5 * f05.relative_error < pointwise < 2.0 * f05.relative_error
-    f25 = factor_phase(0.5, 25, R)
-    assert f25.relative_error < f05.relative_error
-    err25 = np.linalg.norm(_weighted(table05 - f25.reconstruct())) / np.linalg.norm(_weighted(table05))
-    assert err25 == pytest.approx(f25.relative_error, rel=1e-8)
-
-
-def test_full_rank_reconstruction_is_exact(table05):
-    # Asking for every term keeps those above COLLAPSE_RTOL (the numerical rank).
-    full = factor_phase(0.5, N, R)
-    s = full.all_singular_values
-    assert full.terms == np.count_nonzero(s > 1e-9 * s[0]) < N
-    assert full.relative_error < 1e-8
-    diff = np.linalg.norm(full.reconstruct() - table05) / np.linalg.norm(table05)
-    assert diff < 1e-8
-
-
-# --- isotropic case -----------------------------------------------------------------------
+def test_error_falls_with_terms_and_the_view_side_is_the_light_side_up_to_sign():
+    errs = [factor_phase(0.5, k, ETA).relative_error for k in range(1, 17)]
+    assert all(b <= a for a, b in zip(errs, errs[1:])) and errs[-1] < 1e-4 < errs[0] < 1
+    f = factor_phase(0.5, 16, ETA)
+    np.testing.assert_array_equal(np.abs(f.view), np.abs(f.light))
+    assert np.all(np.diff(f.singular_values) <= 0)
+    assert f.light.shape == (16, TABLE_NODES) and np.abs(f.modes).max() <= MAX_MODE
+    assert factor_phase(0.5 + 1e-12, 16, ETA) is f
+    for arr in (f.light, f.view, f.modes, f.singular_values):
+        assert not arr.flags.writeable
 
 
 def test_isotropic_collapses_to_one_term():
-    f1 = factor_phase(0.0, 1, R)
-    f6 = factor_phase(0.0, 6, R)
-    assert f1.terms == 1 and f6.terms == 1
-    assert f6.relative_error < 1e-12
-    assert not f6.splits_degenerate_group
-    np.testing.assert_allclose(f6.reconstruct(), INV_4PI, rtol=1e-12)
-    np.testing.assert_array_equal(f6.reconstruct(), f1.reconstruct())
-    np.testing.assert_allclose(f6.light, 1.0 / math.sqrt(4 * math.pi), rtol=1e-12)
+    f = factor_phase(0.0, 9, ETA)
+    assert f.terms == 1 and f.modes.tolist() == [0] and f.relative_error < 1e-12
     rng = np.random.default_rng(3)
-    wi, wo = rng.normal(size=(2, 50, 3))
-    np.testing.assert_allclose(f6.evaluate(wi, wo), INV_4PI, rtol=1e-12)
-    assert factor_phase(-0.0, 6, R) is f6
-    np.testing.assert_allclose(reconstruction_errors(0.0, 4, R), 0.0, atol=1e-12)
+    n = unit(rng.normal(size=(50, 3)))
+    np.testing.assert_allclose(f.evaluate(cone_directions(rng, n, f.rho_max), cone_directions(rng, n, f.rho_max), n),
+                               INV_4PI, rtol=1e-9)
+    assert factor_phase(-0.0, 9, ETA) is f
 
 
-# --- lookups and conventions --------------------------------------------------------------
+def test_index_one_or_below_uses_the_whole_hemisphere():
+    """The cone is the hemisphere: scattering cosines from -1 to 0, a larger domain, so the
+    error is larger at equal terms (p99 4.6% at nine terms, 1.0% at sixteen) and falls."""
+    assert cone_radius(1.0) == 1.0 and cone_radius(0.8) == 1.0 and cone_radius(2.0) == 0.5
+    rng = np.random.default_rng(4)
+    n = unit(rng.normal(size=(5000, 3)))
+    wi, wo = cone_directions(rng, n, 1.0, 0.99), cone_directions(rng, n, 1.0, 0.99)
+    exact = henyey_greenstein(phase_cosine(wi, wo), 0.3)
+    p99 = [np.percentile(np.abs(factor_phase(0.3, k, 1.0).evaluate(wi, wo, n) / exact - 1.0), 99) for k in (9, 16)]
+    assert p99[1] < 0.015 and p99[1] < 0.3 * p99[0] < 0.02
 
 
-def test_view_weights_at_texel_centres(f05):
-    d = texel_directions(R)
-    np.testing.assert_allclose(f05.view_weights(d), np.moveaxis(f05.view, 0, -1), rtol=1e-12, atol=1e-15)
-    np.testing.assert_allclose(f05.light_weights(3.7 * d), np.moveaxis(f05.light, 0, -1),
-                               rtol=1e-12, atol=1e-15)
-    assert f05.view_weights(np.ones((2, 3, 3))).shape == (2, 3, f05.terms)
+@nb.njit
+def _kernel_lookup(table_last, modes, inv_step, d, n):
+    out = np.empty((d.shape[0], table_last.shape[1]))
+    for i in range(d.shape[0]):
+        tx, ty, tz, bx, by, bz = tangent_frame(n[i, 0], n[i, 1], n[i, 2], 1.0)
+        j, t, c, s = cone_taps(tx * d[i, 0] + ty * d[i, 1] + tz * d[i, 2], bx * d[i, 0] + by * d[i, 1] + bz * d[i, 2],
+                               inv_step, table_last.shape[0], 1.0)
+        for k in range(table_last.shape[1]):
+            out[i, k] = cone_weight(table_last, modes, k, j, t, c, s, 1.0)
+    return out
 
 
-def test_view_weights_bilinear_within_face(f05):
-    # Halfway between texel centres (row 5, col 7) and (row 5, col 8) of face 2.
-    u = 2 * (8.0 / R) - 1  # edge between columns 7 and 8
-    v = 2 * (5.5 / R) - 1  # centre of row 5
-    d = uv_to_direction(2, np.array(u), np.array(v))
-    expect = 0.5 * (f05.view[:, 2, 5, 7] + f05.view[:, 2, 5, 8])
-    np.testing.assert_allclose(f05.view_weights(d), expect, rtol=1e-12)
-    # beyond the outermost centre the lookup clamps to it
-    d_edge = uv_to_direction(2, np.array(1.0 - 1e-9), np.array(v))
-    np.testing.assert_allclose(f05.view_weights(d_edge), f05.view[:, 2, 5, R - 1], rtol=1e-12)
+def test_numpy_lookup_matches_the_kernels_helpers_and_interpolates_the_tables():
+    f = factor_phase(0.9, 16, ETA)
+    rng = np.random.default_rng(6)
+    n = unit(rng.normal(size=(2000, 3)))
+    d = cone_directions(rng, n, f.rho_max, 1.0)
+    d[:3] = n[:3]  # rho = 0
+    want = f.view_weights(d, n)
+    np.testing.assert_allclose(_kernel_lookup(np.ascontiguousarray(f.view.T), f.modes.astype(np.int64), f.inv_step,
+                                              d, n), want, rtol=1e-9, atol=1e-12)
+    # at a table node along the tangent (phi = 0) a cos term reads its node, a sin term 0
+    t, _ = tangent_frames(n[:1])
+    rho = 7 * f.rho_max / (TABLE_NODES - 1)
+    w = math.sqrt(1 - rho ** 2) * n[:1] + rho * t
+    got = cone_lookup(f.view, f.modes, f.rho_max, w, n[:1])[0]
+    np.testing.assert_allclose(got, np.where(f.modes >= 0, f.view[:, 7], 0.0), atol=1e-12)
+    view = f.view_side()
+    assert view.terms == 16 and view.inv_step == pytest.approx(f.inv_step)
+    np.testing.assert_allclose(view.view_weights(d, n), want, rtol=1e-6, atol=1e-7)
 
 
-def test_forward_scattering_peaks_at_antipode():
-    anti = _antipode_index()
-    rows = np.arange(N)
-    assert np.array_equal(np.argmax(tabulate_phase(0.9, R), axis=1), anti)
-    # complete multiplets up to l = 3 already put every row's maximum at w_o = -w_i
-    assert np.array_equal(np.argmax(factor_phase(0.9, 16, R).reconstruct(), axis=1), anti)
-    # the paper's K = 6: forward beats backward for every light direction
-    p6 = factor_phase(0.9, 6, R).reconstruct()
-    assert np.all(p6[rows, anti] > p6[rows, rows])
-    w = np.array([[0.3, -0.2, 0.9]])
-    f6 = factor_phase(0.9, 6, R)
-    assert f6.evaluate(w, -w)[0] > f6.evaluate(w, w)[0]
+def test_the_cache_schema_knows_the_table_size():
+    from translume.cache import validate
 
-
-def test_cached_and_read_only(f05):
-    assert factor_phase(0.5 + 1e-12, 6, R) is f05
-    for a in (f05.light, f05.view, f05.singular_values, f05.all_singular_values):
-        assert not a.flags.writeable
-    with pytest.raises(ValueError):
-        f05.light[0, 0, 0, 0] = 1.0
-    with pytest.raises(AttributeError):
-        f05.terms = 3  # frozen
+    assert validate.PHASE_NODES == TABLE_NODES and validate.MAX_PHASE_MODE == MAX_MODE

@@ -48,11 +48,11 @@ def _dense_data(n=300, K=3, seed=0, wavelet="haar"):
     ms_tex = base[..., None] * col * rng.uniform(0.5, 1.5, size=base.shape)[..., None]
     ss_tex = base[..., None, None] * rng.uniform(0, 1, size=(n, 6, R, R, K, 3))
     to_haar = lambda t: np.moveaxis(haar_cube(np.moveaxis(t.reshape(n, 6, R, R, -1), -1, 1)), 1, -1)
-    factors = factor_phase(0.5, K, 16)
+    factors = factor_phase(0.5, K, 1.3)
     ms = np.moveaxis(transport_coefficients(np.moveaxis(ms_tex, -1, 1), wavelet), 1, -1)
     data = TransportData.from_dense(v, nrm, tri, 1.3, multiple=ms, multiple_basis=wavelet,
                                     single=to_haar(ss_tex.reshape(n, 6, R, R, 3 * K)),
-                                    baseline=haar_cube(base), phase_view=factors.view,
+                                    baseline=haar_cube(base), phase_view=factors.view_side(),
                                     albedo=np.array([0.8, 0.5, 0.3]))
     return data, ms_tex, ss_tex.reshape(n, 6, R, R, 3 * K), base
 
@@ -73,9 +73,9 @@ def test_exact_path_equals_texel_basis_sum(wavelet):
     np.testing.assert_allclose(exact_radiance(data, cube, eye, ("baseline",)), want_bl, rtol=1e-10)
     K = data.K
     prod = np.einsum("vfijkc,fijc->vkc", ss_tex.reshape(len(w), 6, R, R, K, 3), cube)
-    h = factor_phase(0.5, K, 16).view_weights(refract_directions(w, data.normals, 1.3)[0])
+    h = factor_phase(0.5, K, 1.3).view_weights(refract_directions(w, data.normals, 1.3)[0], data.normals)
     np.testing.assert_allclose(exact_radiance(data, cube, eye, ("single",)),
-                               ft[:, None] * np.einsum("vk,vkc->vc", h, prod), rtol=1e-6, atol=1e-12)  # h_k stored as float32
+                               ft[:, None] * np.einsum("vk,vkc->vc", h, prod), rtol=1e-5, atol=1e-12)  # h_k stored as float32
 
 
 @pytest.mark.parametrize("wavelet", ["haar", "cdf53"])
@@ -83,7 +83,7 @@ def test_engine_with_all_terms_equals_exact_path(wavelet):
     """Also with the multiple scattering in the 5/3 basis beside Haar single scattering (two lighting bases)."""
     data, *_ = _dense_data(300, wavelet=wavelet)
     cube = _random_cube(3)
-    eng = RelightEngine(data, light_terms=S)
+    eng = RelightEngine(data, light_terms=S, nonnegative=False)  # random transport: single may go negative
     eng.set_lighting(cube)
     for eye in (np.array([0.0, 5.0, 60.0]), np.array([-40.0, -10.0, 3.0])):
         for comps in (("multiple",), ("single",), ("baseline",), ("specular",),
@@ -456,7 +456,7 @@ def test_engine_on_a_real_bake_matches_the_bake_side_reference_evaluations(small
         return out
 
     dense = rows(ss)
-    want_single = evaluate_single(dense, s["phase_view"], data.normals[sub].astype(np.float64), w_o,
+    want_single = evaluate_single(dense, data.phase_view, data.normals[sub].astype(np.float64), w_o,
                                   float(sm["eta"]), L)
     got_single = eng.shade(eye, ("single",))[sub]
     np.testing.assert_allclose(got_single, want_single, rtol=2e-3, atol=2e-3 * np.abs(want_single).max())

@@ -117,7 +117,7 @@ def test_chunked_single_matches_the_whole_pass(material):
     nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
     thick = rng.uniform(0.1, 20, size=n).astype(np.float32)
     mat = get_material(material)
-    factors = factor_phase(mat.g, 3, 16)
+    factors = factor_phase(mat.g, 3, mat.eta)
     report = {}
     ss, bl = single_transport(vis16, nrm, thick, mat, factors, 4, 16, 32, 8, 7, report=report)
     job = ck.SingleJob(nrm, mat, factors, 4, 16, 32, 8, 7, 32)

@@ -1,7 +1,7 @@
 """Single scattering (K-term separable HG), per-vertex visibility/thickness and the baseline.
 
-The HG multiplet spectrum (2l+1 equal singular values ~ g^l) and the monotone K-term
-error are tested in tests/test_phase.py; here the bake reports that error.
+The factorisation's accuracy on the refraction cone and its monotone K-term error are
+tested in tests/test_phase.py; here the bake reports that error.
 
 References used here are independent of bake/single.py and bake/single_kernels.py:
 closed forms (Hanrahan-Krueger semi-infinite slab, exact depth integrals), numpy
@@ -17,12 +17,12 @@ import pytest
 from translume.bake.cubemap import box_downsample, texel_directions, texel_solid_angles
 from translume.bake.haar import coarse_to_fine_index, haar_cube
 from translume.material import LUMINANCE, Material
-from translume.bake.phase import factor_phase, henyey_greenstein, reconstruction_errors
+from translume.bake.phase import TABLE_NODES, factor_phase, henyey_greenstein
 from translume.bake.profiles import fresnel_transmittance
 from translume.bake.single import (depth_samples, evaluate_baseline, evaluate_single, single_transport,
                                    unpack_visibility, vertex_thickness, vertex_visibility)
 from translume.bake.single_kernels import single_kernel
-from translume.bake.spherical import cube_lookup, refract_directions, top_k_select
+from translume.bake.spherical import refract_directions, top_k_select
 from translume.bake.transport import SparseVectors
 from tests.meshgen import box_mesh
 
@@ -56,7 +56,7 @@ def reference_transport(vis, n, d_m, mat, factors, N):
     up = (cos_i > 0) & vis.reshape(-1)
     wt = snell(d, n, mat.eta)
     cos_t = wt @ n
-    g = factors.light_weights(wt)  # (T, K), bake.phase's numpy lookup
+    g = factors.light_weights(wt, n)  # (T, K), bake.phase's numpy lookup
     sig_s = mat.sigma_sp / (1 - mat.g)
     sig_t = mat.sigma_a_arr + sig_s
     lum = float(LUMINANCE @ sig_t)
@@ -82,10 +82,11 @@ def run_kernel(vis, normals, thick, mat, factors, N, terms=1536, bl_terms=1536, 
     sig_t = mat.sigma_a_arr + sig_s
     xi = (np.arange(1, N + 1) - 0.5) / N
     packed = np.packbits(vis.reshape(len(vis), -1), axis=1)
-    light = np.ascontiguousarray(np.moveaxis(factors.light, 0, -1))
+    light = np.ascontiguousarray(np.asarray(factors.light, float).T)
     cnt, idx, val, bcnt, bidx, bval = single_kernel(
         packed, np.ascontiguousarray(normals, float), np.asarray(thick, float), texel_directions(R),
-        texel_solid_angles(R), light, mat.eta, sig_s, sig_t, float(LUMINANCE @ sig_t),
+        texel_solid_angles(R), light, np.asarray(factors.modes, np.int64), float(factors.inv_step), mat.eta,
+        sig_s, sig_t, float(LUMINANCE @ sig_t),
         xi, terms, bl_terms, 32, table_nodes)
     dense = np.zeros((len(normals), 6144, val.shape[2]))
     bdense = np.zeros((len(normals), 6144))
@@ -180,17 +181,6 @@ def test_fast_visibility_equals_compute_visibility_and_box_filtered_32():
 
 
 # --------------------------------------------------------------------------- kernels
-def test_cube_lookup_matches_phase_lookup():
-    f = factor_phase(0.5, 6, R)
-    table = np.ascontiguousarray(np.moveaxis(f.light, 0, -1))
-    rng = np.random.default_rng(4)
-    d = np.concatenate([random_unit(rng, 300), texel_directions(R).reshape(-1, 3)[::7],
-                        np.eye(3), -np.eye(3), [[1, 1, 0], [0, 1, 1], [1, 1, 1]]])
-    out = np.empty(6)
-    got = np.array([(cube_lookup(table, *x, out), out.copy())[1] for x in d])
-    np.testing.assert_allclose(got, f.light_weights(d), rtol=1e-12, atol=1e-15)
-
-
 def test_top_k_select_matches_sort():
     rng = np.random.default_rng(2)
     for k in (1, 5, 32, 200):
@@ -206,7 +196,7 @@ def test_top_k_select_matches_sort():
 @pytest.mark.parametrize("eta, g, K", [(1.3, 0.5, 6), (1.0, 0.0, 6), (1.5, -0.3, 4)])
 def test_kernel_matches_numpy_reference(eta, g, K):
     mat = Material((1.2, 1.0, 0.8), (0.05, 0.4, 0.1), eta=eta, g=g)
-    factors = factor_phase(g, K, R)
+    factors = factor_phase(g, K, eta)
     rng = np.random.default_rng(5)
     normals = random_unit(rng, 4)
     vis = rng.random((4, 6, R, R)) < 0.8
@@ -228,7 +218,7 @@ def test_kernel_matches_numpy_reference(eta, g, K):
 
 def test_isotropic_k_terms_equal_isotropic_evaluation():
     mat = Material((1.2, 1.0, 0.8), (0.05, 0.4, 0.1), eta=1.3, g=0.0)
-    f6 = factor_phase(0.0, 6, R)
+    f6 = factor_phase(0.0, 6, mat.eta)
     assert f6.terms == 1 and f6.relative_error < 1e-12
     rng = np.random.default_rng(8)
     normals = random_unit(rng, 3)
@@ -237,7 +227,9 @@ def test_isotropic_k_terms_equal_isotropic_evaluation():
     got, _, _, _ = run_kernel(vis, normals, thick, mat, f6, 8)
 
     class Iso:  # p = 1/(4 pi) = g_0 h_0 with g_0 = h_0 = 1/sqrt(4 pi)
-        light = np.full((1, 6, R, R), 1 / math.sqrt(4 * math.pi))
+        light = np.full((1, TABLE_NODES), 1 / math.sqrt(4 * math.pi))
+        modes = np.zeros(1, np.int64)
+        inv_step = 1.0
 
     iso, _, _, _ = run_kernel(vis, normals, thick, mat, Iso, 8)
     np.testing.assert_allclose(got, iso, rtol=1e-12, atol=1e-18)
@@ -245,7 +237,7 @@ def test_isotropic_k_terms_equal_isotropic_evaluation():
     wo = random_unit(rng, 3)
     wo = np.where((np.sum(wo * normals, 1) < 0)[:, None], -wo, wo)
     light = WHITE
-    L = evaluate_single(got, f6.view, normals, wo, mat.eta, light)
+    L = evaluate_single(got, f6, normals, wo, mat.eta, light)
     base = np.einsum("vjc,j->vc", iso, light) / math.sqrt(4 * math.pi)
     ft = fresnel_transmittance(mat.eta, np.sum(wo * normals, 1))
     np.testing.assert_allclose(L, ft[:, None] * base, rtol=1e-10)
@@ -266,12 +258,12 @@ def test_hanrahan_krueger_slab_normal_view(slab):
     thick = vertex_thickness(v, f, p, n, 1e-3, 1e3)
     vis, _ = vertex_visibility(v, f, p, n, 1e-3)
     assert unpack_visibility(vis).sum() == 768  # the top centre sees its whole hemisphere
-    factors = factor_phase(mat.g, 6, R)
+    factors = factor_phase(mat.g, 6, mat.eta)
     want = (1 - math.log(2)) / 2 * mat.sigma_s / mat.sigma_t  # HK: (sigma_s/sigma_t)(1 - ln 2)/2
     for samples, tol in ((8, 0.03), (64, 0.01)):
         ss, bl = single_transport(vis, n, thick, mat, factors, samples, 32, 128, 8, seed=0)
         assert ss.q.shape[1] == 1 and ss.scale.shape == (1, 3) and ss.index.dtype == np.uint16  # colour-factored
-        got = evaluate_single(ss, factors.view, n, n[0], mat.eta, WHITE)[0]
+        got = evaluate_single(ss, factors, n, n[0], mat.eta, WHITE)[0]
         np.testing.assert_allclose(got, want, rtol=tol)
     # baseline under white light: albedo / pi * int cos = albedo
     got_bl = evaluate_baseline(bl, np.array([0.3, 0.5, 0.7]), WHITE)[0]
@@ -314,16 +306,17 @@ def test_tilted_view_g05_matches_brute_force_hg_integral(slab):
     from translume.bake.cubemap import texel_directions as td
     light = haar_cube(np.moveaxis(env(td(32).reshape(-1, 3)).reshape(6, 32, 32, 3), -1, 0)).T  # (6144, 3)
     theta = math.radians(50)
-    # Back-scattering geometry (light and viewer above) is where HG g = 0.5 is small, so the
-    # truncated series converges slowly (K = 6 is off by a factor ~2 here, K = 25 by ~15%);
-    # K = 64 (degrees <= 7) converges to the full integral up to the 16x16 tabulation.
-    factors = factor_phase(mat.g, 64, R)
+    # Back-scattering geometry (light and viewer above) is where HG g = 0.5 is small; the
+    # sphere's spherical harmonics converged slowly there (K = 6 off by a factor ~2, K = 25
+    # by ~15%, K = 64 needed). The factorisation on the refraction cone holds at the
+    # default K = 9.
+    factors = factor_phase(mat.g, 9, mat.eta)
     ss, _ = single_transport(vis, n, thick, mat, factors, 64, 1536, 1, 8, seed=0)
     res = {}
     for side in (1.0, -1.0):  # viewer on the far side of the lobe (forward scattering), then near
         w_o = np.array([side * math.sin(theta), math.cos(theta), 0.0])
         want = _brute_force_hg(w_o, n[0], mat, env)
-        got = evaluate_single(ss, factors.view, n, w_o, mat.eta, light)[0]
+        got = evaluate_single(ss, factors, n, w_o, mat.eta, light)[0]
         np.testing.assert_allclose(got, want, rtol=0.05)
         res[side] = want
     # the two views differ far more than the tolerance: a mirrored w_o' would fail above
@@ -362,9 +355,11 @@ def test_pipeline_single_entry_layout(baked):
     assert a["ss_scale"].shape == (V, 3 * K) and a["ss_scale"].dtype == np.float32
     assert np.all(np.diff(a["ss_offsets"]) <= 32)
     assert a["bl_q"].ndim == 1 and a["bl_scale"].shape == (V,) and a["bl_offsets"].shape == (V + 1,)
-    assert a["phase_light"].shape == a["phase_view"].shape == (K, 6, 16, 16)
-    f = factor_phase(mat.g, K, R)
+    assert a["phase_light"].shape == a["phase_view"].shape == (K, TABLE_NODES)
+    f = factor_phase(mat.g, K, mat.eta)
     np.testing.assert_allclose(a["phase_view"], f.view, rtol=1e-6, atol=1e-7)
+    np.testing.assert_array_equal(a["phase_modes"], f.modes)
+    assert m["phase_rho_max"] == pytest.approx(1 / 1.3)
     assert m["phase_error"] == pytest.approx(f.relative_error)
     assert m["g"] == 0.5 and m["eta"] == 1.3 and m["single_samples"] == 8 and m["single_terms"] == 32
     np.testing.assert_allclose(m["albedo"], total_reflectance(profile_params(mat)), rtol=1e-12)
@@ -453,7 +448,7 @@ def test_phase_error_in_bake_meta_falls_with_k(baked):
         assert r.stages["integration"]["reused"] is True and r.stages["vertex-visibility"]["reused"] is True
         assert r.single.meta["phase_terms"] == k
         errs.append(r.single.meta["phase_error"])
-    np.testing.assert_allclose(errs, reconstruction_errors(0.5, 16, R)[[0, 3, 15]], rtol=1e-9)
+    np.testing.assert_allclose(errs, [factor_phase(0.5, k, mat.eta).relative_error for k in (1, 4, 16)], rtol=1e-9)
     assert errs[0] > errs[1] > res.single.meta["phase_error"] > errs[2]  # the default K = 9 in between
 
 
@@ -482,7 +477,7 @@ def test_kernel_depth_sum_converges_to_the_exact_depth_integral():
     n = np.array([[0.0, 1.0, 0.0]])
     d_m = 1.5  # mm: sigma_t d ~ 1.2 - 1.8, far from semi-infinite
     vis = (texel_directions(R) @ n[0] > 0)[None]
-    factors = factor_phase(0.0, 1, R)
+    factors = factor_phase(0.0, 1, mat.eta)
     mu = texel_directions(R)[vis[0]] @ n[0]
     dw = texel_solid_angles(R)[vis[0]]
     sig_s = mat.sigma_sp / (1 - mat.g)
@@ -492,7 +487,7 @@ def test_kernel_depth_sum_converges_to_the_exact_depth_integral():
     errs = []
     for N in (1, 2, 4, 8, 16, 64, 256):
         dense, _, _, _ = run_kernel(vis, n, np.array([d_m]), mat, factors, N, table_nodes=0)
-        got = evaluate_single(dense, factors.view, n, n[0], mat.eta, WHITE)[0]
+        got = evaluate_single(dense, factors, n, n[0], mat.eta, WHITE)[0]
         errs.append(np.abs(got / want - 1).max())
     assert all(e2 <= e1 * 1.0001 for e1, e2 in zip(errs, errs[1:])), errs
     assert errs[-1] < 1e-3 and errs[-1] < errs[0] / 20, errs
@@ -514,7 +509,7 @@ def test_colour_fit_falls_back_to_rgb_codes_when_the_colour_varies(monkeypatch):
     white = np.ones(6144)
     for mat, factored in ((Material((1.0, 1.0, 1.0), (0.01, 0.01, 0.01), 1.3, 0.0), True),
                           (Material((0.05, 2.0, 40.0), (0.001, 0.5, 5.0), 1.0, 0.0), False)):
-        f = factor_phase(mat.g, 1, 16)
+        f = factor_phase(mat.g, 1, mat.eta)
         report = {}
         ss, _ = single.single_transport(vis, n, thick, mat, f, 8, 32, 32, 8, seed=None, report=report)
         assert report["colour_factored"] is factored and ss.factored is factored
@@ -524,6 +519,6 @@ def test_colour_fit_falls_back_to_rgb_codes_when_the_colour_varies(monkeypatch):
             rgb, _ = single.single_transport(vis, n, thick, mat, f, 8, 32, 32, 8, seed=None)
             monkeypatch.undo()
             assert not rgb.factored and rgb.q.shape[1] == 3
-            got = single.evaluate_single(ss, f.view, n, n, mat.eta, white)
-            want = single.evaluate_single(rgb, f.view, n, n, mat.eta, white)
+            got = single.evaluate_single(ss, f, n, n, mat.eta, white)
+            want = single.evaluate_single(rgb, f, n, n, mat.eta, white)
             np.testing.assert_allclose(got, want, atol=0.02 * np.abs(want).max())

@@ -67,16 +67,21 @@ def test_bilinear_lookup_of_a_linear_function_is_exact():
         for c in range(k):
             table[f, :, :, c] = coef[c, 0] + coef[c, 1] * col + coef[c, 2] * row + 10.0 * f
     rng = np.random.default_rng(2)
-    out = np.empty(k)
+
+    def lookup(d):  # the taps' weights (1 - fy)(1 - fx), (1 - fy) fx, fy (1 - fx), fy fx
+        face, u, v, _ = sp.face_uv(*d)
+        r0, c0, r1, c1, fx, fy = sp.bilinear_taps(float(r), u, v, 1.0, 0.5)
+        return ((1 - fy) * ((1 - fx) * table[face, r0, c0] + fx * table[face, r0, c1])
+                + fy * ((1 - fx) * table[face, r1, c0] + fx * table[face, r1, c1]))
+
     for d in random_unit(rng, 400):
         face, u, v, _ = sp.face_uv(*d)
         x = np.clip((u + 1) * 0.5 * r - 0.5, 0, r - 1)  # continuous column, clamped to the border centres
         y = np.clip((v + 1) * 0.5 * r - 0.5, 0, r - 1)
-        sp.cube_lookup(table, *d, out)
-        np.testing.assert_allclose(out, coef[:, 0] + coef[:, 1] * x + coef[:, 2] * y + 10.0 * face, atol=1e-12)
+        np.testing.assert_allclose(lookup(d), coef[:, 0] + coef[:, 1] * x + coef[:, 2] * y + 10.0 * face,
+                                   atol=1e-12)
     for f, i, j in [(0, 0, 0), (3, 7, 2), (5, 4, 7)]:  # texel centres give the texel
-        sp.cube_lookup(table, *texel_directions(r)[f, i, j], out)
-        np.testing.assert_allclose(out, table[f, i, j], atol=1e-12)
+        np.testing.assert_allclose(lookup(texel_directions(r)[f, i, j]), table[f, i, j], atol=1e-12)
 
 
 def test_bilinear_taps_stay_inside_the_face():

@@ -118,7 +118,7 @@ class RelightEngine:
         self._shade_sums = np.zeros((SHADE_CHUNKS, 7))  # per-chunk single-scattering sums of the shade kernel
         self._no_area = np.zeros(0)
         self._single_buf = None                      # (V, 3) the clamped single term of a shade
-        self._view_last = None                       # (6, R, R, K) channel-last phase_view
+        self._view_last = None                       # phase_view's tables for the shade kernel
         self._spec_last = None                       # (spec table, its (6, R, R, 3) copy)
 
     def compute_only(self, components) -> None:
@@ -369,10 +369,14 @@ class RelightEngine:
         ms = self.products.get("multiple", self._empty)
         ss = self.products.get("single", self._empty)
         bl = self.products.get("baseline", self._empty)
-        if self._view_last is None:
-            pv = d.phase_view if d.phase_view is not None else np.zeros((0, 6, 1, 1), np.float32)
-            self._view_last = np.ascontiguousarray(np.moveaxis(pv, 0, -1), np.float32)
-        view = self._view_last if flags[1] else self._view_last[..., :0]
+        if self._view_last is None:  # (M, K) channel-last radial tables, modes, inverse spacing
+            pv = d.phase_view
+            self._view_last = ((np.zeros((2, 0), np.float32), np.zeros(0, np.int64), np.float32(1.0)) if pv is None
+                               else (np.ascontiguousarray(np.asarray(pv.table, np.float32).T),
+                                     np.ascontiguousarray(pv.modes, np.int64), np.float32(pv.inv_step)))
+        view, modes, vstep = self._view_last
+        if not flags[1]:
+            view, modes = view[:, :0], modes[:0]
         albedo = d.albedo if d.albedo is not None else np.ones(3)
         if flags[2]:
             table = self._specular_table()
@@ -389,7 +393,7 @@ class RelightEngine:
                 self._single_buf = np.empty((len(d.vertices), 3), np.float32)
         sout, area = (self._single_buf, self._vertex_areas()) if split else (self._no_single, self._no_area)
         _shade_kernel(d.vertices, d.normals, np.asarray(eye, np.float32).reshape(3), np.float32(d.eta), ms, ss,
-                      view, bl, np.asarray(albedo, np.float32), spec, np.ascontiguousarray(self._spec_rot, np.float32),
+                      view, modes, vstep, bl, np.asarray(albedo, np.float32), spec, np.ascontiguousarray(self._spec_rot, np.float32),
                       flags, self._fresnel, self._msview, np.float32(d.g), ka, kw, out, sout, area, self._shade_sums)
         self.stats["single_projected"] = 0
         if split:  # the clamped single term, scaled to keep its signed surface integral (app.positivity)

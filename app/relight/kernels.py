@@ -8,7 +8,7 @@
   updates) computes one group's per-vertex products ``<T[v, :, j], L>`` over the kept
   lighting coefficients, blocks in parallel.
 * **view change**: :func:`_shade_kernel` combines the products per vertex for an eye
-  point (Fresnel, refracted view lookup of the phase table, glossy specular), with
+  point (Fresnel, the phase tables at the refracted view direction, glossy specular), with
   the float32 cube-map lookups of :mod:`translume.bake.spherical` (``face_uv``,
   ``bilinear_taps``) and :func:`_tap_last`.
 
@@ -27,7 +27,7 @@ from numba import njit, prange
 
 import translume.bake  # noqa: F401  (before the kernels: numba's cache folder, bake.kernel_cache_dir)
 from translume.bake.profiles import fresnel_reflectance_scalar
-from translume.bake.spherical import bilinear_taps, face_uv, refract, refracted_cos
+from translume.bake.spherical import bilinear_taps, cone_taps, cone_weight, face_uv, refract, refracted_cos, tangent_frame
 
 #: Work units of the blocked kernel's parallel loop (each reuses its scratch over its blocks).
 CHUNKS = 64
@@ -320,14 +320,16 @@ def _tap_last(table, face, r0, c0, r1, c1, fx, fy, k):
 
 
 @njit(cache=True, parallel=True, error_model="numpy", boundscheck=False, fastmath=True)
-def _shade_kernel(pos, nrm, eye, eta, ms, ss, view, bl, albedo, spec, spec_rot, flags, fresnel, msview,
-                  g, key_a, key_w, out, sout, area, sums):
+def _shade_kernel(pos, nrm, eye, eta, ms, ss, view, modes, vstep, bl, albedo, spec, spec_rot, flags, fresnel,
+                  msview, g, key_a, key_w, out, sout, area, sums):
     """Per-vertex view-dependent combination (the package docstring's formulas), all float32.
 
     pos, nrm (V, 3), eye (3,), albedo (3,), spec_rot (3, 3), fresnel: float32 arrays;
-    eta float32.  flags: [multiple, single, specular, baseline] as 0/1; view
-    (6, R, R, K) and spec (6, R, R, 3) float32 channel-last (one texel's values share
-    a cache line); spec_rot maps a world direction into the frame spec was filtered
+    eta float32.  flags: [multiple, single, specular, baseline] as 0/1; view (M, K)
+    float32 the radial tables of h_k channel-last, modes (K,) their azimuthal orders and
+    vstep (float32) the tables' inverse spacing in rho (:class:`bake.phase.PhaseView`, read
+    in the vertex's :func:`bake.spherical.tangent_frame`); spec (6, R, R, 3) float32
+    channel-last (one texel's values share a cache line); spec_rot maps a world direction into the frame spec was filtered
     in; fresnel (N + 1,) F_r(eta, c) at c = m / N (linear interpolation, see
     :func:`translume.app.relight.view.fresnel_table`); empty: the exact formula per vertex
     (float64, cast).
@@ -348,8 +350,8 @@ def _shade_kernel(pos, nrm, eye, eta, ms, ss, view, bl, albedo, spec, spec_rot, 
     nv = pos.shape[0]
     nm = msview.shape[0] - 1
     nmf = np.float32(nm)
-    K = view.shape[3]
-    rvf = np.float32(view.shape[1])  # face sizes in the kernel's float32 (bake.spherical.bilinear_taps)
+    K = view.shape[1]
+    nodes = view.shape[0]
     rsf = np.float32(spec.shape[1])
     inv_pi = np.float32(1.0 / math.pi)
     inv_eta = _F1 / eta
@@ -407,19 +409,21 @@ def _shade_kernel(pos, nrm, eye, eta, ms, ss, view, bl, albedo, spec, spec_rot, 
                     r2 += s * ms[i, 2] * msview[0, 2]
             if f_sin and ft > _F0:
                 # refracted view direction (toward the viewer, inside): cos_t n + (w_o - c n) / eta
-                cn = refracted_cos(c, inv_eta, _F1)
-                ox, oy, oz = refract(wx, wy, wz, nx, ny, nz, c, cn, inv_eta)
-                face, u, v, _ = face_uv(ox, oy, oz)
-                p0, q0, p1, q1, fx, fy = bilinear_taps(rvf, u, v, _F1, _FH)
+                # its tangential part is (w_o - c n) / eta, in the frame the bake used
+                tx, ty, tz, bx, by, bz = tangent_frame(nx, ny, nz, _F1)
+                j0, t0, cp, sp = cone_taps((tx * wx + ty * wy + tz * wz) * inv_eta,
+                                           (bx * wx + by * wy + bz * wz) * inv_eta, vstep, nodes, _F1)
                 s0 = _F0
                 s1 = _F0
                 s2 = _F0
                 for k in range(K):
-                    h = _tap_last(view, face, p0, q0, p1, q1, fx, fy, k)
+                    h = cone_weight(view, modes, k, j0, t0, cp, sp, _F1)
                     s0 += h * ss[i, 3 * k]
                     s1 += h * ss[i, 3 * k + 1]
                     s2 += h * ss[i, 3 * k + 2]
                 if nkey > 0:
+                    cn = refracted_cos(c, inv_eta, _F1)
+                    ox, oy, oz = refract(wx, wy, wz, nx, ny, nz, c, cn, inv_eta)
                     io = _F1 / np.sqrt(ox * ox + oy * oy + oz * oz)
                     for k in range(nkey):
                         ka0, ka1, ka2 = key_a[i, k, 0], key_a[i, k, 1], key_a[i, k, 2]

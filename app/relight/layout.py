@@ -32,6 +32,7 @@ import numpy as np
 from translume.app.relight.compact import Compact, build_compact
 from translume.app.relight.kernels import _block_counts, _energy_kernel, _fill_blocks
 from translume.bake.haar import coarse_to_fine_index
+from translume.bake.phase import PhaseView
 from translume.bake.wavelet import WAVELETS
 from translume.errors import TranslumeError
 
@@ -263,7 +264,7 @@ class TransportData:
     vertices (V, 3) float32 mesh units, normals (V, 3) float32 unit,
     triangles (F, 3) int32; eta relative index; material dict (or None);
     K single-scattering terms (0 without single); albedo (3,) (baseline);
-    phase_view (K, 6, R, R) float32 h_k table; groups by name.
+    phase_view the bake's :class:`bake.phase.PhaseView` (h_k); groups by name.
     dense: for :meth:`from_dense` data the float64 dense arrays (exact path).
     """
 
@@ -274,7 +275,7 @@ class TransportData:
     material: dict | None
     groups: dict[str, Group]
     K: int = 0
-    phase_view: np.ndarray | None = None
+    phase_view: PhaseView | None = None
     albedo: np.ndarray | None = None
     dense: dict[str, np.ndarray] | None = None
     name: str = ""
@@ -335,15 +336,15 @@ class TransportData:
         if single is not None:
             dense["single"] = np.asarray(single, np.float64)
             K = dense["single"].shape[2] // 3
-            if phase_view is None or len(phase_view) != K:
-                raise TransportError("single scattering needs phase_view with K tables")
+            if phase_view is None or phase_view.terms != K:
+                raise TransportError("single scattering needs a phase_view of K terms")
             groups["single"] = _dense_group("single", dense["single"], 3 * K)
         if baseline is not None:
             dense["baseline"] = np.asarray(baseline, np.float64)
             groups["baseline"] = _dense_group("baseline", dense["baseline"], 3)
         return cls(np.asarray(vertices, np.float32), _unit(normals), np.asarray(triangles, np.int32),
                    float(eta), material, groups, K,
-                   None if phase_view is None else np.asarray(phase_view, np.float32),
+                   phase_view,
                    None if albedo is None else np.asarray(albedo, np.float64).reshape(3), dense)
 
 

@@ -12,6 +12,7 @@ import numpy as np
 
 from translume.app.relight.layout import SIZE, TransportData, TransportError, _group, _unit
 from translume.app.relight.view import multiple_view_table
+from translume.bake.phase import PhaseView
 
 
 def load_transport(result) -> TransportData:
@@ -47,7 +48,8 @@ def load_transport(result) -> TransportData:
         size = int(sm.get("size", m.get("size", SIZE)))
         if "ss_offsets" in s:
             K = int(sm.get("phase_terms", s["ss_scale"].shape[1] // 3))
-            view = np.asarray(s["phase_view"], np.float32)
+            view = PhaseView(np.asarray(s["phase_view"], np.float32), np.asarray(s["phase_modes"], np.int32),
+                             float(sm["phase_rho_max"]))
             groups["single"] = _group("single", s["ss_offsets"], s["ss_index"], s["ss_q"], s["ss_scale"],
                                       size, 3 * K)
         if "bl_offsets" in s:
@@ -62,8 +64,8 @@ def load_transport(result) -> TransportData:
         if len(g.offsets) != nv + 1:
             raise TransportError(f"the {name} transport has {len(g.offsets) - 1} vertices, the mesh {nv} "
                                  "(entries from different bakes); rebake with --force")
-    if view is not None and view.shape[0] != K:
-        raise TransportError(f"phase_view has {view.shape[0]} terms, the single transport {K}")
+    if view is not None and view.terms != K:
+        raise TransportError(f"phase_view has {view.terms} terms, the single transport {K}")
     if extra and (extra["vis16"].shape != (nv, 192) or extra["thickness"].shape != (nv,)
                   or not np.all(np.isfinite(extra["thickness"]))):
         raise TransportError("the single entry's vis16/thickness do not match the mesh; rebake with --force")

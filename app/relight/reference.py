@@ -19,6 +19,7 @@ import numpy as np
 from translume.app.lighting import lighting_vector, prefiltered_cube
 from translume.app.relight.layout import TransportData, TransportError, _check_components
 from translume.app.relight.view import SPECULAR_EXPONENT, SPECULAR_RESOLUTION
+from translume.bake.cubemap import cube_table_lookup
 from translume.bake.spherical import refract_directions
 from translume.bake.profiles import fresnel_reflectance
 
@@ -41,12 +42,6 @@ def _exact_products(data: TransportData, name: str, cube: np.ndarray) -> np.ndar
     nv = len(g.offsets) - 1
     return np.stack([np.bincount(rows, vals[:, j] * L[g.index, j % 3], minlength=nv)
                      for j in range(vals.shape[1])], 1)
-
-
-def _lookup(table: np.ndarray, dirs: np.ndarray) -> np.ndarray:
-    from translume.bake.phase import cube_table_lookup
-
-    return cube_table_lookup(np.asarray(table, np.float64), dirs)
 
 
 def exact_radiance(data: TransportData, cube: np.ndarray, eye, components=("multiple", "single", "specular")
@@ -72,7 +67,7 @@ def exact_radiance(data: TransportData, cube: np.ndarray, eye, components=("mult
         out += ft[:, None] / np.pi * k * _exact_products(data, "multiple", cube64)
     if "single" in comps:
         prod = _exact_products(data, "single", cube64).reshape(len(p), data.K, 3)
-        h = _lookup(data.phase_view, refract_directions(w, n, data.eta)[0])  # (V, K)
+        h = data.phase_view.view_weights(refract_directions(w, n, data.eta)[0], n)  # (V, K)
         out += ft[:, None] * np.einsum("vk,vkc->vc", h, prod)
     if "baseline" in comps:
         albedo = data.albedo if data.albedo is not None else np.ones(3)
@@ -80,7 +75,7 @@ def exact_radiance(data: TransportData, cube: np.ndarray, eye, components=("mult
     if "specular" in comps:
         pre = prefiltered_cube(np.asarray(cube, np.float64), SPECULAR_EXPONENT, resolution=SPECULAR_RESOLUTION)
         r = 2.0 * c[:, None] * n - w
-        out += fr[:, None] * _lookup(np.moveaxis(pre, -1, 0), r)
+        out += fr[:, None] * cube_table_lookup(np.moveaxis(pre, -1, 0), r)
     return out
 
 
