@@ -24,8 +24,8 @@ FINGERPRINT = Path(__file__).parent / "data" / "products-teapot-small.npz"
 # transport_key, single_key of teapot-small (unit 1 mm) at the default BakeParams but the paper's
 # dipole (the keys and products were pinned before thin-dipole became the default)
 PINNED = {
-    "marble": ("c2700fa38bc72548a34c2c50374b535ed407276d", "34e3fdc0bb4e1c54a793fb47308f855f62ffbd71"),
-    "paper-teapot": ("313a97234fc43e6e8babfb6809bb92b57fff54fd", "241d11dcdb39b787dedaeed99dda24e40b51c06e"),
+    "marble": ("246435e256145846b515be6f06531a0f57e36c6f", "0e96a99f89b7c16b789b35b2b81fd26c8da909a2"),
+    "paper-teapot": ("9097b64b73f6172cee2832de0e372661e69ed615", "299abab9435406c7718c771cee1399d05179f272"),
 }
 
 

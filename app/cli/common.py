@@ -136,7 +136,8 @@ def bake_parent() -> argparse.ArgumentParser:
     g.add_argument("--no-single", action="store_true", default=not d("single"),
                    help="skip single scattering and the no-scattering baseline")
     g.add_argument("--phase-terms", type=int, default=d("phase_terms"),
-                   help="K, separable phase-function terms (9: complete degrees 0-2; 6 splits a group)")
+                   help="K, separable phase-function terms (factorised on the cone of refracted directions; "
+                   "a (cos, sin) pair is never split, so K may come out one lower)")
     g.add_argument("--single-samples", type=int, default=d("single_samples"),
                    help="N, depth samples per vertex for single scattering")
     g.add_argument("--single-terms", type=int, default=d("single_terms"),
