@@ -242,7 +242,7 @@ def edge_key_visibility(scene, vertices, normals, vis, dirs, taps, tapw, offset:
 
 @njit(cache=True, parallel=True, error_model="numpy")
 def key_light_terms(nrm, vis, thickness, dirs, dw, excess, taps, tapw, kvis, eta, sigma_s, sigma_t,
-                    base_out, key_a, key_w):
+                    base_out, key_a):
     """Per-vertex exact key-light terms (module docstring).
 
     nrm (V, 3); vis (V, 192) uint8 packed 6x16x16 bits (np.packbits, big-endian);
@@ -250,8 +250,9 @@ def key_light_terms(nrm, vis, thickness, dirs, dw, excess, taps, tapw, kvis, eta
     indices and bilinear weights; kvis (V, M) traced visibility, used instead of the
     bits and taps when it has V rows ((0, M): the table); sigma_s, sigma_t (3,) mm^-1.  Adds the baseline
     products into ``base_out`` (V, 3) when it has V rows; writes every entry of ``key_a``
-    (V, M, 3) and ``key_w`` (V, M, 3) (refracted light directions, zero where a light
-    does not reach the vertex) when they have V rows.
+    (V, M, 3) (zero where a light does not reach the vertex) when it has V rows.  The
+    refracted light directions are not stored: the shade recomputes them from ``dirs`` and
+    the normal (12 bytes per vertex and light fewer to write here and to read per view).
     """
     nv = nrm.shape[0]
     m = dirs.shape[0]
@@ -267,7 +268,6 @@ def key_light_terms(nrm, vis, thickness, dirs, dw, excess, taps, tapw, kvis, eta
             if do_single:  # every entry is written (the caller's arrays may be uninitialised)
                 for ch in range(3):
                     key_a[i, k, ch] = 0.0
-                    key_w[i, k, ch] = 0.0
             if c <= 0.0:
                 continue
             v = kvis[i, k] if traced else _table_visibility(vis, i, taps, tapw, k)
@@ -280,10 +280,6 @@ def key_light_terms(nrm, vis, thickness, dirs, dw, excess, taps, tapw, kvis, eta
             if do_single:
                 cc = min(c, 1.0)
                 ct = refracted_cos(cc, inv_eta, 1.0)
-                tx, ty, tz = refract(wx, wy, wz, nx, ny, nz, cc, ct, inv_eta)
-                key_w[i, k, 0] = tx  # unit to the normal's float32 rounding (|n| = 1 +- 1e-7)
-                key_w[i, k, 1] = ty
-                key_w[i, k, 2] = tz
                 d = thickness[i]
                 s = v * (1.0 - fresnel_reflectance_cos(eta, cc, ct)) * dw[k] * d  # F_t from the same cos_t
                 path = d * (1.0 + 1.0 / max(ct, 1e-6))
@@ -293,8 +289,9 @@ def key_light_terms(nrm, vis, thickness, dirs, dw, excess, taps, tapw, kvis, eta
 
 
 @njit(cache=True, parallel=True, error_model="numpy", fastmath=True)
-def key_single_shade(pos, nrm, eye, eta, g, key_a, key_w, out):
-    """Add the key lights' single scattering toward ``eye`` to ``out`` (V, 3) float32.
+def key_single_shade(pos, nrm, eye, eta, g, key_a, dirs, out):
+    """Add the key lights' single scattering toward ``eye`` to ``out`` (V, 3) float32;
+    ``key_a`` of :func:`key_light_terms`, ``dirs`` (M, 3) the key lights' directions.
 
     The float64 reference of the key-light sum that the engine's shade kernel evaluates
     in float32 (module docstring); the engine does not call it."""
@@ -328,7 +325,10 @@ def key_single_shade(pos, nrm, eye, eta, g, key_a, key_w, out):
         for k in range(m):
             if key_a[i, k, 0] == 0.0 and key_a[i, k, 1] == 0.0 and key_a[i, k, 2] == 0.0:
                 continue
-            mu = -(key_w[i, k, 0] * ox + key_w[i, k, 1] * oy + key_w[i, k, 2] * oz) / ln
+            dx, dy, dz = dirs[k, 0], dirs[k, 1], dirs[k, 2]
+            ci = min(nx * dx + ny * dy + nz * dz, 1.0)  # > 0 where key_a is not zero
+            tx, ty, tz = refract(dx, dy, dz, nx, ny, nz, ci, refracted_cos(ci, inv_eta, 1.0), inv_eta)
+            mu = -(tx * ox + ty * oy + tz * oz) / ln
             x = 1.0 + g2 - 2.0 * g * mu
             p = norm / (x * math.sqrt(x))  # x^1.5 (pow was most of this kernel's time)
             s0 += p * key_a[i, k, 0]

@@ -88,9 +88,8 @@ def _check_key_light_terms(n, vis, thick, dirs, dw, excess, eta, s_s, s_t, taps,
     nv = len(n)
     base = np.zeros((nv, 3), np.float32)
     ka = np.zeros((nv, 3, 3), np.float32)
-    kw = np.zeros((nv, 3, 3), np.float32)
     key_light_terms(n.astype(np.float32), vis, thick, dirs, dw, excess, taps, tapw, kvis, eta, s_s, s_t,
-                    base, ka, kw)
+                    base, ka)
     cos = n @ dirs.T
     lit = cos > 0
     want_base = np.einsum("vm,mc->vc", np.where(lit, v * cos, 0.0) * dw, excess)
@@ -104,8 +103,6 @@ def _check_key_light_terms(n, vis, thick, dirs, dw, excess, eta, s_s, s_t, taps,
             * excess[m]
         want = np.where(lit[:, m, None], want, 0.0)
         np.testing.assert_allclose(ka[:, m], want, rtol=2e-5, atol=1e-6)
-        seen = lit[:, m] & (v[:, m] > 0)  # directions are written where the key light arrives
-        np.testing.assert_allclose(kw[seen, m], wi[seen], atol=1e-5)
 
 
 def test_projection_keeps_the_mean_and_removes_negatives():
@@ -257,10 +254,11 @@ def test_traced_key_visibility_gives_the_sun_shadows_of_the_exact_reference(pape
 
 
 def test_shaded_single_scattering_is_projected_to_non_negative_keeping_its_mean(paper_bake):
-    """The sun in front (park at 0 degrees): the smooth remainder read through the 32-term
-    cut and the K-term phase table shades a few vertices' single scattering below zero; the
-    engine sets them to zero and scales the rest by one factor per channel, so the
-    surface integral of the single scattering toward the eye is unchanged."""
+    """park at 270 degrees: the remainder (the sun's halo and the sky) read through the
+    32-term cut shades some vertices' single scattering below zero (14 here; under park at 0
+    only one since the phase function is factorised on the refraction cone); the engine sets
+    them to zero and scales the rest by one factor per channel, so the surface integral of
+    the single scattering toward the eye is unchanged."""
     from translume.app.lighting import LightingSource
     from translume.app.positivity import vertex_areas
     from translume.app.relight import RelightEngine, load_transport
@@ -274,7 +272,7 @@ def test_shaded_single_scattering_is_projected_to_non_negative_keeping_its_mean(
     got = {}
     for proj in (False, True):
         eng = RelightEngine(data, nonnegative=proj)
-        eng.set_environment(src, 0.0)
+        eng.set_environment(src, 270.0)
         got[proj] = eng.shade(eye, ("single",)).astype(np.float64)
     area = vertex_areas(data.vertices, data.triangles)
     plain, projected = got[False], got[True]

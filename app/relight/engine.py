@@ -84,7 +84,7 @@ class RelightEngine:
         #: evaluate it exactly (app.keylight); needs data.has_key_lights
         self.key_lights = bool(key_lights)
         self._keys = None
-        self._key_buf = None                         # (key_a, key_w) buffers, reused (_key_terms)
+        self._key_buf = None                         # the key_a buffer, reused (_key_terms)
         #: project the multiple-scattering and baseline products to non-negative values,
         #: keeping each channel's surface mean (app.positivity), and the shaded single
         #: scattering the same way at each view change (it is view dependent)
@@ -114,6 +114,7 @@ class RelightEngine:
         self._empty = np.zeros((1, 3), np.float32)
         self._no_spec = np.zeros((6, 1, 1, 3), np.float32)
         self._no_keys = np.zeros((0, 1, 3), np.float32)
+        self._no_dirs = np.zeros((1, 3), np.float32)
         self._no_single = np.zeros((0, 3), np.float32)
         self._shade_sums = np.zeros((SHADE_CHUNKS, 7))  # per-chunk single-scattering sums of the shade kernel
         self._no_area = np.zeros(0)
@@ -311,9 +312,9 @@ class RelightEngine:
         rows = nv if "single" in keyed else 0
         # key_light_terms writes every entry; the buffers (V, M, 3) are kept from one lighting
         # change to the next instead of allocated per change
-        if self._key_buf is None or self._key_buf[0].shape != (rows, m, 3):
-            self._key_buf = (np.empty((rows, m, 3), np.float32), np.empty((rows, m, 3), np.float32))
-        ka, kwo = self._key_buf
+        if self._key_buf is None or self._key_buf.shape != (rows, m, 3):
+            self._key_buf = np.empty((rows, m, 3), np.float32)
+        ka = self._key_buf
         rays = 0
         if self.key_visibility != "table":
             if self._scene is None:
@@ -330,9 +331,9 @@ class RelightEngine:
             kvis = np.zeros((0, m))
         self.stats["key_rays"] = rays
         key_light_terms(d.normals, d.vis16, d.thickness, kd, kw, kl, taps, tapw, kvis, float(d.eta), d.sigma_s,
-                        d.sigma_t, base, ka, kwo)
+                        d.sigma_t, base, ka)
         if rows:
-            self._keys = (ka, kwo)
+            self._keys = (ka, np.ascontiguousarray(kd, np.float32))
         self.stats["key_lights"] = m
 
     def _vertex_areas(self) -> np.ndarray:
@@ -386,7 +387,7 @@ class RelightEngine:
         else:
             spec = self._no_spec
         out = np.empty((len(d.vertices), 3), np.float32)
-        ka, kw = self._keys if (flags[1] and self._keys is not None) else (self._no_keys, self._no_keys)
+        ka, kw = self._keys if (flags[1] and self._keys is not None) else (self._no_keys, self._no_dirs)
         split = bool(flags[1]) and self.nonnegative and "single" in self.products
         if split:  # the kernel adds the clamped single term and sums it (signed and clamped) per chunk
             if self._single_buf is None or len(self._single_buf) != len(d.vertices):

@@ -321,7 +321,7 @@ def _tap_last(table, face, r0, c0, r1, c1, fx, fy, k):
 
 @njit(cache=True, parallel=True, error_model="numpy", boundscheck=False, fastmath=True)
 def _shade_kernel(pos, nrm, eye, eta, ms, ss, view, modes, vstep, bl, albedo, spec, spec_rot, flags, fresnel,
-                  msview, g, key_a, key_w, out, sout, area, sums):
+                  msview, g, key_a, key_dirs, out, sout, area, sums):
     """Per-vertex view-dependent combination (the package docstring's formulas), all float32.
 
     pos, nrm (V, 3), eye (3,), albedo (3,), spec_rot (3, 3), fresnel: float32 arrays;
@@ -335,8 +335,9 @@ def _shade_kernel(pos, nrm, eye, eta, ms, ss, view, modes, vstep, bl, albedo, sp
     (float64, cast).
     msview (M + 1, 3) per-channel factor of the multiple term at c = m / M (linear
     interpolation; :func:`translume.app.relight.view.multiple_view_table`), one row of ones for none.
-    g float32 phase asymmetry; key_a, key_w (V, J, 3) float32 the key lights' single-scattering
-    light side (:func:`translume.app.keylight.key_light_terms`), shaded here with the exact
+    g float32 phase asymmetry; key_a (V, J, 3) float32 the key lights' single-scattering
+    light side (:func:`translume.app.keylight.key_light_terms`) and key_dirs (J, 3) float32
+    their directions (refracted here at each vertex), shaded here with the exact
     Henyey-Greenstein phase function along the refracted view direction (the float32 twin
     of :func:`translume.app.keylight.key_single_shade`); (0, J, 3) for none.
     sout (V, 3), area (V,) float64: when sout has V rows, the single-scattering term
@@ -429,7 +430,10 @@ def _shade_kernel(pos, nrm, eye, eta, ms, ss, view, modes, vstep, bl, albedo, sp
                         ka0, ka1, ka2 = key_a[i, k, 0], key_a[i, k, 1], key_a[i, k, 2]
                         if ka0 == _F0 and ka1 == _F0 and ka2 == _F0:
                             continue
-                        mu = -(key_w[i, k, 0] * ox + key_w[i, k, 1] * oy + key_w[i, k, 2] * oz) * io
+                        dx, dy, dz = key_dirs[k, 0], key_dirs[k, 1], key_dirs[k, 2]
+                        ci = min(nx * dx + ny * dy + nz * dz, _F1)  # > 0 where key_a is not zero
+                        kx, ky, kz = refract(dx, dy, dz, nx, ny, nz, ci, refracted_cos(ci, inv_eta, _F1), inv_eta)
+                        mu = -(kx * ox + ky * oy + kz * oz) * io
                         x = max(hg1 - hg2 * mu, np.float32(1e-12))
                         p = hgn / (x * np.sqrt(x))
                         s0 += p * ka0
