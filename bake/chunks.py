@@ -401,9 +401,8 @@ def _single_parts(job: SingleJob, vis16: np.ndarray, thickness: np.ndarray, lo: 
     r = SINGLE_RESOLUTION
     m = job.material
     sigma_s, sigma_t, sigma_lum = single_coefficients(m)
-    xi = (np.arange(1, job.samples + 1) - 0.5) / job.samples
+    xi = (np.arange(1, job.samples + 1) - 0.5) / job.samples if job.samples else np.zeros(0)
     light = np.ascontiguousarray(np.asarray(job.factors.light, dtype=np.float64).T)
-    modes = np.ascontiguousarray(job.factors.modes, dtype=np.int64)
     # the normals as stored (float32): the run time rebuilds each vertex's tangent frame from them
     nrm = np.ascontiguousarray(np.asarray(job.normals[lo:hi], dtype=np.float32), dtype=np.float64)
     dmm = np.ascontiguousarray(thickness, dtype=np.float64)
@@ -411,7 +410,8 @@ def _single_parts(job: SingleJob, vis16: np.ndarray, thickness: np.ndarray, lo: 
         b = min(hi - lo, a + SINGLE_PART)
         part = (lo + a) // SINGLE_PART
         out = single_kernel(np.ascontiguousarray(vis16[a:b]), nrm[a:b], dmm[a:b], texel_directions(r),
-                            texel_solid_angles(r), light, modes, float(job.factors.inv_step), float(m.eta),
+                            texel_solid_angles(r), light, job.factors.trig_index, job.factors.max_mode,
+                            float(job.factors.inv_step), float(m.eta),
                             sigma_s, sigma_t,
                             sigma_lum, xi, int(job.terms), int(job.bl_terms), int(job.basis_resolution),
                             DEPTH_TABLE_NODES)

@@ -33,7 +33,8 @@ class BakeParams:
     visibility : backend name (auto|gl|embree); not part of the cache key
     single     : also bake single scattering and the no-scattering baseline
     phase_terms: K, HG factorisation terms (collapses to 1 for g = 0)
-    single_samples: N, deterministic depth samples per vertex
+    single_samples: N, the paper's deterministic depth samples per vertex; 0 (default):
+                 the depth integral in closed form (exact for the model's straight path)
     single_terms: Haar coefficients kept per vertex for single scattering (the
                  baseline keeps ``terms``, at most 1536 = 6x16x16)
     allocation : per-vertex T_d truncation: "fixed" keeps the ``terms`` largest
@@ -58,7 +59,7 @@ class BakeParams:
     visibility: str = "auto"
     single: bool = True
     phase_terms: int = 9
-    single_samples: int = 8
+    single_samples: int = 0
     single_terms: int = 32
     allocation: str = "adaptive"
 
@@ -93,8 +94,8 @@ class BakeParams:
             raise ValueError(f"unknown --profile {self.profile!r}; choose one of {', '.join(PROFILE_NAMES)}")
         if not 1 <= self.phase_terms <= 64:
             raise ValueError(f"--phase-terms must be in [1, 64], got {self.phase_terms}")
-        if not 1 <= self.single_samples <= 1024:
-            raise ValueError(f"--single-samples must be in [1, 1024], got {self.single_samples}")
+        if not 0 <= self.single_samples <= 1024:
+            raise ValueError(f"--single-samples must be in [0, 1024] (0: the exact integral), got {self.single_samples}")
         if not 1 <= self.single_terms <= 1536:
             raise ValueError(f"--single-terms must be in [1, 1536] (6x16x16), got {self.single_terms}")
         if self.single and self.resolution < 16:

@@ -119,6 +119,15 @@ def cone_radius(eta: float) -> float:
     return 1.0 / eta if eta > 1.0 else 1.0
 
 
+def _max_mode(modes) -> int:
+    return int(np.abs(np.asarray(modes)).max(initial=0))
+
+
+def _trig_index(modes) -> np.ndarray:
+    m = np.asarray(modes, np.int64)
+    return np.where(m >= 0, m, _max_mode(m) - m)
+
+
 def cone_lookup(table: np.ndarray, modes: np.ndarray, rho_max: float, directions: np.ndarray,
                 normals: np.ndarray) -> np.ndarray:
     """The terms of a cone factorisation at refracted unit ``directions (..., 3)`` about unit
@@ -172,6 +181,14 @@ class PhaseView:
         return int(np.shape(self.table)[0])
 
     @property
+    def max_mode(self) -> int:
+        return _max_mode(self.modes)
+
+    @property
+    def trig_index(self) -> np.ndarray:
+        return _trig_index(self.modes)
+
+    @property
     def inv_step(self) -> float:
         return (np.shape(self.table)[1] - 1) / float(self.rho_max)
 
@@ -219,6 +236,17 @@ class PhaseFactors:
     def inv_step(self) -> float:
         """``1 /`` the spacing of the radial tables' nodes in rho."""
         return (TABLE_NODES - 1) / self.rho_max
+
+    @property
+    def max_mode(self) -> int:
+        """The largest azimuthal order ``M`` of the terms."""
+        return _max_mode(self.modes)
+
+    @property
+    def trig_index(self) -> np.ndarray:
+        """(K,) int64: each term's entry of :func:`bake.spherical.cone_trig`'s array, ``m``
+        for ``cos(m phi)`` and ``M + m`` for ``sin(m phi)``."""
+        return _trig_index(self.modes)
 
     def view_weights(self, directions: np.ndarray, normals: np.ndarray) -> np.ndarray:
         """``h_k`` at refracted view directions ``(..., 3)`` (unit, toward the viewer) about

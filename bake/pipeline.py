@@ -47,8 +47,9 @@ from .params import BakeParams, BakeResult
 #: (bake.hierarchy.near_field), for every profile.  10: its far-face part for the
 #: oriented profiles (the transmission through thin parts, bake.profiles.slab_disk_scalar).
 #: 11: the phase function factorised on the refraction cone in each vertex's tangent frame
-#: (bake.phase), not on the whole sphere.
-BAKE_VERSION = 11
+#: (bake.phase), not on the whole sphere.  12: single scattering's depth integral in closed
+#: form by default (--single-samples 0; the paper's 8 samples were 5-7% off for chromatic media).
+BAKE_VERSION = 12
 GEOMETRY_STAGE = "geometry"
 IRRADIANCE_STAGE = "irradiance"
 TRANSPORT_STAGE = "transport"

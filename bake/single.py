@@ -207,13 +207,12 @@ def single_transport(vis16: np.ndarray, normals: np.ndarray, thickness: np.ndarr
     if abs(factors.eta - float(material.eta)) > 1e-9:
         raise ValueError(f"phase factors were made for eta {factors.eta}, the material has {material.eta}")
     sigma_s, sigma_t, sigma_lum = single_coefficients(material)
-    xi = (np.arange(1, samples + 1) - 0.5) / samples
+    xi = (np.arange(1, samples + 1) - 0.5) / samples if samples else np.zeros(0)
     fine = int(basis_resolution)
     if fine < r or fine & (fine - 1):
         raise ValueError(f"basis resolution must be a power of two >= {r}, got {fine}")
     size = 6 * fine ** 2
     light = np.ascontiguousarray(np.asarray(factors.light, dtype=np.float64).T)
-    modes = np.ascontiguousarray(factors.modes, dtype=np.int64)
     # the normals as stored (float32): the run time rebuilds each vertex's tangent frame from them
     nrm = np.ascontiguousarray(np.asarray(normals, dtype=np.float32), dtype=np.float64)
     dmm = np.ascontiguousarray(thickness, dtype=np.float64)
@@ -224,7 +223,8 @@ def single_transport(vis16: np.ndarray, normals: np.ndarray, thickness: np.ndarr
             hi = min(n, lo + chunk)
             out = single_kernel(
                 np.ascontiguousarray(vis16[lo:hi]), nrm[lo:hi], dmm[lo:hi], texel_directions(r),
-                texel_solid_angles(r), light, modes, float(factors.inv_step), float(material.eta), sigma_s, sigma_t,
+                texel_solid_angles(r), light, factors.trig_index, factors.max_mode, float(factors.inv_step),
+                float(material.eta), sigma_s, sigma_t,
                 sigma_lum, xi, int(terms), int(bl_terms), fine,
                 DEPTH_TABLE_NODES if table_nodes is None else int(table_nodes))
             yield hi - lo, (None if seed is None else int(seed) * 7919 + 2 * part), out

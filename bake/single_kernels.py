@@ -21,7 +21,8 @@ import numba as nb
 import numpy as np
 
 from .profiles import fresnel_transmittance_scalar
-from .spherical import cone_taps, cone_weight, fine_index, haar2d_inplace, refracted_cos, tangent_frame, top_k_select
+from .spherical import (cone_radial, cone_taps, cone_trig, fine_index, haar2d_inplace, refracted_cos, tangent_frame,
+                        top_k_select)
 
 
 @nb.njit(parallel=True, cache=True)
@@ -70,25 +71,37 @@ DEPTH_TABLE_NODES = 128
 TABLE_MIN_COS = 0.5
 
 
+@nb.njit(cache=True, inline="always")
+def _slab_depth(a, d):
+    """``int_0^d exp(-a s) ds = (1 - exp(-a d)) / a`` (mm), d at a -> 0."""
+    x = a * d
+    if x < 1e-12:
+        return d
+    return -math.expm1(-x) / a
+
+
 @nb.njit(parallel=True, cache=True, error_model="numpy")
-def single_kernel(vis_bits, normals, thickness, dirs, dw, light, modes, inv_step, eta, sigma_s, sigma_t,
+def single_kernel(vis_bits, normals, thickness, dirs, dw, light, tidx, mmax, inv_step, eta, sigma_s, sigma_t,
                   sigma_lum, xi, terms, bl_terms, fine_res, table_nodes):
     """Single-scattering transport and baseline vectors of n vertices.
 
     vis_bits : (n, 6 R^2 / 8) uint8 packed visibility; normals : (n, 3) unit;
     thickness : (n,) d_m in mm; dirs : (6, R, R, 3) texel centres; dw : (6, R, R) sr;
-    light : (M, K) radial tables of the phase light factors g_k (K axis last), modes (K,)
-    their azimuthal orders and inv_step the tables' inverse spacing in rho
+    light : (M, K) radial tables of the phase light factors g_k (K axis last), tidx (K,) and
+    mmax their azimuthal factors (``PhaseFactors.trig_index``, ``max_mode``) and inv_step the
+    tables' inverse spacing in rho
     (:class:`bake.phase.PhaseFactors`, looked up in the frame of
     :func:`bake.spherical.tangent_frame` of each normal); eta : relative index;
     sigma_s, sigma_t : (3,) mm^-1; sigma_lum : |sigma_t| (luminance, mm^-1);
-    xi : (N,) deterministic sample positions in (0, 1);
+    xi : (N,) deterministic sample positions in (0, 1) of the paper's depth estimate, or
+    (0,): the depth integral in closed form (the default since bake version 12);
     terms / bl_terms : coefficients kept per vertex; fine_res : face size of the basis
     the indices refer to (32); table_nodes : M >= 2 nodes of the depth-integral table
     (0 = evaluate the N-sample sum exactly at every texel).
 
-    Depth integral: ``D_c(cos_t) = sum_i w_i exp(-sigma_t,c s_i (1 + 1/cos_t))`` is smooth
-    in cos_t; it is tabulated per vertex at M nodes uniform in ``[cos_t_min, 1]``
+    Depth integral: ``D_c(cos_t) = int_0^d exp(-sigma_t,c s (1 + 1/cos_t)) ds``, in closed
+    form ``(1 - exp(-a d)) / a``, ``a = sigma_t,c (1 + 1/cos_t)``, or (N > 0) the paper's
+    ``sum_i w_i exp(-sigma_t,c s_i (1 + 1/cos_t))``; either is smooth in cos_t: it is tabulated per vertex at M nodes uniform in ``[cos_t_min, 1]``
     (``cos_t_min = sqrt(1 - 1/eta^2)`` for eta > 1, else 0) and interpolated linearly
     (relative error ~1e-5 at eta = 1.3); when ``cos_t_min < TABLE_MIN_COS`` the exact
     per-texel sum is used instead.
@@ -119,6 +132,7 @@ def single_kernel(vis_bits, normals, thickness, dirs, dw, light, modes, inv_step
         table_nodes = 0  # grazing refracted paths (eta near 1): exp(-b / cos_t) is too steep to tabulate
     nt = max(table_nodes, 2)
     step = (1.0 - c_min) / (nt - 1)
+    exact = ns == 0
     for v in nb.prange(n):
         coef = np.empty((6, r, r, kc))
         blc = np.empty((6, r, r, 1))
@@ -131,6 +145,7 @@ def single_kernel(vis_bits, normals, thickness, dirs, dw, light, modes, inv_step
         a = np.empty((3, ns))
         dep = np.empty(3)
         table = np.zeros((nt, 3))
+        trig = np.empty(2 * mmax + 1)
         nx, ny, nz = normals[v, 0], normals[v, 1], normals[v, 2]
         tx, ty, tz, ux, uy, uz = tangent_frame(nx, ny, nz, 1.0)
         lam = -math.expm1(-sigma_lum * thickness[v])
@@ -146,6 +161,9 @@ def single_kernel(vis_bits, normals, thickness, dirs, dw, light, modes, inv_step
                     continue  # grazing: exp(-inf) = 0
                 inv_t = 1.0 / ct
                 for c in range(3):
+                    if exact:
+                        table[m, c] = _slab_depth(sigma_t[c] * (1.0 + inv_t), thickness[v])
+                        continue
                     acc = 0.0
                     for i in range(ns):
                         acc += a[c, i] * math.exp(-sigma_t[c] * s[i] * inv_t)
@@ -176,6 +194,9 @@ def single_kernel(vis_bits, normals, thickness, dirs, dw, light, modes, inv_step
                     else:
                         inv_t = 1.0 / cos_t
                         for c in range(3):
+                            if exact:
+                                dep[c] = _slab_depth(sigma_t[c] * (1.0 + inv_t), thickness[v]) * sigma_s[c] * w0
+                                continue
                             acc = 0.0
                             for i in range(ns):
                                 acc += a[c, i] * math.exp(-sigma_t[c] * s[i] * inv_t)
@@ -183,8 +204,9 @@ def single_kernel(vis_bits, normals, thickness, dirs, dw, light, modes, inv_step
                     # the refracted light direction's tangential part is (d - cos_i n) / eta
                     j0, fr0, c1, s1 = cone_taps((tx * dx + ty * dy + tz * dz) * inv_eta,
                                                 (ux * dx + uy * dy + uz * dz) * inv_eta, inv_step, nodes, 1.0)
+                    cone_trig(c1, s1, mmax, trig, 1.0)
                     for k in range(nk):
-                        gk = cone_weight(light, modes, k, j0, fr0, c1, s1, 1.0)
+                        gk = cone_radial(light, k, j0, fr0) * trig[tidx[k]]
                         for c in range(3):
                             face[row, col, k * 3 + c] = gk * dep[c]
             haar2d_inplace(face, tmp)

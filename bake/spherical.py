@@ -459,19 +459,25 @@ def cone_taps(x, y, inv_step, nodes, one):
 
 
 @nb.njit(cache=True, inline="always")
-def cone_weight(table, modes, k, j, t, c1, s1, one):
-    """Term ``k`` of a cone factorisation (:mod:`bake.phase`) at the taps of
-    :func:`cone_taps`: the radial table ``table (nodes, K)`` (channel-last) interpolated at
-    rho, times ``cos(m phi)`` for ``modes[k] = m >= 0`` or ``sin(m phi)`` for
-    ``modes[k] = -m < 0`` (by the angle-addition recurrence from cos phi, sin phi)."""
-    m = modes[k]
-    am = m if m >= 0 else -m
+def cone_trig(c1, s1, mmax, trig, one):
+    """Fill ``trig (2 mmax + 1,)`` with ``cos(m phi)`` at ``m`` and ``sin(m phi)`` at
+    ``mmax + m`` (m = 0..mmax; the angle-addition recurrence from cos phi, sin phi), the
+    azimuthal factors of a cone factorisation's terms (:mod:`bake.phase`,
+    ``PhaseFactors.trig_index`` says which entry each term takes)."""
     c = one
     s = one - one
-    for _ in range(am):
+    trig[0] = one
+    for m in range(1, mmax + 1):
         c, s = c * c1 - s * s1, s * c1 + c * s1
-    r = table[j, k] + t * (table[j + 1, k] - table[j, k])
-    return r * (c if m >= 0 else s)
+        trig[m] = c
+        trig[mmax + m] = s
+
+
+@nb.njit(cache=True, inline="always")
+def cone_radial(table, k, j, t):
+    """The radial table ``table (nodes, K)`` (channel-last) of term ``k`` at the taps
+    ``j, t`` of :func:`cone_taps`."""
+    return table[j, k] + t * (table[j + 1, k] - table[j, k])
 
 
 def tangent_frames(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

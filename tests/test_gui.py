@@ -127,7 +127,7 @@ def test_view_passes_single_scattering_and_allocation_options_to_the_bake():
     assert got == (ref.single, ref.phase_terms, ref.single_samples, ref.single_terms, ref.allocation, ref.wavelet)
     assert from_args(build_parser().parse_args(["view", "teapot-small"])).bake_params().wavelet == "cdf53"
     d = Settings(mesh="teapot-small").bake_params()
-    assert (d.single, d.phase_terms, d.single_samples, d.single_terms, d.allocation) == (True, 9, 8, 32, "adaptive")
+    assert (d.single, d.phase_terms, d.single_samples, d.single_terms, d.allocation) == (True, 9, 0, 32, "adaptive")
     for change in ({"bake_single": True}, {"phase_terms": 9}, {"single_samples": 8}, {"single_terms": 32},
                    {"allocation": "adaptive"}):
         assert "bake" in plan(s, s.edited(**change)), change

@@ -12,7 +12,7 @@ from translume.bake.cubemap import texel_directions, texel_solid_angles
 from translume.bake.phase import (MAX_MODE, TABLE_NODES, PhaseView, cone_lookup, cone_radius, factor_phase,
                                   henyey_greenstein, phase_cosine)
 from translume.bake.profiles import fresnel_transmittance
-from translume.bake.spherical import cone_taps, cone_weight, tangent_frame, tangent_frames
+from translume.bake.spherical import cone_radial, cone_taps, cone_trig, tangent_frame, tangent_frames
 
 INV_4PI = 1.0 / (4.0 * math.pi)
 ETA = 1.3
@@ -202,14 +202,16 @@ def test_index_one_or_below_uses_the_whole_hemisphere():
 
 
 @nb.njit
-def _kernel_lookup(table_last, modes, inv_step, d, n):
+def _kernel_lookup(table_last, tidx, mmax, inv_step, d, n):
     out = np.empty((d.shape[0], table_last.shape[1]))
+    trig = np.empty(2 * mmax + 1)
     for i in range(d.shape[0]):
         tx, ty, tz, bx, by, bz = tangent_frame(n[i, 0], n[i, 1], n[i, 2], 1.0)
         j, t, c, s = cone_taps(tx * d[i, 0] + ty * d[i, 1] + tz * d[i, 2], bx * d[i, 0] + by * d[i, 1] + bz * d[i, 2],
                                inv_step, table_last.shape[0], 1.0)
+        cone_trig(c, s, mmax, trig, 1.0)
         for k in range(table_last.shape[1]):
-            out[i, k] = cone_weight(table_last, modes, k, j, t, c, s, 1.0)
+            out[i, k] = cone_radial(table_last, k, j, t) * trig[tidx[k]]
     return out
 
 
@@ -220,8 +222,9 @@ def test_numpy_lookup_matches_the_kernels_helpers_and_interpolates_the_tables():
     d = cone_directions(rng, n, f.rho_max, 1.0)
     d[:3] = n[:3]  # rho = 0
     want = f.view_weights(d, n)
-    np.testing.assert_allclose(_kernel_lookup(np.ascontiguousarray(f.view.T), f.modes.astype(np.int64), f.inv_step,
+    np.testing.assert_allclose(_kernel_lookup(np.ascontiguousarray(f.view.T), f.trig_index, f.max_mode, f.inv_step,
                                               d, n), want, rtol=1e-9, atol=1e-12)
+    assert f.trig_index.tolist() == [m if m >= 0 else f.max_mode - m for m in f.modes]
     # at a table node along the tangent (phi = 0) a cos term reads its node, a sin term 0
     t, _ = tangent_frames(n[:1])
     rho = 7 * f.rho_max / (TABLE_NODES - 1)

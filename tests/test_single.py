@@ -60,13 +60,19 @@ def reference_transport(vis, n, d_m, mat, factors, N):
     sig_s = mat.sigma_sp / (1 - mat.g)
     sig_t = mat.sigma_a_arr + sig_s
     lum = float(LUMINANCE @ sig_t)
-    xi = (np.arange(N) + 0.5) / N
-    lam = 1 - math.exp(-lum * d_m)
-    s = -np.log(1 - lam * xi) / lum
-    pdf = lum * np.exp(-lum * s) / lam
-    # D[j, c] = (1/N) sum_i exp(-sig_t,c s_i (1 + 1/cos_t_j)) / pdf_i
-    att = np.exp(-sig_t[None, :, None] * s[None, None, :] * (1 + 1 / np.maximum(cos_t, 1e-300))[:, None, None])
-    D = (att / pdf).mean(axis=2)
+    if N == 0:  # D[j, c] = int_0^d exp(-a s) ds by scipy's quadrature, a = sig_t,c (1 + 1/cos_t_j)
+        from scipy.integrate import quad
+
+        a = sig_t[None, :] * (1 + 1 / np.maximum(cos_t, 1e-300))[:, None]
+        D = np.array([[quad(lambda x: math.exp(-aa * x), 0.0, d_m)[0] for aa in row] for row in a])
+    else:
+        xi = (np.arange(N) + 0.5) / N
+        lam = 1 - math.exp(-lum * d_m)
+        s = -np.log(1 - lam * xi) / lum
+        pdf = lum * np.exp(-lum * s) / lam
+        # D[j, c] = (1/N) sum_i exp(-sig_t,c s_i (1 + 1/cos_t_j)) / pdf_i
+        att = np.exp(-sig_t[None, :, None] * s[None, None, :] * (1 + 1 / np.maximum(cos_t, 1e-300))[:, None, None])
+        D = (att / pdf).mean(axis=2)
     base = np.where(up, fresnel_transmittance(mat.eta, np.maximum(cos_i, 0)) * dw, 0.0)
     T = base[:, None, None] * g[:, :, None] * (sig_s * D)[:, None, :]  # (T, K, 3)
     k = g.shape[1]
@@ -80,12 +86,12 @@ def reference_transport(vis, n, d_m, mat, factors, N):
 def run_kernel(vis, normals, thick, mat, factors, N, terms=1536, bl_terms=1536, table_nodes=128):
     sig_s = mat.sigma_sp / (1 - mat.g)
     sig_t = mat.sigma_a_arr + sig_s
-    xi = (np.arange(1, N + 1) - 0.5) / N
+    xi = (np.arange(1, N + 1) - 0.5) / N if N else np.zeros(0)
     packed = np.packbits(vis.reshape(len(vis), -1), axis=1)
     light = np.ascontiguousarray(np.asarray(factors.light, float).T)
     cnt, idx, val, bcnt, bidx, bval = single_kernel(
         packed, np.ascontiguousarray(normals, float), np.asarray(thick, float), texel_directions(R),
-        texel_solid_angles(R), light, np.asarray(factors.modes, np.int64), float(factors.inv_step), mat.eta,
+        texel_solid_angles(R), light, factors.trig_index, factors.max_mode, float(factors.inv_step), mat.eta,
         sig_s, sig_t, float(LUMINANCE @ sig_t),
         xi, terms, bl_terms, 32, table_nodes)
     dense = np.zeros((len(normals), 6144, val.shape[2]))
@@ -216,6 +222,33 @@ def test_kernel_matches_numpy_reference(eta, g, K):
     assert factors.terms * 3 == exact.shape[2]
 
 
+def test_closed_form_depth_integral_matches_quadrature_and_the_paper_estimate_does_not():
+    """--single-samples 0 (the default): the depth integral in closed form, against scipy's
+    quadrature of the same integrand, tabulated over cos_t or not. For a chromatic medium
+    (ketchup-like sigma_t 0.6-10 mm^-1) the paper's 8 samples, placed for the luminance's
+    sigma_t, are off by far more in the channel whose sigma_t is furthest from it."""
+    mat = Material((0.2, 3.0, 12.0), (0.4, 0.8, 4.0), eta=1.3, g=0.5)
+    factors = factor_phase(mat.g, 9, mat.eta)
+    rng = np.random.default_rng(9)
+    normals = random_unit(rng, 3)
+    vis = rng.random((3, 6, R, R)) < 0.8
+    thick = np.array([0.4, 3.0, 60.0])
+    exact, _, _, _ = run_kernel(vis, normals, thick, mat, factors, 0, table_nodes=0)
+    tabled, _, _, _ = run_kernel(vis, normals, thick, mat, factors, 0, table_nodes=128)
+    paper, _, _, _ = run_kernel(vis, normals, thick, mat, factors, 8, table_nodes=0)
+    worst = 0.0
+    for v in range(3):
+        ref = reference_transport(vis[v], normals[v], thick[v], mat, factors, 0)
+        np.testing.assert_allclose(exact[v], ref, rtol=1e-7, atol=1e-12 * np.abs(ref).max())
+        np.testing.assert_allclose(tabled[v], ref, atol=2e-4 * np.abs(ref).max())
+        dc = ref[:, 0::3].sum()  # the DC coefficient's share is the white-sky radiance: compare per channel
+        for c in range(3):
+            col = slice(c, None, 3)
+            worst = max(worst, abs(paper[v][:, col][0].sum() / ref[:, col][0].sum() - 1.0))
+        assert dc != 0.0
+    assert worst > 0.03
+
+
 def test_isotropic_k_terms_equal_isotropic_evaluation():
     mat = Material((1.2, 1.0, 0.8), (0.05, 0.4, 0.1), eta=1.3, g=0.0)
     f6 = factor_phase(0.0, 6, mat.eta)
@@ -228,7 +261,8 @@ def test_isotropic_k_terms_equal_isotropic_evaluation():
 
     class Iso:  # p = 1/(4 pi) = g_0 h_0 with g_0 = h_0 = 1/sqrt(4 pi)
         light = np.full((1, TABLE_NODES), 1 / math.sqrt(4 * math.pi))
-        modes = np.zeros(1, np.int64)
+        trig_index = np.zeros(1, np.int64)
+        max_mode = 0
         inv_step = 1.0
 
     iso, _, _, _ = run_kernel(vis, normals, thick, mat, Iso, 8)
@@ -361,7 +395,7 @@ def test_pipeline_single_entry_layout(baked):
     np.testing.assert_array_equal(a["phase_modes"], f.modes)
     assert m["phase_rho_max"] == pytest.approx(1 / 1.3)
     assert m["phase_error"] == pytest.approx(f.relative_error)
-    assert m["g"] == 0.5 and m["eta"] == 1.3 and m["single_samples"] == 8 and m["single_terms"] == 32
+    assert m["g"] == 0.5 and m["eta"] == 1.3 and m["single_samples"] == 0 and m["single_terms"] == 32
     np.testing.assert_allclose(m["albedo"], total_reflectance(profile_params(mat)), rtol=1e-12)
     # rows are sorted; the thickness/visibility entry lies beside it
     for v in range(0, V, 97):
@@ -379,7 +413,7 @@ def test_pipeline_single_entry_layout(baked):
     ss = SparseVectors.from_arrays(a, "ss", 8, 6144)
     sel = np.arange(0, V, 50)
     ref, _ = single_transport(vis.arrays["vis16"][sel], res.entry.arrays["normals"][sel].astype(float),
-                              vis.arrays["thickness"][sel], mat, f, 8, 32, 128, 8, seed=None)
+                              vis.arrays["thickness"][sel], mat, f, 0, 32, 128, 8, seed=None)
     light = WHITE + 0.3 * np.random.default_rng(0).normal(size=6144)
     got = np.stack([ss.dense(slice(v, v + 1))[0].T @ light for v in sel])
     want = ref.dense().transpose(0, 2, 1) @ light
@@ -460,9 +494,9 @@ def test_cli_flags_and_bad_input(capsys):
     p = params_from(ns)
     assert (p.single, p.phase_terms, p.single_samples, p.single_terms) == (False, 4, 16, 48)
     d = params_from(build_parser().parse_args(["bake", "teapot-small"]))
-    assert (d.single, d.phase_terms, d.single_samples, d.single_terms) == (True, 9, 8, 32)
+    assert (d.single, d.phase_terms, d.single_samples, d.single_terms) == (True, 9, 0, 32)
     for bad, needle in ((["--phase-terms", "0"], "--phase-terms"), (["--single-terms", "5000"], "--single-terms"),
-                        (["--single-samples", "0"], "--single-samples")):
+                        (["--single-samples", "-1"], "--single-samples")):
         assert main(["bake", "teapot-small", *bad]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and needle in err[0]

@@ -139,7 +139,8 @@ def bake_parent() -> argparse.ArgumentParser:
                    help="K, separable phase-function terms (factorised on the cone of refracted directions; "
                    "a (cos, sin) pair is never split, so K may come out one lower)")
     g.add_argument("--single-samples", type=int, default=d("single_samples"),
-                   help="N, depth samples per vertex for single scattering")
+                   help="N, the paper's deterministic depth samples per vertex for single scattering "
+                   "(0: the depth integral in closed form, exact for the model's path)")
     g.add_argument("--single-terms", type=int, default=d("single_terms"),
                    help="Haar coefficients kept per vertex for single scattering")
     g.add_argument("--dither", action="store_true", default=d("dither"),

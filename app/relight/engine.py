@@ -372,12 +372,12 @@ class RelightEngine:
         bl = self.products.get("baseline", self._empty)
         if self._view_last is None:  # (M, K) channel-last radial tables, modes, inverse spacing
             pv = d.phase_view
-            self._view_last = ((np.zeros((2, 0), np.float32), np.zeros(0, np.int64), np.float32(1.0)) if pv is None
-                               else (np.ascontiguousarray(np.asarray(pv.table, np.float32).T),
-                                     np.ascontiguousarray(pv.modes, np.int64), np.float32(pv.inv_step)))
-        view, modes, vstep = self._view_last
+            self._view_last = ((np.zeros((2, 0), np.float32), np.zeros(0, np.int64), 0, np.float32(1.0)) if pv is None
+                               else (np.ascontiguousarray(np.asarray(pv.table, np.float32).T), pv.trig_index,
+                                     pv.max_mode, np.float32(pv.inv_step)))
+        view, tidx, mmax, vstep = self._view_last
         if not flags[1]:
-            view, modes = view[:, :0], modes[:0]
+            view, tidx = view[:, :0], tidx[:0]
         albedo = d.albedo if d.albedo is not None else np.ones(3)
         if flags[2]:
             table = self._specular_table()
@@ -394,7 +394,7 @@ class RelightEngine:
                 self._single_buf = np.empty((len(d.vertices), 3), np.float32)
         sout, area = (self._single_buf, self._vertex_areas()) if split else (self._no_single, self._no_area)
         _shade_kernel(d.vertices, d.normals, np.asarray(eye, np.float32).reshape(3), np.float32(d.eta), ms, ss,
-                      view, modes, vstep, bl, np.asarray(albedo, np.float32), spec, np.ascontiguousarray(self._spec_rot, np.float32),
+                      view, tidx, mmax, vstep, bl, np.asarray(albedo, np.float32), spec, np.ascontiguousarray(self._spec_rot, np.float32),
                       flags, self._fresnel, self._msview, np.float32(d.g), ka, kw, out, sout, area, self._shade_sums)
         self.stats["single_projected"] = 0
         if split:  # the clamped single term, scaled to keep its signed surface integral (app.positivity)

@@ -27,7 +27,8 @@ from numba import njit, prange
 
 import translume.bake  # noqa: F401  (before the kernels: numba's cache folder, bake.kernel_cache_dir)
 from translume.bake.profiles import fresnel_reflectance_scalar
-from translume.bake.spherical import bilinear_taps, cone_taps, cone_weight, face_uv, refract, refracted_cos, tangent_frame
+from translume.bake.spherical import (bilinear_taps, cone_radial, cone_taps, cone_trig, face_uv, refract, refracted_cos,
+                                      tangent_frame)
 
 #: Work units of the blocked kernel's parallel loop (each reuses its scratch over its blocks).
 CHUNKS = 64
@@ -320,14 +321,15 @@ def _tap_last(table, face, r0, c0, r1, c1, fx, fy, k):
 
 
 @njit(cache=True, parallel=True, error_model="numpy", boundscheck=False, fastmath=True)
-def _shade_kernel(pos, nrm, eye, eta, ms, ss, view, modes, vstep, bl, albedo, spec, spec_rot, flags, fresnel,
+def _shade_kernel(pos, nrm, eye, eta, ms, ss, view, tidx, mmax, vstep, bl, albedo, spec, spec_rot, flags, fresnel,
                   msview, g, key_a, key_dirs, out, sout, area, sums):
     """Per-vertex view-dependent combination (the package docstring's formulas), all float32.
 
     pos, nrm (V, 3), eye (3,), albedo (3,), spec_rot (3, 3), fresnel: float32 arrays;
     eta float32.  flags: [multiple, single, specular, baseline] as 0/1; view (M, K)
-    float32 the radial tables of h_k channel-last, modes (K,) their azimuthal orders and
-    vstep (float32) the tables' inverse spacing in rho (:class:`bake.phase.PhaseView`, read
+    float32 the radial tables of h_k channel-last, tidx (K,) and mmax their azimuthal
+    factors (``PhaseView.trig_index``, ``max_mode``) and vstep (float32) the tables'
+    inverse spacing in rho (:class:`bake.phase.PhaseView`, read
     in the vertex's :func:`bake.spherical.tangent_frame`); spec (6, R, R, 3) float32
     channel-last (one texel's values share a cache line); spec_rot maps a world direction into the frame spec was filtered
     in; fresnel (N + 1,) F_r(eta, c) at c = m / N (linear interpolation, see
@@ -370,6 +372,7 @@ def _shade_kernel(pos, nrm, eye, eta, ms, ss, view, modes, vstep, bl, albedo, sp
     nch = sums.shape[0]
     per = (nv + nch - 1) // nch
     for ch in prange(nch):
+        trig = np.empty(2 * mmax + 1, np.float32)
         tot0 = tot1 = tot2 = pos0 = pos1 = pos2 = 0.0  # (p0, p1 are tap rows below)
         neg = 0
         for i in range(ch * per, min(nv, (ch + 1) * per)):
@@ -414,11 +417,12 @@ def _shade_kernel(pos, nrm, eye, eta, ms, ss, view, modes, vstep, bl, albedo, sp
                 tx, ty, tz, bx, by, bz = tangent_frame(nx, ny, nz, _F1)
                 j0, t0, cp, sp = cone_taps((tx * wx + ty * wy + tz * wz) * inv_eta,
                                            (bx * wx + by * wy + bz * wz) * inv_eta, vstep, nodes, _F1)
+                cone_trig(cp, sp, mmax, trig, _F1)
                 s0 = _F0
                 s1 = _F0
                 s2 = _F0
                 for k in range(K):
-                    h = cone_weight(view, modes, k, j0, t0, cp, sp, _F1)
+                    h = cone_radial(view, k, j0, t0) * trig[tidx[k]]
                     s0 += h * ss[i, 3 * k]
                     s1 += h * ss[i, 3 * k + 1]
                     s2 += h * ss[i, 3 * k + 2]
