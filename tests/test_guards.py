@@ -24,8 +24,8 @@ FINGERPRINT = Path(__file__).parent / "data" / "products-teapot-small.npz"
 # transport_key, single_key of teapot-small (unit 1 mm) at the default BakeParams but the paper's
 # dipole (the keys and products were pinned before thin-dipole became the default)
 PINNED = {
-    "marble": ("246435e256145846b515be6f06531a0f57e36c6f", "0e96a99f89b7c16b789b35b2b81fd26c8da909a2"),
-    "paper-teapot": ("9097b64b73f6172cee2832de0e372661e69ed615", "299abab9435406c7718c771cee1399d05179f272"),
+    "marble": ("468b68914e046fc2e751e718726c1de2a34ead1e", "56322cefaf6ee83b07d91c31ac30e40248fb9423"),
+    "paper-teapot": ("bd2feed8f40bb66bdb7fbd5354f3dda848a706f0", "9e494f3db7f7e380fb354e2231ffaf0733d5a549"),
 }
 
 

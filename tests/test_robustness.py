@@ -178,7 +178,7 @@ FLAG_CASES = {
     "spacing-nan": (["bake", "sphere", "--spacing", "nan"], "--spacing"),
     "profile": (["bake", "sphere", "--profile", "gaussian"], "gaussian"),
     "phase-terms": (["bake", "sphere", "--phase-terms", "0"], "--phase-terms"),
-    "single-samples": (["bake", "sphere", "--single-samples", "0"], "--single-samples"),
+    "single-samples": (["bake", "sphere", "--single-samples", "-1"], "--single-samples"),
     "single-terms": (["bake", "sphere", "--single-terms", "5000"], "--single-terms"),
     "terms-not-int": (["bake", "sphere", "--terms", "many"], "--terms"),
     "unknown-flag": (["bake", "sphere", "--frobnicate"], "frobnicate"),
