@@ -45,7 +45,8 @@ azimuth factor:
 ``trig`` cos (``modes[k] = m >= 0``) or sin (``modes[k] = -m``).  The radial functions
 ``f`` are extended from the quadrature nodes by the Nystrom formula onto
 :data:`TABLE_NODES` nodes uniform in ``rho`` from 0 to ``rho_max`` (``1 / eta``, or 1),
-interpolated linearly (:func:`bake.spherical.cone_taps`, :func:`bake.spherical.cone_weight`).
+interpolated linearly (:func:`bake.spherical.cone_taps`, :func:`bake.spherical.cone_trig`,
+:func:`bake.spherical.cone_radial`).
 Sign rule (deterministic): the first node at which ``|f|`` reaches half its maximum has
 ``f > 0``.
 """
@@ -73,6 +74,9 @@ RADIAL_NODES = 64
 AZIMUTH_NODES = 256
 #: Highest azimuthal order considered.
 MAX_MODE = 24
+#: Smallest cone edge a stored factorisation may have: ``1 / eta`` at the largest relative
+#: index a material accepts (3).
+MIN_RHO_MAX = 1.0 / 3.0
 
 
 def _check_g(g: float) -> float:
@@ -135,7 +139,8 @@ def cone_lookup(table: np.ndarray, modes: np.ndarray, rho_max: float, directions
 
     table : (K, TABLE_NODES) radial values on rho uniform in ``[0, rho_max]``;
     modes : (K,) int, m (cos m phi) or -m (sin m phi).  The numpy twin of the kernels'
-    :func:`bake.spherical.cone_taps` / :func:`bake.spherical.cone_weight`.
+    :func:`bake.spherical.cone_taps`, :func:`bake.spherical.cone_trig` and
+    :func:`bake.spherical.cone_radial`.
     """
     d, n = np.broadcast_arrays(np.asarray(directions, np.float64), np.asarray(normals, np.float64))
     if d.shape[-1:] != (3,):
@@ -173,8 +178,8 @@ class PhaseView:
         if t.ndim != 2 or t.shape[1] < 2 or np.shape(self.modes) != (t.shape[0],):
             raise ValueError(f"a phase view needs (K, nodes >= 2) tables and K modes, got {t.shape} "
                              f"and {np.shape(self.modes)}")
-        if not 0.0 < float(self.rho_max) <= 1.0:
-            raise ValueError(f"the cone's edge rho_max must lie in (0, 1], got {self.rho_max}")
+        if not MIN_RHO_MAX <= float(self.rho_max) <= 1.0:
+            raise ValueError(f"the cone's edge rho_max must lie in [{MIN_RHO_MAX:.4f}, 1], got {self.rho_max}")
 
     @property
     def terms(self) -> int:

@@ -22,8 +22,9 @@ the locally flat approximation).  With ``sigma_s = sigma_s' / (1 - g)`` and
 
 (paper eq. 9-10; like the paper and Jensen et al. 2001 there is no ``cos_i/cos_t``
 solid-angle compression factor; it is 1 at eta = 1).  ``V`` is the vertex's own
-visibility at 6 x 16 x 16.  The depth integral uses the paper's deterministic
-importance samples ``s_i = -ln(1 - lambda xi_i) / |sigma_t|``, ``xi_i = (i - 0.5) / N``,
+visibility at 6 x 16 x 16.  The depth integral is taken in closed form,
+``(1 - exp(-a d_m)) / a`` with ``a = sigma_t,c (1 + 1 / cos_t)`` (``--single-samples 0``, the
+default since bake version 12), or with N > 0 by the paper's deterministic importance samples ``s_i = -ln(1 - lambda xi_i) / |sigma_t|``, ``xi_i = (i - 0.5) / N``,
 ``lambda = 1 - exp(-|sigma_t| d_m)``, ``|sigma_t|`` the Rec. 709 luminance of
 ``sigma_t``, i.e. ``int f ds ~ sum_i w_i f(s_i)`` with
 ``w_i = lambda / (N |sigma_t| (1 - lambda xi_i)) = 1 / (N pdf(s_i))`` (:func:`depth_samples`).
@@ -43,8 +44,9 @@ and ``L_1 = 0`` for ``n . w_o <= 0``.  ``w_o'`` is the refracted view direction 
 the medium, pointing toward the viewer (the direction the scattered light travels):
 exactly the ``w_o`` of :mod:`bake.phase`, so ``h_k(w_o')`` is
 ``PhaseFactors.view_weights(w_o', n)``: the stored ``phase_view`` radial tables in the
-vertex's tangent frame (:func:`bake.spherical.tangent_frame` of the stored float32 normal),
-like ``g_k(w_j')`` in the bake.
+vertex's tangent frame (:func:`bake.spherical.tangent_frame` of the stored float32 normal,
+which the run time renormalises: an ulp apart, and the sign of n_z that picks the frame's
+branch cannot change), like ``g_k(w_j')`` in the bake.
 :func:`bake.spherical.refract` computes both ``w_j'`` and ``w_o'`` (in the kernels; its numpy
 front is :func:`bake.spherical.refract_directions`); :func:`evaluate_single` is the
 reference implementation.  For ``g = 0`` there is one term, ``g_0 = h_0 = 1/sqrt(4 pi)``,
@@ -196,7 +198,8 @@ def single_transport(vis16: np.ndarray, normals: np.ndarray, thickness: np.ndarr
     (``bake.transport_kernels.pack_sparse_parallel``, the semantics of
     ``bake.transport.pack_sparse``; ``seed=None``: no dither).  table_nodes : nodes of the
     per-vertex depth-integral table over cos_t (default
-    ``bake.single_kernels.DEPTH_TABLE_NODES``; 0 evaluates the N-sample sum at every texel).
+    ``bake.single_kernels.DEPTH_TABLE_NODES``; 0 evaluates the integral, closed form or
+    N-sample sum, at every texel).
     ``advance(k)`` (optional) is called after every chunk of k vertices.
     """
     from .single_kernels import DEPTH_TABLE_NODES, single_kernel

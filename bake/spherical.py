@@ -451,7 +451,9 @@ def cone_taps(x, y, inv_step, nodes, one):
     and phi the azimuth (cos 1, sin 0 at rho = 0)."""
     rho = math.sqrt(x * x + y * y)
     f = rho * inv_step
-    j = min(int(f), nodes - 2)
+    if not f >= one - one:  # NaN (a non-finite direction or spacing): the first interval
+        f = one - one
+    j = max(min(int(f), nodes - 2), 0)
     t = min(f - j, one)
     if rho > one - one:
         return j, t, x / rho, y / rho

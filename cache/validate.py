@@ -54,7 +54,8 @@ MAX_SCALE = 1e3
 #: Largest magnitude of a tabulated function (phase factors h_k, g_k).
 MAX_TABLE = 1e6
 #: Nodes of the phase factors' radial tables and their largest azimuthal order
-#: (``bake.phase.TABLE_NODES`` and ``bake.phase.MAX_MODE``; a test checks they agree).
+#: (``bake.phase.TABLE_NODES`` and ``bake.phase.MAX_MODE``; a test checks they agree). An
+#: integer range's upper bound is exclusive, hence ``MAX_PHASE_MODE + 1`` below.
 PHASE_NODES = 129
 MAX_PHASE_MODE = 24
 #: Relative index of refraction, as ``translume.material.Material`` accepts it.
@@ -108,7 +109,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
                    ("vis16?", "|u1", ("V", 192)), ("thickness?", "<f4", ("V",))],
         "sparse": ("ss", "bl"),
         "values": {"phase_light": (-MAX_TABLE, MAX_TABLE), "phase_view": (-MAX_TABLE, MAX_TABLE),
-                   "phase_modes": (-MAX_PHASE_MODE, MAX_PHASE_MODE), "thickness?": (0.0, MAX_COORD)},
+                   "phase_modes": (-MAX_PHASE_MODE, MAX_PHASE_MODE + 1), "thickness?": (0.0, MAX_COORD)},
         "meta": {"phase_terms": "count=K", "size": "size", "bits": "bits", "vertices": "count=V",
                  "stages": "stages", "phase_error": "number", "phase_rho_max": "radius", "eta?": "eta", "albedo?": "albedo",
                  "g?": "g", "sigma_s?": "coefficients", "sigma_t?": "coefficients",
@@ -153,8 +154,8 @@ def _meta_ok(kind: str, v: Any) -> bool:
         return _is_number(v)
     if kind == "positive":
         return _is_number(v) and v > 0
-    if kind == "radius":  # sin of the refraction cone's half-angle
-        return _is_number(v) and 0 < v <= 1
+    if kind == "radius":  # sin of the refraction cone's half-angle, 1 / eta with eta in ETA_RANGE (or 1)
+        return _is_number(v) and 1.0 / ETA_RANGE[1] - 1e-9 <= v <= 1
     if kind == "eta":
         return _is_number(v) and ETA_RANGE[0] <= v <= ETA_RANGE[1]
     if kind == "albedo":

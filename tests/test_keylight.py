@@ -377,3 +377,48 @@ def test_multiple_scattering_under_a_sun_follows_the_exact_reference(paper_bake,
     assert len(said) == 1  # not tried again
     np.testing.assert_allclose(eng.products["multiple"], table_products, rtol=0, atol=0)
     print({k: {f: round(v[f], 4) for f in ("mean", "p99", "max")} for k, v in stats.items()})
+
+
+def _snell(w, n, eta):
+    """Refraction within the plane of w and n, sin(theta_t) = sin(theta_i) / eta
+    (independent of bake.spherical.refract)."""
+    cos_i = np.clip(np.sum(w * n, axis=-1), -1.0, 1.0)
+    tang = w - cos_i[..., None] * n
+    norm = np.linalg.norm(tang, axis=-1, keepdims=True)
+    tang = np.where(norm > 1e-12, tang / np.maximum(norm, 1e-300), 0.0)
+    theta_t = np.arcsin(np.sqrt(1.0 - cos_i ** 2) / eta)
+    return np.cos(theta_t)[..., None] * n + np.sin(theta_t)[..., None] * tang
+
+
+def test_key_single_shade_refracts_the_key_directions_as_snell_does():
+    """The refracted key directions are not stored (key_light_terms writes only the light
+    side); key_single_shade and the shade kernel refract each key light at each vertex.
+    A numpy evaluation with Snell's law by rotation and HG agrees."""
+    from translume.app.keylight import key_single_shade
+    from translume.bake.phase import henyey_greenstein
+    from translume.bake.profiles import fresnel_transmittance
+
+    rng = np.random.default_rng(21)
+    nv, m, eta, g = 300, 3, 1.3, 0.5
+    nrm = rng.normal(size=(nv, 3))
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    pos = rng.normal(size=(nv, 3))
+    eye = np.array([0.0, 0.0, 30.0])
+    dirs = rng.normal(size=(m, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    key_a = rng.uniform(0.1, 1.0, (nv, m, 3)).astype(np.float32)
+    key_a[(nrm @ dirs.T) <= 0.0] = 0.0  # as key_light_terms leaves a light below the horizon
+    got = np.zeros((nv, 3), np.float32)
+    key_single_shade(pos, nrm, eye, eta, g, key_a, dirs, got)
+    w_o = eye - pos
+    w_o /= np.linalg.norm(w_o, axis=1, keepdims=True)
+    c = np.sum(w_o * nrm, axis=1)
+    o_in = _snell(w_o, nrm, eta)
+    want = np.zeros((nv, 3))
+    for k in range(m):
+        t_in = _snell(np.broadcast_to(dirs[k], nrm.shape), nrm, eta)
+        p = henyey_greenstein(-np.sum(t_in * o_in, axis=1), g)
+        want += p[:, None] * key_a[:, k].astype(np.float64)
+    want *= np.where(c > 0, fresnel_transmittance(eta, np.clip(c, 0, 1)), 0.0)[:, None]
+    assert (want > 0).any(axis=1).sum() > 100
+    np.testing.assert_allclose(got, want, rtol=2e-5, atol=1e-7 * want.max())

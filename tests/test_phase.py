@@ -236,7 +236,26 @@ def test_numpy_lookup_matches_the_kernels_helpers_and_interpolates_the_tables():
     np.testing.assert_allclose(view.view_weights(d, n), want, rtol=1e-6, atol=1e-7)
 
 
-def test_the_cache_schema_knows_the_table_size():
+def test_the_cache_schema_knows_the_tables_and_refuses_what_would_read_out_of_bounds():
+    """The shade kernel runs without bounds checks: the schema must admit every mode a
+    factorisation can keep (|m| <= MAX_MODE) and no cone edge so small that the table
+    index overflows; the lookup itself clamps a NaN or huge radius into the table."""
     from translume.cache import validate
 
     assert validate.PHASE_NODES == TABLE_NODES and validate.MAX_PHASE_MODE == MAX_MODE
+    lo, hi = validate.SCHEMAS["single"]["values"]["phase_modes"]
+    validate._check_range("phase_modes", np.array([-MAX_MODE, 0, MAX_MODE], np.int32), lo, hi, {})
+    with pytest.raises(validate.EntryInvalid):
+        validate._check_range("phase_modes", np.array([MAX_MODE + 1], np.int32), lo, hi, {})
+    assert validate._meta_ok("radius", 1 / 1.3) and validate._meta_ok("radius", 1 / 3) and validate._meta_ok("radius", 1)
+    assert not validate._meta_ok("radius", 1e-30) and not validate._meta_ok("radius", 1.5)
+    with pytest.raises(ValueError):
+        PhaseView(np.zeros((1, TABLE_NODES), np.float32), np.zeros(1, np.int32), 1e-30)
+    for rho in (np.nan, 1e30):
+        j, t, _, _ = _taps(rho, 1e9)
+        assert 0 <= j <= TABLE_NODES - 2
+
+
+@nb.njit
+def _taps(x, inv_step):
+    return cone_taps(x, 0.0, inv_step, TABLE_NODES, 1.0)

@@ -241,11 +241,9 @@ def test_closed_form_depth_integral_matches_quadrature_and_the_paper_estimate_do
         ref = reference_transport(vis[v], normals[v], thick[v], mat, factors, 0)
         np.testing.assert_allclose(exact[v], ref, rtol=1e-7, atol=1e-12 * np.abs(ref).max())
         np.testing.assert_allclose(tabled[v], ref, atol=2e-4 * np.abs(ref).max())
-        dc = ref[:, 0::3].sum()  # the DC coefficient's share is the white-sky radiance: compare per channel
         for c in range(3):
             col = slice(c, None, 3)
             worst = max(worst, abs(paper[v][:, col][0].sum() / ref[:, col][0].sum() - 1.0))
-        assert dc != 0.0
     assert worst > 0.03
 
 
