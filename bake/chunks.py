@@ -395,26 +395,16 @@ class SingleJob:
 
 def _single_parts(job: SingleJob, vis16: np.ndarray, thickness: np.ndarray, lo: int, hi: int):
     """single_kernel over the SINGLE_PART parts of vertices lo:hi (lo a multiple of the part)."""
-    from .single import SINGLE_RESOLUTION, single_coefficients, texel_directions, texel_solid_angles
+    from .single import kernel_inputs
     from .single_kernels import DEPTH_TABLE_NODES, single_kernel
 
-    r = SINGLE_RESOLUTION
-    m = job.material
-    sigma_s, sigma_t, sigma_lum = single_coefficients(m)
-    xi = (np.arange(1, job.samples + 1) - 0.5) / job.samples if job.samples else np.zeros(0)
-    light = np.ascontiguousarray(np.asarray(job.factors.light, dtype=np.float64).T)
-    # the normals as stored (float32): the run time rebuilds each vertex's tangent frame from them
-    nrm = np.ascontiguousarray(np.asarray(job.normals[lo:hi], dtype=np.float32), dtype=np.float64)
+    nrm, args = kernel_inputs(job.material, job.factors, job.samples, job.normals[lo:hi])
     dmm = np.ascontiguousarray(thickness, dtype=np.float64)
     for a in range(0, hi - lo, SINGLE_PART):
         b = min(hi - lo, a + SINGLE_PART)
         part = (lo + a) // SINGLE_PART
-        out = single_kernel(np.ascontiguousarray(vis16[a:b]), nrm[a:b], dmm[a:b], texel_directions(r),
-                            texel_solid_angles(r), light, job.factors.trig_index, job.factors.max_mode,
-                            float(job.factors.inv_step), float(m.eta),
-                            sigma_s, sigma_t,
-                            sigma_lum, xi, int(job.terms), int(job.bl_terms), int(job.basis_resolution),
-                            DEPTH_TABLE_NODES)
+        out = single_kernel(np.ascontiguousarray(vis16[a:b]), nrm[a:b], dmm[a:b], *args, int(job.terms),
+                            int(job.bl_terms), int(job.basis_resolution), DEPTH_TABLE_NODES)
         yield (None if job.seed is None else int(job.seed) * 7919 + 2 * part), out
 
 

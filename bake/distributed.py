@@ -148,26 +148,18 @@ class DaskRunner:
                 # Client.scatter's own call, with a bound on the whole of it (callback_timeout)
                 fut = self.client.sync(self.client._scatter, obj, broadcast=broadcast,
                                        hash=False, callback_timeout=self.share_timeout)
-                if not broadcast or k == attempts - 1 or self._everywhere(fut):
+                if not broadcast or k == attempts - 1:
                     return fut
-                last = f"the copy reached {self._holders(fut)} of {self._alive()} workers"
+                workers = set(self.client.scheduler_info().get("workers", {}))
+                have = set(self.client.who_has([fut]).get(fut.key, ()))
+                if have and workers <= have:  # on every worker the scheduler knows now
+                    return fut
+                last = f"the copy reached {len(have)} of {len(workers)} workers"
                 fut.release()
             except (OSError, TimeoutError) as exc:  # CommClosedError is an OSError
                 last = one_line(exc)
             time.sleep(0.5 * (k + 1))
         raise DaskError(f"could not send the shared inputs to the Dask workers: {last}")
-
-    def _alive(self) -> int:
-        return len(self.client.scheduler_info().get("workers", {}))
-
-    def _holders(self, fut) -> int:
-        return len(self.client.who_has([fut]).get(fut.key, ()))
-
-    def _everywhere(self, fut) -> bool:
-        """Whether every worker the scheduler knows now holds ``fut``'s data."""
-        workers = set(self.client.scheduler_info().get("workers", {}))
-        have = set(self.client.who_has([fut]).get(fut.key, ()))
-        return bool(have) and workers <= have
 
     def _submit(self, fn, *args):
         return self.client.submit(_call, fn, self.threads, *args, pure=False)

@@ -172,6 +172,22 @@ def single_coefficients(material: Material) -> tuple[np.ndarray, np.ndarray, flo
     return sigma_s, sigma_t, float(LUMINANCE @ sigma_t)
 
 
+def kernel_inputs(material: Material, factors, samples: int, normals: np.ndarray) -> tuple[np.ndarray, tuple]:
+    """What :func:`bake.single_kernels.single_kernel` takes that no vertex chunk changes.
+
+    Returns (the normals as the cache stores them, float32 rounded, in float64: the run time
+    rebuilds each vertex's tangent frame from those; the arguments from the texel directions
+    through the depth positions ``xi``, empty for the closed-form integral, ``samples = 0``).
+    """
+    r = SINGLE_RESOLUTION
+    sigma_s, sigma_t, sigma_lum = single_coefficients(material)
+    xi = (np.arange(1, samples + 1) - 0.5) / samples if samples else np.zeros(0)
+    light = np.ascontiguousarray(np.asarray(factors.light, dtype=np.float64).T)
+    nrm = np.ascontiguousarray(np.asarray(normals, dtype=np.float32), dtype=np.float64)
+    return nrm, (texel_directions(r), texel_solid_angles(r), light, factors.trig_index, factors.max_mode,
+                 float(factors.inv_step), float(material.eta), sigma_s, sigma_t, sigma_lum, xi)
+
+
 #: Largest per-channel error of the rank-1 colour fit (relative L2 over the kept
 #: single-scattering coefficients) at which the bake stores colour-factored codes.
 COLOUR_FIT_TOLERANCE = 0.01
@@ -209,27 +225,19 @@ def single_transport(vis16: np.ndarray, normals: np.ndarray, thickness: np.ndarr
     r = SINGLE_RESOLUTION
     if abs(factors.eta - float(material.eta)) > 1e-9:
         raise ValueError(f"phase factors were made for eta {factors.eta}, the material has {material.eta}")
-    sigma_s, sigma_t, sigma_lum = single_coefficients(material)
-    xi = (np.arange(1, samples + 1) - 0.5) / samples if samples else np.zeros(0)
     fine = int(basis_resolution)
     if fine < r or fine & (fine - 1):
         raise ValueError(f"basis resolution must be a power of two >= {r}, got {fine}")
     size = 6 * fine ** 2
-    light = np.ascontiguousarray(np.asarray(factors.light, dtype=np.float64).T)
-    # the normals as stored (float32): the run time rebuilds each vertex's tangent frame from them
-    nrm = np.ascontiguousarray(np.asarray(normals, dtype=np.float32), dtype=np.float64)
+    nrm, args = kernel_inputs(material, factors, samples, normals)
     dmm = np.ascontiguousarray(thickness, dtype=np.float64)
     n = len(nrm)
 
     def chunks():
         for part, lo in enumerate(range(0, max(n, 1), chunk)):
             hi = min(n, lo + chunk)
-            out = single_kernel(
-                np.ascontiguousarray(vis16[lo:hi]), nrm[lo:hi], dmm[lo:hi], texel_directions(r),
-                texel_solid_angles(r), light, factors.trig_index, factors.max_mode, float(factors.inv_step),
-                float(material.eta), sigma_s, sigma_t,
-                sigma_lum, xi, int(terms), int(bl_terms), fine,
-                DEPTH_TABLE_NODES if table_nodes is None else int(table_nodes))
+            out = single_kernel(np.ascontiguousarray(vis16[lo:hi]), nrm[lo:hi], dmm[lo:hi], *args, int(terms),
+                                int(bl_terms), fine, DEPTH_TABLE_NODES if table_nodes is None else int(table_nodes))
             yield hi - lo, (None if seed is None else int(seed) * 7919 + 2 * part), out
 
     ss_parts, bl_parts = [], []
