@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numba as nb
 import numpy as np
 
-from .profiles import oriented_scalar, slab_disk_scalar
+from .profiles import far_face_weight, oriented_scalar, slab_disk_scalar
 from .spherical import morton_codes, top_k_select
 
 MAX_LEVEL = 10  # Morton bits per axis (bake.spherical.morton_codes)
@@ -329,8 +329,8 @@ def _pair_weights(x, xn, v, pos, pnrm, j, d2, scale, oriented, packed, kind_code
 
 
 @nb.njit(cache=True)
-def _add_near(acc, near, near_rw, near_side, near_depth, nnear, areas, s_off, s_idx, s_val, near_r2, near_w,
-              packed, kind_code):
+def _add_near(acc, near, near_rw, near_side, near_depth, near_lat2, nnear, areas, s_off, s_idx, s_val, near_r2,
+              near_w, packed, kind_code):
     """The near-field rule (:func:`near_field`) for one vertex: add its near samples to ``acc``.
 
     The samples in the disk keep their point weights' shape but are scaled to the
@@ -338,7 +338,12 @@ def _add_near(acc, near, near_rw, near_side, near_depth, nnear, areas, s_off, s_
     clearly short (as at a thin edge).  Side 0 (the vertex's own face): ``near_w``.
     Side 1 (the far face of a thin part, oriented profiles): a flat slab of the samples'
     mean depth T through a disk of lateral radius sqrt(near_r2 - T^2)
-    (``bake.profiles.slab_disk_scalar``); when T > NEAR_FAR_DEPTH * radius the point rule stays.
+    (``bake.profiles.slab_disk_scalar``), times the face's coverage of that disk weighed
+    per channel by the slab's transmission kernel about the point below the vertex
+    (``bake.profiles.far_face_weight``, at least a spacing wide), so that a far face
+    lying off to one side (the inner wall of a rim beside the vertex) counts for the
+    share of the transmission it carries, not for its bare area (that was 2-16x too
+    bright); when T > NEAR_FAR_DEPTH * radius the point rule stays.
     """
     for side in range(2):
         a_near = 0.0
@@ -363,8 +368,15 @@ def _add_near(acc, near, near_rw, near_side, near_depth, nnear, areas, s_off, s_
             depth = depth / lum if lum > 0.0 else 0.0
             rho2 = near_r2 - depth * depth
             if lum > 0.0 and depth * depth < NEAR_FAR_DEPTH * NEAR_FAR_DEPTH * near_r2:
-                cover = min(1.0, a_near / (np.pi * rho2 * NEAR_FULL))
+                spacing = np.sqrt(near_r2) / NEAR_SPACINGS
                 for c in range(3):
+                    g_near = 0.0
+                    full = 0.0
+                    for e in range(nnear):
+                        if near_side[e] == side:
+                            w, full = far_face_weight(packed, c, depth, near_lat2[e], spacing, rho2)
+                            g_near += areas[near[e]] * w
+                    cover = min(1.0, g_near / (full * NEAR_FULL)) if full > 0.0 else 0.0
                     want = slab_disk_scalar(packed, c, depth, np.sqrt(rho2), kind_code)
                     f[c] = want * cover / t[c] if t[c] > 0.0 else 0.0
         for e in range(nnear):
@@ -420,6 +432,7 @@ def _evaluate(x, xn, points, snrm, areas, s_off, s_idx, s_val, order, lo, hi, ch
         near_rw = np.empty((NEAR_CAPACITY, 3))
         near_side = np.empty(NEAR_CAPACITY, dtype=np.int64)   # 0: the vertex's face, 1: the far face
         near_depth = np.empty(NEAR_CAPACITY)                   # far face: (x_o - x_i) . n_o
+        near_lat2 = np.empty(NEAR_CAPACITY)                    # its squared lateral distance
         for v in range(ck * chunk, min(nv, (ck + 1) * chunk)):
             acc[:] = 0.0
             sp = 1
@@ -477,6 +490,7 @@ def _evaluate(x, xn, points, snrm, areas, s_off, s_idx, s_val, order, lo, hi, ch
                             near_rw[nnear, 2] = w2
                             near_side[nnear] = side
                             near_depth[nnear] = dno
+                            near_lat2[nnear] = max(d2 - dno * dno, 0.0)
                             nnear += 1
                             continue
                         for e in range(s_off[i], s_off[i + 1]):
@@ -490,8 +504,8 @@ def _evaluate(x, xn, points, snrm, areas, s_off, s_idx, s_val, order, lo, hi, ch
                         stack[sp] = ch
                         sp += 1
             if nnear > 0:
-                _add_near(acc, near, near_rw, near_side, near_depth, nnear, areas, s_off, s_idx, s_val,
-                          near_r2, near_w, packed, kind_code)
+                _add_near(acc, near, near_rw, near_side, near_depth, near_lat2, nnear, areas, s_off, s_idx,
+                          s_val, near_r2, near_w, packed, kind_code)
             visited[v] = nvis
             out_n[v] = _select_dense(acc, nc, terms, out_idx[v], out_val[v], mags)
     return out_n, out_idx, out_val, visited
@@ -576,12 +590,21 @@ def apply_near_field(rd: np.ndarray, near: tuple, x_o: np.ndarray, n_o: np.ndarr
             mean_depth = np.einsum("vs,vs->v", inside * w.sum(-1), depth) / np.where(lum > 0, lum, 1.0)
             rho2 = r2 - mean_depth ** 2
             ok = (lum > 0) & (mean_depth ** 2 < NEAR_FAR_DEPTH ** 2 * r2)
-            cover = np.minimum(1.0, a_near / (np.pi * np.where(ok, rho2, 1.0) * NEAR_FULL))
             packed = params.as_array()
+            lat2 = np.maximum(dist2 - depth ** 2, 0.0)
+            spacing = radius / NEAR_SPACINGS
+            # the coverage weight of bake.profiles.far_face_weight, per channel (V, S, 3)
+            sg, zr = params.sigma_tr[None, None, :], params.z_r[None, None, :]
+            b = np.maximum(np.maximum(mean_depth[:, None, None] - zr, zr), spacing)
+            dd = np.sqrt(lat2[..., None] + b * b)
+            g_near = np.einsum("vs,vsc->vc", inside * ar, b * (1.0 + sg * dd) * np.exp(-sg * dd) / dd ** 3)
+            d_rho = np.sqrt(np.maximum(rho2, 0.0)[:, None] + b[:, 0] ** 2)
+            full = 2.0 * np.pi * (np.exp(-sg[0] * b[:, 0]) - b[:, 0] * np.exp(-sg[0] * d_rho) / d_rho)
+            cover = np.where(full > 0, np.minimum(1.0, g_near / np.where(full > 0, full, 1.0) / NEAR_FULL), 0.0)
             slab = np.array([[slab_disk_scalar(packed, c, float(mean_depth[k]), float(np.sqrt(max(rho2[k], 0.0))),
                                                params.kind_code) if ok[k] else 0.0 for c in range(3)]
                              for k in range(len(x_o))])
-            want = np.where(ok[:, None], slab * cover[:, None], t)              # not ok: the point rule
+            want = np.where(ok[:, None], slab * cover, t)                       # not ok: the point rule
         scale = np.where(t > 0, want / np.where(t > 0, t, 1.0), 0.0)
         out = np.where(inside[..., None], out * scale[:, None, :], out)
     return out

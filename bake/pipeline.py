@@ -49,7 +49,11 @@ from .params import BakeParams, BakeResult
 #: 11: the phase function factorised on the refraction cone in each vertex's tangent frame
 #: (bake.phase), not on the whole sphere.  12: single scattering's depth integral in closed
 #: form by default (--single-samples 0; the paper's 8 samples were 5-7% off for chromatic media).
-BAKE_VERSION = 12
+#: 13: the oriented profiles widen a real source that lies within z_r of the receiver's plane
+#: (its plane integral kept) and fade it out over z_r beyond the plane, instead of a spike and
+#: a switch (bake.profiles.evaluate_oriented); the far-face near rule weighs the face's
+#: coverage by the transmission kernel (bake.profiles.far_face_weight).  The rim blotches.
+BAKE_VERSION = 13
 GEOMETRY_STAGE = "geometry"
 IRRADIANCE_STAGE = "irradiance"
 TRANSPORT_STAGE = "transport"

@@ -377,9 +377,21 @@ def evaluate_oriented(params: ProfileParams, x_o: ArrayLike, n_o: ArrayLike, x_i
     For coplanar points this is exactly the base profile; for the two faces of a flat
     slab of thickness T (n_o = -n_i) it is the pole pairs i = 0 and i = 1 of the
     Donner-Jensen 2005 multipole, i.e. the slab's transmission profile up to poles
-    three thicknesses away.  A receiver that sees the real source from outside
-    ((x_o - p_r) . n_o <= 0: light would have to cross air) gets nothing, and the
-    total is clamped at zero.  Only dipole constants are used ("burley" has none).
+    three thicknesses away.
+
+    The real source's flux at a_r = (x_o - p_r) . n_o -> 0 is a spike of width a_r
+    that carries the slab's whole transmission 2 pi e^{-s a_r}; sampled by points a
+    spacing apart, one sample carried 99% of a vertex's light (cyan and white
+    blotches on the paper teapot's rim, a fold 1.5 mm thick against z_r = 1.35 mm in
+    red).  So where a_r < z_r (a part thinner than 2 z_r, or a concave fold) the
+    real source is widened: read at axial distance z_r (its lateral distance kept)
+    with strength e^{s (z_r - max(a_r, 0))}, which keeps its plane integral; at
+    a_r = z_r, and so for coplanar points, nothing changes.  A receiver that sees the
+    real source from outside (a_r <= 0: light would have to cross air) fades out
+    linearly until a_r = -z_r, where it gets nothing, instead of the hard switch at
+    a_r = 0 that put a jump in every channel at its own z_r (the colour of the
+    blotches).  The total is clamped at zero.  Only dipole constants are used
+    ("burley" has none).
     """
     if params.kind == "burley":
         raise ValueError("the burley profile has no source geometry; use evaluate_profile")
@@ -396,6 +408,7 @@ def evaluate_oriented(params: ProfileParams, x_o: ArrayLike, n_o: ArrayLike, x_i
     flux = np.zeros(np.broadcast_shapes(p_r.shape, xo.shape, no.shape)[:-1])
     fluence = np.zeros_like(flux)
     a_r = np.sum((xo - p_r) * no, axis=-1)
+    fade = np.clip(1.0 + a_r / z_r[:, 0], 0.0, 1.0)
     for p, strength in ((p_r, 1.0), (p_v, -1.0)):
         for mirrored in (False, True):
             if mirrored:  # image in the plane through x_o + z_b n_o with normal n_o
@@ -405,13 +418,19 @@ def evaluate_oriented(params: ProfileParams, x_o: ArrayLike, n_o: ArrayLike, x_i
             else:
                 k = strength
             d_vec = xo - p
-            d = np.sqrt(np.sum(d_vec * d_vec, axis=-1))
+            d2 = np.sum(d_vec * d_vec, axis=-1)
             a = np.sum(d_vec * no, axis=-1)
+            if strength > 0 and not mirrored:  # the real source, widened within z_r of the plane
+                near = a < z_r[:, 0]
+                k = np.where(near, np.exp(s[..., 0] * (z_r[:, 0] - np.maximum(a, 0.0))), 1.0)
+                d2 = np.where(near, np.maximum(d2 - a * a, 0.0) + z_r[:, 0] ** 2, d2)
+                a = np.where(near, z_r[:, 0], a)
+            d = np.sqrt(d2)
             e = np.exp(-s[..., 0] * d)
             flux = flux + k * a * (1.0 + s[..., 0] * d) * e / d**3
             fluence = fluence + k * e / d
     out = params.w_e * flux + params.w_phi * fluence
-    return np.where(a_r > 0.0, np.maximum(out, 0.0), 0.0)
+    return fade * np.maximum(out, 0.0)
 
 
 def _one_minus_exp_over(s: np.ndarray, length: np.ndarray) -> np.ndarray:
@@ -571,12 +590,16 @@ def oriented_scalar(packed: np.ndarray, channel: int, d2: float, dn_o: float, dn
     w = min(max(0.5 * (1.0 - c_io), 0.0), 1.0) ** IMAGE_POWER
     # real source p_r = x_i - z_r n_i and negative image p_v = x_i + z_v n_i
     a_r = dn_o + z_r * c_io
-    if a_r <= 0.0:
+    if a_r <= -z_r:
         return 0.0
+    fade = min(1.0 + a_r / z_r, 1.0)
     q_r = d2 + 2.0 * z_r * dn_i + z_r * z_r * nn_i
     a_v = dn_o - z_v * c_io
     q_v = d2 - 2.0 * z_v * dn_i + z_v * z_v * nn_i
-    f1, p1 = _pole(1.0, q_r, a_r, s)
+    if a_r < z_r:  # widened to depth z_r, its plane integral kept (evaluate_oriented)
+        f1, p1 = _pole(math.exp(s * (z_r - max(a_r, 0.0))), max(q_r - a_r * a_r, 0.0) + z_r * z_r, z_r, s)
+    else:
+        f1, p1 = _pole(1.0, q_r, a_r, s)
     f2, p2 = _pole(-1.0, q_v, a_v, s)
     flux = f1 + f2
     flu = p1 + p2
@@ -591,7 +614,23 @@ def oriented_scalar(packed: np.ndarray, channel: int, d2: float, dn_o: float, dn
     val = packed[channel, _WE] * flux
     if kind_code == KIND_BETTER_DIPOLE:
         val += packed[channel, _WPHI] * flu
-    return max(val, 0.0)
+    return fade * max(val, 0.0)
+
+
+@numba.njit(cache=True)
+def far_face_weight(packed: np.ndarray, channel: int, depth: float, lat2: float, floor: float,
+                    rho2: float) -> tuple[float, float]:
+    """(W(lat2), integral of W over the disk of squared radius rho2): the coverage weight of the
+    near rule's far face (``bake.hierarchy``), the flux of one pole at the axial distance at
+    which ``oriented_scalar`` reads a slab's real source, max(depth - z_r, z_r), floored at
+    ``floor`` (a sample spacing, so that the weight is well sampled)."""
+    s = packed[channel, _SIG]
+    z_r = packed[channel, _ZR]
+    b = max(depth - z_r, z_r, floor)
+    d = math.sqrt(lat2 + b * b)
+    w = b * (1.0 + s * d) * math.exp(-s * d) / (d * d * d)
+    d_rho = math.sqrt(rho2 + b * b)
+    return w, 2.0 * math.pi * (math.exp(-s * b) - b * math.exp(-s * d_rho) / d_rho)
 
 
 @numba.njit(cache=True, inline="always")
@@ -615,22 +654,27 @@ def slab_disk_scalar(packed: np.ndarray, channel: int, thickness: float, rho: fl
     """Transmission of a flat slab through a disk: the plane integral of ``oriented_scalar``
     over sources on the far face (n_i = -n_o, depth ``thickness`` mm) within lateral
     radius ``rho`` mm of the point below the receiver.  The four poles of
-    ``evaluate_oriented`` (image weight 1), in closed form; 0 when the real source
-    would lie outside the receiver's face (thickness <= z_r).  Dipole kinds only.
+    ``evaluate_oriented`` (image weight 1), in closed form, with its widened real
+    source (thickness < 2 z_r) and its fade (times min(1, thickness / z_r): the real
+    source beyond the receiver's plane).  Dipole kinds only.
     """
     s = packed[channel, _SIG]
     z_r = packed[channel, _ZR]
     z_v = packed[channel, _ZV]
     z_b = 0.5 * (z_v - z_r)
-    a_r = thickness - z_r
-    if a_r <= 0.0:
+    if thickness <= 0.0:
         return 0.0
+    fade = min(thickness / z_r, 1.0)
+    a_r = thickness - z_r
     a_v = thickness + z_v
-    f1, p1 = _disk_pole(1.0, a_r, s, rho)
+    if a_r < z_r:  # the widened real source (evaluate_oriented)
+        f1, p1 = _disk_pole(math.exp(s * (z_r - max(a_r, 0.0))), z_r, s, rho)
+    else:
+        f1, p1 = _disk_pole(1.0, a_r, s, rho)
     f2, p2 = _disk_pole(-1.0, a_v, s, rho)
     f3, p3 = _disk_pole(-1.0, -a_r - 2.0 * z_b, s, rho)
     f4, p4 = _disk_pole(1.0, -a_v - 2.0 * z_b, s, rho)
     val = packed[channel, _WE] * (f1 + f2 + f3 + f4)
     if kind_code == KIND_BETTER_DIPOLE:
         val += packed[channel, _WPHI] * (p1 + p2 + p3 + p4)
-    return max(val, 0.0)
+    return fade * max(val, 0.0)

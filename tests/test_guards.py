@@ -24,8 +24,8 @@ FINGERPRINT = Path(__file__).parent / "data" / "products-teapot-small.npz"
 # transport_key, single_key of teapot-small (unit 1 mm) at the default BakeParams but the paper's
 # dipole (the keys and products were pinned before thin-dipole became the default)
 PINNED = {
-    "marble": ("468b68914e046fc2e751e718726c1de2a34ead1e", "56322cefaf6ee83b07d91c31ac30e40248fb9423"),
-    "paper-teapot": ("bd2feed8f40bb66bdb7fbd5354f3dda848a706f0", "9e494f3db7f7e380fb354e2231ffaf0733d5a549"),
+    "marble": ("e2644d32cb7efe8ce44db2e50f8a9fa45a760dca", "97d43b00e3fc954fcafb1da0339b2839ca6ba7a6"),
+    "paper-teapot": ("ca7041413e9812e38cb1ebc86b62cc7bde4059b7", "c78a7227772b0c489c37a5dad495d7e1dad7a989"),
 }
 
 

@@ -87,6 +87,105 @@ def test_scalar_kernel_matches_numpy_and_air_gaps_carry_nothing():
     assert np.all(evaluate_oriented(pp, [0, 0, 2.0], [0, 0, -1.0], [0, 0, 0.0], [0, 0, 1.0]) == 0.0)
 
 
+def _slab_kernel(pp, thickness, r):
+    """Thin-dipole values (r.size, 3) at lateral distances r on the far face of a flat slab."""
+    x_o = np.stack([r, np.zeros_like(r), np.full_like(r, thickness)], axis=1)
+    return evaluate_oriented(pp, x_o, np.array([0, 0, 1.0]), np.zeros(3), np.array([0, 0, -1.0]))
+
+
+def test_real_source_at_the_receivers_plane_is_no_spike():
+    """A slab just thicker than z_r puts the real source just below the receiver.  The
+    point source's flux there is a spike of width T - z_r holding the whole transmission,
+    so one sample carried 99% of a vertex's light (the paper teapot's rim).  Now the
+    real source is widened to depth z_r with its plane integral kept: the transmission
+    is the same closed form, and a disk half a spacing wide holds less than 15% of it."""
+    from translume.bake.profiles import slab_disk_scalar
+
+    mat = get_material("paper-teapot")
+    pp = profile_params(mat, "thin-dipole")
+    packed = pp.as_array()
+    spacing = float(np.min(mat.mean_free_path))
+    r = np.concatenate([np.linspace(0.0, 2.0, 200001)[:-1], np.linspace(2.0, 400.0, 200001)])
+    for thickness in (pp.z_r[0] + 0.02, 1.5, 2.0 * pp.z_r[0] - 0.01):
+        vals = _slab_kernel(pp, thickness, r)
+        ring = vals * 2 * math.pi * r[:, None]
+        total = np.trapezoid(ring, r, axis=0)
+        want = [slab_disk_scalar(packed, c, thickness, 1e4, pp.kind_code) for c in range(3)]
+        # (the profile's clamp at zero, beyond 13 mm in red, adds 0.25% to the quadrature)
+        np.testing.assert_allclose(total, want, rtol=4e-3)
+        # the unwidened real pole's plane integral, 2 pi e^{-s (T - z_r)}, is what the widening keeps
+        s, z_r, z_b = pp.sigma_tr, pp.z_r, 0.5 * (pp.z_v - pp.z_r)
+        a_r, a_v = thickness - z_r, thickness + pp.z_v
+        poles = (np.exp(-s * a_r) - np.exp(-s * a_v) + np.exp(-s * (a_r + 2 * z_b)) - np.exp(-s * (a_v + 2 * z_b)))
+        np.testing.assert_allclose(total, 2 * math.pi * pp.w_e * poles, rtol=4e-3)
+        inner = r <= 0.5 * spacing
+        share = np.trapezoid(ring[inner], r[inner], axis=0) / total
+        assert share[0] < 0.15, (thickness, share)
+
+
+def test_oriented_profile_is_continuous_where_the_real_source_crosses_the_plane():
+    """Moving the receiver along its normal through a_r = z_r and a_r = 0 (where the real
+    source reaches the receiver's plane and goes beyond it, light crossing air): every
+    channel changes continuously, and is zero once a_r <= -z_r.  Before, each channel
+    jumped from its largest value to zero at its own a_r = 0 (the cyan of the rim)."""
+    mat = get_material("paper-teapot")
+    pp = profile_params(mat, "thin-dipole")
+    lateral = 0.6
+    heights = np.linspace(-0.5, 3.0, 7001)      # receiver at height h above a face with normal -z
+    x_o = np.stack([np.full_like(heights, lateral), np.zeros_like(heights), heights], axis=1)
+    vals = evaluate_oriented(pp, x_o, np.array([0, 0, 1.0]), np.zeros(3), np.array([0, 0, -1.0]))
+    steps = np.abs(np.diff(vals, axis=0)).max(0)
+    assert np.all(steps < 2e-3 * vals.max(0)), steps / vals.max(0)
+    assert np.all(vals[heights <= 0.0] == 0.0)   # a_r = h - z_r <= -z_r
+    assert np.all(vals[(heights > 0.05) & (heights < pp.z_r.min())] > 0.0)
+
+
+def _far_strip_case(lo, hi, thickness=1.5):
+    """Vertices on the front face of a slab whose back face is only the strip lo <= x <= hi
+    (jittered grid one spacing apart), lit from behind: (near rule, fine-grid truth), (3, 3)."""
+    from translume.bake.hierarchy import apply_near_field, near_field
+
+    mat = get_material("paper-teapot")
+    pp = profile_params(mat, "thin-dipole")
+    h = float(np.min(mat.mean_free_path))
+    rng = np.random.default_rng(3)
+    g = np.arange(-12, 13) * h
+
+    def face(xs, z):
+        gx, gy = np.meshgrid(xs, g)
+        return np.stack([(gx + rng.uniform(-.3, .3, gx.shape) * h).ravel(),
+                         (gy + rng.uniform(-.3, .3, gx.shape) * h).ravel(), np.full(gx.size, z)], axis=1)
+
+    front, strip = face(g, 0.0), face(g[(g >= lo) & (g <= hi)], -thickness)
+    pts = np.concatenate([front, strip])
+    nrm = np.concatenate([np.tile([0, 0, 1.0], (len(front), 1)), np.tile([0, 0, -1.0], (len(strip), 1))])
+    areas = np.full(len(pts), h * h)
+    lit = (np.arange(len(pts)) >= len(front)).astype(np.float64)
+    x = np.array([[0.0, 0.0, 0.0], [0.3, 0.2, 0.0], [-0.4, 0.1, 0.0]])
+    xn = np.tile([0, 0, 1.0], (3, 1))
+    rd = evaluate_oriented(pp, x[:, None], xn[:, None], pts[None], nrm[None])
+    got = np.einsum("vsc,s->vc", apply_near_field(rd, near_field(pp, h), x, xn, pts, nrm, areas, pp), areas * lit)
+    f = h / 8
+    fx, fy = np.meshgrid(np.arange(lo - 0.5 * h + f / 2, hi + 0.5 * h, f), np.arange(-12.5 * h + f / 2, 12.5 * h, f))
+    fine = np.stack([fx.ravel(), fy.ravel(), np.full(fx.size, -thickness)], axis=1)
+    truth = np.array([(evaluate_oriented(pp, p, [0, 0, 1.0], fine, [0, 0, -1.0]) * f * f).sum(0) for p in x])
+    return got, truth
+
+
+def test_far_face_rule_weighs_an_off_centre_face_by_the_transmission_it_carries():
+    """The far-face near rule scales a thin part's far samples to a flat slab's exact
+    transmission times the face's coverage of the disk.  Counted by bare area, a far
+    face lying off to one side (the inner wall of the teapot's rim, 2.5-6 mm beside the
+    vertex) got the transmission of the slab right below it: 2-16x too bright.  Weighed
+    by the transmission kernel, it is within 15% of a fine-grid integral of the strip."""
+    got, truth = _far_strip_case(2.5, 6.0)
+    np.testing.assert_allclose(got / truth, 1.0, atol=0.15)
+    got, truth = _far_strip_case(-1.0, 1.0)          # a narrow strip right below
+    np.testing.assert_allclose(got / truth, 1.0, atol=0.3)
+    got, truth = _far_strip_case(-20.0, 20.0)        # the whole face: the slab rule as before
+    np.testing.assert_allclose(got / truth, 1.0, atol=0.02)
+
+
 def test_halfspace_single_analytic_and_brute_force():
     # g = 0, eta = 1, sigma_a = 0: (1/4pi) 2pi int mu / (1 + mu) dmu = (1 - ln 2) / 2 at every view
     iso = Material((1.0, 1.0, 1.0), (0.0, 0.0, 0.0), eta=1.0, g=0.0)
