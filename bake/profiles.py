@@ -47,6 +47,11 @@ from translume.material import Material
 
 PROFILE_NAMES: tuple[str, ...] = ("dipole", "better-dipole", "burley", "thin-dipole", "thin-better-dipole")
 
+#: A real source beyond the receiver's plane (light crossing air) fades out over this
+#: fraction of the deepest channel's z_r (``evaluate_oriented``).  Measured on the paper
+#: teapot's rim: 0.25 brought the cyan back (a near-step in each channel), 1 does not.
+FADE_DEPTH = 1.0
+
 #: Profiles that use both surface normals (``ProfileParams.oriented``): the base
 #: profile's constants with the two-plane geometry of ``evaluate_oriented``.
 ORIENTED_PROFILES: dict[str, str] = {"thin-dipole": "dipole", "thin-better-dipole": "better-dipole"}
@@ -387,10 +392,14 @@ def evaluate_oriented(params: ProfileParams, x_o: ArrayLike, n_o: ArrayLike, x_i
     real source is widened: read at axial distance z_r (its lateral distance kept)
     with strength e^{s (z_r - max(a_r, 0))}, which keeps its plane integral; at
     a_r = z_r, and so for coplanar points, nothing changes.  A receiver that sees the
-    real source from outside (a_r <= 0: light would have to cross air) fades out
-    linearly until a_r = -z_r, where it gets nothing, instead of the hard switch at
-    a_r = 0 that put a jump in every channel at its own z_r (the colour of the
-    blotches).  The total is clamped at zero.  Only dipole constants are used
+    real source from outside (light would have to cross air) fades out linearly, by
+    one factor for all channels taken at the deepest channel's source z_f = max z_r:
+    1 + a_f / z_f with a_f = (x_o - (x_i - z_f n_i)) . n_o, nothing once a_f <= -z_f.
+    It was a hard switch at a_r = 0 in each channel at its own z_r, a jump in colour
+    (the cyan of the blotches).  No pole is read nearer than z_r (the virtual source, z_v above a face,
+    can sit on a receiver across a gap: a lid's edge above the body's rim); for
+    coplanar points, and through a flat slab, no pole is that near.  The total is
+    clamped at zero.  Only dipole constants are used
     ("burley" has none).
     """
     if params.kind == "burley":
@@ -408,7 +417,9 @@ def evaluate_oriented(params: ProfileParams, x_o: ArrayLike, n_o: ArrayLike, x_i
     flux = np.zeros(np.broadcast_shapes(p_r.shape, xo.shape, no.shape)[:-1])
     fluence = np.zeros_like(flux)
     a_r = np.sum((xo - p_r) * no, axis=-1)
-    fade = np.clip(1.0 + a_r / z_r[:, 0], 0.0, 1.0)
+    z_f = float(params.z_r.max())            # one fade for all channels: the deepest source's
+    a_f = np.sum((xo - (xi - z_f * ni)) * no, axis=-1)
+    fade = np.clip(1.0 + a_f / (FADE_DEPTH * z_f), 0.0, 1.0)
     for p, strength in ((p_r, 1.0), (p_v, -1.0)):
         for mirrored in (False, True):
             if mirrored:  # image in the plane through x_o + z_b n_o with normal n_o
@@ -425,7 +436,7 @@ def evaluate_oriented(params: ProfileParams, x_o: ArrayLike, n_o: ArrayLike, x_i
                 k = np.where(near, np.exp(s[..., 0] * (z_r[:, 0] - np.maximum(a, 0.0))), 1.0)
                 d2 = np.where(near, np.maximum(d2 - a * a, 0.0) + z_r[:, 0] ** 2, d2)
                 a = np.where(near, z_r[:, 0], a)
-            d = np.sqrt(d2)
+            d = np.sqrt(np.maximum(d2, z_r[:, 0] ** 2))   # no pole nearer than z_r
             e = np.exp(-s[..., 0] * d)
             flux = flux + k * a * (1.0 + s[..., 0] * d) * e / d**3
             fluence = fluence + k * e / d
@@ -567,9 +578,10 @@ def disk_reflectance_scalar(packed: np.ndarray, channel: int, radius: float,
 
 
 @numba.njit(cache=True, inline="always")
-def _pole(k, dist2, a, s):
-    """One source of strength k: its flux along n_o and its fluence at distance sqrt(dist2)."""
-    d = math.sqrt(max(dist2, 1e-30))
+def _pole(k, dist2, a, s, floor2):
+    """One source of strength k: its flux along n_o and its fluence at distance sqrt(dist2),
+    the distance floored at sqrt(floor2) (``evaluate_oriented``)."""
+    d = math.sqrt(max(dist2, floor2))
     e = math.exp(-s * d)
     return k * a * (1.0 + s * d) * e / (d * d * d), k * e / d
 
@@ -589,26 +601,29 @@ def oriented_scalar(packed: np.ndarray, channel: int, d2: float, dn_o: float, dn
     z_b = 0.5 * (z_v - z_r)
     w = min(max(0.5 * (1.0 - c_io), 0.0), 1.0) ** IMAGE_POWER
     # real source p_r = x_i - z_r n_i and negative image p_v = x_i + z_v n_i
-    a_r = dn_o + z_r * c_io
-    if a_r <= -z_r:
+    z_f = max(packed[0, _ZR], packed[1, _ZR], packed[2, _ZR])
+    a_f = dn_o + z_f * c_io
+    if a_f <= -FADE_DEPTH * z_f:
         return 0.0
-    fade = min(1.0 + a_r / z_r, 1.0)
+    fade = min(1.0 + a_f / (FADE_DEPTH * z_f), 1.0)
+    a_r = dn_o + z_r * c_io
+    zr2 = z_r * z_r
     q_r = d2 + 2.0 * z_r * dn_i + z_r * z_r * nn_i
     a_v = dn_o - z_v * c_io
     q_v = d2 - 2.0 * z_v * dn_i + z_v * z_v * nn_i
     if a_r < z_r:  # widened to depth z_r, its plane integral kept (evaluate_oriented)
-        f1, p1 = _pole(math.exp(s * (z_r - max(a_r, 0.0))), max(q_r - a_r * a_r, 0.0) + z_r * z_r, z_r, s)
+        f1, p1 = _pole(math.exp(s * (z_r - max(a_r, 0.0))), max(q_r - a_r * a_r, 0.0) + z_r * z_r, z_r, s, zr2)
     else:
-        f1, p1 = _pole(1.0, q_r, a_r, s)
-    f2, p2 = _pole(-1.0, q_v, a_v, s)
+        f1, p1 = _pole(1.0, q_r, a_r, s, zr2)
+    f2, p2 = _pole(-1.0, q_v, a_v, s, zr2)
     flux = f1 + f2
     flu = p1 + p2
     if w > 0.0:
         # mirror images in the receiver's extrapolated plane (height z_b above x_o)
         h = a_r + z_b
-        f3, p3 = _pole(-w, q_r - 4.0 * h * a_r + 4.0 * h * h, -a_r - 2.0 * z_b, s)
+        f3, p3 = _pole(-w, q_r - 4.0 * h * a_r + 4.0 * h * h, -a_r - 2.0 * z_b, s, zr2)
         h = a_v + z_b
-        f4, p4 = _pole(w, q_v - 4.0 * h * a_v + 4.0 * h * h, -a_v - 2.0 * z_b, s)
+        f4, p4 = _pole(w, q_v - 4.0 * h * a_v + 4.0 * h * h, -a_v - 2.0 * z_b, s, zr2)
         flux += f3 + f4
         flu += p3 + p4
     val = packed[channel, _WE] * flux
@@ -655,8 +670,8 @@ def slab_disk_scalar(packed: np.ndarray, channel: int, thickness: float, rho: fl
     over sources on the far face (n_i = -n_o, depth ``thickness`` mm) within lateral
     radius ``rho`` mm of the point below the receiver.  The four poles of
     ``evaluate_oriented`` (image weight 1), in closed form, with its widened real
-    source (thickness < 2 z_r) and its fade (times min(1, thickness / z_r): the real
-    source beyond the receiver's plane).  Dipole kinds only.
+    source (thickness < 2 z_r) and its fade (times min(1, thickness / z_f), z_f the
+    deepest channel's z_r).  Dipole kinds only.
     """
     s = packed[channel, _SIG]
     z_r = packed[channel, _ZR]
@@ -664,7 +679,8 @@ def slab_disk_scalar(packed: np.ndarray, channel: int, thickness: float, rho: fl
     z_b = 0.5 * (z_v - z_r)
     if thickness <= 0.0:
         return 0.0
-    fade = min(thickness / z_r, 1.0)
+    z_f = max(packed[0, _ZR], packed[1, _ZR], packed[2, _ZR])
+    fade = min(max(1.0 + (thickness - z_f) / (FADE_DEPTH * z_f), 0.0), 1.0)
     a_r = thickness - z_r
     a_v = thickness + z_v
     if a_r < z_r:  # the widened real source (evaluate_oriented)

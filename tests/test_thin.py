@@ -123,6 +123,28 @@ def test_real_source_at_the_receivers_plane_is_no_spike():
         assert share[0] < 0.15, (thickness, share)
 
 
+def test_no_pair_outshines_the_coplanar_peak():
+    """Receivers put where a pole would be singular: just past the real source of a thin
+    slab's far face, and on the virtual source z_v above a face (a lid's edge above the
+    body's rim), with random normals.  No pair exceeds the coplanar profile's peak R(0)
+    by more than 4x in any channel (before: up to 1 / distance^2 without bound)."""
+    mat = get_material("paper-teapot")
+    pp, base = profile_params(mat, "thin-dipole"), profile_params(mat, "dipole")
+    peak = evaluate_profile(base, np.array([0.0]))[0]
+    rng = np.random.default_rng(11)
+    n = 4000
+    n_o = rng.normal(size=(n, 3))
+    n_o /= np.linalg.norm(n_o, axis=1, keepdims=True)
+    jitter = rng.normal(size=(n, 3)) * 0.02
+    for c in range(3):
+        near_real = np.array([0.0, 0.0, pp.z_r[c] + 0.01]) + jitter        # far face of a slab
+        vals = evaluate_oriented(pp, near_real, np.array([0, 0, 1.0]), np.zeros(3), np.array([0, 0, -1.0]))
+        assert np.all(vals < 4 * peak), (c, vals.max(0) / peak)
+        on_virtual = np.array([0.0, 0.0, pp.z_v[c]]) + jitter               # the virtual source
+        vals = evaluate_oriented(pp, on_virtual, n_o, np.zeros(3), np.array([0, 0, 1.0]))
+        assert np.all(vals < 4 * peak), (c, vals.max(0) / peak)
+
+
 def test_oriented_profile_is_continuous_where_the_real_source_crosses_the_plane():
     """Moving the receiver along its normal through a_r = z_r and a_r = 0 (where the real
     source reaches the receiver's plane and goes beyond it, light crossing air): every
