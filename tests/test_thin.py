@@ -160,6 +160,25 @@ def test_oriented_profile_is_continuous_where_the_real_source_crosses_the_plane(
     assert np.all(steps < 2e-3 * vals.max(0)), steps / vals.max(0)
     assert np.all(vals[heights <= 0.0] == 0.0)   # a_r = h - z_r <= -z_r
     assert np.all(vals[(heights > 0.05) & (heights < pp.z_r.min())] > 0.0)
+    # the fade is one factor for all channels (per channel it coloured the blotches)
+    import translume.bake.profiles as profiles
+
+    rng = np.random.default_rng(8)
+    x_i = rng.uniform(-3, 3, (500, 3))
+    n_i = rng.normal(size=(500, 3))
+    n_i /= np.linalg.norm(n_i, axis=1, keepdims=True)
+    faded = evaluate_oriented(pp, np.zeros(3), np.array([0, 0, 1.0]), x_i, n_i)
+    a_f = -x_i[:, 2] + pp.z_r.max() * n_i[:, 2]
+    zone = (a_f < 0) & (a_f > -pp.z_r.max()) & np.all(faded > 1e-12, axis=1)
+    assert zone.sum() > 20
+    keep = profiles.FADE_DEPTH
+    try:
+        profiles.FADE_DEPTH = 1e12
+        unfaded = evaluate_oriented(pp, np.zeros(3), np.array([0, 0, 1.0]), x_i, n_i)
+    finally:
+        profiles.FADE_DEPTH = keep
+    ratio = faded[zone] / unfaded[zone]
+    np.testing.assert_allclose(ratio, np.repeat(1.0 + a_f[zone, None] / pp.z_r.max(), 3, axis=1), rtol=1e-9)
 
 
 def _far_strip_case(lo, hi, thickness=1.5):
