@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numba as nb
 import numpy as np
 
-from .profiles import far_face_weight, oriented_scalar, slab_disk_scalar
+from .profiles import far_face_axis, far_face_disk, far_face_weight, oriented_scalar, slab_disk_scalar
 from .spherical import morton_codes, top_k_select
 
 MAX_LEVEL = 10  # Morton bits per axis (bake.spherical.morton_codes)
@@ -340,7 +340,7 @@ def _add_near(acc, near, near_rw, near_side, near_depth, near_lat2, nnear, areas
     mean depth T through a disk of lateral radius sqrt(near_r2 - T^2)
     (``bake.profiles.slab_disk_scalar``), times the face's coverage of that disk weighed
     per channel by the slab's transmission kernel about the point below the vertex
-    (``bake.profiles.far_face_weight``, at least a spacing wide), so that a far face
+    (``bake.profiles.far_face_weight``, at least a spacing wide, ``far_face_disk``), so that a far face
     lying off to one side (the inner wall of a rim beside the vertex) counts for the
     share of the transmission it carries, not for its bare area (that was 2-16x too
     bright); when T > NEAR_FAR_DEPTH * radius the point rule stays.
@@ -370,12 +370,12 @@ def _add_near(acc, near, near_rw, near_side, near_depth, near_lat2, nnear, areas
             if lum > 0.0 and depth * depth < NEAR_FAR_DEPTH * NEAR_FAR_DEPTH * near_r2:
                 spacing = np.sqrt(near_r2) / NEAR_SPACINGS
                 for c in range(3):
+                    b = far_face_axis(packed, c, depth, spacing)
                     g_near = 0.0
-                    full = 0.0
                     for e in range(nnear):
                         if near_side[e] == side:
-                            w, full = far_face_weight(packed, c, depth, near_lat2[e], spacing, rho2)
-                            g_near += areas[near[e]] * w
+                            g_near += areas[near[e]] * far_face_weight(packed, c, b, near_lat2[e])
+                    full = far_face_disk(packed, c, b, rho2)
                     cover = min(1.0, g_near / (full * NEAR_FULL)) if full > 0.0 else 0.0
                     want = slab_disk_scalar(packed, c, depth, np.sqrt(rho2), kind_code)
                     f[c] = want * cover / t[c] if t[c] > 0.0 else 0.0
@@ -593,7 +593,7 @@ def apply_near_field(rd: np.ndarray, near: tuple, x_o: np.ndarray, n_o: np.ndarr
             packed = params.as_array()
             lat2 = np.maximum(dist2 - depth ** 2, 0.0)
             spacing = radius / NEAR_SPACINGS
-            # the coverage weight of bake.profiles.far_face_weight, per channel (V, S, 3)
+            # bake.profiles.far_face_axis / far_face_weight / far_face_disk, vectorised (V, S, 3)
             sg, zr = params.sigma_tr[None, None, :], params.z_r[None, None, :]
             b = np.maximum(np.maximum(mean_depth[:, None, None] - zr, zr), spacing)
             dd = np.sqrt(lat2[..., None] + b * b)

@@ -396,11 +396,10 @@ def evaluate_oriented(params: ProfileParams, x_o: ArrayLike, n_o: ArrayLike, x_i
     one factor for all channels taken at the deepest channel's source z_f = max z_r:
     1 + a_f / z_f with a_f = (x_o - (x_i - z_f n_i)) . n_o, nothing once a_f <= -z_f.
     It was a hard switch at a_r = 0 in each channel at its own z_r, a jump in colour
-    (the cyan of the blotches).  No pole is read nearer than z_r (the virtual source, z_v above a face,
-    can sit on a receiver across a gap: a lid's edge above the body's rim); for
-    coplanar points, and through a flat slab, no pole is that near.  The total is
-    clamped at zero.  Only dipole constants are used
-    ("burley" has none).
+    (the cyan of the blotches).  No pole is read nearer than z_r (the virtual source,
+    z_v above a face, can sit on a receiver across a gap: a lid's edge above the body's
+    rim); for coplanar points, and through a flat slab, no pole is that near.  The total
+    is clamped at zero.  Only dipole constants are used ("burley" has none).
     """
     if params.kind == "burley":
         raise ValueError("the burley profile has no source geometry; use evaluate_profile")
@@ -416,7 +415,6 @@ def evaluate_oriented(params: ProfileParams, x_o: ArrayLike, n_o: ArrayLike, x_i
     w = image_weight(np.sum(ni * no, axis=-1))  # (..., 1) broadcast over channels
     flux = np.zeros(np.broadcast_shapes(p_r.shape, xo.shape, no.shape)[:-1])
     fluence = np.zeros_like(flux)
-    a_r = np.sum((xo - p_r) * no, axis=-1)
     z_f = float(params.z_r.max())            # one fade for all channels: the deepest source's
     a_f = np.sum((xo - (xi - z_f * ni)) * no, axis=-1)
     fade = np.clip(1.0 + a_f / (FADE_DEPTH * z_f), 0.0, 1.0)
@@ -633,19 +631,29 @@ def oriented_scalar(packed: np.ndarray, channel: int, d2: float, dn_o: float, dn
 
 
 @numba.njit(cache=True)
-def far_face_weight(packed: np.ndarray, channel: int, depth: float, lat2: float, floor: float,
-                    rho2: float) -> tuple[float, float]:
-    """(W(lat2), integral of W over the disk of squared radius rho2): the coverage weight of the
-    near rule's far face (``bake.hierarchy``), the flux of one pole at the axial distance at
-    which ``oriented_scalar`` reads a slab's real source, max(depth - z_r, z_r), floored at
-    ``floor`` (a sample spacing, so that the weight is well sampled)."""
-    s = packed[channel, _SIG]
+def far_face_axis(packed: np.ndarray, channel: int, depth: float, floor: float) -> float:
+    """Axial distance (mm) of the near rule's far-face coverage weight (``bake.hierarchy``):
+    where ``oriented_scalar`` reads a slab's real source, max(depth - z_r, z_r), floored
+    at ``floor`` (a sample spacing, so that the weight is well sampled)."""
     z_r = packed[channel, _ZR]
-    b = max(depth - z_r, z_r, floor)
+    return max(depth - z_r, z_r, floor)
+
+
+@numba.njit(cache=True)
+def far_face_weight(packed: np.ndarray, channel: int, b: float, lat2: float) -> float:
+    """The far-face coverage weight at squared lateral distance ``lat2``: the flux of one
+    pole at axial distance ``b`` (:func:`far_face_axis`)."""
+    s = packed[channel, _SIG]
     d = math.sqrt(lat2 + b * b)
-    w = b * (1.0 + s * d) * math.exp(-s * d) / (d * d * d)
+    return b * (1.0 + s * d) * math.exp(-s * d) / (d * d * d)
+
+
+@numba.njit(cache=True)
+def far_face_disk(packed: np.ndarray, channel: int, b: float, rho2: float) -> float:
+    """The integral of :func:`far_face_weight` over the disk of squared radius ``rho2``."""
+    s = packed[channel, _SIG]
     d_rho = math.sqrt(rho2 + b * b)
-    return w, 2.0 * math.pi * (math.exp(-s * b) - b * math.exp(-s * d_rho) / d_rho)
+    return 2.0 * math.pi * (math.exp(-s * b) - b * math.exp(-s * d_rho) / d_rho)
 
 
 @numba.njit(cache=True, inline="always")
