@@ -384,22 +384,17 @@ def evaluate_oriented(params: ProfileParams, x_o: ArrayLike, n_o: ArrayLike, x_i
     Donner-Jensen 2005 multipole, i.e. the slab's transmission profile up to poles
     three thicknesses away.
 
-    The real source's flux at a_r = (x_o - p_r) . n_o -> 0 is a spike of width a_r
-    that carries the slab's whole transmission 2 pi e^{-s a_r}; sampled by points a
-    spacing apart, one sample carried 99% of a vertex's light (cyan and white
-    blotches on the paper teapot's rim, a fold 1.5 mm thick against z_r = 1.35 mm in
-    red).  So where a_r < z_r (a part thinner than 2 z_r, or a concave fold) the
-    real source is widened: read at axial distance z_r (its lateral distance kept)
-    with strength e^{s (z_r - max(a_r, 0))}, which keeps its plane integral; at
-    a_r = z_r, and so for coplanar points, nothing changes.  A receiver that sees the
-    real source from outside (light would have to cross air) fades out linearly, by
-    one factor for all channels taken at the deepest channel's source z_f = max z_r:
-    1 + a_f / z_f with a_f = (x_o - (x_i - z_f n_i)) . n_o, nothing once a_f <= -z_f.
-    It was a hard switch at a_r = 0 in each channel at its own z_r, a jump in colour
-    (the cyan of the blotches).  No pole is read nearer than z_r (the virtual source,
-    z_v above a face, can sit on a receiver across a gap: a lid's edge above the body's
-    rim); for coplanar points, and through a flat slab, no pole is that near.  The total
-    is clamped at zero.  Only dipole constants are used ("burley" has none).
+    At a_r = (x_o - p_r) . n_o -> 0 the real source's flux is a spike of width a_r
+    holding the slab's whole transmission 2 pi e^{-s a_r} (one sample carried 99% of a
+    rim vertex's light on the paper teapot: docs/BENCHMARKS.md, bake version 13).  So
+    where a_r < z_r (parts thinner than 2 z_r, folds) it is read at axial distance z_r
+    (lateral distance kept) with strength e^{s (z_r - max(a_r, 0))}, which keeps its
+    plane integral; coplanar points are unchanged.  A receiver that sees the real
+    source from outside (light crossing air) fades out by one factor for all channels,
+    1 + a_f / z_f with z_f = max z_r and a_f = (x_o - (x_i - z_f n_i)) . n_o, to nothing
+    at a_f = -z_f (a per-channel switch at a_r = 0 made the rim's cyan).  No pole is read
+    nearer than z_r (a virtual source can sit on a receiver across a gap).  The total is
+    clamped at zero.  Only dipole constants are used ("burley" has none).
     """
     if params.kind == "burley":
         raise ValueError("the burley profile has no source geometry; use evaluate_profile")
