@@ -9,7 +9,7 @@ expensive part, is traced once for all of them.
 
 * :func:`exact_multiple`: ``<T_d[v], L> = sum_i R_d(|x_v - x_i|) A_i E_i(L)`` over
   *every* surface sample of the bake (no octree; the oriented "thin-*" profiles use
-  ``bake.profiles.evaluate_oriented`` with the vertex and sample normals), with the sample irradiance
+  ``bake.oriented.evaluate_oriented`` with the vertex and sample normals), with the sample irradiance
   ``E_i(L) = sum_j F_t(eta, n_i . w_j) V(x_i, w_j) max(0, n_i . w_j) dw_j L_j`` from
   visibility traced again at the full lighting resolution (no wavelet truncation, no
   quantisation, all lighting texels).  (S, V, 3), the engine's ``products["multiple"]``.
@@ -89,7 +89,8 @@ def exact_multiple(mesh, points, normals, areas, material, profile: str, cubes, 
     hierarchy (``bake.hierarchy.near_field``); None: a point rule everywhere.
     """
     from translume.bake.hierarchy import apply_near_field, near_field
-    from translume.bake.profiles import evaluate_oriented, evaluate_profile, profile_params
+    from translume.bake.oriented import evaluate_oriented
+    from translume.bake.profiles import evaluate_profile, profile_params
 
     c = _cubes(cubes)
     src = sample_irradiance(mesh, points, normals, material.eta, c, offset, shadows) * areas[:, None, None]

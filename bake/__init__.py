@@ -31,7 +31,7 @@ def kernel_cache_dir(root: _Path | None = None, base: str | None = None) -> _Pat
 
     numba keys a cached kernel on its own module's file stamp only, and kernels inline
     numba functions from other modules (``bake.hierarchy`` inlines
-    ``bake.profiles.oriented_scalar``): after a change to such a module alone the old
+    ``bake.oriented.oriented_scalar``): after a change to such a module alone the old
     machine code would be reused and give the old numbers.  A folder per digest of
     every ``.py`` file of the kernel packages makes any source change compile afresh.
     base: ``$NUMBA_CACHE_DIR`` when set (without a digest already appended by this

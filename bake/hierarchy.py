@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numba as nb
 import numpy as np
 
-from .profiles import far_face_axis, far_face_disk, far_face_weight, oriented_scalar, slab_disk_scalar
+from .oriented import far_face_axis, far_face_disk, far_face_weight, oriented_scalar, slab_disk_scalar
 from .spherical import morton_codes, top_k_select
 
 MAX_LEVEL = 10  # Morton bits per axis (bake.spherical.morton_codes)
@@ -338,9 +338,9 @@ def _add_near(acc, near, near_rw, near_side, near_depth, near_lat2, nnear, areas
     clearly short (as at a thin edge).  Side 0 (the vertex's own face): ``near_w``.
     Side 1 (the far face of a thin part, oriented profiles): a flat slab of the samples'
     mean depth T through a disk of lateral radius sqrt(near_r2 - T^2)
-    (``bake.profiles.slab_disk_scalar``), times the face's coverage of that disk weighed
+    (``bake.oriented.slab_disk_scalar``), times the face's coverage of that disk weighed
     per channel by the slab's transmission kernel about the point below the vertex
-    (``bake.profiles.far_face_weight``, at least a spacing wide, ``far_face_disk``), so that a far face
+    (``bake.oriented.far_face_weight``, at least a spacing wide, ``far_face_disk``), so that a far face
     lying off to one side (the inner wall of a rim beside the vertex) counts for the
     share of the transmission it carries, not for its bare area (that was 2-16x too
     bright); when T > NEAR_FAR_DEPTH * radius the point rule stays.
@@ -593,7 +593,7 @@ def apply_near_field(rd: np.ndarray, near: tuple, x_o: np.ndarray, n_o: np.ndarr
             packed = params.as_array()
             lat2 = np.maximum(dist2 - depth ** 2, 0.0)
             spacing = radius / NEAR_SPACINGS
-            # bake.profiles.far_face_axis / far_face_weight / far_face_disk, vectorised (V, S, 3)
+            # bake.oriented.far_face_axis / far_face_weight / far_face_disk, vectorised (V, S, 3)
             sg, zr = params.sigma_tr[None, None, :], params.z_r[None, None, :]
             b = np.maximum(np.maximum(mean_depth[:, None, None] - zr, zr), spacing)
             dd = np.sqrt(lat2[..., None] + b * b)

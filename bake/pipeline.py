@@ -45,14 +45,14 @@ from .params import BakeParams, BakeResult
 #: 8: keys on the loaded geometry (bake.mesh.geometry_id, float32 positions, loader 2),
 #: no reuse of finer samplings.  9: the near-field disk rule of the integration
 #: (bake.hierarchy.near_field), for every profile.  10: its far-face part for the
-#: oriented profiles (the transmission through thin parts, bake.profiles.slab_disk_scalar).
+#: oriented profiles (the transmission through thin parts, bake.oriented.slab_disk_scalar).
 #: 11: the phase function factorised on the refraction cone in each vertex's tangent frame
 #: (bake.phase), not on the whole sphere.  12: single scattering's depth integral in closed
 #: form by default (--single-samples 0; the paper's 8 samples were 5-7% off for chromatic media).
 #: 13: the oriented profiles widen a real source that lies within z_r of the receiver's plane
 #: (its plane integral kept) and fade it out over z_r beyond the plane, instead of a spike and
-#: a switch (bake.profiles.evaluate_oriented); the far-face near rule weighs the face's
-#: coverage by the transmission kernel (bake.profiles.far_face_weight).  The rim blotches.
+#: a switch (bake.oriented.evaluate_oriented); the far-face near rule weighs the face's
+#: coverage by the transmission kernel (bake.oriented.far_face_weight).  The rim blotches.
 BAKE_VERSION = 13
 GEOMETRY_STAGE = "geometry"
 IRRADIANCE_STAGE = "irradiance"

@@ -25,8 +25,8 @@ def test_a_change_to_an_inlined_module_moves_the_cache(tmp_path):
     _copy_sources(tmp_path)
     before = kernel_cache_dir(tmp_path, base=str(tmp_path / "nb"))
     assert before.parent == tmp_path / "nb" and before.name == source_digest(tmp_path)
-    # bake.hierarchy's kernel inlines bake.profiles.oriented_scalar: editing profiles.py only
-    prof = tmp_path / "bake" / "profiles.py"
+    # bake.hierarchy's kernel inlines bake.oriented.oriented_scalar: editing oriented.py only
+    prof = tmp_path / "bake" / "oriented.py"
     prof.write_bytes(prof.read_bytes() + b"\n# a change\n")
     after = kernel_cache_dir(tmp_path, base=str(tmp_path / "nb"))
     assert after.parent == before.parent and after != before

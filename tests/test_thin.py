@@ -10,8 +10,8 @@ import pytest
 
 from translume.assets.materials import get_material
 from translume.material import Material
-from translume.bake.profiles import (ORIENTED_PROFILES, SUBTRACTS_SINGLE, evaluate_oriented,
-                           evaluate_profile, oriented_scalar, profile_params)
+from translume.bake.oriented import evaluate_oriented, oriented_scalar
+from translume.bake.profiles import ORIENTED_PROFILES, SUBTRACTS_SINGLE, evaluate_profile, profile_params
 from translume.bake.single import halfspace_single, transmitted_irradiance
 
 
@@ -99,7 +99,7 @@ def test_real_source_at_the_receivers_plane_is_no_spike():
     so one sample carried 99% of a vertex's light (the paper teapot's rim).  Now the
     real source is widened to depth z_r with its plane integral kept: the transmission
     is the same closed form, and a disk half a spacing wide holds less than 15% of it."""
-    from translume.bake.profiles import slab_disk_scalar
+    from translume.bake.oriented import slab_disk_scalar
 
     mat = get_material("paper-teapot")
     pp = profile_params(mat, "thin-dipole")
@@ -161,7 +161,7 @@ def test_oriented_profile_is_continuous_where_the_real_source_crosses_the_plane(
     assert np.all(vals[heights <= 0.0] == 0.0)   # a_r = h - z_r <= -z_r
     assert np.all(vals[(heights > 0.05) & (heights < pp.z_r.min())] > 0.0)
     # the fade is one factor for all channels (per channel it coloured the blotches)
-    import translume.bake.profiles as profiles
+    import translume.bake.oriented as oriented
 
     rng = np.random.default_rng(8)
     x_i = rng.uniform(-3, 3, (500, 3))
@@ -171,12 +171,12 @@ def test_oriented_profile_is_continuous_where_the_real_source_crosses_the_plane(
     a_f = -x_i[:, 2] + pp.z_r.max() * n_i[:, 2]
     zone = (a_f < 0) & (a_f > -pp.z_r.max()) & np.all(faded > 1e-12, axis=1)
     assert zone.sum() > 20
-    keep = profiles.FADE_DEPTH
+    keep = oriented.FADE_DEPTH
     try:
-        profiles.FADE_DEPTH = 1e12
+        oriented.FADE_DEPTH = 1e12
         unfaded = evaluate_oriented(pp, np.zeros(3), np.array([0, 0, 1.0]), x_i, n_i)
     finally:
-        profiles.FADE_DEPTH = keep
+        oriented.FADE_DEPTH = keep
     ratio = faded[zone] / unfaded[zone]
     np.testing.assert_allclose(ratio, np.repeat(1.0 + a_f[zone, None] / pp.z_r.max(), 3, axis=1), rtol=1e-9)
 
