@@ -85,6 +85,8 @@ class ScriptRunner:
         self.i += 1
         self._step_t0 = time.monotonic()
         self.log("step", step=st)
+        # one stderr line per step: a crash (no log is written then) shows where it happened
+        print(f"gui_driver: step {self.i}: {json.dumps(st)[:160]}", file=sys.stderr, flush=True)
         if "wait" in st:
             self._wait = dict(st, frames0=v.stats["frames"], idle_ticks=0)
         elif "ui" in st:

@@ -451,6 +451,20 @@ def failures(out):
             {"ui": "exposure_ev", "value": -1.5}, {"wait": "idle"}, {"quit": True}]
 
 
+def _crash_report(stderr: str) -> str:
+    """What a failed window run left on stderr: the driver's last steps begun, then from
+    faulthandler's "Fatal Python error" on every thread's stack without the list of
+    extension modules (which alone filled the old 2000-character tail), else the tail."""
+    at = stderr.find("Fatal Python error")
+    if at >= 0:
+        text = "\n".join(line for line in stderr[at:].splitlines() if not line.startswith("Extension modules:"))
+        text = text[:8000]
+    else:
+        text = stderr[-3000:]
+    steps = [line for line in stderr.splitlines() if line.startswith("gui_driver: step ")][-3:]
+    return "\n".join(["last steps begun:"] + steps + [text])
+
+
 @pytest.fixture(scope="module")
 def session(xvfb, tmp_path_factory):
     """One run of the real window; returns (log dict, folder with the screenshots)."""
@@ -482,7 +496,8 @@ def session(xvfb, tmp_path_factory):
            "view", "teapot-small", "--max-samples", "2000", "--env", "sun", "--env-rotate", "257",
            "--width", "960", "--height", "600", "--cache-dir", str(out / "cache"), "--screenshot-dir", str(shots)]
     p = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=240)
-    assert p.returncode == 0, p.stderr[-2000:]
+    (out / "viewer-stderr.txt").write_text(p.stderr)
+    assert p.returncode == 0, _crash_report(p.stderr)
     data = json.loads(log.read_text())
     assert data["exit_code"] == 0 and not data["error"], data
     return data, out, shots
