@@ -53,7 +53,9 @@ from .params import BakeParams, BakeResult
 #: (its plane integral kept) and fade it out over z_r beyond the plane, instead of a spike and
 #: a switch (bake.oriented.evaluate_oriented); the far-face near rule weighs the face's
 #: coverage by the transmission kernel (bake.oriented.far_face_weight).  The rim blotches.
-BAKE_VERSION = 13
+#: 14: the octree opens a node whose samples straddle the oriented profiles' fade and skips
+#: one wholly beyond it (bake.hierarchy._fade_range), instead of reading its centroid.
+BAKE_VERSION = 14
 GEOMETRY_STAGE = "geometry"
 IRRADIANCE_STAGE = "irradiance"
 TRANSPORT_STAGE = "transport"

@@ -24,8 +24,8 @@ FINGERPRINT = Path(__file__).parent / "data" / "products-teapot-small.npz"
 # transport_key, single_key of teapot-small (unit 1 mm) at the default BakeParams but the paper's
 # dipole (the keys and products were pinned before thin-dipole became the default)
 PINNED = {
-    "marble": ("e2644d32cb7efe8ce44db2e50f8a9fa45a760dca", "97d43b00e3fc954fcafb1da0339b2839ca6ba7a6"),
-    "paper-teapot": ("ca7041413e9812e38cb1ebc86b62cc7bde4059b7", "c78a7227772b0c489c37a5dad495d7e1dad7a989"),
+    "marble": ("e3afc8603b9b75588389c9bea7b0d9fa833af052", "87310528d1f3616842d138119648308f562f9ab8"),
+    "paper-teapot": ("325b5e98a133792282dd073def7eb12ffe774bde", "b6a962218d2e2a1b8310aca7d5663d138ab50848"),
 }
 
 

@@ -76,3 +76,64 @@ def test_hierarchy_error_falls_with_epsilon(smooth_samples):
     assert all(a < b for a, b in zip(visits, visits[1:])), visits
     assert errs[2] < 0.01  # the default epsilon (0.1) is within 1% here
     assert visits[0] < 0.2 * len(pts)  # the hierarchy really prunes
+
+
+def test_fade_range_bounds_every_sample_of_every_node():
+    """``_fade_range``'s (lo, hi) holds a_f = (x_o - x_i) . n_o + z_f n_i . n_o of every
+    sample under the node, for random receivers: brute force over the tree's nodes."""
+    from translume.bake.hierarchy import _fade_range
+    from translume.bake.octree import build_tree
+
+    rng = np.random.default_rng(5)
+    s = 800
+    pts = rng.normal(size=(s, 3)) * np.array([6.0, 4.0, 1.5])
+    nrm = rng.normal(size=(s, 3)) * 0.4 + np.array([0.0, 0.0, 1.0])  # roughly coherent, some not
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    tree = build_tree(pts, np.ones(s), leaf_size=8, normals=nrm)
+    x = rng.normal(size=(40, 3)) * 5.0
+    xn = rng.normal(size=(40, 3))
+    xn /= np.linalg.norm(xn, axis=1, keepdims=True)
+    z_f = 1.3
+    worst = 0.0
+    for node in range(tree.nodes):
+        members = tree.order[tree.lo[node]:tree.hi[node]]
+        for v in range(len(x)):
+            lo, hi = _fade_range(x, xn, v, tree.centroid, tree.normal, tree.spread, node, z_f)
+            a_f = (x[v] - pts[members]) @ xn[v] + z_f * nrm[members] @ xn[v]
+            worst = max(worst, lo - a_f.min(), a_f.max() - hi)
+    assert worst <= 1e-9, worst
+
+
+def test_octree_opens_the_clusters_that_cross_the_oriented_fade():
+    """Samples on a wall beside the receivers, across their tangent plane (as the teapot
+    body's rim beside the lid): the thin-dipole fades them out over z_f above that plane.
+    A cluster read at its centroid got its light all or nothing (77% off at a teapot-small
+    lid vertex); with the fade test the octree stays within 3% of the exact sum.  A flat
+    floor below the receivers' plane keeps its clusters (the test costs nothing there)."""
+    from translume.assets.materials import get_material
+
+    pp = profile_params(get_material("paper-teapot"), "thin-dipole")
+    g = np.arange(-12, 12) * 0.25 + 0.125
+    wy, wz = np.meshgrid(g, g)
+    wall = np.stack([np.full(wy.size, 4.0), wy.ravel(), wz.ravel()], axis=1)  # x = 4 mm, z in (-3, 3)
+    wn = np.tile([-1.0, 0.0, 0.0], (len(wall), 1))
+    x = np.array([[0.0, y, 0.0] for y in np.linspace(-1.5, 1.5, 7)])
+    xn = np.tile([0.0, 0.0, 1.0], (len(x), 1))
+    tab = np.zeros((3, 16))
+
+    def run(pts, nrm, area, eps):
+        n = len(pts)
+        off, idx, val, areas = np.arange(n + 1), np.zeros(n, np.int32), np.ones(n), np.full(n, area)
+        tree = build_octree(pts, areas, off, idx, val, 1, node_terms=1, normals=nrm)
+        c, i, v, vis = evaluate_hierarchy(tree, x, pts, areas, off, idx, val, 1, tab, 100.0, eps, 1,
+                                          oriented=(pp, xn, nrm))
+        return _dense(c, i, v, 1)[:, 0], vis
+
+    exact, _ = run(wall, wn, 0.0625, 0.0)
+    got, _ = run(wall, wn, 0.0625, 0.2)
+    assert np.all(exact > 1e-3) and pp.z_r.max() < 3.0  # the wall's light crosses the fade
+    np.testing.assert_allclose(got, exact, rtol=0.03)
+    fx, fy = np.meshgrid(np.arange(-40, 40) * 0.5 + 0.25, np.arange(-40, 40) * 0.5 + 0.25)
+    floor = np.stack([fx.ravel() - 24.0, fy.ravel(), np.full(fx.size, -0.5)], axis=1)
+    _, vis = run(floor, np.tile([0.0, 0.0, 1.0], (len(floor), 1)), 0.25, 0.2)
+    assert vis.mean() < 0.1 * len(floor)
