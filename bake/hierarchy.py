@@ -90,21 +90,20 @@ def _fade_range(x, xn, v, cen, nnrm, spread, node, z_f):
     """Bounds (lo, hi) of the fade's argument a_f = (x_o - x_i) . n_o + z_f n_i . n_o
     (``bake.oriented.evaluate_oriented``) over the samples of ``node``, from its
     ``Octree.spread``: the position term within t |n_o . m| + r sqrt(1 - (n_o . m)^2) of
-    the centroid's, the normal term within the angle between n_o and the mean normal m
-    plus the samples' largest angle from m."""
-    ln = math.sqrt(nnrm[node, 0] ** 2 + nnrm[node, 1] ** 2 + nnrm[node, 2] ** 2)
-    a = 0.0
+    the centroid's, the angle between n_i and n_o within the angle between n_o and the
+    unit mean normal m plus the samples' widest angle from m (cosines by the sum rule,
+    no inverse cosine: this runs at every node a vertex visits)."""
     cm = 0.0
+    a = 0.0
     for k in range(3):
         a += (x[v, k] - cen[node, k]) * xn[v, k]
         cm += nnrm[node, k] * xn[v, k]
-    cm = min(max(cm / ln, -1.0), 1.0) if ln > 0.0 else 0.0
-    sm = math.sqrt(max(1.0 - cm * cm, 0.0))
+    cm = min(max(cm * spread[node, 4], -1.0), 1.0)
+    sm = math.sqrt(1.0 - cm * cm)
     pos = spread[node, 0] * abs(cm) + spread[node, 1] * sm
-    th_o = math.acos(cm)
-    th_n = math.acos(min(max(spread[node, 2], -1.0), 1.0)) if ln > 0.0 else math.pi
-    c_lo = math.cos(min(th_o + th_n, math.pi))
-    c_hi = math.cos(max(th_o - th_n, 0.0))
+    c, sn = spread[node, 2], spread[node, 3]
+    c_lo = -1.0 if cm < -c else cm * c - sm * sn   # cos(min(angle_o + angle_n, pi))
+    c_hi = 1.0 if cm > c else cm * c + sm * sn     # cos(max(angle_o - angle_n, 0))
     return a - pos + z_f * c_lo, a + pos + z_f * c_hi
 
 

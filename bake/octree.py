@@ -32,10 +32,11 @@ class Octree:
     vcount     : (N,) int64 number of stored coefficients;  vidx (N, K) int32;  vval (N, K) float32
     normal     : (N, 3) float64 area-weighted mean sample normal (length <= 1; zeros
                  when the tree was built without normals)
-    spread     : (N, 3) float64 per node (t, r, c): the samples' largest distance from the
-                 plane through the centroid normal to the mean normal (mm), from the
-                 centroid (mm), and the smallest n_i . (unit mean normal); the bounds of
-                 the oriented profiles' fade test (``_fade_range``)
+    spread     : (N, 5) float64 per node (t, r, c, sqrt(1 - c^2), 1 / |normal|): the samples'
+                 largest distance from the plane through the centroid normal to the mean
+                 normal (mm), from the centroid (mm), and the smallest n_i . (unit mean
+                 normal); the bounds of the oriented profiles' fade test
+                 (``bake.hierarchy._fade_range``; a node without a mean normal has c = -1)
     """
 
     order: np.ndarray
@@ -150,9 +151,9 @@ def _node_geometry(points, normals, areas, order, lo, hi, child0, nchild):
 
 @nb.njit(cache=True)
 def _node_spread(points, normals, order, lo, hi, cen, nrm):
-    """(N, 3) ``Octree.spread``: each node's samples against its centroid and mean normal."""
+    """(N, 5) ``Octree.spread``: each node's samples against its centroid and mean normal."""
     nn = lo.shape[0]
-    out = np.zeros((nn, 3))
+    out = np.zeros((nn, 5))
     for node in range(nn):
         ln = math.sqrt(nrm[node, 0] ** 2 + nrm[node, 1] ** 2 + nrm[node, 2] ** 2)
         mx, my, mz = (nrm[node, 0] / ln, nrm[node, 1] / ln, nrm[node, 2] / ln) if ln > 0.0 else (0.0, 0.0, 0.0)
@@ -169,7 +170,11 @@ def _node_spread(points, normals, order, lo, hi, cen, nrm):
             c = min(c, normals[i, 0] * mx + normals[i, 1] * my + normals[i, 2] * mz)
         out[node, 0] = t
         out[node, 1] = math.sqrt(r2)
+        if ln <= 0.0:
+            c = -1.0
         out[node, 2] = c
+        out[node, 3] = math.sqrt(max(1.0 - c * c, 0.0))
+        out[node, 4] = 1.0 / ln if ln > 0.0 else 0.0
     return out
 
 
