@@ -184,6 +184,15 @@ class DaskRunner:
         for h in handles:
             h.release()
 
+    @staticmethod
+    def lost(exc: BaseException) -> bool:
+        """Whether ``exc`` says the cluster lost data that it cannot recompute (a task
+        cancelled for "lost dependencies" or "already forgotten" after a worker died
+        with the only copy): the stage can be run again (``bake.pipeline._Run.retrying``)."""
+        from concurrent.futures import CancelledError
+
+        return isinstance(exc, CancelledError)
+
     def close(self) -> None:
         self.client.close()
         if self.cluster is not None:

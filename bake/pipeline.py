@@ -36,6 +36,7 @@ import warnings
 
 import numpy as np
 
+from translume.errors import one_line
 from translume.material import Material
 from translume.progress import NullProgress, Progress
 
@@ -333,6 +334,28 @@ class _Run:
     def report(self) -> dict:
         return {**self.plan.report(), "runner": self.runner.name}
 
+    #: Runs of one stage when a cluster loses data it cannot recompute.
+    STAGE_ATTEMPTS = 3
+
+    def retrying(self, build, clock):
+        """``build`` (a stage's builder), run again from its start when the cluster loses
+        what a task needs and cannot recompute it (``runner.lost(exc)``: a worker killed
+        with the only copy of a broadcast or of a kept result, whose tasks Dask cancels as
+        "lost dependencies" or "already forgotten"). The builder's staged arrays are
+        discarded by the store; the entry is the same, since no number depends on where
+        a chunk ran.  A local runner loses nothing: its errors pass through."""
+        def run(*args, **kw):
+            for attempt in range(self.STAGE_ATTEMPTS):
+                try:
+                    return build(*args, **kw)
+                except Exception as exc:
+                    lost = getattr(self.runner, "lost", None)  # not before: a cluster may still be starting
+                    if lost is None or not lost(exc) or attempt == self.STAGE_ATTEMPTS - 1:
+                        raise
+                    clock.progress.message(f"a Dask worker was lost with data its tasks needed ({one_line(exc)}); "
+                                           "running the stage again")
+        return run
+
     def close(self) -> None:
         if self.owned:
             self.runner.close()
@@ -357,7 +380,8 @@ def _bake_single(mesh, mesh_id: bytes, unit: float, material: Material, params: 
     from . import builders
 
     def build_vis():
-        return builders.build_vertex_visibility(mesh, params, clock, store, vkey, run.runner, run.plan)
+        build_stage = run.retrying(builders.build_vertex_visibility, clock)
+        return build_stage(mesh, params, clock, store, vkey, run.runner, run.plan)
 
     def build():
         vis, hit = store.get_or_build(VERTEX_VIS_STAGE, vkey, build_vis, force=force)
@@ -371,8 +395,8 @@ def _bake_single(mesh, mesh_id: bytes, unit: float, material: Material, params: 
                                    f"({len(vis.arrays['thickness'])} vertices, the mesh {len(mesh.vertices)}); "
                                    "rebuilding it")
             vis, _ = store.get_or_build(VERTEX_VIS_STAGE, vkey, build_vis, force=True)
-        arrays, meta = builders.build_single(mesh, material, params, vis, clock, store, skey, run.runner,
-                                             run.plan)
+        build_stage = run.retrying(builders.build_single, clock)
+        arrays, meta = build_stage(mesh, material, params, vis, clock, store, skey, run.runner, run.plan)
         meta["stages"] = {k: v for k, v in clock.stages.items() if k not in mark}
         return arrays, meta
 
@@ -402,8 +426,8 @@ def _bake_multiple(mesh, mesh_id: bytes, unit: float, material: Material, params
     ikey = make_key(IRRADIANCE_STAGE, group, spacing)
 
     def build_irr():
-        arrays, meta = builders.build_irradiance(mesh, material, params, spacing, clock, store, ikey, run.runner,
-                                                 run.plan)
+        build_stage = run.retrying(builders.build_irradiance, clock)
+        arrays, meta = build_stage(mesh, material, params, spacing, clock, store, ikey, run.runner, run.plan)
         meta["group"] = group
         return arrays, meta
 
@@ -423,8 +447,8 @@ def _bake_multiple(mesh, mesh_id: bytes, unit: float, material: Material, params
         if hit:
             for name in ("sampling", "visibility", "irradiance"):
                 clock.reused(name)
-        arrays, meta = builders.build_transport(mesh, material, params, irr, clock, store, tkey, run.runner,
-                                                run.plan)
+        build_stage = run.retrying(builders.build_transport, clock)
+        arrays, meta = build_stage(mesh, material, params, irr, clock, store, tkey, run.runner, run.plan)
         meta.update({"stages": dict(clock.stages), "vertices": int(len(mesh.vertices)),
                      "triangles": int(len(mesh.triangles)), "samples": int(irr.meta["samples"]),
                      "irradiance_key": irr.key, "spacing_mm": irr.meta["spacing_mm"],

@@ -95,6 +95,62 @@ def test_a_killed_worker_does_not_change_the_entry(plain, cluster, tmp_path):
     _check_same(plain, store)
 
 
+class _LosesOnce:
+    """A local runner that, once, loses what the compress step needs: its tasks raise the
+    CancelledError that Dask gives a task whose dependency died with a worker ("lost
+    dependencies", "already forgotten"; the fresh-clone CI saw both)."""
+
+    def __init__(self, inner):
+        self.inner, self.failed = inner, 0
+        self.name, self.workers = "dask", 2
+
+    def __getattr__(self, attr):
+        return getattr(self.inner, attr)
+
+    def each_with(self, fn, shared, items, per_item):
+        if not self.failed:
+            from concurrent.futures import CancelledError
+
+            self.failed += 1
+            raise CancelledError("_call-0 cancelled for reason: already forgotten.")
+        return self.inner.each_with(fn, shared, items, per_item)
+
+    @staticmethod
+    def lost(exc):
+        from translume.bake.distributed import DaskRunner
+
+        return DaskRunner.lost(exc)
+
+
+def test_a_stage_whose_data_the_cluster_lost_runs_again(plain, tmp_path):
+    """A stage whose kept results the cluster lost, and cannot recompute, runs again from
+    its start (bake.pipeline._Run.retrying): the same entries, one message, and a runner
+    that loses nothing (no ``lost``) lets the error through."""
+    from translume.bake.distributed import LocalRunner
+
+    class Messages(NullProgress):
+        def __init__(self):
+            self.lines = []
+
+        def message(self, text):
+            self.lines.append(text)
+
+    store = CacheStore(tmp_path / "a")
+    runner = _LosesOnce(LocalRunner(store.base))
+    prog = Messages()
+    bake(MESH, get_material("skin1"), PARAMS, store=store, runner=runner, chunk_plan=SMALL, progress=prog)
+    assert runner.failed == 1
+    assert sum("running the stage again" in m for m in prog.lines) == 1, prog.lines
+    _check_same(plain, store)
+
+    class Plain(_LosesOnce):
+        lost = None
+
+    with pytest.raises(Exception, match="already forgotten"):
+        bake(MESH, get_material("skin1"), PARAMS, store=CacheStore(tmp_path / "b"),
+             runner=Plain(LocalRunner(tmp_path / "b")), chunk_plan=SMALL)
+
+
 @pytest.mark.slow
 def test_shared_inputs_reach_the_workers_while_one_restarts(cluster):
     """A broadcast to a worker that has just died fails; share() tries again on the workers
