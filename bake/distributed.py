@@ -111,6 +111,11 @@ class _Spilled:
             pass
 
 
+#: The reasons Dask gives a cancelled task whose inputs died with a worker and cannot be
+#: recomputed (``DaskRunner.lost``); other cancellations (a closing client) are errors.
+LOST_REASONS = ("lost dependencies", "already forgotten")
+
+
 class DaskRunner:
     """Runs the tasks on a dask.distributed cluster through ``client``."""
 
@@ -191,7 +196,7 @@ class DaskRunner:
         with the only copy): the stage can be run again (``bake.pipeline._Run.retrying``)."""
         from concurrent.futures import CancelledError
 
-        return isinstance(exc, CancelledError)
+        return isinstance(exc, CancelledError) and any(r in str(exc) for r in LOST_REASONS)
 
     def close(self) -> None:
         self.client.close()
@@ -339,6 +344,10 @@ class Starting:
             self._box["runner"] = start()
         except BaseException as exc:  # raised again in the caller's thread by ready()
             self._box["error"] = exc
+
+    def started(self) -> bool:
+        """Whether the start has ended (successfully or not), without waiting for it."""
+        return not self._thread.is_alive()
 
     def ready(self):
         """The started runner (waits for the start; raises its error)."""

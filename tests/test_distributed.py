@@ -149,6 +149,13 @@ def test_a_stage_whose_data_the_cluster_lost_runs_again(plain, tmp_path):
     with pytest.raises(Exception, match="already forgotten"):
         bake(MESH, get_material("skin1"), PARAMS, store=CacheStore(tmp_path / "b"),
              runner=Plain(LocalRunner(tmp_path / "b")), chunk_plan=SMALL)
+    from concurrent.futures import CancelledError
+
+    from translume.bake.distributed import DaskRunner
+
+    assert DaskRunner.lost(CancelledError("_call-1 cancelled for reason: lost dependencies."))
+    assert not DaskRunner.lost(CancelledError("_call-1 cancelled for reason: client-shutdown."))
+    assert not DaskRunner.lost(ValueError("already forgotten"))
 
 
 @pytest.mark.slow
@@ -416,3 +423,34 @@ def test_a_broadcast_that_reached_only_some_workers_is_sent_again():
     fut = runner.share(7)
     assert fut.key == 1 and len(runner.client.sent) == 2
     assert runner.client.sent[0].released and not fut.released
+
+
+def test_a_stage_error_while_the_cluster_starts_is_not_held_up_by_the_start():
+    """An error raised before the cluster is up is the builder's own, at once: the retry
+    does not wait for (or raise the error of) a cluster still starting."""
+    from concurrent.futures import CancelledError
+
+    from translume.bake.distributed import Starting
+    from translume.bake.pipeline import _Run
+
+    gate = threading.Event()
+
+    def start():
+        gate.wait(30)
+        raise RuntimeError("the start failed")
+
+    starting = Starting(start, 2)
+    run = _Run(starting, SMALL, owned=False)
+
+    def build():
+        raise CancelledError("_call-2 cancelled for reason: lost dependencies.")
+
+    class Quiet:
+        progress = NullProgress()
+
+    try:
+        with pytest.raises(CancelledError, match="lost dependencies"):
+            run.retrying(build, Quiet())()
+        assert not starting.started()
+    finally:
+        gate.set()
