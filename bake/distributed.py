@@ -349,6 +349,11 @@ class Starting:
         """Whether the start has ended (successfully or not), without waiting for it."""
         return not self._thread.is_alive()
 
+    def lost(self, exc: BaseException) -> bool:
+        """:meth:`DaskRunner.lost`, False while the cluster is still starting (nothing of
+        it can have been lost, and an error then is not held up by the start)."""
+        return self.started() and "runner" in self._box and DaskRunner.lost(exc)
+
     def ready(self):
         """The started runner (waits for the start; raises its error)."""
         self._thread.join()

@@ -349,9 +349,7 @@ class _Run:
                 try:
                     return build(*args, **kw)
                 except Exception as exc:
-                    started = getattr(type(self.runner), "started", None)  # a cluster still starting:
-                    waiting = started is not None and not self.runner.started()  # not waited on here
-                    lost = None if waiting else getattr(self.runner, "lost", None)
+                    lost = getattr(self.runner, "lost", None)
                     if lost is None or not lost(exc) or attempt == self.STAGE_ATTEMPTS - 1:
                         raise
                     clock.progress.message(f"a Dask worker was lost with data its tasks needed ({one_line(exc)}); "
