@@ -16,10 +16,12 @@ expensive part, is traced once for all of them.
 * :func:`exact_single`: the single-scattering radiance seen from an eye, with the
   vertex's own visibility traced at the lighting resolution (the bake tabulates
   6x16x16), the exact Henyey-Greenstein phase function at the refracted light and
-  view directions (the bake keeps K separable terms), the depth integral in closed
-  form per channel, ``int_0^{d_m} exp(-sigma_t s (1 + 1/cos_t)) ds =
-  (1 - exp(-a d_m)) / a`` with ``a = sigma_t (1 + 1/cos_t)`` (the bake takes N
-  deterministic samples) and every lighting texel.  (S, V, 3); zero where the vertex
+  view directions (the bake keeps K separable terms), the depth integral along the
+  refracted view ray through a flat slab of the vertex's thickness d_m, in closed form
+  per channel, ``int_0^{d_m} exp(-sigma_t z (1/cos_o + 1/cos_t)) dz / cos_o =
+  (1 - exp(-a d_m)) / (a cos_o)`` with ``a = sigma_t (1/cos_o + 1/cos_t)`` (the bake
+  keeps ``1/cos_o -> 1`` in the exponent: the same for thick parts, ``bake.single``)
+  and every lighting texel.  (S, V, 3); zero where the vertex
   faces away from the eye.
 * :func:`exact_baseline`: ``albedo / pi sum_j V max(0, n . w_j) dw_j L_j`` with the
   visibility at the lighting resolution.  (S, V, 3).
@@ -152,11 +154,13 @@ def exact_single(mesh, normals, thickness, material, cubes, eye, offset: float, 
         vis = _visibility(mesh, v[lo:hi], n, r, offset, shadows).reshape(hi - lo, -1)
         cos_i = n @ dirs.T                                           # (n, T)
         wi_in, cos_t = refract_directions(dirs[None, :, :], n[:, None, :], eta)   # (n, T, 3), (n, T)
-        wo_in, _ = refract_directions(wo, n, eta)
+        wo_in, cos_to = refract_directions(wo, n, eta)
         phase = _hg(-np.einsum("ntk,nk->nt", wi_in, wo_in), g)      # scattering cosine -w_i . w_o
         weight = np.where(vis & (cos_i > 0), _fresnel_t(eta, cos_i) * dw * phase, 0.0)
-        a = s_t[None, None, :] * (1.0 + 1.0 / np.maximum(cos_t, 1e-9))[..., None]   # (n, T, 3)
-        depth = s_s * -np.expm1(-a * np.asarray(thickness[lo:hi], np.float64)[:, None, None]) / a
+        c_o = np.maximum(cos_to, 1e-9)[:, None, None]
+        a = s_t[None, None, :] * (1.0 / c_o + 1.0 / np.maximum(cos_t, 1e-9)[..., None])   # (n, T, 3)
+        # along the refracted view ray through a slab of thickness d_m: (1 - exp(-a d_m)) / (a cos_o)
+        depth = s_s * -np.expm1(-a * np.asarray(thickness[lo:hi], np.float64)[:, None, None]) / (a * c_o)
         rad = np.einsum("nt,ntc,stc->snc", weight, depth, flat)
         out[:, lo:hi] = np.where(front[None, :, None], _fresnel_t(eta, cos_o)[None, :, None] * rad, 0.0)
         if progress is not None:

@@ -23,11 +23,13 @@ notation as :mod:`bake.single` and :mod:`app.exact`):
 * baseline products ``sum_j V(x, w_j) max(0, n . w_j) dw_j dL_j`` (added to the
   engine's ``<B, L>``);
 * single scattering, light side: ``a_j,c = V F_t(eta, cos_i) dw_j sigma_s,c
-  (1 - exp(-a d_m)) / a`` with ``a = sigma_t,c (1 + 1/cos_t)`` (the depth integral in
-  closed form, read from a table of ``(1 - exp(-x)) / x``: :data:`DEPTH_TABLE`) and
-  ``w_j'`` the refracted light direction; at a view change
-  ``L_1 += F_t(eta, n . w_o) sum_j p(-w_j' . w_o') a_j`` with the exact
-  Henyey-Greenstein phase function, evaluated inside the engine's shade kernel
+  (1 + 1/cos_t) (1 - exp(-a d_m)) / a`` with ``a = sigma_t,c (1 + 1/cos_t)`` (the depth
+  integral in closed form, read from a table of ``(1 - exp(-x)) / x``: :data:`DEPTH_TABLE`)
+  and ``w_j'`` the refracted light direction; at a view change
+  ``L_1 += F_t(eta, n . w_o) sum_j p(-w_j' . w_o') cos_t / (cos_t + cos_o) a_j`` with the
+  exact Henyey-Greenstein phase function and the view ray's depth weight
+  (:func:`bake.phase.angular_kernel`, ``cos_o`` the refracted view cosine), evaluated
+  inside the engine's shade kernel
   (``app.relight.kernels._shade_kernel``, float32); :func:`key_single_shade` is the
   same sum as a separate float64 pass, the reference the tests hold the kernel to.
 
@@ -281,10 +283,10 @@ def key_light_terms(nrm, vis, thickness, dirs, dw, excess, taps, tapw, kvis, eta
                 cc = min(c, 1.0)
                 ct = refracted_cos(cc, inv_eta, 1.0)
                 d = thickness[i]
-                s = v * (1.0 - fresnel_reflectance_cos(eta, cc, ct)) * dw[k] * d  # F_t from the same cos_t
                 path = d * (1.0 + 1.0 / max(ct, 1e-6))
+                s = v * (1.0 - fresnel_reflectance_cos(eta, cc, ct)) * dw[k] * path  # F_t from the same cos_t
                 for ch in range(3):
-                    # depth integral (1 - exp(-a d)) / a = d f(a d), a = sigma_t (1 + 1 / cos_t)
+                    # (1 + 1/cos_t) (1 - exp(-a d)) / a = path f(a d), a = sigma_t (1 + 1 / cos_t)
                     key_a[i, k, ch] = s * sigma_s[ch] * _depth(DEPTH_TABLE, sigma_t[ch] * path) * excess[k, ch]
 
 
@@ -327,10 +329,11 @@ def key_single_shade(pos, nrm, eye, eta, g, key_a, dirs, out):
                 continue
             dx, dy, dz = dirs[k, 0], dirs[k, 1], dirs[k, 2]
             ci = min(nx * dx + ny * dy + nz * dz, 1.0)  # > 0 where key_a is not zero
-            tx, ty, tz = refract(dx, dy, dz, nx, ny, nz, ci, refracted_cos(ci, inv_eta, 1.0), inv_eta)
+            cti = refracted_cos(ci, inv_eta, 1.0)
+            tx, ty, tz = refract(dx, dy, dz, nx, ny, nz, ci, cti, inv_eta)
             mu = -(tx * ox + ty * oy + tz * oz) / ln
             x = 1.0 + g2 - 2.0 * g * mu
-            p = norm / (x * math.sqrt(x))  # x^1.5 (pow was most of this kernel's time)
+            p = norm / (x * math.sqrt(x)) * cti / (cti + ct)  # x^1.5 (pow was most of this kernel's time)
             s0 += p * key_a[i, k, 0]
             s1 += p * key_a[i, k, 1]
             s2 += p * key_a[i, k, 2]

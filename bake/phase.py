@@ -1,9 +1,24 @@
-"""Henyey-Greenstein phase function and its separable factorisation in the local frame.
+"""Henyey-Greenstein phase function and the separable factorisation of single scattering's
+angular kernel in the local frame.
 
-Single scattering (docs/design.md section 3, paper section 3.2-3.3) needs
-``p(w_i, w_o) ~ sum_k g_k(w_i) h_k(w_o)`` so that the bake can fold the light
-side ``g_k`` into K transport vectors and the renderer multiplies by the view
-side ``h_k`` of the refracted view direction.
+Single scattering (docs/design.md section 3, paper section 3.2-3.3) needs its angular
+kernel as ``sum_k g_k(w_i) h_k(w_o)`` so that the bake can fold the light side ``g_k``
+into K transport vectors and the renderer multiplies by the view side ``h_k`` of the
+refracted view direction.  The kernel (:func:`angular_kernel`) is
+
+    K(w_i, w_o) = p(-w_i . w_o) cos_i / (cos_i + cos_o)
+
+with ``cos_i = n . w_i`` and ``cos_o = n . w_o`` the refracted cosines.  The second factor
+is the view-dependent part of the depth integral *along the refracted view ray* (Jensen et
+al. 2001): in a half-space, light reaching depth z after z / cos_i and leaving after
+z / cos_o gives ``int_0^inf exp(-sigma_t z (1/cos_i + 1/cos_o)) dz / cos_o =
+cos_i / (sigma_t (cos_i + cos_o))``.  The paper (after Wang et al. 2005) integrates along
+``-n`` instead, ``cos_i / (sigma_t (cos_i + 1))``, the same at normal view and up to 1 +
+1/cos_i times too dark at grazing view: single scattering of a backlit thin torus came out
+2.9 times darker than the path tracer's.  Since bake version 15 the bake keeps the light
+side of the ``-n`` integral times ``1 + 1/cos_i`` (:mod:`bake.single`) and this factor
+carries the rest, so the product is the half-space formula along the view ray for thick
+parts and the paper's formula at normal view for any thickness.
 
 Direction convention (used by every function here):
 
@@ -25,30 +40,32 @@ not on the whole sphere.  On the sphere the optimal K terms are the spherical ha
 degree <= l (K = 9: l <= 2), and with g = 0.5 their truncation puts the back-scattering
 that single scattering reads (scattering cosines in ``[-1, -cos 2 theta_c]``) 2-3x too
 bright: single scattering of a half-space under a white sky came out 53% too bright at
-normal view and 12% too dark at grazing view.  On the cone, K = 9 is within 0.7% of HG at
-every pair of directions (g = 0.5, eta = 1.3; 1.6% at g = 0.9).
+normal view and 12% too dark at grazing view.  On the cone, K = 9 held HG alone within 0.7%
+at every pair of directions (g = 0.5, eta = 1.3; 1.6% at g = 0.9).
 
-Factorisation.  With ``rho = sin theta`` and azimuth phi in the frame, the kernel is
+Factorisation.  With ``rho = sin theta`` and azimuth phi in the frame, the phase function is
 ``p = sum_m a_m(rho_i, rho_o) cos(m (phi_i - phi_o))`` (``a_m``: the azimuthal Fourier
 coefficients, by the trapezoid rule over :data:`AZIMUTH_NODES`), and
-``cos(m (phi_i - phi_o)) = cos m phi_i cos m phi_o + sin m phi_i sin m phi_o``.  Each
-``a_m`` is a symmetric kernel in rho; its eigenpairs ``(lam, f)`` under the cone's solid
-angle (Gauss-Legendre in rho, weight ``rho / sqrt(1 - rho^2) d rho``, times the azimuth's
-``2 pi`` for m = 0 and ``pi`` otherwise: the operator's eigenvalues in L2(cone)) give the
-terms.  Terms are taken by ``|lam|`` descending; m > 0 gives two terms (cos and sin) with
-the same ``|lam|``, always kept together, so the truncated kernel still depends on
-``phi_i - phi_o`` alone and does not depend on the choice of tangent.  With ``az`` the
-azimuth factor:
+``cos(m (phi_i - phi_o)) = cos m phi_i cos m phi_o + sin m phi_i sin m phi_o``.  The depth
+weight depends on rho_i and rho_o alone, so the kernel's modes are
+``k_m = a_m(rho_i, rho_o) cos_i / (cos_i + cos_o)``, no longer symmetric; the singular
+triplets ``(s, f_i, f_o)`` of each ``k_m`` under the cone's solid angle (Gauss-Legendre in
+rho, weight ``rho / sqrt(1 - rho^2) d rho``, times the azimuth's ``2 pi`` for m = 0 and
+``pi`` otherwise: the operator's singular values in L2(cone)) give the terms.  Terms are
+taken by ``s`` descending until the relative L2 error is within :data:`PHASE_TOLERANCE` or
+K are kept; m > 0 gives two terms (cos and sin) with the same ``s``, always kept together,
+so the truncated kernel still depends on ``phi_i - phi_o`` alone and does not depend on the
+choice of tangent.  With ``az`` the azimuth factor:
 
-    g_k(w) = sqrt(|lam| / az) f(rho) trig_k(m phi),   h_k(w) = sign(lam) g_k(w),
+    g_k(w) = sqrt(s / az) f_i(rho) trig_k(m phi),   h_k(w) = sqrt(s / az) f_o(rho) trig_k(m phi),
 
 ``trig`` cos (``modes[k] = m >= 0``) or sin (``modes[k] = -m``).  The radial functions
-``f`` are extended from the quadrature nodes by the Nystrom formula onto
+are extended from the quadrature nodes by the Nystrom formula onto
 :data:`TABLE_NODES` nodes uniform in ``rho`` from 0 to ``rho_max`` (``1 / eta``, or 1),
 interpolated linearly (:func:`bake.spherical.cone_taps`, :func:`bake.spherical.cone_trig`,
 :func:`bake.spherical.cone_radial`).
-Sign rule (deterministic): the first node at which ``|f|`` reaches half its maximum has
-``f > 0``.
+Sign rule (deterministic): the first node at which ``|f_i|`` reaches half its maximum has
+``f_i > 0`` (``f_o`` takes the same sign).
 """
 
 from __future__ import annotations
@@ -63,11 +80,17 @@ from translume.bake.spherical import tangent_frames
 _INV_4PI = 1.0 / (4.0 * math.pi)
 
 #: Singular values below ``COLLAPSE_RTOL * s_0`` are treated as zero: the
-#: factorisation keeps fewer terms than requested (g = 0 keeps exactly one).
+#: factorisation keeps fewer terms than requested.
 COLLAPSE_RTOL = 1e-9
+#: No more terms are kept once the relative L2 error of the kernel is at most this
+#: (g = 0 keeps one term at eta = 1.3 (0.41%), four at eta = 1 (0.21%); g = 0.5 keeps
+#: eight of nine at eta = 1.3 (0.13%)).
+PHASE_TOLERANCE = 0.005
 
-#: Nodes of the radial tables, uniform in rho = sin(theta) from 0 to the cone's edge.
-TABLE_NODES = 129
+#: Nodes of the radial tables, uniform in rho = sin(theta) from 0 to the cone's edge (1025
+#: since bake version 15: at 129 the depth weight's steep grazing edge for eta <= 1, where
+#: 1% of rho holds 14% of the solid angle, came out 1-3% dark in the hemispherical integral).
+TABLE_NODES = 1025
 #: Gauss-Legendre nodes in rho of the factorisation.
 RADIAL_NODES = 64
 #: Trapezoid nodes in azimuth of the factorisation (spectrally accurate: periodic).
@@ -210,13 +233,14 @@ class PhaseFactors:
     rho_max : the cone's edge, ``sin(theta_c)`` (:func:`cone_radius`).
     light : (K, TABLE_NODES) float64 radial part of ``g_k`` (sr^-1/2: the product
         ``g_k h_k`` is in sr^-1); multiply by ``dw`` for transport vectors.
-    view : (K, TABLE_NODES) float64 radial part of ``h_k`` (``= +-light``).
+    view : (K, TABLE_NODES) float64 radial part of ``h_k``.
     modes : (K,) int32 azimuthal order of each term: m for ``cos(m phi)``, -m for ``sin(m phi)``.
-    singular_values : (K,) the kept ``|lam|`` (descending; a pair for each m > 0).
-    all_singular_values : every ``|lam|`` computed, with the multiplicity of the terms.
+    singular_values : (K,) the kept singular values (descending; a pair for each m > 0).
+    all_singular_values : every singular value computed, with the multiplicity of the terms.
     relative_error : relative L2(cone x cone) error of the K-term kernel.
-    terms : K actually kept (fewer than requested where the spectrum collapses, or where
-        one slot is left and the next term is a (cos, sin) pair).
+    terms : K actually kept (fewer than requested where the error is within
+        PHASE_TOLERANCE first, where the spectrum collapses, or where one slot is left and
+        the next term is a (cos, sin) pair).
     """
 
     g: float
@@ -267,8 +291,8 @@ class PhaseFactors:
         return cone_lookup(self.light, self.modes, self.rho_max, directions, normals)
 
     def evaluate(self, w_i: np.ndarray, w_o: np.ndarray, normals: np.ndarray) -> np.ndarray:
-        """Separable approximation of ``p`` (sr^-1) for refracted directions ``(..., 3)`` at
-        ``normals`` (broadcast)."""
+        """Separable approximation of :func:`angular_kernel` (sr^-1) for refracted directions
+        ``(..., 3)`` at ``normals`` (broadcast)."""
         return np.sum(self.light_weights(w_i, normals) * self.view_weights(w_o, normals), axis=-1)
 
 
@@ -284,63 +308,104 @@ def _azimuthal_modes(g: float, rho_a: np.ndarray, rho_b: np.ndarray, mmax: int) 
     return a
 
 
+def depth_weight(cos_i: np.ndarray | float, cos_o: np.ndarray | float) -> np.ndarray:
+    """``cos_i / (cos_i + cos_o)``: the view-dependent part of the depth integral along the
+    refracted view ray (module docstring), for refracted cosines in [0, 1]; 0 where both are 0."""
+    ci = np.asarray(cos_i, dtype=np.float64)
+    co = np.asarray(cos_o, dtype=np.float64)
+    s = ci + co
+    return np.where(s > 0.0, ci / np.where(s > 0.0, s, 1.0), 0.0)
+
+
+def angular_kernel(w_i: np.ndarray, w_o: np.ndarray, normals: np.ndarray, g: float) -> np.ndarray:
+    """What :func:`factor_phase` factorises, exactly: ``p(-w_i . w_o) cos_i / (cos_i + cos_o)``
+    (sr^-1) for refracted unit directions ``(..., 3)`` (``w_i`` toward the light, ``w_o``
+    toward the viewer) about unit ``normals`` (broadcast)."""
+    n = np.asarray(normals, dtype=np.float64)
+    ci = np.sum(np.asarray(w_i, dtype=np.float64) * n, axis=-1)
+    co = np.sum(np.asarray(w_o, dtype=np.float64) * n, axis=-1)
+    return henyey_greenstein(np.clip(phase_cosine(w_i, w_o), -1.0, 1.0), g) * depth_weight(ci, co)
+
+
+def _kernel_modes(g: float, rho_i: np.ndarray, rho_o: np.ndarray, mmax: int) -> np.ndarray:
+    """The azimuthal modes of the kernel, ``a_m(rho_i, rho_o) cos_i / (cos_i + cos_o)``."""
+    ci, co = np.sqrt(1.0 - rho_i * rho_i), np.sqrt(1.0 - rho_o * rho_o)
+    return _azimuthal_modes(g, rho_i, rho_o, mmax) * depth_weight(ci[:, None], co[None, :])[None]
+
+
+def _sign_rule(f: np.ndarray) -> float:
+    """+1 or -1: the first node at which ``|f|`` reaches half its maximum becomes positive."""
+    big = np.abs(f)
+    return -1.0 if f[np.argmax(big >= 0.5 * big.max())] < 0.0 else 1.0
+
+
 @lru_cache(maxsize=32)
 def _factor_cached(g: float, terms: int, eta: float) -> PhaseFactors:
     rho_max = cone_radius(eta)
+    # Gauss-Legendre in cos(theta), where the cone's solid angle is uniform (d rho rho /
+    # sqrt(1 - rho^2) = -d cos): no end-point singularity at rho = 1 (eta <= 1)
     x, w = np.polynomial.legendre.leggauss(RADIAL_NODES)
-    rho = 0.5 * rho_max * (x + 1.0)
-    wt = 0.5 * rho_max * w * rho / np.sqrt(1.0 - rho * rho)     # solid angle per unit azimuth
+    c_min = math.sqrt(1.0 - rho_max * rho_max)
+    cos_n = c_min + 0.5 * (1.0 - c_min) * (x + 1.0)
+    rho = np.sqrt(1.0 - cos_n * cos_n)
+    wt = 0.5 * (1.0 - c_min) * w                                # solid angle per unit azimuth
     sw = np.sqrt(wt)
-    a_nodes = _azimuthal_modes(g, rho, rho, MAX_MODE)
-    cands = []  # (|lam|, m, radial rank, lam, f at the nodes)
+    k_nodes = _kernel_modes(g, rho, rho, MAX_MODE)
+    cands = []  # (singular value, m, rank, light side f_i, view side f_o at the nodes)
     for m in range(MAX_MODE + 1):
         az = 2.0 * math.pi if m == 0 else math.pi
-        sym = sw[:, None] * a_nodes[m] * sw[None, :] * az
-        lam, q = np.linalg.eigh(0.5 * (sym + sym.T))
-        for r in np.argsort(-np.abs(lam), kind="stable"):
-            cands.append((abs(lam[r]), m, len(cands), lam[r], q[:, r] / sw))
+        u, s, vt = np.linalg.svd(sw[:, None] * k_nodes[m] * sw[None, :] * az)
+        for r in range(len(s)):
+            cands.append((float(s[r]), m, len(cands), u[:, r] / sw, vt[r] / sw))
     cands.sort(key=lambda c: (-c[0], c[1], c[2]))
     s0 = cands[0][0]
     every = np.array([c[0] for c in cands for _ in range(1 if c[1] == 0 else 2)])
-    chosen, used, dropped = [], 0, 0.0
+    total = float(np.sum(every ** 2))
+    chosen, used, kept = [], 0, 0.0
     for c in cands:
         need = 1 if c[1] == 0 else 2
-        if c[0] > COLLAPSE_RTOL * s0 and used + need <= terms:
-            chosen.append(c)
-            used += need
-        else:
-            dropped += need * c[0] ** 2
+        if math.sqrt(max(0.0, 1.0 - kept / total)) <= PHASE_TOLERANCE:
+            break  # the terms so far are within the tolerance
+        if c[0] <= COLLAPSE_RTOL * s0 or used == terms:
+            break
+        if used + need > terms:
+            continue  # a (cos, sin) pair in the last slot: a later m = 0 term may fill it
+        chosen.append(c)
+        used += need
+        kept += need * c[0] ** 2
     grid = np.linspace(0.0, rho_max, TABLE_NODES)
-    a_grid = _azimuthal_modes(g, grid, rho, max(c[1] for c in chosen))
-    light, modes, svals, signs = [], [], [], []
-    for mag, m, _, lam, f in chosen:
+    top = max(c[1] for c in chosen)
+    k_light = _kernel_modes(g, grid, rho, top)     # (m, grid rho_i, node rho_o)
+    k_view = _kernel_modes(g, rho, grid, top)      # (m, node rho_i, grid rho_o)
+    light, view, modes, svals = [], [], [], []
+    for sv, m, _, fi, fo in chosen:
         az = 2.0 * math.pi if m == 0 else math.pi
-        ext = a_grid[m] @ (wt * f) * (az / lam)                   # Nystrom extension onto the grid
-        big = np.abs(ext)
-        if ext[np.argmax(big >= 0.5 * big.max())] < 0.0:
-            ext = -ext
-        radial = math.sqrt(mag / az) * ext
+        # Nystrom extension onto the grid: f_i = (az/s) K f_o, f_o = (az/s) K^T f_i (cone measure)
+        ext_i = k_light[m] @ (wt * fo) * (az / sv)
+        ext_o = (wt * fi) @ k_view[m] * (az / sv)
+        sign = _sign_rule(ext_i)
+        scale = math.sqrt(sv / az) * sign
         for mode in ((0,) if m == 0 else (m, -m)):
-            light.append(radial)
+            light.append(scale * ext_i)
+            view.append(scale * ext_o)
             modes.append(mode)
-            svals.append(mag)
-            signs.append(1.0 if lam > 0.0 else -1.0)
-    light = np.array(light)
-    view = light * np.array(signs)[:, None]
-    return PhaseFactors(g=g, eta=eta, rho_max=rho_max, light=_readonly(light), view=_readonly(view),
-                        modes=_readonly(np.array(modes, dtype=np.int32)),
+            svals.append(sv)
+    kept = float(np.sum(np.array(svals) ** 2))
+    return PhaseFactors(g=g, eta=eta, rho_max=rho_max, light=_readonly(np.array(light)),
+                        view=_readonly(np.array(view)), modes=_readonly(np.array(modes, dtype=np.int32)),
                         singular_values=_readonly(np.array(svals)), all_singular_values=_readonly(every),
-                        relative_error=float(math.sqrt(dropped / float(np.sum(every ** 2)))), terms=len(modes))
+                        relative_error=float(math.sqrt(max(0.0, 1.0 - kept / total))), terms=len(modes))
 
 
 def factor_phase(g: float, terms: int = 9, eta: float = 1.3) -> PhaseFactors:
-    """K-term separable factorisation of HG on the refraction cone of ``eta`` (cached, read-only).
+    """K-term separable factorisation of :func:`angular_kernel` (HG times the depth weight) on
+    the refraction cone of ``eta`` (cached, read-only).
 
     g : HG mean cosine in (-1, 1); eta : relative index (> 0; the cone is the hemisphere
-    for eta <= 1).  terms : requested K >= 1; the result keeps fewer
-    (``PhaseFactors.terms``) where singular values beyond them vanish (below
-    ``COLLAPSE_RTOL`` relative: g = 0, a constant kernel, gives exactly one term) or where
-    the one slot left would split a (cos, sin) pair.  The cache key is
+    for eta <= 1).  terms : requested K >= 1 (at most); the result keeps fewer
+    (``PhaseFactors.terms``) where the relative L2 error is within
+    :data:`PHASE_TOLERANCE` with fewer, where singular values beyond them vanish (below
+    ``COLLAPSE_RTOL`` relative) or where the one slot left would split a (cos, sin) pair.  The cache key is
     ``(round(g, 9), terms, round(eta, 9))``.
     """
     if int(terms) < 1:

@@ -56,7 +56,10 @@ from .params import BakeParams, BakeResult
 #: coverage by the transmission kernel (bake.oriented.far_face_weight).  The rim blotches.
 #: 14: the octree opens a node whose samples straddle the oriented profiles' fade and skips
 #: one wholly beyond it (bake.hierarchy._fade_range), instead of reading its centroid.
-BAKE_VERSION = 14
+#: 15: single scattering along the refracted view ray (the phase factors carry the depth
+#: weight cos_t / (cos_t + cos_o), bake.phase.angular_kernel; the light side keeps
+#: 1 + 1/cos_t more), not along -n; the factorisation stops at 0.5% kernel error.
+BAKE_VERSION = 15
 GEOMETRY_STAGE = "geometry"
 IRRADIANCE_STAGE = "irradiance"
 TRANSPORT_STAGE = "transport"

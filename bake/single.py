@@ -4,9 +4,12 @@ Physics (paper section 3.2 after Wang, Tran and Luebke 2005; docs/design.md sect
 Units: lengths in mm, coefficients in mm^-1, solid angles in sr, radiance in the
 lighting's units.  Directions are unit vectors; ``n`` is the outward vertex normal.
 
-Per vertex ``x_o`` the single-scattering integral runs along the path
-``x_p = x_o - s n``, ``s in [0, d_m]`` (not along the refracted view ray), ``d_m``
-the thickness of the object along ``-n`` (ray cast, :func:`vertex_thickness`).  Light
+Per vertex ``x_o`` the single-scattering integral runs along the refracted view ray
+(Jensen et al. 2001), through a locally flat slab of thickness ``d_m``, the thickness
+of the object along ``-n`` (ray cast, :func:`vertex_thickness`).  The paper (after
+Wang, Tran and Luebke 2005) integrates along ``-n`` instead, which is the same at
+normal view and up to ``1 + 1/cos_t`` times too dark at grazing view (bake version 15
+changed this; :mod:`bake.phase`).  Light
 from the cube texel direction ``w_j`` (toward the light, outside, ``cos_i = n . w_j >
 0``) enters with Fresnel transmittance ``F_t(eta, cos_i)``, refracts to
 
@@ -14,13 +17,20 @@ from the cube texel direction ``w_j`` (toward the light, outside, ``cos_i = n . 
 
 (inside the medium, pointing back toward the light: the ``w_i`` of
 :mod:`bake.phase`) and reaches depth ``s`` after ``s / cos_t`` mm (paper eq. 5 under
-the locally flat approximation).  With ``sigma_s = sigma_s' / (1 - g)`` and
-``sigma_t = sigma_a + sigma_s`` per channel ``c``:
+the locally flat approximation); the scattered light leaves it after ``s / cos_o``,
+``cos_o`` the refracted view cosine.  For a thick part the depth integral is then
+``cos_t / (sigma_t (cos_t + cos_o))``; the view-dependent part ``cos_t / (cos_t +
+cos_o)`` goes into the phase factors (``g_k h_k ~ p cos_t / (cos_t + cos_o)``,
+:func:`bake.phase.angular_kernel`), and the bake keeps the rest with the paper's finite
+thickness: with ``sigma_s = sigma_s' / (1 - g)`` and ``sigma_t = sigma_a + sigma_s``
+per channel ``c``,
 
     T_k[x_o, w_j, c] = V(x_o, w_j) F_t(eta, cos_i) g_k(w_j') dw_j sigma_s,c
-                       * int_0^{d_m} exp(-sigma_t,c s (1 + 1 / cos_t)) ds
+                       * (1 + 1 / cos_t) int_0^{d_m} exp(-sigma_t,c s (1 + 1 / cos_t)) ds
 
-(paper eq. 9-10; like the paper and Jensen et al. 2001 there is no ``cos_i/cos_t``
+which is ``(1 - exp(-sigma_t,c d_m (1 + 1/cos_t))) / sigma_t,c`` times the rest: at
+normal view (``cos_o = 1``) exactly the paper's formula, for ``d_m`` large exactly the
+half-space integral along the view ray (paper eq. 9-10 with the view ray's path; like the paper and Jensen et al. 2001 there is no ``cos_i/cos_t``
 solid-angle compression factor; it is 1 at eta = 1).  ``V`` is the vertex's own
 visibility at 6 x 16 x 16.  The depth integral is taken in closed form,
 ``(1 - exp(-a d_m)) / a`` with ``a = sigma_t,c (1 + 1 / cos_t)`` (``--single-samples 0``, the
@@ -49,8 +59,8 @@ which the run time renormalises: an ulp apart, and the sign of n_z that picks th
 branch cannot change), like ``g_k(w_j')`` in the bake.
 :func:`bake.spherical.refract` computes both ``w_j'`` and ``w_o'`` (in the kernels; its numpy
 front is :func:`bake.spherical.refract_directions`); :func:`evaluate_single` is the
-reference implementation.  For ``g = 0`` there is one term, ``g_0 = h_0 = 1/sqrt(4 pi)``,
-and single scattering is view independent apart from ``F_t``.
+reference implementation.  For ``g = 0`` the kernel is still view dependent through the
+depth weight: one term within 0.5% at eta = 1.3, four at eta = 1 (:mod:`bake.phase`).
 
 Baseline (the paper's Table 1 "without scattering"): shadowed diffuse PRT with the
 same visibility, ``B[x_o, w_j] = V(x_o, w_j) max(0, n . w_j) dw_j`` (no Fresnel),
@@ -303,8 +313,9 @@ def halfspace_single(material: Material, cos_o: np.ndarray, nodes: int = 96) -> 
     The model of this module with ``d_m`` infinite and ``V = 1``:
 
         L_1(w_o) / F_t(eta, n . w_o) = int_{n . w > 0} F_t(eta, cos_i) p(-w' . w_o')
-                                      sigma_s / (sigma_t (1 + 1 / cos_t)) dw
+                                      sigma_s / (sigma_t (1 + cos_to / cos_t)) dw
 
+    (the depth integral along the refracted view ray, ``cos_to`` its cosine).
     with p the Henyey-Greenstein phase function of ``material.g`` at the refracted
     directions.  cos_o (n,) view cosines in (0, 1] -> (n, 3), dimensionless.  The
     "thin-*" profiles subtract it from the diffusion term (app.relight): a dipole's
@@ -335,8 +346,8 @@ def halfspace_single(material: Material, cos_o: np.ndarray, nodes: int = 96) -> 
     ang = (p.sum(axis=2) * w_phi) * (fresnel_transmittance(eta, mu) * w_mu)[None, :]    # (n, mu)
     s_s = np.asarray(material.sigma_s, np.float64)
     s_t = np.asarray(material.sigma_t, np.float64)
-    depth = s_s[None, :] / (s_t[None, :] * (1.0 + 1.0 / np.maximum(cos_t, 1e-12))[:, None])  # (mu, 3)
-    return ang @ depth
+    view = cos_t[None, :] / (cos_t[None, :] + cos_to[:, None])                          # (n, mu)
+    return np.einsum("nm,c->nc", ang * view, s_s / s_t)
 
 
 def transmitted_irradiance(eta: float, nodes: int = 96) -> float:

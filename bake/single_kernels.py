@@ -99,7 +99,9 @@ def single_kernel(vis_bits, normals, thickness, dirs, dw, light, tidx, mmax, inv
     the indices refer to (32); table_nodes : M >= 2 nodes of the depth-integral table
     (0 = evaluate the N-sample sum exactly at every texel).
 
-    Depth integral: ``D_c(cos_t) = int_0^d exp(-sigma_t,c s (1 + 1/cos_t)) ds``, in closed
+    Depth factor: ``D_c(cos_t) = (1 + 1/cos_t) int_0^d exp(-sigma_t,c s (1 + 1/cos_t)) ds``
+    (the integral along ``-n`` times ``1 + 1/cos_t``: the phase factors carry the view ray's
+    ``cos_t / (cos_t + cos_o)``, :mod:`bake.phase`), the integral in closed
     form ``(1 - exp(-a d)) / a``, ``a = sigma_t,c (1 + 1/cos_t)``, or (N > 0) the paper's
     ``sum_i w_i exp(-sigma_t,c s_i (1 + 1/cos_t))``; either is smooth in cos_t: it is tabulated per vertex at M nodes uniform in ``[cos_t_min, 1]``
     (``cos_t_min = sqrt(1 - 1/eta^2)`` for eta > 1, else 0) and interpolated linearly
@@ -162,12 +164,12 @@ def single_kernel(vis_bits, normals, thickness, dirs, dw, light, tidx, mmax, inv
                 inv_t = 1.0 / ct
                 for c in range(3):
                     if exact:
-                        table[m, c] = _slab_depth(sigma_t[c] * (1.0 + inv_t), thickness[v])
+                        table[m, c] = _slab_depth(sigma_t[c] * (1.0 + inv_t), thickness[v]) * (1.0 + inv_t)
                         continue
                     acc = 0.0
                     for i in range(ns):
                         acc += a[c, i] * math.exp(-sigma_t[c] * s[i] * inv_t)
-                    table[m, c] = acc
+                    table[m, c] = acc * (1.0 + inv_t)
         for f in range(6):
             face[:] = 0.0
             bface[:] = 0.0
@@ -195,12 +197,13 @@ def single_kernel(vis_bits, normals, thickness, dirs, dw, light, tidx, mmax, inv
                         inv_t = 1.0 / cos_t
                         for c in range(3):
                             if exact:
-                                dep[c] = _slab_depth(sigma_t[c] * (1.0 + inv_t), thickness[v]) * sigma_s[c] * w0
+                                dep[c] = (_slab_depth(sigma_t[c] * (1.0 + inv_t), thickness[v]) * (1.0 + inv_t)
+                                          * sigma_s[c] * w0)
                                 continue
                             acc = 0.0
                             for i in range(ns):
                                 acc += a[c, i] * math.exp(-sigma_t[c] * s[i] * inv_t)
-                            dep[c] = acc * sigma_s[c] * w0
+                            dep[c] = acc * (1.0 + inv_t) * sigma_s[c] * w0
                     # the refracted light direction's tangential part is (d - cos_i n) / eta
                     j0, fr0, c1, s1 = cone_taps((tx * dx + ty * dy + tz * dz) * inv_eta,
                                                 (ux * dx + uy * dy + uz * dz) * inv_eta, inv_step, nodes, 1.0)

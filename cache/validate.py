@@ -56,7 +56,7 @@ MAX_TABLE = 1e6
 #: Nodes of the phase factors' radial tables and their largest azimuthal order
 #: (``bake.phase.TABLE_NODES`` and ``bake.phase.MAX_MODE``; a test checks they agree). An
 #: integer range's upper bound is exclusive, hence ``MAX_PHASE_MODE + 1`` below.
-PHASE_NODES = 129
+PHASE_NODES = 1025
 MAX_PHASE_MODE = 24
 #: Relative index of refraction, as ``translume.material.Material`` accepts it.
 ETA_RANGE = (0.5, 3.0)

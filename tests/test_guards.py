@@ -24,8 +24,8 @@ FINGERPRINT = Path(__file__).parent / "data" / "products-teapot-small.npz"
 # transport_key, single_key of teapot-small (unit 1 mm) at the default BakeParams but the paper's
 # dipole (the keys and products were pinned before thin-dipole became the default)
 PINNED = {
-    "marble": ("e3afc8603b9b75588389c9bea7b0d9fa833af052", "87310528d1f3616842d138119648308f562f9ab8"),
-    "paper-teapot": ("325b5e98a133792282dd073def7eb12ffe774bde", "b6a962218d2e2a1b8310aca7d5663d138ab50848"),
+    "marble": ("28709fa2fb5f01dd2f8a598decc643e835895c16", "367193e1f93986d0d9e433a235492ef50020539f"),
+    "paper-teapot": ("cbf2f29e98a3c3698c6d8141bd7dcda08268f30e", "ad6be185b5e18534373483be25cc155a7c0fab1a"),
 }
 
 

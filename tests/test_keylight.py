@@ -98,7 +98,7 @@ def _check_key_light_terms(n, vis, thick, dirs, dw, excess, eta, s_s, s_t, taps,
         wi = refract_directions(dirs[m], n, eta)[0]
         cos_t = np.sum(wi * n, axis=1)
         a = s_t[None, :] * (1.0 + 1.0 / np.where(lit[:, m], cos_t, 1.0))[:, None]
-        depth = -np.expm1(-a * thick[:, None]) / a
+        depth = -np.expm1(-a * thick[:, None]) / a * (1.0 + 1.0 / np.where(lit[:, m], cos_t, 1.0))[:, None]
         want = (v[:, m] * fresnel_transmittance(eta, np.clip(cos[:, m], 0, 1)) * dw[m])[:, None] * s_s * depth \
             * excess[m]
         want = np.where(lit[:, m, None], want, 0.0)
@@ -393,7 +393,7 @@ def _snell(w, n, eta):
 def test_key_single_shade_refracts_the_key_directions_as_snell_does():
     """The refracted key directions are not stored (key_light_terms writes only the light
     side); key_single_shade and the shade kernel refract each key light at each vertex.
-    A numpy evaluation with Snell's law by rotation and HG agrees."""
+    A numpy evaluation with Snell's law by rotation, HG and the depth weight agrees."""
     from translume.app.keylight import key_single_shade
     from translume.bake.phase import henyey_greenstein
     from translume.bake.profiles import fresnel_transmittance
@@ -418,6 +418,8 @@ def test_key_single_shade_refracts_the_key_directions_as_snell_does():
     for k in range(m):
         t_in = _snell(np.broadcast_to(dirs[k], nrm.shape), nrm, eta)
         p = henyey_greenstein(-np.sum(t_in * o_in, axis=1), g)
+        ct, co = np.sum(t_in * nrm, axis=1), np.sum(o_in * nrm, axis=1)
+        p *= ct / (ct + co)  # the view ray's depth weight (bake.phase.angular_kernel)
         want += p[:, None] * key_a[:, k].astype(np.float64)
     want *= np.where(c > 0, fresnel_transmittance(eta, np.clip(c, 0, 1)), 0.0)[:, None]
     assert (want > 0).any(axis=1).sum() > 100

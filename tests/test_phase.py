@@ -9,8 +9,8 @@ from scipy import integrate
 from scipy.special import eval_legendre
 
 from translume.bake.cubemap import texel_directions, texel_solid_angles
-from translume.bake.phase import (MAX_MODE, TABLE_NODES, PhaseView, cone_lookup, cone_radius, factor_phase,
-                                  henyey_greenstein, phase_cosine)
+from translume.bake.phase import (MAX_MODE, PHASE_TOLERANCE, TABLE_NODES, PhaseView, angular_kernel, cone_lookup,
+                                  cone_radius, depth_weight, factor_phase, henyey_greenstein, phase_cosine)
 from translume.bake.profiles import fresnel_transmittance
 from translume.bake.spherical import cone_radial, cone_taps, cone_trig, tangent_frame, tangent_frames
 
@@ -107,27 +107,43 @@ def test_tangent_frames_are_orthonormal_and_the_kernels_agree():
 # --- the factorisation --------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("g, worst", [(0.5, 0.015), (0.9, 0.03), (0.3, 0.005)])
-def test_nine_terms_hold_at_every_pair_of_cone_directions(g, worst):
-    """Against HG itself at random pairs of refracted directions about random normals.
+def test_the_depth_weight_is_the_half_space_integral_along_the_view_ray():
+    """sigma_t int_0^inf exp(-sigma_t z / cos_i) exp(-sigma_t z / cos_o) dz / cos_o (light
+    reaching depth z after z / cos_i, leaving after z / cos_o): the weight, by quadrature."""
+    for ci, co in ((1.0, 1.0), (0.3, 0.9), (0.9, 0.05), (0.05, 0.7), (0.6, 0.6)):
+        val, _ = integrate.quad(lambda z: 1.7 * math.exp(-1.7 * z * (1 / ci + 1 / co)) / co, 0, np.inf,
+                                epsabs=1e-13, epsrel=1e-11)
+        assert float(depth_weight(ci, co)) == pytest.approx(val, rel=1e-8)
+    assert float(depth_weight(0.0, 0.0)) == 0.0 and float(depth_weight(0.4, 1.0)) == pytest.approx(0.4 / 1.4)
+    # the paper's path along -n is the view ray at normal view
+    w = unit(np.array([0.3, 0.1, 0.8]))
+    n = np.array([0.0, 0.0, 1.0])
+    assert float(angular_kernel(w, n, n, 0.5)) == pytest.approx(
+        float(henyey_greenstein(phase_cosine(w, n), 0.5)) * w[2] / (w[2] + 1.0))
+
+
+@pytest.mark.parametrize("g, worst", [(0.5, 0.015), (0.9, 0.03), (0.3, 0.02)])
+def test_nine_terms_hold_the_kernel_at_every_pair_of_cone_directions(g, worst):
+    """Against the kernel itself at random pairs of refracted directions about random normals.
     (The nine spherical harmonics of degree <= 2, the sphere's optimum, are off by a
-    factor 2-3 in the back-scattering that these pairs span at g = 0.5.)"""
+    factor 2-3 in the back-scattering that these pairs span at g = 0.5.)  The
+    factorisation stops within PHASE_TOLERANCE: eight terms at g = 0.5 and 0.9."""
     f = factor_phase(g, 9, ETA)
-    assert f.terms == 9 and f.rho_max == pytest.approx(1 / ETA)
+    assert f.terms <= 9 and f.rho_max == pytest.approx(1 / ETA)
+    assert f.relative_error <= PHASE_TOLERANCE
     rng = np.random.default_rng(5)
     n = unit(rng.normal(size=(20000, 3)))
     wi, wo = cone_directions(rng, n, f.rho_max), cone_directions(rng, n, f.rho_max)
-    exact = henyey_greenstein(phase_cosine(wi, wo), g)
+    exact = angular_kernel(wi, wo, n, g)
     err = np.abs(f.evaluate(wi, wo, n) / exact - 1.0)
     assert err.max() < worst
-    assert f.relative_error < 0.25 * worst
 
 
-def test_half_space_single_scattering_under_a_white_sky_keeps_its_phase_function():
+def test_half_space_single_scattering_under_a_white_sky_keeps_its_kernel():
     """The first-order scattering of a half-space under uniform light (the integrand of
-    bake.single.halfspace_single: Fresnel in, refraction, the depth integral) through the
-    nine terms and through HG: within 0.1% at every view angle (the sphere's nine terms:
-    +53% at normal view, -12% at grazing)."""
+    bake.single.halfspace_single: Fresnel in, refraction, the depth integral along the
+    view ray) through the terms and through the kernel: within 0.1% at every view angle
+    (the sphere's nine terms of HG alone: +53% at normal view, -12% at grazing)."""
     g = 0.5
     f = factor_phase(g, 9, ETA)
     normal = np.array([0.0, 0.0, 1.0])
@@ -138,12 +154,12 @@ def test_half_space_single_scattering_under_a_white_sky_keeps_its_phase_function
     cos_t = np.sqrt(1.0 - sin_t ** 2)
     wi = np.stack([sin_t[:, None] * np.cos(phi), sin_t[:, None] * np.sin(phi),
                    np.broadcast_to(cos_t[:, None], (64, 128))], -1)
-    weight = (fresnel_transmittance(ETA, mu) * w_mu / (1.0 + 1.0 / cos_t))[:, None] * (math.pi / 64)
+    weight = (fresnel_transmittance(ETA, mu) * w_mu)[:, None] * (math.pi / 64)
     for cos_o in (1.0, 0.8, 0.5, 0.2, 0.05):
         s_o = math.sqrt(1.0 - cos_o ** 2) / ETA
-        wo = np.array([0.6 * s_o, 0.8 * s_o, math.sqrt(1.0 - s_o ** 2)])
-        exact = np.sum(weight * henyey_greenstein(phase_cosine(wi, wo), g))
-        got = np.sum(weight * f.evaluate(wi, np.broadcast_to(wo, wi.shape), normal))
+        wo = np.broadcast_to(np.array([0.6 * s_o, 0.8 * s_o, math.sqrt(1.0 - s_o ** 2)]), wi.shape)
+        exact = np.sum(weight * angular_kernel(wi, wo, normal, g))
+        got = np.sum(weight * f.evaluate(wi, wo, normal))
         assert got == pytest.approx(exact, rel=1e-3)
 
 
@@ -167,38 +183,50 @@ def test_pairs_are_kept_whole_so_the_tangent_does_not_matter(terms):
     np.testing.assert_allclose(f.evaluate(turn(wi), turn(wo), n), f.evaluate(wi, wo, n), rtol=1e-9)
 
 
-def test_error_falls_with_terms_and_the_view_side_is_the_light_side_up_to_sign():
+def test_error_falls_with_terms_until_the_tolerance_and_the_sides_differ():
     errs = [factor_phase(0.5, k, ETA).relative_error for k in range(1, 17)]
-    assert all(b <= a for a, b in zip(errs, errs[1:])) and errs[-1] < 1e-4 < errs[0] < 1
+    assert all(b <= a for a, b in zip(errs, errs[1:])) and errs[-1] <= PHASE_TOLERANCE < errs[0] < 1
     f = factor_phase(0.5, 16, ETA)
-    np.testing.assert_array_equal(np.abs(f.view), np.abs(f.light))
+    assert f.terms == factor_phase(0.5, 9, ETA).terms == 8  # no term past the tolerance
+    # the depth weight is not symmetric: the view side is not the light side
+    assert np.abs(np.abs(f.view) - np.abs(f.light)).max() > 0.01 * np.abs(f.light).max()
+    rng = np.random.default_rng(9)
+    n = unit(rng.normal(size=(2000, 3)))
+    wi, wo = cone_directions(rng, n, f.rho_max), cone_directions(rng, n, f.rho_max)
+    swapped = angular_kernel(wo, wi, n, 0.5)
+    assert np.abs(f.evaluate(wi, wo, n) / swapped - 1.0).max() > 0.05
     assert np.all(np.diff(f.singular_values) <= 0)
-    assert f.light.shape == (16, TABLE_NODES) and np.abs(f.modes).max() <= MAX_MODE
+    assert f.light.shape == (8, TABLE_NODES) and np.abs(f.modes).max() <= MAX_MODE
     assert factor_phase(0.5 + 1e-12, 16, ETA) is f
     for arr in (f.light, f.view, f.modes, f.singular_values):
         assert not arr.flags.writeable
 
 
-def test_isotropic_collapses_to_one_term():
-    f = factor_phase(0.0, 9, ETA)
-    assert f.terms == 1 and f.modes.tolist() == [0] and f.relative_error < 1e-12
+def test_isotropic_keeps_the_depth_weight_in_few_terms():
+    """g = 0: the kernel is the depth weight over 4 pi, radial only (m = 0): one term at
+    eta = 1.3 (cos_t >= 0.64, the weight varies little), four on the hemisphere."""
     rng = np.random.default_rng(3)
-    n = unit(rng.normal(size=(50, 3)))
-    np.testing.assert_allclose(f.evaluate(cone_directions(rng, n, f.rho_max), cone_directions(rng, n, f.rho_max), n),
-                               INV_4PI, rtol=1e-9)
-    assert factor_phase(-0.0, 9, ETA) is f
+    n = unit(rng.normal(size=(5000, 3)))
+    for eta, terms, worst in ((ETA, 1, 0.015), (1.0, 4, 0.015)):
+        f = factor_phase(0.0, 9, eta)
+        assert f.terms == terms and set(f.modes.tolist()) == {0} and f.relative_error <= PHASE_TOLERANCE
+        wi, wo = cone_directions(rng, n, f.rho_max, 0.99), cone_directions(rng, n, f.rho_max, 0.99)
+        err = np.abs(f.evaluate(wi, wo, n) / (depth_weight(np.sum(wi * n, -1), np.sum(wo * n, -1)) * INV_4PI) - 1)
+        assert err.max() < worst
+    assert factor_phase(-0.0, 9, ETA) is factor_phase(0.0, 9, ETA)
 
 
 def test_index_one_or_below_uses_the_whole_hemisphere():
-    """The cone is the hemisphere: scattering cosines from -1 to 0, a larger domain, so the
-    error is larger at equal terms (p99 4.6% at nine terms, 1.0% at sixteen) and falls."""
+    """The cone is the hemisphere: scattering cosines from -1 to 0 and the depth weight's
+    corner at grazing light and view, a larger domain, so the error is larger at equal
+    terms (p99 6.7% at nine terms, 1.8% at sixteen) and falls."""
     assert cone_radius(1.0) == 1.0 and cone_radius(0.8) == 1.0 and cone_radius(2.0) == 0.5
     rng = np.random.default_rng(4)
     n = unit(rng.normal(size=(5000, 3)))
     wi, wo = cone_directions(rng, n, 1.0, 0.99), cone_directions(rng, n, 1.0, 0.99)
-    exact = henyey_greenstein(phase_cosine(wi, wo), 0.3)
+    exact = angular_kernel(wi, wo, n, 0.3)
     p99 = [np.percentile(np.abs(factor_phase(0.3, k, 1.0).evaluate(wi, wo, n) / exact - 1.0), 99) for k in (9, 16)]
-    assert p99[1] < 0.015 and p99[1] < 0.3 * p99[0] < 0.02
+    assert p99[1] < 0.025 and p99[1] < 0.35 * p99[0] < 0.03
 
 
 @nb.njit
@@ -232,7 +260,7 @@ def test_numpy_lookup_matches_the_kernels_helpers_and_interpolates_the_tables():
     got = cone_lookup(f.view, f.modes, f.rho_max, w, n[:1])[0]
     np.testing.assert_allclose(got, np.where(f.modes >= 0, f.view[:, 7], 0.0), atol=1e-12)
     view = f.view_side()
-    assert view.terms == 16 and view.inv_step == pytest.approx(f.inv_step)
+    assert view.terms == f.terms and view.inv_step == pytest.approx(f.inv_step)
     np.testing.assert_allclose(view.view_weights(d, n), want, rtol=1e-6, atol=1e-7)
 
 

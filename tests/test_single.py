@@ -49,7 +49,8 @@ def snell(w, n, eta):
 
 
 def reference_transport(vis, n, d_m, mat, factors, N):
-    """Dense T (6144, 3K) of one vertex: the paper's eq. 9-10 in numpy (texel basis -> Haar 16 -> 32)."""
+    """Dense T (6144, 3K) of one vertex: the paper's eq. 9-10 in numpy (texel basis -> Haar 16 -> 32),
+    the depth integral along -n times 1 + 1/cos_t (bake.single: the phase factors hold the rest)."""
     d = texel_directions(R).reshape(-1, 3)
     dw = texel_solid_angles(R).reshape(-1)
     cos_i = d @ n
@@ -73,6 +74,7 @@ def reference_transport(vis, n, d_m, mat, factors, N):
         # D[j, c] = (1/N) sum_i exp(-sig_t,c s_i (1 + 1/cos_t_j)) / pdf_i
         att = np.exp(-sig_t[None, :, None] * s[None, None, :] * (1 + 1 / np.maximum(cos_t, 1e-300))[:, None, None])
         D = (att / pdf).mean(axis=2)
+    D = D * (1 + 1 / np.maximum(cos_t, 1e-300))[:, None]
     base = np.where(up, fresnel_transmittance(mat.eta, np.maximum(cos_i, 0)) * dw, 0.0)
     T = base[:, None, None] * g[:, :, None] * (sig_s * D)[:, None, :]  # (T, K, 3)
     k = g.shape[1]
@@ -247,32 +249,58 @@ def test_closed_form_depth_integral_matches_quadrature_and_the_paper_estimate_do
     assert worst > 0.03
 
 
-def test_isotropic_k_terms_equal_isotropic_evaluation():
+def test_isotropic_terms_hold_the_view_ray_kernel():
+    """g = 0 at eta = 1.3: one term (bake.phase), whose radiance is within 1.5% of the
+    unfactorised kernel's (p / 4 pi times the depth weight) at any view direction."""
     mat = Material((1.2, 1.0, 0.8), (0.05, 0.4, 0.1), eta=1.3, g=0.0)
-    f6 = factor_phase(0.0, 6, mat.eta)
-    assert f6.terms == 1 and f6.relative_error < 1e-12
+    f = factor_phase(0.0, 6, mat.eta)
+    assert f.terms == 1
     rng = np.random.default_rng(8)
     normals = random_unit(rng, 3)
     vis = rng.random((3, 6, R, R)) < 0.7
     thick = np.array([0.5, 3.0, 40.0])
-    got, _, _, _ = run_kernel(vis, normals, thick, mat, f6, 8)
-
-    class Iso:  # p = 1/(4 pi) = g_0 h_0 with g_0 = h_0 = 1/sqrt(4 pi)
-        light = np.full((1, TABLE_NODES), 1 / math.sqrt(4 * math.pi))
-        trig_index = np.zeros(1, np.int64)
-        max_mode = 0
-        inv_step = 1.0
-
-    iso, _, _, _ = run_kernel(vis, normals, thick, mat, Iso, 8)
-    np.testing.assert_allclose(got, iso, rtol=1e-12, atol=1e-18)
-    # evaluated radiance: F_t(cos_o) / (4 pi) * <T/g_0, L>, whatever the view direction
+    got, _, _, _ = run_kernel(vis, normals, thick, mat, f, 0, table_nodes=0)
     wo = random_unit(rng, 3)
     wo = np.where((np.sum(wo * normals, 1) < 0)[:, None], -wo, wo)
-    light = WHITE
-    L = evaluate_single(got, f6, normals, wo, mat.eta, light)
-    base = np.einsum("vjc,j->vc", iso, light) / math.sqrt(4 * math.pi)
-    ft = fresnel_transmittance(mat.eta, np.sum(wo * normals, 1))
-    np.testing.assert_allclose(L, ft[:, None] * base, rtol=1e-10)
+    L = evaluate_single(got, f, normals, wo, mat.eta, WHITE)
+    d = texel_directions(R).reshape(-1, 3)
+    dw = texel_solid_angles(R).reshape(-1)
+    sig_s = mat.sigma_sp / (1 - mat.g)
+    sig_t = mat.sigma_a_arr + sig_s
+    for v in range(3):
+        n = normals[v]
+        cos_i = d @ n
+        up = (cos_i > 0) & vis[v].reshape(-1)
+        wt = snell(d[up], n, mat.eta)
+        ct = wt @ n
+        co = snell(wo[v][None], n, mat.eta)[0] @ n
+        a = sig_t[None, :] * (1 + 1 / ct[:, None])
+        depth = -np.expm1(-a * thick[v]) / a * (1 + 1 / ct[:, None])
+        w = fresnel_transmittance(mat.eta, cos_i[up]) * dw[up] * ct / (ct + co) / (4 * math.pi)
+        want = fresnel_transmittance(mat.eta, wo[v] @ n) * sig_s * (w[:, None] * depth).sum(0)
+        np.testing.assert_allclose(L[v], want, rtol=0.015)
+
+
+def test_hanrahan_krueger_semi_infinite_at_every_view_angle(slab):
+    """A semi-infinite medium under uniform light, g = 0, eta = 1: single scattering along
+    the view ray is (sigma_s / sigma_t) / 2 (1 - mu ln((1 + mu) / mu)) at view cosine mu
+    (Hanrahan and Krueger 1993; (1 - ln 2) / 2 at normal view).  The paper's path along -n
+    gives the normal view's value at every angle: 44% too dark at mu = 0.15."""
+    v, f, p, n = slab
+    mat = MAT
+    thick = vertex_thickness(v, f, p, n, 1e-3, 1e3)
+    vis, _ = vertex_visibility(v, f, p, n, 1e-3)
+    factors = factor_phase(mat.g, 9, mat.eta)
+    assert factors.terms == 4
+    ss, _ = single_transport(vis, n, thick, mat, factors, 0, 1536, 8, 8, seed=0)
+    paper = (1 - math.log(2)) / 2
+    for mu in (1.0, 0.7, 0.4, 0.15):
+        w_o = np.array([math.sqrt(1 - mu * mu), mu, 0.0])
+        want = (1 - mu * math.log((1 + mu) / mu)) / 2 * mat.sigma_s / mat.sigma_t
+        got = evaluate_single(ss, factors, n, w_o, mat.eta, WHITE)[0]
+        np.testing.assert_allclose(got, want, rtol=0.015)
+        if mu < 0.2:
+            assert np.all(paper * mat.sigma_s / mat.sigma_t < 0.6 * got)
 
 
 # ------------------------------------------------------------------------------- physics
@@ -294,7 +322,8 @@ def test_hanrahan_krueger_slab_normal_view(slab):
     want = (1 - math.log(2)) / 2 * mat.sigma_s / mat.sigma_t  # HK: (sigma_s/sigma_t)(1 - ln 2)/2
     for samples, tol in ((8, 0.03), (64, 0.01)):
         ss, bl = single_transport(vis, n, thick, mat, factors, samples, 32, 128, 8, seed=0)
-        assert ss.q.shape[1] == 1 and ss.scale.shape == (1, 3) and ss.index.dtype == np.uint16  # colour-factored
+        k = factors.terms
+        assert ss.q.shape[1] == k and ss.scale.shape == (1, 3 * k) and ss.index.dtype == np.uint16  # colour-factored
         got = evaluate_single(ss, factors, n, n[0], mat.eta, WHITE)[0]
         np.testing.assert_allclose(got, want, rtol=tol)
     # baseline under white light: albedo / pi * int cos = albedo
@@ -303,10 +332,11 @@ def test_hanrahan_krueger_slab_normal_view(slab):
 
 
 def _brute_force_hg(w_o, n, mat, env, res=64):
-    """Full HG integral of the same model (path along -n, semi-infinite, exact depth integral).
+    """Full HG integral of the same model (path along the refracted view ray, semi-infinite,
+    exact depth integral).
 
-    L_1 = F_t(cos_o) int_{n.w>0} sigma_s p(-w' . w_o') F_t(cos_i) L(w) / (sigma_t (1 + 1/cos_t)) dw
-    on a fine cube quadrature; w' and w_o' refracted (snell() of this file).
+    L_1 = F_t(cos_o) int_{n.w>0} sigma_s p(-w' . w_o') F_t(cos_i) L(w) / (sigma_t (1 + cos_to/cos_t)) dw
+    on a fine cube quadrature; w' and w_o' refracted (snell() of this file), cos_to = n . w_o'.
     """
     d = texel_directions(res).reshape(-1, 3)
     dw = texel_solid_angles(res).reshape(-1)
@@ -318,7 +348,7 @@ def _brute_force_hg(w_o, n, mat, env, res=64):
     p = henyey_greenstein(-(wt @ wo_t), mat.g)
     cos_t = wt @ n
     sig_s, sig_t = mat.sigma_sp / (1 - mat.g), mat.sigma_a_arr + mat.sigma_sp / (1 - mat.g)
-    depth = 1 / (sig_t[None, :] * (1 + 1 / cos_t)[:, None])
+    depth = 1 / (sig_t[None, :] * (1 + (wo_t @ n) / cos_t)[:, None])
     integrand = (p * fresnel_transmittance(mat.eta, cos_i) * dw)[:, None] * sig_s * depth * env(d)
     return fresnel_transmittance(mat.eta, w_o @ n) * integrand.sum(0)
 
@@ -377,7 +407,7 @@ def test_pipeline_single_entry_layout(baked):
     store, mat, res = baked
     assert not res.cache_hit and res.single is not None
     a, m = res.single.arrays, res.single.meta
-    V, K = res.vertices, 9
+    V, K = res.vertices, 8  # --phase-terms 9 asked, eight within bake.phase.PHASE_TOLERANCE
     assert m["phase_terms"] == K and m["size"] == 6144 and m["bits"] == 8
     assert a["ss_offsets"].shape == (V + 1,) and a["ss_offsets"].dtype == np.int64
     nnz = int(a["ss_offsets"][-1])
@@ -475,13 +505,13 @@ def test_phase_error_in_bake_meta_falls_with_k(baked):
 
     store, mat, res = baked
     errs = []
-    for k in (1, 4, 16):
+    for k in (1, 3, 6):
         r = bake("teapot-small", mat, BakeParams(**SMALL, phase_terms=k), store=store)
         assert r.stages["integration"]["reused"] is True and r.stages["vertex-visibility"]["reused"] is True
         assert r.single.meta["phase_terms"] == k
         errs.append(r.single.meta["phase_error"])
-    np.testing.assert_allclose(errs, [factor_phase(0.5, k, mat.eta).relative_error for k in (1, 4, 16)], rtol=1e-9)
-    assert errs[0] > errs[1] > res.single.meta["phase_error"] > errs[2]  # the default K = 9 in between
+    np.testing.assert_allclose(errs, [factor_phase(0.5, k, mat.eta).relative_error for k in (1, 3, 6)], rtol=1e-9)
+    assert errs[0] > errs[1] > errs[2] > res.single.meta["phase_error"]  # the default (eight terms) below
 
 
 def test_cli_flags_and_bad_input(capsys):
@@ -509,13 +539,16 @@ def test_kernel_depth_sum_converges_to_the_exact_depth_integral():
     n = np.array([[0.0, 1.0, 0.0]])
     d_m = 1.5  # mm: sigma_t d ~ 1.2 - 1.8, far from semi-infinite
     vis = (texel_directions(R) @ n[0] > 0)[None]
-    factors = factor_phase(0.0, 1, mat.eta)
-    mu = texel_directions(R)[vis[0]] @ n[0]
+    factors = factor_phase(0.0, 9, mat.eta)
+    d = texel_directions(R)[vis[0]]
+    mu = d @ n[0]
     dw = texel_solid_angles(R)[vis[0]]
     sig_s = mat.sigma_sp / (1 - mat.g)
     sig_t = mat.sigma_a_arr + sig_s
     a = sig_t[None, :] * (1 + 1 / mu[:, None])
-    want = sig_s / (4 * math.pi) * np.sum(dw[:, None] * -np.expm1(-a * d_m) / a, axis=0)
+    # the factorised kernel at normal view (its own accuracy is test_phase's), times the light side
+    kern = factors.evaluate(d, np.broadcast_to(n[0], d.shape), n[0])
+    want = sig_s * np.sum((dw * kern * (1 + 1 / mu))[:, None] * -np.expm1(-a * d_m) / a, axis=0)
     errs = []
     for N in (1, 2, 4, 8, 16, 64, 256):
         dense, _, _, _ = run_kernel(vis, n, np.array([d_m]), mat, factors, N, table_nodes=0)

@@ -228,9 +228,12 @@ def test_far_face_rule_weighs_an_off_centre_face_by_the_transmission_it_carries(
 
 
 def test_halfspace_single_analytic_and_brute_force():
-    # g = 0, eta = 1, sigma_a = 0: (1/4pi) 2pi int mu / (1 + mu) dmu = (1 - ln 2) / 2 at every view
+    # g = 0, eta = 1, sigma_a = 0, along the view ray (Hanrahan-Krueger):
+    # (1/4pi) 2pi int mu / (mu + mu_o) dmu = (1 - mu_o ln((1 + mu_o) / mu_o)) / 2
     iso = Material((1.0, 1.0, 1.0), (0.0, 0.0, 0.0), eta=1.0, g=0.0)
-    np.testing.assert_allclose(halfspace_single(iso, [1.0, 0.5, 0.05]), 0.5 * (1 - math.log(2)), rtol=1e-9)
+    views = np.array([1.0, 0.5, 0.05])
+    want = 0.5 * (1 - views * np.log((1 + views) / views))
+    np.testing.assert_allclose(halfspace_single(iso, views), want[:, None] * np.ones(3), rtol=1e-6)
     assert transmitted_irradiance(1.0) == pytest.approx(math.pi, rel=1e-12)
     # g = 0.5, eta = 1.3: Monte Carlo over uniform outside directions (independent of the quadrature)
     mat = Material((1.0, 0.8, 0.5), (0.02, 0.1, 0.3), eta=1.3, g=0.5)
@@ -248,7 +251,7 @@ def test_halfspace_single_analytic_and_brute_force():
         cs = -(w_in @ wo_in)
         p = (1 - 0.25) / (4 * math.pi * (1 + 0.25 - 2 * 0.5 * cs) ** 1.5)
         f = fresnel_transmittance(1.3, mu) * p
-        depth = mat.sigma_s / (mat.sigma_t * (1 + 1 / cos_t)[:, None])
+        depth = mat.sigma_s / (mat.sigma_t * (1 + wo_in[2] / cos_t)[:, None])
         mc = 2 * math.pi * np.mean(f[:, None] * depth, axis=0)
         np.testing.assert_allclose(halfspace_single(mat, [c_o])[0], mc, rtol=1.5e-2)
 

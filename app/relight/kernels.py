@@ -436,10 +436,11 @@ def _shade_kernel(pos, nrm, eye, eta, ms, ss, view, tidx, mmax, vstep, bl, albed
                             continue
                         dx, dy, dz = key_dirs[k, 0], key_dirs[k, 1], key_dirs[k, 2]
                         ci = min(nx * dx + ny * dy + nz * dz, _F1)  # > 0 where key_a is not zero
-                        kx, ky, kz = refract(dx, dy, dz, nx, ny, nz, ci, refracted_cos(ci, inv_eta, _F1), inv_eta)
+                        cti = refracted_cos(ci, inv_eta, _F1)
+                        kx, ky, kz = refract(dx, dy, dz, nx, ny, nz, ci, cti, inv_eta)
                         mu = -(kx * ox + ky * oy + kz * oz) * io
                         x = max(hg1 - hg2 * mu, np.float32(1e-12))
-                        p = hgn / (x * np.sqrt(x))
+                        p = hgn / (x * np.sqrt(x)) * cti / max(cti + cn, np.float32(1e-12))  # depth weight
                         s0 += p * ka0
                         s1 += p * ka1
                         s2 += p * ka2
