@@ -375,8 +375,10 @@ def _factor_cached(g: float, terms: int, eta: float) -> PhaseFactors:
         kept += need * c[0] ** 2
     grid = np.linspace(0.0, rho_max, TABLE_NODES)
     top = max(c[1] for c in chosen)
-    k_light = _kernel_modes(g, grid, rho, top)     # (m, grid rho_i, node rho_o)
-    k_view = _kernel_modes(g, rho, grid, top)      # (m, node rho_i, grid rho_o)
+    a_grid = _azimuthal_modes(g, grid, rho, top)   # (m, grid, node); a_m is symmetric
+    c_grid = np.sqrt(1.0 - grid * grid)
+    k_light = a_grid * depth_weight(c_grid[:, None], cos_n[None, :])[None]                # (m, grid rho_i, node rho_o)
+    k_view = np.swapaxes(a_grid, 1, 2) * depth_weight(cos_n[:, None], c_grid[None, :])[None]  # (m, node, grid)
     light, view, modes, svals = [], [], [], []
     for sv, m, _, fi, fo in chosen:
         az = 2.0 * math.pi if m == 0 else math.pi
