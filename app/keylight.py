@@ -333,7 +333,7 @@ def key_single_shade(pos, nrm, eye, eta, g, key_a, dirs, out):
             tx, ty, tz = refract(dx, dy, dz, nx, ny, nz, ci, cti, inv_eta)
             mu = -(tx * ox + ty * oy + tz * oz) / ln
             x = 1.0 + g2 - 2.0 * g * mu
-            p = norm / (x * math.sqrt(x)) * cti / (cti + ct)  # x^1.5 (pow was most of this kernel's time)
+            p = norm / (x * math.sqrt(x)) * cti / max(cti + ct, 1e-12)  # x^1.5: pow was most of the time
             s0 += p * key_a[i, k, 0]
             s1 += p * key_a[i, k, 1]
             s2 += p * key_a[i, k, 2]

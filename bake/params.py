@@ -32,7 +32,8 @@ class BakeParams:
     seed       : dither seed (used only with ``dither``)
     visibility : backend name (auto|gl|embree); not part of the cache key
     single     : also bake single scattering and the no-scattering baseline
-    phase_terms: K, HG factorisation terms (collapses to 1 for g = 0)
+    phase_terms: K, at most this many terms of single scattering's angular kernel (bake.phase; fewer
+                 once the kernel is within PHASE_TOLERANCE: one for g = 0 at eta 1.3)
     single_samples: N, the paper's deterministic depth samples per vertex; 0 (default):
                  the depth integral in closed form (exact for the model's straight path)
     single_terms: Haar coefficients kept per vertex for single scattering (the

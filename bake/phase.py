@@ -50,10 +50,11 @@ coefficients, by the trapezoid rule over :data:`AZIMUTH_NODES`), and
 weight depends on rho_i and rho_o alone, so the kernel's modes are
 ``k_m = a_m(rho_i, rho_o) cos_i / (cos_i + cos_o)``, no longer symmetric; the singular
 triplets ``(s, f_i, f_o)`` of each ``k_m`` under the cone's solid angle (Gauss-Legendre in
-rho, weight ``rho / sqrt(1 - rho^2) d rho``, times the azimuth's ``2 pi`` for m = 0 and
-``pi`` otherwise: the operator's singular values in L2(cone)) give the terms.  Terms are
-taken by ``s`` descending until the relative L2 error is within :data:`PHASE_TOLERANCE` or
-K are kept; m > 0 gives two terms (cos and sin) with the same ``s``, always kept together,
+``cos theta``, where ``rho d rho / sqrt(1 - rho^2) = -d cos theta`` is uniform, times the
+azimuth's ``2 pi`` for m = 0 and ``pi`` otherwise: the operator's singular values in
+L2(cone)) give the terms.  Terms are
+taken by ``s`` descending until the relative L2 error (at the quadrature nodes) is within
+:data:`PHASE_TOLERANCE` or K are kept; m > 0 gives two terms (cos and sin) with the same ``s``, always kept together,
 so the truncated kernel still depends on ``phi_i - phi_o`` alone and does not depend on the
 choice of tangent.  With ``az`` the azimuth factor:
 
@@ -89,9 +90,10 @@ PHASE_TOLERANCE = 0.005
 
 #: Nodes of the radial tables, uniform in rho = sin(theta) from 0 to the cone's edge (1025
 #: since bake version 15: at 129 the depth weight's steep grazing edge for eta <= 1, where
-#: 1% of rho holds 14% of the solid angle, came out 1-3% dark in the hemispherical integral).
+#: 1% of rho holds 14% of the solid angle, came out 1-3% dark in the hemispherical integral;
+#: 0.1-0.5% at 1025, whose last interval still spans cos 0-0.044).
 TABLE_NODES = 1025
-#: Gauss-Legendre nodes in rho of the factorisation.
+#: Gauss-Legendre nodes in cos(theta) of the factorisation.
 RADIAL_NODES = 64
 #: Trapezoid nodes in azimuth of the factorisation (spectrally accurate: periodic).
 AZIMUTH_NODES = 256
@@ -227,7 +229,8 @@ class PhaseView:
 
 @dataclass(frozen=True, eq=False)
 class PhaseFactors:
-    """K-term separable HG factorisation on the refraction cone (module docstring).
+    """K-term separable factorisation of the angular kernel (HG times the depth weight) on the
+    refraction cone (module docstring).
 
     g : HG mean cosine; eta : relative index of the medium (sets the cone).
     rho_max : the cone's edge, ``sin(theta_c)`` (:func:`cone_radius`).
@@ -237,7 +240,9 @@ class PhaseFactors:
     modes : (K,) int32 azimuthal order of each term: m for ``cos(m phi)``, -m for ``sin(m phi)``.
     singular_values : (K,) the kept singular values (descending; a pair for each m > 0).
     all_singular_values : every singular value computed, with the multiplicity of the terms.
-    relative_error : relative L2(cone x cone) error of the K-term kernel.
+    relative_error : relative L2(cone x cone) error of the K-term kernel at the quadrature
+        nodes (the linear interpolation of the radial tables adds to it near grazing for
+        eta <= 1, where 1% of rho holds 14% of the solid angle: up to about 3% there).
     terms : K actually kept (fewer than requested where the error is within
         PHASE_TOLERANCE first, where the spectrum collapses, or where one slot is left and
         the next term is a (cos, sin) pair).
@@ -297,15 +302,23 @@ class PhaseFactors:
 
 
 def _azimuthal_modes(g: float, rho_a: np.ndarray, rho_b: np.ndarray, mmax: int) -> np.ndarray:
-    """``a_m(rho_a, rho_b)`` for m = 0..mmax: (mmax + 1, len(rho_a), len(rho_b)) float64."""
+    """``a_m(rho_a, rho_b)`` for m = 0..mmax: (mmax + 1, len(rho_a), len(rho_b)) float64.
+
+    The trapezoid rule in azimuth is a real FFT (p is even in the azimuth difference); rows
+    of ``rho_a`` go in blocks so that the (rows, len(rho_b), AZIMUTH_NODES) temporaries stay
+    near 16 MB whatever the table size."""
     dphi = 2.0 * math.pi * np.arange(AZIMUTH_NODES) / AZIMUTH_NODES
     ua, ub = np.sqrt(1.0 - rho_a * rho_a), np.sqrt(1.0 - rho_b * rho_b)
-    dot = ua[:, None, None] * ub[None, :, None] + rho_a[:, None, None] * rho_b[None, :, None] * np.cos(dphi)
-    p = henyey_greenstein(np.clip(-dot, -1.0, 1.0), g)
-    m = np.arange(mmax + 1)
-    a = np.einsum("abp,mp->mab", p, np.cos(m[:, None] * dphi[None, :])) / AZIMUTH_NODES
-    a[1:] *= 2.0
-    return a
+    out = np.empty((mmax + 1, len(rho_a), len(rho_b)))
+    rows = max(1, (1 << 21) // max(1, len(rho_b) * AZIMUTH_NODES))
+    for lo in range(0, len(rho_a), rows):
+        hi = min(len(rho_a), lo + rows)
+        dot = ua[lo:hi, None, None] * ub[None, :, None] + rho_a[lo:hi, None, None] * rho_b[None, :, None] * np.cos(dphi)
+        p = henyey_greenstein(np.clip(-dot, -1.0, 1.0), g)
+        out[:, lo:hi] = np.moveaxis(np.fft.rfft(p, axis=2).real[:, :, :mmax + 1], 2, 0)
+    out /= AZIMUTH_NODES
+    out[1:] *= 2.0
+    return out
 
 
 def depth_weight(cos_i: np.ndarray | float, cos_o: np.ndarray | float) -> np.ndarray:

@@ -323,6 +323,7 @@ def halfspace_single(material: Material, cos_o: np.ndarray, nodes: int = 96) -> 
     Gauss-Legendre in cos_i and the trapezoid rule in azimuth (``nodes`` each; the
     integrand is smooth, relative error < 1e-6 for |g| <= 0.9 at 96).
     """
+    from .phase import depth_weight
     from .profiles import fresnel_transmittance
 
     c_o = np.clip(np.asarray(cos_o, dtype=np.float64).reshape(-1), 1e-6, 1.0)
@@ -334,10 +335,10 @@ def halfspace_single(material: Material, cos_o: np.ndarray, nodes: int = 96) -> 
     w_phi = math.pi / nodes
     sin_i = np.sqrt(1.0 - mu * mu)
     cos_t = np.sqrt(np.maximum(0.0, 1.0 - (1.0 - mu * mu) / (eta * eta)))
-    sin_t = sin_i / eta
+    sin_t = np.minimum(sin_i / eta, 1.0)       # eta < 1: past the critical angle F_t = 0
     sin_o = np.sqrt(1.0 - c_o * c_o)
     cos_to = np.sqrt(np.maximum(0.0, 1.0 - (1.0 - c_o * c_o) / (eta * eta)))
-    sin_to = sin_o / eta
+    sin_to = np.minimum(sin_o / eta, 1.0)
     # refracted light direction w' (toward the light) at azimuth phi; view w_o' at azimuth 0
     dot = (cos_t[None, :, None] * cos_to[:, None, None]
            + sin_t[None, :, None] * sin_to[:, None, None] * np.cos(phi)[None, None, :])  # (n, mu, phi)
@@ -346,7 +347,7 @@ def halfspace_single(material: Material, cos_o: np.ndarray, nodes: int = 96) -> 
     ang = (p.sum(axis=2) * w_phi) * (fresnel_transmittance(eta, mu) * w_mu)[None, :]    # (n, mu)
     s_s = np.asarray(material.sigma_s, np.float64)
     s_t = np.asarray(material.sigma_t, np.float64)
-    view = cos_t[None, :] / (cos_t[None, :] + cos_to[:, None])                          # (n, mu)
+    view = depth_weight(cos_t[None, :], cos_to[:, None])                                # (n, mu)
     return np.einsum("nm,c->nc", ang * view, s_s / s_t)
 
 

@@ -127,7 +127,9 @@ def test_nine_terms_hold_the_kernel_at_every_pair_of_cone_directions(g, worst):
     """Against the kernel itself at random pairs of refracted directions about random normals.
     (The nine spherical harmonics of degree <= 2, the sphere's optimum, are off by a
     factor 2-3 in the back-scattering that these pairs span at g = 0.5.)  The
-    factorisation stops within PHASE_TOLERANCE: eight terms at g = 0.5 and 0.9."""
+    factorisation stops within PHASE_TOLERANCE (0.5% in L2): eight terms at g = 0.5 and 0.9,
+    six at g = 0.3, whose largest pointwise error is then 1.3% (nine terms held HG alone
+    within 0.5%)."""
     f = factor_phase(g, 9, ETA)
     assert f.terms <= 9 and f.rho_max == pytest.approx(1 / ETA)
     assert f.relative_error <= PHASE_TOLERANCE
@@ -213,6 +215,13 @@ def test_isotropic_keeps_the_depth_weight_in_few_terms():
         wi, wo = cone_directions(rng, n, f.rho_max, 0.99), cone_directions(rng, n, f.rho_max, 0.99)
         err = np.abs(f.evaluate(wi, wo, n) / (depth_weight(np.sum(wi * n, -1), np.sum(wo * n, -1)) * INV_4PI) - 1)
         assert err.max() < worst
+    # the grazing band left out above (the radial tables' last interval spans cos 0-0.044 at
+    # eta = 1, and the weight has no limit where both cosines reach 0): single directions
+    # there are far off (up to ~55%), a vanishing share of the cone
+    f = factor_phase(0.0, 9, 1.0)
+    wi, wo = cone_directions(rng, n, 1.0, 0.99999), cone_directions(rng, n, 1.0, 0.99999)
+    err = np.abs(f.evaluate(wi, wo, n) / (depth_weight(np.sum(wi * n, -1), np.sum(wo * n, -1)) * INV_4PI) - 1)
+    assert np.percentile(err, 99) < 0.015 and err.mean() < 0.003
     assert factor_phase(-0.0, 9, ETA) is factor_phase(0.0, 9, ETA)
 
 

@@ -10,6 +10,7 @@ bake.haar, and a fine-quadrature evaluation of the full (unfactorised) HG integr
 """
 
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -385,6 +386,54 @@ def test_tilted_view_g05_matches_brute_force_hg_integral(slab):
     assert np.all(res[1.0] > 1.3 * res[-1.0])
 
 
+def test_exact_single_is_the_view_ray_integral_through_a_slab():
+    """app.exact.exact_single (bench quality's judge) against an independent numpy sum: a slab
+    1 mm thick under a white sky, eta = 1.3, g = 0.5, a view 73 degrees from the normal.  Per
+    texel, sigma_s F_t(cos_i) p dw (1/cos_to) int_0^d exp(-sigma_t z (1/cos_to + 1/cos_t)) dz by
+    Gauss-Legendre in z (refracted cosines cos_t, cos_to by Snell's rotation)."""
+    from translume.app.exact import exact_single
+    from translume.bake.mesh import mesh_from_arrays
+
+    v, f = box_mesh(40.0, 1.0, 40.0, 8, 2, (2, 1))
+    with warnings.catch_warnings():  # the box's faces share their edge vertices: merged
+        warnings.simplefilter("ignore")
+        mesh = mesh_from_arrays(v, f, name="slab-1mm")
+    top = int(np.argmin(np.abs(mesh.vertices_mm[:, 0]) + np.abs(mesh.vertices_mm[:, 2]) - mesh.vertices_mm[:, 1]))
+    n = np.array([0.0, 1.0, 0.0])
+    assert np.allclose(mesh.vertex_normals[top], n, atol=1e-9)
+    thick = vertex_thickness(mesh.vertices_mm, mesh.triangles, mesh.vertices_mm, mesh.vertex_normals, 1e-4, 1e3)
+    mat = Material((1.2, 1.0, 0.8), (0.05, 0.3, 0.1), eta=1.3, g=0.5)
+    mu = 0.3
+    eye = mesh.vertices_mm[top] + 1e5 * np.array([math.sqrt(1 - mu * mu), mu, 0.0])
+    cube = np.ones((1, 6, 32, 32, 3))
+    normals = np.tile(n, (len(mesh.vertices_mm), 1))
+    got = exact_single(mesh, normals, thick, mat, cube, eye, 1e-4, shadows=False)[0, top]
+    d = texel_directions(32).reshape(-1, 3)
+    dw = texel_solid_angles(32).reshape(-1)
+    up = d @ n > 0
+    d, dw = d[up], dw[up]
+    wt = snell(d, n, mat.eta)
+    w_o = (eye - mesh.vertices_mm[top]) / np.linalg.norm(eye - mesh.vertices_mm[top])
+    wo_t = snell(w_o[None], n, mat.eta)[0]
+    ct, cto = wt @ n, float(wo_t @ n)
+    p = henyey_greenstein(-(wt @ wo_t), mat.g)
+    x, wq = np.polynomial.legendre.leggauss(64)
+    dm = float(thick[top])
+    assert dm == pytest.approx(1.0, abs=1e-3)
+    z, wz = 0.5 * dm * (x + 1), 0.5 * dm * wq
+    sig_s, sig_t = mat.sigma_sp / (1 - mat.g), mat.sigma_a_arr + mat.sigma_sp / (1 - mat.g)
+    att = np.exp(-sig_t[None, None, :] * z[None, :, None] * (1 / cto + 1 / ct)[:, None, None])  # (T, z, 3)
+    depth = np.einsum("tzc,z->tc", att, wz) / cto
+    want = fresnel_transmittance(mat.eta, mu) * np.sum(
+        (fresnel_transmittance(mat.eta, d @ n) * dw * p)[:, None] * sig_s * depth, axis=0)
+    np.testing.assert_allclose(got, want, rtol=1e-6)
+    # the path along -n (the paper's) is far off at this view
+    paper = -np.expm1(-sig_t[None, :] * dm * (1 + 1 / ct)[:, None]) / (sig_t[None, :] * (1 + 1 / ct)[:, None])
+    old = fresnel_transmittance(mat.eta, mu) * np.sum((fresnel_transmittance(mat.eta, d @ n) * dw * p)[:, None]
+                                                     * sig_s * paper, axis=0)
+    assert np.all(got > 1.15 * old)
+
+
 # ------------------------------------------------------------------------------ pipeline
 SMALL = dict(max_samples=600, terms=32, node_terms=32)
 
@@ -533,8 +582,10 @@ def test_cli_flags_and_bad_input(capsys):
 def test_kernel_depth_sum_converges_to_the_exact_depth_integral():
     """The bake kernel itself (not only depth_samples): a finite slab of thickness d under white
     light, eta = 1, g = 0, normal view.  Per texel of direction mu = n.w the exact depth integral
-    is int_0^d exp(-sigma_t s (1 + 1/mu)) ds = (1 - exp(-a d)) / a, a = sigma_t (1 + 1/mu), so the
-    reference on the same 16x16 texels is sigma_s/(4 pi) sum_t dw_t (1 - exp(-a_t d)) / a_t."""
+    is int_0^d exp(-sigma_t s (1 + 1/mu)) ds = (1 - exp(-a d)) / a, a = sigma_t (1 + 1/mu), which
+    the bake keeps times 1 + 1/mu, so the reference on the same 16x16 texels is
+    sigma_s sum_t dw_t K_t (1 + 1/mu_t) (1 - exp(-a_t d)) / a_t, K_t the factorised kernel at
+    normal view."""
     mat = MAT
     n = np.array([[0.0, 1.0, 0.0]])
     d_m = 1.5  # mm: sigma_t d ~ 1.2 - 1.8, far from semi-infinite

@@ -235,6 +235,12 @@ def test_halfspace_single_analytic_and_brute_force():
     want = 0.5 * (1 - views * np.log((1 + views) / views))
     np.testing.assert_allclose(halfspace_single(iso, views), want[:, None] * np.ones(3), rtol=1e-6)
     assert transmitted_irradiance(1.0) == pytest.approx(math.pi, rel=1e-12)
+    # eta < 1: past the critical angle both refracted cosines reach 0 (the weight is 0/0 there)
+    from translume.app.relight import multiple_view_table
+    for eta, g in ((0.8, 0.0), (0.95, 0.5)):
+        low = Material((1.0, 1.0, 1.0), (0.1, 0.1, 0.1), eta=eta, g=g)
+        assert np.isfinite(halfspace_single(low, np.linspace(0.01, 1.0, 40))).all()
+        assert np.isfinite(multiple_view_table(low, np.ones(3), size=64)).all()
     # g = 0.5, eta = 1.3: Monte Carlo over uniform outside directions (independent of the quadrature)
     mat = Material((1.0, 0.8, 0.5), (0.02, 0.1, 0.3), eta=1.3, g=0.5)
     rng = np.random.default_rng(2)

@@ -136,8 +136,10 @@ def bake_parent() -> argparse.ArgumentParser:
     g.add_argument("--no-single", action="store_true", default=not d("single"),
                    help="skip single scattering and the no-scattering baseline")
     g.add_argument("--phase-terms", type=int, default=d("phase_terms"),
-                   help="K, separable phase-function terms (factorised on the cone of refracted directions; "
-                   "a (cos, sin) pair is never split, so K may come out one lower)")
+                   help="K, at most this many separable terms of single scattering's angular kernel (the "
+                   "phase function times the view ray's depth weight, on the cone of refracted directions); "
+                   "fewer where the kernel is within 0.5%% sooner (g = 0 at eta 1.3: one), and a (cos, sin) "
+                   "pair is never split")
     g.add_argument("--single-samples", type=int, default=d("single_samples"),
                    help="N, the paper's deterministic depth samples per vertex for single scattering "
                    "(0: the depth integral in closed form, exact for the model's path)")
