@@ -299,8 +299,11 @@ def start_local(n: int, memory_limit: int | None = None, threads: int = 1, label
         cluster = client = None
         try:
             with dask.config.set(LOCAL_WORKER_MEMORY):  # the nannies pass it on to their workers
+                # no dashboard; the scheduler's HTTP routes (health, metrics) on a free local port,
+                # not on 8787 (a second cluster there warned "Port 8787 is already in use")
                 cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, memory_limit=per,
-                                       dashboard_address=None, death_timeout=timeout)
+                                       dashboard_address=None, death_timeout=timeout,
+                                       scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})
             client = Client(cluster, timeout=timeout)
             runner = DaskRunner(client, cluster, threads=threads)
             runner.client.wait_for_workers(n, timeout=timeout)
