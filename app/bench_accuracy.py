@@ -76,7 +76,7 @@ def _translume_image(scene: Scene, profile: str, camera, store):
     res = bake(scene.mesh, mat, BakeParams(profile=profile), store=store)
     from translume.app.keylight import KeyMultiple
 
-    engine = RelightEngine(load_transport(res), key_visibility="traced",
+    engine = RelightEngine(load_transport(res), key_visibility="traced", key_single="traced",
                            key_multiple=KeyMultiple.for_engine(res, store))  # what translume render does
     env = load_environment(env_name)
     engine.set_environment(LightingSource.from_environment(env, 32), deg)

@@ -169,6 +169,9 @@ def _fresnel_t(eta, c):
 
 #: Key-light visibility sources (module docstring).
 KEY_VISIBILITY = ("table", "edges", "traced")
+#: The key lights' single scattering at a view change: the slab model (the bake's) or
+#: traced through the mesh (:func:`traced_key_single`).
+KEY_SINGLE = ("slab", "traced")
 #: Ray origins of the traced visibility: the vertex moved this fraction of the mesh's
 #: bounding-box diagonal along its normal (the bake's vertex-visibility offset).
 RAY_OFFSET = 2e-4
@@ -340,6 +343,101 @@ def key_single_shade(pos, nrm, eye, eta, g, key_a, dirs, out):
         out[i, 0] += ft * s0
         out[i, 1] += ft * s1
         out[i, 2] += ft * s2
+
+
+#: Depth nodes of :func:`traced_key_single` along the refracted view ray (Gauss-Legendre
+#: in the attenuation's cumulative distribution, for the luminance's sigma_t).
+TRACED_SINGLE_SAMPLES = 8
+#: Vertices per batch of :func:`traced_key_single` (about 2 x 8 x keys rays each).
+TRACED_SINGLE_CHUNK = 16384
+
+
+def traced_key_single(scene, vertices, normals, eye, eta: float, g: float, sigma_s, sigma_t, dirs, dw, excess,
+                      offset: float, unit_mm: float = 1.0, samples: int = TRACED_SINGLE_SAMPLES) -> tuple[np.ndarray, int]:
+    """The key lights' single scattering toward ``eye``, traced through the mesh: (V, 3) float32
+    radiance and the number of rays cast.
+
+    The slab model of :mod:`bake.single` lets light reach the path below a vertex only
+    through the vertex's own tangent plane, so a light below the vertex's horizon gives
+    nothing and one at grazing incidence little; at a thin backlit rim the light comes in
+    through the far side of the part instead.  Here, per vertex facing the eye: the
+    refracted view ray ``x(s) = x_o - s w_o'`` inside, cut where it leaves the mesh (a ray
+    cast); ``samples`` depths s_q on it (Gauss-Legendre in the luminance attenuation's
+    cumulative distribution); from each x(s_q), toward each key light, the path inside to
+    the surface (a ray cast: length l, exit normal n_e) and the light's visibility from
+    there (a second ray).  Then
+
+        L_1 = F_t(eta, n . w_o) sum_j sum_q w_q sigma_s p(-w_j' . w_o') F_t(eta, n_e . w_j)
+              V_j exp(-sigma_t (s_q + l)) dw_j dL_j
+
+    with w_j' the key direction refracted at the vertex's normal where the light is above
+    its horizon, unrefracted below it (the entry point's own refraction is not traced;
+    exact at eta = 1).  On a flat slab lit from above it is the slab model's formula along
+    the view ray (``tests/test_keylight.py``).  Distances: ``vertices``, ``eye`` and
+    ``offset`` in mesh units, ``unit_mm`` mm per unit, ``sigma_*`` (3,) mm^-1.
+    """
+    from translume.bake.phase import henyey_greenstein
+    from translume.bake.profiles import fresnel_transmittance
+    from translume.bake.spherical import refract_directions
+    from translume.material import LUMINANCE
+
+    x = np.asarray(vertices, np.float64)
+    n = np.asarray(normals, np.float64)
+    n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
+    d = np.asarray(dirs, np.float64).reshape(-1, 3)
+    d = d / np.linalg.norm(d, axis=1, keepdims=True)
+    ss, st = np.asarray(sigma_s, np.float64).reshape(3), np.asarray(sigma_t, np.float64).reshape(3)
+    lum = float(LUMINANCE @ st)
+    power = np.asarray(dw, np.float64).reshape(-1)[:, None] * np.asarray(excess, np.float64).reshape(-1, 3)  # (M, 3)
+    out = np.zeros((len(x), 3), np.float32)
+    m = len(d)
+    if m == 0 or len(x) == 0:
+        return out, 0
+    wo = np.asarray(eye, np.float64).reshape(1, 3) - x
+    wo /= np.maximum(np.linalg.norm(wo, axis=1, keepdims=True), 1e-30)
+    c = np.sum(wo * n, axis=1)
+    idx = np.nonzero(c > 0.0)[0]
+    ug, wg = np.polynomial.legendre.leggauss(int(samples))
+    ug, wg = 0.5 * (ug + 1.0), 0.5 * wg
+    span = float(np.linalg.norm(x.max(0) - x.min(0))) * 2.0 + offset
+    rays = 0
+    for lo in range(0, len(idx), TRACED_SINGLE_CHUNK):
+        v = idx[lo:lo + TRACED_SINGLE_CHUNK]
+        nv, xv, cv = n[v], x[v], np.minimum(c[v], 1.0)
+        w_in, cos_to = refract_directions(wo[v], nv, eta)         # toward the viewer, inside
+        chord = np.concatenate([xv - offset * nv, -w_in], axis=1).astype(np.float32)
+        t = scene.hit_distance(chord).astype(np.float64)
+        rays += len(v)
+        s_max = np.where(np.isfinite(t), t + offset, span) * unit_mm  # mm
+        lam = -np.expm1(-lum * s_max)
+        cos_i = nv @ d.T                                            # (n, M)
+        lit = cos_i > 0.0
+        lights, _ = refract_directions(np.broadcast_to(d[None], (len(v), m, 3)),
+                                       np.broadcast_to(nv[:, None], (len(v), m, 3)), eta)
+        lights = np.where(lit[..., None], lights, d[None])         # (n, M, 3)
+        phase = henyey_greenstein(np.clip(-np.einsum("nmk,nk->nm", lights, w_in), -1.0, 1.0), g)  # (n, M)
+        acc = np.zeros((len(v), 3))
+        for q in range(len(ug)):
+            s = -np.log1p(-lam * ug[q]) / lum                     # mm
+            wq = wg[q] * lam / (lum * (1.0 - lam * ug[q]))
+            pts = xv - (s / unit_mm)[:, None] * w_in                # (n, 3) mesh units
+            r1 = np.concatenate([np.repeat(pts, m, axis=0), lights.reshape(-1, 3)], axis=1).astype(np.float32)
+            hit = scene.first_hits(r1)
+            ell = hit["t_hit"].astype(np.float64)
+            ok = np.isfinite(ell)
+            ne = hit["primitive_normals"].astype(np.float64)
+            out_dir = np.tile(d, (len(v), 1))
+            exit_pt = r1[:, :3] + np.where(ok, ell, 0.0)[:, None] * r1[:, 3:] + offset * out_dir
+            r2 = np.concatenate([exit_pt, out_dir], axis=1).astype(np.float32)
+            vis = ok & ~scene.occluded(r2)
+            rays += 2 * len(r1)
+            cos_e = np.abs(np.sum(ne * out_dir, axis=1))
+            ft_e = np.where(vis, fresnel_transmittance(eta, np.clip(cos_e, 0.0, 1.0)), 0.0).reshape(len(v), m)
+            path = (s[:, None] + np.where(ok, ell, 0.0).reshape(len(v), m) * unit_mm)      # (n, M) mm
+            att = np.exp(-path[..., None] * st)                                          # (n, M, 3)
+            acc += wq[:, None] * np.einsum("nm,nmc,mc->nc", ft_e * phase, att, power)
+        out[v] = (fresnel_transmittance(eta, cv)[:, None] * ss * acc).astype(np.float32)
+    return out, rays
 
 
 class KeyMultiple:

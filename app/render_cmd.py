@@ -134,7 +134,8 @@ def cmd_render(ns: argparse.Namespace) -> int:
 
         key_multiple = KeyMultiple.for_engine(result, store_from(ns), lambda s: print(s, file=sys.stderr))
     engine = RelightEngine(data, ns.light_terms, ns.weighted, key_lights=not ns.paper_path,
-                           nonnegative=not ns.paper_path, key_visibility=key_vis, key_multiple=key_multiple)
+                           nonnegative=not ns.paper_path, key_visibility=key_vis, key_multiple=key_multiple,
+                           key_single="traced" if key_vis == "traced" else "slab")
     src = LightingSource.from_environment(env, 32)
     engine.set_environment(src, ns.env_rotate)
     camera = make_camera(ns, data.vertices)

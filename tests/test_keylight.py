@@ -424,3 +424,106 @@ def test_key_single_shade_refracts_the_key_directions_as_snell_does():
     want *= np.where(c > 0, fresnel_transmittance(eta, np.clip(c, 0, 1)), 0.0)[:, None]
     assert (want > 0).any(axis=1).sum() > 100
     np.testing.assert_allclose(got, want, rtol=2e-5, atol=1e-7 * want.max())
+
+
+# ------------------------------------------------------- the key lights' single scattering, traced
+
+def _slab_top(depth):
+    """A 60 x depth x 60 mm box (tests.meshgen), its top-centre vertex and normal."""
+    from tests.meshgen import box_mesh
+
+    v, f = box_mesh(60.0, depth, 60.0, 8, 2, (2, 1))
+    top = int(np.argmin(np.abs(v[:, 0]) + np.abs(v[:, 2]) - v[:, 1]))
+    assert np.allclose(v[top], [0.0, 0.0, 0.0])
+    return v, f, v[top:top + 1], np.array([[0.0, 1.0, 0.0]])
+
+
+@pytest.mark.parametrize("eta", [1.0, 1.3])
+def test_traced_key_single_is_the_slab_model_on_a_thick_slab(eta):
+    """Lit from above through a flat top: the traced light paths are the slab model's, so the
+    traced sum equals key_light_terms + key_single_shade (the view ray's depth weight) on a
+    slab thick enough to be a half-space."""
+    from translume.app.keylight import key_single_shade, traced_key_single
+    from translume.bake.vis_embree import EmbreeScene
+
+    v, f, p, n = _slab_top(30.0)
+    scene = EmbreeScene(v, f)
+    s_s, s_t = np.array([1.2, 1.0, 0.6]), np.array([1.3, 1.4, 1.5])
+    dirs = np.array([[0.5, 0.7, 0.2], [-0.3, 0.4, 0.6]])
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    dw, excess = np.array([1e-3, 2e-3]), np.array([[50.0, 40.0, 30.0], [10.0, 20.0, 30.0]])
+    eye = np.array([-40.0, 60.0, 25.0])
+    got, rays = traced_key_single(scene, p, n, eye, eta, 0.5, s_s, s_t, dirs, dw, excess, 1e-4, samples=24)
+    assert rays > 0
+    taps, tapw = visibility_taps(dirs)
+    ka = np.zeros((1, 2, 3), np.float32)
+    key_light_terms(n.astype(np.float32), np.zeros((1, 192), np.uint8), np.array([1e4]), dirs, dw, excess,
+                    taps, tapw, np.ones((1, 2)), eta, s_s, s_t, np.zeros((0, 3), np.float32), ka)
+    want = np.zeros((1, 3), np.float32)
+    key_single_shade(p, n, eye, eta, 0.5, ka, dirs, want)
+    np.testing.assert_allclose(got, want, rtol=2e-3)
+
+
+def test_traced_key_single_lets_a_backlight_through_a_thin_slab():
+    """A 1 mm slab lit from below (the light under the top vertex's horizon): the slab model
+    gives nothing; the traced sum is the closed form of single scattering transmitted through
+    a slab at eta = 1, sigma_s p dw dL exp(-sigma_t d / mu) (1 - exp(-b)) / (sigma_t (1 - c / mu)),
+    b = sigma_t (d / c) (1 - c / mu), for view cosine c and light cosine -mu."""
+    from translume.app.keylight import traced_key_single
+    from translume.bake.phase import henyey_greenstein
+    from translume.bake.vis_embree import EmbreeScene
+
+    d_m = 1.0
+    v, f, p, n = _slab_top(d_m)
+    scene = EmbreeScene(v, f)
+    s_s, s_t = np.array([1.2, 1.0, 0.6]), np.array([1.3, 1.6, 2.5])
+    light = np.array([[0.4, -0.8, 0.1]])
+    light /= np.linalg.norm(light)
+    dw, excess = np.array([1e-3]), np.array([[50.0, 40.0, 30.0]])
+    w_o = np.array([0.3, 0.9, -0.2])
+    w_o /= np.linalg.norm(w_o)
+    got, _ = traced_key_single(scene, p, n, 1e4 * w_o, 1.0, 0.5, s_s, s_t, light, dw, excess, 1e-4, samples=16)
+    c, mu = w_o[1], -light[0, 1]
+    b = s_t * (d_m / c) * (1 - c / mu)
+    want = (s_s * henyey_greenstein(-(light[0] @ w_o), 0.5) * dw[0] * excess[0] * np.exp(-s_t * d_m / mu)
+            * -np.expm1(-b) / (s_t * (1 - c / mu)))
+    np.testing.assert_allclose(got[0], want, rtol=2e-3)
+    # the slab model: the light is below the horizon, nothing
+    ka = np.zeros((1, 1, 3), np.float32)
+    taps, tapw = visibility_taps(light)
+    key_light_terms(n.astype(np.float32), np.zeros((1, 192), np.uint8), np.array([d_m]), light, dw, excess,
+                    taps, tapw, np.ones((1, 1)), 1.0, s_s, s_t, np.zeros((0, 3), np.float32), ka)
+    assert not ka.any()
+
+
+def test_engine_traces_the_key_single_when_asked(paper_bake):
+    """key_single="traced": the view change shades the wavelet path's single scattering and
+    adds traced_key_single for the key lights (not the slab model's light side); a convex
+    front-lit part gets nearly the same, the backlit teapot's thin parts more."""
+    from translume.app.keylight import ray_offset, traced_key_single
+    from translume.app.relight import RelightEngine, load_transport
+    from translume.bake.vis_embree import EmbreeScene
+    from translume.errors import TranslumeError
+
+    res, _ = paper_bake
+    data = load_transport(res)
+    cube, _ = sun_cube(direction=(0.2, 0.3, -0.9))               # behind the teapot
+    eye = data.vertices.mean(0) + np.array([-40.0, 30.0, 90.0])
+    slab = RelightEngine(data, key_visibility="traced")
+    traced = RelightEngine(data, key_visibility="traced", key_single="traced")
+    for e in (slab, traced):
+        e.set_lighting(cube.astype(np.float32))
+    got = traced.shade(eye, ("single",)).astype(np.float64)
+    assert traced.stats["key_single_rays"] > 0
+    keys, slab._keys = slab._keys, None
+    rest = slab.shade(eye, ("single",)).astype(np.float64)          # the wavelet path alone
+    assert slab.stats["key_single_rays"] == 0
+    kd, kw, kl = traced._key_lights
+    add, _ = traced_key_single(EmbreeScene(data.vertices, data.triangles), data.vertices, data.normals, eye,
+                               float(data.eta), float(data.g), data.sigma_s, data.sigma_t, kd, kw, kl,
+                               ray_offset(data.vertices), float(data.unit_mm))
+    np.testing.assert_allclose(got, rest + add, rtol=1e-5, atol=1e-6 * got.max())
+    slab._keys = keys
+    assert (got >= 0).all() and got.sum() > slab.shade(eye, ("single",)).sum()
+    with pytest.raises(TranslumeError):
+        RelightEngine(data, key_single="exact")

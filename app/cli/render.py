@@ -30,8 +30,10 @@ def register(sub) -> None:
                         "projection (for comparisons; see docs/BENCHMARKS.md)")
     g.add_argument("--key-visibility", choices=("traced", "table"), default="traced",
                    help="key lights (a sun): traced (an Embree ray per vertex and per sample along the sun: sharp "
-                        "shadow edges, and the sun's multiple scattering integrated exactly) or table (the bake's "
-                        "16x16 visibility table and the wavelets, as the viewer's drags: staircase edges)")
+                        "shadow edges, the sun's multiple scattering integrated exactly, and its single scattering "
+                        "traced along the view ray through the mesh, so light entering a thin part's far side "
+                        "counts) or table (the bake's 16x16 visibility table, the wavelets and the slab model, as "
+                        "the viewer's drags: staircase edges)")
     g.add_argument("--exposure", type=float, default=None, metavar="EV",
                    help="exposure of the 8-bit formats in stops (default: automatic, the object's bright parts "
                         "just below white)")

@@ -20,8 +20,8 @@ import time
 
 import numpy as np
 
-from translume.app.keylight import (KEY_VISIBILITY, edge_key_visibility, key_light_terms, ray_offset,
-                                    split_key_lights, traced_key_visibility, visibility_taps)
+from translume.app.keylight import (KEY_SINGLE, KEY_VISIBILITY, edge_key_visibility, key_light_terms, ray_offset,
+                                    split_key_lights, traced_key_single, traced_key_visibility, visibility_taps)
 from translume.app.lighting import lighting_cube, lighting_vector, prefiltered_cube, top_terms_by_index
 from translume.app.positivity import project_nonnegative, vertex_areas
 from translume.app.relight.compact import relight_compact
@@ -57,7 +57,8 @@ class RelightEngine:
 
     def __init__(self, data: TransportData, light_terms: int = 256, weighted: bool = False,
                  groups: tuple[str, ...] | None = None, key_lights: bool = True, nonnegative: bool = True,
-                 layout: str = DEFAULT_LAYOUT, key_visibility: str = "table", key_multiple=None):
+                 layout: str = DEFAULT_LAYOUT, key_visibility: str = "table", key_multiple=None,
+                 key_single: str = "slab"):
         self.data = data
         #: the key lights' exact multiple scattering (app.keylight.KeyMultiple, from the
         #: bake's samples, or a callable that builds one on first use), used when
@@ -74,6 +75,14 @@ class RelightEngine:
         #: ray cast per lighting change), or rays only where the table's bits disagree
         #: ("edges": the traced edge for a few percent of the rays)
         self.key_visibility = key_visibility
+        if key_single not in KEY_SINGLE:
+            raise TranslumeError(f"key_single must be one of {', '.join(KEY_SINGLE)}, got {key_single!r}")
+        #: the key lights' single scattering at a view change: "slab" (the bake's model, the
+        #: light side per lighting change, the phase function in the shade kernel) or
+        #: "traced" (app.keylight.traced_key_single: rays through the mesh per view change,
+        #: the light that enters a thin part's far side; for single frames: translume render)
+        self.key_single = key_single
+        self._key_lights = None                      # (dirs, dw, excess) of the last change's key lights
         #: the key visibility the products of the last lighting change used (None: no key lights)
         self.last_key_visibility: str | None = None
         self._scene = None
@@ -334,7 +343,23 @@ class RelightEngine:
                         d.sigma_t, base, ka)
         if rows:
             self._keys = (ka, np.ascontiguousarray(kd, np.float32))
+            self._key_lights = (np.asarray(kd, np.float64), np.asarray(kw, np.float64), np.asarray(kl, np.float64))
         self.stats["key_lights"] = m
+
+    def _traced_key_single(self, eye) -> np.ndarray:
+        """(V, 3) float32: the key lights' single scattering toward ``eye`` traced through the
+        mesh (app.keylight.traced_key_single)."""
+        d = self.data
+        if self._scene is None:
+            from translume.bake.vis_embree import EmbreeScene
+
+            self._scene = EmbreeScene(d.vertices, d.triangles, "traced key-light single scattering")
+        kd, kw, kl = self._key_lights
+        got, rays = traced_key_single(self._scene, d.vertices, d.normals, np.asarray(eye, np.float64), float(d.eta),
+                                      float(d.g), d.sigma_s, d.sigma_t, kd, kw, kl, ray_offset(d.vertices),
+                                      float(d.unit_mm))
+        self.stats["key_single_rays"] = rays
+        return got
 
     def _vertex_areas(self) -> np.ndarray:
         """The vertex areas of the mean-preserving projections (computed once)."""
@@ -388,6 +413,9 @@ class RelightEngine:
             spec = self._no_spec
         out = np.empty((len(d.vertices), 3), np.float32)
         ka, kw = self._keys if (flags[1] and self._keys is not None) else (self._no_keys, self._no_dirs)
+        traced_single = self.key_single == "traced" and ka.shape[0] == len(d.vertices)
+        if traced_single:  # the shade kernel leaves the key lights out; traced below
+            ka, kw = self._no_keys, self._no_dirs
         split = bool(flags[1]) and self.nonnegative and "single" in self.products
         if split:  # the kernel adds the clamped single term and sums it (signed and clamped) per chunk
             if self._single_buf is None or len(self._single_buf) != len(d.vertices):
@@ -405,5 +433,8 @@ class RelightEngine:
                 factor = np.where((tot > 0) & (pos > 0), tot / np.where(pos > 0, pos, 1.0), 0.0)
                 _add_scaled(out, sout, (factor - 1.0).astype(np.float32))
                 self.stats["single_projected"] = neg
+        self.stats["key_single_rays"] = 0
+        if traced_single:  # non-negative: added after the projection
+            out += self._traced_key_single(eye)
         self.stats["view_ms"] = (time.perf_counter() - t0) * 1e3
         return out

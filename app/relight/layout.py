@@ -291,6 +291,8 @@ class TransportData:
     #: (:func:`multiple_view_table`: the first order taken out of the diffusion term
     #: for the profiles that add single scattering without counting it twice); None: 1
     multiple_view: np.ndarray | None = None
+    #: millimetres per mesh unit (the traced key-light single scattering's ray lengths)
+    unit_mm: float = 1.0
 
     @property
     def has_key_lights(self) -> bool:

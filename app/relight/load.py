@@ -83,4 +83,4 @@ def load_transport(result) -> TransportData:
                 raise TransportError(f"unusable bake: material record {exc}; rebake with --force") from None
     return TransportData(np.asarray(a["vertices"], np.float32), _unit(a["normals"]),
                          np.asarray(a["triangles"], np.int32), eta, mat, groups, K, view, albedo,
-                         name=str(m.get("mesh", "")), **extra)
+                         name=str(m.get("mesh", "")), unit_mm=float(m.get("unit_mm") or 1.0), **extra)
