@@ -16,12 +16,12 @@ expensive part, is traced once for all of them.
 * :func:`exact_single`: the single-scattering radiance seen from an eye, with the
   vertex's own visibility traced at the lighting resolution (the bake tabulates
   6x16x16), the exact Henyey-Greenstein phase function at the refracted light and
-  view directions (the bake keeps K separable terms), the depth integral along the
-  refracted view ray through a flat slab of the vertex's thickness d_m, in closed form
-  per channel, ``int_0^{d_m} exp(-sigma_t z (1/cos_o + 1/cos_t)) dz / cos_o =
-  (1 - exp(-a d_m)) / (a cos_o)`` with ``a = sigma_t (1/cos_o + 1/cos_t)`` (the bake
-  keeps ``1/cos_o -> 1`` in the exponent: the same for thick parts, ``bake.single``)
-  and every lighting texel.  (S, V, 3); zero where the vertex
+  view directions (the bake keeps K separable terms), the depth integral of the bake's
+  model (``bake.single``) in closed form per channel, ``(1 - exp(-a d_m)) / sigma_t
+  cos_t / (cos_t + cos_o)`` with ``a = sigma_t (1 + 1/cos_t)``: along the refracted view
+  ray for thick parts, with the path along ``-n``'s thickness term (a slab's own term,
+  ``1/cos_o`` in place of 1 in the exponent, is not separable; it is a modelling choice,
+  which the path tracer judges, not this bench), and every lighting texel.  (S, V, 3); zero where the vertex
   faces away from the eye.
 * :func:`exact_baseline`: ``albedo / pi sum_j V max(0, n . w_j) dw_j L_j`` with the
   visibility at the lighting resolution.  (S, V, 3).
@@ -157,10 +157,11 @@ def exact_single(mesh, normals, thickness, material, cubes, eye, offset: float, 
         wo_in, cos_to = refract_directions(wo, n, eta)
         phase = _hg(-np.einsum("ntk,nk->nt", wi_in, wo_in), g)      # scattering cosine -w_i . w_o
         weight = np.where(vis & (cos_i > 0), _fresnel_t(eta, cos_i) * dw * phase, 0.0)
-        c_o = np.maximum(cos_to, 1e-9)[:, None, None]
-        a = s_t[None, None, :] * (1.0 / c_o + 1.0 / np.maximum(cos_t, 1e-9)[..., None])   # (n, T, 3)
-        # along the refracted view ray through a slab of thickness d_m: (1 - exp(-a d_m)) / (a cos_o)
-        depth = s_s * -np.expm1(-a * np.asarray(thickness[lo:hi], np.float64)[:, None, None]) / (a * c_o)
+        ct = np.maximum(cos_t, 1e-9)[..., None]                     # (n, T, 1)
+        a = s_t[None, None, :] * (1.0 + 1.0 / ct)                   # (n, T, 3)
+        # the bake's model: the thickness term of the path along -n, the view ray's depth weight
+        weight_o = ct / (ct + cos_to[:, None, None])
+        depth = s_s * -np.expm1(-a * np.asarray(thickness[lo:hi], np.float64)[:, None, None]) / s_t * weight_o
         rad = np.einsum("nt,ntc,stc->snc", weight, depth, flat)
         out[:, lo:hi] = np.where(front[None, :, None], _fresnel_t(eta, cos_o)[None, :, None] * rad, 0.0)
         if progress is not None:

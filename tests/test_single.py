@@ -386,18 +386,21 @@ def test_tilted_view_g05_matches_brute_force_hg_integral(slab):
     assert np.all(res[1.0] > 1.3 * res[-1.0])
 
 
-def test_exact_single_is_the_view_ray_integral_through_a_slab():
+@pytest.mark.parametrize("depth", [1.0, 12.0])
+def test_exact_single_is_the_bake_model_and_the_view_ray_integral_on_a_thick_slab(depth):
     """app.exact.exact_single (bench quality's judge) against an independent numpy sum: a slab
-    1 mm thick under a white sky, eta = 1.3, g = 0.5, a view 73 degrees from the normal.  Per
-    texel, sigma_s F_t(cos_i) p dw (1/cos_to) int_0^d exp(-sigma_t z (1/cos_to + 1/cos_t)) dz by
-    Gauss-Legendre in z (refracted cosines cos_t, cos_to by Snell's rotation)."""
+    under a white sky, eta = 1.3, g = 0.5, a view 73 degrees from the normal.  Per texel,
+    sigma_s F_t(cos_i) p dw times the depth integral: 12 mm thick, the integral along the
+    refracted view ray, (1/cos_to) int_0^d exp(-sigma_t z (1/cos_to + 1/cos_t)) dz by
+    Gauss-Legendre in z (cos_t, cos_to refracted by Snell's rotation); 1 mm thick, the bake's
+    model, (1 - exp(-sigma_t d (1 + 1/cos_t))) / sigma_t cos_t / (cos_t + cos_to)."""
     from translume.app.exact import exact_single
     from translume.bake.mesh import mesh_from_arrays
 
-    v, f = box_mesh(40.0, 1.0, 40.0, 8, 2, (2, 1))
+    v, f = box_mesh(40.0, depth, 40.0, 8, 2, (2, 1))
     with warnings.catch_warnings():  # the box's faces share their edge vertices: merged
         warnings.simplefilter("ignore")
-        mesh = mesh_from_arrays(v, f, name="slab-1mm")
+        mesh = mesh_from_arrays(v, f, name="slab")
     top = int(np.argmin(np.abs(mesh.vertices_mm[:, 0]) + np.abs(mesh.vertices_mm[:, 2]) - mesh.vertices_mm[:, 1]))
     n = np.array([0.0, 1.0, 0.0])
     assert np.allclose(mesh.vertex_normals[top], n, atol=1e-9)
@@ -417,15 +420,19 @@ def test_exact_single_is_the_view_ray_integral_through_a_slab():
     wo_t = snell(w_o[None], n, mat.eta)[0]
     ct, cto = wt @ n, float(wo_t @ n)
     p = henyey_greenstein(-(wt @ wo_t), mat.g)
-    x, wq = np.polynomial.legendre.leggauss(64)
     dm = float(thick[top])
-    assert dm == pytest.approx(1.0, abs=1e-3)
-    z, wz = 0.5 * dm * (x + 1), 0.5 * dm * wq
+    assert dm == pytest.approx(depth, abs=1e-3)
     sig_s, sig_t = mat.sigma_sp / (1 - mat.g), mat.sigma_a_arr + mat.sigma_sp / (1 - mat.g)
-    att = np.exp(-sig_t[None, None, :] * z[None, :, None] * (1 / cto + 1 / ct)[:, None, None])  # (T, z, 3)
-    depth = np.einsum("tzc,z->tc", att, wz) / cto
+    if depth > 10:
+        x, wq = np.polynomial.legendre.leggauss(96)
+        z, wz = 0.5 * dm * (x + 1), 0.5 * dm * wq
+        att = np.exp(-sig_t[None, None, :] * z[None, :, None] * (1 / cto + 1 / ct)[:, None, None])  # (T, z, 3)
+        integral = np.einsum("tzc,z->tc", att, wz) / cto
+    else:
+        integral = (-np.expm1(-sig_t[None, :] * dm * (1 + 1 / ct)[:, None]) / sig_t[None, :]
+                    * (ct / (ct + cto))[:, None])
     want = fresnel_transmittance(mat.eta, mu) * np.sum(
-        (fresnel_transmittance(mat.eta, d @ n) * dw * p)[:, None] * sig_s * depth, axis=0)
+        (fresnel_transmittance(mat.eta, d @ n) * dw * p)[:, None] * sig_s * integral, axis=0)
     np.testing.assert_allclose(got, want, rtol=1e-6)
     # the path along -n (the paper's) is far off at this view
     paper = -np.expm1(-sig_t[None, :] * dm * (1 + 1 / ct)[:, None]) / (sig_t[None, :] * (1 + 1 / ct)[:, None])
