@@ -394,7 +394,9 @@ def test_far_face_rule_removes_the_mottling_of_a_backlit_thin_slab():
 
 
 def test_the_default_profile_is_the_accuracy_tables_choice():
-    """docs/ACCURACY.md chooses the default by the lowest mean error over its table."""
+    """docs/ACCURACY.md chooses the default from its table: the lowest mean error (within the
+    references' noise of better-dipole's since the traced key lights), the lowest MAE, and the
+    only profile that passes the white furnace."""
     from translume.bake.params import BakeParams
     from translume.bake.profiles import DEFAULT_PROFILE, SUBTRACTS_SINGLE
 
