@@ -372,7 +372,10 @@ def traced_key_single(scene, vertices, normals, eye, eta: float, g: float, sigma
 
     with w_j' the key direction refracted at the vertex's normal where the light is above
     its horizon, unrefracted below it (the entry point's own refraction is not traced;
-    exact at eta = 1).  On a flat slab lit from above it is the slab model's formula along
+    exact at eta = 1).  A light path that leaves through a hole of an open mesh (no exit
+    hit) takes the slab model's instead: depth ``s cos_to`` below the vertex's plane, reached
+    after ``depth / cos_t`` through that plane, with the vertex's own visibility and
+    Fresnel.  On a flat slab lit from above it is the slab model's formula along
     the view ray (``tests/test_keylight.py``).  Distances: ``vertices``, ``eye`` and
     ``offset`` in mesh units, ``unit_mm`` mm per unit, ``sigma_*`` (3,) mm^-1.
     """
@@ -416,6 +419,13 @@ def traced_key_single(scene, vertices, normals, eye, eta: float, g: float, sigma
                                        np.broadcast_to(nv[:, None], (len(v), m, 3)), eta)
         lights = np.where(lit[..., None], lights, d[None])         # (n, M, 3)
         phase = henyey_greenstein(np.clip(-np.einsum("nmk,nk->nm", lights, w_in), -1.0, 1.0), g)  # (n, M)
+        # where a light path leaves through a hole of an open mesh (no exit hit), the slab model:
+        # the depth s cos_to below the vertex's plane, reached after depth / cos_t from its plane
+        cos_t = np.maximum(np.einsum("nmk,nk->nm", lights, nv), 1e-6)
+        own = np.concatenate([np.repeat(xv + offset * nv, m, axis=0), np.tile(d, (len(v), 1))], axis=1)
+        own_vis = (lit.reshape(-1) & ~scene.occluded(own.astype(np.float32))).reshape(len(v), m)
+        rays += len(own)
+        ft_own = np.where(own_vis, fresnel_transmittance(eta, np.clip(cos_i, 0.0, 1.0)), 0.0)
         acc = np.zeros((len(v), 3))
         for q in range(len(ug)):
             s = -np.log1p(-lam * ug[q]) / lum                     # mm
@@ -433,7 +443,10 @@ def traced_key_single(scene, vertices, normals, eye, eta: float, g: float, sigma
             rays += 2 * len(r1)
             cos_e = np.abs(np.sum(ne * out_dir, axis=1))
             ft_e = np.where(vis, fresnel_transmittance(eta, np.clip(cos_e, 0.0, 1.0)), 0.0).reshape(len(v), m)
-            path = (s[:, None] + np.where(ok, ell, 0.0).reshape(len(v), m) * unit_mm)      # (n, M) mm
+            miss = ~ok.reshape(len(v), m)
+            ft_e = np.where(miss, ft_own, ft_e)
+            inside = np.where(miss, (s * cos_to)[:, None] / cos_t, ell.reshape(len(v), m) * unit_mm)
+            path = s[:, None] + np.where(np.isfinite(inside), inside, 0.0)                 # (n, M) mm
             att = np.exp(-path[..., None] * st)                                          # (n, M, 3)
             acc += wq[:, None] * np.einsum("nm,nmc,mc->nc", ft_e * phase, att, power)
         out[v] = (fresnel_transmittance(eta, cv)[:, None] * ss * acc).astype(np.float32)

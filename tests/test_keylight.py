@@ -527,3 +527,30 @@ def test_engine_traces_the_key_single_when_asked(paper_bake):
     assert (got >= 0).all() and got.sum() > slab.shade(eye, ("single",)).sum()
     with pytest.raises(TranslumeError):
         RelightEngine(data, key_single="exact")
+
+
+def test_traced_key_single_on_an_open_sheet_is_the_slab_model_everywhere():
+    """An open mesh (one flat sheet, every vertex on its boundary or its plane): no light path
+    finds an exit, so each takes the slab model's; the traced sum then equals the slab model
+    at every vertex, the boundary included (it was 0 at half of them)."""
+    from translume.app.keylight import key_single_shade, ray_offset, traced_key_single
+    from translume.bake.vis_embree import EmbreeScene
+
+    xs = np.linspace(-10.0, 10.0, 5)
+    v = np.array([[x, y, 0.0] for y in xs for x in xs])
+    f = np.array([[j * 5 + i, j * 5 + i + 1, j * 5 + i + 6] for j in range(4) for i in range(4)]
+                 + [[j * 5 + i, j * 5 + i + 6, j * 5 + i + 5] for j in range(4) for i in range(4)], np.int32)
+    n = np.tile([0.0, 0.0, 1.0], (len(v), 1))
+    d = np.array([[-0.3, 0.2, 0.93]])
+    d /= np.linalg.norm(d)
+    s_s, s_t, dw, excess = np.array([0.71, 0.79, 1.0]), np.array([0.74, 1.17, 1.06]), np.array([1e-3]), np.ones((1, 3))
+    eye = np.array([5.0, 10.0, 100.0])
+    got, _ = traced_key_single(EmbreeScene(v, f), v, n, eye, 1.3, 0.5, s_s, s_t, d, dw, excess, ray_offset(v),
+                               samples=24)
+    taps, tapw = visibility_taps(d)
+    ka = np.zeros((len(v), 1, 3), np.float32)
+    key_light_terms(n.astype(np.float32), np.zeros((len(v), 192), np.uint8), np.full(len(v), 1e4), d, dw, excess,
+                    taps, tapw, np.ones((len(v), 1)), 1.3, s_s, s_t, np.zeros((0, 3), np.float32), ka)
+    want = np.zeros((len(v), 3), np.float32)
+    key_single_shade(v, n, eye, 1.3, 0.5, ka, d, want)
+    np.testing.assert_allclose(got, want, rtol=3e-3)
