@@ -136,6 +136,7 @@ def cmd_render(ns: argparse.Namespace) -> int:
     engine = RelightEngine(data, ns.light_terms, ns.weighted, key_lights=not ns.paper_path,
                            nonnegative=not ns.paper_path, key_visibility=key_vis, key_multiple=key_multiple,
                            key_single="traced" if key_vis == "traced" else "slab")
+    engine.compute_only(comps)  # a group the image does not show costs no lighting change
     src = LightingSource.from_environment(env, 32)
     engine.set_environment(src, ns.env_rotate)
     camera = make_camera(ns, data.vertices)
