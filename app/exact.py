@@ -131,6 +131,7 @@ def _hg(cos_theta, g):
 def exact_single(mesh, normals, thickness, material, cubes, eye, offset: float, shadows: bool = True,
                  progress=None) -> np.ndarray:
     """(S, V, 3) exact single-scattering radiance toward ``eye`` (module docstring)."""
+    from translume.bake.phase import depth_weight
     from translume.bake.spherical import refract_directions
 
     c, flat, dirs, dw = _texels(cubes)
@@ -160,7 +161,7 @@ def exact_single(mesh, normals, thickness, material, cubes, eye, offset: float, 
         ct = np.maximum(cos_t, 1e-9)[..., None]                     # (n, T, 1)
         a = s_t[None, None, :] * (1.0 + 1.0 / ct)                   # (n, T, 3)
         # the bake's model: the thickness term of the path along -n, the view ray's depth weight
-        weight_o = ct / (ct + cos_to[:, None, None])
+        weight_o = depth_weight(ct, cos_to[:, None, None])
         depth = s_s * -np.expm1(-a * np.asarray(thickness[lo:hi], np.float64)[:, None, None]) / s_t * weight_o
         rad = np.einsum("nt,ntc,stc->snc", weight, depth, flat)
         out[:, lo:hi] = np.where(front[None, :, None], _fresnel_t(eta, cos_o)[None, :, None] * rad, 0.0)

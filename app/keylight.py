@@ -422,7 +422,8 @@ def traced_key_single(scene, vertices, normals, eye, eta: float, g: float, sigma
         # where a light path leaves through a hole of an open mesh (no exit hit), the slab model:
         # the depth s cos_to below the vertex's plane, reached after depth / cos_t from its plane
         cos_t = np.maximum(np.einsum("nmk,nk->nm", lights, nv), 1e-6)
-        own = np.concatenate([np.repeat(xv + offset * nv, m, axis=0), np.tile(d, (len(v), 1))], axis=1)
+        out_dir = np.tile(d, (len(v), 1))                           # (n M, 3) toward each key light
+        own = np.concatenate([np.repeat(xv + offset * nv, m, axis=0), out_dir], axis=1)
         own_vis = (lit.reshape(-1) & ~scene.occluded(own.astype(np.float32))).reshape(len(v), m)
         rays += len(own)
         ft_own = np.where(own_vis, fresnel_transmittance(eta, np.clip(cos_i, 0.0, 1.0)), 0.0)
@@ -436,7 +437,6 @@ def traced_key_single(scene, vertices, normals, eye, eta: float, g: float, sigma
             ell = hit["t_hit"].astype(np.float64)
             ok = np.isfinite(ell)
             ne = hit["primitive_normals"].astype(np.float64)
-            out_dir = np.tile(d, (len(v), 1))
             exit_pt = r1[:, :3] + np.where(ok, ell, 0.0)[:, None] * r1[:, 3:] + offset * out_dir
             r2 = np.concatenate([exit_pt, out_dir], axis=1).astype(np.float32)
             vis = ok & ~scene.occluded(r2)

@@ -340,12 +340,6 @@ def angular_kernel(w_i: np.ndarray, w_o: np.ndarray, normals: np.ndarray, g: flo
     return henyey_greenstein(np.clip(phase_cosine(w_i, w_o), -1.0, 1.0), g) * depth_weight(ci, co)
 
 
-def _kernel_modes(g: float, rho_i: np.ndarray, rho_o: np.ndarray, mmax: int) -> np.ndarray:
-    """The azimuthal modes of the kernel, ``a_m(rho_i, rho_o) cos_i / (cos_i + cos_o)``."""
-    ci, co = np.sqrt(1.0 - rho_i * rho_i), np.sqrt(1.0 - rho_o * rho_o)
-    return _azimuthal_modes(g, rho_i, rho_o, mmax) * depth_weight(ci[:, None], co[None, :])[None]
-
-
 def _sign_rule(f: np.ndarray) -> float:
     """+1 or -1: the first node at which ``|f|`` reaches half its maximum becomes positive."""
     big = np.abs(f)
@@ -363,7 +357,8 @@ def _factor_cached(g: float, terms: int, eta: float) -> PhaseFactors:
     rho = np.sqrt(1.0 - cos_n * cos_n)
     wt = 0.5 * (1.0 - c_min) * w                                # solid angle per unit azimuth
     sw = np.sqrt(wt)
-    k_nodes = _kernel_modes(g, rho, rho, MAX_MODE)
+    # the kernel's azimuthal modes, a_m(rho_i, rho_o) cos_i / (cos_i + cos_o)
+    k_nodes = _azimuthal_modes(g, rho, rho, MAX_MODE) * depth_weight(cos_n[:, None], cos_n[None, :])[None]
     cands = []  # (singular value, m, rank, light side f_i, view side f_o at the nodes)
     for m in range(MAX_MODE + 1):
         az = 2.0 * math.pi if m == 0 else math.pi
@@ -405,7 +400,6 @@ def _factor_cached(g: float, terms: int, eta: float) -> PhaseFactors:
             view.append(scale * ext_o)
             modes.append(mode)
             svals.append(sv)
-    kept = float(np.sum(np.array(svals) ** 2))
     return PhaseFactors(g=g, eta=eta, rho_max=rho_max, light=_readonly(np.array(light)),
                         view=_readonly(np.array(view)), modes=_readonly(np.array(modes, dtype=np.int32)),
                         singular_values=_readonly(np.array(svals)), all_singular_values=_readonly(every),
