@@ -217,10 +217,13 @@ def build_single(mesh, material, params, vis, clock, store, key: str, runner, pl
         shared = runner.share(job)
         items = [(vis16[lo:hi], thick[lo:hi], (lo, hi)) for lo, hi in parts]
         kept = runner.keep(_single_task, shared, items)
-        fits = []
-        for (lo, hi), (_, f) in zip(parts, runner.each(_single_fits, shared, kept)):
+        fits, sky = [], []
+        for (lo, hi), (_, f, o) in zip(parts, runner.each(_single_fits, shared, kept)):
             fits.extend(f)
+            sky.append(o)
             clock.progress.advance(hi - lo)
+        open_sky = np.ascontiguousarray(np.concatenate(sky), np.uint8)
+        w.put("open_sky", open_sky)
         factored, err = ck.colour_decision(fits)
         ss_sink, bl_sink = ck.SparseSink(w, "ss"), ck.SparseSink(w, "bl")
         if factored:
@@ -238,10 +241,12 @@ def build_single(mesh, material, params, vis, clock, store, key: str, runner, pl
         raise
     colour = {"colour_fit_error": [round(float(e), 6) for e in err], "colour_factored": factored}
     clock.stages["single"] = {"seconds": round(t, 4), "reused": False, "terms": params.single_terms,
-                              "samples": params.single_samples, "nnz": int(ss_sink.nnz), **colour}
+                              "samples": params.single_samples, "nnz": int(ss_sink.nnz), **colour,
+                              "open_sky": round(float(open_sky[:, 0].mean()), 4) if nv else 0.0}
     clock.progress.finish("single", t, False)
     clock.stages["baseline"] = {"seconds": 0.0, "reused": False, "computed_in": "single",
-                                "terms": bl_terms, "nnz": int(bl_sink.nnz)}
+                                "terms": bl_terms, "nnz": int(bl_sink.nnz),
+                                "open_sky": round(float(open_sky[:, 1].mean()), 4) if nv else 0.0}
     albedo = [float(x) for x in total_reflectance(profile_params(material, params.profile))]
     meta = {"phase_terms": int(factors.terms), "phase_error": float(factors.relative_error),
             "phase_singular_values": [float(x) for x in factors.singular_values],
@@ -263,7 +268,7 @@ def _single_task(job, item):
 
 
 def _single_fits(job, res):
-    return res[0], res[1]
+    return res[0], res[1], res[4]
 
 
 def _single_packed(job, res):

@@ -393,6 +393,12 @@ class SingleJob:
     basis_resolution: int
 
 
+#: The open-sky split of the bake's single scattering and baseline (bake.single_kernels.single_kernel's
+#: ``split``: 1 per vertex where it loses less in the cut, the default; 0 off, for tests of
+#: what it fixes).
+OPEN_SKY_SPLIT = 1
+
+
 def _single_parts(job: SingleJob, vis16: np.ndarray, thickness: np.ndarray, lo: int, hi: int):
     """single_kernel over the SINGLE_PART parts of vertices lo:hi (lo a multiple of the part)."""
     from .single import kernel_inputs
@@ -404,13 +410,14 @@ def _single_parts(job: SingleJob, vis16: np.ndarray, thickness: np.ndarray, lo: 
         b = min(hi - lo, a + SINGLE_PART)
         part = (lo + a) // SINGLE_PART
         out = single_kernel(np.ascontiguousarray(vis16[a:b]), nrm[a:b], dmm[a:b], *args, int(job.terms),
-                            int(job.bl_terms), int(job.basis_resolution), DEPTH_TABLE_NODES)
+                            int(job.bl_terms), int(job.basis_resolution), DEPTH_TABLE_NODES, OPEN_SKY_SPLIT)
         yield (None if job.seed is None else int(job.seed) * 7919 + 2 * part), out
 
 
 def single_chunk(job: SingleJob, vis16: np.ndarray, thickness: np.ndarray, span: tuple[int, int]):
     """The colour-factored single vectors, the baseline and the per-part fit residuals of
-    vertices lo:hi: (seconds, [(res, tot) per part], ss, bl)."""
+    vertices lo:hi: (seconds, [(res, tot) per part], ss, bl, open_sky (hi - lo, 2) uint8:
+    the open-sky split's flags of single scattering and the baseline)."""
     import time
 
     from .transport import concat_sparse
@@ -420,13 +427,14 @@ def single_chunk(job: SingleJob, vis16: np.ndarray, thickness: np.ndarray, span:
     lo, hi = span
     size = 6 * job.basis_resolution ** 2
     t0 = time.perf_counter()
-    fits, ss, bl = [], [], []
-    for sd, (_, idx, val, _, bidx, bval) in _single_parts(job, vis16, thickness, lo, hi):
-        a, colour, r2, t2 = factor_colour(val, val.shape[2] // 3, with_error=True)
-        fits.append((r2, t2))
+    fits, ss, bl, sky = [], [], [], []
+    for sd, (_, idx, val, _, bidx, bval, so, bo, tk) in _single_parts(job, vis16, thickness, lo, hi):
+        a, colour, r2, _ = factor_colour(val, val.shape[2] // 3, with_error=True)
+        fits.append((r2, tk.sum(axis=0)))  # the fit's error against the transport's own energy
         ss.append(pack_factored(idx, a, colour, job.bits, size, sd))
         bl.append(pack_sparse_parallel(bidx, bval, job.bits, size, None if sd is None else sd + 1))
-    return time.perf_counter() - t0, fits, concat_sparse(ss), concat_sparse(bl)
+        sky.append(np.stack([so, bo], axis=1))
+    return time.perf_counter() - t0, fits, concat_sparse(ss), concat_sparse(bl), np.concatenate(sky)
 
 
 def single_rgb_chunk(job: SingleJob, vis16: np.ndarray, thickness: np.ndarray, span: tuple[int, int]):

@@ -59,7 +59,10 @@ from .params import BakeParams, BakeResult
 #: 15: single scattering along the refracted view ray (the phase factors carry the depth
 #: weight cos_t / (cos_t + cos_o), bake.phase.angular_kernel; the light side keeps
 #: 1 + 1/cos_t more), not along -n; the factorisation stops at 0.5% kernel error.
-BAKE_VERSION = 15
+#: 16: the open-sky split of single scattering and the baseline: a vertex stores T - A (A
+#: the open-sky transport of its normal, added exactly at run time, app.opensky) where
+#: that loses less in the top-k cut than T (bake.single_kernels.single_kernel).
+BAKE_VERSION = 16
 GEOMETRY_STAGE = "geometry"
 IRRADIANCE_STAGE = "irradiance"
 TRANSPORT_STAGE = "transport"

@@ -198,8 +198,9 @@ def kernel_inputs(material: Material, factors, samples: int, normals: np.ndarray
                  float(factors.inv_step), float(material.eta), sigma_s, sigma_t, sigma_lum, xi)
 
 
-#: Largest per-channel error of the rank-1 colour fit (relative L2 over the kept
-#: single-scattering coefficients) at which the bake stores colour-factored codes.
+#: Largest per-channel error of the rank-1 colour fit (its L2 residual relative to the kept
+#: coefficients of the transport T, whether a vertex stores T or the open-sky split's T - A)
+#: at which the bake stores colour-factored codes.
 COLOUR_FIT_TOLERANCE = 0.01
 
 
@@ -207,18 +208,20 @@ def single_transport(vis16: np.ndarray, normals: np.ndarray, thickness: np.ndarr
                      factors, samples: int, terms: int, bl_terms: int, bits: int,
                      seed: int | None = 0, chunk: int = 8192,
                      table_nodes: int | None = None, basis_resolution: int = 32, advance=None,
-                     report: dict | None = None):
+                     report: dict | None = None, split: bool = True):
     """Compressed single-scattering and baseline transport of every vertex.
 
     vis16 : (V, 192) packed visibility; normals : (V, 3) unit; thickness : (V,) mm;
     factors : bake.phase.PhaseFactors of the material's g and eta (K = factors.terms).
-    Returns (ss, bl): SparseVectors in the ``basis_resolution`` Haar basis (default 32 x 32,
+    Returns (ss, bl, open_sky): SparseVectors in the ``basis_resolution`` Haar basis (default 32 x 32,
     size 6144; any power of two >= 16); ``ss`` has
     3K value columns (column k*3 + c) sharing one index set per vertex, chosen by the energy
     summed over all columns, stored colour-factored (one code per entry and k, the
     colour of each vertex and k in its scales: ``bake.transport.pack_colour_factored``)
     when the rank-1 colour fit is within :data:`COLOUR_FIT_TOLERANCE` in every channel,
-    else with RGB codes (3K code columns); ``report`` (a dict, optional) receives
+    else with RGB codes (3K code columns); ``open_sky`` (V, 2) uint8 the open-sky split's
+    flags (:func:`bake.single_kernels.single_kernel`: 1 where the vector stored is ``T - A``,
+    column 0 single scattering, 1 the baseline); ``report`` (a dict, optional) receives
     ``colour_fit_error`` (per channel) and ``colour_factored``.  ``bl`` is colourless.
     Values use the square-root code per row and column
     (``bake.transport_kernels.pack_sparse_parallel``, the semantics of
@@ -226,7 +229,8 @@ def single_transport(vis16: np.ndarray, normals: np.ndarray, thickness: np.ndarr
     per-vertex depth-integral table over cos_t (default
     ``bake.single_kernels.DEPTH_TABLE_NODES``; 0 evaluates the integral, closed form or
     N-sample sum, at every texel).
-    ``advance(k)`` (optional) is called after every chunk of k vertices.
+    ``advance(k)`` (optional) is called after every chunk of k vertices.  ``split`` False
+    stores T at every vertex (the flags all 0; what tests of T itself use).
     """
     from .single_kernels import DEPTH_TABLE_NODES, single_kernel
     from .transport import concat_sparse, factor_colour, pack_factored
@@ -247,15 +251,17 @@ def single_transport(vis16: np.ndarray, normals: np.ndarray, thickness: np.ndarr
         for part, lo in enumerate(range(0, max(n, 1), chunk)):
             hi = min(n, lo + chunk)
             out = single_kernel(np.ascontiguousarray(vis16[lo:hi]), nrm[lo:hi], dmm[lo:hi], *args, int(terms),
-                                int(bl_terms), fine, DEPTH_TABLE_NODES if table_nodes is None else int(table_nodes))
+                                int(bl_terms), fine, DEPTH_TABLE_NODES if table_nodes is None else int(table_nodes),
+                                int(bool(split)))
             yield hi - lo, (None if seed is None else int(seed) * 7919 + 2 * part), out
 
-    ss_parts, bl_parts = [], []
+    ss_parts, bl_parts, sky = [], [], []
     res, tot = np.zeros(3), np.zeros(3)
-    for count, sd, (cnt, idx, val, bcnt, bidx, bval) in chunks():
-        a, colour, r2, t2 = factor_colour(val, val.shape[2] // 3, with_error=True)
+    for count, sd, (cnt, idx, val, bcnt, bidx, bval, so, bo, tk) in chunks():
+        sky.append(np.stack([so, bo], axis=1))
+        a, colour, r2, _ = factor_colour(val, val.shape[2] // 3, with_error=True)
         res += r2
-        tot += t2
+        tot += tk.sum(axis=0)  # relative to the transport T, whichever vector a vertex stores
         ss_parts.append(pack_factored(idx, a, colour, bits, size, sd))
         bl_parts.append(pack_sparse_parallel(bidx, bval, bits, size, None if sd is None else sd + 1))
         if advance is not None:
@@ -266,7 +272,8 @@ def single_transport(vis16: np.ndarray, normals: np.ndarray, thickness: np.ndarr
         ss_parts = [pack_sparse_parallel(idx, val, bits, size, sd) for _, sd, (_, idx, val, *_) in chunks()]
     if report is not None:
         report.update(colour_fit_error=[round(float(e), 6) for e in err], colour_factored=factored)
-    return concat_sparse(ss_parts), concat_sparse(bl_parts)
+    open_sky = np.concatenate(sky) if sky else np.zeros((0, 2), np.uint8)
+    return concat_sparse(ss_parts), concat_sparse(bl_parts), open_sky
 
 
 def evaluate_single(ss, factors, normals: np.ndarray, w_o: np.ndarray, eta: float,

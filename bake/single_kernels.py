@@ -64,6 +64,10 @@ def scatter_occlusions(mask, offsets, occluded, packed):
                 m += 1
 
 
+#: The open-sky split stores T - A at a vertex only where the rank-1 colour fit of what it
+#: keeps is within this (relative L2 to T's kept values): bake.single.COLOUR_FIT_TOLERANCE.
+SPLIT_COLOUR_TOLERANCE = 0.01
+
 #: Nodes of the per-vertex depth-integral table over cos_t (linear interpolation).
 DEPTH_TABLE_NODES = 128
 #: The table is used only when every refracted cos_t is at least this (eta >= 1.155);
@@ -82,7 +86,7 @@ def _slab_depth(a, d):
 
 @nb.njit(parallel=True, cache=True, error_model="numpy")
 def single_kernel(vis_bits, normals, thickness, dirs, dw, light, tidx, mmax, inv_step, eta, sigma_s, sigma_t,
-                  sigma_lum, xi, terms, bl_terms, fine_res, table_nodes):
+                  sigma_lum, xi, terms, bl_terms, fine_res, table_nodes, split=1):
     """Single-scattering transport and baseline vectors of n vertices.
 
     vis_bits : (n, 6 R^2 / 8) uint8 packed visibility; normals : (n, 3) unit;
@@ -108,9 +112,23 @@ def single_kernel(vis_bits, normals, thickness, dirs, dw, light, tidx, mmax, inv
     (relative error ~1e-5 at eta = 1.3); when ``cos_t_min < TABLE_MIN_COS`` the exact
     per-texel sum is used instead.
 
+    The open-sky split (``split`` = 1, the default since bake version 16; docs/design.md
+    section 3): per vertex and group, the vector stored is either the transport T or
+    ``T - A``, A the open-sky transport of the same normal (no occluder, an infinitely thick
+    part: ``F_t g_k dw sigma_s,c / sigma_t,c``, or ``max(0, n . w) dw`` for the baseline),
+    whichever loses less energy in the top-k cut; the run time adds ``<A, L>`` exactly
+    (:mod:`translume.app.opensky`) to the products of the vertices that store ``T - A``.
+    A convex thick part then stores almost nothing and its cut cannot leak light from below
+    the horizon.  ``split`` = 0 stores T everywhere (the flags all 0), 2 stores ``T - A``
+    everywhere (the flags all 1; for tests).
+
     Returns (count (n,), index (n, terms) int32 fine-basis Haar index, values
     (n, terms, 3K) float64 (column k*3 + c, already scaled by R / fine_res),
-    bl_count (n,), bl_index (n, bl_terms) int32, bl_values (n, bl_terms) float64).
+    bl_count (n,), bl_index (n, bl_terms) int32, bl_values (n, bl_terms) float64,
+    open (n,) uint8 and bl_open (n,) uint8: 1 where the vector stored is ``T - A``,
+    t_kept (n, 3) float64: per channel the squared sum of T's own kept values, the scale
+    of the colour fit's error (bake.single: it is a fit of the transport, whichever vector
+    is stored)).
     """
     n = normals.shape[0]
     r = dirs.shape[1]
@@ -128,6 +146,12 @@ def single_kernel(vis_bits, normals, thickness, dirs, dw, light, tidx, mmax, inv
     bl_n = np.zeros(n, dtype=np.int64)
     bl_idx = np.zeros((n, bk), dtype=np.int32)
     bl_val = np.zeros((n, bk), dtype=np.float64)
+    ss_open = np.zeros(n, dtype=np.uint8)
+    t_kept = np.zeros((n, 3), dtype=np.float64)
+    bl_open = np.zeros(n, dtype=np.uint8)
+    albedo = np.empty(3)
+    for c in range(3):
+        albedo[c] = sigma_s[c] / sigma_t[c] if sigma_t[c] > 0.0 else 0.0
     inv_eta = 1.0 / eta
     c_min = math.sqrt(1.0 - inv_eta * inv_eta) if eta > 1.0 else 0.0
     if c_min < TABLE_MIN_COS:
@@ -138,11 +162,16 @@ def single_kernel(vis_bits, normals, thickness, dirs, dw, light, tidx, mmax, inv
     for v in nb.prange(n):
         coef = np.empty((6, r, r, kc))
         blc = np.empty((6, r, r, 1))
+        ocoef = np.empty((6, r, r, kc))
+        oblc = np.empty((6, r, r, 1))
         face = np.empty((r, r, kc))
         bface = np.empty((r, r, 1))
+        oface = np.empty((r, r, kc))
+        obface = np.empty((r, r, 1))
         tmp = np.empty((r, r, kc))
         btmp = np.empty((r, r, 1))
         mag = np.empty(size)
+        omag = np.empty(size)
         s = np.empty(ns)
         a = np.empty((3, ns))
         dep = np.empty(3)
@@ -173,20 +202,36 @@ def single_kernel(vis_bits, normals, thickness, dirs, dw, light, tidx, mmax, inv
         for f in range(6):
             face[:] = 0.0
             bface[:] = 0.0
+            oface[:] = 0.0
+            obface[:] = 0.0
             for row in range(r):
                 for col in range(r):
                     j = (f * r + row) * r + col
-                    if not (vis_bits[v, j >> 3] >> (7 - (j & 7))) & 1:
+                    seen = (vis_bits[v, j >> 3] >> (7 - (j & 7))) & 1
+                    if not seen and not split:
                         continue
                     dx, dy, dz = dirs[f, row, col, 0], dirs[f, row, col, 1], dirs[f, row, col, 2]
                     cos_i = nx * dx + ny * dy + nz * dz
                     if cos_i <= 0.0:
                         continue
-                    bface[row, col, 0] = cos_i * dw[f, row, col]
+                    if split:
+                        obface[row, col, 0] = cos_i * dw[f, row, col]
+                    if seen:
+                        bface[row, col, 0] = cos_i * dw[f, row, col]
                     cos_t = refracted_cos(cos_i, inv_eta, 1.0)
                     if cos_t <= 0.0:
                         continue
                     w0 = fresnel_transmittance_scalar(eta, cos_i) * dw[f, row, col]
+                    j0, fr0, c1, s1 = cone_taps((tx * dx + ty * dy + tz * dz) * inv_eta,
+                                                (ux * dx + uy * dy + uz * dz) * inv_eta, inv_step, nodes, 1.0)
+                    cone_trig(c1, s1, mmax, trig, 1.0)
+                    if split:
+                        for k in range(nk):
+                            gk = cone_radial(light, k, j0, fr0) * trig[tidx[k]] * w0
+                            for c in range(3):
+                                oface[row, col, k * 3 + c] = gk * albedo[c]
+                    if not seen:
+                        continue
                     if table_nodes > 0:
                         x = (cos_t - c_min) / step
                         m0 = min(max(int(x), 0), nt - 2)
@@ -204,28 +249,57 @@ def single_kernel(vis_bits, normals, thickness, dirs, dw, light, tidx, mmax, inv
                             for i in range(ns):
                                 acc += a[c, i] * math.exp(-sigma_t[c] * s[i] * inv_t)
                             dep[c] = acc * (1.0 + inv_t) * sigma_s[c] * w0
-                    # the refracted light direction's tangential part is (d - cos_i n) / eta
-                    j0, fr0, c1, s1 = cone_taps((tx * dx + ty * dy + tz * dz) * inv_eta,
-                                                (ux * dx + uy * dy + uz * dz) * inv_eta, inv_step, nodes, 1.0)
-                    cone_trig(c1, s1, mmax, trig, 1.0)
+                    # (the refracted light direction's tangential part is (d - cos_i n) / eta: the taps above)
                     for k in range(nk):
                         gk = cone_radial(light, k, j0, fr0) * trig[tidx[k]]
                         for c in range(3):
                             face[row, col, k * 3 + c] = gk * dep[c]
             haar2d_inplace(face, tmp)
             haar2d_inplace(bface, btmp)
+            if split:
+                haar2d_inplace(oface, tmp)
+                haar2d_inplace(obface, btmp)
             for row in range(r):
                 for col in range(r):
                     e = 0.0
+                    eo = 0.0
                     for c in range(kc):
                         x = face[row, col, c]
                         coef[f, row, col, c] = x
                         e += x * x
+                        y = x - oface[row, col, c]
+                        ocoef[f, row, col, c] = y
+                        eo += y * y
                     mag[(f * r + row) * r + col] = e
+                    omag[(f * r + row) * r + col] = eo
                     blc[f, row, col, 0] = bface[row, col, 0]
-        flat = coef.reshape(size, kc)
+                    oblc[f, row, col, 0] = bface[row, col, 0] - obface[row, col, 0]
         sel = np.empty(kk, dtype=np.int64)
         m = top_k_select(mag, kk, sel)
+        tflat = coef.reshape(size, kc)
+        for e in range(m):
+            for col in range(kc):
+                x = tflat[sel[e], col] * to_fine
+                t_kept[v, col % 3] += x * x
+        pick = False
+        if split:  # the representation whose cut drops less energy
+            osel = np.empty(kk, dtype=np.int64)
+            om = top_k_select(omag, kk, osel)
+            # what each loses: the cut, and the rank-1 colour fit of what it keeps (the bake
+            # stores colour-factored codes where the fit holds: T - A of a thin part mixes
+            # the albedo's colour with the thickness's and fits worse than T)
+            # (and T - A is not taken where its fit alone breaks the bake's colour tolerance)
+            col_o = _colour_residual(ocoef.reshape(size, kc), osel, om, nk)
+            lose_t = _cut_energy(mag, sel, m) + _colour_residual(tflat, sel, m, nk)
+            lose_o = _cut_energy(omag, osel, om) + col_o
+            kept_t = 0.0
+            for c in range(3):
+                kept_t += t_kept[v, c]
+            if split == 2 or (lose_o < lose_t and col_o * to_fine * to_fine <= SPLIT_COLOUR_TOLERANCE ** 2 * kept_t):
+                pick = True
+                sel, m = osel, om
+        flat = (ocoef if pick else coef).reshape(size, kc)
+        ss_open[v] = 1 if pick else 0
         for e in range(m):
             j = sel[e]
             out_idx[v, e] = fine_index(j, r, fine_res)
@@ -236,9 +310,64 @@ def single_kernel(vis_bits, normals, thickness, dirs, dw, light, tidx, mmax, inv
         bmag = np.abs(blf)
         bsel = np.empty(bk, dtype=np.int64)
         m = top_k_select(bmag, bk, bsel)
+        if split:
+            oblf = oblc.reshape(size)
+            obmag = np.abs(oblf)
+            obsel = np.empty(bk, dtype=np.int64)
+            om = top_k_select(obmag, bk, obsel)
+            if split == 2 or _cut_energy(obmag * obmag, obsel, om) < _cut_energy(bmag * bmag, bsel, m):
+                bl_open[v] = 1
+                blf, bsel, m = oblf, obsel, om
         for e in range(m):
             j = bsel[e]
             bl_idx[v, e] = fine_index(j, r, fine_res)
             bl_val[v, e] = blf[j] * to_fine
         bl_n[v] = m
-    return out_n, out_idx, out_val, bl_n, bl_idx, bl_val
+    return out_n, out_idx, out_val, bl_n, bl_idx, bl_val, ss_open, bl_open, t_kept
+
+
+@nb.njit(cache=True)
+def _colour_residual(flat, sel, m, nk):
+    """The squared residual of the rank-1 colour fit of the kept rows ``flat[sel[:m]]``
+    (columns k*3 + c), summed over the K terms: ``trace(G_k) - lambda_max(G_k)`` of each
+    3 x 3 Gram matrix (bake.transport.factor_colour's fit), lambda_max by power iteration."""
+    tot = 0.0
+    for k in range(nk):
+        g00 = g01 = g02 = g11 = g12 = g22 = 0.0
+        for e in range(m):
+            j = sel[e]
+            a, b, c = flat[j, 3 * k], flat[j, 3 * k + 1], flat[j, 3 * k + 2]
+            g00 += a * a
+            g01 += a * b
+            g02 += a * c
+            g11 += b * b
+            g12 += b * c
+            g22 += c * c
+        tr = g00 + g11 + g22
+        if tr <= 0.0:
+            continue
+        x, y, z = 1.0, 1.0, 1.0
+        lam = 0.0
+        for _ in range(40):
+            u = g00 * x + g01 * y + g02 * z
+            v = g01 * x + g11 * y + g12 * z
+            w = g02 * x + g12 * y + g22 * z
+            nrm = math.sqrt(u * u + v * v + w * w)
+            if nrm <= 0.0:
+                break
+            x, y, z = u / nrm, v / nrm, w / nrm
+            lam = nrm
+        tot += max(tr - lam, 0.0)
+    return tot
+
+
+@nb.njit(cache=True, inline="always")
+def _cut_energy(energy, sel, m):
+    """The energy a top-k cut drops: ``sum(energy) - sum(energy[sel[:m]])`` (Haar is orthonormal,
+    so this is the squared L2 error of the kept vector)."""
+    tot = 0.0
+    for j in range(energy.shape[0]):
+        tot += energy[j]
+    for e in range(m):
+        tot -= energy[sel[e]]
+    return tot

@@ -106,10 +106,11 @@ SCHEMAS: dict[str, dict[str, Any]] = {
     "single": {
         "arrays": [("phase_light", "<f4", ("K", PHASE_NODES)), ("phase_view", "<f4", ("K", PHASE_NODES)),
                    ("phase_modes", "<i4", ("K",)), *_sparse("ss", "V", ("K|3K",), ("3K",)), *_sparse("bl", "V"),
-                   ("vis16?", "|u1", ("V", 192)), ("thickness?", "<f4", ("V",))],
+                   ("vis16?", "|u1", ("V", 192)), ("thickness?", "<f4", ("V",)), ("open_sky?", "|u1", ("V", 2))],
         "sparse": ("ss", "bl"),
         "values": {"phase_light": (-MAX_TABLE, MAX_TABLE), "phase_view": (-MAX_TABLE, MAX_TABLE),
-                   "phase_modes": (-MAX_PHASE_MODE, MAX_PHASE_MODE + 1), "thickness?": (0.0, MAX_COORD)},
+                   "phase_modes": (-MAX_PHASE_MODE, MAX_PHASE_MODE + 1), "thickness?": (0.0, MAX_COORD),
+                   "open_sky?": (0, 2)},
         "meta": {"phase_terms": "count=K", "size": "size", "bits": "bits", "vertices": "count=V",
                  "stages": "stages", "phase_error": "number", "phase_rho_max": "radius", "eta?": "eta", "albedo?": "albedo",
                  "g?": "g", "sigma_s?": "coefficients", "sigma_t?": "coefficients",

@@ -24,8 +24,8 @@ FINGERPRINT = Path(__file__).parent / "data" / "products-teapot-small.npz"
 # transport_key, single_key of teapot-small (unit 1 mm) at the default BakeParams but the paper's
 # dipole (the keys and products were pinned before thin-dipole became the default)
 PINNED = {
-    "marble": ("28709fa2fb5f01dd2f8a598decc643e835895c16", "367193e1f93986d0d9e433a235492ef50020539f"),
-    "paper-teapot": ("cbf2f29e98a3c3698c6d8141bd7dcda08268f30e", "ad6be185b5e18534373483be25cc155a7c0fab1a"),
+    "marble": ("b44abb99a5cea42ff58f8e91f83da9507d6115b3", "9732c98e6e16775aae82937bce860a7ffba77fd3"),
+    "paper-teapot": ("403da2ed431f102e661fc527911c8930f96b5e99", "3f73497af47bc4f02d46aa0ea9863aa28857b031"),
 }
 
 

@@ -382,7 +382,7 @@ def test_engine_products_equal_an_independent_scipy_sparse_product(small_bake):
     res, _ = small_bake
     data = load_transport(res)
     assert {"multiple", "single", "baseline"} <= set(data.groups)
-    eng = RelightEngine(data, key_lights=False, nonnegative=False)  # the layout alone
+    eng = RelightEngine(data, key_lights=False, nonnegative=False, open_sky=False)  # the layout alone
     eng.set_environment(LightingSource.from_environment(load_environment("park"), 32), 40.0)
     eng.shade(np.array([0.0, 80.0, 150.0]), ("multiple", "single", "baseline"))
     ref = scipy_products(scipy_matrices(data), eng.select_lighting(eng.cube))
@@ -438,7 +438,8 @@ def test_engine_on_a_real_bake_matches_the_bake_side_reference_evaluations(small
     ss = SparseVectors.from_arrays(s, "ss", sm["bits"], size)
     bl = SparseVectors.from_arrays(s, "bl", sm["bits"], size)
     data = load_transport(res)
-    eng = RelightEngine(data, light_terms=6144, key_lights=False, nonnegative=False)  # stored transport alone
+    # the stored transport alone (the open sky of the split vertices: tests/test_opensky.py)
+    eng = RelightEngine(data, light_terms=6144, key_lights=False, nonnegative=False, open_sky=False)
     cube = lighting_cube(load_environment("park"))
     eng.set_lighting(cube)
     L = np.stack([haar_cube(np.asarray(cube, np.float64)[..., c]).ravel() for c in range(3)], axis=1)

@@ -119,7 +119,7 @@ def test_chunked_single_matches_the_whole_pass(material):
     mat = get_material(material)
     factors = factor_phase(mat.g, 3, mat.eta)
     report = {}
-    ss, bl = single_transport(vis16, nrm, thick, mat, factors, 4, 16, 32, 8, 7, report=report)
+    ss, bl, sky = single_transport(vis16, nrm, thick, mat, factors, 4, 16, 32, 8, 7, report=report)
     job = ck.SingleJob(nrm, mat, factors, 4, 16, 32, 8, 7, 32)
     spans = ck.spans(n, 2 * ck.SINGLE_PART)
     res = [ck.single_chunk(job, vis16[lo:hi], thick[lo:hi], (lo, hi)) for lo, hi in spans]
@@ -129,6 +129,8 @@ def test_chunked_single_matches_the_whole_pass(material):
     got_ss = concat_sparse([r[2] for r in res]) if factored else \
         concat_sparse([ck.single_rgb_chunk(job, vis16[lo:hi], thick[lo:hi], (lo, hi)) for lo, hi in spans])
     got_bl = concat_sparse([r[3] for r in res])
+    np.testing.assert_array_equal(np.concatenate([r[4] for r in res]), sky)
+    assert sky.any()  # random visibility: some vertices store T - A
     for a, b in ((got_ss, ss), (got_bl, bl)):
         for name in ("offsets", "index", "q", "scale"):
             np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)

@@ -86,17 +86,17 @@ def reference_transport(vis, n, d_m, mat, factors, N):
     return out
 
 
-def run_kernel(vis, normals, thick, mat, factors, N, terms=1536, bl_terms=1536, table_nodes=128):
+def run_kernel(vis, normals, thick, mat, factors, N, terms=1536, bl_terms=1536, table_nodes=128, split=0):
     sig_s = mat.sigma_sp / (1 - mat.g)
     sig_t = mat.sigma_a_arr + sig_s
     xi = (np.arange(1, N + 1) - 0.5) / N if N else np.zeros(0)
     packed = np.packbits(vis.reshape(len(vis), -1), axis=1)
     light = np.ascontiguousarray(np.asarray(factors.light, float).T)
-    cnt, idx, val, bcnt, bidx, bval = single_kernel(
+    cnt, idx, val, bcnt, bidx, bval, *_ = single_kernel(
         packed, np.ascontiguousarray(normals, float), np.asarray(thick, float), texel_directions(R),
         texel_solid_angles(R), light, factors.trig_index, factors.max_mode, float(factors.inv_step), mat.eta,
         sig_s, sig_t, float(LUMINANCE @ sig_t),
-        xi, terms, bl_terms, 32, table_nodes)
+        xi, terms, bl_terms, 32, table_nodes, split)
     dense = np.zeros((len(normals), 6144, val.shape[2]))
     bdense = np.zeros((len(normals), 6144))
     for v in range(len(normals)):
@@ -293,7 +293,7 @@ def test_hanrahan_krueger_semi_infinite_at_every_view_angle(slab):
     vis, _ = vertex_visibility(v, f, p, n, 1e-3)
     factors = factor_phase(mat.g, 9, mat.eta)
     assert factors.terms == 4
-    ss, _ = single_transport(vis, n, thick, mat, factors, 0, 1536, 8, 8, seed=0)
+    ss, *_ = single_transport(vis, n, thick, mat, factors, 0, 1536, 8, 8, seed=0, split=False)
     paper = (1 - math.log(2)) / 2
     for mu in (1.0, 0.7, 0.4, 0.15):
         w_o = np.array([math.sqrt(1 - mu * mu), mu, 0.0])
@@ -322,7 +322,7 @@ def test_hanrahan_krueger_slab_normal_view(slab):
     factors = factor_phase(mat.g, 6, mat.eta)
     want = (1 - math.log(2)) / 2 * mat.sigma_s / mat.sigma_t  # HK: (sigma_s/sigma_t)(1 - ln 2)/2
     for samples, tol in ((8, 0.03), (64, 0.01)):
-        ss, bl = single_transport(vis, n, thick, mat, factors, samples, 32, 128, 8, seed=0)
+        ss, bl, _ = single_transport(vis, n, thick, mat, factors, samples, 32, 128, 8, seed=0, split=False)
         k = factors.terms
         assert ss.q.shape[1] == k and ss.scale.shape == (1, 3 * k) and ss.index.dtype == np.uint16  # colour-factored
         got = evaluate_single(ss, factors, n, n[0], mat.eta, WHITE)[0]
@@ -374,7 +374,7 @@ def test_tilted_view_g05_matches_brute_force_hg_integral(slab):
     # by ~15%, K = 64 needed). The factorisation on the refraction cone holds at the
     # default K = 9.
     factors = factor_phase(mat.g, 9, mat.eta)
-    ss, _ = single_transport(vis, n, thick, mat, factors, 64, 1536, 1, 8, seed=0)
+    ss, *_ = single_transport(vis, n, thick, mat, factors, 64, 1536, 1, 8, seed=0, split=False)
     res = {}
     for side in (1.0, -1.0):  # viewer on the far side of the lobe (forward scattering), then near
         w_o = np.array([side * math.sin(theta), math.cos(theta), 0.0])
@@ -496,7 +496,7 @@ def test_pipeline_single_entry_layout(baked):
     assert vis.arrays["vis16"].shape == (V, 192) and vis.arrays["thickness"].dtype == np.float32
     ss = SparseVectors.from_arrays(a, "ss", 8, 6144)
     sel = np.arange(0, V, 50)
-    ref, _ = single_transport(vis.arrays["vis16"][sel], res.entry.arrays["normals"][sel].astype(float),
+    ref, *_ = single_transport(vis.arrays["vis16"][sel], res.entry.arrays["normals"][sel].astype(float),
                               vis.arrays["thickness"][sel], mat, f, 0, 32, 128, 8, seed=None)
     light = WHITE + 0.3 * np.random.default_rng(0).normal(size=6144)
     got = np.stack([ss.dense(slice(v, v + 1))[0].T @ light for v in sel])
@@ -634,12 +634,12 @@ def test_colour_fit_falls_back_to_rgb_codes_when_the_colour_varies(monkeypatch):
                           (Material((0.05, 2.0, 40.0), (0.001, 0.5, 5.0), 1.0, 0.0), False)):
         f = factor_phase(mat.g, 1, mat.eta)
         report = {}
-        ss, _ = single.single_transport(vis, n, thick, mat, f, 8, 32, 32, 8, seed=None, report=report)
+        ss, *_ = single.single_transport(vis, n, thick, mat, f, 8, 32, 32, 8, seed=None, report=report)
         assert report["colour_factored"] is factored and ss.factored is factored
         assert (max(report["colour_fit_error"]) <= single.COLOUR_FIT_TOLERANCE) is factored
         if factored:  # the factored codes decode to the radiance of RGB codes (forced here)
             monkeypatch.setattr(single, "COLOUR_FIT_TOLERANCE", -1.0)
-            rgb, _ = single.single_transport(vis, n, thick, mat, f, 8, 32, 32, 8, seed=None)
+            rgb, *_ = single.single_transport(vis, n, thick, mat, f, 8, 32, 32, 8, seed=None)
             monkeypatch.undo()
             assert not rgb.factored and rgb.q.shape[1] == 3
             got = single.evaluate_single(ss, f, n, n, mat.eta, white)

@@ -58,8 +58,11 @@ class RelightEngine:
     def __init__(self, data: TransportData, light_terms: int = 256, weighted: bool = False,
                  groups: tuple[str, ...] | None = None, key_lights: bool = True, nonnegative: bool = True,
                  layout: str = DEFAULT_LAYOUT, key_visibility: str = "table", key_multiple=None,
-                 key_single: str = "slab"):
+                 key_single: str = "slab", open_sky: bool = True):
         self.data = data
+        #: add the open-sky products <A, L> of the vertices that store T - A (app.opensky); off
+        #: only to test the stored vectors' own products
+        self.open_sky = bool(open_sky)
         #: the key lights' exact multiple scattering (app.keylight.KeyMultiple, from the
         #: bake's samples, or a callable that builds one on first use), used when
         #: ``key_visibility`` is not "table"; None (also after a factory found no samples):
@@ -255,6 +258,7 @@ class RelightEngine:
                 relight_compact(g.compact, g.scale, keep, lvals, out)
             else:
                 _relight_kernel(g.cell, g.col_ptr, g.local, g.bq, g.dq, g.scale, keep, lvals, g.chan, BLOCK, out)
+        self._add_open_sky(todo, cube, split[0] if split else None, keyed)
         self._keys = None
         self.stats["key_lights"] = self.stats["key_rays"] = 0
         #: whether this change integrated the key lights' multiple scattering exactly
@@ -277,6 +281,21 @@ class RelightEngine:
         self.kept = {b: k for b, (k, _) in sel.items()}
         self._fresh = set(self.active)
         return ms
+
+    def _add_open_sky(self, todo, cube, rem, keyed) -> None:
+        """The open-sky products <A, L> of the vertices that store T - A (app.opensky), with
+        the lighting each group's wavelets saw: the remainder for the keyed groups."""
+        sky = self.data.open_sky if self.open_sky else None
+        t0 = time.perf_counter()
+        sums = {}
+        for name, _, out in todo:
+            if sky is None or name not in ("single", "baseline") or not sky.active(name):
+                continue
+            src = rem if (rem is not None and name in keyed) else cube
+            if id(src) not in sums:
+                sums[id(src)] = sky.node_sums(src)
+            sky.add_products(name, self.data.normals, sums[id(src)], out)
+        self.stats["open_sky_ms"] = (time.perf_counter() - t0) * 1e3
 
     def sharp_groups(self) -> tuple[str, ...]:
         """The groups whose key lights a non-table ``key_visibility`` evaluates more exactly

@@ -293,6 +293,9 @@ class TransportData:
     multiple_view: np.ndarray | None = None
     #: millimetres per mesh unit (the traced key-light single scattering's ray lengths)
     unit_mm: float = 1.0
+    #: the open-sky split of single scattering and the baseline (app.opensky.OpenSky: the
+    #: vertices that store T - A, whose products the engine adds <A, L> to); None: no split
+    open_sky: object | None = None
 
     @property
     def has_key_lights(self) -> bool:

@@ -57,6 +57,19 @@ def load_transport(result) -> TransportData:
             groups["baseline"] = _group("baseline", s["bl_offsets"], s["bl_index"], s["bl_q"], s["bl_scale"],
                                         size, 3)
         eta = float(sm.get("eta", eta))
+        if "open_sky" in s and "ss_offsets" in s and "sigma_s" in sm and "sigma_t" in sm:
+            flags = np.asarray(s["open_sky"], np.uint8)
+            if flags.any():
+                from translume.app.opensky import OpenSky
+
+                sig_s = np.asarray(sm["sigma_s"], np.float64).reshape(3)
+                sig_t = np.asarray(sm["sigma_t"], np.float64).reshape(3)
+                try:
+                    extra["open_sky"] = OpenSky(flags, np.asarray(s["phase_light"], np.float64),
+                                                np.asarray(s["phase_modes"], np.int32), float(sm["phase_rho_max"]),
+                                                eta, np.where(sig_t > 0, sig_s / np.where(sig_t > 0, sig_t, 1.0), 0.0))
+                except ValueError as exc:
+                    raise TransportError(f"unusable bake: {exc}; rebake with --force") from None
     nv = len(a["vertices"])
     if len(a["normals"]) != nv or np.asarray(a["triangles"]).max(initial=-1) >= nv:
         raise TransportError("the transport entry's vertices, normals and triangles do not match")
@@ -66,7 +79,10 @@ def load_transport(result) -> TransportData:
                                  "(entries from different bakes); rebake with --force")
     if view is not None and view.terms != K:
         raise TransportError(f"phase_view has {view.terms} terms, the single transport {K}")
-    if extra and (extra["vis16"].shape != (nv, 192) or extra["thickness"].shape != (nv,)
+    sky = extra.get("open_sky")
+    if sky is not None and sky.flags.shape != (nv, 2):
+        raise TransportError("the single entry's open_sky flags do not match the mesh; rebake with --force")
+    if "vis16" in extra and (extra["vis16"].shape != (nv, 192) or extra["thickness"].shape != (nv,)
                   or not np.all(np.isfinite(extra["thickness"]))):
         raise TransportError("the single entry's vis16/thickness do not match the mesh; rebake with --force")
     profile = str((m.get("params") or {}).get("profile", "dipole"))

@@ -28,7 +28,8 @@ from translume.bake.profiles import fresnel_reflectance
 
 def _exact_products(data: TransportData, name: str, cube: np.ndarray) -> np.ndarray:
     """<T[v, :, j], L[:, j % 3]> in float64 for every vertex and column (all coefficients),
-    L the full lighting vector of ``cube`` in the group's basis."""
+    L the full lighting vector of ``cube`` in the group's basis; the open-sky products of
+    the vertices that store T - A (app.opensky) summed at each vertex's own normal."""
     L = lighting_vector(cube, data.groups[name].basis)
     if data.dense is not None and name in data.dense:
         t = data.dense[name]
@@ -40,8 +41,15 @@ def _exact_products(data: TransportData, name: str, cube: np.ndarray) -> np.ndar
     vals = g.values()
     rows = g.rows()
     nv = len(g.offsets) - 1
-    return np.stack([np.bincount(rows, vals[:, j] * L[g.index, j % 3], minlength=nv)
-                     for j in range(vals.shape[1])], 1)
+    out = np.stack([np.bincount(rows, vals[:, j] * L[g.index, j % 3], minlength=nv)
+                    for j in range(vals.shape[1])], 1)
+    sky = data.open_sky
+    if sky is not None and name in ("single", "baseline") and sky.active(name):
+        from translume.app.opensky import open_sky_exact
+
+        flagged = sky.rows[name]
+        out[flagged] += open_sky_exact(sky, name, data.normals, cube, flagged)
+    return out
 
 
 def exact_radiance(data: TransportData, cube: np.ndarray, eye, components=("multiple", "single", "specular")

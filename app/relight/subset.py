@@ -104,7 +104,8 @@ def subset_data(data: TransportData, rows: np.ndarray) -> TransportData:
                          data.material, {k: take_rows(g, rows) for k, g in data.groups.items()}, K=data.K,
                          phase_view=data.phase_view, albedo=data.albedo, name=data.name, vis16=pick(data.vis16),
                          thickness=pick(data.thickness), sigma_s=data.sigma_s, sigma_t=data.sigma_t, g=data.g,
-                         multiple_view=data.multiple_view)
+                         multiple_view=data.multiple_view, unit_mm=data.unit_mm,
+                         open_sky=None if data.open_sky is None else data.open_sky.subset(rows))
 
 
 class SubsetRelight:

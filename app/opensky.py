@@ -1,0 +1,339 @@
+"""The open-sky part of single scattering and the baseline (bake version 16).
+
+A vertex's single-scattering transport is ``T = A V`` below its horizon-limited kernel:
+``A(n, w)`` the open-sky transport of its normal (no occluder, an infinitely thick part:
+``F_t(cos_i) g_k(w') dw sigma_s,c / sigma_t,c``), ``V`` its visibility and finite
+thickness.  Cut to 32 Haar terms, ``T`` is not zero below the horizon, and a bright part
+of the sky just below it (the sun's halo when the sun is behind the vertex) leaks in: on
+the dark side of a sphere under ``park`` at 270 degrees single scattering was 90% too
+bright at the 99th percentile.  Where it loses less in the cut, the bake stores ``T - A``
+instead (``bake.single_kernels.single_kernel``: on a convex thick part that is almost
+nothing), and the run time adds ``<A, L>``, which depends on the normal alone, exactly:
+
+* per lighting change, :meth:`OpenSky.node_sums` integrates ``A`` against the lighting
+  (binned to the bake's 6 x 16 x 16 texels, all of them, no lighting cut) at the normals
+  of a latitude-longitude grid (:data:`GRID_THETA` x :data:`GRID_PHI` nodes), in each
+  node's spherical frame ``(e_theta, e_phi)``;
+* per vertex, :meth:`OpenSky.add_products` interpolates the four nodes around its normal
+  (bilinear in theta and phi) and turns each azimuthal pair ``(cos m phi, sin m phi)``
+  from the spherical frame into the vertex's own tangent frame
+  (``bake.spherical.tangent_frame``), by ``m beta``, beta the angle between the two.
+
+The same for the baseline with ``A = max(0, n . w) dw``.  :func:`open_sky_exact` is the
+per-vertex sum without the grid (the engine's exact path, ``app.relight.reference``).
+docs/design.md section 3.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+
+from translume.bake.profiles import fresnel_transmittance, fresnel_transmittance_scalar
+from translume.bake.spherical import cone_radial, cone_taps, cone_trig, refracted_cos, tangent_frames
+
+#: Latitude rows of the node grid (poles included: 180 / (GRID_THETA - 1) degrees apart).
+GRID_THETA = 33
+#: Longitude columns of the node grid (360 / GRID_PHI degrees apart).
+GRID_PHI = 64
+#: Face size of the bake's single-scattering texels (bake.single.SINGLE_RESOLUTION).
+TEXELS = 16
+
+
+def grid_normals(ntheta: int = GRID_THETA, nphi: int = GRID_PHI):
+    """(normals, e_theta, e_phi), each (ntheta * nphi, 3) float64, node (i, j) at row
+    ``i * nphi + j``: theta = pi i / (ntheta - 1) from +z, phi = 2 pi j / nphi from +x.
+    At the poles the frame is the limit along the node's meridian."""
+    th = np.pi * np.arange(ntheta) / (ntheta - 1)
+    ph = 2.0 * np.pi * np.arange(nphi) / nphi
+    t, p = np.meshgrid(th, ph, indexing="ij")
+    st, ct, sp, cp = np.sin(t), np.cos(t), np.sin(p), np.cos(p)
+    n = np.stack([st * cp, st * sp, ct], -1).reshape(-1, 3)
+    et = np.stack([ct * cp, ct * sp, -st], -1).reshape(-1, 3)
+    ep = np.stack([-sp, cp, np.zeros_like(sp)], -1).reshape(-1, 3)
+    n[[0, -1]] = n[[0, -1]]  # (the poles: sin 0 = 0 exactly, cos pi = -1)
+    return n, et, ep
+
+
+def vertex_taps(normals: np.ndarray, ntheta: int = GRID_THETA, nphi: int = GRID_PHI):
+    """Per unit normal (V, 3): the four grid nodes (V, 4) int64, their bilinear weights
+    (V, 4) float64 and (cos beta, sin beta) (V, 2) of the vertex's tangent in its spherical
+    frame (the frame the node sums are in)."""
+    n = np.asarray(normals, np.float64)
+    n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+    theta = np.arccos(np.clip(n[:, 2], -1.0, 1.0))
+    phi = np.mod(np.arctan2(n[:, 1], n[:, 0]), 2.0 * np.pi)
+    u = theta * ((ntheta - 1) / np.pi)
+    i0 = np.clip(np.floor(u).astype(np.int64), 0, ntheta - 2)
+    a = np.clip(u - i0, 0.0, 1.0)
+    w = phi * (nphi / (2.0 * np.pi))
+    j = np.floor(w).astype(np.int64)
+    b = np.clip(w - j, 0.0, 1.0)
+    j0 = np.mod(j, nphi)
+    j1 = np.mod(j0 + 1, nphi)
+    nodes = np.stack([i0 * nphi + j0, i0 * nphi + j1, (i0 + 1) * nphi + j0, (i0 + 1) * nphi + j1], 1)
+    weights = np.stack([(1 - a) * (1 - b), (1 - a) * b, a * (1 - b), a * b], 1)
+    st, ct, sp, cp = np.sin(theta), np.cos(theta), np.sin(phi), np.cos(phi)
+    et = np.stack([ct * cp, ct * sp, -st], -1)
+    ep = np.stack([-sp, cp, np.zeros_like(sp)], -1)
+    t, _ = tangent_frames(n)
+    rot = np.stack([np.sum(t * et, 1), np.sum(t * ep, 1)], 1)
+    rot /= np.maximum(np.linalg.norm(rot, axis=1, keepdims=True), 1e-300)
+    return nodes, weights, rot
+
+
+@nb.njit(cache=True, inline="always")
+def _cos(nrm, i, dirs, t):
+    return nrm[i, 0] * dirs[t, 0] + nrm[i, 1] * dirs[t, 1] + nrm[i, 2] * dirs[t, 2]
+
+
+@nb.njit(parallel=True, cache=True)
+def _node_counts(nrm, dirs, counts):
+    """counts[i + 1] = the texels above node i's horizon (the test of :func:`_node_kernel`)."""
+    for i in nb.prange(nrm.shape[0]):
+        m = 0
+        for t in range(dirs.shape[0]):
+            if _cos(nrm, i, dirs, t) > 0.0:
+                m += 1
+        counts[i + 1] = m
+
+
+@nb.njit(parallel=True, cache=True, error_model="numpy")
+def _node_kernel(nrm, et, ep, dirs, dw, light, tidx, mmax, inv_step, eta, counts):
+    """The open-sky kernel of each node over the texels above its horizon: (texel (nnz,)
+    int32, values (nnz, K + 1) float32: K single-scattering terms without the albedo, then
+    the baseline's cos_i dw), rows of node i at counts-prefix offsets (counts (N + 1,), the
+    prefix sums of :func:`_node_counts`, the same test in the same arithmetic)."""
+    nn = nrm.shape[0]
+    nt = dirs.shape[0]
+    nk = light.shape[1]
+    nodes = light.shape[0]
+    tex = np.empty(counts[nn], dtype=np.int32)
+    val = np.zeros((counts[nn], nk + 1), dtype=np.float32)
+    inv_eta = 1.0 / eta
+    for i in nb.prange(nn):
+        trig = np.empty(2 * mmax + 1)
+        e = counts[i]
+        for t in range(nt):
+            dx, dy, dz = dirs[t, 0], dirs[t, 1], dirs[t, 2]
+            cos_i = _cos(nrm, i, dirs, t)
+            if not cos_i > 0.0 or e >= counts[i + 1]:
+                continue
+            tex[e] = t
+            val[e, nk] = cos_i * dw[t]
+            cos_t = refracted_cos(cos_i, inv_eta, 1.0)
+            if cos_t > 0.0:
+                w0 = fresnel_transmittance_scalar(eta, cos_i) * dw[t]
+                j0, fr0, c1, s1 = cone_taps((et[i, 0] * dx + et[i, 1] * dy + et[i, 2] * dz) * inv_eta,
+                                            (ep[i, 0] * dx + ep[i, 1] * dy + ep[i, 2] * dz) * inv_eta,
+                                            inv_step, nodes, 1.0)
+                cone_trig(c1, s1, mmax, trig, 1.0)
+                for k in range(nk):
+                    val[e, k] = cone_radial(light, k, j0, fr0) * trig[tidx[k]] * w0
+            e += 1
+    return tex, val
+
+
+@nb.njit(parallel=True, cache=True)
+def _node_sums(offsets, tex, val, light16, out):
+    """out[i, k, c] = sum over node i's texels of val[e, k] * light16[tex[e], c]."""
+    nn = out.shape[0]
+    nk = out.shape[1]
+    for i in nb.prange(nn):
+        for k in range(nk):
+            for c in range(3):
+                out[i, k, c] = 0.0
+        for e in range(offsets[i], offsets[i + 1]):
+            t = tex[e]
+            l0, l1, l2 = light16[t, 0], light16[t, 1], light16[t, 2]
+            for k in range(nk):
+                v = val[e, k]
+                out[i, k, 0] += v * l0
+                out[i, k, 1] += v * l1
+                out[i, k, 2] += v * l2
+
+
+@nb.njit(parallel=True, cache=True)
+def _add_single(rows, nodes, weights, rot, sums, albedo, pair, mode, mmax, out):
+    """out[v, k*3 + c] += albedo_c * (the interpolated node sums of term k, in the vertex's
+    frame) for v in rows; pair[k]: the sin partner of a cos term (-1: none), mode[k] >= 0 its m."""
+    nk = out.shape[1] // 3
+    for r in nb.prange(rows.shape[0]):
+        v = rows[r]
+        acc = np.zeros((nk, 3))
+        for q in range(4):
+            g = nodes[v, q]
+            w = weights[v, q]
+            for k in range(nk):
+                for c in range(3):
+                    acc[k, c] += w * sums[g, k, c]
+        cb, sb = rot[v, 0], rot[v, 1]
+        cm = np.empty(mmax + 1)
+        sm = np.empty(mmax + 1)
+        cm[0] = 1.0
+        sm[0] = 0.0
+        for m in range(1, mmax + 1):
+            cm[m] = cm[m - 1] * cb - sm[m - 1] * sb
+            sm[m] = sm[m - 1] * cb + cm[m - 1] * sb
+        for k in range(nk):
+            p = pair[k]
+            if p < 0:
+                continue
+            m = mode[k]
+            for c in range(3):
+                ck, sk = acc[k, c], acc[p, c]
+                acc[k, c] = ck * cm[m] + sk * sm[m]
+                acc[p, c] = sk * cm[m] - ck * sm[m]
+        for k in range(nk):
+            for c in range(3):
+                out[v, k * 3 + c] += albedo[c] * acc[k, c]
+
+
+@nb.njit(parallel=True, cache=True)
+def _add_baseline(rows, nodes, weights, sums, col, out):
+    for r in nb.prange(rows.shape[0]):
+        v = rows[r]
+        for c in range(3):
+            acc = 0.0
+            for q in range(4):
+                acc += weights[v, q] * sums[nodes[v, q], col, c]
+            out[v, c] += acc
+
+
+def bin16(cube: np.ndarray) -> np.ndarray:
+    """(6, 32, 32, 3) radiance -> (1536, 3) float64: the mean of each 2 x 2 block, the
+    lighting the bake's 6 x 16 x 16 transport sees through the 32 x 32 Haar basis."""
+    c = np.asarray(cube, np.float64)
+    r = c.shape[1] // TEXELS
+    return c.reshape(6, TEXELS, r, TEXELS, r, 3).mean(axis=(2, 4)).reshape(-1, 3)
+
+
+def azimuth_pairs(modes: np.ndarray, light: np.ndarray) -> np.ndarray:
+    """(K,) int64: for each cos term of order m > 0 its sin partner (the same radial table,
+    the j-th sin term of that order for the j-th cos term), else -1."""
+    modes = np.asarray(modes, np.int64)
+    pair = np.full(len(modes), -1, np.int64)
+    for m in sorted({int(x) for x in modes if x > 0}):
+        cos_k = np.flatnonzero(modes == m)
+        sin_k = np.flatnonzero(modes == -m)
+        if len(cos_k) != len(sin_k):
+            raise ValueError(f"azimuthal order {m} has {len(cos_k)} cos and {len(sin_k)} sin terms")
+        for a, b in zip(cos_k, sin_k):
+            if not np.allclose(light[a], light[b], rtol=1e-5, atol=1e-7 * float(np.abs(light).max())):
+                raise ValueError(f"terms {a} and {b} of order {m} do not share a radial table")
+            pair[a] = b
+    return pair
+
+
+class OpenSky:
+    """The open-sky split of one bake at run time (module docstring).
+
+    flags : (V, 2) uint8 (the single entry's ``open_sky``: column 0 single scattering,
+    1 the baseline); light : (K, nodes) radial tables of ``g_k`` (``phase_light``);
+    modes : (K,) ``phase_modes``; rho_max, eta; albedo : (3,) sigma_s / sigma_t.
+    """
+
+    def __init__(self, flags: np.ndarray, light: np.ndarray, modes: np.ndarray, rho_max: float, eta: float,
+                 albedo: np.ndarray, ntheta: int = GRID_THETA, nphi: int = GRID_PHI) -> None:
+        self.flags = np.ascontiguousarray(flags, np.uint8)
+        self.light = np.ascontiguousarray(np.asarray(light, np.float64).T)  # (nodes, K) channel-last
+        self.modes = np.asarray(modes, np.int64)
+        self.rho_max = float(rho_max)
+        self.eta = float(eta)
+        self.albedo = np.asarray(albedo, np.float64).reshape(3)
+        self.ntheta, self.nphi = int(ntheta), int(nphi)
+        self.pair = azimuth_pairs(self.modes, np.asarray(light, np.float64))
+        self.rows = {"single": np.flatnonzero(self.flags[:, 0]).astype(np.int64),
+                     "baseline": np.flatnonzero(self.flags[:, 1]).astype(np.int64)}
+        self._kernel = None
+        self._taps = None
+
+    def subset(self, rows: np.ndarray) -> "OpenSky":
+        """The same split for the vertices ``rows`` only."""
+        return OpenSky(self.flags[np.asarray(rows, np.int64)], self.light.T, self.modes, self.rho_max, self.eta,
+                       self.albedo, self.ntheta, self.nphi)
+
+    def active(self, group: str) -> bool:
+        return len(self.rows.get(group, ())) > 0
+
+    @property
+    def terms(self) -> int:
+        return self.light.shape[1]
+
+    def kernel(self):
+        """(offsets, texels, values) of the grid's open-sky kernel (built once)."""
+        if self._kernel is None:
+            from translume.bake.cubemap import texel_directions, texel_solid_angles
+
+            n, et, ep = grid_normals(self.ntheta, self.nphi)
+            dirs = texel_directions(TEXELS).reshape(-1, 3).astype(np.float64)
+            dw = texel_solid_angles(TEXELS).reshape(-1).astype(np.float64)
+            counts = np.zeros(len(n) + 1, np.int64)
+            _node_counts(n, dirs, counts)
+            counts = np.cumsum(counts)
+            mmax = int(np.abs(self.modes).max(initial=0))
+            tidx = np.where(self.modes >= 0, self.modes, mmax - self.modes)
+            inv_step = (self.light.shape[0] - 1) / self.rho_max
+            tex, val = _node_kernel(n, et, ep, dirs, dw, self.light, tidx, mmax, inv_step, self.eta, counts)
+            self._kernel = (counts, tex, val)
+        return self._kernel
+
+    def node_sums(self, cube: np.ndarray) -> np.ndarray:
+        """(N, K + 1, 3) float64: the open-sky kernel of every node against ``cube``
+        (6, 32, 32, 3) in the node's spherical frame (the last term: the baseline)."""
+        offsets, tex, val = self.kernel()
+        out = np.empty((len(offsets) - 1, val.shape[1], 3))
+        _node_sums(offsets, tex, val, bin16(cube), out)
+        return out
+
+    def taps(self, normals: np.ndarray):
+        if self._taps is None:
+            self._taps = vertex_taps(normals, self.ntheta, self.nphi)
+        return self._taps
+
+    def add_products(self, group: str, normals: np.ndarray, sums: np.ndarray, out: np.ndarray) -> None:
+        """Add the open-sky products of the flagged vertices of ``group`` ("single": (V, 3K),
+        "baseline": (V, 3)) to ``out`` in place, from :meth:`node_sums`."""
+        rows = self.rows[group]
+        if not len(rows):
+            return
+        nodes, weights, rot = self.taps(normals)
+        if group == "single":
+            mmax = int(np.abs(self.modes).max(initial=0))
+            _add_single(rows, nodes, weights, rot, sums, self.albedo, self.pair, np.abs(self.modes), mmax, out)
+        else:
+            _add_baseline(rows, nodes, weights, sums, self.terms, out)
+
+
+def open_sky_exact(sky: OpenSky, group: str, normals: np.ndarray, cube: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """The open-sky products of vertices ``rows`` without the grid: (len(rows), 3K) or
+    (len(rows), 3) float64, the sum over every texel at each vertex's own normal and frame
+    (numpy; a reference, meant for up to a few thousand vertices)."""
+    from translume.bake.cubemap import texel_directions, texel_solid_angles
+    from translume.bake.phase import cone_lookup
+    from translume.bake.spherical import refract_directions
+
+    dirs = texel_directions(TEXELS).reshape(-1, 3).astype(np.float64)
+    dw = texel_solid_angles(TEXELS).reshape(-1).astype(np.float64)
+    L = bin16(cube)
+    n = np.asarray(normals, np.float64)[np.asarray(rows, np.int64)]
+    n = n / np.linalg.norm(n, axis=1, keepdims=True)
+    k = sky.terms
+    out = np.zeros((len(n), 3 * k if group == "single" else 3))
+    for s in range(0, len(n), 256):
+        nn = n[s:s + 256]
+        cos_i = nn @ dirs.T                                   # (v, T)
+        up = cos_i > 0.0
+        if group == "baseline":
+            out[s:s + 256] = (np.where(up, cos_i, 0.0) * dw) @ L
+            continue
+        c = np.clip(cos_i, 0.0, 1.0)
+        wr, cos_t = refract_directions(np.broadcast_to(dirs, (len(nn),) + dirs.shape),
+                                       np.broadcast_to(nn[:, None, :], (len(nn),) + dirs.shape), sky.eta)
+        g = cone_lookup(sky.light.T, sky.modes, sky.rho_max, wr, nn[:, None, :])  # (v, T, K)
+        w0 = np.where(up & (np.asarray(cos_t) > 0.0), fresnel_transmittance(sky.eta, c), 0.0) * dw
+        prod = np.einsum("vtk,vt,tc->vkc", g, w0, L) * sky.albedo[None, None, :]
+        out[s:s + 256] = prod.reshape(len(nn), 3 * k)
+    return out
