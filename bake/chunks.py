@@ -430,7 +430,7 @@ def single_chunk(job: SingleJob, vis16: np.ndarray, thickness: np.ndarray, span:
     fits, ss, bl, sky = [], [], [], []
     for sd, (_, idx, val, _, bidx, bval, so, bo, tk) in _single_parts(job, vis16, thickness, lo, hi):
         a, colour, r2, _ = factor_colour(val, val.shape[2] // 3, with_error=True)
-        fits.append((r2, tk.sum(axis=0)))  # the fit's error against the transport's own energy
+        fits.append((r2, tk.sum(axis=0)))  # the fit's error against the transport T's energy
         ss.append(pack_factored(idx, a, colour, job.bits, size, sd))
         bl.append(pack_sparse_parallel(bidx, bval, job.bits, size, None if sd is None else sd + 1))
         sky.append(np.stack([so, bo], axis=1))

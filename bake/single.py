@@ -198,8 +198,8 @@ def kernel_inputs(material: Material, factors, samples: int, normals: np.ndarray
                  float(factors.inv_step), float(material.eta), sigma_s, sigma_t, sigma_lum, xi)
 
 
-#: Largest per-channel error of the rank-1 colour fit (its L2 residual relative to the kept
-#: coefficients of the transport T, whether a vertex stores T or the open-sky split's T - A)
+#: Largest per-channel error of the rank-1 colour fit (its L2 residual relative to the
+#: energy of the transport T, whether a vertex stores T or the open-sky split's T - A)
 #: at which the bake stores colour-factored codes.
 COLOUR_FIT_TOLERANCE = 0.01
 

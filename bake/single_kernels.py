@@ -65,7 +65,7 @@ def scatter_occlusions(mask, offsets, occluded, packed):
 
 
 #: The open-sky split stores T - A at a vertex only where the rank-1 colour fit of what it
-#: keeps is within this (relative L2 to T's kept values): bake.single.COLOUR_FIT_TOLERANCE.
+#: keeps is within this (relative L2 to T's energy): bake.single.COLOUR_FIT_TOLERANCE.
 SPLIT_COLOUR_TOLERANCE = 0.01
 
 #: Nodes of the per-vertex depth-integral table over cos_t (linear interpolation).
@@ -116,7 +116,9 @@ def single_kernel(vis_bits, normals, thickness, dirs, dw, light, tidx, mmax, inv
     section 3): per vertex and group, the vector stored is either the transport T or
     ``T - A``, A the open-sky transport of the same normal (no occluder, an infinitely thick
     part: ``F_t g_k dw sigma_s,c / sigma_t,c``, or ``max(0, n . w) dw`` for the baseline),
-    whichever loses less energy in the top-k cut; the run time adds ``<A, L>`` exactly
+    whichever has less energy (so one Haar transform per vertex; ``T - A`` of single
+    scattering only where the rank-1 colour fit of its kept values is within
+    :data:`SPLIT_COLOUR_TOLERANCE` of T's energy, else T); the run time adds ``<A, L>`` exactly
     (:mod:`translume.app.opensky`) to the products of the vertices that store ``T - A``.
     A convex thick part then stores almost nothing and its cut cannot leak light from below
     the horizon.  ``split`` = 0 stores T everywhere (the flags all 0), 2 stores ``T - A``
@@ -126,9 +128,9 @@ def single_kernel(vis_bits, normals, thickness, dirs, dw, light, tidx, mmax, inv
     (n, terms, 3K) float64 (column k*3 + c, already scaled by R / fine_res),
     bl_count (n,), bl_index (n, bl_terms) int32, bl_values (n, bl_terms) float64,
     open (n,) uint8 and bl_open (n,) uint8: 1 where the vector stored is ``T - A``,
-    t_kept (n, 3) float64: per channel the squared sum of T's own kept values, the scale
-    of the colour fit's error (bake.single: it is a fit of the transport, whichever vector
-    is stored)).
+    t_energy (n, 3) float64: per channel the squared sum of T's values (the fine basis's
+    scale), the scale of the colour fit's error (bake.single: it is a fit of the transport,
+    whichever vector is stored)).
     """
     n = normals.shape[0]
     r = dirs.shape[1]
@@ -147,7 +149,7 @@ def single_kernel(vis_bits, normals, thickness, dirs, dw, light, tidx, mmax, inv
     bl_idx = np.zeros((n, bk), dtype=np.int32)
     bl_val = np.zeros((n, bk), dtype=np.float64)
     ss_open = np.zeros(n, dtype=np.uint8)
-    t_kept = np.zeros((n, 3), dtype=np.float64)
+    t_energy = np.zeros((n, 3), dtype=np.float64)
     bl_open = np.zeros(n, dtype=np.uint8)
     albedo = np.empty(3)
     for c in range(3):
@@ -164,14 +166,9 @@ def single_kernel(vis_bits, normals, thickness, dirs, dw, light, tidx, mmax, inv
         blc = np.empty((6, r, r, 1))
         ocoef = np.empty((6, r, r, kc))
         oblc = np.empty((6, r, r, 1))
-        face = np.empty((r, r, kc))
-        bface = np.empty((r, r, 1))
-        oface = np.empty((r, r, kc))
-        obface = np.empty((r, r, 1))
         tmp = np.empty((r, r, kc))
         btmp = np.empty((r, r, 1))
         mag = np.empty(size)
-        omag = np.empty(size)
         s = np.empty(ns)
         a = np.empty((3, ns))
         dep = np.empty(3)
@@ -199,11 +196,11 @@ def single_kernel(vis_bits, normals, thickness, dirs, dw, light, tidx, mmax, inv
                     for i in range(ns):
                         acc += a[c, i] * math.exp(-sigma_t[c] * s[i] * inv_t)
                     table[m, c] = acc * (1.0 + inv_t)
+        coef[:] = 0.0
+        blc[:] = 0.0
+        ocoef[:] = 0.0
+        oblc[:] = 0.0
         for f in range(6):
-            face[:] = 0.0
-            bface[:] = 0.0
-            oface[:] = 0.0
-            obface[:] = 0.0
             for row in range(r):
                 for col in range(r):
                     j = (f * r + row) * r + col
@@ -215,9 +212,9 @@ def single_kernel(vis_bits, normals, thickness, dirs, dw, light, tidx, mmax, inv
                     if cos_i <= 0.0:
                         continue
                     if split:
-                        obface[row, col, 0] = cos_i * dw[f, row, col]
+                        oblc[f, row, col, 0] = cos_i * dw[f, row, col]
                     if seen:
-                        bface[row, col, 0] = cos_i * dw[f, row, col]
+                        blc[f, row, col, 0] = cos_i * dw[f, row, col]
                     cos_t = refracted_cos(cos_i, inv_eta, 1.0)
                     if cos_t <= 0.0:
                         continue
@@ -229,7 +226,7 @@ def single_kernel(vis_bits, normals, thickness, dirs, dw, light, tidx, mmax, inv
                         for k in range(nk):
                             gk = cone_radial(light, k, j0, fr0) * trig[tidx[k]] * w0
                             for c in range(3):
-                                oface[row, col, k * 3 + c] = gk * albedo[c]
+                                ocoef[f, row, col, k * 3 + c] = gk * albedo[c]
                     if not seen:
                         continue
                     if table_nodes > 0:
@@ -253,77 +250,73 @@ def single_kernel(vis_bits, normals, thickness, dirs, dw, light, tidx, mmax, inv
                     for k in range(nk):
                         gk = cone_radial(light, k, j0, fr0) * trig[tidx[k]]
                         for c in range(3):
-                            face[row, col, k * 3 + c] = gk * dep[c]
-            haar2d_inplace(face, tmp)
-            haar2d_inplace(bface, btmp)
-            if split:
-                haar2d_inplace(oface, tmp)
-                haar2d_inplace(obface, btmp)
+                            coef[f, row, col, k * 3 + c] = gk * dep[c]
+        # texel space: T in coef, A in ocoef -> T - A; the energies are the Haar vectors' too
+        e_t = np.zeros(3)
+        e_o = 0.0
+        eb_t = 0.0
+        eb_o = 0.0
+        for f in range(6):
             for row in range(r):
                 for col in range(r):
-                    e = 0.0
-                    eo = 0.0
                     for c in range(kc):
-                        x = face[row, col, c]
-                        coef[f, row, col, c] = x
-                        e += x * x
-                        y = x - oface[row, col, c]
+                        x = coef[f, row, col, c]
+                        y = x - ocoef[f, row, col, c]
                         ocoef[f, row, col, c] = y
-                        eo += y * y
-                    mag[(f * r + row) * r + col] = e
-                    omag[(f * r + row) * r + col] = eo
-                    blc[f, row, col, 0] = bface[row, col, 0]
-                    oblc[f, row, col, 0] = bface[row, col, 0] - obface[row, col, 0]
+                        e_t[c % 3] += x * x
+                        e_o += y * y
+                    x = blc[f, row, col, 0]
+                    y = x - oblc[f, row, col, 0]
+                    oblc[f, row, col, 0] = y
+                    eb_t += x * x
+                    eb_o += y * y
+        for c in range(3):
+            t_energy[v, c] = e_t[c] * to_fine * to_fine
+        # the open-sky split: T - A where it has less energy than T (a convex thick part: almost
+        # none), kept only if the rank-1 colour fit of what it keeps is within the bake's colour
+        # tolerance (T - A of a thin part mixes the albedo's colour with the thickness's)
+        pick = split == 2 or (split == 1 and e_o < e_t[0] + e_t[1] + e_t[2])
         sel = np.empty(kk, dtype=np.int64)
-        m = top_k_select(mag, kk, sel)
-        tflat = coef.reshape(size, kc)
-        for e in range(m):
-            for col in range(kc):
-                x = tflat[sel[e], col] * to_fine
-                t_kept[v, col % 3] += x * x
-        pick = False
-        if split:  # the representation whose cut drops less energy
-            osel = np.empty(kk, dtype=np.int64)
-            om = top_k_select(omag, kk, osel)
-            # what each loses: the cut, and the rank-1 colour fit of what it keeps (the bake
-            # stores colour-factored codes where the fit holds: T - A of a thin part mixes
-            # the albedo's colour with the thickness's and fits worse than T)
-            # (and T - A is not taken where its fit alone breaks the bake's colour tolerance)
-            col_o = _colour_residual(ocoef.reshape(size, kc), osel, om, nk)
-            lose_t = _cut_energy(mag, sel, m) + _colour_residual(tflat, sel, m, nk)
-            lose_o = _cut_energy(omag, osel, om) + col_o
-            kept_t = 0.0
-            for c in range(3):
-                kept_t += t_kept[v, c]
-            if split == 2 or (lose_o < lose_t and col_o * to_fine * to_fine <= SPLIT_COLOUR_TOLERANCE ** 2 * kept_t):
-                pick = True
-                sel, m = osel, om
-        flat = (ocoef if pick else coef).reshape(size, kc)
+        m = 0
+        flat = coef.reshape(size, kc)
+        for attempt in range(2):
+            src = ocoef if pick else coef
+            for f in range(6):
+                haar2d_inplace(src[f], tmp)
+            flat = src.reshape(size, kc)
+            for jj in range(size):
+                e = 0.0
+                for c in range(kc):
+                    e += flat[jj, c] * flat[jj, c]
+                mag[jj] = e
+            m = top_k_select(mag, kk, sel)
+            if not pick or split == 2:
+                break
+            if _colour_residual(flat, sel, m, nk) <= SPLIT_COLOUR_TOLERANCE ** 2 * (e_t[0] + e_t[1] + e_t[2]):
+                break
+            pick = False
         ss_open[v] = 1 if pick else 0
         for e in range(m):
-            j = sel[e]
-            out_idx[v, e] = fine_index(j, r, fine_res)
+            jj = sel[e]
+            out_idx[v, e] = fine_index(jj, r, fine_res)
             for col in range(kc):
-                out_val[v, e, col] = flat[j, col] * to_fine
+                out_val[v, e, col] = flat[jj, col] * to_fine
         out_n[v] = m
-        blf = blc.reshape(size)
+        bpick = split == 2 or (split == 1 and eb_o < eb_t)
+        bsrc = oblc if bpick else blc
+        for f in range(6):
+            haar2d_inplace(bsrc[f], btmp)
+        blf = bsrc.reshape(size)
         bmag = np.abs(blf)
         bsel = np.empty(bk, dtype=np.int64)
         m = top_k_select(bmag, bk, bsel)
-        if split:
-            oblf = oblc.reshape(size)
-            obmag = np.abs(oblf)
-            obsel = np.empty(bk, dtype=np.int64)
-            om = top_k_select(obmag, bk, obsel)
-            if split == 2 or _cut_energy(obmag * obmag, obsel, om) < _cut_energy(bmag * bmag, bsel, m):
-                bl_open[v] = 1
-                blf, bsel, m = oblf, obsel, om
+        bl_open[v] = 1 if bpick else 0
         for e in range(m):
-            j = bsel[e]
-            bl_idx[v, e] = fine_index(j, r, fine_res)
-            bl_val[v, e] = blf[j] * to_fine
+            jj = bsel[e]
+            bl_idx[v, e] = fine_index(jj, r, fine_res)
+            bl_val[v, e] = blf[jj] * to_fine
         bl_n[v] = m
-    return out_n, out_idx, out_val, bl_n, bl_idx, bl_val, ss_open, bl_open, t_kept
+    return out_n, out_idx, out_val, bl_n, bl_idx, bl_val, ss_open, bl_open, t_energy
 
 
 @nb.njit(cache=True)
@@ -358,16 +351,4 @@ def _colour_residual(flat, sel, m, nk):
             x, y, z = u / nrm, v / nrm, w / nrm
             lam = nrm
         tot += max(tr - lam, 0.0)
-    return tot
-
-
-@nb.njit(cache=True, inline="always")
-def _cut_energy(energy, sel, m):
-    """The energy a top-k cut drops: ``sum(energy) - sum(energy[sel[:m]])`` (Haar is orthonormal,
-    so this is the squared L2 error of the kept vector)."""
-    tot = 0.0
-    for j in range(energy.shape[0]):
-        tot += energy[j]
-    for e in range(m):
-        tot -= energy[sel[e]]
     return tot
