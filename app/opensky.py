@@ -155,40 +155,47 @@ def _node_sums(offsets, tex, val, light16, out):
                 out[i, k, 2] += v * l2
 
 
+#: Vertices per parallel task of the per-vertex pass (scratch allocated once per task).
+ADD_CHUNK = 2048
+
+
 @nb.njit(parallel=True, cache=True)
 def _add_single(rows, nodes, weights, rot, sums, albedo, pair, mode, mmax, out):
     """out[v, k*3 + c] += albedo_c * (the interpolated node sums of term k, in the vertex's
     frame) for v in rows; pair[k]: the sin partner of a cos term (-1: none), mode[k] >= 0 its m."""
     nk = out.shape[1] // 3
-    for r in nb.prange(rows.shape[0]):
-        v = rows[r]
-        acc = np.zeros((nk, 3))
-        for q in range(4):
-            g = nodes[v, q]
-            w = weights[v, q]
-            for k in range(nk):
-                for c in range(3):
-                    acc[k, c] += w * sums[g, k, c]
-        cb, sb = rot[v, 0], rot[v, 1]
+    nr = rows.shape[0]
+    for ch in nb.prange((nr + ADD_CHUNK - 1) // ADD_CHUNK):
+        acc = np.empty((nk, 3))
         cm = np.empty(mmax + 1)
         sm = np.empty(mmax + 1)
-        cm[0] = 1.0
-        sm[0] = 0.0
-        for m in range(1, mmax + 1):
-            cm[m] = cm[m - 1] * cb - sm[m - 1] * sb
-            sm[m] = sm[m - 1] * cb + cm[m - 1] * sb
-        for k in range(nk):
-            p = pair[k]
-            if p < 0:
-                continue
-            m = mode[k]
-            for c in range(3):
-                ck, sk = acc[k, c], acc[p, c]
-                acc[k, c] = ck * cm[m] + sk * sm[m]
-                acc[p, c] = sk * cm[m] - ck * sm[m]
-        for k in range(nk):
-            for c in range(3):
-                out[v, k * 3 + c] += albedo[c] * acc[k, c]
+        for r in range(ch * ADD_CHUNK, min(nr, (ch + 1) * ADD_CHUNK)):
+            v = rows[r]
+            acc[:] = 0.0
+            for q in range(4):
+                g = nodes[v, q]
+                w = weights[v, q]
+                for k in range(nk):
+                    for c in range(3):
+                        acc[k, c] += w * sums[g, k, c]
+            cb, sb = rot[v, 0], rot[v, 1]
+            cm[0] = 1.0
+            sm[0] = 0.0
+            for m in range(1, mmax + 1):
+                cm[m] = cm[m - 1] * cb - sm[m - 1] * sb
+                sm[m] = sm[m - 1] * cb + cm[m - 1] * sb
+            for k in range(nk):
+                p = pair[k]
+                if p < 0:
+                    continue
+                m = mode[k]
+                for c in range(3):
+                    ck, sk = acc[k, c], acc[p, c]
+                    acc[k, c] = ck * cm[m] + sk * sm[m]
+                    acc[p, c] = sk * cm[m] - ck * sm[m]
+            for k in range(nk):
+                for c in range(3):
+                    out[v, k * 3 + c] += albedo[c] * acc[k, c]
 
 
 @nb.njit(parallel=True, cache=True)
@@ -289,8 +296,11 @@ class OpenSky:
         return out
 
     def taps(self, normals: np.ndarray):
+        """vertex_taps of the vertices' normals (int32 nodes, float32 weights and rotations:
+        the per-vertex pass reads them at every lighting change), computed once."""
         if self._taps is None:
-            self._taps = vertex_taps(normals, self.ntheta, self.nphi)
+            nodes, weights, rot = vertex_taps(normals, self.ntheta, self.nphi)
+            self._taps = (nodes.astype(np.int32), weights.astype(np.float32), rot.astype(np.float32))
         return self._taps
 
     def add_products(self, group: str, normals: np.ndarray, sums: np.ndarray, out: np.ndarray) -> None:
