@@ -295,6 +295,16 @@ class OpenSky:
         _node_sums(offsets, tex, val, bin16(cube), out)
         return out
 
+    def kernel_bytes(self) -> int:
+        """Bytes :meth:`node_sums` reads (the grid's kernel)."""
+        offsets, tex, val = self.kernel()
+        return int(offsets.nbytes + tex.nbytes + val.nbytes)
+
+    def pass_bytes(self, group: str, cols: int) -> int:
+        """Bytes :meth:`add_products` reads and writes for ``group`` (taps, products)."""
+        rows = len(self.rows[group])
+        return int(rows * (4 * 4 + 4 * 4 + 2 * 4 + 8 + 2 * 4 * cols))
+
     def taps(self, normals: np.ndarray):
         """vertex_taps of the vertices' normals (int32 nodes, float32 weights and rotations:
         the per-vertex pass reads them at every lighting change), computed once."""

@@ -258,7 +258,7 @@ class RelightEngine:
                 relight_compact(g.compact, g.scale, keep, lvals, out)
             else:
                 _relight_kernel(g.cell, g.col_ptr, g.local, g.bq, g.dq, g.scale, keep, lvals, g.chan, BLOCK, out)
-        self._add_open_sky(todo, cube, split[0] if split else None, keyed)
+        nbytes += self._add_open_sky(todo, cube, split[0] if split else None, keyed)
         self._keys = None
         self.stats["key_lights"] = self.stats["key_rays"] = 0
         #: whether this change integrated the key lights' multiple scattering exactly
@@ -282,20 +282,25 @@ class RelightEngine:
         self._fresh = set(self.active)
         return ms
 
-    def _add_open_sky(self, todo, cube, rem, keyed) -> None:
+    def _add_open_sky(self, todo, cube, rem, keyed) -> int:
         """The open-sky products <A, L> of the vertices that store T - A (app.opensky), with
-        the lighting each group's wavelets saw: the remainder for the keyed groups."""
+        the lighting each group's wavelets saw: the remainder for the keyed groups.  Returns
+        the bytes it read (the grid's kernel per lighting, the taps and products per group)."""
         sky = self.data.open_sky if self.open_sky else None
         t0 = time.perf_counter()
         sums = {}
+        nbytes = 0
         for name, _, out in todo:
             if sky is None or name not in ("single", "baseline") or not sky.active(name):
                 continue
             src = rem if (rem is not None and name in keyed) else cube
             if id(src) not in sums:
                 sums[id(src)] = sky.node_sums(src)
+                nbytes += sky.kernel_bytes()
             sky.add_products(name, self.data.normals, sums[id(src)], out)
+            nbytes += sky.pass_bytes(name, out.shape[1])
         self.stats["open_sky_ms"] = (time.perf_counter() - t0) * 1e3
+        return nbytes
 
     def sharp_groups(self) -> tuple[str, ...]:
         """The groups whose key lights a non-table ``key_visibility`` evaluates more exactly
