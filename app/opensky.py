@@ -137,22 +137,30 @@ def _node_kernel(nrm, et, ep, dirs, dw, light, tidx, mmax, inv_step, eta, counts
 
 
 @nb.njit(parallel=True, cache=True)
-def _node_sums(offsets, tex, val, light16, out):
-    """out[i, k, c] = sum over node i's texels of val[e, k] * light16[tex[e], c]."""
-    nn = out.shape[0]
+def _node_sums(offsets, tex, val, lights, nphi, out):
+    """out[i nphi + j + q nphi / 4, k, c] = sum over quarter node (i, j)'s texels of
+    val[e, k] * lights[q, tex[e], c] (lights[q]: the lighting at the texels a quarter turn
+    about +z away, q times; the quarter kernel read once for the four)."""
+    nn = offsets.shape[0] - 1
     nk = out.shape[1]
+    qw = nphi // 4
     for i in nb.prange(nn):
-        for k in range(nk):
-            for c in range(3):
-                out[i, k, c] = 0.0
+        row = (i // qw) * nphi + i % qw
+        for q in range(4):
+            o = row + q * qw
+            for k in range(nk):
+                for c in range(3):
+                    out[o, k, c] = 0.0
         for e in range(offsets[i], offsets[i + 1]):
             t = tex[e]
-            l0, l1, l2 = light16[t, 0], light16[t, 1], light16[t, 2]
-            for k in range(nk):
-                v = val[e, k]
-                out[i, k, 0] += v * l0
-                out[i, k, 1] += v * l1
-                out[i, k, 2] += v * l2
+            for q in range(4):
+                o = row + q * qw
+                l0, l1, l2 = lights[q, t, 0], lights[q, t, 1], lights[q, t, 2]
+                for k in range(nk):
+                    v = val[e, k]
+                    out[o, k, 0] += v * l0
+                    out[o, k, 1] += v * l1
+                    out[o, k, 2] += v * l2
 
 
 #: Vertices per parallel task of the per-vertex pass (scratch allocated once per task).
@@ -270,13 +278,29 @@ class OpenSky:
         return self.light.shape[1]
 
     def kernel(self):
-        """(offsets, texels, values) of the grid's open-sky kernel (built once)."""
+        """(offsets, texels, values, turns) of the grid's open-sky kernel (built once): the
+        nodes of the first quarter of the longitudes only (``j < nphi / 4``), and ``turns``
+        (4, 1536) the texel each texel goes to under a quarter turn about +z, q times.  The
+        cube is symmetric under those turns, and so is the grid with its spherical frames:
+        node (i, j + q nphi / 4) has node (i, j)'s kernel against the lighting turned back."""
         if self._kernel is None:
             from translume.bake.cubemap import texel_directions, texel_solid_angles
 
+            if self.nphi % 4:
+                raise ValueError(f"the grid's longitudes must be a multiple of 4, got {self.nphi}")
             n, et, ep = grid_normals(self.ntheta, self.nphi)
+            quarter = (np.arange(len(n)) % self.nphi) < self.nphi // 4
+            n, et, ep = n[quarter], et[quarter], ep[quarter]
             dirs = texel_directions(TEXELS).reshape(-1, 3).astype(np.float64)
             dw = texel_solid_angles(TEXELS).reshape(-1).astype(np.float64)
+            turns = np.empty((4, len(dirs)), np.int64)
+            d = dirs
+            for q in range(4):
+                hit = np.argmax(d @ dirs.T, axis=1)
+                if np.abs(dirs[hit] - d).max() > 1e-9:
+                    raise ValueError("the cube's texels are not symmetric under a quarter turn about +z")
+                turns[q] = hit
+                d = np.stack([-d[:, 1], d[:, 0], d[:, 2]], 1)  # a further quarter turn about +z
             counts = np.zeros(len(n) + 1, np.int64)
             _node_counts(n, dirs, counts)
             counts = np.cumsum(counts)
@@ -284,20 +308,21 @@ class OpenSky:
             tidx = np.where(self.modes >= 0, self.modes, mmax - self.modes)
             inv_step = (self.light.shape[0] - 1) / self.rho_max
             tex, val = _node_kernel(n, et, ep, dirs, dw, self.light, tidx, mmax, inv_step, self.eta, counts)
-            self._kernel = (counts, tex, val)
+            self._kernel = (counts, tex, val, turns)
         return self._kernel
 
     def node_sums(self, cube: np.ndarray) -> np.ndarray:
         """(N, K + 1, 3) float64: the open-sky kernel of every node against ``cube``
         (6, 32, 32, 3) in the node's spherical frame (the last term: the baseline)."""
-        offsets, tex, val = self.kernel()
-        out = np.empty((len(offsets) - 1, val.shape[1], 3))
-        _node_sums(offsets, tex, val, bin16(cube), out)
+        offsets, tex, val, turns = self.kernel()
+        light = bin16(cube)
+        out = np.empty((self.ntheta * self.nphi, val.shape[1], 3))
+        _node_sums(offsets, tex, val, np.ascontiguousarray(light[turns]), self.nphi, out)
         return out
 
     def kernel_bytes(self) -> int:
         """Bytes :meth:`node_sums` reads (the grid's kernel)."""
-        offsets, tex, val = self.kernel()
+        offsets, tex, val, _ = self.kernel()
         return int(offsets.nbytes + tex.nbytes + val.nbytes)
 
     def pass_bytes(self, group: str, cols: int) -> int:
