@@ -146,21 +146,19 @@ def _node_sums(offsets, tex, val, lights, nphi, out):
     qw = nphi // 4
     for i in nb.prange(nn):
         row = (i // qw) * nphi + i % qw
+        acc = np.zeros((4, 3, nk))
+        for e in range(offsets[i], offsets[i + 1]):
+            t = tex[e]
+            for q in range(4):
+                for c in range(3):
+                    lc = lights[q, t, c]
+                    for k in range(nk):
+                        acc[q, c, k] += val[e, k] * lc
         for q in range(4):
             o = row + q * qw
             for k in range(nk):
                 for c in range(3):
-                    out[o, k, c] = 0.0
-        for e in range(offsets[i], offsets[i + 1]):
-            t = tex[e]
-            for q in range(4):
-                o = row + q * qw
-                l0, l1, l2 = lights[q, t, 0], lights[q, t, 1], lights[q, t, 2]
-                for k in range(nk):
-                    v = val[e, k]
-                    out[o, k, 0] += v * l0
-                    out[o, k, 1] += v * l1
-                    out[o, k, 2] += v * l2
+                    out[o, k, c] = acc[q, c, k]
 
 
 #: Vertices per parallel task of the per-vertex pass (scratch allocated once per task).
