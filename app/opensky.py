@@ -53,7 +53,6 @@ def grid_normals(ntheta: int = GRID_THETA, nphi: int = GRID_PHI):
     n = np.stack([st * cp, st * sp, ct], -1).reshape(-1, 3)
     et = np.stack([ct * cp, ct * sp, -st], -1).reshape(-1, 3)
     ep = np.stack([-sp, cp, np.zeros_like(sp)], -1).reshape(-1, 3)
-    n[[0, -1]] = n[[0, -1]]  # (the poles: sin 0 = 0 exactly, cos pi = -1)
     return n, et, ep
 
 
