@@ -42,6 +42,14 @@ GRID_PHI = 64
 TEXELS = 16
 
 
+def spherical_frame(theta: np.ndarray, phi: np.ndarray):
+    """(n, e_theta, e_phi), each (..., 3) float64: the unit normal at polar angle theta from
+    +z and azimuth phi from +x, and its spherical frame (right-handed: e_theta x e_phi = n)."""
+    st, ct, sp, cp = np.sin(theta), np.cos(theta), np.sin(phi), np.cos(phi)
+    return (np.stack([st * cp, st * sp, ct], -1), np.stack([ct * cp, ct * sp, -st], -1),
+            np.stack([-sp, cp, np.zeros_like(sp)], -1))
+
+
 def grid_normals(ntheta: int = GRID_THETA, nphi: int = GRID_PHI):
     """(normals, e_theta, e_phi), each (ntheta * nphi, 3) float64, node (i, j) at row
     ``i * nphi + j``: theta = pi i / (ntheta - 1) from +z, phi = 2 pi j / nphi from +x.
@@ -49,11 +57,7 @@ def grid_normals(ntheta: int = GRID_THETA, nphi: int = GRID_PHI):
     th = np.pi * np.arange(ntheta) / (ntheta - 1)
     ph = 2.0 * np.pi * np.arange(nphi) / nphi
     t, p = np.meshgrid(th, ph, indexing="ij")
-    st, ct, sp, cp = np.sin(t), np.cos(t), np.sin(p), np.cos(p)
-    n = np.stack([st * cp, st * sp, ct], -1).reshape(-1, 3)
-    et = np.stack([ct * cp, ct * sp, -st], -1).reshape(-1, 3)
-    ep = np.stack([-sp, cp, np.zeros_like(sp)], -1).reshape(-1, 3)
-    return n, et, ep
+    return tuple(x.reshape(-1, 3) for x in spherical_frame(t, p))
 
 
 def vertex_taps(normals: np.ndarray, ntheta: int = GRID_THETA, nphi: int = GRID_PHI):
@@ -74,9 +78,7 @@ def vertex_taps(normals: np.ndarray, ntheta: int = GRID_THETA, nphi: int = GRID_
     j1 = np.mod(j0 + 1, nphi)
     nodes = np.stack([i0 * nphi + j0, i0 * nphi + j1, (i0 + 1) * nphi + j0, (i0 + 1) * nphi + j1], 1)
     weights = np.stack([(1 - a) * (1 - b), (1 - a) * b, a * (1 - b), a * b], 1)
-    st, ct, sp, cp = np.sin(theta), np.cos(theta), np.sin(phi), np.cos(phi)
-    et = np.stack([ct * cp, ct * sp, -st], -1)
-    ep = np.stack([-sp, cp, np.zeros_like(sp)], -1)
+    _, et, ep = spherical_frame(theta, phi)
     t, _ = tangent_frames(n)
     rot = np.stack([np.sum(t * et, 1), np.sum(t * ep, 1)], 1)
     rot /= np.maximum(np.linalg.norm(rot, axis=1, keepdims=True), 1e-300)
@@ -263,9 +265,12 @@ class OpenSky:
         self._taps = None
 
     def subset(self, rows: np.ndarray) -> "OpenSky":
-        """The same split for the vertices ``rows`` only."""
-        return OpenSky(self.flags[np.asarray(rows, np.int64)], self.light.T, self.modes, self.rho_max, self.eta,
-                       self.albedo, self.ntheta, self.nphi)
+        """The same split for the vertices ``rows`` only (the grid's kernel, which depends on
+        the material alone, shared)."""
+        sub = OpenSky(self.flags[np.asarray(rows, np.int64)], self.light.T, self.modes, self.rho_max, self.eta,
+                      self.albedo, self.ntheta, self.nphi)
+        sub._kernel = self.kernel()
+        return sub
 
     def active(self, group: str) -> bool:
         return len(self.rows.get(group, ())) > 0
