@@ -141,7 +141,10 @@ def build_transport(mesh, material, params, irr, clock, store, key: str, runner,
 
 
 def build_vertex_visibility(mesh, params, clock, store, key: str, runner, plan):
-    """``vis16`` (V, 192) uint8 packed 6x16x16 visibility and ``thickness`` (V,) float32 mm."""
+    """``vis16`` (V, 192) uint8 packed 6x16x16 visibility, its edge refinement ``sub_offsets``
+    (V + 1) int64, ``sub_texel`` (nnz) uint16, ``sub_bits`` (nnz) uint8 (the 2 x 2 sub-rays of
+    the texels at the visibility's edges, ``bake.vis_embree.EmbreeScene.refine_edges``; bake
+    version 17) and ``thickness`` (V,) float32 mm."""
     from .pipeline import describe
     from .visibility import choose_backend
 
@@ -159,12 +162,21 @@ def build_vertex_visibility(mesh, params, clock, store, key: str, runner, plan):
     try:
         w.declare("vis16", np.uint8, (192,))
         w.declare("thickness", np.float32)
+        w.declare("sub_offsets", np.int64)
+        w.declare("sub_texel", np.uint16)
+        w.declare("sub_bits", np.uint8)
+        w.append("sub_offsets", np.zeros(1, np.int64))
+        base = 0
         shared = runner.share(job)  # waits for a cluster still starting: not the stage's time
         clock.progress.start("vertex-visibility", nv)
         t_wall = time.perf_counter()
-        for (lo, hi), (tt, tv, thick, vis16, nr) in zip(parts, runner.each(ck.vertex_chunk, shared, parts)):
+        for (lo, hi), (tt, tv, thick, vis16, sub, nr) in zip(parts, runner.each(ck.vertex_chunk, shared, parts)):
             w.append("vis16", vis16)
             w.append("thickness", thick)
+            w.append("sub_offsets", sub[0][1:] + base)
+            w.append("sub_texel", sub[1])
+            w.append("sub_bits", sub[2])
+            base += int(sub[0][-1])
             t_th += tt
             t_vis += tv
             rays += nr
@@ -200,7 +212,7 @@ def build_single(mesh, material, params, vis, clock, store, key: str, runner, pl
     bl_terms = min(params.terms, 6 * SINGLE_RESOLUTION ** 2)
     job = ck.SingleJob(np.ascontiguousarray(mesh.vertex_normals, np.float64), material, factors,
                        params.single_samples, params.single_terms, bl_terms, params.bits,
-                       _offset_seed(params, 2), params.resolution)
+                       _offset_seed(params, 2), params.resolution, params.allocation)
     parts = ck.spans(nv, plan.single_chunk)
     w = _writer(store, "single", key, {"ss_index", "bl_index"})
 
@@ -212,10 +224,14 @@ def build_single(mesh, material, params, vis, clock, store, key: str, runner, pl
         thick = np.ascontiguousarray(a["thickness"], np.float32)
         w.put("vis16", vis16)
         w.put("thickness", thick)
+        from .single import refinement_rows
+
+        sub_off, sub_tex, sub_bits = a["sub_offsets"], a["sub_texel"], a["sub_bits"]
         clock.progress.start("single", nv)
         t0 = time.perf_counter()
         shared = runner.share(job)
-        items = [(vis16[lo:hi], thick[lo:hi], (lo, hi)) for lo, hi in parts]
+        items = [((vis16[lo:hi], *refinement_rows(sub_off, sub_tex, sub_bits, lo, hi)), thick[lo:hi], (lo, hi))
+                 for lo, hi in parts]
         kept = runner.keep(_single_task, shared, items)
         fits, sky = [], []
         for (lo, hi), (_, f, o) in zip(parts, runner.each(_single_fits, shared, kept)):
@@ -241,6 +257,8 @@ def build_single(mesh, material, params, vis, clock, store, key: str, runner, pl
         raise
     colour = {"colour_fit_error": [round(float(e), 6) for e in err], "colour_factored": factored}
     clock.stages["single"] = {"seconds": round(t, 4), "reused": False, "terms": params.single_terms,
+                              "allocation": params.allocation,
+                              "terms_mean": round(ss_sink.nnz / nv, 3) if nv else 0.0,
                               "samples": params.single_samples, "nnz": int(ss_sink.nnz), **colour,
                               "open_sky": round(float(open_sky[:, 0].mean()), 4) if nv else 0.0}
     clock.progress.finish("single", t, False)
@@ -252,7 +270,8 @@ def build_single(mesh, material, params, vis, clock, store, key: str, runner, pl
             "phase_singular_values": [float(x) for x in factors.singular_values],
             "phase_rho_max": float(factors.rho_max),
             "g": material.g, "eta": material.eta, "single_samples": params.single_samples,
-            "single_terms": params.single_terms, "baseline_terms": bl_terms, "bits": params.bits,
+            "single_terms": params.single_terms, "single_allocation": params.allocation,
+            "baseline_terms": bl_terms, "bits": params.bits,
             "size": 6 * params.resolution ** 2, "albedo": albedo,
             "sigma_s": [float(x) for x in material.sigma_s], "sigma_t": [float(x) for x in material.sigma_t],
             "vertices": int(nv), "vertex_visibility_key": vis.key,
@@ -263,8 +282,8 @@ def build_single(mesh, material, params, vis, clock, store, key: str, runner, pl
 
 
 def _single_task(job, item):
-    vis16, thick, span = item
-    return ck.single_chunk(job, vis16, thick, span)
+    vis, thick, span = item
+    return ck.single_chunk(job, vis, thick, span)
 
 
 def _single_fits(job, res):
@@ -280,5 +299,5 @@ def _single_bl(job, res):
 
 
 def _single_rgb(job, item):
-    vis16, thick, span = item
-    return ck.single_rgb_chunk(job, vis16, thick, span)
+    vis, thick, span = item
+    return ck.single_rgb_chunk(job, vis, thick, span)

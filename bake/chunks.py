@@ -340,19 +340,19 @@ class VertexJob:
 
 
 def vertex_chunk(job: VertexJob, span: tuple[int, int]):
-    """(thickness seconds, visibility seconds, thickness (n,) float32, vis16 (n, 192), rays)."""
+    """(thickness seconds, visibility seconds, thickness (n,) float32, vis16 (n, 192), the edge
+    refinement (offsets (n + 1,) int64 from 0, texels uint16, bits uint8:
+    ``bake.vis_embree.EmbreeScene.refine_edges``), rays)."""
     import time
 
-    from .single import vertex_thickness, vertex_visibility
-
-    from .single import SINGLE_RESOLUTION
+    from .single import SINGLE_RESOLUTION, empty_refinement, vertex_thickness, vertex_visibility
 
     lo, hi = span
     p = np.asarray(job.vertices_mm[lo:hi], dtype=np.float64)
     n = np.asarray(job.normals[lo:hi], dtype=np.float64)
     t0 = time.perf_counter()
     if len(p) == 0:
-        return 0.0, 0.0, np.zeros(0, np.float32), np.zeros((0, 192), np.uint8), 0
+        return 0.0, 0.0, np.zeros(0, np.float32), np.zeros((0, 192), np.uint8), empty_refinement(0), 0
     # vertex_thickness and vertex_visibility's Embree path, on this process's one scene
     scene = embree_scene(job.vertices_mm, job.triangles)
     thick = vertex_thickness(job.vertices_mm, job.triangles, p, n, job.offset, job.cap, scene=scene)
@@ -361,7 +361,12 @@ def vertex_chunk(job: VertexJob, span: tuple[int, int]):
         vis16, nr = scene.hemisphere_visibility(p + job.offset * n, n, SINGLE_RESOLUTION, packed=True)
     else:
         vis16, nr = vertex_visibility(job.vertices_mm, job.triangles, p, n, job.offset, job.backend, job.shadows)
-    return t1 - t0, time.perf_counter() - t1, thick, vis16, int(nr)
+    if job.shadows:  # the sub-rays are Embree's whichever backend traced the centres (the scene is here)
+        *sub, nr2 = scene.refine_edges(p + job.offset * n, n, vis16, SINGLE_RESOLUTION)
+        nr += nr2
+    else:
+        sub = empty_refinement(len(p))
+    return t1 - t0, time.perf_counter() - t1, thick, vis16, tuple(sub), int(nr)
 
 
 _SCENE: list = []  # [(vertices, triangles, EmbreeScene)]: the last mesh's scene in this process
@@ -391,6 +396,7 @@ class SingleJob:
     bits: int
     seed: int | None
     basis_resolution: int
+    allocation: str = "fixed"  # of the single-scattering terms: bake.single.single_allocation
 
 
 #: The open-sky split of the bake's single scattering and baseline (bake.single_kernels.single_kernel's
@@ -399,25 +405,31 @@ class SingleJob:
 OPEN_SKY_SPLIT = 1
 
 
-def _single_parts(job: SingleJob, vis16: np.ndarray, thickness: np.ndarray, lo: int, hi: int):
-    """single_kernel over the SINGLE_PART parts of vertices lo:hi (lo a multiple of the part)."""
-    from .single import kernel_inputs
+def _single_parts(job: SingleJob, vis, thickness: np.ndarray, lo: int, hi: int):
+    """single_kernel over the SINGLE_PART parts of vertices lo:hi (lo a multiple of the part);
+    ``vis``: (vis16 (n, 192), refinement offsets (n + 1,), texels, bits) of those vertices."""
+    from .single import kernel_inputs, refinement_rows, single_allocation
     from .single_kernels import DEPTH_TABLE_NODES, single_kernel
 
+    vis16, sub_off, sub_tex, sub_bits = vis
     nrm, args = kernel_inputs(job.material, job.factors, job.samples, job.normals[lo:hi])
     dmm = np.ascontiguousarray(thickness, dtype=np.float64)
+    most, fewest, tol = single_allocation(job.terms, job.allocation)
     for a in range(0, hi - lo, SINGLE_PART):
         b = min(hi - lo, a + SINGLE_PART)
         part = (lo + a) // SINGLE_PART
-        out = single_kernel(np.ascontiguousarray(vis16[a:b]), nrm[a:b], dmm[a:b], *args, int(job.terms),
-                            int(job.bl_terms), int(job.basis_resolution), DEPTH_TABLE_NODES, OPEN_SKY_SPLIT)
+        so, st, sb = refinement_rows(sub_off, sub_tex, sub_bits, a, b)
+        out = single_kernel(np.ascontiguousarray(vis16[a:b]), so, st, sb, nrm[a:b], dmm[a:b], *args,
+                            most, int(job.bl_terms), int(job.basis_resolution), DEPTH_TABLE_NODES,
+                            OPEN_SKY_SPLIT, fewest, tol)
         yield (None if job.seed is None else int(job.seed) * 7919 + 2 * part), out
 
 
-def single_chunk(job: SingleJob, vis16: np.ndarray, thickness: np.ndarray, span: tuple[int, int]):
+def single_chunk(job: SingleJob, vis, thickness: np.ndarray, span: tuple[int, int]):
     """The colour-factored single vectors, the baseline and the per-part fit residuals of
-    vertices lo:hi: (seconds, [(res, tot) per part], ss, bl, open_sky (hi - lo, 2) uint8:
-    the open-sky split's flags of single scattering and the baseline)."""
+    vertices lo:hi (``vis`` as for :func:`_single_parts`): (seconds, [(res, tot) per part], ss,
+    bl, open_sky (hi - lo, 2) uint8: the open-sky split's flags of single scattering and the
+    baseline)."""
     import time
 
     from .transport import concat_sparse
@@ -428,7 +440,7 @@ def single_chunk(job: SingleJob, vis16: np.ndarray, thickness: np.ndarray, span:
     size = 6 * job.basis_resolution ** 2
     t0 = time.perf_counter()
     fits, ss, bl, sky = [], [], [], []
-    for sd, (_, idx, val, _, bidx, bval, so, bo, tk) in _single_parts(job, vis16, thickness, lo, hi):
+    for sd, (_, idx, val, _, bidx, bval, so, bo, tk) in _single_parts(job, vis, thickness, lo, hi):
         a, colour, r2, _ = factor_colour(val, val.shape[2] // 3, with_error=True)
         fits.append((r2, tk.sum(axis=0)))  # the fit's error against the transport T's energy
         ss.append(pack_factored(idx, a, colour, job.bits, size, sd))
@@ -437,7 +449,7 @@ def single_chunk(job: SingleJob, vis16: np.ndarray, thickness: np.ndarray, span:
     return time.perf_counter() - t0, fits, concat_sparse(ss), concat_sparse(bl), np.concatenate(sky)
 
 
-def single_rgb_chunk(job: SingleJob, vis16: np.ndarray, thickness: np.ndarray, span: tuple[int, int]):
+def single_rgb_chunk(job: SingleJob, vis, thickness: np.ndarray, span: tuple[int, int]):
     """The second pass of a chromatic medium: RGB codes of vertices lo:hi."""
     from .transport import concat_sparse
     from .transport_kernels import pack_sparse_parallel
@@ -445,7 +457,7 @@ def single_rgb_chunk(job: SingleJob, vis16: np.ndarray, thickness: np.ndarray, s
     lo, hi = span
     size = 6 * job.basis_resolution ** 2
     return concat_sparse([pack_sparse_parallel(idx, val, job.bits, size, sd)
-                          for sd, (_, idx, val, *_) in _single_parts(job, vis16, thickness, lo, hi)])
+                          for sd, (_, idx, val, *_) in _single_parts(job, vis, thickness, lo, hi)])
 
 
 def colour_decision(fits: list[tuple[np.ndarray, np.ndarray]]):

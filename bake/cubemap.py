@@ -29,6 +29,7 @@ from .spherical import FACE_TABLE, directions_face_uv, directions_index, directi
 FACE_NAMES: tuple[str, ...] = ("+X", "-X", "+Y", "-Y", "+Z", "-Z")
 __all__ = ["FACE_NAMES", "FACE_TABLE", "bilinear_taps", "box_downsample", "direction_to_face_uv", "direction_to_index",
            "direction_to_texel", "face_basis", "hemisphere_mask", "subtexel_directions", "texel_directions",
+           "texel_neighbours",
            "texel_solid_angles", "uv_to_direction"]
 
 
@@ -73,6 +74,30 @@ def subtexel_directions(resolution: int) -> np.ndarray:
     ``(6 R^2, 4, 3)`` float64, rows in the flat texel order ``f R^2 + row R + col``."""
     r = int(resolution)
     return texel_directions(2 * r).reshape(6, r, 2, r, 2, 3).transpose(0, 1, 3, 2, 4, 5).reshape(-1, 4, 3)
+
+
+@lru_cache(maxsize=8)
+def _texel_neighbours(resolution: int) -> np.ndarray:
+    r = int(resolution)
+    c = (np.arange(r) + 0.5) / r * 2.0 - 1.0
+    v, u = np.meshgrid(c, c, indexing="ij")
+    steps = [(dv, du) for dv in (-1, 0, 1) for du in (-1, 0, 1) if dv or du]
+    out = np.empty((6, r, r, 8), np.int32)
+    for f in range(6):
+        for m, (dv, du) in enumerate(steps):
+            # a step off the face lands on the face plane's extension, whose direction lies in the
+            # neighbouring face: its texel is the neighbour across the edge
+            out[f, :, :, m] = direction_to_index(uv_to_direction(f, u + du * 2.0 / r, v + dv * 2.0 / r), r)
+    out = out.reshape(6 * r * r, 8)
+    out.setflags(write=False)
+    return out
+
+
+def texel_neighbours(resolution: int) -> np.ndarray:
+    """The eight neighbours of every texel, across face edges too: ``(6 R^2, 8)`` int32 flat
+    indices (read-only).  A step of one texel off a face is taken on the face plane's
+    extension; at a cube corner two of the eight can be the same texel."""
+    return _texel_neighbours(int(resolution))
 
 
 def _corner_integral(x: np.ndarray, y: np.ndarray) -> np.ndarray:

@@ -37,12 +37,16 @@ class BakeParams:
     single_samples: N, the paper's deterministic depth samples per vertex; 0 (default):
                  the depth integral in closed form (exact for the model's straight path)
     single_terms: Haar coefficients kept per vertex for single scattering (the
-                 baseline keeps ``terms``, at most 1536 = 6x16x16)
-    allocation : per-vertex T_d truncation: "fixed" keeps the ``terms`` largest
+                 baseline keeps ``terms``, at most 1536 = 6x16x16); with the adaptive
+                 allocation the scale of the count (bake.single.single_allocation)
+    allocation : per-vertex truncation: "fixed" keeps the ``terms`` largest
                  coefficients of every vertex (the paper); "adaptive" (default) keeps
                  ``terms`` per vertex on average, the largest over the whole mesh, at
                  least ``terms // 4`` and at most ``2 * terms`` per vertex (same cache
-                 size and relight cost, lower error; see bake.transport.allocate_terms)
+                 size and relight cost, lower error; see bake.transport.allocate_terms);
+                 for single scattering (bake version 17) the fewest within
+                 bake.single.SINGLE_TERM_TOLERANCE of each vertex's energy, between
+                 ``single_terms // 4`` and ``4 * single_terms``
     """
 
     resolution: int = 32
@@ -123,7 +127,8 @@ class BakeParams:
         return {"bits": self.bits, "seed": self.dither_seed, "shadows": self.shadows, "terms": self.terms,
                 "resolution": self.resolution,
                 "profile": self.profile, "phase_terms": self.phase_terms,
-                "single_samples": self.single_samples, "single_terms": self.single_terms}
+                "single_samples": self.single_samples, "single_terms": self.single_terms,
+                "allocation": self.allocation}
 
 
 @dataclass

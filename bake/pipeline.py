@@ -16,7 +16,8 @@ of its key:
   with a finer spacing was also accepted, which made the content depend on the cache's
   history; it no longer is.)
 * ``transport``: the per-vertex multiple-scattering vectors for one material.
-* ``vertex-visibility``: per-vertex 6x16x16 visibility (``vis16``, packed bits) and
+* ``vertex-visibility``: per-vertex 6x16x16 visibility (``vis16``, packed bits), the 2 x 2
+  sub-rays of the texels at its edges (``sub_offsets``, ``sub_texel``, ``sub_bits``) and
   thickness along -n (``thickness``, mm); geometry only (mesh, unit, shadows), so
   material changes reuse it.
 * ``single``: single-scattering vectors (K phase terms x RGB, one index set per
@@ -62,7 +63,10 @@ from .params import BakeParams, BakeResult
 #: 16: the open-sky split of single scattering and the baseline: a vertex stores T - A (A
 #: the open-sky transport of its normal, added exactly at run time, app.opensky) where
 #: that loses less in the top-k cut than T (bake.single_kernels.single_kernel).
-BAKE_VERSION = 16
+#: 17: the vertex visibility refines the texels at its edges with 2 x 2 sub-rays, and single
+#: scattering and the baseline weigh a refined texel by its open fraction
+#: (bake.vis_embree.EmbreeScene.refine_edges; the torus's inner ring, baseline p99 17 -> 3%).
+BAKE_VERSION = 17
 GEOMETRY_STAGE = "geometry"
 IRRADIANCE_STAGE = "irradiance"
 TRANSPORT_STAGE = "transport"
@@ -395,7 +399,8 @@ def _bake_single(mesh, mesh_id: bytes, unit: float, material: Material, params: 
             for name in ("thickness", "vertex-visibility"):
                 clock.reused(name)
         if len(vis.arrays["thickness"]) != len(mesh.vertices) or \
-                vis.arrays["vis16"].shape != (len(mesh.vertices), 192):
+                vis.arrays["vis16"].shape != (len(mesh.vertices), 192) or \
+                len(vis.arrays["sub_offsets"]) != len(mesh.vertices) + 1:
             # a foreign or inconsistent entry under this key: report it and rebuild, never use it
             clock.progress.message(f"cache entry {VERTEX_VIS_STAGE}/{vkey[:16]} does not match the mesh "
                                    f"({len(vis.arrays['thickness'])} vertices, the mesh {len(mesh.vertices)}); "

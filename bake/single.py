@@ -198,6 +198,41 @@ def kernel_inputs(material: Material, factors, samples: int, normals: np.ndarray
                  float(factors.inv_step), float(material.eta), sigma_s, sigma_t, sigma_lum, xi)
 
 
+#: The adaptive allocation of single-scattering terms (bake version 17): a vertex keeps the
+#: fewest Haar coefficients whose dropped energy is within this fraction (L2, relative to its
+#: transport T's) of T ...
+SINGLE_TERM_TOLERANCE = 0.1
+#: ... at least ``terms // SINGLE_MIN_DIVISOR`` and at most ``terms * SINGLE_MAX_FACTOR``
+#: (``--single-terms``), so a convex part whose open-sky split leaves almost nothing keeps few
+#: and a part that hides some of its sky keeps more.
+SINGLE_MIN_DIVISOR = 4
+SINGLE_MAX_FACTOR = 4
+
+
+def single_allocation(terms: int, allocation: str = "adaptive") -> tuple[int, int, float]:
+    """(most, fewest, tolerance) coefficients per vertex of single scattering for
+    ``--single-terms`` and ``--allocation``: "fixed" keeps ``terms`` everywhere (the paper),
+    "adaptive" the rule of :data:`SINGLE_TERM_TOLERANCE`."""
+    size = 6 * SINGLE_RESOLUTION ** 2
+    t = int(terms)
+    if allocation == "fixed":
+        return min(t, size), min(t, size), 0.0
+    return min(t * SINGLE_MAX_FACTOR, size), max(1, t // SINGLE_MIN_DIVISOR), SINGLE_TERM_TOLERANCE
+
+
+def empty_refinement(n: int):
+    """No refined texel for n vertices: (offsets (n + 1,) zeros, texels, bits) of
+    :meth:`bake.vis_embree.EmbreeScene.refine_edges`' form."""
+    return np.zeros(n + 1, np.int64), np.zeros(0, np.uint16), np.zeros(0, np.uint8)
+
+
+def refinement_rows(offsets, texels, bits, lo: int, hi: int):
+    """Rows lo:hi of an edge refinement (offsets (V + 1,), texels, bits), offsets from 0."""
+    off = np.asarray(offsets[lo:hi + 1], np.int64)
+    a, b = int(off[0]), int(off[-1])
+    return off - a, np.ascontiguousarray(texels[a:b], np.uint16), np.ascontiguousarray(bits[a:b], np.uint8)
+
+
 #: Largest per-channel error of the rank-1 colour fit (its L2 residual relative to the
 #: energy of the transport T, whether a vertex stores T or the open-sky split's T - A)
 #: at which the bake stores colour-factored codes.
@@ -208,10 +243,14 @@ def single_transport(vis16: np.ndarray, normals: np.ndarray, thickness: np.ndarr
                      factors, samples: int, terms: int, bl_terms: int, bits: int,
                      seed: int | None = 0, chunk: int = 8192,
                      table_nodes: int | None = None, basis_resolution: int = 32, advance=None,
-                     report: dict | None = None, split: bool = True):
+                     report: dict | None = None, split: bool = True, refinement=None,
+                     allocation: str = "fixed"):
     """Compressed single-scattering and baseline transport of every vertex.
 
-    vis16 : (V, 192) packed visibility; normals : (V, 3) unit; thickness : (V,) mm;
+    vis16 : (V, 192) packed visibility; refinement : its edge refinement (offsets (V + 1,),
+    texels, bits: :meth:`bake.vis_embree.EmbreeScene.refine_edges`, the ``sub_*`` arrays of the
+    vertex-visibility entry), None for the centre bits alone; allocation : of the ``terms``
+    (:func:`single_allocation`; "fixed" here, the bake's default is "adaptive"); normals : (V, 3) unit; thickness : (V,) mm;
     factors : bake.phase.PhaseFactors of the material's g and eta (K = factors.terms).
     Returns (ss, bl, open_sky): SparseVectors in the ``basis_resolution`` Haar basis (default 32 x 32,
     size 6144; any power of two >= 16); ``ss`` has
@@ -246,13 +285,17 @@ def single_transport(vis16: np.ndarray, normals: np.ndarray, thickness: np.ndarr
     nrm, args = kernel_inputs(material, factors, samples, normals)
     dmm = np.ascontiguousarray(thickness, dtype=np.float64)
     n = len(nrm)
+    sub = empty_refinement(n) if refinement is None else refinement
+    most, fewest, tol = single_allocation(terms, allocation)
 
     def chunks():
         for part, lo in enumerate(range(0, max(n, 1), chunk)):
             hi = min(n, lo + chunk)
-            out = single_kernel(np.ascontiguousarray(vis16[lo:hi]), nrm[lo:hi], dmm[lo:hi], *args, int(terms),
-                                int(bl_terms), fine, DEPTH_TABLE_NODES if table_nodes is None else int(table_nodes),
-                                int(bool(split)))
+            so, st, sb = refinement_rows(*sub, lo, hi)
+            out = single_kernel(np.ascontiguousarray(vis16[lo:hi]), so, st, sb, nrm[lo:hi], dmm[lo:hi], *args,
+                                most, int(bl_terms), fine,
+                                DEPTH_TABLE_NODES if table_nodes is None else int(table_nodes),
+                                int(bool(split)), fewest, tol)
             yield hi - lo, (None if seed is None else int(seed) * 7919 + 2 * part), out
 
     ss_parts, bl_parts, sky = [], [], []

@@ -64,6 +64,96 @@ def scatter_occlusions(mask, offsets, occluded, packed):
                 m += 1
 
 
+@nb.njit(parallel=True, cache=True)
+def edge_texels(packed, mask, nbr, offsets):
+    """The texels whose 2 x 2 sub-rays refine the centre visibility ``packed`` (n, ceil(T/8)):
+    a traced texel (``mask`` (n, T)) with a traced neighbour (``nbr`` (T, 8)) of the other value.
+    With ``offsets`` (n + 1,) zeros: fills ``offsets[1:]`` with the per-row counts and returns
+    an empty array; with the prefix sums: returns the texels (offsets[n],) int32, row by row
+    in ascending order."""
+    n, t = mask.shape
+    count_only = offsets[n] == 0
+    out = np.empty(0 if count_only else offsets[n], dtype=np.int32)
+    for i in nb.prange(n):
+        m = offsets[i]
+        c = 0
+        for j in range(t):
+            if not mask[i, j]:
+                continue
+            a = (packed[i, j >> 3] >> (7 - (j & 7))) & 1
+            edge = False
+            for q in range(8):
+                u = nbr[j, q]
+                if mask[i, u] and ((packed[i, u >> 3] >> (7 - (u & 7))) & 1) != a:
+                    edge = True
+                    break
+            if edge:
+                if count_only:
+                    c += 1
+                else:
+                    out[m] = j
+                    m += 1
+        if count_only:
+            offsets[i + 1] = c
+    return out
+
+
+@nb.njit(parallel=True, cache=True)
+def build_subtexel_rays(starts, normals, sub, texels, offsets, traced):
+    """Rays (origin, direction) as (M, 6) float32 for the sub-texel directions ``sub`` (T, 4, 3)
+    of ``texels`` (offsets[n],) above each point's horizon; ``traced`` (offsets[n], 4) bool is
+    set to which were (the rest are open by definition: the horizon is the kernels' cos_i).
+    Rays are in row-major order of ``traced``'s True entries (prefix sums computed here)."""
+    n = starts.shape[0]
+    cnt = np.zeros(n + 1, dtype=np.int64)
+    for i in nb.prange(n):
+        c = 0
+        for e in range(offsets[i], offsets[i + 1]):
+            j = texels[e]
+            for q in range(4):
+                up = normals[i, 0] * sub[j, q, 0] + normals[i, 1] * sub[j, q, 1] + normals[i, 2] * sub[j, q, 2] > 0.0
+                traced[e, q] = up
+                c += up
+        cnt[i + 1] = c
+    for i in range(n):
+        cnt[i + 1] += cnt[i]
+    out = np.empty((cnt[n], 6), dtype=np.float32)
+    for i in nb.prange(n):
+        m = cnt[i]
+        for e in range(offsets[i], offsets[i + 1]):
+            j = texels[e]
+            for q in range(4):
+                if traced[e, q]:
+                    out[m, 0] = starts[i, 0]
+                    out[m, 1] = starts[i, 1]
+                    out[m, 2] = starts[i, 2]
+                    out[m, 3] = sub[j, q, 0]
+                    out[m, 4] = sub[j, q, 1]
+                    out[m, 5] = sub[j, q, 2]
+                    m += 1
+    return out
+
+
+@nb.njit(cache=True)
+def subtexel_bits(traced, occluded):
+    """(nnz,) uint8 of the 2 x 2 sub-rays' visibility, bit q for sub-direction q
+    (:func:`bake.cubemap.subtexel_directions`' order), 1 = open; untraced ones are open."""
+    nnz = traced.shape[0]
+    out = np.empty(nnz, dtype=np.uint8)
+    m = 0
+    for e in range(nnz):
+        b = 0
+        for q in range(4):
+            if traced[e, q]:
+                if not occluded[m]:
+                    b |= 1 << q
+                m += 1
+            else:
+                b |= 1 << q
+        out[e] = b
+    return out
+
+
 #: The open-sky split stores T - A at a vertex only where the rank-1 colour fit of what it
 #: keeps is within this (relative L2 to T's energy): bake.single.COLOUR_FIT_TOLERANCE.
 SPLIT_COLOUR_TOLERANCE = 0.01
@@ -85,11 +175,15 @@ def _slab_depth(a, d):
 
 
 @nb.njit(parallel=True, cache=True, error_model="numpy")
-def single_kernel(vis_bits, normals, thickness, dirs, dw, light, tidx, mmax, inv_step, eta, sigma_s, sigma_t,
-                  sigma_lum, xi, terms, bl_terms, fine_res, table_nodes, split=1):
+def single_kernel(vis_bits, sub_off, sub_tex, sub_bits, normals, thickness, dirs, dw, light, tidx, mmax, inv_step, eta, sigma_s, sigma_t,
+                  sigma_lum, xi, terms, bl_terms, fine_res, table_nodes, split=1, min_terms=0, tol=0.0):
     """Single-scattering transport and baseline vectors of n vertices.
 
-    vis_bits : (n, 6 R^2 / 8) uint8 packed visibility; normals : (n, 3) unit;
+    vis_bits : (n, 6 R^2 / 8) uint8 packed visibility of the texel centres; sub_off (n + 1,),
+    sub_tex, sub_bits : its edge refinement (:meth:`bake.vis_embree.EmbreeScene.refine_edges`):
+    a refined texel counts by the fraction of its four sub-rays that are open (bake version
+    17; the rest by the centre ray), so an occluder's edge covers a texel in quarters, not
+    all or nothing; normals : (n, 3) unit;
     thickness : (n,) d_m in mm; dirs : (6, R, R, 3) texel centres; dw : (6, R, R) sr;
     light : (M, K) radial tables of the phase light factors g_k (K axis last), tidx (K,) and
     mmax their azimuthal factors (``PhaseFactors.trig_index``, ``max_mode``) and inv_step the
@@ -99,7 +193,9 @@ def single_kernel(vis_bits, normals, thickness, dirs, dw, light, tidx, mmax, inv
     sigma_s, sigma_t : (3,) mm^-1; sigma_lum : |sigma_t| (luminance, mm^-1);
     xi : (N,) deterministic sample positions in (0, 1) of the paper's depth estimate, or
     (0,): the depth integral in closed form (the default since bake version 12);
-    terms / bl_terms : coefficients kept per vertex; fine_res : face size of the basis
+    terms / bl_terms : coefficients kept per vertex (single scattering: at most ``terms``; with
+    ``tol`` > 0 the fewest, at least ``min_terms``, whose dropped energy is within ``tol``^2 of
+    the transport T's energy: :func:`adaptive_count`, bake version 17); fine_res : face size of the basis
     the indices refer to (32); table_nodes : M >= 2 nodes of the depth-integral table
     (0 = evaluate the N-sample sum exactly at every texel).
 
@@ -174,6 +270,12 @@ def single_kernel(vis_bits, normals, thickness, dirs, dw, light, tidx, mmax, inv
         dep = np.empty(3)
         table = np.zeros((nt, 3))
         trig = np.empty(2 * mmax + 1)
+        cover = np.empty(size)
+        for j in range(size):
+            cover[j] = float((vis_bits[v, j >> 3] >> (7 - (j & 7))) & 1)
+        for e in range(sub_off[v], sub_off[v + 1]):
+            b = sub_bits[e]
+            cover[sub_tex[e]] = 0.25 * ((b & 1) + ((b >> 1) & 1) + ((b >> 2) & 1) + ((b >> 3) & 1))
         nx, ny, nz = normals[v, 0], normals[v, 1], normals[v, 2]
         tx, ty, tz, ux, uy, uz = tangent_frame(nx, ny, nz, 1.0)
         lam = -math.expm1(-sigma_lum * thickness[v])
@@ -204,8 +306,8 @@ def single_kernel(vis_bits, normals, thickness, dirs, dw, light, tidx, mmax, inv
             for row in range(r):
                 for col in range(r):
                     j = (f * r + row) * r + col
-                    seen = (vis_bits[v, j >> 3] >> (7 - (j & 7))) & 1
-                    if not seen and not split:
+                    seen = cover[j]
+                    if seen == 0.0 and not split:
                         continue
                     dx, dy, dz = dirs[f, row, col, 0], dirs[f, row, col, 1], dirs[f, row, col, 2]
                     cos_i = nx * dx + ny * dy + nz * dz
@@ -213,8 +315,8 @@ def single_kernel(vis_bits, normals, thickness, dirs, dw, light, tidx, mmax, inv
                         continue
                     if split:
                         oblc[f, row, col, 0] = cos_i * dw[f, row, col]
-                    if seen:
-                        blc[f, row, col, 0] = cos_i * dw[f, row, col]
+                    if seen > 0.0:
+                        blc[f, row, col, 0] = seen * cos_i * dw[f, row, col]
                     cos_t = refracted_cos(cos_i, inv_eta, 1.0)
                     if cos_t <= 0.0:
                         continue
@@ -227,8 +329,9 @@ def single_kernel(vis_bits, normals, thickness, dirs, dw, light, tidx, mmax, inv
                             gk = cone_radial(light, k, j0, fr0) * trig[tidx[k]] * w0
                             for c in range(3):
                                 ocoef[f, row, col, k * 3 + c] = gk * albedo[c]
-                    if not seen:
+                    if seen == 0.0:
                         continue
+                    w0 *= seen  # the open fraction of the texel (1 but at refined edges)
                     if table_nodes > 0:
                         x = (cos_t - c_min) / step
                         m0 = min(max(int(x), 0), nt - 2)
@@ -290,6 +393,8 @@ def single_kernel(vis_bits, normals, thickness, dirs, dw, light, tidx, mmax, inv
                     e += flat[jj, c] * flat[jj, c]
                 mag[jj] = e
             m = top_k_select(mag, kk, sel)
+            if tol > 0.0:
+                m = adaptive_count(mag, sel, m, min_terms, tol * tol * (e_t[0] + e_t[1] + e_t[2]))
             if not pick or split == 2:
                 break
             if _colour_residual(flat, sel, m, nk) <= SPLIT_COLOUR_TOLERANCE ** 2 * (e_t[0] + e_t[1] + e_t[2]):
@@ -317,6 +422,40 @@ def single_kernel(vis_bits, normals, thickness, dirs, dw, light, tidx, mmax, inv
             bl_val[v, e] = blf[jj] * to_fine
         bl_n[v] = m
     return out_n, out_idx, out_val, bl_n, bl_idx, bl_val, ss_open, bl_open, t_energy
+
+
+@nb.njit(cache=True)
+def adaptive_count(mag, sel, m, min_terms, budget):
+    """Trim the top-k selection ``sel[:m]`` (ascending positions of ``mag``, the per-coefficient
+    energies of the stored vector; the Haar transform is orthonormal, so they sum to its texel
+    energy) to the fewest largest entries, at least ``min_terms``, whose dropped energy (every
+    coefficient not kept) is at most ``budget``; leaves
+    ``sel[:m']`` ascending and returns m'.  Ties in ``mag`` keep the lower position first."""
+    total = 0.0
+    for j in range(mag.shape[0]):
+        total += mag[j]
+    if m == 0:
+        return 0
+    vals = np.empty(m)
+    for e in range(m):
+        vals[e] = -mag[sel[e]]
+    order = np.argsort(vals, kind="mergesort")  # largest first; equal values in position order
+    keep = m
+    acc = 0.0
+    for e in range(m):
+        acc += mag[sel[order[e]]]
+        if e + 1 >= min_terms and total - acc <= budget:
+            keep = e + 1
+            break
+    if keep == m:
+        return m
+    chosen = np.empty(keep, dtype=np.int64)
+    for e in range(keep):
+        chosen[e] = sel[order[e]]
+    chosen.sort()
+    for e in range(keep):
+        sel[e] = chosen[e]
+    return keep
 
 
 @nb.njit(cache=True)

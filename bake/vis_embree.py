@@ -12,7 +12,7 @@ from typing import Callable
 
 import numpy as np
 
-from .cubemap import hemisphere_mask, subtexel_directions, texel_directions
+from .cubemap import hemisphere_mask, subtexel_directions, texel_directions, texel_neighbours
 from translume.errors import BackendError
 
 #: Rays per ``test_occlusions`` call; bounds the temporary (rays x 6 float32) buffer.
@@ -94,6 +94,51 @@ class EmbreeScene:
             if progress is not None:
                 progress(hi - lo)
         return out, total
+
+    def refine_edges(self, starts: np.ndarray, normals: np.ndarray, packed: np.ndarray, resolution: int):
+        """The 2 x 2 sub-rays of the texels at the edges of the centre visibility ``packed``
+        (:meth:`hemisphere_visibility`'s packed result for the same points and resolution R).
+
+        A texel is refined where it and one of its eight neighbours (across face edges too,
+        :func:`bake.cubemap.texel_neighbours`), both above the horizon, disagree; its four
+        sub-rays go to the centres of the 2R cube's texels inside it
+        (:func:`bake.cubemap.subtexel_directions`).  A sub-direction below the horizon is not
+        traced and counts as open: the coverage is of the occluders alone, the horizon
+        stays the kernels' ``cos_i`` at the texel centre.
+
+        Returns (offsets (N + 1,) int64, texels (nnz,) uint16, bits (nnz,) uint8: bit q set
+        where sub-ray q is open, rays traced).
+        """
+        from .single_kernels import build_subtexel_rays, edge_texels, subtexel_bits
+
+        starts = np.ascontiguousarray(starts, dtype=np.float64)
+        normals = np.ascontiguousarray(normals, dtype=np.float64)
+        r = int(resolution)
+        t = 6 * r * r
+        n = len(starts)
+        nbr = np.ascontiguousarray(texel_neighbours(r))
+        sub = np.ascontiguousarray(subtexel_directions(r))
+        offsets = np.zeros(n + 1, dtype=np.int64)
+        texels, bits = [], []
+        per = max(1, RAY_BATCH // (t // 2))
+        total = 0
+        for lo in range(0, n, per):
+            hi = min(n, lo + per)
+            mask = np.ascontiguousarray(hemisphere_mask(normals[lo:hi], r).reshape(hi - lo, t))
+            pk = np.ascontiguousarray(packed[lo:hi])
+            off = np.zeros(hi - lo + 1, dtype=np.int64)
+            edge_texels(pk, mask, nbr, off)
+            np.cumsum(off, out=off)
+            tex = edge_texels(pk, mask, nbr, off)
+            traced = np.zeros((len(tex), 4), dtype=np.bool_)
+            rays = build_subtexel_rays(starts[lo:hi], normals[lo:hi], sub, tex, off, traced)
+            occluded = self.occluded(rays) if len(rays) else np.zeros(0, dtype=bool)
+            bits.append(subtexel_bits(traced, occluded))
+            texels.append(tex.astype(np.uint16))
+            offsets[lo + 1:hi + 1] = off[1:] + offsets[lo]
+            total += len(rays)
+        cat = (lambda xs, dt: np.concatenate(xs) if xs else np.zeros(0, dt))
+        return offsets, cat(texels, np.uint16), cat(bits, np.uint8), total
 
 
 def embree_visibility(vertices: np.ndarray, triangles: np.ndarray, origins: np.ndarray,

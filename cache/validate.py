@@ -16,6 +16,8 @@ NaNs. This module describes, as plain data, what each stage of the bake stores
   ``bake.transport``): offsets start at 0, never decrease and end at ``len(index)``;
   ``0 <= index < size`` (meta ``size``); ``|q| <= 2^(bits-1) - 1`` (meta ``bits``);
   scales finite with ``|scale| <= MAX_SCALE``;
+* other CSR rows (``rows``: ``<p>_offsets`` over a named array, the vertex visibility's
+  edge refinement ``sub_*``): the same offset rules;
 * other arrays: floats finite and inside their range, integers inside theirs.
 
 ``check_header`` needs only the header (dtypes, shapes, meta), so it runs before any
@@ -87,7 +89,8 @@ def _sparse(prefix: str, rows: str, q_cols: tuple[Any, ...] = (), scale_cols: tu
 
 #: Per stage: ``arrays`` (name, dtype, dims) in binding order (a name ending in ``?`` is
 #: optional: checked when present); ``sparse`` the prefixes of
-#: its sparse sets; ``values`` name -> (lo, hi): floats finite with lo <= x <= hi (None:
+#: its sparse sets; ``rows`` prefix -> array: other CSR offsets ``<prefix>_offsets`` over that
+#: array; ``values`` name -> (lo, hi): floats finite with lo <= x <= hi (None:
 #: unbounded), integers lo <= x < hi (hi may name a dimension); ``meta`` key -> kind
 #: (``"kind=DIM"``: also equal to that dimension; a key ending in ``?`` is optional);
 #: ``minimum`` dimension -> smallest value.
@@ -118,8 +121,11 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "minimum": {"V": 1, "K": 1},
     },
     "vertex-visibility": {
-        "arrays": [("vis16", "|u1", ("V", 192)), ("thickness", "<f4", ("V",))],
-        "values": {"thickness": (0.0, MAX_COORD)},
+        "arrays": [("vis16", "|u1", ("V", 192)), ("thickness", "<f4", ("V",)),
+                   ("sub_offsets", "<i8", ("V+1",)), ("sub_texel", "<u2", ("nnz_sub",)),
+                   ("sub_bits", "|u1", ("nnz_sub",))],
+        "rows": {"sub": "sub_texel"},
+        "values": {"thickness": (0.0, MAX_COORD), "sub_texel": (0, 1536), "sub_bits": (0, 16)},
         "meta": {"vertices": "count=V", "resolution?": "count", "shadows?": "bool"},
     },
     "irradiance": {
@@ -288,8 +294,18 @@ def _check_range(name: str, a: np.ndarray, lo: Any, hi: Any, env: Mapping[str, i
 
 
 def _check_sparse(prefix: str, arrays: Mapping[str, np.ndarray], env: Mapping[str, int]) -> None:
-    offsets = arrays[f"{prefix}_offsets"]
     index = arrays[f"{prefix}_index"]
+    _check_offsets(prefix, arrays[f"{prefix}_offsets"], index, f"{prefix}_index")
+    if "size" in env:
+        _check_range(f"{prefix}_index", index, 0, env["size"], env)
+    if "bits" in env:
+        m = (1 << (env["bits"] - 1)) - 1
+        _check_range(f"{prefix}_q", arrays[f"{prefix}_q"], -m, m + 1, env)
+    _check_range(f"{prefix}_scale", arrays[f"{prefix}_scale"], -MAX_SCALE, MAX_SCALE, env)
+
+
+def _check_offsets(prefix: str, offsets: np.ndarray, index: np.ndarray, index_name: str) -> None:
+    """CSR row offsets: from 0, never decreasing, ending at the row data's length."""
     name = f"{prefix}_offsets"
     if offsets[0] != 0:
         raise EntryInvalid(f"{name}[0] = {offsets[0]}, expected 0")
@@ -298,13 +314,7 @@ def _check_sparse(prefix: str, arrays: Mapping[str, np.ndarray], env: Mapping[st
         i = _first(step < 0)
         raise EntryInvalid(f"{name} decreases at row {i} ({offsets[i]} then {offsets[i + 1]})")
     if offsets[-1] != len(index):
-        raise EntryInvalid(f"{name} ends at {offsets[-1]}, but {prefix}_index holds {len(index)} entries")
-    if "size" in env:
-        _check_range(f"{prefix}_index", index, 0, env["size"], env)
-    if "bits" in env:
-        m = (1 << (env["bits"] - 1)) - 1
-        _check_range(f"{prefix}_q", arrays[f"{prefix}_q"], -m, m + 1, env)
-    _check_range(f"{prefix}_scale", arrays[f"{prefix}_scale"], -MAX_SCALE, MAX_SCALE, env)
+        raise EntryInvalid(f"{name} ends at {offsets[-1]}, but {index_name} holds {len(index)} entries")
 
 
 def check_arrays(stage: str, arrays: Mapping[str, Any], meta: Mapping[str, Any], *,
@@ -319,6 +329,8 @@ def check_arrays(stage: str, arrays: Mapping[str, Any], meta: Mapping[str, Any],
         return
     for prefix in schema.get("sparse", ()):
         _check_sparse(prefix, arrs, env)
+    for prefix, rows in schema.get("rows", {}).items():
+        _check_offsets(prefix, arrs[f"{prefix}_offsets"], arrs[rows], rows)
     for name, (lo, hi) in schema.get("values", {}).items():
         if name.rstrip("?") in arrs:
             _check_range(name.rstrip("?"), arrs[name.rstrip("?")], lo, hi, env)

@@ -24,8 +24,8 @@ FINGERPRINT = Path(__file__).parent / "data" / "products-teapot-small.npz"
 # transport_key, single_key of teapot-small (unit 1 mm) at the default BakeParams but the paper's
 # dipole (the keys and products were pinned before thin-dipole became the default)
 PINNED = {
-    "marble": ("b44abb99a5cea42ff58f8e91f83da9507d6115b3", "9732c98e6e16775aae82937bce860a7ffba77fd3"),
-    "paper-teapot": ("403da2ed431f102e661fc527911c8930f96b5e99", "3f73497af47bc4f02d46aa0ea9863aa28857b031"),
+    "marble": ("a7054cf58399f610a0dfb1b473818c03adacbb5a", "65db2c6b96bf6e5e8bfb59a89a7fc7b6edbfb647"),
+    "paper-teapot": ("6d87d255ecc0db21f054b1c797e323304ebfc12c", "a6d10ec8c7af4fdf81de1876f1908fdc40636bed"),
 }
 
 

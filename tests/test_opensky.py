@@ -64,7 +64,9 @@ def test_stored_vector_plus_the_open_sky_is_the_transport(name):
 
 @pytest.fixture(scope="module")
 def sphere_bakes(tmp_path_factory):
-    """A 2,562-vertex sphere 30 mm across in skin1, baked with and without the split."""
+    """A 2,562-vertex sphere 30 mm across in skin1, baked with and without the split (32 terms
+    per vertex, the fixed allocation: the adaptive one, bake version 17, hides part of the leak
+    by spending more terms on it)."""
     from translume.assets.shapes import icosphere
     from translume.bake import chunks
     from translume.bake.pipeline import BakeParams, bake
@@ -78,7 +80,8 @@ def sphere_bakes(tmp_path_factory):
         chunks.OPEN_SKY_SPLIT = split
         try:
             store = CacheStore(tmp_path_factory.mktemp(f"cache{split}"))
-            out[split] = (bake(str(path), get_material("skin1"), BakeParams(max_samples=1500), store=store), store,
+            out[split] = (bake(str(path), get_material("skin1"), BakeParams(max_samples=1500, allocation="fixed"),
+                               store=store), store,
                           path)
         finally:
             chunks.OPEN_SKY_SPLIT = 1

@@ -22,6 +22,7 @@ from translume.bake.phase import TABLE_NODES, factor_phase, henyey_greenstein
 from translume.bake.profiles import fresnel_transmittance
 from translume.bake.single import (depth_samples, evaluate_baseline, evaluate_single, single_transport,
                                    unpack_visibility, vertex_thickness, vertex_visibility)
+from translume.bake.single import empty_refinement
 from translume.bake.single_kernels import single_kernel
 from translume.bake.spherical import refract_directions, top_k_select
 from translume.bake.transport import SparseVectors
@@ -86,14 +87,16 @@ def reference_transport(vis, n, d_m, mat, factors, N):
     return out
 
 
-def run_kernel(vis, normals, thick, mat, factors, N, terms=1536, bl_terms=1536, table_nodes=128, split=0):
+def run_kernel(vis, normals, thick, mat, factors, N, terms=1536, bl_terms=1536, table_nodes=128, split=0,
+               refinement=None):
     sig_s = mat.sigma_sp / (1 - mat.g)
     sig_t = mat.sigma_a_arr + sig_s
     xi = (np.arange(1, N + 1) - 0.5) / N if N else np.zeros(0)
     packed = np.packbits(vis.reshape(len(vis), -1), axis=1)
     light = np.ascontiguousarray(np.asarray(factors.light, float).T)
     cnt, idx, val, bcnt, bidx, bval, *_ = single_kernel(
-        packed, np.ascontiguousarray(normals, float), np.asarray(thick, float), texel_directions(R),
+        packed, *(empty_refinement(len(normals)) if refinement is None else refinement),
+        np.ascontiguousarray(normals, float), np.asarray(thick, float), texel_directions(R),
         texel_solid_angles(R), light, factors.trig_index, factors.max_mode, float(factors.inv_step), mat.eta,
         sig_s, sig_t, float(LUMINANCE @ sig_t),
         xi, terms, bl_terms, 32, table_nodes, split)
@@ -471,7 +474,9 @@ def test_pipeline_single_entry_layout(baked):
     assert int(a["ss_index"].max()) < 6144
     assert a["ss_q"].shape == (nnz, K) and a["ss_q"].dtype == np.int8
     assert a["ss_scale"].shape == (V, 3 * K) and a["ss_scale"].dtype == np.float32
-    assert np.all(np.diff(a["ss_offsets"]) <= 32)
+    counts = np.diff(a["ss_offsets"])
+    assert counts.max() <= 128 and counts.min() >= 0  # the adaptive allocation: at most 4 x 32 (bake version 17)
+    assert m["single_allocation"] == "adaptive" and len(np.unique(counts)) > 10
     assert a["bl_q"].ndim == 1 and a["bl_scale"].shape == (V,) and a["bl_offsets"].shape == (V + 1,)
     assert a["phase_light"].shape == a["phase_view"].shape == (K, TABLE_NODES)
     f = factor_phase(mat.g, K, mat.eta)
@@ -496,8 +501,14 @@ def test_pipeline_single_entry_layout(baked):
     assert vis.arrays["vis16"].shape == (V, 192) and vis.arrays["thickness"].dtype == np.float32
     ss = SparseVectors.from_arrays(a, "ss", 8, 6144)
     sel = np.arange(0, V, 50)
+    so = vis.arrays["sub_offsets"]
+    pick = np.concatenate([np.arange(so[v], so[v + 1]) for v in sel])
+    sub = (np.concatenate([[0], np.cumsum(so[sel + 1] - so[sel])]), vis.arrays["sub_texel"][pick],
+           vis.arrays["sub_bits"][pick])
+    assert len(pick) > 0
     ref, *_ = single_transport(vis.arrays["vis16"][sel], res.entry.arrays["normals"][sel].astype(float),
-                              vis.arrays["thickness"][sel], mat, f, 0, 32, 128, 8, seed=None)
+                              vis.arrays["thickness"][sel], mat, f, 0, 32, 128, 8, seed=None, refinement=sub,
+                              allocation="adaptive")
     light = WHITE + 0.3 * np.random.default_rng(0).normal(size=6144)
     got = np.stack([ss.dense(slice(v, v + 1))[0].T @ light for v in sel])
     want = ref.dense().transpose(0, 2, 1) @ light
