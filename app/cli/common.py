@@ -132,7 +132,9 @@ def bake_parent() -> argparse.ArgumentParser:
     g.add_argument("--no-shadows", action="store_true", default=not d("shadows"),
                    help="bake unshadowed transport (V = 1)")
     g.add_argument("--allocation", default=d("allocation"), choices=("adaptive", "fixed"),
-                   help="per-vertex truncation: adaptive (--terms on average) or fixed (--terms each)")
+                   help="per-vertex truncation: adaptive (multiple scattering: --terms on average; single "
+                   "scattering: the fewest within 10%% of each vertex's energy, --single-terms/4 to "
+                   "4 x --single-terms) or fixed (--terms, --single-terms each)")
     g.add_argument("--no-single", action="store_true", default=not d("single"),
                    help="skip single scattering and the no-scattering baseline")
     g.add_argument("--phase-terms", type=int, default=d("phase_terms"),
@@ -144,7 +146,8 @@ def bake_parent() -> argparse.ArgumentParser:
                    help="N, the paper's deterministic depth samples per vertex for single scattering "
                    "(0: the depth integral in closed form, exact for the model's path)")
     g.add_argument("--single-terms", type=int, default=d("single_terms"),
-                   help="Haar coefficients kept per vertex for single scattering")
+                   help="Haar coefficients kept per vertex for single scattering (with --allocation adaptive, "
+                   "the default, the scale of a count that varies per vertex)")
     g.add_argument("--dither", action="store_true", default=d("dither"),
                    help="dither the quantiser's rounding (the paper's choice; off by default, adds noise)")
     g.add_argument("--seed", type=int, default=d("seed"), help="dither seed (with --dither)")
