@@ -415,13 +415,14 @@ def _single_parts(job: SingleJob, vis, thickness: np.ndarray, lo: int, hi: int):
     nrm, args = kernel_inputs(job.material, job.factors, job.samples, job.normals[lo:hi])
     dmm = np.ascontiguousarray(thickness, dtype=np.float64)
     most, fewest, tol = single_allocation(job.terms, job.allocation)
+    bmost, bfewest, btol = single_allocation(job.bl_terms, job.allocation, baseline=True)
     for a in range(0, hi - lo, SINGLE_PART):
         b = min(hi - lo, a + SINGLE_PART)
         part = (lo + a) // SINGLE_PART
         so, st, sb = refinement_rows(sub_off, sub_tex, sub_bits, a, b)
         out = single_kernel(np.ascontiguousarray(vis16[a:b]), so, st, sb, nrm[a:b], dmm[a:b], *args,
-                            most, int(job.bl_terms), int(job.basis_resolution), DEPTH_TABLE_NODES,
-                            OPEN_SKY_SPLIT, fewest, tol)
+                            most, bmost, int(job.basis_resolution), DEPTH_TABLE_NODES,
+                            OPEN_SKY_SPLIT, fewest, tol, bfewest, btol)
         yield (None if job.seed is None else int(job.seed) * 7919 + 2 * part), out
 
 

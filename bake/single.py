@@ -209,15 +209,22 @@ SINGLE_MIN_DIVISOR = 4
 SINGLE_MAX_FACTOR = 4
 
 
-def single_allocation(terms: int, allocation: str = "adaptive") -> tuple[int, int, float]:
-    """(most, fewest, tolerance) coefficients per vertex of single scattering for
-    ``--single-terms`` and ``--allocation``: "fixed" keeps ``terms`` everywhere (the paper),
-    "adaptive" the rule of :data:`SINGLE_TERM_TOLERANCE`."""
+#: The baseline's tolerance under the same rule (of ``--terms``): its transport is smooth and
+#: its products follow the dropped energy closely, so it needs a tighter one.
+BASELINE_TERM_TOLERANCE = 0.01
+
+
+def single_allocation(terms: int, allocation: str = "adaptive", baseline: bool = False) -> tuple[int, int, float]:
+    """(most, fewest, tolerance) coefficients per vertex of single scattering (``--single-terms``)
+    or the baseline (``baseline``: ``--terms``) under ``--allocation``: "fixed" keeps ``terms``
+    everywhere (the paper), "adaptive" the rule of :data:`SINGLE_TERM_TOLERANCE` (the baseline's
+    :data:`BASELINE_TERM_TOLERANCE`)."""
     size = 6 * SINGLE_RESOLUTION ** 2
     t = int(terms)
     if allocation == "fixed":
         return min(t, size), min(t, size), 0.0
-    return min(t * SINGLE_MAX_FACTOR, size), max(1, t // SINGLE_MIN_DIVISOR), SINGLE_TERM_TOLERANCE
+    return (min(t * SINGLE_MAX_FACTOR, size), max(1, t // SINGLE_MIN_DIVISOR),
+            BASELINE_TERM_TOLERANCE if baseline else SINGLE_TERM_TOLERANCE)
 
 
 def empty_refinement(n: int):
@@ -287,15 +294,16 @@ def single_transport(vis16: np.ndarray, normals: np.ndarray, thickness: np.ndarr
     n = len(nrm)
     sub = empty_refinement(n) if refinement is None else refinement
     most, fewest, tol = single_allocation(terms, allocation)
+    bmost, bfewest, btol = single_allocation(bl_terms, allocation, baseline=True)
 
     def chunks():
         for part, lo in enumerate(range(0, max(n, 1), chunk)):
             hi = min(n, lo + chunk)
             so, st, sb = refinement_rows(*sub, lo, hi)
             out = single_kernel(np.ascontiguousarray(vis16[lo:hi]), so, st, sb, nrm[lo:hi], dmm[lo:hi], *args,
-                                most, int(bl_terms), fine,
+                                most, bmost, fine,
                                 DEPTH_TABLE_NODES if table_nodes is None else int(table_nodes),
-                                int(bool(split)), fewest, tol)
+                                int(bool(split)), fewest, tol, bfewest, btol)
             yield hi - lo, (None if seed is None else int(seed) * 7919 + 2 * part), out
 
     ss_parts, bl_parts, sky = [], [], []

@@ -176,7 +176,8 @@ def _slab_depth(a, d):
 
 @nb.njit(parallel=True, cache=True, error_model="numpy")
 def single_kernel(vis_bits, sub_off, sub_tex, sub_bits, normals, thickness, dirs, dw, light, tidx, mmax, inv_step, eta, sigma_s, sigma_t,
-                  sigma_lum, xi, terms, bl_terms, fine_res, table_nodes, split=1, min_terms=0, tol=0.0):
+                  sigma_lum, xi, terms, bl_terms, fine_res, table_nodes, split=1, min_terms=0, tol=0.0,
+                  bl_min_terms=0, bl_tol=0.0):
     """Single-scattering transport and baseline vectors of n vertices.
 
     vis_bits : (n, 6 R^2 / 8) uint8 packed visibility of the texel centres; sub_off (n + 1,),
@@ -195,7 +196,8 @@ def single_kernel(vis_bits, sub_off, sub_tex, sub_bits, normals, thickness, dirs
     (0,): the depth integral in closed form (the default since bake version 12);
     terms / bl_terms : coefficients kept per vertex (single scattering: at most ``terms``; with
     ``tol`` > 0 the fewest, at least ``min_terms``, whose dropped energy is within ``tol``^2 of
-    the transport T's energy: :func:`adaptive_count`, bake version 17); fine_res : face size of the basis
+    the transport T's energy: :func:`adaptive_count`, bake version 17; the baseline likewise
+    with ``bl_min_terms`` and ``bl_tol``); fine_res : face size of the basis
     the indices refer to (32); table_nodes : M >= 2 nodes of the depth-integral table
     (0 = evaluate the N-sample sum exactly at every texel).
 
@@ -412,9 +414,11 @@ def single_kernel(vis_bits, sub_off, sub_tex, sub_bits, normals, thickness, dirs
         for f in range(6):
             haar2d_inplace(bsrc[f], btmp)
         blf = bsrc.reshape(size)
-        bmag = np.abs(blf)
+        bmag = blf * blf
         bsel = np.empty(bk, dtype=np.int64)
         m = top_k_select(bmag, bk, bsel)
+        if bl_tol > 0.0:
+            m = adaptive_count(bmag, bsel, m, bl_min_terms, bl_tol * bl_tol * eb_t)
         bl_open[v] = 1 if bpick else 0
         for e in range(m):
             jj = bsel[e]

@@ -255,8 +255,8 @@ def test_traced_key_visibility_gives_the_sun_shadows_of_the_exact_reference(pape
 
 def test_shaded_single_scattering_is_projected_to_non_negative_keeping_its_mean(paper_bake):
     """park at 270 degrees: the remainder (the sun's halo and the sky) read through the
-    32-term cut shades some vertices' single scattering below zero (14 here; under park at 0
-    only one since the phase function is factorised on the refraction cone); the engine sets
+    cut shades some vertices' single scattering below zero (14 here at bake version 16, one
+    since version 17 keeps more terms where a vertex needs them); the engine sets
     them to zero and scales the rest by one factor per channel, so the surface integral of
     the single scattering toward the eye is unchanged."""
     from translume.app.lighting import LightingSource
@@ -276,7 +276,7 @@ def test_shaded_single_scattering_is_projected_to_non_negative_keeping_its_mean(
         got[proj] = eng.shade(eye, ("single",)).astype(np.float64)
     area = vertex_areas(data.vertices, data.triangles)
     plain, projected = got[False], got[True]
-    assert (plain < 0).any(axis=1).sum() >= 3, "no negative single scattering to project here"
+    assert (plain < 0).any(axis=1).sum() >= 1, "no negative single scattering to project here"
     assert not (projected < 0).any()
     np.testing.assert_allclose(area @ projected, area @ plain, rtol=1e-5)
     for c in range(3):  # one factor per channel, within a fraction of a percent of 1

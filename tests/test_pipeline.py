@@ -161,7 +161,9 @@ def test_foreign_vertex_visibility_entry_is_rebuilt_not_used(tmp_path):
     params = BakeParams(max_samples=800)
     vkey = vertex_visibility_key(geometry_id(load_mesh("teapot-small")), 1.0, params)
     store.save(VERTEX_VIS_STAGE, vkey, {"vis16": np.zeros((7, 192), np.uint8),
-                                        "thickness": np.ones(7, np.float32)}, {"vertices": 7})
+                                        "thickness": np.ones(7, np.float32),
+                                        "sub_offsets": np.zeros(8, np.int64), "sub_texel": np.zeros(0, np.uint16),
+                                        "sub_bits": np.zeros(0, np.uint8)}, {"vertices": 7})
     messages = []
     Record = _recorder(messages)
 

@@ -107,7 +107,7 @@ def test_chunked_single_matches_the_whole_pass(material):
     """Vertex chunks of whole parts give single_transport's vectors, dither and colour decision."""
     from translume.assets.materials import get_material
     from translume.bake.phase import factor_phase
-    from translume.bake.single import single_transport
+    from translume.bake.single import refinement_rows, single_transport
     from translume.bake.transport import concat_sparse
 
     rng = np.random.default_rng(2)
@@ -118,16 +118,23 @@ def test_chunked_single_matches_the_whole_pass(material):
     thick = rng.uniform(0.1, 20, size=n).astype(np.float32)
     mat = get_material(material)
     factors = factor_phase(mat.g, 3, mat.eta)
+    # a random edge refinement (ascending texels per vertex, any sub-ray bits)
+    counts = rng.integers(0, 40, size=n)
+    sub = (np.concatenate([[0], np.cumsum(counts)]),
+           np.concatenate([np.sort(rng.choice(1536, c, replace=False)) for c in counts]).astype(np.uint16),
+           rng.integers(0, 16, size=int(counts.sum())).astype(np.uint8))
     report = {}
-    ss, bl, sky = single_transport(vis16, nrm, thick, mat, factors, 4, 16, 32, 8, 7, report=report)
-    job = ck.SingleJob(nrm, mat, factors, 4, 16, 32, 8, 7, 32)
+    ss, bl, sky = single_transport(vis16, nrm, thick, mat, factors, 4, 16, 32, 8, 7, report=report, refinement=sub,
+                                   allocation="adaptive")
+    job = ck.SingleJob(nrm, mat, factors, 4, 16, 32, 8, 7, 32, "adaptive")
     spans = ck.spans(n, 2 * ck.SINGLE_PART)
-    res = [ck.single_chunk(job, vis16[lo:hi], thick[lo:hi], (lo, hi)) for lo, hi in spans]
+    vis = {(lo, hi): (vis16[lo:hi], *refinement_rows(*sub, lo, hi)) for lo, hi in spans}
+    res = [ck.single_chunk(job, vis[lo, hi], thick[lo:hi], (lo, hi)) for lo, hi in spans]
     factored, err = ck.colour_decision([f for r in res for f in r[1]])
     assert factored == report["colour_factored"]
     assert [round(float(e), 6) for e in err] == report["colour_fit_error"]
     got_ss = concat_sparse([r[2] for r in res]) if factored else \
-        concat_sparse([ck.single_rgb_chunk(job, vis16[lo:hi], thick[lo:hi], (lo, hi)) for lo, hi in spans])
+        concat_sparse([ck.single_rgb_chunk(job, vis[lo, hi], thick[lo:hi], (lo, hi)) for lo, hi in spans])
     got_bl = concat_sparse([r[3] for r in res])
     np.testing.assert_array_equal(np.concatenate([r[4] for r in res]), sky)
     assert sky.any()  # random visibility: some vertices store T - A
