@@ -41,6 +41,11 @@ BYTES_PER_CANDIDATE = 44
 #: Bytes per vertex of a vertex-visibility / single chunk (the packed results; the kernels
 #: work on parts of SINGLE_PART vertices, the rays in batches of bake.vis_embree.RAY_BATCH).
 BYTES_PER_VERTEX_SINGLE = 4 * 1024
+#: Bytes of one single-scattering part's kernel output, sized for the adaptive allocation's
+#: largest counts at the default terms (bake.single.single_allocation: 128 single terms of
+#: 3K float64 values at K = 9 and 512 baseline terms per vertex, with their indices): a fixed
+#: cost of the single stage, not of its chunk size.
+SINGLE_PART_BYTES = SINGLE_PART * (128 * (4 + 8 * 27) + 512 * (4 + 8))
 #: Largest chunks: beyond them a chunk is no faster (the kernels are parallel inside far
 #: smaller blocks), only bigger.
 MAX_VERTEX_CHUNK = 65536
@@ -111,7 +116,8 @@ def plan_chunks(memory_limit: int, vertices: int, candidates: int, workers: int 
     vchunk = min(vchunk, max(1024, -(-vertices // PROGRESS_STEPS)))
     if workers > 1:
         vchunk = min(vchunk, max(1024, -(-vertices // (4 * workers))))
-    schunk = int(max(SINGLE_PART, min(free // BYTES_PER_VERTEX_SINGLE, MAX_SINGLE_CHUNK) // SINGLE_PART * SINGLE_PART))
+    sfree = max(free - SINGLE_PART_BYTES, 64 << 20)
+    schunk = int(max(SINGLE_PART, min(sfree // BYTES_PER_VERTEX_SINGLE, MAX_SINGLE_CHUNK) // SINGLE_PART * SINGLE_PART))
     if workers > 1:
         schunk = min(schunk, max(SINGLE_PART, -(-vertices // (4 * workers * SINGLE_PART)) * SINGLE_PART))
     return ChunkPlan(int(memory_limit), vchunk, schunk, SAMPLE_CHUNK, workers)

@@ -399,12 +399,13 @@ def _bake_single(mesh, mesh_id: bytes, unit: float, material: Material, params: 
             for name in ("thickness", "vertex-visibility"):
                 clock.reused(name)
         if len(vis.arrays["thickness"]) != len(mesh.vertices) or \
-                vis.arrays["vis16"].shape != (len(mesh.vertices), 192) or \
-                len(vis.arrays["sub_offsets"]) != len(mesh.vertices) + 1:
+                vis.arrays["vis16"].shape != (len(mesh.vertices), 192) or "sub_offsets" not in vis.arrays:
             # a foreign or inconsistent entry under this key: report it and rebuild, never use it
-            clock.progress.message(f"cache entry {VERTEX_VIS_STAGE}/{vkey[:16]} does not match the mesh "
-                                   f"({len(vis.arrays['thickness'])} vertices, the mesh {len(mesh.vertices)}); "
-                                   "rebuilding it")
+            why = (f"does not match the mesh ({len(vis.arrays['thickness'])} vertices, the mesh "
+                   f"{len(mesh.vertices)})" if len(vis.arrays["thickness"]) != len(mesh.vertices) or
+                   vis.arrays["vis16"].shape != (len(mesh.vertices), 192)
+                   else "has no edge refinement (sub_offsets)")
+            clock.progress.message(f"cache entry {VERTEX_VIS_STAGE}/{vkey[:16]} {why}; rebuilding it")
             vis, _ = store.get_or_build(VERTEX_VIS_STAGE, vkey, build_vis, force=True)
         build_stage = run.retrying(builders.build_single, clock)
         arrays, meta = build_stage(mesh, material, params, vis, clock, store, skey, run.runner, run.plan)

@@ -293,6 +293,8 @@ def single_transport(vis16: np.ndarray, normals: np.ndarray, thickness: np.ndarr
     dmm = np.ascontiguousarray(thickness, dtype=np.float64)
     n = len(nrm)
     sub = empty_refinement(n) if refinement is None else refinement
+    if len(sub[0]) != n + 1 or int(sub[0][0]) != 0 or int(sub[0][-1]) != len(sub[1]) or len(sub[1]) != len(sub[2]):
+        raise ValueError(f"refinement offsets must be {n + 1} CSR rows over its texels and bits")
     most, fewest, tol = single_allocation(terms, allocation)
     bmost, bfewest, btol = single_allocation(bl_terms, allocation, baseline=True)
 

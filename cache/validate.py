@@ -89,8 +89,8 @@ def _sparse(prefix: str, rows: str, q_cols: tuple[Any, ...] = (), scale_cols: tu
 
 #: Per stage: ``arrays`` (name, dtype, dims) in binding order (a name ending in ``?`` is
 #: optional: checked when present); ``sparse`` the prefixes of
-#: its sparse sets; ``rows`` prefix -> array: other CSR offsets ``<prefix>_offsets`` over that
-#: array; ``values`` name -> (lo, hi): floats finite with lo <= x <= hi (None:
+#: its sparse sets; ``rows`` prefix -> arrays: other CSR offsets ``<prefix>_offsets`` over those
+#: arrays (all present or none; the first is the row data); ``values`` name -> (lo, hi): floats finite with lo <= x <= hi (None:
 #: unbounded), integers lo <= x < hi (hi may name a dimension); ``meta`` key -> kind
 #: (``"kind=DIM"``: also equal to that dimension; a key ending in ``?`` is optional);
 #: ``minimum`` dimension -> smallest value.
@@ -122,10 +122,10 @@ SCHEMAS: dict[str, dict[str, Any]] = {
     },
     "vertex-visibility": {
         "arrays": [("vis16", "|u1", ("V", 192)), ("thickness", "<f4", ("V",)),
-                   ("sub_offsets", "<i8", ("V+1",)), ("sub_texel", "<u2", ("nnz_sub",)),
-                   ("sub_bits", "|u1", ("nnz_sub",))],
-        "rows": {"sub": "sub_texel"},
-        "values": {"thickness": (0.0, MAX_COORD), "sub_texel": (0, 1536), "sub_bits": (0, 16)},
+                   ("sub_offsets?", "<i8", ("V+1",)), ("sub_texel?", "<u2", ("nnz_sub",)),
+                   ("sub_bits?", "|u1", ("nnz_sub",))],
+        "rows": {"sub": ("sub_texel", "sub_bits")},
+        "values": {"thickness": (0.0, MAX_COORD), "sub_texel?": (0, 1536), "sub_bits?": (0, 16)},
         "meta": {"vertices": "count=V", "resolution?": "count", "shadows?": "bool"},
     },
     "irradiance": {
@@ -329,8 +329,14 @@ def check_arrays(stage: str, arrays: Mapping[str, Any], meta: Mapping[str, Any],
         return
     for prefix in schema.get("sparse", ()):
         _check_sparse(prefix, arrs, env)
-    for prefix, rows in schema.get("rows", {}).items():
-        _check_offsets(prefix, arrs[f"{prefix}_offsets"], arrs[rows], rows)
+    for prefix, names in schema.get("rows", {}).items():
+        present = [n for n in (f"{prefix}_offsets", *names) if n in arrs]
+        if not present:
+            continue  # an entry of an older bake version (the readers rebuild it)
+        if len(present) < 1 + len(names):
+            missing = sorted({f"{prefix}_offsets", *names} - set(present))
+            raise EntryInvalid(f"has {', '.join(present)} but no {', '.join(missing)}")
+        _check_offsets(prefix, arrs[f"{prefix}_offsets"], arrs[names[0]], names[0])
     for name, (lo, hi) in schema.get("values", {}).items():
         if name.rstrip("?") in arrs:
             _check_range(name.rstrip("?"), arrs[name.rstrip("?")], lo, hi, env)

@@ -145,6 +145,8 @@ def test_adaptive_count_keeps_the_fewest_largest_within_the_budget():
         m = top_k_select(mag, k, sel)
         lo = int(rng.integers(0, 20))
         budget = float(rng.random() * mag.sum() * 0.5)
+        if trial % 4 == 1:
+            lo, budget = int(rng.integers(2, 40)), float(mag.sum())  # the floor binds: min(lo, m) kept
         top = sel[:m].copy()
         got = adaptive_count(mag, sel, m, lo, budget)
         # reference: the m selected, largest first (ties by position), the shortest prefix
@@ -155,6 +157,8 @@ def test_adaptive_count_keeps_the_fewest_largest_within_the_budget():
                 want = c
                 break
         assert got == want
+        if trial % 4 == 1:
+            assert got == min(lo, m)
         np.testing.assert_array_equal(sel[:got], np.sort(order[:want]))
 
 
@@ -164,3 +168,51 @@ def test_single_allocation_bounds():
     assert (most, fewest) == (128, 8) and 0 < tol < 1
     assert single_allocation(1000, "adaptive")[0] == 1536
     assert single_allocation(2, "adaptive")[1] == 1
+
+
+def test_the_cache_schema_checks_the_refinement_all_or_none():
+    from translume.cache.validate import EntryInvalid, check_arrays
+
+    v = 3
+    base = {"vis16": np.zeros((v, 192), np.uint8), "thickness": np.ones(v, np.float32)}
+    sub = {"sub_offsets": np.array([0, 2, 2, 3], np.int64), "sub_texel": np.array([4, 9, 1535], np.uint16),
+           "sub_bits": np.array([0, 15, 7], np.uint8)}
+    meta = {"vertices": v}
+    check_arrays("vertex-visibility", base, meta)  # an older bake version's entry: valid, rebuilt by the bake
+    check_arrays("vertex-visibility", base | sub, meta)
+    bad = [({"sub_texel": np.array([4, 9, 1536], np.uint16)}, "1536"),
+           ({"sub_bits": np.array([0, 16, 7], np.uint8)}, "16"),
+           ({"sub_offsets": np.array([0, 2, 1, 3], np.int64)}, "decreases"),
+           ({"sub_offsets": np.array([0, 2, 2, 2], np.int64)}, "ends at"),
+           ({"sub_offsets": np.array([0, 2, 3], np.int64)}, "sub_offsets"),
+           ({"sub_bits": np.zeros(2, np.uint8)}, "sub_bits")]
+    for change, words in bad:
+        with pytest.raises(EntryInvalid, match=words):
+            check_arrays("vertex-visibility", base | sub | change, meta)
+    with pytest.raises(EntryInvalid, match="sub_bits"):
+        check_arrays("vertex-visibility", base | {"sub_offsets": sub["sub_offsets"], "sub_texel": sub["sub_texel"]},
+                     meta)
+
+
+def test_an_entry_without_the_refinement_is_rebuilt(tmp_path):
+    """A vertex-visibility entry of the right size but an older layout (no sub_* arrays) under
+    this key is reported and rebuilt, never read as 'no texel refined'."""
+    from translume.assets.materials import get_material
+    from translume.bake.mesh import geometry_id, load_mesh
+    from translume.bake.pipeline import VERTEX_VIS_STAGE, BakeParams, bake, vertex_visibility_key
+    from translume.cache.store import CacheStore
+    from tests.test_pipeline import _recorder
+
+    store = CacheStore(tmp_path / "c")
+    params = BakeParams(max_samples=800)
+    mesh = load_mesh("teapot-small")
+    vkey = vertex_visibility_key(geometry_id(mesh), 1.0, params)
+    nv = len(mesh.vertices)
+    store.save(VERTEX_VIS_STAGE, vkey, {"vis16": np.zeros((nv, 192), np.uint8),
+                                        "thickness": np.ones(nv, np.float32)}, {"vertices": nv})
+    messages = []
+    res = bake("teapot-small", get_material("skin1"), params, store=store, progress=_recorder(messages)())
+    assert any("has no edge refinement" in m for m in messages), messages
+    fixed = store.load(VERTEX_VIS_STAGE, vkey)
+    assert "sub_offsets" in fixed.arrays and int(fixed.arrays["sub_offsets"][-1]) > 0
+    assert res.single is not None

@@ -475,7 +475,7 @@ def test_pipeline_single_entry_layout(baked):
     assert a["ss_q"].shape == (nnz, K) and a["ss_q"].dtype == np.int8
     assert a["ss_scale"].shape == (V, 3 * K) and a["ss_scale"].dtype == np.float32
     counts = np.diff(a["ss_offsets"])
-    assert counts.max() <= 128 and counts.min() >= 0  # the adaptive allocation: at most 4 x 32 (bake version 17)
+    assert counts.max() <= 128 and (counts >= 8).mean() > 0.9  # adaptive: 32 / 4 to 4 x 32 (bake version 17)
     assert m["single_allocation"] == "adaptive" and len(np.unique(counts)) > 10
     assert a["bl_q"].ndim == 1 and a["bl_scale"].shape == (V,) and a["bl_offsets"].shape == (V + 1,)
     assert a["phase_light"].shape == a["phase_view"].shape == (K, TABLE_NODES)
