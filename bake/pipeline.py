@@ -398,12 +398,11 @@ def _bake_single(mesh, mesh_id: bytes, unit: float, material: Material, params: 
         if hit:
             for name in ("thickness", "vertex-visibility"):
                 clock.reused(name)
-        if len(vis.arrays["thickness"]) != len(mesh.vertices) or \
-                vis.arrays["vis16"].shape != (len(mesh.vertices), 192) or "sub_offsets" not in vis.arrays:
-            # a foreign or inconsistent entry under this key: report it and rebuild, never use it
-            why = (f"does not match the mesh ({len(vis.arrays['thickness'])} vertices, the mesh "
-                   f"{len(mesh.vertices)})" if len(vis.arrays["thickness"]) != len(mesh.vertices) or
-                   vis.arrays["vis16"].shape != (len(mesh.vertices), 192)
+        nv = len(mesh.vertices)
+        foreign = len(vis.arrays["thickness"]) != nv or vis.arrays["vis16"].shape != (nv, 192)
+        if foreign or "sub_offsets" not in vis.arrays:
+            # a foreign, inconsistent or older entry under this key: report it and rebuild, never use it
+            why = (f"does not match the mesh ({len(vis.arrays['thickness'])} vertices, the mesh {nv})" if foreign
                    else "has no edge refinement (sub_offsets)")
             clock.progress.message(f"cache entry {VERTEX_VIS_STAGE}/{vkey[:16]} {why}; rebuilding it")
             vis, _ = store.get_or_build(VERTEX_VIS_STAGE, vkey, build_vis, force=True)
