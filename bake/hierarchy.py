@@ -9,7 +9,8 @@ Pass 1 (elsewhere) gives per-sample irradiance transport vectors ``E_i``.  Here:
   Haar with ``--wavelet haar``; colourless: only ``R_d`` carries colour);
 * per vertex, a traversal that uses a node's cluster when the node is
   farther than its own box and subtends a solid angle ``A_node / d^2 <
-  epsilon``, recurses otherwise, and sums single samples at the leaves:
+  epsilon``, recurses otherwise, and sums single samples at the leaves (the
+  oriented profiles add the node's normal lever to ``A_node``: :data:`NORMAL_LEVER`):
 
       T_d(x_o) = sum_nodes R_d(|c_node - x_o|) * V_node   (per RGB channel)
 
@@ -47,6 +48,14 @@ NEAR_FULL = 0.85
 NEAR_FAR_DEPTH = 0.8
 #: Most samples one vertex's near disk can hold (the rest get the point rule).
 NEAR_CAPACITY = 256
+#: Oriented profiles: a cluster read at its mean normal puts its image source z_v along
+#: that normal, where a sample at angle theta from it puts its own z_v sin(theta) away.
+#: A node counts as the disk A_node + pi (NORMAL_LEVER z_v sin(theta_max))^2 against
+#: epsilon d^2 (z_v the largest channel's, theta_max the node's widest normal;
+#: docs/design.md section 8, bake version 18).  On teapot-small in ketchup (z_v 18.5 mm
+#: in red) the rim's vertices were 25% too dark in red with the bare area, at any epsilon
+#: down to 0.05 (docs/BENCHMARKS.md, "Bake version 18").
+NORMAL_LEVER = 1.0
 
 
 def profile_lookup(vertices_mm: np.ndarray, points: np.ndarray, params) -> tuple[np.ndarray, float]:
@@ -235,6 +244,7 @@ def _evaluate(x, xn, points, snrm, areas, s_off, s_idx, s_val, order, lo, hi, ch
     visited = np.zeros(nv, dtype=np.int64)
     inv_rmax = 1.0 / r_max
     z_f = max(packed[0, 1], packed[1, 1], packed[2, 1])  # the fade's depth (bake.oriented, column z_r)
+    lever = NORMAL_LEVER * max(packed[0, 2], packed[1, 2], packed[2, 2])  # z_v (column 2)
     nchunks = (nv + chunk - 1) // chunk
     for ck in nb.prange(nchunks):
         acc = np.zeros(size * nc, dtype=np.float32)
@@ -263,7 +273,10 @@ def _evaluate(x, xn, points, snrm, areas, s_off, s_idx, s_val, order, lo, hi, ch
                     if x[v, a] < bmin[node, a] - margin or x[v, a] > bmax[node, a] + margin:
                         inside = False
                 coherent = True
+                extent = narea[node]
                 if oriented:
+                    arm = lever * spread[node, 3]  # z_v sin(theta_max)
+                    extent += math.pi * arm * arm
                     nn_i = nnrm[node, 0] ** 2 + nnrm[node, 1] ** 2 + nnrm[node, 2] ** 2
                     coherent = nn_i >= coherence2
                     if coherent and not inside:
@@ -272,7 +285,7 @@ def _evaluate(x, xn, points, snrm, areas, s_off, s_idx, s_val, order, lo, hi, ch
                         if f_hi <= -z_f * FADE_DEPTH:
                             continue
                         coherent = f_lo >= 0.0
-                if (not inside) and coherent and narea[node] < epsilon * d2:
+                if (not inside) and coherent and extent < epsilon * d2:
                     w0, w1, w2 = _pair_weights(x, xn, v, cen, nnrm, node, d2, 1.0, oriented, packed, kind_code,
                                                table, inv_rmax)
                     for e in range(vcount[node]):

@@ -53,7 +53,7 @@ class BakeParams:
     wavelet: str = "cdf53"
     terms: int = 128
     bits: int = 8
-    epsilon: float = 0.2
+    epsilon: float = 0.1
     node_terms: int = 128
     profile: str = "thin-dipole"
     spacing_mm: float | None = None

@@ -66,7 +66,10 @@ from .params import BakeParams, BakeResult
 #: 17: the vertex visibility refines the texels at its edges with 2 x 2 sub-rays, and single
 #: scattering and the baseline weigh a refined texel by its open fraction
 #: (bake.vis_embree.EmbreeScene.refine_edges; the torus's inner ring, baseline p99 17 -> 3%).
-BAKE_VERSION = 17
+#: 18: the oriented profiles' octree counts a node's normal lever, pi (z_v sin theta_max)^2,
+#: with its area (bake.hierarchy.NORMAL_LEVER), and epsilon is 0.1 (was 0.2): multiple
+#: scattering of teapot-small in ketchup at park@0, p99 11.7 -> 3.8% against exact.
+BAKE_VERSION = 18
 GEOMETRY_STAGE = "geometry"
 IRRADIANCE_STAGE = "irradiance"
 TRANSPORT_STAGE = "transport"

@@ -228,7 +228,7 @@ def test_cache_and_progress_misuse_is_one_line_exit_2(tmp_path, capsys, args, ne
 def test_every_help_shows_its_defaults_once():
     leaves = dict(_leaf_parsers(build_parser()))
     render = leaves["translume render"].format_help()
-    for opt, shown in (("--epsilon", "0.2"), ("--max-samples", "40000"), ("--visibility", "auto"),
+    for opt, shown in (("--epsilon", "0.1"), ("--max-samples", "40000"), ("--visibility", "auto"),
                        ("--size", "640 480"), ("--samples", "4"), ("--terms", "128"), ("--progress", "auto")):
         block = render[render.index("\n  " + opt) + 1:]  # the option's entry, not the usage line
         block = block[:block.index("\n  -")] if "\n  -" in block else block

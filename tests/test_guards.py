@@ -24,8 +24,8 @@ FINGERPRINT = Path(__file__).parent / "data" / "products-teapot-small.npz"
 # transport_key, single_key of teapot-small (unit 1 mm) at the default BakeParams but the paper's
 # dipole (the keys and products were pinned before thin-dipole became the default)
 PINNED = {
-    "marble": ("a7054cf58399f610a0dfb1b473818c03adacbb5a", "65db2c6b96bf6e5e8bfb59a89a7fc7b6edbfb647"),
-    "paper-teapot": ("6d87d255ecc0db21f054b1c797e323304ebfc12c", "a6d10ec8c7af4fdf81de1876f1908fdc40636bed"),
+    "marble": ("2909e546f40f41991a763a84f44965979cb71109", "8dd73c4e09dedda0373566c2dfc36caebfbc8090"),
+    "paper-teapot": ("effea74268faf1bfa93af513a761ff9a7b7eb31e", "6f004915b9989230c7a05b4ded4f39e85a78c756"),
 }
 
 

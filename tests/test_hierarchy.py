@@ -137,3 +137,34 @@ def test_octree_opens_the_clusters_that_cross_the_oriented_fade():
     floor = np.stack([fx.ravel() - 24.0, fy.ravel(), np.full(fx.size, -0.5)], axis=1)
     _, vis = run(floor, np.tile([0.0, 0.0, 1.0], (len(floor), 1)), 0.25, 0.2)
     assert vis.mean() < 0.1 * len(floor)
+
+
+@pytest.mark.parametrize("material, before", [("paper-teapot", 0.039), ("skin1", 0.062)])
+def test_octree_counts_the_lever_of_a_clusters_normals(material, before):
+    """A tube of radius 4.5 mm (the matrix's torus) lit from below, receivers along its upper
+    half: a cluster read at its mean normal puts its image source z_v (6 mm in
+    paper-teapot's red) along that normal, its samples up to z_v sin(theta) away.  With
+    the bare area against epsilon the octree was `before` off the exact sum (largest
+    channel error over the receivers; bake version 17); with the normal lever
+    (``NORMAL_LEVER``) it is within a third of that."""
+    from translume.assets.materials import get_material
+
+    pp = profile_params(get_material(material), "thin-dipole")
+    rad = 4.5
+    phi, z = np.meshgrid((np.arange(96) + 0.5) * 2 * np.pi / 96, (np.arange(-40, 40) + 0.5) * 0.3)
+    nrm = np.stack([np.cos(phi.ravel()), np.sin(phi.ravel()), np.zeros(phi.size)], axis=1)
+    pts = rad * nrm + np.outer(z.ravel(), [0.0, 0.0, 1.0])
+    n = len(pts)
+    off, idx, areas = np.arange(n + 1), np.zeros(n, np.int32), np.full(n, rad * 2 * np.pi / 96 * 0.3)
+    val = np.maximum(0.0, nrm @ [np.cos(4.0), np.sin(4.0), 0.0]) ** 2 + 1e-3  # lit from below, at 229 degrees
+    up = np.linspace(0.0, np.pi, 9)
+    xn = np.stack([np.cos(up), np.sin(up), np.zeros(9)], axis=1)
+    tree = build_octree(pts, areas, off, idx, val, 1, node_terms=1, normals=nrm)
+    got = {}
+    for eps in (0.0, 0.2):
+        c, i, v, _ = evaluate_hierarchy(tree, rad * xn, pts, areas, off, idx, val, 1, np.zeros((3, 16)), 100.0,
+                                        eps, 1, oriented=(pp, xn, nrm))
+        got[eps] = _dense(c, i, v, 1)[:, 0]
+    assert np.all(got[0.0] > 0)
+    err = np.abs(got[0.2] / got[0.0] - 1.0).max()
+    assert err < before / 3, err
