@@ -24,6 +24,15 @@ from translume.errors import TranslumeError
 
 RENDER_COMPONENTS = ("multiple", "single", "specular", "plane", "baseline")
 DEFAULT_COMPONENTS = ("multiple", "single", "specular", "plane")
+#: ``--light-terms`` of a still image: every coefficient of the 6 x 32 x 32 lighting (the
+#: viewer keeps 256 while it is interactive).  The lighting cut is the one approximation of
+#: the run time that a still frame need not make.  On the paper teapot it reads 42.3 M
+#: entries instead of 10.0 M and adds about 65 ms to a lighting change (220 against 155 ms,
+#: medians of six alternated), where the sun's exact multiple scattering of a render takes
+#: about 30 s; at 256 terms the cut was most of the baseline's error on the torus under
+#: ``park`` at 270 degrees (p99 5.8% -> 3.1%; docs/BENCHMARKS.md, "The lighting cut of a
+#: still image").
+RENDER_LIGHT_TERMS = 6144
 
 
 def parse_components(text: str) -> tuple[str, ...]:

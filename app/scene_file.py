@@ -37,7 +37,7 @@ for, e.g. ``bake`` ignores ``[camera]``)::
 
     [render]
     components = ["multiple", "single", "specular", "plane"]
-    light_terms = 256
+    light_terms = 6144
     exposure = 0.5
     samples = 4
     texture = "marble"

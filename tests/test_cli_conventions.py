@@ -229,7 +229,8 @@ def test_every_help_shows_its_defaults_once():
     leaves = dict(_leaf_parsers(build_parser()))
     render = leaves["translume render"].format_help()
     for opt, shown in (("--epsilon", "0.1"), ("--max-samples", "40000"), ("--visibility", "auto"),
-                       ("--size", "640 480"), ("--samples", "4"), ("--terms", "128"), ("--progress", "auto")):
+                       ("--size", "640 480"), ("--samples", "4"), ("--terms", "128"), ("--progress", "auto"),
+                       ("--light-terms", "6144")):
         block = render[render.index("\n  " + opt) + 1:]  # the option's entry, not the usage line
         block = block[:block.index("\n  -")] if "\n  -" in block else block
         assert f"default: {shown}" in " ".join(block.split()), (opt, block)

@@ -60,6 +60,7 @@ def _run_relight(ns) -> int:
 
 def _quality(bsub) -> None:
     from translume.app.bench_quality import COMPONENTS, DEFAULT_LIGHTS, DEFAULT_MATERIALS, DEFAULT_MESHES
+    from translume.app.render_cmd import RENDER_LIGHT_TERMS
 
     p = add_command(bsub, "quality", _run_quality,
                     help="per-vertex error of every component against exact references", parents=[bake_parent()])
@@ -68,7 +69,8 @@ def _quality(bsub) -> None:
     p.add_argument("--lights", default=",".join(DEFAULT_LIGHTS),
                    help="comma-separated environments, ENV or ENV@DEGREES (rotation about +Y)")
     p.add_argument("--components", default=",".join(COMPONENTS))
-    p.add_argument("--light-terms", type=int, default=256)
+    p.add_argument("--light-terms", type=int, default=RENDER_LIGHT_TERMS,
+                   help="lighting coefficients kept, as translume render keeps them (256 is the viewer's)")
     p.add_argument("--plain", action="store_true",
                    help="engine without key lights and without the non-negative projection (the paper's path)")
     p.add_argument("--key-visibility", choices=("traced", "table"), default="traced",

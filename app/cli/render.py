@@ -8,7 +8,7 @@ from translume.app.cli.common import (MESH_OR_SCENE_HELP, add_command, bake_pare
 
 
 def register(sub) -> None:
-    from translume.app.render_cmd import DEFAULT_COMPONENTS, RENDER_COMPONENTS
+    from translume.app.render_cmd import DEFAULT_COMPONENTS, RENDER_COMPONENTS, RENDER_LIGHT_TERMS
 
     p = add_command(sub, "render", _run,
                     help="relight a mesh under an environment and write an image (EXR, PNG, TIFF, JPEG)",
@@ -23,7 +23,9 @@ def register(sub) -> None:
     g.add_argument("--components", default=",".join(DEFAULT_COMPONENTS),
                    help=f"comma list of {','.join(RENDER_COMPONENTS)} "
                         "(single is skipped when the bake has none unless named)")
-    g.add_argument("--light-terms", type=int, default=256, metavar="L", help="lighting coefficients kept")
+    g.add_argument("--light-terms", type=int, default=RENDER_LIGHT_TERMS, metavar="L",
+                   help=f"lighting coefficients kept; {RENDER_LIGHT_TERMS} keeps them all (the viewer keeps 256 "
+                        "while interactive)")
     g.add_argument("--weighted", action="store_true", help="pick lighting terms weighted by transport energy")
     g.add_argument("--paper-path", action="store_true",
                    help="relight as the paper does: no exact key lights (sun) and no non-negative "
