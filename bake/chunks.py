@@ -41,11 +41,21 @@ BYTES_PER_CANDIDATE = 44
 #: Bytes per vertex of a vertex-visibility / single chunk (the packed results; the kernels
 #: work on parts of SINGLE_PART vertices, the rays in batches of bake.vis_embree.RAY_BATCH).
 BYTES_PER_VERTEX_SINGLE = 4 * 1024
-#: Bytes of one single-scattering part's kernel output, sized for the adaptive allocation's
-#: largest counts at the default terms (bake.single.single_allocation: 128 single terms of
-#: 3K float64 values at K = 9 and 512 baseline terms per vertex, with their indices): a fixed
-#: cost of the single stage, not of its chunk size.
-SINGLE_PART_BYTES = SINGLE_PART * (128 * (4 + 8 * 27) + 512 * (4 + 8))
+
+
+def single_part_bytes(single_terms: int = 32, baseline_terms: int = 128, phase_terms: int = 9,
+                      allocation: str = "adaptive") -> int:
+    """Bytes of one single-scattering part's kernel output (``bake.single_kernels.single_kernel``
+    sizes it for the allocation's largest counts, bake.single.single_allocation: at the
+    defaults 128 single terms of 3K float64 values at K = 9 and 512 baseline terms per vertex,
+    with their indices): a fixed cost of the single stage, not of its chunk size.  K is the
+    bake's ``--phase-terms``, the most the phase stage keeps."""
+    from .single import SINGLE_RESOLUTION, single_allocation
+
+    most = single_allocation(single_terms, allocation)[0]
+    bmost = single_allocation(min(baseline_terms, 6 * SINGLE_RESOLUTION ** 2), allocation, baseline=True)[0]
+    return SINGLE_PART * (most * (4 + 8 * 3 * int(phase_terms)) + bmost * (4 + 8))
+
 #: Largest chunks: beyond them a chunk is no faster (the kernels are parallel inside far
 #: smaller blocks), only bigger.
 MAX_VERTEX_CHUNK = 65536
@@ -104,9 +114,12 @@ class ChunkPlan:
                 "workers": self.workers}
 
 
-def plan_chunks(memory_limit: int, vertices: int, candidates: int, workers: int = 1) -> ChunkPlan:
+def plan_chunks(memory_limit: int, vertices: int, candidates: int, workers: int = 1,
+                single_bytes: int | None = None) -> ChunkPlan:
     """Largest chunks whose working set fits ``memory_limit`` bytes per process, after the
-    mesh and a fixed base; at least 1024 vertices (and one single part)."""
+    mesh and a fixed base; at least 1024 vertices (and one single part).  single_bytes: one
+    single part's kernel output (:func:`single_part_bytes` of the bake's settings; None: of the
+    defaults)."""
     free = memory_limit - BASE_BYTES - BYTES_PER_MESH_VERTEX * vertices
     free = max(free, 64 << 20)
     per = BYTES_PER_CANDIDATE * max(1, candidates)
@@ -116,7 +129,7 @@ def plan_chunks(memory_limit: int, vertices: int, candidates: int, workers: int 
     vchunk = min(vchunk, max(1024, -(-vertices // PROGRESS_STEPS)))
     if workers > 1:
         vchunk = min(vchunk, max(1024, -(-vertices // (4 * workers))))
-    sfree = max(free - SINGLE_PART_BYTES, 64 << 20)
+    sfree = max(free - int(single_part_bytes() if single_bytes is None else single_bytes), 64 << 20)
     schunk = int(max(SINGLE_PART, min(sfree // BYTES_PER_VERTEX_SINGLE, MAX_SINGLE_CHUNK) // SINGLE_PART * SINGLE_PART))
     if workers > 1:
         schunk = min(schunk, max(SINGLE_PART, -(-vertices // (4 * workers * SINGLE_PART)) * SINGLE_PART))

@@ -332,7 +332,7 @@ class _Run:
 
     @classmethod
     def open(cls, store, mesh, params: BakeParams, memory_limit, dask, runner, plan=None) -> "_Run":
-        from .chunks import default_memory_limit, plan_chunks
+        from .chunks import default_memory_limit, plan_chunks, single_part_bytes
         from .distributed import LocalRunner, connect
 
         limit = int(memory_limit or default_memory_limit())
@@ -342,7 +342,8 @@ class _Run:
         per = limit // runner.workers if dask and dask.startswith("local") else limit
         cand = min(6 * params.resolution ** 2, 2 * params.terms) if params.allocation == "adaptive" \
             else params.terms
-        return cls(runner, plan or plan_chunks(per, len(mesh.vertices), cand, runner.workers), owned)
+        single = single_part_bytes(params.single_terms, params.terms, params.phase_terms, params.allocation)
+        return cls(runner, plan or plan_chunks(per, len(mesh.vertices), cand, runner.workers, single), owned)
 
     def report(self) -> dict:
         return {**self.plan.report(), "runner": self.runner.name}

@@ -154,6 +154,47 @@ def test_memory_limit_sets_the_chunks():
             ck.parse_memory(bad)
 
 
+@pytest.mark.parametrize("single_terms, terms, phase_terms", [(32, 128, 9), (64, 256, 3)])
+def test_the_plan_counts_the_single_kernels_output_as_it_is_allocated(monkeypatch, single_terms, terms,
+                                                                      phase_terms):
+    """single_part_bytes (what plan_chunks holds back for the single stage) is the kernel's own
+    output per part, at the defaults and at larger --single-terms / --terms (which it
+    under-counted when it was a constant of the defaults); more of it leaves smaller chunks."""
+    import translume.bake.single_kernels as sk
+    from translume.assets.materials import get_material
+    from translume.bake.phase import factor_phase
+    from translume.bake.single import empty_refinement
+
+    mat = get_material("paper-teapot")
+    factors = factor_phase(mat.g, phase_terms, mat.eta)  # at most phase_terms (8 of 9 at g = 0.5)
+    seen = []
+    real = sk.single_kernel
+
+    def spy(*a):
+        out = real(*a)
+        seen.append((len(a[0]), sum(x.nbytes for x in (out[1], out[2], out[4], out[5]))))
+        return out
+
+    monkeypatch.setattr(sk, "single_kernel", spy)
+    rng = np.random.default_rng(5)
+    n = 40
+    nrm = rng.normal(size=(n, 3))
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    job = ck.SingleJob(nrm, mat, factors, 0, single_terms, min(terms, 1536), 8, 3, 32, "adaptive")
+    vis = (rng.integers(0, 256, size=(n, 192), dtype=np.uint8), *empty_refinement(n))
+    ck.single_chunk(job, vis, rng.uniform(1, 20, size=n), (0, n))
+    (rows, nbytes), = seen
+    assert nbytes * ck.SINGLE_PART == ck.single_part_bytes(single_terms, terms, factors.terms, "adaptive") * rows
+    want = ck.single_part_bytes(single_terms, terms, phase_terms, "adaptive")  # what the bake plans for
+    assert want >= nbytes * ck.SINGLE_PART // rows
+    assert (want == ck.single_part_bytes()) == ((single_terms, terms, phase_terms) == (32, 128, 9))
+    # more output per part leaves a smaller single chunk under a limit that binds
+    base = ck.plan_chunks(1300 << 20, 100_000, 256)
+    assert base == ck.plan_chunks(1300 << 20, 100_000, 256, single_bytes=ck.single_part_bytes())
+    big = ck.plan_chunks(1300 << 20, 100_000, 256, single_bytes=ck.single_part_bytes(128, 128, 9))
+    assert ck.SINGLE_PART <= big.single_chunk < base.single_chunk and big.vertex_chunk == base.vertex_chunk
+
+
 @pytest.mark.slow
 def test_bake_many_bakes_then_skips(tmp_path, capsys):
     from translume.app.cli import main
