@@ -50,11 +50,12 @@ def single_part_bytes(single_terms: int = 32, baseline_terms: int = 128, phase_t
     defaults 128 single terms of 3K float64 values at K = 9 and 512 baseline terms per vertex,
     with their indices): a fixed cost of the single stage, not of its chunk size.  K is the
     bake's ``--phase-terms``, the most the phase stage keeps."""
-    from .single import SINGLE_RESOLUTION, single_allocation
+    from .single import single_allocation
 
-    most = single_allocation(single_terms, allocation)[0]
-    bmost = single_allocation(min(baseline_terms, 6 * SINGLE_RESOLUTION ** 2), allocation, baseline=True)[0]
+    most = single_allocation(single_terms, allocation)[0]  # clamped to the 6 x 16 x 16 texels there
+    bmost = single_allocation(baseline_terms, allocation, baseline=True)[0]
     return SINGLE_PART * (most * (4 + 8 * 3 * int(phase_terms)) + bmost * (4 + 8))
+
 
 #: Largest chunks: beyond them a chunk is no faster (the kernels are parallel inside far
 #: smaller blocks), only bigger.
