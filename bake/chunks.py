@@ -428,7 +428,7 @@ OPEN_SKY_SPLIT = 1
 def _single_parts(job: SingleJob, vis, thickness: np.ndarray, lo: int, hi: int):
     """single_kernel over the SINGLE_PART parts of vertices lo:hi (lo a multiple of the part);
     ``vis``: (vis16 (n, 192), refinement offsets (n + 1,), texels, bits) of those vertices."""
-    from .single import kernel_inputs, refinement_rows, single_allocation
+    from .single import kernel_inputs, refinement_rows, single_allocation, stored_rule
     from .single_kernels import DEPTH_TABLE_NODES, single_kernel
 
     vis16, sub_off, sub_tex, sub_bits = vis
@@ -442,7 +442,7 @@ def _single_parts(job: SingleJob, vis, thickness: np.ndarray, lo: int, hi: int):
         so, st, sb = refinement_rows(sub_off, sub_tex, sub_bits, a, b)
         out = single_kernel(np.ascontiguousarray(vis16[a:b]), so, st, sb, nrm[a:b], dmm[a:b], *args,
                             most, bmost, int(job.basis_resolution), DEPTH_TABLE_NODES,
-                            OPEN_SKY_SPLIT, fewest, tol, bfewest, btol)
+                            OPEN_SKY_SPLIT, fewest, tol, bfewest, btol, *stored_rule(job.allocation))
         yield (None if job.seed is None else int(job.seed) * 7919 + 2 * part), out
 
 

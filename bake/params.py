@@ -46,7 +46,7 @@ class BakeParams:
                  size and relight cost, lower error; see bake.transport.allocate_terms);
                  for single scattering (bake version 17) the fewest within
                  bake.single.SINGLE_TERM_TOLERANCE of each vertex's energy, between
-                 ``single_terms // 4`` and ``4 * single_terms``
+                 ``single_terms // 4`` and ``8 * single_terms`` (bake version 19)
     """
 
     resolution: int = 32

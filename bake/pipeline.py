@@ -69,7 +69,10 @@ from .params import BakeParams, BakeResult
 #: 18: the oriented profiles' octree counts a node's normal lever, pi (z_v sin theta_max)^2,
 #: with its area (bake.hierarchy.NORMAL_LEVER), and epsilon is 0.1 (was 0.2): multiple
 #: scattering of teapot-small in ketchup at park@0, p99 11.7 -> 3.8% against exact.
-BAKE_VERSION = 18
+#: 19: single scattering's per-vertex cut also bounds what a vertex storing T - A drops by
+#: 12% of that vector's own energy (or 3% of T's) and keeps at most 8 x --single-terms (was
+#: 4 x; bake.single.SINGLE_STORED_TOLERANCE): teapot-small in skin1 at park@270, p99 19 -> 7%.
+BAKE_VERSION = 19
 GEOMETRY_STAGE = "geometry"
 IRRADIANCE_STAGE = "irradiance"
 TRANSPORT_STAGE = "transport"

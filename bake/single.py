@@ -206,12 +206,20 @@ SINGLE_TERM_TOLERANCE = 0.1
 #: (``--single-terms``), so a convex part whose open-sky split leaves almost nothing keeps few
 #: and a part that hides some of its sky keeps more.
 SINGLE_MIN_DIVISOR = 4
-SINGLE_MAX_FACTOR = 4
+SINGLE_MAX_FACTOR = 8
+#: A vertex that stores ``T - A`` (the open-sky split) also keeps enough to drop at most this
+#: fraction of that vector's own energy (L2) ... (bake version 19)
+SINGLE_STORED_TOLERANCE = 0.12
+#: ... or this fraction of T's, whichever is more: a vertex whose ``T - A`` is almost nothing
+#: (a convex thick part) keeps few.  Tuned on `teapot-small` under `park` (docs/BENCHMARKS.md,
+#: "Bake version 19"); bake version 17 had the first rule alone and a cap of 4 x.
+SINGLE_STORED_FLOOR = 0.03
 
 
 #: The baseline's tolerance under the same rule (of ``--terms``): its transport is smooth and
-#: its products follow the dropped energy closely, so it needs a tighter one.
+#: its products follow the dropped energy closely, so it needs a tighter one; and its cap.
 BASELINE_TERM_TOLERANCE = 0.01
+BASELINE_MAX_FACTOR = 4
 
 
 def single_allocation(terms: int, allocation: str = "adaptive", baseline: bool = False) -> tuple[int, int, float]:
@@ -223,8 +231,14 @@ def single_allocation(terms: int, allocation: str = "adaptive", baseline: bool =
     t = int(terms)
     if allocation == "fixed":
         return min(t, size), min(t, size), 0.0
-    return (min(t * SINGLE_MAX_FACTOR, size), max(1, t // SINGLE_MIN_DIVISOR),
+    return (min(t * (BASELINE_MAX_FACTOR if baseline else SINGLE_MAX_FACTOR), size), max(1, t // SINGLE_MIN_DIVISOR),
             BASELINE_TERM_TOLERANCE if baseline else SINGLE_TERM_TOLERANCE)
+
+
+def stored_rule(allocation: str = "adaptive") -> tuple[float, float]:
+    """(stored_tol, floor_tol) of :func:`bake.single_kernels.single_kernel` under ``--allocation``:
+    :data:`SINGLE_STORED_TOLERANCE` and :data:`SINGLE_STORED_FLOOR` when adaptive, none when fixed."""
+    return (SINGLE_STORED_TOLERANCE, SINGLE_STORED_FLOOR) if allocation == "adaptive" else (0.0, 0.0)
 
 
 def empty_refinement(n: int):
@@ -305,7 +319,7 @@ def single_transport(vis16: np.ndarray, normals: np.ndarray, thickness: np.ndarr
             out = single_kernel(np.ascontiguousarray(vis16[lo:hi]), so, st, sb, nrm[lo:hi], dmm[lo:hi], *args,
                                 most, bmost, fine,
                                 DEPTH_TABLE_NODES if table_nodes is None else int(table_nodes),
-                                int(bool(split)), fewest, tol, bfewest, btol)
+                                int(bool(split)), fewest, tol, bfewest, btol, *stored_rule(allocation))
             yield hi - lo, (None if seed is None else int(seed) * 7919 + 2 * part), out
 
     ss_parts, bl_parts, sky = [], [], []

@@ -177,7 +177,7 @@ def _slab_depth(a, d):
 @nb.njit(parallel=True, cache=True, error_model="numpy")
 def single_kernel(vis_bits, sub_off, sub_tex, sub_bits, normals, thickness, dirs, dw, light, tidx, mmax, inv_step, eta, sigma_s, sigma_t,
                   sigma_lum, xi, terms, bl_terms, fine_res, table_nodes, split=1, min_terms=0, tol=0.0,
-                  bl_min_terms=0, bl_tol=0.0):
+                  bl_min_terms=0, bl_tol=0.0, stored_tol=0.0, floor_tol=0.0):
     """Single-scattering transport and baseline vectors of n vertices.
 
     vis_bits : (n, 6 R^2 / 8) uint8 packed visibility of the texel centres; sub_off (n + 1,),
@@ -197,7 +197,11 @@ def single_kernel(vis_bits, sub_off, sub_tex, sub_bits, normals, thickness, dirs
     terms / bl_terms : coefficients kept per vertex (single scattering: at most ``terms``; with
     ``tol`` > 0 the fewest, at least ``min_terms``, whose dropped energy is within ``tol``^2 of
     the transport T's energy: :func:`adaptive_count`, bake version 17; the baseline likewise
-    with ``bl_min_terms`` and ``bl_tol``); fine_res : face size of the basis
+    with ``bl_min_terms`` and ``bl_tol``); stored_tol, floor_tol > 0 (single scattering, bake
+    version 19): a vertex storing ``T - A`` also drops at most ``stored_tol``^2 of that
+    vector's own energy, or ``floor_tol``^2 of T's if that is more (an occluder's shadow with a
+    sixth of T's norm can cover the bright part of the sky: within a tenth of T it kept 11-20
+    terms and dropped half of itself); fine_res : face size of the basis
     the indices refer to (32); table_nodes : M >= 2 nodes of the depth-integral table
     (0 = evaluate the N-sample sum exactly at every texel).
 
@@ -396,7 +400,11 @@ def single_kernel(vis_bits, sub_off, sub_tex, sub_bits, normals, thickness, dirs
                 mag[jj] = e
             m = top_k_select(mag, kk, sel)
             if tol > 0.0:
-                m = adaptive_count(mag, sel, m, min_terms, tol * tol * (e_t[0] + e_t[1] + e_t[2]))
+                et = e_t[0] + e_t[1] + e_t[2]
+                budget = tol * tol * et
+                if pick and stored_tol > 0.0:
+                    budget = min(budget, max(stored_tol * stored_tol * e_o, floor_tol * floor_tol * et))
+                m = adaptive_count(mag, sel, m, min_terms, budget)
             if not pick or split == 2:
                 break
             if _colour_residual(flat, sel, m, nk) <= SPLIT_COLOUR_TOLERANCE ** 2 * (e_t[0] + e_t[1] + e_t[2]):

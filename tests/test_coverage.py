@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from translume.bake.cubemap import hemisphere_mask, subtexel_directions, texel_directions, texel_neighbours
-from translume.bake.single import single_allocation, unpack_visibility, vertex_visibility
+from translume.bake.single import single_allocation, stored_rule, unpack_visibility, vertex_visibility
 from translume.bake.single_kernels import adaptive_count
 from translume.bake.spherical import top_k_select
 
@@ -162,10 +162,64 @@ def test_adaptive_count_keeps_the_fewest_largest_within_the_budget():
         np.testing.assert_array_equal(sel[:got], np.sort(order[:want]))
 
 
+def test_a_vertex_storing_its_occluders_shadow_keeps_enough_of_it(torus_refined):
+    """Single scattering of the torus's vertices under park without its sun (the key light,
+    exact at run time), the kept terms against every coefficient of the same stored vectors,
+    relative to the vertex's whole single scattering (T's product), seen from +z: with the
+    rule of bake version 17 alone (dropped energy within a tenth of T's) a vertex storing
+    T - A, the shadow of the tube's far side in its sky, kept too little of it (p99 13-37%);
+    bake version 19 also bounds the drop by a fraction of the stored vector's own energy."""
+    from translume.app.keylight import split_key_lights
+    from translume.app.lighting import LightingSource, lighting_cube, rotation_y
+    from translume.assets.envmaps import load_environment
+    from translume.assets.materials import get_material
+    from translume.bake.haar import haar_cube
+    from translume.bake.phase import PhaseView, cone_radius, factor_phase
+    from translume.bake.spherical import refract_directions
+    from translume.material import LUMINANCE
+    from tests.test_single import run_kernel
+
+    v, t, p, nrm, off, packed, refinement = torus_refined
+    mat = get_material("paper-teapot")
+    f = factor_phase(mat.g, 2, mat.eta)
+    thick = np.full(len(p), 9.0)
+    vis = unpack_visibility(packed)
+    most, fewest, tol = single_allocation(32)
+    runs = {"T": dict(split=0), "X": dict(), "old": dict(terms=128, allocation=(fewest, tol, 1, 0.0)),
+            "new": dict(terms=most, allocation=(fewest, tol, 1, 0.0, *stored_rule()))}
+    out = {k: run_kernel(vis, nrm, thick, mat, f, 0, **({"terms": 1536, "split": 1} | kw), bl_terms=1,
+                         refinement=refinement[:3], sparse=True) for k, kw in runs.items()}
+    assert (out["new"][0] > out["old"][0]).any() and out["new"][0].mean() < 2 * out["old"][0].mean()
+    eye = np.broadcast_to(np.array([0.0, 0.0, 1.0]), nrm.shape)
+    view = PhaseView(np.asarray(f.view, np.float32), np.asarray(f.modes, np.int32), cone_radius(mat.eta))
+    h = view.view_weights(refract_directions(eye, nrm, mat.eta)[0], nrm)
+    facing = nrm[:, 2] > 0.2
+    src = LightingSource.from_environment(load_environment("park"), 32)
+    p99 = {"old": [], "new": []}
+    for deg in (0.0, 90.0, 150.0, 270.0):
+        rem = split_key_lights(lighting_cube(src, 32, rotation_y(deg)))[0].astype(np.float64)
+        hl = np.stack([haar_cube(rem[..., c]) for c in range(3)], -1).reshape(6144, 3)
+
+        def radiance(cnt, idx, val):
+            keep = np.arange(idx.shape[1])[None] < cnt[:, None]
+            prod = val.reshape(*val.shape[:2], f.terms, 3) * hl[idx][:, :, None, :] * keep[..., None, None]
+            return np.einsum("vk,vekc->vc", h, prod) @ LUMINANCE
+
+        whole = radiance(*out["T"])
+        lit = facing & (whole > 0.1 * whole[facing].mean())
+        every = radiance(*out["X"])
+        for k in p99:
+            p99[k].append(float(np.percentile(np.abs(radiance(*out[k]) - every)[lit] / whole[lit], 99)))
+    assert max(p99["old"]) > 0.12, p99
+    assert max(p99["new"]) < 0.7 * max(p99["old"]) and all(a < b for a, b in zip(p99["new"], p99["old"])), p99
+
+
 def test_single_allocation_bounds():
     assert single_allocation(32, "fixed") == (32, 32, 0.0)
     most, fewest, tol = single_allocation(32, "adaptive")
-    assert (most, fewest) == (128, 8) and 0 < tol < 1
+    assert (most, fewest) == (256, 8) and 0 < tol < 1  # 8 x since bake version 19
+    assert single_allocation(128, "adaptive", baseline=True)[:2] == (512, 32)  # the baseline's cap stays 4 x
+    assert stored_rule("fixed") == (0.0, 0.0) and 0 < stored_rule()[1] < tol < stored_rule()[0] < 1
     assert single_allocation(1000, "adaptive")[0] == 1536
     assert single_allocation(2, "adaptive")[1] == 1
 

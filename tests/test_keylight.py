@@ -162,7 +162,9 @@ def test_single_scattering_under_a_sun_has_no_bands_with_g_one_half(paper_bake):
         eng = RelightEngine(data, key_lights=keys, nonnegative=keys)
         eng.set_lighting(cube.astype(np.float32))
         stats[keys] = compare(eng.shade(eye, ("single",)).astype(np.float64), exact, facing)
-    assert stats[False]["p99"] > 0.5 and stats[False]["negative"] > 0.01, stats[False]  # the bands
+    # the bands (negative speckle: 1-2% of the vertices with version 17's cap of 128 terms,
+    # 0.56% with version 19's 256)
+    assert stats[False]["p99"] > 0.5 and stats[False]["negative"] > 0.003, stats[False]
     assert stats[True]["negative"] == 0.0, stats[True]
     # what remains is the sky's share through the K = 9 phase products (about 20% at
     # p99 on a white sky alone, docs/BENCHMARKS.md): the sun's share is exact

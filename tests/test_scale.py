@@ -189,9 +189,9 @@ def test_the_plan_counts_the_single_kernels_output_as_it_is_allocated(monkeypatc
     assert want >= nbytes * ck.SINGLE_PART // rows
     assert (want == ck.single_part_bytes()) == ((single_terms, terms, phase_terms) == (32, 128, 9))
     # more output per part leaves a smaller single chunk under a limit that binds
-    base = ck.plan_chunks(1300 << 20, 100_000, 256)
-    assert base == ck.plan_chunks(1300 << 20, 100_000, 256, single_bytes=ck.single_part_bytes())
-    big = ck.plan_chunks(1300 << 20, 100_000, 256, single_bytes=ck.single_part_bytes(128, 128, 9))
+    base = ck.plan_chunks(2000 << 20, 100_000, 256)
+    assert base == ck.plan_chunks(2000 << 20, 100_000, 256, single_bytes=ck.single_part_bytes())
+    big = ck.plan_chunks(2000 << 20, 100_000, 256, single_bytes=ck.single_part_bytes(128, 128, 9))
     assert ck.SINGLE_PART <= big.single_chunk < base.single_chunk and big.vertex_chunk == base.vertex_chunk
 
 

@@ -88,7 +88,7 @@ def reference_transport(vis, n, d_m, mat, factors, N):
 
 
 def run_kernel(vis, normals, thick, mat, factors, N, terms=1536, bl_terms=1536, table_nodes=128, split=0,
-               refinement=None):
+               refinement=None, allocation=(), sparse=False):
     sig_s = mat.sigma_sp / (1 - mat.g)
     sig_t = mat.sigma_a_arr + sig_s
     xi = (np.arange(1, N + 1) - 0.5) / N if N else np.zeros(0)
@@ -99,7 +99,9 @@ def run_kernel(vis, normals, thick, mat, factors, N, terms=1536, bl_terms=1536, 
         np.ascontiguousarray(normals, float), np.asarray(thick, float), texel_directions(R),
         texel_solid_angles(R), light, factors.trig_index, factors.max_mode, float(factors.inv_step), mat.eta,
         sig_s, sig_t, float(LUMINANCE @ sig_t),
-        xi, terms, bl_terms, 32, table_nodes, split)
+        xi, terms, bl_terms, 32, table_nodes, split, *allocation)
+    if sparse:  # (count, index, values) of single scattering as the kernel returns them
+        return cnt, idx, val
     dense = np.zeros((len(normals), 6144, val.shape[2]))
     bdense = np.zeros((len(normals), 6144))
     for v in range(len(normals)):
@@ -475,7 +477,7 @@ def test_pipeline_single_entry_layout(baked):
     assert a["ss_q"].shape == (nnz, K) and a["ss_q"].dtype == np.int8
     assert a["ss_scale"].shape == (V, 3 * K) and a["ss_scale"].dtype == np.float32
     counts = np.diff(a["ss_offsets"])
-    assert counts.max() <= 128 and (counts >= 8).mean() > 0.9  # adaptive: 32 / 4 to 4 x 32 (bake version 17)
+    assert counts.max() <= 256 and (counts >= 8).mean() > 0.9  # adaptive: 32 / 4 to 8 x 32 (bake version 19)
     assert m["single_allocation"] == "adaptive" and len(np.unique(counts)) > 10
     assert a["bl_q"].ndim == 1 and a["bl_scale"].shape == (V,) and a["bl_offsets"].shape == (V + 1,)
     assert a["phase_light"].shape == a["phase_view"].shape == (K, TABLE_NODES)
