@@ -103,14 +103,16 @@ def _mesh_edge(mesh) -> float:
 
 
 def quality_scenes(mesh_name: str, material, params, lights, components, light_terms: int, store,
-                   log=None, plain: bool = False, key_visibility: str = "traced") -> list[dict]:
-    """All lightings of one (mesh, material): a list of row dicts (one per lighting and component)."""
+                   log=None, plain: bool = False, key_visibility: str = "traced",
+                   smooth: bool | None = None) -> list[dict]:
+    """All lightings of one (mesh, material): a list of row dicts (one per lighting and component);
+    the blotch measure where the mesh is smooth (``smooth``; None: the generated smooth meshes)."""
     from translume.app.render.camera import frame_object
     from translume.app.exact import exact_baseline, exact_multiple, exact_single
     from translume.app.lighting import LightingSource, lighting_cube, rotation_y
     from translume.app.relight import RelightEngine, bake_inputs, load_transport
+    from translume.app.relight.reference import bake_mesh
     from translume.assets.envmaps import load_environment
-    from translume.bake.mesh import load_mesh
     from translume.bake.pipeline import bake
     from translume.bake.single import vertex_thickness
 
@@ -119,7 +121,7 @@ def quality_scenes(mesh_name: str, material, params, lights, components, light_t
     bake_s = time.perf_counter() - t0
     data = load_transport(res)
     m, irr, mat, bp = bake_inputs(res, store)
-    mesh = load_mesh(m["mesh"], m.get("unit_mm"))
+    mesh = bake_mesh(res)
     cubes, names = [], []
     sources = {}
     for label, env, deg in lights:
@@ -136,7 +138,7 @@ def quality_scenes(mesh_name: str, material, params, lights, components, light_t
     eye = np.asarray(frame_object(data.vertices, 640, 480).eye, np.float64)
     spacing = float(irr.meta["spacing_mm"])
     sigma = BLOTCH_SCALE * max(spacing, _mesh_edge(mesh))
-    smooth = mesh_name in SMOOTH_MESHES
+    smooth = mesh_name in SMOOTH_MESHES if smooth is None else bool(smooth)
     t1 = time.perf_counter()
     exact = {}
     a = irr.arrays

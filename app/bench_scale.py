@@ -44,6 +44,12 @@ def write_torus(path: Path, vertices: int) -> int:
     from translume.assets.shapes import torus
 
     v, f = torus(TORUS_MAJOR_MM, TORUS_TUBE_MM, torus_segments(vertices))
+    write_ply(path, v, f)
+    return len(v)
+
+
+def write_ply(path: Path, v: np.ndarray, f: np.ndarray) -> None:
+    """A binary little-endian PLY of vertices ``v`` (n, 3) and triangles ``f`` (m, 3)."""
     head = (f"ply\nformat binary_little_endian 1.0\nelement vertex {len(v)}\n"
             "property float x\nproperty float y\nproperty float z\n"
             f"element face {len(f)}\nproperty list uchar int vertex_indices\nend_header\n").encode("ascii")
@@ -54,7 +60,6 @@ def write_torus(path: Path, vertices: int) -> int:
         fh.write(head)
         fh.write(np.ascontiguousarray(v, "<f4").tobytes())
         fh.write(faces.tobytes())
-    return len(v)
 
 
 class _TreeRss:

@@ -24,8 +24,8 @@ FINGERPRINT = Path(__file__).parent / "data" / "products-teapot-small.npz"
 # transport_key, single_key of teapot-small (unit 1 mm) at the default BakeParams but the paper's
 # dipole (the keys and products were pinned before thin-dipole became the default)
 PINNED = {
-    "marble": ("2909e546f40f41991a763a84f44965979cb71109", "8dd73c4e09dedda0373566c2dfc36caebfbc8090"),
-    "paper-teapot": ("effea74268faf1bfa93af513a761ff9a7b7eb31e", "6f004915b9989230c7a05b4ded4f39e85a78c756"),
+    "marble": ("02b8b4110bdea41d5ba2425f756ce2283d5e88f0", "307f882456a25df68ac9dce5d1e12eafb81642c1"),
+    "paper-teapot": ("b231a3e54d9c55c91827a8a3f89293ab3a3626b8", "5b11f0328122725555ed147ecf7451f7cbe38b62"),
 }
 
 

@@ -381,6 +381,52 @@ def test_multiple_scattering_under_a_sun_follows_the_exact_reference(paper_bake,
     print({k: {f: round(v[f], 4) for f in ("mean", "p99", "max")} for k, v in stats.items()})
 
 
+@pytest.mark.parametrize("shape", ["sphere", "torus"])
+def test_no_blotches_on_a_uniform_sphere_or_torus_under_the_sun(tmp_path, shape):
+    """Issue 10's blotch measure (app.bench_quality: the relative RMS of the high-pass of
+    engine - exact over the surface, at 3 sample spacings) of multiple scattering on a smooth,
+    uniform sphere and torus (tube 4.5 mm) in paper-teapot under the synthetic sun. Read
+    through the per-vertex wavelet cut (the key light's table path, without its multiple
+    scattering) the sun leaves blotches of a few percent; integrated from a ray per sample
+    (``translume render``'s traced key light) the surface is within 1%."""
+    from translume.app.bench_quality import BLOTCH_SCALE, compare
+    from translume.app.exact import exact_multiple
+    from translume.app.relight import RelightEngine, bake_inputs, load_transport
+    from translume.app.relight.reference import bake_mesh
+    from translume.assets.materials import get_material
+    from translume.assets.shapes import icosphere, torus
+    from translume.app.bench_scale import write_ply
+    from translume.app.keylight import KeyMultiple
+    from translume.bake.pipeline import BakeParams, bake
+    from translume.cache.store import CacheStore
+
+    v, f = icosphere(4, 15.0) if shape == "sphere" else torus(12.0, 4.5, (80, 40))
+    path = tmp_path / f"{shape}.ply"
+    write_ply(path, v, f)
+    store = CacheStore(tmp_path / "cache")
+    res = bake(str(path), get_material("paper-teapot"), BakeParams(single=False), store=store)
+    _, irr, mat, bp = bake_inputs(res, store)
+    mesh = bake_mesh(res)
+    assert mesh.n_vertices == len(v)
+    cube, _ = sun_cube(direction=(-0.4, 0.3, 0.9))
+    a = irr.arrays
+    spacing = float(irr.meta["spacing_mm"])
+    exact = exact_multiple(mesh, a["points"], a["normals"], a["areas"], mat, bp["profile"], cube[None],
+                           float(irr.meta["offset_mm"]), True, spacing_mm=spacing)[0]
+    edge = float(np.linalg.norm(np.diff(mesh.vertices_mm[mesh.triangles[:, :2]], axis=1), axis=2).mean())
+    rows = {}
+    for kv in ("table", "traced"):
+        eng = RelightEngine(load_transport(res), key_visibility=kv, key_multiple=KeyMultiple.for_engine(res, store))
+        eng.set_lighting(cube.astype(np.float32))
+        assert eng.stats["key_multiple"] == (kv == "traced")
+        rows[kv] = compare(eng.products["multiple"].astype(np.float64), exact, np.ones(len(exact), bool),
+                           mesh.vertices_mm, BLOTCH_SCALE * max(spacing, edge))
+    assert rows["traced"]["blotch"] < 0.01, rows
+    assert rows["table"]["blotch"] > 2.0 * rows["traced"]["blotch"] and rows["table"]["blotch"] > 0.01, rows
+    assert rows["traced"]["p99"] < 0.05 and rows["traced"]["negative"] == 0.0, rows
+    print({k: {f: round(r[f], 4) for f in ("mean", "p99", "blotch")} for k, r in rows.items()})
+
+
 def _snell(w, n, eta):
     """Refraction within the plane of w and n, sin(theta_t) = sin(theta_i) / eta
     (independent of bake.spherical.refract)."""

@@ -102,6 +102,18 @@ def bake_inputs(result, store=None):
     return m, irr, Material.from_dict(m["material"]), m["params"]
 
 
+def bake_mesh(result):
+    """The Mesh a bake was made from, rebuilt from its transport entry's positions and triangles
+    (the loaded, repaired geometry, mesh units). The meta's ``mesh`` is only the mesh's name: for
+    a file its stem, which need not load, or may load a bundled mesh of that name."""
+    from translume.bake.mesh import mesh_from_arrays
+
+    e = getattr(result, "entry", result)
+    a, m = e.arrays, e.meta
+    return mesh_from_arrays(np.asarray(a["vertices"], np.float64), np.asarray(a["triangles"], np.int64),
+                            name=str(m.get("mesh", "")), unit_mm=float(m.get("unit_mm") or 1.0), warn=False)
+
+
 def reference_untruncated(result, cube: np.ndarray, store=None, chunk: int = 256,
                           subset: np.ndarray | None = None) -> np.ndarray:
     """<T_d[v, :, ch], L_ch> (V, 3) float64 with the bake's own hierarchy but no per-vertex compression.
@@ -113,12 +125,11 @@ def reference_untruncated(result, cube: np.ndarray, store=None, chunk: int = 256
     per-vertex wavelet truncation, the quantisation and the lighting truncation.
     ``subset`` (indices) evaluates only those vertices: (len(subset), 3).
     """
-    from translume.bake.mesh import load_mesh
     from translume.bake.pipeline import integrator
 
     m, irr, material, params = bake_inputs(result, store)
     wavelet = str(irr.meta.get("wavelet", "haar"))
-    integ = integrator(load_mesh(m["mesh"], m.get("unit_mm")), material, params.get("profile", "dipole"),
+    integ = integrator(bake_mesh(result), material, params.get("profile", "dipole"),
                        params["node_terms"], params["epsilon"], irr)
     rows = np.arange(len(integ.vertices)) if subset is None else np.asarray(subset)
     L = lighting_vector(np.asarray(cube, np.float64), wavelet)
