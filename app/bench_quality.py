@@ -103,10 +103,8 @@ def _mesh_edge(mesh) -> float:
 
 
 def quality_scenes(mesh_name: str, material, params, lights, components, light_terms: int, store,
-                   log=None, plain: bool = False, key_visibility: str = "traced",
-                   smooth: bool | None = None) -> list[dict]:
-    """All lightings of one (mesh, material): a list of row dicts (one per lighting and component);
-    the blotch measure where the mesh is smooth (``smooth``; None: the generated smooth meshes)."""
+                   log=None, plain: bool = False, key_visibility: str = "traced") -> list[dict]:
+    """All lightings of one (mesh, material): a list of row dicts (one per lighting and component)."""
     from translume.app.render.camera import frame_object
     from translume.app.exact import exact_baseline, exact_multiple, exact_single
     from translume.app.lighting import LightingSource, lighting_cube, rotation_y
@@ -138,7 +136,7 @@ def quality_scenes(mesh_name: str, material, params, lights, components, light_t
     eye = np.asarray(frame_object(data.vertices, 640, 480).eye, np.float64)
     spacing = float(irr.meta["spacing_mm"])
     sigma = BLOTCH_SCALE * max(spacing, _mesh_edge(mesh))
-    smooth = mesh_name in SMOOTH_MESHES if smooth is None else bool(smooth)
+    smooth = mesh_name in SMOOTH_MESHES
     t1 = time.perf_counter()
     exact = {}
     a = irr.arrays

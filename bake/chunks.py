@@ -47,7 +47,8 @@ def single_part_bytes(single_terms: int = 32, baseline_terms: int = 128, phase_t
                       allocation: str = "adaptive") -> int:
     """Bytes of one single-scattering part's kernel output (``bake.single_kernels.single_kernel``
     sizes it for the allocation's largest counts, bake.single.single_allocation: at the
-    defaults 128 single terms of 3K float64 values at K = 9 and 512 baseline terms per vertex,
+    defaults 256 single terms (8 x 32, bake version 19) of 3K float64 values at K = 9 and 512
+    baseline terms per vertex,
     with their indices): a fixed cost of the single stage, not of its chunk size.  K is the
     bake's ``--phase-terms``, the most the phase stage keeps."""
     from .single import single_allocation

@@ -46,7 +46,9 @@ class BakeParams:
                  size and relight cost, lower error; see bake.transport.allocate_terms);
                  for single scattering (bake version 17) the fewest within
                  bake.single.SINGLE_TERM_TOLERANCE of each vertex's energy, between
-                 ``single_terms // 4`` and ``8 * single_terms`` (bake version 19)
+                 ``single_terms // 4`` and ``8 * single_terms``, and within
+                 bake.single.SINGLE_STORED_TOLERANCE of what a vertex storing ``T - A``
+                 stores (bake version 19)
     """
 
     resolution: int = 32

@@ -71,7 +71,7 @@ from .params import BakeParams, BakeResult
 #: scattering of teapot-small in ketchup at park@0, p99 11.7 -> 3.8% against exact.
 #: 19: single scattering's per-vertex cut also bounds what a vertex storing T - A drops by
 #: 12% of that vector's own energy (or 3% of T's) and keeps at most 8 x --single-terms (was
-#: 4 x; bake.single.SINGLE_STORED_TOLERANCE): teapot-small in skin1 at park@270, p99 19 -> 7%.
+#: 4 x; bake.single.SINGLE_STORED_TOLERANCE): teapot-small in skin1 at park@270, p99 18.3 -> 9.2%.
 BAKE_VERSION = 19
 GEOMETRY_STAGE = "geometry"
 IRRADIANCE_STAGE = "irradiance"

@@ -133,8 +133,8 @@ def bake_parent() -> argparse.ArgumentParser:
                    help="bake unshadowed transport (V = 1)")
     g.add_argument("--allocation", default=d("allocation"), choices=("adaptive", "fixed"),
                    help="per-vertex truncation: adaptive (multiple scattering: --terms on average; single "
-                   "scattering: the fewest within 10%% of each vertex's energy, --single-terms/4 to "
-                   "8 x --single-terms) or fixed (--terms, --single-terms each)")
+                   "scattering: the fewest within 10%% of each vertex's energy, and within 12%% of what a "
+                   "vertex storing its occluders' shadow stores, --single-terms/4 to 8 x --single-terms) or fixed (--terms, --single-terms each)")
     g.add_argument("--no-single", action="store_true", default=not d("single"),
                    help="skip single scattering and the no-scattering baseline")
     g.add_argument("--phase-terms", type=int, default=d("phase_terms"),
