@@ -96,10 +96,13 @@ def compare(engine: np.ndarray, exact: np.ndarray, considered: np.ndarray, point
     return out
 
 
-def _mesh_edge(mesh) -> float:
+def blotch_sigma(mesh, spacing_mm: float) -> float:
+    """The blotch measure's scale (mm): :data:`BLOTCH_SCALE` times the sample spacing or the
+    mesh's mean edge, whichever is longer."""
     t = mesh.triangles
     v = mesh.vertices_mm
-    return float(np.linalg.norm(v[t[:, 0]] - v[t[:, 1]], axis=1).mean())
+    edge = float(np.linalg.norm(v[t[:, 0]] - v[t[:, 1]], axis=1).mean())
+    return BLOTCH_SCALE * max(float(spacing_mm), edge)
 
 
 def quality_scenes(mesh_name: str, material, params, lights, components, light_terms: int, store,
@@ -135,7 +138,7 @@ def quality_scenes(mesh_name: str, material, params, lights, components, light_t
     shadows = bool(bp.get("shadows", True))
     eye = np.asarray(frame_object(data.vertices, 640, 480).eye, np.float64)
     spacing = float(irr.meta["spacing_mm"])
-    sigma = BLOTCH_SCALE * max(spacing, _mesh_edge(mesh))
+    sigma = blotch_sigma(mesh, spacing)
     smooth = mesh_name in SMOOTH_MESHES
     t1 = time.perf_counter()
     exact = {}

@@ -389,7 +389,7 @@ def test_no_blotches_on_a_uniform_sphere_or_torus_under_the_sun(tmp_path, shape)
     through the per-vertex wavelet cut (the key light's table path, without its multiple
     scattering) the sun leaves blotches of a few percent; integrated from a ray per sample
     (``translume render``'s traced key light) the surface is within 1%."""
-    from translume.app.bench_quality import BLOTCH_SCALE, compare
+    from translume.app.bench_quality import blotch_sigma, compare
     from translume.app.exact import exact_multiple
     from translume.app.relight import RelightEngine, bake_inputs, load_transport
     from translume.app.relight.reference import bake_mesh
@@ -413,14 +413,14 @@ def test_no_blotches_on_a_uniform_sphere_or_torus_under_the_sun(tmp_path, shape)
     spacing = float(irr.meta["spacing_mm"])
     exact = exact_multiple(mesh, a["points"], a["normals"], a["areas"], mat, bp["profile"], cube[None],
                            float(irr.meta["offset_mm"]), True, spacing_mm=spacing)[0]
-    edge = float(np.linalg.norm(np.diff(mesh.vertices_mm[mesh.triangles[:, :2]], axis=1), axis=2).mean())
+    data = load_transport(res)
     rows = {}
     for kv in ("table", "traced"):
-        eng = RelightEngine(load_transport(res), key_visibility=kv, key_multiple=KeyMultiple.for_engine(res, store))
+        eng = RelightEngine(data, key_visibility=kv, key_multiple=KeyMultiple.for_engine(res, store))
         eng.set_lighting(cube.astype(np.float32))
         assert eng.stats["key_multiple"] == (kv == "traced")
         rows[kv] = compare(eng.products["multiple"].astype(np.float64), exact, np.ones(len(exact), bool),
-                           mesh.vertices_mm, BLOTCH_SCALE * max(spacing, edge))
+                           mesh.vertices_mm, blotch_sigma(mesh, spacing))
     assert rows["traced"]["blotch"] < 0.01, rows
     assert rows["table"]["blotch"] > 2.0 * rows["traced"]["blotch"] and rows["table"]["blotch"] > 0.01, rows
     assert rows["traced"]["p99"] < 0.05 and rows["traced"]["negative"] == 0.0, rows
