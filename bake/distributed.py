@@ -213,12 +213,33 @@ def _call(fn, threads, *args):
     return fn(*args)
 
 
-#: Memory thresholds of the workers of ``--dask local`` (fractions of each worker's share
-#: of ``--memory-limit``): kept results (the integration's candidates, one chunk's worth
-#: each) go to the worker's disk beyond 30% of it, as :class:`LocalRunner` spills them,
-#: so a worker's memory is set by the limit and the chunks, not by the mesh; Dask's
-#: defaults (60% / 70%) would hold every chunk's candidates of a 1.2M-vertex mesh.
-LOCAL_WORKER_MEMORY = {"distributed.worker.memory.target": 0.3, "distributed.worker.memory.spill": 0.4}
+#: Bytes of kept results (the integration's candidates, about 4 KB per vertex) a worker
+#: of ``--dask local`` holds in memory; beyond them they go to the worker's disk, as
+#: :class:`LocalRunner` spills every one, so that a worker's memory is set by the chunks
+#: and the shared inputs, not by the mesh.  As a fraction of the worker's share of
+#: ``--memory-limit`` (30% before, 1.8 GB of a 6 GB share) it spilled nothing below about
+#: 900k vertices, and a 1.2M-vertex bake's worker peaked at 3.75 GiB (docs/BENCHMARKS.md).
+LOCAL_KEPT_BYTES = 384 << 20
+#: The share of a worker's memory limit at which Dask spills whatever it holds, whatever
+#: it is (process memory; Dask's default is 70%).
+LOCAL_SPILL_FRACTION = 0.4
+
+
+def local_worker_memory(per_worker: int | None) -> dict:
+    """The memory thresholds of a ``--dask local`` worker with a limit of ``per_worker``
+    bytes (None: Dask's own, a share of the RAM): kept results are spilled beyond
+    :data:`LOCAL_KEPT_BYTES` (Dask's "target", a fraction of the limit), anything beyond
+    :data:`LOCAL_SPILL_FRACTION` of it."""
+    share = per_worker or (physical_memory_bytes() // 2)
+    target = min(LOCAL_SPILL_FRACTION - 0.1, max(0.01, LOCAL_KEPT_BYTES / max(share, 1)))
+    return {"distributed.worker.memory.target": round(target, 4),
+            "distributed.worker.memory.spill": LOCAL_SPILL_FRACTION}
+
+
+def physical_memory_bytes() -> int:
+    from .chunks import physical_memory
+
+    return physical_memory()
 
 
 def parse_dask(spec: str) -> tuple[str, int | None]:
@@ -294,11 +315,12 @@ def start_local(n: int, memory_limit: int | None = None, threads: int = 1, label
     from dask.distributed import Client, LocalCluster
 
     per = memory_limit // n if memory_limit else "auto"
+    thresholds = local_worker_memory(per if memory_limit else None)
     last = None
     for _ in range(max(1, attempts)):
         cluster = client = None
         try:
-            with dask.config.set(LOCAL_WORKER_MEMORY):  # the nannies pass it on to their workers
+            with dask.config.set(thresholds):  # the nannies pass it on to their workers
                 # no dashboard; the scheduler's HTTP routes (health, metrics) on a free local port,
                 # not on 8787 (a second cluster there warned "Port 8787 is already in use")
                 cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, memory_limit=per,

@@ -224,10 +224,10 @@ def test_a_bake_on_a_scheduler_address_is_byte_identical(plain, remote, tmp_path
 @pytest.mark.slow
 def test_dask_local_starts_a_cluster_that_spills_and_writes_the_same_entries(plain, tmp_path):
     """``--dask local:2``: the cluster starts in the background (a Starting runner) while the
-    client samples; its workers spill kept results early (LOCAL_WORKER_MEMORY)."""
+    client samples; its workers spill kept results early (local_worker_memory)."""
     import dask
 
-    from translume.bake.distributed import LOCAL_WORKER_MEMORY, Starting, connect
+    from translume.bake.distributed import Starting, connect, local_worker_memory
 
     runner = connect("local:2", 2 * 2**30, background=True)
     try:
@@ -236,8 +236,38 @@ def test_dask_local_starts_a_cluster_that_spills_and_writes_the_same_entries(pla
         res = bake(MESH, get_material("skin1"), PARAMS, store=store, runner=runner)
         assert res.report()["chunks"]["runner"] == "dask"
         _check_same(plain, store)
-        got = runner.client.run(lambda: {k: dask.config.get(k) for k in LOCAL_WORKER_MEMORY})
-        assert len(got) == 2 and all(v == LOCAL_WORKER_MEMORY for v in got.values())
+        want = local_worker_memory(2**30)
+        got = runner.client.run(lambda: {k: dask.config.get(k) for k in want})
+        assert len(got) == 2 and all(v == want for v in got.values())
+    finally:
+        runner.close()
+
+
+@pytest.mark.slow
+def test_local_workers_keep_a_bounded_amount_of_kept_results_in_memory(monkeypatch):
+    """Kept results beyond LOCAL_KEPT_BYTES go to the worker's disk, whatever the worker's
+    share of the limit (a 30% share held every candidate of a 600k-vertex bake in memory);
+    they come back intact."""
+    from translume.bake import distributed as dist
+
+    monkeypatch.setattr(dist, "LOCAL_KEPT_BYTES", 12 << 20)
+    per = 1 << 30
+    want = dist.local_worker_memory(per)["distributed.worker.memory.target"]
+    assert abs(want - (12 << 20) / per) < 1e-4  # a byte budget, not a share
+    runner = dist.start_local(2, 2 * per)
+    try:
+        n = 1 << 20  # 4 MB per chunk, 16 chunks: 64 MB kept, 32 MB per worker
+        import numpy as np
+        from dask.distributed import wait
+
+        kept = runner.keep(lambda shared, i: np.full(shared, float(i), np.float32), n, range(16))
+        wait(kept)
+        held = runner.client.run(lambda dask_worker: (len(dask_worker.data.fast), len(dask_worker.data.slow)))
+        in_memory = sum(f for f, _ in held.values())
+        on_disk = sum(d for _, d in held.values())
+        assert on_disk >= 8 and in_memory <= 8, held  # at most 12 MB (3 chunks) per worker in memory
+        for i, x in enumerate(runner.each(lambda shared, v: (float(v.min()), float(v.max()), v.size), None, kept)):
+            assert x == (float(i), float(i), n)
     finally:
         runner.close()
 
