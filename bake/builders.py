@@ -155,7 +155,7 @@ def build_vertex_visibility(mesh, params, clock, store, key: str, runner, plan):
     offset = 2e-4 * diag
     backend = choose_backend(params.visibility)
     job = ck.VertexJob(v_mm, mesh.triangles, normals, offset, diag, backend, params.shadows)
-    parts = ck.spans(nv, plan.single_chunk)
+    parts = ck.spans(nv, plan.vertex_visibility_chunk)
     w = _writer(store, "vertex-visibility", key, ())
     t_th = t_vis = 0.0
     rays = 0

@@ -106,14 +106,21 @@ class ChunkPlan:
 
     memory_limit: int
     vertex_chunk: int       # integration and compression
-    single_chunk: int       # thickness, vertex visibility, single scattering, baseline
+    single_chunk: int       # single scattering and baseline (whole parts); thickness and vertex visibility too in one process
     sample_chunk: int       # visibility and irradiance
     workers: int = 1
+    #: thickness and vertex visibility (0: ``single_chunk``); per-vertex results, so not
+    #: whole single parts: a cluster splits them evenly over its workers
+    visibility_chunk: int = 0
+
+    @property
+    def vertex_visibility_chunk(self) -> int:
+        return self.visibility_chunk or self.single_chunk
 
     def report(self) -> dict:
         return {"memory_limit": self.memory_limit, "vertex_chunk": self.vertex_chunk,
-                "single_chunk": self.single_chunk, "sample_chunk": self.sample_chunk,
-                "workers": self.workers}
+                "single_chunk": self.single_chunk, "visibility_chunk": self.vertex_visibility_chunk,
+                "sample_chunk": self.sample_chunk, "workers": self.workers}
 
 
 def plan_chunks(memory_limit: int, vertices: int, candidates: int, workers: int = 1,
@@ -133,9 +140,16 @@ def plan_chunks(memory_limit: int, vertices: int, candidates: int, workers: int 
         vchunk = min(vchunk, max(1024, -(-vertices // (4 * workers))))
     sfree = max(free - int(single_part_bytes() if single_bytes is None else single_bytes), 64 << 20)
     schunk = int(max(SINGLE_PART, min(sfree // BYTES_PER_VERTEX_SINGLE, MAX_SINGLE_CHUNK) // SINGLE_PART * SINGLE_PART))
+    vis = schunk
     if workers > 1:
         schunk = min(schunk, max(SINGLE_PART, -(-vertices // (4 * workers * SINGLE_PART)) * SINGLE_PART))
-    return ChunkPlan(int(memory_limit), vchunk, schunk, SAMPLE_CHUNK, workers)
+        # the single stage's chunks are whole parts, so 5 parts (40k vertices) leave a worker
+        # idle a third of the time; vertex visibility has no parts: a multiple of the workers,
+        # at least 4 each, none larger than a single chunk
+        k = max(4 * workers, -(-vertices // schunk))
+        k = -(-k // workers) * workers
+        vis = min(schunk, max(256, -(-vertices // k)))
+    return ChunkPlan(int(memory_limit), vchunk, schunk, SAMPLE_CHUNK, workers, vis)
 
 
 def spans(n: int, chunk: int) -> list[tuple[int, int]]:

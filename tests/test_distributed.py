@@ -17,8 +17,9 @@ from translume.cache.store import CacheStore  # noqa: E402
 from translume.progress import NullProgress  # noqa: E402
 
 PARAMS = BakeParams(max_samples=2000)
-#: Many small tasks (the plain bake runs each stage as one chunk).
-SMALL = ChunkPlan(0, 700, 8192, 512, 2)
+#: Many small tasks (the plain bake runs each stage as one chunk); vertex visibility in
+#: chunks that are no whole number of anything (its results are per vertex).
+SMALL = ChunkPlan(0, 700, 8192, 512, 2, 450)
 MESH = "teapot-small"
 
 

@@ -143,6 +143,24 @@ def test_chunked_single_matches_the_whole_pass(material):
             np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
 
 
+@pytest.mark.parametrize("vertices", [10_082, 39_762, 150_152, 600_608, 1_201_250])
+def test_a_cluster_splits_vertex_visibility_evenly_over_its_workers(vertices):
+    """The single stage's chunks are whole parts of SINGLE_PART vertices (5 of them at 40k
+    vertices: one worker idle for a third of the stage); vertex visibility, per vertex,
+    gets a multiple of the workers, at least 4 each, none larger than a single chunk.
+    One process keeps one chunk size for both."""
+    one = ck.plan_chunks(12 << 30, vertices, 256)
+    assert one.vertex_visibility_chunk == one.single_chunk
+    for workers in (2, 3):
+        plan = ck.plan_chunks(6 << 30, vertices, 256, workers=workers)
+        n = len(ck.spans(vertices, plan.vertex_visibility_chunk))
+        assert n % workers == 0 and n >= 4 * workers, (vertices, workers, n)
+        assert plan.vertex_visibility_chunk <= plan.single_chunk
+        sizes = [hi - lo for lo, hi in ck.spans(vertices, plan.vertex_visibility_chunk)]
+        assert max(sizes) - min(sizes) <= max(sizes) // n + 1  # the last one is not a stub
+        assert plan.report()["visibility_chunk"] == plan.vertex_visibility_chunk
+
+
 def test_memory_limit_sets_the_chunks():
     small = ck.plan_chunks(1 << 30, 1_200_000, 256)
     big = ck.plan_chunks(8 << 30, 1_200_000, 256)
