@@ -225,21 +225,17 @@ LOCAL_KEPT_BYTES = 384 << 20
 LOCAL_SPILL_FRACTION = 0.4
 
 
-def local_worker_memory(per_worker: int | None) -> dict:
+def local_worker_memory(per_worker: int | None, workers: int = 2) -> dict:
     """The memory thresholds of a ``--dask local`` worker with a limit of ``per_worker``
-    bytes (None: Dask's own, a share of the RAM): kept results are spilled beyond
+    bytes (None: Dask's own, the RAM over the ``workers``): kept results are spilled beyond
     :data:`LOCAL_KEPT_BYTES` (Dask's "target", a fraction of the limit), anything beyond
     :data:`LOCAL_SPILL_FRACTION` of it."""
-    share = per_worker or (physical_memory_bytes() // 2)
+    from .chunks import physical_memory
+
+    share = per_worker or physical_memory() // max(1, workers)
     target = min(LOCAL_SPILL_FRACTION - 0.1, max(0.01, LOCAL_KEPT_BYTES / max(share, 1)))
     return {"distributed.worker.memory.target": round(target, 4),
             "distributed.worker.memory.spill": LOCAL_SPILL_FRACTION}
-
-
-def physical_memory_bytes() -> int:
-    from .chunks import physical_memory
-
-    return physical_memory()
 
 
 def parse_dask(spec: str) -> tuple[str, int | None]:
@@ -315,7 +311,7 @@ def start_local(n: int, memory_limit: int | None = None, threads: int = 1, label
     from dask.distributed import Client, LocalCluster
 
     per = memory_limit // n if memory_limit else "auto"
-    thresholds = local_worker_memory(per if memory_limit else None)
+    thresholds = local_worker_memory(per if memory_limit else None, n)
     last = None
     for _ in range(max(1, attempts)):
         cluster = client = None
