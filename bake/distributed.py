@@ -310,8 +310,8 @@ def start_local(n: int, memory_limit: int | None = None, threads: int = 1, label
     import dask
     from dask.distributed import Client, LocalCluster
 
-    per = memory_limit // n if memory_limit else "auto"
-    thresholds = local_worker_memory(per if memory_limit else None, n)
+    per = memory_limit // n if memory_limit else None  # None: Dask's "auto", the RAM over the workers
+    thresholds = local_worker_memory(per, n)
     last = None
     for _ in range(max(1, attempts)):
         cluster = client = None
@@ -319,7 +319,7 @@ def start_local(n: int, memory_limit: int | None = None, threads: int = 1, label
             with dask.config.set(thresholds):  # the nannies pass it on to their workers
                 # no dashboard; the scheduler's HTTP routes (health, metrics) on a free local port,
                 # not on 8787 (a second cluster there warned "Port 8787 is already in use")
-                cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, memory_limit=per,
+                cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, memory_limit=per or "auto",
                                        dashboard_address=None, death_timeout=timeout,
                                        scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})
             client = Client(cluster, timeout=timeout)

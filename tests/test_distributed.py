@@ -249,6 +249,9 @@ def test_local_workers_keep_a_bounded_amount_of_kept_results_in_memory(monkeypat
     """Kept results beyond LOCAL_KEPT_BYTES go to the worker's disk, whatever the worker's
     share of the limit (a 30% share held every candidate of a 600k-vertex bake in memory);
     they come back intact."""
+    import numpy as np
+    from dask.distributed import wait
+
     from translume.bake import distributed as dist
 
     monkeypatch.setattr(dist, "LOCAL_KEPT_BYTES", 12 << 20)
@@ -258,9 +261,6 @@ def test_local_workers_keep_a_bounded_amount_of_kept_results_in_memory(monkeypat
     runner = dist.start_local(2, 2 * per)
     try:
         n = 1 << 20  # 4 MB per chunk, 16 chunks: 64 MB kept, 32 MB per worker
-        import numpy as np
-        from dask.distributed import wait
-
         kept = runner.keep(lambda shared, i: np.full(shared, float(i), np.float32), n, range(16))
         wait(kept)
         held = runner.client.run(lambda dask_worker: (len(dask_worker.data.fast), len(dask_worker.data.slow)))
