@@ -151,7 +151,7 @@ class DaskRunner:
             broadcast = k < attempts - 1 or attempts == 1
             try:
                 # Client.scatter's own call, with a bound on the whole of it (callback_timeout)
-                fut = self.client.sync(self.client._scatter, obj, broadcast=broadcast,
+                fut = self.client.sync(self.client._scatter, OwnArrays(obj), broadcast=broadcast,
                                        hash=False, callback_timeout=self.share_timeout)
                 if not broadcast or k == attempts - 1:
                     return fut
@@ -205,12 +205,66 @@ class DaskRunner:
 
 
 def _call(fn, threads, *args):
-    """A task: ``fn(*args)`` with numba limited to ``threads`` (workers sharing a machine)."""
+    """A task: ``fn(*args)`` with numba limited to ``threads`` (workers sharing a machine);
+    shared inputs arrive as :class:`OwnArrays` and are passed on unwrapped."""
     if threads:
         import numba
 
         numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
-    return fn(*args)
+    return fn(*(a.obj if isinstance(a, OwnArrays) else a for a in args))
+
+
+#: Arrays of at least this many bytes in a stage's shared inputs get an allocation of their
+#: own on each worker (:class:`OwnArrays`).
+OWN_ARRAY_BYTES = 1 << 16
+
+
+class OwnArrays:
+    """A stage's shared inputs as a worker holds them: unpickled, every large array in them
+    is copied out of the message it came in, into memory of its own.
+
+    Dask rebuilds a scattered object's arrays as views of the frames they arrived in, one
+    buffer holding them all. The integration kernel, whose reads of the octree's and the
+    samples' vectors jump across tens of megabytes, ran about 1.25x slower on such views
+    than on the same arrays copied (40k-vertex torus, two workers: 8.5 s per chunk against
+    6.9 s; alignment and writeability were the same; docs/BENCHMARKS.md, scale section).
+    The copy costs one memcpy of the inputs per worker and stage. The object stays wrapped
+    on the worker, so that a copy the scheduler replicates to a second worker is unpickled
+    the same way; :func:`_call` unwraps it for the task.
+    """
+
+    def __init__(self, obj) -> None:
+        self.obj = obj
+
+    def __reduce__(self):
+        import io
+
+        buffers: list = []
+        head = io.BytesIO()
+        _ArrayPickler(head, protocol=5, buffer_callback=buffers.append).dump(self.obj)
+        return _own_arrays, (head.getvalue(), *buffers)  # the buffers go out of band in Dask's pickle
+
+
+class _ArrayPickler(pickle.Pickler):
+    def reducer_override(self, obj):
+        import numpy as np
+
+        if (isinstance(obj, np.ndarray) and obj.nbytes >= OWN_ARRAY_BYTES and not obj.dtype.hasobject
+                and obj.flags.c_contiguous):
+            return _own_array, (pickle.PickleBuffer(obj), obj.dtype, obj.shape)
+        return NotImplemented
+
+
+def _own_array(buffer, dtype, shape):
+    import numpy as np
+
+    out = np.empty(shape, dtype=dtype)
+    out.reshape(-1)[...] = np.frombuffer(buffer, dtype=dtype)
+    return out
+
+
+def _own_arrays(head: bytes, *buffers) -> OwnArrays:
+    return OwnArrays(pickle.loads(head, buffers=buffers))
 
 
 #: Bytes of kept results (the integration's candidates, about 4 KB per vertex) a worker

@@ -12,6 +12,7 @@ pytest.importorskip("dask.distributed")
 
 from translume.assets.materials import get_material  # noqa: E402
 from translume.bake.chunks import ChunkPlan  # noqa: E402
+from translume.bake.distributed import _call  # noqa: E402
 from translume.bake.pipeline import BakeParams, bake  # noqa: E402
 from translume.cache.store import CacheStore  # noqa: E402
 from translume.progress import NullProgress  # noqa: E402
@@ -168,7 +169,34 @@ def test_shared_inputs_reach_the_workers_while_one_restarts(cluster):
     pids = cluster.client.run(os.getpid)
     os.kill(sorted(pids.items())[0][1], signal.SIGKILL)
     fut = cluster.share(np.arange(10))
-    assert cluster.client.submit(lambda x: int(x.sum()), fut, pure=False).result(timeout=60) == 45
+    assert cluster.client.submit(_call, lambda x: int(x.sum()), 1, fut, pure=False).result(timeout=60) == 45
+
+
+def test_shared_arrays_own_their_memory_on_every_worker(cluster):
+    """share() sends a stage's inputs so that on every worker, the one the client sent them
+    to and the ones they were replicated to, a large array has memory of its own (Dask
+    rebuilds it as a view of the message it came in, which the integration kernel read
+    1.25x slower), with its values, dtype and shape; two references to one array stay one
+    array, and what is small or not an array arrives as it was sent."""
+    import numpy as np
+
+    cluster.client.wait_for_workers(2, timeout=60)  # a worker killed by another test restarts
+    big = np.arange(300_000, dtype=np.float32).reshape(1000, 300)
+    job = {"a": big, "b": big, "f": np.asfortranarray(big), "small": np.arange(5), "s": "text"}
+    fut = cluster.share(job)
+
+    def probe(shared):
+        a, f = shared["a"], shared["f"]
+        return (a.flags.owndata, a.flags.writeable, shared["b"] is a, a.dtype.str, a.shape,
+                bool(np.array_equal(a, np.arange(300_000, dtype=np.float32).reshape(1000, 300))),
+                bool(np.array_equal(f, a)), shared["small"].tolist(), shared["s"])
+
+    workers = sorted(cluster.client.scheduler_info()["workers"])
+    assert len(workers) == 2
+    for w in workers:
+        got = cluster.client.submit(_call, probe, 1, fut, workers=[w], allow_other_workers=False,
+                                    pure=False).result(timeout=60)
+        assert got == (True, True, True, "<f4", (1000, 300), True, True, [0, 1, 2, 3, 4], "text"), w
 
 
 @pytest.fixture()
@@ -361,8 +389,10 @@ def test_a_start_past_its_timeout_is_one_error_and_leaves_no_process():
         start_local(2, threads=1, timeout=0.05)
     deadline = time.monotonic() + 30
     while time.monotonic() < deadline:
+        # multiprocessing's resource tracker is this process's own helper (started by its
+        # first spawn, it lives as long as this process), not a worker
         left = [p for p in me.children(recursive=True) if p.pid not in before and p.is_running()
-                and p.status() != psutil.STATUS_ZOMBIE]
+                and p.status() != psutil.STATUS_ZOMBIE and "resource_tracker" not in " ".join(p.cmdline())]
         if not left:
             break
         time.sleep(0.2)
@@ -406,11 +436,12 @@ def test_a_broadcast_that_hangs_is_given_up_and_tried_again():
 
     runner = DaskRunner(Client(hang=1))
     runner.share_timeout = 0.05
-    assert runner.share(7) == ("future", 7) and runner.client.calls == 2
+    fut = runner.share(7)
+    assert fut[0] == "future" and fut[1].obj == 7 and runner.client.calls == 2
     assert runner.client.broadcasts == [True, True]
     last = DaskRunner(Client(hang=3))  # every broadcast hangs: the last try sends to one worker
     last.share_timeout = 0.05
-    assert last.share(8) == ("future", 8) and last.client.broadcasts == [True, True, True, False]
+    assert last.share(8)[1].obj == 8 and last.client.broadcasts == [True, True, True, False]
     stuck = DaskRunner(Client(hang=99))
     stuck.share_timeout = 0.05
     with pytest.raises(DaskError, match="could not send the shared inputs"):
