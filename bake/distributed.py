@@ -4,7 +4,8 @@ a Dask cluster (:class:`DaskRunner`, ``translume bake --dask ADDRESS|local[:N]``
 Both offer the same four calls, so the bake has one driver for both:
 
 * ``share(obj)``: the shared inputs of a stage (a job: mesh, samples, octree, per-sample
-  vectors); a cluster gets them once (``Client.scatter(broadcast=True)``), never per task;
+  vectors); a cluster gets them once (``Client.scatter(broadcast=True)``), never per task,
+  and each worker copies their large arrays into memory of its own (:class:`OwnArrays`);
 * ``keep(fn, shared, items)``: run ``fn(shared, item)`` per item and keep the results
   where they are (a cluster's workers; this process spills them to a temporary file), as
   handles for later tasks;
@@ -25,6 +26,8 @@ import os
 import pickle
 import tempfile
 from collections.abc import Iterable, Iterator
+
+import numpy as np
 
 from translume.errors import TranslumeError, one_line
 
@@ -223,14 +226,17 @@ class OwnArrays:
     """A stage's shared inputs as a worker holds them: unpickled, every large array in them
     is copied out of the message it came in, into memory of its own.
 
-    Dask rebuilds a scattered object's arrays as views of the frames they arrived in, one
-    buffer holding them all. The integration kernel, whose reads of the octree's and the
-    samples' vectors jump across tens of megabytes, ran about 1.25x slower on such views
-    than on the same arrays copied (40k-vertex torus, two workers: 8.5 s per chunk against
-    6.9 s; alignment and writeability were the same; docs/BENCHMARKS.md, scale section).
-    The copy costs one memcpy of the inputs per worker and stage. The object stays wrapped
-    on the worker, so that a copy the scheduler replicates to a second worker is unpickled
-    the same way; :func:`_call` unwraps it for the task.
+    Dask rebuilds a scattered object's arrays as views of the frames they arrived in. The
+    integration kernel, whose reads of the octree's and the samples' vectors jump across
+    tens of megabytes, ran about 1.25x slower on such views than on the same arrays copied
+    (40k-vertex torus, two workers: 8.5 s per chunk against 6.9 s; alignment and
+    writeability were the same; docs/BENCHMARKS.md, scale section). The copy costs one
+    memcpy of the inputs per worker and stage. The object stays wrapped on the worker, so
+    that a copy the scheduler replicates to a second worker is unpickled the same way;
+    :func:`_call` unwraps it for the task. Plain ndarrays of at least
+    :data:`OWN_ARRAY_BYTES` in C or Fortran order are copied, keeping their order and their
+    read-only flag; anything else (subclasses, non-contiguous views, dtypes without a buffer
+    form) is pickled as Dask would, with cloudpickle, so what a job may hold is unchanged.
     """
 
     def __init__(self, obj) -> None:
@@ -241,25 +247,41 @@ class OwnArrays:
 
         buffers: list = []
         head = io.BytesIO()
-        _ArrayPickler(head, protocol=5, buffer_callback=buffers.append).dump(self.obj)
+        _array_pickler()(head, protocol=5, buffer_callback=buffers.append).dump(self.obj)
         return _own_arrays, (head.getvalue(), *buffers)  # the buffers go out of band in Dask's pickle
 
 
-class _ArrayPickler(pickle.Pickler):
-    def reducer_override(self, obj):
-        import numpy as np
-
-        if (isinstance(obj, np.ndarray) and obj.nbytes >= OWN_ARRAY_BYTES and not obj.dtype.hasobject
-                and obj.flags.c_contiguous):
-            return _own_array, (pickle.PickleBuffer(obj), obj.dtype, obj.shape)
-        return NotImplemented
+_PICKLER: list = []
 
 
-def _own_array(buffer, dtype, shape):
-    import numpy as np
+def _array_pickler():
+    """cloudpickle's Pickler (Dask's own fallback for what plain pickle cannot do), with
+    large plain arrays reduced to :func:`_own_array` (imported here: dask brings cloudpickle)."""
+    if not _PICKLER:
+        import cloudpickle
 
-    out = np.empty(shape, dtype=dtype)
-    out.reshape(-1)[...] = np.frombuffer(buffer, dtype=dtype)
+        class ArrayPickler(cloudpickle.Pickler):
+            def reducer_override(self, obj):
+                if (type(obj) is np.ndarray and obj.nbytes >= OWN_ARRAY_BYTES and not obj.dtype.hasobject
+                        and (obj.flags.c_contiguous or obj.flags.f_contiguous)):
+                    fortran = not obj.flags.c_contiguous
+                    try:  # a Fortran-ordered array goes as its transpose, C-ordered
+                        buf = pickle.PickleBuffer(obj.T if fortran else obj)
+                    except (ValueError, BufferError):  # datetime64 and the like have no buffer form
+                        return super().reducer_override(obj)
+                    return _own_array, (buf, obj.dtype, obj.shape, fortran, bool(obj.flags.writeable))
+                return super().reducer_override(obj)
+
+        _PICKLER.append(ArrayPickler)
+    return _PICKLER[0]
+
+
+def _own_array(buffer, dtype, shape, fortran=False, writeable=True):
+    c_shape = tuple(shape)[::-1] if fortran else tuple(shape)
+    out = np.empty(c_shape, dtype=dtype)
+    out[...] = np.frombuffer(buffer, dtype=dtype).reshape(c_shape)
+    out = out.T if fortran else out
+    out.flags.writeable = writeable
     return out
 
 

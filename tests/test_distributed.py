@@ -172,31 +172,42 @@ def test_shared_inputs_reach_the_workers_while_one_restarts(cluster):
     assert cluster.client.submit(_call, lambda x: int(x.sum()), 1, fut, pure=False).result(timeout=60) == 45
 
 
+@pytest.mark.slow
 def test_shared_arrays_own_their_memory_on_every_worker(cluster):
     """share() sends a stage's inputs so that on every worker, the one the client sent them
     to and the ones they were replicated to, a large array has memory of its own (Dask
     rebuilds it as a view of the message it came in, which the integration kernel read
-    1.25x slower), with its values, dtype and shape; two references to one array stay one
-    array, and what is small or not an array arrives as it was sent."""
+    1.25x slower), in its order, with its values, dtype, shape and read-only flag; two
+    references to one array stay one array; what is small, a subclass, has no buffer form
+    or is not an array at all arrives as it was sent."""
     import numpy as np
 
     cluster.client.wait_for_workers(2, timeout=60)  # a worker killed by another test restarts
     big = np.arange(300_000, dtype=np.float32).reshape(1000, 300)
-    job = {"a": big, "b": big, "f": np.asfortranarray(big), "small": np.arange(5), "s": "text"}
+    frozen = big.astype(">f8")
+    frozen.flags.writeable = False
+    job = {"a": big, "b": big, "f": np.asfortranarray(big), "ro": frozen,
+           "m": np.ma.masked_array(big, mask=big > 7), "t": np.arange(20_000).astype("datetime64[s]"),
+           "small": np.arange(5), "s": "text"}
     fut = cluster.share(job)
 
     def probe(shared):
-        a, f = shared["a"], shared["f"]
-        return (a.flags.owndata, a.flags.writeable, shared["b"] is a, a.dtype.str, a.shape,
+        a, f, ro = shared["a"], shared["f"], shared["ro"]
+        own = [x.flags.owndata or (x.base is not None and x.base.flags.owndata and x.base.base is None)
+               for x in (a, f, ro)]
+        return (own, shared["b"] is a, a.dtype.str, a.shape, f.flags.f_contiguous, ro.dtype.str, ro.flags.writeable,
                 bool(np.array_equal(a, np.arange(300_000, dtype=np.float32).reshape(1000, 300))),
-                bool(np.array_equal(f, a)), shared["small"].tolist(), shared["s"])
+                bool(np.array_equal(f, a) and np.array_equal(ro, a)), type(shared["m"]).__name__,
+                int(shared["m"].mask.sum()), str(shared["t"][-1]), shared["small"].tolist(), shared["s"])
 
+    want = ([True, True, True], True, "<f4", (1000, 300), True, ">f8", False, True, True, "MaskedArray",
+            299_992, str(np.datetime64(19_999, "s")), [0, 1, 2, 3, 4], "text")
     workers = sorted(cluster.client.scheduler_info()["workers"])
     assert len(workers) == 2
     for w in workers:
         got = cluster.client.submit(_call, probe, 1, fut, workers=[w], allow_other_workers=False,
                                     pure=False).result(timeout=60)
-        assert got == (True, True, True, "<f4", (1000, 300), True, True, [0, 1, 2, 3, 4], "text"), w
+        assert got == want, w
 
 
 @pytest.fixture()
@@ -373,6 +384,17 @@ def test_a_local_start_that_hangs_is_torn_down_and_tried_again(monkeypatch):
         dist.start_local(2, threads=1, timeout=0.5, label="local:2")
 
 
+def _alive_worker(p) -> bool:
+    """Whether process p still runs and is not multiprocessing's resource tracker (this
+    process's own helper, started by its first spawn, that lives as long as this process)."""
+    import psutil
+
+    try:
+        return p.is_running() and p.status() != psutil.STATUS_ZOMBIE and "resource_tracker" not in " ".join(p.cmdline())
+    except psutil.Error:  # it ended between the calls
+        return False
+
+
 @pytest.mark.slow
 def test_a_start_past_its_timeout_is_one_error_and_leaves_no_process():
     """A real LocalCluster whose workers cannot register in time: both tries give up, the
@@ -389,10 +411,7 @@ def test_a_start_past_its_timeout_is_one_error_and_leaves_no_process():
         start_local(2, threads=1, timeout=0.05)
     deadline = time.monotonic() + 30
     while time.monotonic() < deadline:
-        # multiprocessing's resource tracker is this process's own helper (started by its
-        # first spawn, it lives as long as this process), not a worker
-        left = [p for p in me.children(recursive=True) if p.pid not in before and p.is_running()
-                and p.status() != psutil.STATUS_ZOMBIE and "resource_tracker" not in " ".join(p.cmdline())]
+        left = [p for p in me.children(recursive=True) if p.pid not in before and _alive_worker(p)]
         if not left:
             break
         time.sleep(0.2)
