@@ -22,6 +22,7 @@ depends on its inputs alone, the entry stays the same.
 
 from __future__ import annotations
 
+import functools
 import os
 import pickle
 import tempfile
@@ -251,29 +252,25 @@ class OwnArrays:
         return _own_arrays, (head.getvalue(), *buffers)  # the buffers go out of band in Dask's pickle
 
 
-_PICKLER: list = []
-
-
+@functools.cache
 def _array_pickler():
     """cloudpickle's Pickler (Dask's own fallback for what plain pickle cannot do), with
     large plain arrays reduced to :func:`_own_array` (imported here: dask brings cloudpickle)."""
-    if not _PICKLER:
-        import cloudpickle
+    import cloudpickle
 
-        class ArrayPickler(cloudpickle.Pickler):
-            def reducer_override(self, obj):
-                if (type(obj) is np.ndarray and obj.nbytes >= OWN_ARRAY_BYTES and not obj.dtype.hasobject
-                        and (obj.flags.c_contiguous or obj.flags.f_contiguous)):
-                    fortran = not obj.flags.c_contiguous
-                    try:  # a Fortran-ordered array goes as its transpose, C-ordered
-                        buf = pickle.PickleBuffer(obj.T if fortran else obj)
-                    except (ValueError, BufferError):  # datetime64 and the like have no buffer form
-                        return super().reducer_override(obj)
-                    return _own_array, (buf, obj.dtype, obj.shape, fortran, bool(obj.flags.writeable))
-                return super().reducer_override(obj)
+    class ArrayPickler(cloudpickle.Pickler):
+        def reducer_override(self, obj):
+            if (type(obj) is np.ndarray and obj.nbytes >= OWN_ARRAY_BYTES and not obj.dtype.hasobject
+                    and (obj.flags.c_contiguous or obj.flags.f_contiguous)):
+                fortran = not obj.flags.c_contiguous
+                try:  # a Fortran-ordered array goes as its transpose, C-ordered
+                    buf = pickle.PickleBuffer(obj.T if fortran else obj)
+                except (ValueError, BufferError):  # datetime64 and the like have no buffer form
+                    return super().reducer_override(obj)
+                return _own_array, (buf, obj.dtype, obj.shape, fortran, bool(obj.flags.writeable))
+            return super().reducer_override(obj)
 
-        _PICKLER.append(ArrayPickler)
-    return _PICKLER[0]
+    return ArrayPickler
 
 
 def _own_array(buffer, dtype, shape, fortran=False, writeable=True):
