@@ -311,6 +311,16 @@ def local_worker_memory(per_worker: int | None, workers: int = 2) -> dict:
             "distributed.worker.memory.spill": LOCAL_SPILL_FRACTION}
 
 
+#: Changes to the environment Dask's nannies give the local workers they spawn (None: not
+#: set). Dask sets ``MALLOC_TRIM_THRESHOLD_=65536`` there, so that workers hand freed
+#: memory back to the OS; setting it turns off glibc's sliding mmap threshold, and every
+#: temporary array above 128 KB is then mapped afresh and faulted in page by page. The
+#: visibility chunks, which allocate ray buffers of tens of MB per batch, ran 1.25x slower
+#: in such a worker than in a plain process (docs/BENCHMARKS.md, "The workers' malloc").
+#: The chunk plan bounds a worker's memory; glibc's defaults are those of the single process.
+LOCAL_WORKER_ENVIRON = {"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}
+
+
 def parse_dask(spec: str) -> tuple[str, int | None]:
     """``local`` / ``local:N`` -> ("local", N or None); anything else is a scheduler address."""
     s = spec.strip()
@@ -384,7 +394,7 @@ def start_local(n: int, memory_limit: int | None = None, threads: int = 1, label
     from dask.distributed import Client, LocalCluster
 
     per = memory_limit // n if memory_limit else None  # None: Dask's "auto", the RAM over the workers
-    thresholds = local_worker_memory(per, n)
+    thresholds = {**local_worker_memory(per, n), **LOCAL_WORKER_ENVIRON}
     last = None
     for _ in range(max(1, attempts)):
         cluster = client = None
