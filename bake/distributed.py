@@ -347,13 +347,12 @@ def connect(spec: str, memory_limit: int | None = None, background: bool = False
     background : start a local cluster in a thread and return a :class:`Starting` runner
         at once, so the cluster's start (a few seconds: N processes importing numba and
         Embree) overlaps the client's own first stages (mesh, sampling)."""
-    try:
-        from dask.distributed import Client
-    except ImportError:
-        raise DaskError("--dask needs dask.distributed: pip install 'translume[dask]'") from None
-    where, n = parse_dask(spec)
+    import importlib.util
     import logging
 
+    if importlib.util.find_spec("distributed") is None:  # imported by start(), in the background
+        raise DaskError("--dask needs dask.distributed: pip install 'translume[dask]'")
+    where, n = parse_dask(spec)
     for name in ("distributed", "distributed.nanny", "distributed.worker", "distributed.scheduler"):
         logging.getLogger(name).setLevel(logging.ERROR)
     cores = os.cpu_count() or 1
@@ -361,6 +360,10 @@ def connect(spec: str, memory_limit: int | None = None, background: bool = False
         n = n or max(2, cores // 2)
 
     def start() -> DaskRunner:
+        try:
+            from dask.distributed import Client
+        except ImportError as exc:  # installed but broken (find_spec found it)
+            raise DaskError(f"--dask needs dask.distributed, which failed to import: {one_line(exc)}") from None
         if where == "local":
             return start_local(n, memory_limit, threads=max(1, cores // n), label=spec)
         try:
@@ -408,7 +411,10 @@ def start_local(n: int, memory_limit: int | None = None, threads: int = 1, label
             client = Client(cluster, timeout=timeout)
             runner = DaskRunner(client, cluster, threads=threads)
             runner.client.wait_for_workers(n, timeout=timeout)
-            runner.client.run(_warm)  # the imports of the first tasks, while the client samples
+            # a task on each worker (numba's thread pool belongs to the thread that starts it)
+            ws = list(runner.client.scheduler_info()["workers"])
+            runner.client.gather([runner.client.submit(_warm, workers=[w], allow_other_workers=False, pure=False)
+                                  for w in ws])
             return runner
         except BaseException as exc:  # a worker that died or hung while starting: start afresh
             for part in (client, cluster):  # never leave the worker processes behind
@@ -424,8 +430,20 @@ def start_local(n: int, memory_limit: int | None = None, threads: int = 1, label
 
 
 def _warm() -> None:
-    """Import what the chunk tasks use (numba, Embree, the kernels' modules) on a worker."""
+    """Prepare a worker for the chunk tasks while the client loads and samples the mesh:
+    import what they use (the kernels' modules, numba, Open3D's Embree: 0.6 s) and start
+    numba's thread pool with a parallel kernel's first call (0.3 s). Each would otherwise
+    fall on the worker's first visibility chunk, with every core busy."""
     from . import chunks, hierarchy, single, transport_kernels, visibility  # noqa: F401
+    from .cubemap import texel_directions
+    from .single_kernels import build_hemisphere_rays
+
+    try:
+        import open3d  # noqa: F401
+    except Exception:  # the first task that needs it reports the BackendError
+        pass
+    dirs = np.ascontiguousarray(texel_directions(1).reshape(6, 3))
+    build_hemisphere_rays(np.zeros((1, 3)), dirs, np.ones((1, 6), dtype=bool), np.array([0, 6], dtype=np.int64))
 
 
 class Starting:
