@@ -31,8 +31,11 @@ import numpy as np
 
 #: Vertices per part of bake.single.single_transport (its ``chunk`` default): a single
 #: vertex chunk is a whole number of parts, so the per-part dither seeds and the order of
-#: the colour-fit sums are those of the whole-mesh pass.
-SINGLE_PART = 8192
+#: the colour-fit sums are those of the whole-mesh pass.  1024 since bake version 20 (8192
+#: before): a 10k-vertex mesh had two parts of 8192 and 1890 vertices, and one of two
+#: workers did four fifths of the stage; a part's kernel output (single_part_bytes) is 64
+#: MB at the defaults, not 512.
+SINGLE_PART = 1024
 #: Samples per visibility/irradiance chunk (the whole-mesh pass used the same).
 SAMPLE_CHUNK = 2048
 #: Bytes per vertex of one integration/compression chunk, per candidate coefficient:
@@ -142,7 +145,9 @@ def plan_chunks(memory_limit: int, vertices: int, candidates: int, workers: int 
     schunk = int(max(SINGLE_PART, min(sfree // BYTES_PER_VERTEX_SINGLE, MAX_SINGLE_CHUNK) // SINGLE_PART * SINGLE_PART))
     vis = schunk
     if workers > 1:
-        schunk = min(schunk, max(SINGLE_PART, -(-vertices // (4 * workers * SINGLE_PART)) * SINGLE_PART))
+        # whole parts, rounded down: at least 4 chunks per worker, so that the last round
+        # leaves a worker idle for at most a small part of the stage
+        schunk = min(schunk, max(SINGLE_PART, vertices // (4 * workers * SINGLE_PART) * SINGLE_PART))
         # the single stage's chunks are whole parts, so 5 parts (40k vertices) leave a worker
         # idle a third of the time; vertex visibility has no parts: a multiple of the workers,
         # at least 4 each, none larger than a single chunk

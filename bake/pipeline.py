@@ -72,7 +72,9 @@ from .params import BakeParams, BakeResult
 #: 19: single scattering's per-vertex cut also bounds what a vertex storing T - A drops by
 #: 12% of that vector's own energy (or 3% of T's) and keeps at most 8 x --single-terms (was
 #: 4 x; bake.single.SINGLE_STORED_TOLERANCE): teapot-small in skin1 at park@270, p99 18.3 -> 9.2%.
-BAKE_VERSION = 19
+#: 20: single scattering's parts (the dither seeds' unit, bake.chunks.SINGLE_PART) are 1024
+#: vertices, not 8192, so a cluster's workers share the stage evenly at 10k vertices.
+BAKE_VERSION = 20
 GEOMETRY_STAGE = "geometry"
 IRRADIANCE_STAGE = "irradiance"
 TRANSPORT_STAGE = "transport"

@@ -262,7 +262,7 @@ COLOUR_FIT_TOLERANCE = 0.01
 
 def single_transport(vis16: np.ndarray, normals: np.ndarray, thickness: np.ndarray, material: Material,
                      factors, samples: int, terms: int, bl_terms: int, bits: int,
-                     seed: int | None = 0, chunk: int = 8192,
+                     seed: int | None = 0, chunk: int | None = None,
                      table_nodes: int | None = None, basis_resolution: int = 32, advance=None,
                      report: dict | None = None, split: bool = True, refinement=None,
                      allocation: str = "fixed"):
@@ -289,9 +289,11 @@ def single_transport(vis16: np.ndarray, normals: np.ndarray, thickness: np.ndarr
     per-vertex depth-integral table over cos_t (default
     ``bake.single_kernels.DEPTH_TABLE_NODES``; 0 evaluates the integral, closed form or
     N-sample sum, at every texel).
-    ``advance(k)`` (optional) is called after every chunk of k vertices.  ``split`` False
+    ``advance(k)`` (optional) is called after every chunk of k vertices (``chunk``: default
+    ``bake.chunks.SINGLE_PART``, the bake's parts).  ``split`` False
     stores T at every vertex (the flags all 0; what tests of T itself use).
     """
+    from .chunks import SINGLE_PART
     from .single_kernels import DEPTH_TABLE_NODES, single_kernel
     from .transport import concat_sparse, factor_colour, pack_factored
     from .transport_kernels import pack_sparse_parallel
@@ -311,6 +313,8 @@ def single_transport(vis16: np.ndarray, normals: np.ndarray, thickness: np.ndarr
         raise ValueError(f"refinement offsets must be {n + 1} CSR rows over its texels and bits")
     most, fewest, tol = single_allocation(terms, allocation)
     bmost, bfewest, btol = single_allocation(bl_terms, allocation, baseline=True)
+
+    chunk = int(chunk or SINGLE_PART)
 
     def chunks():
         for part, lo in enumerate(range(0, max(n, 1), chunk)):

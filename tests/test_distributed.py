@@ -264,11 +264,16 @@ def test_a_bake_on_a_scheduler_address_is_byte_identical(plain, remote, tmp_path
 @pytest.mark.slow
 def test_dask_local_starts_a_cluster_that_spills_and_writes_the_same_entries(plain, tmp_path):
     """``--dask local:2``: the cluster starts in the background (a Starting runner) while the
-    client samples; its workers spill kept results early (local_worker_memory)."""
+    client samples; its workers spill kept results early (local_worker_memory) and run with
+    glibc's own malloc thresholds (LOCAL_WORKER_ENVIRON: not Dask's MALLOC_TRIM_THRESHOLD_,
+    which a nanny also writes into this process's environment)."""
+    import os
+
     import dask
 
     from translume.bake.distributed import Starting, connect, local_worker_memory
 
+    trim = os.environ.get("MALLOC_TRIM_THRESHOLD_")  # None unless the shell sets it
     runner = connect("local:2", 2 * 2**30, background=True)
     try:
         assert isinstance(runner, Starting) and runner.workers == 2
@@ -279,6 +284,8 @@ def test_dask_local_starts_a_cluster_that_spills_and_writes_the_same_entries(pla
         want = local_worker_memory(2**30)
         got = runner.client.run(lambda: {k: dask.config.get(k) for k in want})
         assert len(got) == 2 and all(v == want for v in got.values())
+        env = runner.client.run(lambda: (os.environ.get("MALLOC_TRIM_THRESHOLD_"), os.environ.get("OMP_NUM_THREADS")))
+        assert list(env.values()) == [(trim, "1")] * 2 and os.environ.get("MALLOC_TRIM_THRESHOLD_") == trim
     finally:
         runner.close()
 
@@ -362,12 +369,17 @@ def test_a_local_start_that_hangs_is_torn_down_and_tried_again(monkeypatch):
         def wait_for_workers(self, n, timeout):
             assert n == 2 and timeout == 0.5
 
-        def run(self, fn):
-            return {}
+        def submit(self, fn, *args, workers=None, **kw):  # the start's warm-up task, one per worker
+            self.submitted.append((fn, tuple(workers)))
+            return fn
+
+        def gather(self, futures):
+            return [None for _ in futures]
 
         def close(self):
             self.closed = True
 
+    FakeClient.submitted = []
     _FlakyCluster.made = []
     monkeypatch.setattr(dask.distributed, "LocalCluster", _FlakyCluster)
     monkeypatch.setattr(dask.distributed, "Client", FakeClient)
@@ -375,6 +387,7 @@ def test_a_local_start_that_hangs_is_torn_down_and_tried_again(monkeypatch):
     first, second = _FlakyCluster.made
     assert first.kw["death_timeout"] == 0.5 and first.kw["memory_limit"] == 2**29
     assert runner.cluster is second and runner.workers == 2 and len(clients) == 1
+    assert FakeClient.submitted == [(dist._warm, ("a",)), (dist._warm, ("b",))]
     runner.close()
     assert second.closed and clients[0].closed
 

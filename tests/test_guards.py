@@ -24,8 +24,8 @@ FINGERPRINT = Path(__file__).parent / "data" / "products-teapot-small.npz"
 # transport_key, single_key of teapot-small (unit 1 mm) at the default BakeParams but the paper's
 # dipole (the keys and products were pinned before thin-dipole became the default)
 PINNED = {
-    "marble": ("02b8b4110bdea41d5ba2425f756ce2283d5e88f0", "307f882456a25df68ac9dce5d1e12eafb81642c1"),
-    "paper-teapot": ("b231a3e54d9c55c91827a8a3f89293ab3a3626b8", "5b11f0328122725555ed147ecf7451f7cbe38b62"),
+    "marble": ("6ce911841307c2904d715aa22ebf3233990ae3be", "e30cde090f8835f5c16c625689252faeb8c0c188"),
+    "paper-teapot": ("80c4809a5228ae2d7f26e2820ab8fe41b0ecb1cc", "4bdf3d917867373a5e159a6dc487d22ee55aabc4"),
 }
 
 

@@ -145,10 +145,11 @@ def test_chunked_single_matches_the_whole_pass(material):
 
 @pytest.mark.parametrize("vertices", [10_082, 39_762, 150_152, 600_608, 1_201_250])
 def test_a_cluster_splits_vertex_visibility_evenly_over_its_workers(vertices):
-    """The single stage's chunks are whole parts of SINGLE_PART vertices (5 of them at 40k
-    vertices: one worker idle for a third of the stage); vertex visibility, per vertex,
-    gets a multiple of the workers, at least 4 each, none larger than a single chunk.
-    One process keeps one chunk size for both."""
+    """The single stage's chunks are whole parts of SINGLE_PART vertices, at least 4 per
+    worker where the mesh has the parts (5 chunks of 8192 at 40k vertices left one of two
+    workers idle for a third of the stage); vertex visibility, per vertex, gets a multiple
+    of the workers, at least 4 each, none larger than a single chunk.  One process keeps
+    one chunk size for both."""
     one = ck.plan_chunks(12 << 30, vertices, 256)
     assert one.vertex_visibility_chunk == one.single_chunk
     for workers in (2, 3):
@@ -156,6 +157,8 @@ def test_a_cluster_splits_vertex_visibility_evenly_over_its_workers(vertices):
         n = len(ck.spans(vertices, plan.vertex_visibility_chunk))
         assert n % workers == 0 and n >= 4 * workers, (vertices, workers, n)
         assert plan.vertex_visibility_chunk <= plan.single_chunk
+        assert plan.single_chunk % ck.SINGLE_PART == 0
+        assert len(ck.spans(vertices, plan.single_chunk)) >= min(4 * workers, -(-vertices // ck.SINGLE_PART))
         sizes = [hi - lo for lo, hi in ck.spans(vertices, plan.vertex_visibility_chunk)]
         assert max(sizes) - min(sizes) <= max(sizes) // n + 1  # the last one is not a stub
         assert plan.report()["visibility_chunk"] == plan.vertex_visibility_chunk
@@ -207,9 +210,9 @@ def test_the_plan_counts_the_single_kernels_output_as_it_is_allocated(monkeypatc
     assert want >= nbytes * ck.SINGLE_PART // rows
     assert (want == ck.single_part_bytes()) == ((single_terms, terms, phase_terms) == (32, 128, 9))
     # more output per part leaves a smaller single chunk under a limit that binds
-    base = ck.plan_chunks(2000 << 20, 100_000, 256)
-    assert base == ck.plan_chunks(2000 << 20, 100_000, 256, single_bytes=ck.single_part_bytes())
-    big = ck.plan_chunks(2000 << 20, 100_000, 256, single_bytes=ck.single_part_bytes(128, 128, 9))
+    base = ck.plan_chunks(1200 << 20, 100_000, 256)
+    assert base == ck.plan_chunks(1200 << 20, 100_000, 256, single_bytes=ck.single_part_bytes())
+    big = ck.plan_chunks(1200 << 20, 100_000, 256, single_bytes=ck.single_part_bytes(128, 128, 9))
     assert ck.SINGLE_PART <= big.single_chunk < base.single_chunk and big.vertex_chunk == base.vertex_chunk
 
 
