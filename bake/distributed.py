@@ -350,7 +350,11 @@ def connect(spec: str, memory_limit: int | None = None, background: bool = False
     import importlib.util
     import logging
 
-    if importlib.util.find_spec("distributed") is None:  # imported by start(), in the background
+    try:
+        found = importlib.util.find_spec("distributed") is not None  # imported by start(), in the background
+    except (ImportError, ValueError):  # a parent package missing, or a module without a spec
+        found = False
+    if not found:
         raise DaskError("--dask needs dask.distributed: pip install 'translume[dask]'")
     where, n = parse_dask(spec)
     for name in ("distributed", "distributed.nanny", "distributed.worker", "distributed.scheduler"):

@@ -548,3 +548,50 @@ def test_a_stage_error_while_the_cluster_starts_is_not_held_up_by_the_start():
         assert not starting.started()
     finally:
         gate.set()
+
+
+def test_a_bad_dask_option_is_one_error_before_the_mesh_loads(tmp_path, monkeypatch):
+    """The cluster starts before the mesh loads (bake._Run.start): an unusable ``--dask``
+    fails there, with nothing loaded or started."""
+    import translume.bake.mesh as mesh_module
+    from translume.bake.distributed import DaskError
+
+    loads = []
+    monkeypatch.setattr(mesh_module, "load_mesh", lambda *a, **k: loads.append(a))
+    with pytest.raises(DaskError, match="positive number of workers"):
+        bake(MESH, get_material("skin1"), PARAMS, store=CacheStore(tmp_path), dask="local:0")
+    assert loads == []
+
+
+def test_dask_without_distributed_says_how_to_install(monkeypatch):
+    import sys
+
+    from translume.bake.distributed import DaskError, connect
+
+    monkeypatch.setitem(sys.modules, "distributed", None)  # as if not installed
+    with pytest.raises(DaskError, match=r"pip install 'translume\[dask\]'"):
+        connect("local:2")
+
+
+def test_a_cluster_started_for_an_entry_already_cached_is_closed(tmp_path, monkeypatch):
+    """A bake whose mesh is not in the geometry cache starts its cluster before loading the
+    mesh; when the entries turn out to be cached it closes the cluster and returns the hit."""
+    from translume.bake import pipeline
+
+    params = BakeParams(max_samples=300, single=False)
+    store = CacheStore(tmp_path)
+    first = bake(MESH, get_material("skin1"), params, store=store)
+    assert store.clear("geometry") == 1  # the next bake has to load the mesh again
+    seen = []
+
+    class FakeRunner:
+        name, workers = "dask", 2
+
+        def close(self):
+            seen.append("closed")
+
+    monkeypatch.setattr(pipeline._Run, "start",
+                        staticmethod(lambda store, dask, limit: seen.append(dask) or FakeRunner()))
+    again = bake(MESH, get_material("skin1"), params, store=store, dask="local:2")
+    assert again.cache_hit and again.cache_path == first.cache_path
+    assert seen == ["local:2", "closed"]
