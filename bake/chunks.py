@@ -148,9 +148,8 @@ def plan_chunks(memory_limit: int, vertices: int, candidates: int, workers: int 
         # whole parts, rounded down: at least 4 chunks per worker, so that the last round
         # leaves a worker idle for at most a small part of the stage
         schunk = min(schunk, max(SINGLE_PART, vertices // (4 * workers * SINGLE_PART) * SINGLE_PART))
-        # the single stage's chunks are whole parts, so 5 parts (40k vertices) leave a worker
-        # idle a third of the time; vertex visibility has no parts: a multiple of the workers,
-        # at least 4 each, none larger than a single chunk
+        # vertex visibility has no parts: a multiple of the workers, at least 4 each, none
+        # larger than a single chunk
         k = max(4 * workers, -(-vertices // schunk))
         k = -(-k // workers) * workers
         vis = min(schunk, max(256, -(-vertices // k)))

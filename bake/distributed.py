@@ -129,7 +129,7 @@ class DaskRunner:
         self.client = client
         self.cluster = cluster
         self.threads = threads
-        self.workers = max(1, len(client.scheduler_info().get("workers", {})))
+        self.workers = max(1, len(client.nthreads()))
 
     #: Seconds one broadcast of the shared inputs may take before it is given up and tried
     #: again. Dask bounds only the wait for workers: the sends and the replication to
@@ -159,7 +159,7 @@ class DaskRunner:
                                        hash=False, callback_timeout=self.share_timeout)
                 if not broadcast or k == attempts - 1:
                     return fut
-                workers = set(self.client.scheduler_info().get("workers", {}))
+                workers = set(self.client.nthreads())  # every worker (scheduler_info may list a few)
                 have = set(self.client.who_has([fut]).get(fut.key, ()))
                 if have and workers <= have:  # on every worker the scheduler knows now
                     return fut
@@ -339,6 +339,20 @@ def parse_dask(spec: str) -> tuple[str, int | None]:
     return s, None
 
 
+def check_dask(spec: str) -> tuple[str, int | None]:
+    """:func:`parse_dask` of ``spec``, after checking that dask.distributed is installed
+    (without importing it, 0.3 s: :func:`connect` imports it in the cluster's start)."""
+    import importlib.util
+
+    try:
+        found = importlib.util.find_spec("distributed") is not None
+    except (ImportError, ValueError):  # a parent package missing, or a module without a spec
+        found = False
+    if not found:
+        raise DaskError("--dask needs dask.distributed: pip install 'translume[dask]'")
+    return parse_dask(spec)
+
+
 def connect(spec: str, memory_limit: int | None = None, background: bool = False):
     """A DaskRunner for ``spec``: ``local[:N]`` starts a LocalCluster of N worker processes
     (default: one per two cores, at least 2) with one thread each and numba's threads split
@@ -347,18 +361,9 @@ def connect(spec: str, memory_limit: int | None = None, background: bool = False
     background : start a local cluster in a thread and return a :class:`Starting` runner
         at once, so the cluster's start (a few seconds: N processes importing numba and
         Embree) overlaps the client's own first stages (mesh, sampling)."""
-    import importlib.util
     import logging
 
-    try:
-        found = importlib.util.find_spec("distributed") is not None  # imported by start(), in the background
-    except (ImportError, ValueError):  # a parent package missing, or a module without a spec
-        found = False
-    if not found:
-        raise DaskError("--dask needs dask.distributed: pip install 'translume[dask]'")
-    where, n = parse_dask(spec)
-    for name in ("distributed", "distributed.nanny", "distributed.worker", "distributed.scheduler"):
-        logging.getLogger(name).setLevel(logging.ERROR)
+    where, n = check_dask(spec)
     cores = os.cpu_count() or 1
     if where == "local":
         n = n or max(2, cores // 2)
@@ -366,8 +371,11 @@ def connect(spec: str, memory_limit: int | None = None, background: bool = False
     def start() -> DaskRunner:
         try:
             from dask.distributed import Client
-        except ImportError as exc:  # installed but broken (find_spec found it)
+        except ImportError as exc:  # installed but broken (check_dask found it)
             raise DaskError(f"--dask needs dask.distributed, which failed to import: {one_line(exc)}") from None
+        # after the import: importing distributed sets its loggers' levels
+        for name in ("distributed", "distributed.nanny", "distributed.worker", "distributed.scheduler"):
+            logging.getLogger(name).setLevel(logging.ERROR)
         if where == "local":
             return start_local(n, memory_limit, threads=max(1, cores // n), label=spec)
         try:
@@ -415,10 +423,12 @@ def start_local(n: int, memory_limit: int | None = None, threads: int = 1, label
             client = Client(cluster, timeout=timeout)
             runner = DaskRunner(client, cluster, threads=threads)
             runner.client.wait_for_workers(n, timeout=timeout)
-            # a task on each worker (numba's thread pool belongs to the thread that starts it)
-            ws = list(runner.client.scheduler_info()["workers"])
-            runner.client.gather([runner.client.submit(_warm, workers=[w], allow_other_workers=False, pure=False)
-                                  for w in ws])
+            # a task on each worker (numba's thread pool belongs to the thread that starts it),
+            # bounded like the rest of the start: a worker lost meanwhile leaves its task waiting
+            warm = [runner.client.submit(_warm, workers=[w], allow_other_workers=False, pure=False)
+                    for w in runner.client.nthreads()]
+            for fut in warm:
+                fut.result(timeout=timeout)
             return runner
         except BaseException as exc:  # a worker that died or hung while starting: start afresh
             for part in (client, cluster):  # never leave the worker processes behind

@@ -199,9 +199,8 @@ def _geometry_meta_ok(meta: dict) -> bool:
                     for k in ("remarks", "repairs")))
 
 
-def _geometry(mesh_spec: str, unit_mm: float | None, store, force: bool, clock: "_Clock", before_load=None):
-    """(geometry id, geometry meta, the loaded Mesh or None when the cached id was used);
-    ``before_load()`` is called before the mesh is loaded, if it is."""
+def _geometry(mesh_spec: str, unit_mm: float | None, store, force: bool, clock: "_Clock"):
+    """(geometry id, geometry meta, the loaded Mesh or None when the cached id was used)."""
     from translume.errors import CacheError
 
     from .mesh import geometry_id, load_mesh
@@ -211,8 +210,6 @@ def _geometry(mesh_spec: str, unit_mm: float | None, store, force: bool, clock: 
         e = store.load(GEOMETRY_STAGE, key)
         if e is not None and _geometry_meta_ok(e.meta):
             return bytes.fromhex(e.meta["geometry_id"]), e.meta, None
-    if before_load is not None:
-        before_load()
     mesh = clock.run("mesh", None, load_mesh, mesh_spec, unit_mm)
     gid = geometry_id(mesh)
     meta = {"geometry_id": gid.hex(), "mesh": mesh.name, "vertices": mesh.n_vertices,
@@ -283,49 +280,38 @@ def bake(mesh_spec: str, material: Material, params: BakeParams = BakeParams(), 
     progress = progress or NullProgress()
     store = store or CacheStore()
     store.check_folder()
+    if dask and runner is None:  # an unusable --dask is an error before any work, cached or not
+        from .distributed import check_dask
+
+        check_dask(dask)
     unit = 1.0 if unit_mm is None else float(unit_mm)
     clock = _Clock(progress)
-    own: list = []  # the runner this bake starts (and closes)
+    gid, geom, mesh = _geometry(mesh_spec, unit_mm, store, force, clock)
+    remarks = tuple(geom["remarks"])
+    for note in remarks:
+        progress.message(f"note: {mesh_spec}: {note}")
+    size = tuple(float(x) for x in geom["size_mm"])
+    tkey = transport_key(gid, unit, material, params)
+    skey = single_key(gid, unit, material, params) if params.single else None
+    entry = sentry = None
+    if not force:
+        entry = store.load(TRANSPORT_STAGE, tkey)
+        if skey is not None:
+            sentry = store.load(SINGLE_STAGE, skey)
+    if entry is not None and (skey is None or sentry is not None):
+        m = entry.meta
+        stages = {k: dict(v, reused=True) for k, v in m["stages"].items()}
+        if sentry is not None:
+            stages.update({k: dict(v, reused=True) for k, v in sentry.meta["stages"].items()})
+        return BakeResult(str(entry.path), True, time.perf_counter() - t_start, stages,
+                          m["vertices"], m["triangles"], m["samples"],
+                          entry.nbytes + (sentry.nbytes if sentry is not None else 0), entry,
+                          single=sentry, size_mm=size, mesh_notes=remarks)
 
-    def start_cluster() -> None:  # a mesh to load is almost surely a bake: its cluster starts meanwhile
-        if runner is None and dask and not own:
-            own.append(_Run.start(store, dask, memory_limit))
-
-    try:
-        gid, geom, mesh = _geometry(mesh_spec, unit_mm, store, force, clock, before_load=start_cluster)
-        remarks = tuple(geom["remarks"])
-        for note in remarks:
-            progress.message(f"note: {mesh_spec}: {note}")
-        size = tuple(float(x) for x in geom["size_mm"])
-        tkey = transport_key(gid, unit, material, params)
-        skey = single_key(gid, unit, material, params) if params.single else None
-        entry = sentry = None
-        if not force:
-            entry = store.load(TRANSPORT_STAGE, tkey)
-            if skey is not None:
-                sentry = store.load(SINGLE_STAGE, skey)
-        if entry is not None and (skey is None or sentry is not None):
-            for r in own:
-                r.close()
-            m = entry.meta
-            stages = {k: dict(v, reused=True) for k, v in m["stages"].items()}
-            if sentry is not None:
-                stages.update({k: dict(v, reused=True) for k, v in sentry.meta["stages"].items()})
-            return BakeResult(str(entry.path), True, time.perf_counter() - t_start, stages,
-                              m["vertices"], m["triangles"], m["samples"],
-                              entry.nbytes + (sentry.nbytes if sentry is not None else 0), entry,
-                              single=sentry, size_mm=size, mesh_notes=remarks)
-
-        store.check_writable()  # before any work, not after it
-        start_cluster()
-        if mesh is None:
-            mesh = clock.run("mesh", None, load_mesh, mesh_spec, unit_mm)
-        run = _Run.open(store, mesh, params, memory_limit, dask, own[0] if own else runner, chunk_plan,
-                        owned=runner is None)
-    except BaseException:
-        for r in own:
-            r.close()
-        raise
+    store.check_writable()  # before any work, not after it
+    if mesh is None:
+        mesh = clock.run("mesh", None, load_mesh, mesh_spec, unit_mm)
+    run = _Run.open(store, mesh, params, memory_limit, dask, runner, chunk_plan)
     try:
         if entry is None:
             entry = _bake_multiple(mesh, gid, unit, material, params, store, force, clock, tkey, mesh_spec, run)
@@ -353,28 +339,15 @@ class _Run:
     def __init__(self, runner, plan, owned: bool) -> None:
         self.runner, self.plan, self.owned = runner, plan, owned
 
-    @staticmethod
-    def start(store, dask, memory_limit):
-        """The runner of a bake that opens its own: a local one, or a Dask cluster being
-        started or connected in the background (``bake.distributed.connect``)."""
-        from .chunks import default_memory_limit
+    @classmethod
+    def open(cls, store, mesh, params: BakeParams, memory_limit, dask, runner, plan=None) -> "_Run":
+        from .chunks import default_memory_limit, plan_chunks, single_part_bytes
         from .distributed import LocalRunner, connect
 
         limit = int(memory_limit or default_memory_limit())
-        return connect(dask, limit, background=True) if dask else LocalRunner(store.base)
-
-    @classmethod
-    def open(cls, store, mesh, params: BakeParams, memory_limit, dask, runner, plan=None,
-             owned: bool | None = None) -> "_Run":
-        """The run of a bake on ``runner`` (None: one of its own, :meth:`start`; ``owned``:
-        whether closing the run closes the runner, by default when it was opened here)."""
-        from .chunks import default_memory_limit, plan_chunks, single_part_bytes
-
-        limit = int(memory_limit or default_memory_limit())
-        if owned is None:
-            owned = runner is None
+        owned = runner is None
         if runner is None:
-            runner = cls.start(store, dask, memory_limit)
+            runner = connect(dask, limit, background=True) if dask else LocalRunner(store.base)
         per = limit // runner.workers if dask and dask.startswith("local") else limit
         cand = min(6 * params.resolution ** 2, 2 * params.terms) if params.allocation == "adaptive" \
             else params.terms

@@ -18,9 +18,10 @@ from translume.cache.store import CacheStore  # noqa: E402
 from translume.progress import NullProgress  # noqa: E402
 
 PARAMS = BakeParams(max_samples=2000)
-#: Many small tasks (the plain bake runs each stage as one chunk); vertex visibility in
-#: chunks that are no whole number of anything (its results are per vertex).
-SMALL = ChunkPlan(0, 700, 8192, 512, 2, 450)
+#: Many small tasks (the plain bake runs each stage as one chunk); single scattering in two
+#: chunks of whole parts (teapot-small's 3,241 vertices: parts 0-1 and 2-3); vertex
+#: visibility in chunks that are no whole number of anything (its results are per vertex).
+SMALL = ChunkPlan(0, 700, 2048, 512, 2, 450)
 MESH = "teapot-small"
 
 
@@ -213,7 +214,8 @@ def test_shared_arrays_own_their_memory_on_every_worker(cluster):
 @pytest.fixture()
 def remote(tmp_path):
     """A scheduler and a worker started as the README says (``dask scheduler``, ``dask
-    worker``), as separate processes on this machine; yields the scheduler's address."""
+    worker`` with its three ``DASK_`` settings), as separate processes on this machine;
+    yields the scheduler's address."""
     import subprocess
     import sys
     import time
@@ -224,6 +226,10 @@ def remote(tmp_path):
         pytest.skip("the dask command line is not installed beside this Python")
     sched_file = tmp_path / "scheduler.json"
     env = dict(os.environ, DASK_DISTRIBUTED__LOGGING__DISTRIBUTED="error")
+    env.pop("MALLOC_TRIM_THRESHOLD_", None)
+    worker_env = dict(env, DASK_DISTRIBUTED__WORKER__MEMORY__TARGET="0.05",
+                      DASK_DISTRIBUTED__WORKER__MEMORY__SPILL="0.4",
+                      DASK_DISTRIBUTED__NANNY__PRE_SPAWN_ENVIRON='{"MALLOC_TRIM_THRESHOLD_": None}')
     procs = [subprocess.Popen([dask_cli, "scheduler", "--port", "0", "--no-dashboard", "--scheduler-file",
                                str(sched_file)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)]
     try:
@@ -235,7 +241,7 @@ def remote(tmp_path):
         address = json.loads(sched_file.read_text())["address"]
         procs.append(subprocess.Popen([dask_cli, "worker", address, "--nworkers", "2", "--nthreads", "1",
                                        "--memory-limit", "2GB", "--no-dashboard"],
-                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env))
+                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=worker_env))
         from dask.distributed import Client
 
         with Client(address, timeout=30) as c:
@@ -259,10 +265,18 @@ def test_a_bake_on_a_scheduler_address_is_byte_identical(plain, remote, tmp_path
     rep = res.report()["chunks"]
     assert rep["runner"] == "dask" and rep["workers"] == 2
     _check_same(plain, store)
+    import dask
+    from dask.distributed import Client
+
+    with Client(remote, timeout=30) as c:  # the README's settings reached the workers (functions
+        # the worker can import: this test module is not on its path)
+        trim = c.run(os.getenv, "MALLOC_TRIM_THRESHOLD_")  # (os.environ.get would carry this os.environ)
+        target = c.run(dask.config.get, "distributed.worker.memory.target")
+    assert list(trim.values()) == [None, None] and list(target.values()) == [0.05, 0.05]
 
 
 @pytest.mark.slow
-def test_dask_local_starts_a_cluster_that_spills_and_writes_the_same_entries(plain, tmp_path):
+def test_dask_local_starts_a_cluster_that_spills_and_writes_the_same_entries(plain, tmp_path, monkeypatch):
     """``--dask local:2``: the cluster starts in the background (a Starting runner) while the
     client samples; its workers spill kept results early (local_worker_memory) and run with
     glibc's own malloc thresholds (LOCAL_WORKER_ENVIRON: not Dask's MALLOC_TRIM_THRESHOLD_,
@@ -273,7 +287,8 @@ def test_dask_local_starts_a_cluster_that_spills_and_writes_the_same_entries(pla
 
     from translume.bake.distributed import Starting, connect, local_worker_memory
 
-    trim = os.environ.get("MALLOC_TRIM_THRESHOLD_")  # None unless the shell sets it
+    monkeypatch.delenv("MALLOC_TRIM_THRESHOLD_", raising=False)  # a nanny takes a value set here
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)  # (and writes its own back: undone after)
     runner = connect("local:2", 2 * 2**30, background=True)
     try:
         assert isinstance(runner, Starting) and runner.workers == 2
@@ -285,7 +300,7 @@ def test_dask_local_starts_a_cluster_that_spills_and_writes_the_same_entries(pla
         got = runner.client.run(lambda: {k: dask.config.get(k) for k in want})
         assert len(got) == 2 and all(v == want for v in got.values())
         env = runner.client.run(lambda: (os.environ.get("MALLOC_TRIM_THRESHOLD_"), os.environ.get("OMP_NUM_THREADS")))
-        assert list(env.values()) == [(trim, "1")] * 2 and os.environ.get("MALLOC_TRIM_THRESHOLD_") == trim
+        assert list(env.values()) == [(None, "1")] * 2 and os.environ.get("MALLOC_TRIM_THRESHOLD_") is None
     finally:
         runner.close()
 
@@ -363,18 +378,18 @@ def test_a_local_start_that_hangs_is_torn_down_and_tried_again(monkeypatch):
             clients.append(self)
             self.cluster, self.closed = cluster, False
 
-        def scheduler_info(self):
-            return {"workers": {"a": {}, "b": {}}}
+        def nthreads(self):
+            return {"a": 1, "b": 1}
 
         def wait_for_workers(self, n, timeout):
             assert n == 2 and timeout == 0.5
 
         def submit(self, fn, *args, workers=None, **kw):  # the start's warm-up task, one per worker
             self.submitted.append((fn, tuple(workers)))
-            return fn
+            return self
 
-        def gather(self, futures):
-            return [None for _ in futures]
+        def result(self, timeout=None):  # the warm-up's wait is bounded by the start's timeout
+            assert timeout == 0.5
 
         def close(self):
             self.closed = True
@@ -450,8 +465,8 @@ def test_a_broadcast_that_hangs_is_given_up_and_tried_again():
         def __init__(self, hang):
             self.hang, self.calls = hang, 0
 
-        def scheduler_info(self):
-            return {"workers": {"a": {}}}
+        def nthreads(self):
+            return {"a": 1}
 
         def who_has(self, futures):
             return {f.key: ["a"] for f in futures}
@@ -500,8 +515,8 @@ def test_a_broadcast_that_reached_only_some_workers_is_sent_again():
         def __init__(self):
             self.sent = []
 
-        def scheduler_info(self):
-            return {"workers": {"a": {}, "b": {}}}
+        def nthreads(self):
+            return {"a": 1, "b": 1}
 
         def who_has(self, futures):  # the first copy reached worker a only
             return {f.key: ["a"] if f.key == 0 else ["a", "b"] for f in futures}
@@ -573,25 +588,14 @@ def test_dask_without_distributed_says_how_to_install(monkeypatch):
         connect("local:2")
 
 
-def test_a_cluster_started_for_an_entry_already_cached_is_closed(tmp_path, monkeypatch):
-    """A bake whose mesh is not in the geometry cache starts its cluster before loading the
-    mesh; when the entries turn out to be cached it closes the cluster and returns the hit."""
-    from translume.bake import pipeline
+def test_a_bad_dask_option_is_an_error_even_for_a_cached_entry(tmp_path):
+    """check_dask runs before the cache is read: an unusable ``--dask`` never passes
+    silently because the entries happen to be cached."""
+    from translume.bake.distributed import DaskError
 
     params = BakeParams(max_samples=300, single=False)
     store = CacheStore(tmp_path)
-    first = bake(MESH, get_material("skin1"), params, store=store)
-    assert store.clear("geometry") == 1  # the next bake has to load the mesh again
-    seen = []
-
-    class FakeRunner:
-        name, workers = "dask", 2
-
-        def close(self):
-            seen.append("closed")
-
-    monkeypatch.setattr(pipeline._Run, "start",
-                        staticmethod(lambda store, dask, limit: seen.append(dask) or FakeRunner()))
-    again = bake(MESH, get_material("skin1"), params, store=store, dask="local:2")
-    assert again.cache_hit and again.cache_path == first.cache_path
-    assert seen == ["local:2", "closed"]
+    bake(MESH, get_material("skin1"), params, store=store)
+    assert bake(MESH, get_material("skin1"), params, store=store).cache_hit
+    with pytest.raises(DaskError, match="positive number of workers"):
+        bake(MESH, get_material("skin1"), params, store=store, dask="local:0")
