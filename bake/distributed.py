@@ -444,7 +444,7 @@ def start_local(n: int, memory_limit: int | None = None, threads: int = 1, label
 
 
 def _warm() -> None:
-    """Prepare a worker for the chunk tasks while the client loads and samples the mesh:
+    """Prepare a worker for the chunk tasks while the client samples the mesh:
     import what they use (the kernels' modules, numba, Open3D's Embree: 0.6 s) and start
     numba's thread pool with a parallel kernel's first call (0.3 s). Each would otherwise
     fall on the worker's first visibility chunk, with every core busy."""
