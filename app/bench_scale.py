@@ -7,6 +7,11 @@ Reports per size: seconds, stage seconds, peak RSS (the largest process, and the
 over the process tree for a cluster), entry bytes; the growth exponents of time and
 memory (least-squares slope of log against log vertices); and a cost model of a bake on
 N machines from the measured per-stage times and transfer sizes.
+
+The cluster's overhead is a ratio of two bakes, and on a shared machine one bake of a
+minute moves by 20-40% with the hour. ``pairs`` > 1 bakes each size that many times in
+each mode, alternated (single, cluster, cluster, single, ...), and reports the median of
+the pairs' ratios next to each pair's.
 """
 
 from __future__ import annotations
@@ -187,30 +192,58 @@ def shared_bytes_estimate(vertices: int, samples: int, terms: int = 128) -> int:
     return int(vertices * (3 * 8 * 2 + 2 * 3 * 8) + samples * (7 * 8 + terms * (8 + 4)))
 
 
+def pair_order(dask: str | None, pairs: int) -> list[tuple[int, str | None]]:
+    """(pair, mode) in the order the bakes of one size run: single then cluster, then the
+    other way round, and so on (A B B A A B ...), so that a drift of the machine's speed
+    within the size's runs falls on both modes alike; single process only without dask."""
+    if not dask:
+        return [(i, None) for i in range(pairs)]
+    out = []
+    for i in range(pairs):
+        out += [(i, None), (i, dask)] if i % 2 == 0 else [(i, dask), (i, None)]
+    return out
+
+
+def median_row(rows: list[dict]) -> dict:
+    """The run of median seconds among one size's runs in one mode (the lower median of an
+    even count: a run that happened, not an average of two)."""
+    ranked = sorted(rows, key=lambda r: r["seconds"])
+    return ranked[(len(ranked) - 1) // 2]
+
+
 def bench_scale(sizes=DEFAULT_SIZES, material: str = "skin1", dask: str | None = "local:2",
-                memory_limit: str | None = None, max_samples: int = 40000, log=print) -> dict:
-    """Run the benchmark; returns the rows, the exponents and the cost model."""
+                memory_limit: str | None = None, max_samples: int = 40000, log=print, pairs: int = 1,
+                runner=None) -> dict:
+    """Run the benchmark; returns the rows, the exponents and the cost model.  pairs: bakes
+    per size and mode, alternated (:func:`pair_order`); runner: :func:`run_one` (a test's
+    stand-in)."""
+    if pairs < 1:
+        raise ValueError(f"--pairs must be at least 1, got {pairs}")
+    runner = runner or run_one
     rows = []
     with tempfile.TemporaryDirectory(prefix="translume-scale-") as d:
         work = Path(d)
         for n in sizes:
             mesh = work / f"torus-{n}.ply"
             nv = write_torus(mesh, n)
-            for mode in (None, dask) if dask else (None,):
-                rep = run_one(mesh, material, mode, memory_limit, max_samples, work)
+            for pair, mode in pair_order(dask, pairs):
+                rep = runner(mesh, material, mode, memory_limit, max_samples, work)
                 rep["shared_bytes_estimate"] = shared_bytes_estimate(nv, rep["samples"])
-                row = {"vertices": nv, "mode": mode or "single", "seconds": rep["seconds"],
+                row = {"vertices": nv, "mode": mode or "single", "pair": pair, "seconds": rep["seconds"],
                        "peak_rss": rep["peak_rss"], "peak_rss_tree": rep["peak_rss_tree"], "bytes": rep["bytes"],
                        "samples": rep["samples"], "chunks": rep.get("chunks"),
                        "stages": {k: v.get("seconds") for k, v in rep["stages"].items()},
                        "peak_rss_by_stage": rep.get("peak_rss_by_stage"), "report": rep}
                 rows.append(row)
-                log(f"{nv:>9} vertices  {row['mode']:>8}  {row['seconds']:8.1f} s  peak RSS "
+                log(f"{nv:>9} vertices  {row['mode']:>8}{'' if pairs == 1 else f' (pair {pair + 1}/{pairs})'}  "
+                    f"{row['seconds']:8.1f} s  peak RSS "
                     f"{row['peak_rss'] / 2**30:5.2f} GiB (tree {row['peak_rss_tree'] / 2**30:5.2f} GiB)  "
                     f"entries {row['bytes'] / 1e6:7.1f} MB")
             os.unlink(mesh)
-    single = [r for r in rows if r["mode"] == "single"]
-    out = {"rows": [{k: v for k, v in r.items() if k != "report"} for r in rows]}
+    out = {"rows": [{k: v for k, v in r.items() if k != "report"} for r in rows], "pairs": pairs}
+    # one row per size and mode for the exponents and the cost model: the median run
+    single = [median_row([r for r in rows if r["mode"] == "single" and r["vertices"] == nv])
+              for nv in dict.fromkeys(r["vertices"] for r in rows)]
     if len(single) >= 2:
         big = [r for r in single if r["vertices"] >= 100_000] or single
         out["time_exponent"] = round(growth_exponent([r["vertices"] for r in big], [r["seconds"] for r in big]), 3)
@@ -220,7 +253,14 @@ def bench_scale(sizes=DEFAULT_SIZES, material: str = "skin1", dask: str | None =
     if single:
         out["cost_model"] = {"vertices": single[-1]["vertices"], "machines": cost_model(single[-1]["report"])}
     if dask:
-        pairs = [(s, r) for s in single for r in rows if r["mode"] == dask and r["vertices"] == s["vertices"]]
-        out["dask_over_single"] = [{"vertices": s["vertices"], "ratio": round(r["seconds"] / s["seconds"], 3)}
-                                   for s, r in pairs]
+        out["dask_over_single"] = []
+        for s in single:
+            nv = s["vertices"]
+            ratios = [c["seconds"] / a["seconds"] for a in rows for c in rows
+                      if a["mode"] == "single" and c["mode"] == dask and a["vertices"] == c["vertices"] == nv
+                      and a["pair"] == c["pair"]]
+            entry = {"vertices": nv, "ratio": round(float(np.median(ratios)), 3)}
+            if pairs > 1:
+                entry["pair_ratios"] = [round(x, 3) for x in ratios]
+            out["dask_over_single"].append(entry)
     return out

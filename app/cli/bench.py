@@ -118,6 +118,9 @@ def _scale(bsub) -> None:
     p.add_argument("--dask", default="local:2", help="the cluster to compare with ('none': single process only)")
     p.add_argument("--memory-limit", default=None, metavar="SIZE", help="passed to every bake")
     p.add_argument("--max-samples", type=int, default=40000, help="passed to every bake")
+    p.add_argument("--pairs", type=int, default=1, metavar="N",
+                   help="bakes per size and mode, alternated (single, cluster, cluster, single, ...); the "
+                        "cluster's ratio is the median of the pairs' ratios (default 1)")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
 
 
@@ -139,7 +142,7 @@ def _run_scale(ns) -> int:
         if not getattr(ns, "quiet", False):
             print(line, file=sys.stderr if ns.json else sys.stdout, flush=True)
 
-    out = bench_scale(sizes, ns.material, dask, ns.memory_limit, ns.max_samples, log=log)
+    out = bench_scale(sizes, ns.material, dask, ns.memory_limit, ns.max_samples, log=log, pairs=ns.pairs)
     if ns.json:
         print(json.dumps(out))
     else:
