@@ -120,7 +120,7 @@ def _scale(bsub) -> None:
     p.add_argument("--max-samples", type=int, default=40000, help="passed to every bake")
     p.add_argument("--pairs", type=int, default=1, metavar="N",
                    help="bakes per size and mode, alternated (single, cluster, cluster, single, ...); the "
-                        "cluster's ratio is the median of the pairs' ratios (default 1)")
+                        "cluster's ratio is the median of the pairs' ratios")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
 
 
