@@ -5,18 +5,6 @@ cd "$(dirname "${BASH_SOURCE[0]}")"
 bash scripts/bootstrap.sh --test
 export TRANSLUME_CACHE_DIR="${TRANSLUME_CACHE_DIR:-$(mktemp -d)}"
 export NUMBA_CACHE_DIR="${NUMBA_CACHE_DIR:-$PWD/.venv/numba-cache}"
-# A fresh clone's kernel cache is empty: compile the large kernels once, in two processes
-# with few kernels in common, before the suite's workers would each compile them at once
-# (scripts/warm_kernels.py). Skipped once done for this cache folder.
-if [ ! -e "$NUMBA_CACHE_DIR/.warm" ]; then
-  echo "translume: compiling the numba kernels once (about 3 minutes on 2 cores)"
-  mkdir -p "$NUMBA_CACHE_DIR"
-  .venv/bin/python scripts/warm_kernels.py bake & bake_pid=$!
-  render_rc=0; .venv/bin/python scripts/warm_kernels.py render || render_rc=$?
-  bake_rc=0; wait "$bake_pid" || bake_rc=$?
-  # a failure here is the suite's to report, with the tests' own messages
-  if [ "$bake_rc" -eq 0 ] && [ "$render_rc" -eq 0 ]; then touch "$NUMBA_CACHE_DIR/.warm"; fi
-fi
 # Two or more worker processes (pytest-xdist; at most 4), each test file in one of them (its
 # module fixtures, e.g. the one Xvfb window session, run once): on the 2-core CI machine the
 # suite's subprocesses, imports and single-threaded numpy overlap the other file's kernels.
