@@ -30,6 +30,7 @@ import os
 import re
 import sys
 import tempfile
+import threading
 import warnings
 from dataclasses import dataclass
 from functools import cached_property
@@ -559,12 +560,18 @@ class _Log:
     text = ""
 
 
+#: One capture at a time in this process: descriptors 1 and 2 and sys.stdout are the
+#: process's, and two overlapping captures (``bake-many``'s jobs load meshes in threads)
+#: would each restore the other's temporary file.
+_CAPTURE_LOCK = threading.Lock()
+
+
 @contextlib.contextmanager
 def _captured_native_output() -> Iterator[_Log]:
     """Capture what a native reader prints: Open3D routes its log through Python's
     ``sys.stdout``, other libraries write to file descriptors 1/2 directly."""
     log, py_out, saved = _Log(), io.StringIO(), []
-    with tempfile.TemporaryFile(mode="w+b") as tmp:
+    with _CAPTURE_LOCK, tempfile.TemporaryFile(mode="w+b") as tmp:
         for stream in (sys.stdout, sys.stderr):
             with contextlib.suppress(Exception):
                 stream.flush()

@@ -304,3 +304,37 @@ def test_mesh_is_immutable():
     with pytest.raises(AttributeError):
         m.name = "y"  # type: ignore[misc]
     assert isinstance(m, Mesh) and "6 vertices, 8 triangles" in m.summary()
+
+
+def test_overlapping_captures_of_native_output_leave_the_descriptors_as_they_were():
+    """bake-many loads meshes in threads: a second capture that starts while the first is
+    open must not end with descriptor 1 or 2 on the first's temporary file."""
+    import os
+    import threading
+
+    before = [os.fstat(fd) for fd in (1, 2)]
+    a_in, b_in = threading.Event(), threading.Event()
+    texts = {}
+
+    def first():
+        with mesh_mod._captured_native_output() as log:
+            a_in.set()
+            b_in.wait(0.5)  # never set while this capture holds the process's descriptors
+            os.write(1, b"first\n")
+        texts["a"] = log
+
+    def second():
+        a_in.wait(5)
+        with mesh_mod._captured_native_output() as log:
+            b_in.set()
+            os.write(1, b"second\n")
+        texts["b"] = log
+
+    threads = [threading.Thread(target=first), threading.Thread(target=second)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(10)
+    after = [os.fstat(fd) for fd in (1, 2)]
+    assert [(s.st_dev, s.st_ino) for s in after] == [(s.st_dev, s.st_ino) for s in before]
+    assert texts["a"].text == "first\n" and texts["b"].text == "second\n"

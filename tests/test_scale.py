@@ -252,3 +252,18 @@ def test_bake_many_bad_lists_are_one_line(tmp_path, capsys, text, message):
     assert main(["bake-many", str(bad)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and message in err[0]
+
+
+@pytest.mark.parametrize("single_chunk", [0, 1000, 1536])
+def test_a_chunk_plan_that_splits_single_parts_is_refused(tmp_path, single_chunk):
+    """Single scattering's dither seeds and colour sums are per part of SINGLE_PART
+    vertices; a caller's plan whose single chunk splits a part would change the entry."""
+    from translume.assets.materials import get_material
+    from translume.bake.chunks import ChunkPlan
+    from translume.bake.pipeline import BakeParams, bake
+    from translume.cache.store import CacheStore
+
+    plan = ChunkPlan(0, 1024, single_chunk, 512)
+    with pytest.raises(ValueError, match="multiple of 1024"):
+        bake("teapot-small", get_material("skin1"), BakeParams(max_samples=64), store=CacheStore(tmp_path),
+             chunk_plan=plan)
