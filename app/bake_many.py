@@ -19,6 +19,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+from translume.bake.mesh import output_lock
 from translume.errors import TranslumeError
 
 
@@ -97,7 +98,8 @@ def bake_many(target: str, store, *, dask: str | None = None, memory_limit: int 
             row = {"scene": str(scene), "mesh": mesh, "material": material.name, "ok": True,
                    "cache_hit": res.cache_hit, "seconds": round(res.seconds, 3), "vertices": res.vertices,
                    "bytes": res.bytes, "cache_path": res.cache_path}
-        report(row)
+        with output_lock():  # not into another job's capture of a mesh reader's output
+            report(row)
         return row
 
     try:

@@ -11,7 +11,7 @@ N machines from the measured per-stage times and transfer sizes.
 The cluster's overhead is a ratio of two bakes, and on a shared machine one bake of a
 minute moves by 20-40% with the hour. ``pairs`` > 1 bakes each size that many times in
 each mode, alternated (single, cluster, cluster, single, ...), and reports the median of
-the pairs' ratios next to each pair's.
+the pairs' ratios next to each pair's (of an even count, the lower middle one).
 """
 
 from __future__ import annotations
@@ -204,11 +204,16 @@ def pair_order(dask: str | None, pairs: int) -> list[tuple[int, str | None]]:
     return out
 
 
-def median_row(rows: list[dict]) -> dict:
-    """The run of median seconds among one size's runs in one mode (the lower median of an
-    even count: a run that happened, not an average of two)."""
-    ranked = sorted(rows, key=lambda r: r["seconds"])
+def lower_median(values):
+    """The median of an odd count, the lower of the middle two of an even count: a value
+    that was measured, not an average of two."""
+    ranked = sorted(values)
     return ranked[(len(ranked) - 1) // 2]
+
+
+def median_row(rows: list[dict]) -> dict:
+    """The run of median seconds among one size's runs in one mode (:func:`lower_median`)."""
+    return sorted(rows, key=lambda r: r["seconds"])[(len(rows) - 1) // 2]
 
 
 def bench_scale(sizes=DEFAULT_SIZES, material: str = "skin1", dask: str | None = "local:2",
@@ -223,9 +228,15 @@ def bench_scale(sizes=DEFAULT_SIZES, material: str = "skin1", dask: str | None =
     rows = []
     with tempfile.TemporaryDirectory(prefix="translume-scale-") as d:
         work = Path(d)
+        done = set()
         for n in sizes:
             mesh = work / f"torus-{n}.ply"
             nv = write_torus(mesh, n)
+            if nv in done:  # a size repeated, or two that give the same torus
+                log(f"{n} vertices: the torus of {nv} vertices is already measured; skipped")
+                os.unlink(mesh)
+                continue
+            done.add(nv)
             for pair, mode in pair_order(dask, pairs):
                 rep = runner(mesh, material, mode, memory_limit, max_samples, work)
                 rep["shared_bytes_estimate"] = shared_bytes_estimate(nv, rep["samples"])
@@ -259,7 +270,7 @@ def bench_scale(sizes=DEFAULT_SIZES, material: str = "skin1", dask: str | None =
             ratios = [c["seconds"] / a["seconds"] for a in rows for c in rows
                       if a["mode"] == "single" and c["mode"] == dask and a["vertices"] == c["vertices"] == nv
                       and a["pair"] == c["pair"]]
-            entry = {"vertices": nv, "ratio": round(float(np.median(ratios)), 3)}
+            entry = {"vertices": nv, "ratio": round(float(lower_median(ratios)), 3)}
             if pairs > 1:
                 entry["pair_ratios"] = [round(x, 3) for x in ratios]
             out["dask_over_single"].append(entry)

@@ -116,6 +116,19 @@ class ChunkPlan:
     #: whole single parts: a cluster splits them evenly over its workers
     visibility_chunk: int = 0
 
+    def __post_init__(self) -> None:
+        for name in ("vertex_chunk", "single_chunk", "sample_chunk"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"a chunk plan's {name} must be at least 1, got {getattr(self, name)}")
+        if self.single_chunk % SINGLE_PART:
+            # single scattering's dither seeds and colour sums are per part: a chunk that
+            # splits a part would change the entry
+            raise ValueError(f"a chunk plan's single_chunk must be a multiple of {SINGLE_PART} vertices, "
+                             f"got {self.single_chunk}")
+        if self.visibility_chunk < 0 or self.workers < 1:
+            raise ValueError(f"a chunk plan needs visibility_chunk >= 0 and workers >= 1, got "
+                             f"{self.visibility_chunk} and {self.workers}")
+
     @property
     def vertex_visibility_chunk(self) -> int:
         return self.visibility_chunk or self.single_chunk

@@ -562,8 +562,15 @@ class _Log:
 
 #: One capture at a time in this process: descriptors 1 and 2 and sys.stdout are the
 #: process's, and two overlapping captures (``bake-many``'s jobs load meshes in threads)
-#: would each restore the other's temporary file.
-_CAPTURE_LOCK = threading.Lock()
+#: would each restore the other's temporary file. Another thread's output during a
+#: capture goes into it too: hold :func:`output_lock` to print while others may load.
+_CAPTURE_LOCK = threading.RLock()
+
+
+def output_lock() -> threading.RLock:
+    """The lock a mesh load holds while it captures the process's stdout and stderr: a
+    thread that holds it prints to the real streams (``bake-many``'s rows)."""
+    return _CAPTURE_LOCK
 
 
 @contextlib.contextmanager

@@ -341,14 +341,9 @@ class _Run:
 
     @classmethod
     def open(cls, store, mesh, params: BakeParams, memory_limit, dask, runner, plan=None) -> "_Run":
-        from .chunks import SINGLE_PART, default_memory_limit, plan_chunks, single_part_bytes
+        from .chunks import default_memory_limit, plan_chunks, single_part_bytes
         from .distributed import LocalRunner, connect
 
-        if plan is not None and (plan.single_chunk <= 0 or plan.single_chunk % SINGLE_PART):
-            # single scattering's dither seeds and colour sums are per part: a chunk that
-            # splits a part would change the entry
-            raise ValueError(f"a chunk plan's single_chunk must be a positive multiple of {SINGLE_PART} "
-                             f"vertices, got {plan.single_chunk}")
         limit = int(memory_limit or default_memory_limit())
         owned = runner is None
         if runner is None:

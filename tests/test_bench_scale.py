@@ -48,6 +48,16 @@ def test_the_cluster_ratio_is_the_median_of_alternated_pairs(monkeypatch):
     assert [r["pair"] for r in out["rows"]] == [0, 0, 1, 1, 2, 2]
 
 
+def test_an_even_count_of_pairs_takes_the_lower_middle_ratio_and_a_repeated_size_runs_once(monkeypatch):
+    monkeypatch.setattr(bs, "write_torus", _no_torus)
+    times = {(1000, None): [10.0, 10.0, 10.0, 10.0], (1000, "local:2"): [11.0, 14.0, 12.0, 13.0]}
+    run, calls = _fake_runner(times)
+    out = bs.bench_scale([1000, 1000], dask="local:2", pairs=4, runner=run, log=lambda line: None)
+    assert len(calls) == 8                  # the second 1000 is the same torus: not baked again
+    (entry,) = out["dask_over_single"]
+    assert entry["pair_ratios"] == [1.1, 1.4, 1.2, 1.3] and entry["ratio"] == 1.2
+
+
 def test_one_pair_reports_the_plain_ratio(monkeypatch):
     monkeypatch.setattr(bs, "write_torus", _no_torus)
     run, _ = _fake_runner({(1000, None): [40.0], (1000, "local:2"): [46.0]})
@@ -58,10 +68,11 @@ def test_one_pair_reports_the_plain_ratio(monkeypatch):
 def test_exponents_and_cost_model_of_a_known_power_law(monkeypatch):
     monkeypatch.setattr(bs, "write_torus", _no_torus)
     sizes = [100_000, 400_000, 1_600_000]
-    # time ~ n^0.9; per size two runs (pairs=2), the median run (the lower one) is the power law
-    times = {(n, None): [3e-3 * n ** 0.9, 3e-3 * n ** 0.9 * 1.5] for n in sizes}
+    # time ~ n^0.9; per size three runs (pairs=3), the median run, neither the first nor the
+    # fastest, is the power law
+    times = {(n, None): [3e-3 * n ** 0.9 * 1.5, 3e-3 * n ** 0.9, 3e-3 * n ** 0.9 * 0.8] for n in sizes}
     run, _ = _fake_runner(times)
-    out = bs.bench_scale(sizes, dask=None, pairs=2, runner=run, log=lambda line: None)
+    out = bs.bench_scale(sizes, dask=None, pairs=3, runner=run, log=lambda line: None)
     assert out["time_exponent"] == pytest.approx(0.9, abs=1e-3)
     assert out["memory_exponent"] == pytest.approx(1.0, abs=1e-3)
     assert "dask_over_single" not in out
@@ -76,6 +87,6 @@ def test_exponents_and_cost_model_of_a_known_power_law(monkeypatch):
 def test_pairs_below_one_is_refused(capsys):
     from translume.app.cli import main
 
-    assert main(["bench", "scale", "--sizes", "1000", "--pairs", "0"]) != 0
+    assert main(["bench", "scale", "--sizes", "1000", "--pairs", "0"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--pairs" in err[0]

@@ -308,12 +308,13 @@ def test_mesh_is_immutable():
 
 def test_overlapping_captures_of_native_output_leave_the_descriptors_as_they_were():
     """bake-many loads meshes in threads: a second capture that starts while the first is
-    open must not end with descriptor 1 or 2 on the first's temporary file."""
+    open, and ends after it, must not leave descriptor 1 or 2 on the first's temporary file
+    (without the lock it always did: the second restores what it saved, the first's file)."""
     import os
     import threading
 
     before = [os.fstat(fd) for fd in (1, 2)]
-    a_in, b_in = threading.Event(), threading.Event()
+    a_in, b_in, a_out = threading.Event(), threading.Event(), threading.Event()
     texts = {}
 
     def first():
@@ -321,6 +322,7 @@ def test_overlapping_captures_of_native_output_leave_the_descriptors_as_they_wer
             a_in.set()
             b_in.wait(0.5)  # never set while this capture holds the process's descriptors
             os.write(1, b"first\n")
+        a_out.set()
         texts["a"] = log
 
     def second():
@@ -328,6 +330,7 @@ def test_overlapping_captures_of_native_output_leave_the_descriptors_as_they_wer
         with mesh_mod._captured_native_output() as log:
             b_in.set()
             os.write(1, b"second\n")
+            a_out.wait(5)  # end after the first
         texts["b"] = log
 
     threads = [threading.Thread(target=first), threading.Thread(target=second)]
@@ -338,3 +341,31 @@ def test_overlapping_captures_of_native_output_leave_the_descriptors_as_they_wer
     after = [os.fstat(fd) for fd in (1, 2)]
     assert [(s.st_dev, s.st_ino) for s in after] == [(s.st_dev, s.st_ino) for s in before]
     assert texts["a"].text == "first\n" and texts["b"].text == "second\n"
+
+
+def test_output_under_the_lock_waits_for_a_capture_and_reaches_the_real_stream(capsys):
+    """bake-many's rows, printed by one job while another loads its mesh, go to stdout,
+    not into the loader's capture (which is thrown away)."""
+    import threading
+
+    a_in = threading.Event()
+    texts = {}
+
+    def loader():
+        with mesh_mod._captured_native_output() as log:
+            a_in.set()
+            threading.Event().wait(0.3)
+        texts["a"] = log
+
+    def reporter():
+        a_in.wait(5)
+        with mesh_mod.output_lock():
+            print("row of another scene", flush=True)
+
+    threads = [threading.Thread(target=loader), threading.Thread(target=reporter)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(10)
+    assert "row of another scene" not in texts["a"].text
+    assert "row of another scene" in capsys.readouterr().out

@@ -254,16 +254,13 @@ def test_bake_many_bad_lists_are_one_line(tmp_path, capsys, text, message):
     assert len(err) == 1 and message in err[0]
 
 
-@pytest.mark.parametrize("single_chunk", [0, 1000, 1536])
-def test_a_chunk_plan_that_splits_single_parts_is_refused(tmp_path, single_chunk):
+@pytest.mark.parametrize("fields", [dict(single_chunk=1000), dict(single_chunk=1536), dict(single_chunk=0),
+                                    dict(vertex_chunk=0), dict(sample_chunk=-1), dict(workers=0)])
+def test_a_chunk_plan_that_splits_single_parts_or_has_empty_chunks_is_refused(fields):
     """Single scattering's dither seeds and colour sums are per part of SINGLE_PART
-    vertices; a caller's plan whose single chunk splits a part would change the entry."""
-    from translume.assets.materials import get_material
-    from translume.bake.chunks import ChunkPlan
-    from translume.bake.pipeline import BakeParams, bake
-    from translume.cache.store import CacheStore
-
-    plan = ChunkPlan(0, 1024, single_chunk, 512)
-    with pytest.raises(ValueError, match="multiple of 1024"):
-        bake("teapot-small", get_material("skin1"), BakeParams(max_samples=64), store=CacheStore(tmp_path),
-             chunk_plan=plan)
+    vertices: a caller's plan whose single chunk splits a part would change the entry.
+    An empty chunk would fail mid-bake. Both are refused when the plan is made."""
+    args = dict(memory_limit=0, vertex_chunk=1024, single_chunk=2048, sample_chunk=512)
+    ck.ChunkPlan(**args)
+    with pytest.raises(ValueError, match="chunk plan"):
+        ck.ChunkPlan(**{**args, **fields})
