@@ -203,9 +203,14 @@ class DaskRunner:
         return isinstance(exc, CancelledError) and any(r in str(exc) for r in LOST_REASONS)
 
     def close(self) -> None:
-        self.client.close()
-        if self.cluster is not None:
-            self.cluster.close()
+        try:
+            self.client.close()
+            if self.cluster is not None:
+                self.cluster.close()
+        finally:
+            restore = getattr(self, "restore_environ", None)
+            if restore is not None:  # a nanny that restarted a worker wrote its variables again
+                restore()
 
 
 def _call(fn, threads, *args):
@@ -410,6 +415,8 @@ def start_local(n: int, memory_limit: int | None = None, threads: int = 1, label
 
     per = memory_limit // n if memory_limit else None  # None: Dask's "auto", the RAM over the workers
     thresholds = {**local_worker_memory(per, n), **LOCAL_WORKER_ENVIRON}
+    with dask.config.set(thresholds):
+        restore = _environ_keeper(dask.config.get("distributed.nanny.pre-spawn-environ", {}))
     last = None
     for _ in range(max(1, attempts)):
         cluster = client = None
@@ -422,7 +429,9 @@ def start_local(n: int, memory_limit: int | None = None, threads: int = 1, label
                                        scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})
             client = Client(cluster, timeout=timeout)
             runner = DaskRunner(client, cluster, threads=threads)
+            runner.restore_environ = restore
             runner.client.wait_for_workers(n, timeout=timeout)
+            restore()  # the workers are spawned
             # a task on each worker (numba's thread pool belongs to the thread that starts it),
             # bounded like the rest of the start: a worker lost meanwhile leaves its task waiting
             warm = [runner.client.submit(_warm, workers=[w], allow_other_workers=False, pure=False)
@@ -437,10 +446,30 @@ def start_local(n: int, memory_limit: int | None = None, threads: int = 1, label
                         part.close()
                     except Exception:  # already broken; the next attempt starts new processes
                         pass
+            restore()
             if not isinstance(exc, Exception):
                 raise
             last = (exc.__cause__ or exc) if isinstance(exc, RuntimeError) else exc
     raise DaskError(f"could not start the Dask cluster {label!r}: {one_line(last)}")
+
+
+def _environ_keeper(pre_spawn: dict):
+    """A function that puts back this process's values of the variables a nanny sets here.
+
+    Before it spawns a worker, a nanny writes ``distributed.nanny.pre-spawn-environ``
+    (``OMP_NUM_THREADS=1`` and the like, and ``PYTHONHASHSEED``) into the *spawning*
+    process's ``os.environ`` and leaves it there, so the client's later subprocesses (the
+    mesh sampler's, a caller's own) would run with one OpenMP thread."""
+    saved = {k: os.environ.get(k) for k in (*pre_spawn, "PYTHONHASHSEED")}
+
+    def restore() -> None:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            elif os.environ.get(k) != v:
+                os.environ[k] = v
+
+    return restore
 
 
 def _warm() -> None:

@@ -288,7 +288,8 @@ def test_dask_local_starts_a_cluster_that_spills_and_writes_the_same_entries(pla
     from translume.bake.distributed import Starting, connect, local_worker_memory
 
     monkeypatch.delenv("MALLOC_TRIM_THRESHOLD_", raising=False)  # a nanny takes a value set here
-    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)  # (and writes its own back: undone after)
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)  # the nannies set it, here too, for their spawns
+    monkeypatch.setenv("PYTHONHASHSEED", "123")
     runner = connect("local:2", 2 * 2**30, background=True)
     try:
         assert isinstance(runner, Starting) and runner.workers == 2
@@ -301,8 +302,11 @@ def test_dask_local_starts_a_cluster_that_spills_and_writes_the_same_entries(pla
         assert len(got) == 2 and all(v == want for v in got.values())
         env = runner.client.run(lambda: (os.environ.get("MALLOC_TRIM_THRESHOLD_"), os.environ.get("OMP_NUM_THREADS")))
         assert list(env.values()) == [(None, "1")] * 2 and os.environ.get("MALLOC_TRIM_THRESHOLD_") is None
+        # ... and this process's environment is its own again once the workers are up
+        assert "OMP_NUM_THREADS" not in os.environ and os.environ["PYTHONHASHSEED"] == "123"
     finally:
         runner.close()
+    assert "OMP_NUM_THREADS" not in os.environ and os.environ["PYTHONHASHSEED"] == "123"
 
 
 @pytest.mark.slow
