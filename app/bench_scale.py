@@ -204,16 +204,11 @@ def pair_order(dask: str | None, pairs: int) -> list[tuple[int, str | None]]:
     return out
 
 
-def lower_median(values):
+def lower_median(values, key=None):
     """The median of an odd count, the lower of the middle two of an even count: a value
-    that was measured, not an average of two."""
-    ranked = sorted(values)
+    that was measured (a run, with ``key`` its seconds), not an average of two."""
+    ranked = sorted(values, key=key)
     return ranked[(len(ranked) - 1) // 2]
-
-
-def median_row(rows: list[dict]) -> dict:
-    """The run of median seconds among one size's runs in one mode (:func:`lower_median`)."""
-    return sorted(rows, key=lambda r: r["seconds"])[(len(rows) - 1) // 2]
 
 
 def bench_scale(sizes=DEFAULT_SIZES, material: str = "skin1", dask: str | None = "local:2",
@@ -253,8 +248,8 @@ def bench_scale(sizes=DEFAULT_SIZES, material: str = "skin1", dask: str | None =
             os.unlink(mesh)
     out = {"rows": [{k: v for k, v in r.items() if k != "report"} for r in rows], "pairs": pairs}
     # one row per size and mode for the exponents and the cost model: the median run
-    single = [median_row([r for r in rows if r["mode"] == "single" and r["vertices"] == nv])
-              for nv in dict.fromkeys(r["vertices"] for r in rows)]
+    single = [lower_median([r for r in rows if r["mode"] == "single" and r["vertices"] == nv],
+                           key=lambda r: r["seconds"]) for nv in dict.fromkeys(r["vertices"] for r in rows)]
     if len(single) >= 2:
         big = [r for r in single if r["vertices"] >= 100_000] or single
         out["time_exponent"] = round(growth_exponent([r["vertices"] for r in big], [r["seconds"] for r in big]), 3)
@@ -264,13 +259,12 @@ def bench_scale(sizes=DEFAULT_SIZES, material: str = "skin1", dask: str | None =
     if single:
         out["cost_model"] = {"vertices": single[-1]["vertices"], "machines": cost_model(single[-1]["report"])}
     if dask:
+        seconds = {(r["vertices"], r["mode"], r["pair"]): r["seconds"] for r in rows}
         out["dask_over_single"] = []
         for s in single:
             nv = s["vertices"]
-            ratios = [c["seconds"] / a["seconds"] for a in rows for c in rows
-                      if a["mode"] == "single" and c["mode"] == dask and a["vertices"] == c["vertices"] == nv
-                      and a["pair"] == c["pair"]]
-            entry = {"vertices": nv, "ratio": round(float(lower_median(ratios)), 3)}
+            ratios = [seconds[nv, dask, p] / seconds[nv, "single", p] for p in range(pairs)]
+            entry = {"vertices": nv, "ratio": round(lower_median(ratios), 3)}
             if pairs > 1:
                 entry["pair_ratios"] = [round(x, 3) for x in ratios]
             out["dask_over_single"].append(entry)

@@ -125,10 +125,11 @@ class DaskRunner:
 
     name = "dask"
 
-    def __init__(self, client, cluster=None, threads: int | None = None) -> None:
+    def __init__(self, client, cluster=None, threads: int | None = None, restore_environ=None) -> None:
         self.client = client
         self.cluster = cluster
         self.threads = threads
+        self.restore_environ = restore_environ  # a local cluster's: see _environ_keeper
         self.workers = max(1, len(client.nthreads()))
 
     #: Seconds one broadcast of the shared inputs may take before it is given up and tried
@@ -208,9 +209,8 @@ class DaskRunner:
             if self.cluster is not None:
                 self.cluster.close()
         finally:
-            restore = getattr(self, "restore_environ", None)
-            if restore is not None:  # a nanny that restarted a worker wrote its variables again
-                restore()
+            if self.restore_environ is not None:  # a nanny that restarted a worker wrote them again
+                self.restore_environ()
 
 
 def _call(fn, threads, *args):
@@ -415,8 +415,7 @@ def start_local(n: int, memory_limit: int | None = None, threads: int = 1, label
 
     per = memory_limit // n if memory_limit else None  # None: Dask's "auto", the RAM over the workers
     thresholds = {**local_worker_memory(per, n), **LOCAL_WORKER_ENVIRON}
-    with dask.config.set(thresholds):
-        restore = _environ_keeper(dask.config.get("distributed.nanny.pre-spawn-environ", {}))
+    restore = _environ_keeper(dask.config.get("distributed.nanny.pre-spawn-environ", {}))
     last = None
     for _ in range(max(1, attempts)):
         cluster = client = None
@@ -428,8 +427,7 @@ def start_local(n: int, memory_limit: int | None = None, threads: int = 1, label
                                        dashboard_address=None, death_timeout=timeout,
                                        scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})
             client = Client(cluster, timeout=timeout)
-            runner = DaskRunner(client, cluster, threads=threads)
-            runner.restore_environ = restore
+            runner = DaskRunner(client, cluster, threads=threads, restore_environ=restore)
             runner.client.wait_for_workers(n, timeout=timeout)
             restore()  # the workers are spawned
             # a task on each worker (numba's thread pool belongs to the thread that starts it),
