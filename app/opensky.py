@@ -140,26 +140,28 @@ def _node_kernel(nrm, et, ep, dirs, dw, light, tidx, mmax, inv_step, eta, counts
 @nb.njit(parallel=True, cache=True)
 def _node_sums(offsets, tex, val, lights, nphi, out):
     """out[i nphi + j + q nphi / 4, k, c] = sum over quarter node (i, j)'s texels of
-    val[e, k] * lights[q, tex[e], c] (lights[q]: the lighting at the texels a quarter turn
-    about +z away, q times; the quarter kernel read once for the four)."""
+    val[e, k] * lights[tex[e], 3 q + c] (lights[:, 3 q + c]: channel c of the lighting at the
+    texels a quarter turn about +z away, q times; the quarter kernel read once for the four).
+    The twelve (q, c) columns are contiguous, so the innermost loop is one vector row."""
     nn = offsets.shape[0] - 1
-    nk = out.shape[1]
+    nk = val.shape[1]
+    nl = lights.shape[1]
     qw = nphi // 4
     for i in nb.prange(nn):
         row = (i // qw) * nphi + i % qw
-        acc = np.zeros((4, 3, nk))
+        acc = np.zeros((nk, nl))
         for e in range(offsets[i], offsets[i + 1]):
-            t = tex[e]
-            for q in range(4):
-                for c in range(3):
-                    lc = lights[q, t, c]
-                    for k in range(nk):
-                        acc[q, c, k] += val[e, k] * lc
+            lt = lights[tex[e]]
+            for k in range(nk):
+                v = np.float64(val[e, k])
+                a = acc[k]
+                for j in range(nl):
+                    a[j] += v * lt[j]
         for q in range(4):
             o = row + q * qw
             for k in range(nk):
                 for c in range(3):
-                    out[o, k, c] = acc[q, c, k]
+                    out[o, k, c] = acc[k, 3 * q + c]
 
 
 #: Vertices per parallel task of the per-vertex pass (scratch allocated once per task).
@@ -169,22 +171,25 @@ ADD_CHUNK = 2048
 @nb.njit(parallel=True, cache=True)
 def _add_single(rows, nodes, weights, rot, sums, albedo, pair, mode, mmax, out):
     """out[v, k*3 + c] += albedo_c * (the interpolated node sums of term k, in the vertex's
-    frame) for v in rows; pair[k]: the sin partner of a cos term (-1: none), mode[k] >= 0 its m."""
-    nk = out.shape[1] // 3
+    frame) for v in rows; pair[k]: the sin partner of a cos term (-1: none), mode[k] >= 0 its m.
+    sums (N, S) with the K terms' three channels first in each row (k * 3 + c), so that the
+    four taps and the output are contiguous rows."""
+    ncol = out.shape[1]
+    nk = ncol // 3
     nr = rows.shape[0]
+    alb = np.empty(ncol)
+    for j in range(ncol):
+        alb[j] = albedo[j % 3]
     for ch in nb.prange((nr + ADD_CHUNK - 1) // ADD_CHUNK):
-        acc = np.empty((nk, 3))
+        acc = np.empty(ncol)
         cm = np.empty(mmax + 1)
         sm = np.empty(mmax + 1)
         for r in range(ch * ADD_CHUNK, min(nr, (ch + 1) * ADD_CHUNK)):
             v = rows[r]
-            acc[:] = 0.0
-            for q in range(4):
-                g = nodes[v, q]
-                w = weights[v, q]
-                for k in range(nk):
-                    for c in range(3):
-                        acc[k, c] += w * sums[g, k, c]
+            s0, s1, s2, s3 = sums[nodes[v, 0]], sums[nodes[v, 1]], sums[nodes[v, 2]], sums[nodes[v, 3]]
+            w0, w1, w2, w3 = weights[v, 0], weights[v, 1], weights[v, 2], weights[v, 3]
+            for j in range(ncol):
+                acc[j] = ((w0 * s0[j] + w1 * s1[j]) + w2 * s2[j]) + w3 * s3[j]
             cb, sb = rot[v, 0], rot[v, 1]
             cm[0] = 1.0
             sm[0] = 0.0
@@ -197,12 +202,12 @@ def _add_single(rows, nodes, weights, rot, sums, albedo, pair, mode, mmax, out):
                     continue
                 m = mode[k]
                 for c in range(3):
-                    ck, sk = acc[k, c], acc[p, c]
-                    acc[k, c] = ck * cm[m] + sk * sm[m]
-                    acc[p, c] = sk * cm[m] - ck * sm[m]
-            for k in range(nk):
-                for c in range(3):
-                    out[v, k * 3 + c] += albedo[c] * acc[k, c]
+                    ck, sk = acc[3 * k + c], acc[3 * p + c]
+                    acc[3 * k + c] = ck * cm[m] + sk * sm[m]
+                    acc[3 * p + c] = sk * cm[m] - ck * sm[m]
+            o = out[v]
+            for j in range(ncol):
+                o[j] += alb[j] * acc[j]
 
 
 @nb.njit(parallel=True, cache=True)
@@ -319,7 +324,8 @@ class OpenSky:
         offsets, tex, val, turns = self.kernel()
         light = bin16(cube)
         out = np.empty((self.ntheta * self.nphi, val.shape[1], 3))
-        _node_sums(offsets, tex, val, np.ascontiguousarray(light[turns]), self.nphi, out)
+        lights = np.ascontiguousarray(light[turns].transpose(1, 0, 2).reshape(len(light), 12))  # (T, 3 q + c)
+        _node_sums(offsets, tex, val, lights, self.nphi, out)
         return out
 
     def kernel_bytes(self) -> int:
@@ -349,7 +355,8 @@ class OpenSky:
         nodes, weights, rot = self.taps(normals)
         if group == "single":
             mmax = int(np.abs(self.modes).max(initial=0))
-            _add_single(rows, nodes, weights, rot, sums, self.albedo, self.pair, np.abs(self.modes), mmax, out)
+            _add_single(rows, nodes, weights, rot, sums.reshape(len(sums), -1), self.albedo, self.pair,
+                        np.abs(self.modes), mmax, out)
         else:
             _add_baseline(rows, nodes, weights, sums, self.terms, out)
 
