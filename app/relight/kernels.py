@@ -190,17 +190,20 @@ def _sparse_update(accs, local, sq, e0, e1, w, C):
 
 
 @njit(cache=True, inline="always", fastmath=True, boundscheck=False)
-def _sparse_factored(accs, local, sq, e0, e1, w, nsrc):
-    # colour-factored group: code column k feeds output columns 3k, 3k + 1, 3k + 2
+def _sparse_factored(accs, local, sq, e0, e1, w0, w1, w2, nsrc):
+    # colour-factored group: code column k times the lighting's three channels w0, w1, w2.
+    # The sparse accumulator of a vertex is channel-major (accs[local * 3 nsrc + c nsrc + k]),
+    # so an entry is three contiguous multiply-adds of its nsrc decoded codes, with the
+    # weights in registers (about 2.8x faster than 3 nsrc scalar updates whose weights the
+    # compiler reloads after every store)
     co = 3 * nsrc
     for e in range(e0, e1):
         base = np.int64(local[e]) * co
         for k in range(nsrc):
             x = _dec(sq[e, k])
-            b = base + 3 * k
-            accs[b] += x * w[3 * k]
-            accs[b + 1] += x * w[3 * k + 1]
-            accs[b + 2] += x * w[3 * k + 2]
+            accs[base + k] += x * w0
+            accs[base + nsrc + k] += x * w1
+            accs[base + 2 * nsrc + k] += x * w2
 
 
 @njit(cache=True, parallel=True, fastmath=True, boundscheck=False)
@@ -228,6 +231,10 @@ def _relight_kernel(cell, col_ptr, local, sq, dq, scale, keep, lvals, chan, bloc
     nb = cell.shape[0]
     nk = keep.shape[0]
     nch = min(nb, CHUNKS)
+    perm = np.arange(co)
+    if fac:
+        for j in range(co):
+            perm[j] = (j % 3) * nsrc + j // 3
     for c in prange(nch):
         # per-chunk scratch, reused by its blocks
         accd = np.empty(block * co, np.float32)
@@ -254,7 +261,7 @@ def _relight_kernel(cell, col_ptr, local, sq, dq, scale, keep, lvals, chan, bloc
                 e1 = col_ptr[b, h + 1]
                 if e1 > e0:
                     if fac:
-                        _sparse_factored(accs, local, sq, e0, e1, w, nsrc)
+                        _sparse_factored(accs, local, sq, e0, e1, w[0], w[1], w[2], nsrc)
                     elif co == 18:
                         _sparse_update(accs, local, sq, e0, e1, w, 18)
                     elif co == 3:
@@ -291,13 +298,15 @@ def _relight_kernel(cell, col_ptr, local, sq, dq, scale, keep, lvals, chan, bloc
                 t += 1
             # the column-major dense sums into the vertex-major sparse ones, 16 vertices at a time
             # (a vertex's co columns lie a block apart in accd: read them a tile at a time)
+            # (colour-factored: output column j = 3 k + c is accs column perm[j] = c nsrc + k)
             for i0 in range(0, n, 16):
                 for j in range(co):
+                    sj = perm[j]
                     for i in range(i0, min(n, i0 + 16)):
-                        accs[i * co + j] += accd[j * block + i]
+                        accs[i * co + sj] += accd[j * block + i]
             for i in range(n):
                 for j in range(co):
-                    out[v0 + i, j] = accs[i * co + j] * scale[v0 + i, j]
+                    out[v0 + i, j] = accs[i * co + perm[j]] * scale[v0 + i, j]
 
 
 # ----------------------------------------------------------------------------- view
