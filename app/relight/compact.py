@@ -35,7 +35,7 @@ import numpy as np
 from numba import njit, prange
 
 import translume.bake  # noqa: F401  (numba's cache folder, bake.kernel_cache_dir)
-from translume.app.relight.kernels import _dense_update, _dense_update4, _dense_update8
+from translume.app.relight.kernels import _dense_update, _dense_update4, _dense_update8, channel_major
 
 #: Vertices per block of the compact layout (a local index fits one byte).
 CBLOCK = 256
@@ -229,7 +229,7 @@ def _compact_kernel(off, kind, stream, scale, slots, w, cq, mode, block, out):
     div = 3 if fac else 1
     sidx = np.empty(co, np.int64)  # output column j -> its lane in a sparse accumulator row
     for j in range(co):
-        sidx[j] = (j % 3) * lanes + j // 3 if (mode == 2 or mode == 4) else j
+        sidx[j] = channel_major(j, lanes) if (mode == 2 or mode == 4) else j
     nch = min(nb, CHUNKS)
     for c in prange(nch):
         accs = np.empty(block * rw, np.float32)

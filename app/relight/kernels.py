@@ -189,6 +189,14 @@ def _sparse_update(accs, local, sq, e0, e1, w, C):
             accs[base + j] += _dec(sq[e, j]) * w[j]
 
 
+@njit(cache=True, inline="always")
+def channel_major(j, lanes):
+    """The lane of a colour-factored group's output column ``j = 3 k + c`` in a channel-major
+    accumulator row (``c lanes + k``, ``lanes`` >= the group's codes), the row layout of the
+    blocked kernel's sparse entries (:func:`_sparse_factored`) and the compact kernel's."""
+    return (j % 3) * lanes + j // 3
+
+
 @njit(cache=True, inline="always", fastmath=True, boundscheck=False)
 def _sparse_factored(accs, local, sq, e0, e1, w0, w1, w2, nsrc):
     # colour-factored group: code column k times the lighting's three channels w0, w1, w2.
@@ -234,7 +242,7 @@ def _relight_kernel(cell, col_ptr, local, sq, dq, scale, keep, lvals, chan, bloc
     perm = np.arange(co)
     if fac:
         for j in range(co):
-            perm[j] = (j % 3) * nsrc + j // 3
+            perm[j] = channel_major(j, nsrc)
     for c in prange(nch):
         # per-chunk scratch, reused by its blocks
         accd = np.empty(block * co, np.float32)
